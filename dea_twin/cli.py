@@ -1,0 +1,241 @@
+"""The ``dea-twin`` command line.
+
+Each subcommand lives in a ``_cmd_*`` function; ROS-dependent ones import their
+modules lazily, so the offline commands start fast and work without a ROS graph.
+Errors in user input end with exit status 2 and a one-line message; a run that
+stops on a model failure (Gent lock, non-finite state) ends with status 3.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from typing import Callable
+
+__all__ = ["main", "build_parser"]
+
+EXIT_USAGE = 2
+EXIT_MODEL_FAILURE = 3
+
+
+class Progress:
+    """A progress bar on stderr that appears only once a run has lasted `delay_s`."""
+
+    def __init__(self, label: str, *, delay_s: float = 1.0, stream=None) -> None:
+        self.label = label
+        self.delay_s = delay_s
+        self.stream = stream if stream is not None else sys.stderr
+        self.t0 = time.perf_counter()
+        self.shown = False
+        self.last = 0.0
+
+    def __call__(self, fraction: float) -> None:
+        now = time.perf_counter()
+        if now - self.t0 < self.delay_s or (now - self.last < 0.1 and fraction < 1.0):
+            return
+        self.last = now
+        self.shown = True
+        width = 30
+        filled = int(round(width * min(max(fraction, 0.0), 1.0)))
+        elapsed = now - self.t0
+        eta = elapsed * (1 - fraction) / fraction if fraction > 0 else float("nan")
+        self.stream.write(f"\r{self.label} [{'#' * filled}{'.' * (width - filled)}] "
+                          f"{100 * fraction:5.1f}%  {elapsed:5.1f} s elapsed, ~{eta:4.1f} s left ")
+        self.stream.flush()
+
+    def close(self) -> None:
+        if self.shown:
+            self.stream.write("\n")
+            self.stream.flush()
+
+
+def _fail(prog: str, message: str, code: int = EXIT_USAGE) -> int:
+    print(f"{prog}: error: {message}", file=sys.stderr)
+    return code
+
+
+def _add_param_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--preset", default=None,
+                   help="parameter preset (default vhb4910; see `dea-twin presets`)")
+    p.add_argument("--params", dest="params_file", default=None, metavar="FILE",
+                   help="TOML/YAML parameter file; overrides --preset (or its own `base`)")
+
+
+def _resolve(args):
+    from .config import resolve
+    return resolve(args.preset, args.params_file)
+
+
+# --- simulate ----------------------------------------------------------------------
+def _cmd_simulate(args) -> int:
+    from .signals import parse_waveform
+    from .simulate import simulate, write_csv
+
+    prog = "dea-twin simulate"
+    try:
+        rp = _resolve(args)
+        wave = parse_waveform(args.waveform)
+        dt = rp.recommended_dt_s if args.dt is None else args.dt
+        bar = Progress("simulate")
+        try:
+            traj = simulate(rp.params, wave, args.duration, dt, args.sample_period,
+                            solver=args.solver, progress=bar)
+        finally:
+            bar.close()
+    except ValueError as exc:
+        return _fail(prog, str(exc))
+    try:
+        if args.out in (None, "-"):
+            write_csv(traj, sys.stdout)
+            sys.stdout.flush()
+            dest = "stdout"
+        else:
+            write_csv(traj, args.out)
+            dest = args.out
+    except OSError as exc:
+        return _fail(prog, f"cannot write `--out` {args.out!r}: {exc.strerror}")
+    sim_s = float(traj.t_s[-1]) if traj.t_s.size else 0.0
+    lam = traj.y[:, 0]
+    rtf = sim_s / traj.wall_s if traj.wall_s > 0 else math.inf
+    if traj.solver == "fixed":
+        how = (f"{traj.n_steps} steps of dt={dt:g} s ({traj.backend}) in {traj.wall_s:.3f} s, "
+               f"{rtf:.0f}x real time, max local error estimate {traj.max_error_estimate:.2e}")
+    else:
+        how = f"scipy DOP853 reference (rtol 1e-10) in {traj.wall_s:.3f} s"
+    print(f"simulated {sim_s:g} s of {wave.spec} [{rp.preset or 'custom'}]: {how}; "
+          f"lambda in [{lam.min():.6f}, {lam.max():.6f}]; {traj.t_s.size} rows -> {dest}",
+          file=sys.stderr)
+    if traj.failure is not None:
+        return _fail(prog, str(traj.failure), EXIT_MODEL_FAILURE)
+    return 0
+
+
+def _add_simulate(sub) -> None:
+    from .signals import DEFAULT_WAVEFORM
+    p = sub.add_parser("simulate", help="simulate offline and write CSV",
+                       description="Integrate the model under a voltage waveform from the rest "
+                                   "state and write t,U,lambda,dlambda,xi1,xi2,xi3 as CSV.")
+    _add_param_args(p)
+    p.add_argument("--waveform", default=DEFAULT_WAVEFORM, metavar="SPEC",
+                   help=f"voltage waveform KIND:key=value,... (default {DEFAULT_WAVEFORM})")
+    p.add_argument("--duration", type=float, default=100.0, metavar="S",
+                   help="simulated time in s (default 100)")
+    p.add_argument("--dt", type=float, default=None, metavar="S",
+                   help="fixed step in s (default: the preset's recommended step)")
+    p.add_argument("--sample-period", type=float, default=0.01, metavar="S",
+                   help="time between CSV rows in s, a multiple of dt (default 0.01)")
+    p.add_argument("--solver", choices=("fixed", "reference"), default="fixed",
+                   help="fixed-step twin (default) or the scipy reference")
+    p.add_argument("--out", default=None, metavar="FILE", help="CSV file (default stdout)")
+    p.set_defaults(func=_cmd_simulate)
+
+
+# --- params / presets --------------------------------------------------------------
+def _cmd_params(args) -> int:
+    from .integrate import stability_bound
+    try:
+        rp = _resolve(args)
+    except ValueError as exc:
+        return _fail("dea-twin params", str(exc))
+    info = rp.as_dict()
+    b = stability_bound(rp.params, args.u_max)
+    info["stability"] = {"u_max_V": args.u_max, "dt_max_s": b.dt_max_s,
+                         "limiting_eigenvalue_per_s": [b.eigenvalue.real, b.eigenvalue.imag]}
+    if args.json:
+        print(json.dumps(info, indent=2))
+        return 0
+    print(f"preset: {info['preset'] or '(none)'}   sources: {', '.join(info['sources'])}")
+    print(f"recommended dt: {rp.recommended_dt_s:g} s   stability bound (0-{args.u_max:g} V): "
+          f"{b.dt_max_s:.4g} s")
+    print("parameters:")
+    for k, v in info["params"].items():
+        print(f"  {k:24s} {v}")
+    print("derived:")
+    for k, v in info["derived"].items():
+        if isinstance(v, list):
+            v = "[" + ", ".join(f"{x:.6g}" for x in v) + "]"
+        elif isinstance(v, float):
+            v = f"{v:.6g}"
+        print(f"  {k:24s} {v}")
+    return 0
+
+
+def _cmd_presets(args) -> int:
+    from .config import load_preset, preset_names
+    for name in preset_names():
+        rp = load_preset(name)
+        print(f"{name:20s} dt={rp.recommended_dt_s:g} s  {rp.description}")
+    return 0
+
+
+def _add_params(sub) -> None:
+    p = sub.add_parser("params", help="print the resolved parameters with derived values",
+                       description="Resolve a preset and/or parameter file and print every "
+                                   "parameter, the derived dead load σ, η_βi, τ_i, and the "
+                                   "explicit step-size bound.")
+    _add_param_args(p)
+    p.add_argument("--u-max", type=float, default=4000.0, metavar="V",
+                   help="voltage range for the stability bound (default 4000)")
+    p.add_argument("--json", action="store_true", help="machine-readable output")
+    p.set_defaults(func=_cmd_params)
+    q = sub.add_parser("presets", help="list the shipped presets")
+    q.set_defaults(func=_cmd_presets)
+
+
+# --- bench -------------------------------------------------------------------------
+def _cmd_bench(args) -> int:
+    from .bench import main as bench_main
+    return bench_main(args)
+
+
+def _add_bench(sub) -> None:
+    p = sub.add_parser("bench", help="kernel speed: numba vs pure Python vs solve_ivp",
+                       description="Time the fixed-step kernel (numba and pure Python) and "
+                                   "scipy's RK45 at rtol 1e-8 on the same problem, round-robin, "
+                                   "and print µs/step, real-time factors and ratios.")
+    _add_param_args(p)
+    p.add_argument("--repeats", type=int, default=5, help="round-robin repeats (default 5)")
+    p.add_argument("--sim-seconds", type=float, default=2.0,
+                   help="simulated seconds per numba run (default 2)")
+    p.add_argument("--json", action="store_true", help="machine-readable output")
+    p.set_defaults(func=_cmd_bench)
+
+
+# Subcommand builders defined here, and modules that define more: each of those has a
+# function `add_commands(subparsers)` and imports its heavy dependencies lazily.
+_BUILDERS: list[Callable] = [_add_simulate, _add_params, _add_bench]
+_COMMAND_MODULES: list[str] = []
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="dea-twin",
+        description="Digital twin of a viscoelastic dielectric elastomer actuator (KV-GM model).")
+    from . import __version__
+    parser.add_argument("--version", action="version", version=f"dea-twin {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sub.required = True
+    for build in _BUILDERS:
+        build(sub)
+    import importlib
+    for name in _COMMAND_MODULES:
+        importlib.import_module(name).add_commands(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except KeyboardInterrupt:
+        return 130
+    except BrokenPipeError:
+        return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,380 @@
+"""Fixed-step Dormand–Prince integration of the KV-GM model.
+
+:class:`FixedStepDP5` is a small state machine around the compiled kernel in
+:mod:`dea_twin.kernel`: it owns the state, the integer step counter k (time is
+always ``k * dt``, never accumulated), the FSAL derivative and the monitors, and
+it advances in batches of steps. Two input modes:
+
+* **waveform** — U(t) known in advance (``simulate``, sweeps) is evaluated at the
+  stage times, so the method keeps its 5th order;
+* **held** — commands from outside (the ROS node, replay) are zero-order-held
+  over each step; when the held value changes the first stage is recomputed,
+  since the FSAL derivative was taken with the old voltage.
+
+A step that would cross a Gent lock, produce a non-finite state or a
+non-positive stretch is not taken; the integrator stops in a failed status that
+reports the time, the state and the reason (:class:`StepFailure`).
+
+The numba and pure-Python kernels give bit-identical results, and so does any
+split of a run into batches.
+"""
+from __future__ import annotations
+
+import importlib.util
+import math
+import sys
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+
+from . import kernel as _compiled
+from .model import N_STATES, Params, initial_state, jacobian, pack, relaxed_equilibrium
+from .tableau import DORMAND_PRINCE, ButcherTableau
+
+__all__ = ["FixedStepDP5", "StepFailure", "StepSizeError", "StabilityBound", "stability_bound",
+           "check_dt", "pure_kernel", "numba_available", "STATUS_MESSAGES"]
+
+STATUS_MESSAGES = {
+    _compiled.GENT_LOCK: "the step would cross a Gent lock (a denominator reached 0)",
+    _compiled.NON_FINITE: "the step produced a non-finite state",
+    _compiled.NON_PHYSICAL: "the step produced a non-positive stretch",
+}
+
+_PURE_MODULE = None
+
+
+def pure_kernel():
+    """The kernel module loaded as plain Python (same source, no numba)."""
+    global _PURE_MODULE
+    if _PURE_MODULE is None:
+        name = "dea_twin._kernel_pure"
+        spec = importlib.util.spec_from_file_location(name, _compiled.__file__)
+        mod = importlib.util.module_from_spec(spec)
+        sys.modules[name] = mod
+        spec.loader.exec_module(mod)
+        _PURE_MODULE = mod
+    return _PURE_MODULE
+
+
+def numba_available() -> bool:
+    """True when the compiled kernel is in use by default."""
+    return _compiled.NUMBA
+
+
+class StepSizeError(ValueError):
+    """A step size is beyond the explicit stability bound of the loaded parameters."""
+
+
+@dataclass(frozen=True)
+class StepFailure:
+    """Why the integrator stopped: the step k (from t = k·dt) was not taken."""
+
+    step: int
+    t_s: float
+    state: tuple
+    voltage_V: float
+    code: int
+    reason: str
+
+    def __str__(self) -> str:
+        y = ", ".join(f"{v:.9g}" for v in self.state)
+        return (f"step {self.step} at t = {self.t_s:.9g} s (U = {self.voltage_V:.6g} V) "
+                f"not taken: {self.reason}; state [{y}]")
+
+
+@dataclass
+class RunResult:
+    """Outcome of one batch: steps done, samples recorded and the failure, if any."""
+
+    n_done: int
+    samples_y: np.ndarray   # shape (m, 5)
+    samples_u: np.ndarray   # shape (m,)
+    sample_steps: np.ndarray  # step index at each sample, shape (m,)
+    failure: StepFailure | None
+    err_steps: np.ndarray | None
+
+
+class FixedStepDP5:
+    """Fixed-step explicit Runge–Kutta integrator for the KV-GM model.
+
+    Parameters
+    ----------
+    params : Params
+        The model parameters.
+    dt_s : float
+        Step (s). Not checked here against the stability bound; use :func:`check_dt`.
+    y0 : array_like, shape (5,), optional
+        Initial state; the rest state of `params` by default.
+    k0 : int
+        Initial step index (t0 = k0·dt).
+    tableau : ButcherTableau
+        Must be FSAL; Dormand–Prince by default.
+    backend : {"auto", "numba", "python"}
+        ``auto`` uses numba when it is importable.
+    """
+
+    def __init__(self, params: Params, dt_s: float, *, y0: Sequence[float] | None = None,
+                 k0: int = 0, tableau: ButcherTableau = DORMAND_PRINCE,
+                 backend: str = "auto") -> None:
+        if not (isinstance(dt_s, (int, float)) and math.isfinite(dt_s) and dt_s > 0):
+            raise ValueError(f"`dt_s` must be positive and finite, got {dt_s!r}")
+        if not tableau.fsal:
+            raise ValueError(f"tableau {tableau.name!r} is not FSAL; this integrator needs FSAL")
+        if backend not in ("auto", "numba", "python"):
+            raise ValueError(f"`backend` must be 'auto', 'numba' or 'python', got {backend!r}")
+        if backend == "numba" and not _compiled.NUMBA:
+            raise ValueError("`backend='numba'` requested but numba is not available; "
+                             "install numba or use backend='python'")
+        self.params = params
+        self.dt_s = float(dt_s)
+        self.tableau = tableau
+        self.backend = "numba" if (backend != "python" and _compiled.NUMBA) else "python"
+        self._mod = _compiled if self.backend == "numba" else pure_kernel()
+        A, B, C, E = tableau.arrays()
+        self._NS = tableau.n_stages
+        P = pack(params)
+        if self.backend == "python":
+            self._arr = dict(P=P.tolist(), A=A.tolist(), B=B.tolist(), C=C.tolist(), E=E.tolist())
+            self._K = [0.0] * (self._NS * 5)
+            self._Y = [0.0] * 10
+        else:
+            self._arr = dict(P=P, A=A, B=B, C=C, E=E)
+            self._K = np.zeros(self._NS * 5)
+            self._Y = np.zeros(10)
+        self._y_init = (initial_state(params) if y0 is None
+                        else np.array(y0, dtype=np.float64).reshape(N_STATES))
+        if not np.all(np.isfinite(self._y_init)):
+            raise ValueError("all components of the initial state `y0` must be finite")
+        self.reset(k0=k0)
+
+    # -- state ------------------------------------------------------------------
+    def reset(self, *, k0: int | None = None, y0: Sequence[float] | None = None) -> None:
+        """Restore the initial state (or `y0`) and clear monitors and failure."""
+        if y0 is not None:
+            self._y_init = np.array(y0, dtype=np.float64).reshape(N_STATES)
+        self._state = np.empty(11)
+        self._state[:5] = self._y_init
+        self._state[5:10] = 0.0
+        self._state[10] = math.nan  # f unknown: the first step evaluates stage 1
+        if k0 is not None:
+            self.k = int(k0)
+        self.failure: StepFailure | None = None
+        self.monitor_reset()
+
+    def monitor_reset(self) -> None:
+        """Reset the running monitors (max error estimate, min Gent denominator)."""
+        self._mon = np.array([0.0, math.inf])
+
+    @property
+    def y(self) -> np.ndarray:
+        """Current state, shape (5,) (a copy)."""
+        return self._state[:5].copy()
+
+    @property
+    def f(self) -> np.ndarray:
+        """dy/dt at the current state from the last step (NaN-free only after a step)."""
+        return self._state[5:10].copy()
+
+    @property
+    def t_s(self) -> float:
+        """Current time k·dt (s)."""
+        return self.k * self.dt_s
+
+    @property
+    def max_error_estimate(self) -> float:
+        """Largest embedded local error estimate since the last monitor reset.
+
+        Per step, max over the states of |y5 − y4| / max(1, |y|) (mixed absolute/relative).
+        """
+        return float(self._mon[0])
+
+    @property
+    def min_gent_denominator(self) -> float:
+        """Smallest Gent denominator met at any stage since the last monitor reset (1 = unloaded, 0 = lock)."""
+        return float(self._mon[1])
+
+    def get_full_state(self) -> np.ndarray:
+        """[y, f, u_f] and k, for checkpointing; see :meth:`set_full_state`."""
+        return np.concatenate([self._state, [float(self.k)]])
+
+    def set_full_state(self, full: np.ndarray) -> None:
+        self._state = np.array(full[:11], dtype=np.float64)
+        self.k = int(full[11])
+        self.failure = None
+
+    # -- stepping ---------------------------------------------------------------
+    def _call(self, n: int, code: int, wp, tt, tu, nT: int, u_steps, stride: int,
+              n_out_max: int, store_err: bool) -> RunResult:
+        if self.failure is not None:
+            raise RuntimeError("attempt to step a failed integrator; call reset() first "
+                               f"({self.failure})")
+        out_y = np.zeros(max(n_out_max, 1) * 5)
+        out_u = np.zeros(max(n_out_max, 1))
+        err = np.zeros(n if store_err else 0)
+        a = self._arr
+        k0 = self.k
+        if self.backend == "python":
+            state = self._state.tolist()
+            mon = self._mon.tolist()
+            errl = err.tolist()
+            done, status, n_out = self._mod.run(
+                state, k0, n, self.dt_s, a["P"], a["A"], a["B"], a["C"], a["E"], self._NS,
+                code, wp, tt, tu, nT, u_steps, stride, out_y, out_u, mon, errl, self._K, self._Y)
+            self._state[:] = state
+            self._mon[:] = mon
+            if store_err:
+                err[:] = errl
+        else:
+            done, status, n_out = self._mod.run(
+                self._state, k0, n, self.dt_s, a["P"], a["A"], a["B"], a["C"], a["E"], self._NS,
+                code, wp, tt, tu, nT, u_steps, stride, out_y, out_u, self._mon, err,
+                self._K, self._Y)
+        self.k = k0 + int(done)
+        failure = None
+        if status != _compiled.OK:
+            kf = self.k
+            if code < 0:
+                uf = float(u_steps[done])
+            else:
+                pk = pure_kernel()
+                t = kf * self.dt_s
+                piece = pk.wave_piece(code, list(wp), list(tt), nT, t + 0.5 * self.dt_s)
+                uf = pk.wave_eval(code, list(wp), list(tt), list(tu), nT, piece, t)
+            failure = StepFailure(step=kf, t_s=kf * self.dt_s, state=tuple(self._state[:5].tolist()),
+                                  voltage_V=uf, code=int(status), reason=STATUS_MESSAGES[int(status)])
+            self.failure = failure
+        samples = out_y[: n_out * 5].reshape(n_out, 5).copy()
+        steps = np.empty(n_out, dtype=np.int64)
+        if n_out:
+            first = ((k0 // stride) + 1) * stride
+            steps[:] = first + stride * np.arange(n_out)
+        return RunResult(int(done), samples, out_u[:n_out].copy(), steps, failure,
+                         err[:done] if store_err else None)
+
+    def advance_held(self, u_V, n: int | None = None, *, stride: int = 0,
+                     store_err: bool = False) -> RunResult:
+        """Advance with the voltage held constant over each step.
+
+        Parameters
+        ----------
+        u_V : float or array_like, shape (n,)
+            One voltage (V) for all `n` steps, or one per step.
+        n : int, optional
+            Number of steps (required when `u_V` is a scalar).
+        stride : int
+            Record the state every `stride` steps of the global step index (0: never).
+        store_err : bool
+            Return the per-step error estimates.
+        """
+        if np.ndim(u_V) == 0:
+            if n is None:
+                raise ValueError("`n` is required when `u_V` is a scalar")
+            u = np.full(int(n), float(u_V))
+        else:
+            u = np.ascontiguousarray(u_V, dtype=np.float64)
+            if n is not None and n != u.shape[0]:
+                raise ValueError(f"`n` = {n} does not match len(`u_V`) = {u.shape[0]}")
+            n = u.shape[0]
+        if n < 0:
+            raise ValueError(f"`n` must be >= 0, got {n}")
+        if not np.all(np.isfinite(u)):
+            raise ValueError("held voltages `u_V` must be finite")
+        n_out = _count_samples(self.k, n, stride)
+        dummy = np.zeros(1)
+        if self.backend == "python":
+            return self._call(n, _compiled.W_HELD, [0.0], [0.0], [0.0], 1, u.tolist(), stride,
+                              n_out, store_err)
+        return self._call(n, _compiled.W_HELD, dummy, dummy, dummy, 1, u, stride, n_out, store_err)
+
+    def advance_waveform(self, waveform, n: int, *, stride: int = 0,
+                         store_err: bool = False) -> RunResult:
+        """Advance `n` steps under a :class:`~dea_twin.signals.Waveform` evaluated at stage times."""
+        if n < 0:
+            raise ValueError(f"`n` must be >= 0, got {n}")
+        n_out = _count_samples(self.k, n, stride)
+        wp, tt, tu = waveform.wp, waveform.table_t_s, waveform.table_u_V
+        if self.backend == "python":
+            wp, tt, tu = wp.tolist(), tt.tolist(), tu.tolist()
+            return self._call(n, waveform.code, wp, tt, tu, waveform.n_table, [0.0], stride,
+                              n_out, store_err)
+        return self._call(n, waveform.code, wp, tt, tu, waveform.n_table, np.zeros(1), stride,
+                          n_out, store_err)
+
+
+def _count_samples(k0: int, n: int, stride: int) -> int:
+    if stride <= 0:
+        return 0
+    return (k0 + n) // stride - k0 // stride
+
+
+# --- the step-size guard ----------------------------------------------------------------
+@dataclass(frozen=True)
+class StabilityBound:
+    """Linear stability bound of an explicit method on the model's Jacobians."""
+
+    dt_max_s: float
+    voltage_V: float          # voltage of the limiting point
+    state: tuple              # state of the limiting point
+    eigenvalue: complex       # limiting eigenvalue (1/s)
+    u_max_V: float            # voltage range examined: [0, u_max]
+
+
+def stability_bound(params: Params, u_max_V: float, *, tableau: ButcherTableau = DORMAND_PRINCE,
+                    n_voltages: int = 9) -> StabilityBound:
+    """Largest dt (s) for which every Jacobian eigenvalue h·μ lies in the stability region.
+
+    The Jacobian is evaluated on a voltage grid over [0, `u_max_V`] at two states
+    each: the relaxed equilibrium (ξ = λ) and the instantaneous one with the
+    branches frozen at their initial stretch (where the membrane is stiffest,
+    the start of a transient). For each eigenvalue μ the step limit is the
+    stability radius of the method along the ray of μ divided by |μ|.
+    """
+    u_max = abs(float(u_max_V))
+    xi0 = params.xi0[0]
+    P = pack(params)
+    best = None
+    cache: dict[complex, float] = {}
+    voltages = np.linspace(0.0, u_max, max(2, n_voltages)) if u_max > 0 else np.array([0.0])
+    for u in voltages:
+        states = []
+        lam_r = relaxed_equilibrium(u, P)
+        if math.isfinite(lam_r):
+            states.append(np.array([lam_r, 0.0, lam_r, lam_r, lam_r]))
+        lam_f = relaxed_equilibrium(u, P, frozen_xi=xi0)
+        if math.isfinite(lam_f):
+            states.append(np.array([lam_f, 0.0, *params.xi0]))
+        if u == 0.0:
+            states.append(initial_state(params))
+        for y in states:
+            for mu in np.linalg.eigvals(jacobian(y, u, P)):
+                if abs(mu) < 1e-300:
+                    continue
+                d = complex(round(mu.real / abs(mu), 12), round(mu.imag / abs(mu), 12))
+                if d not in cache:
+                    cache[d] = tableau.stability_radius(d)
+                dt = cache[d] / abs(mu)
+                if best is None or dt < best[0]:
+                    best = (dt, float(u), tuple(float(v) for v in y), complex(mu))
+    assert best is not None
+    return StabilityBound(best[0], best[1], best[2], best[3], u_max)
+
+
+def check_dt(params: Params, dt_s: float, u_max_V: float) -> StabilityBound:
+    """Refuse `dt_s` beyond the stability bound; return the bound otherwise.
+
+    Raises
+    ------
+    StepSizeError
+        With the bound and where it comes from.
+    """
+    if not (math.isfinite(dt_s) and dt_s > 0):
+        raise StepSizeError(f"`dt` must be positive and finite, got {dt_s!r}")
+    b = stability_bound(params, u_max_V)
+    if dt_s > b.dt_max_s:
+        raise StepSizeError(
+            f"`dt` = {dt_s:.6g} s is beyond the explicit Dormand–Prince stability bound "
+            f"{b.dt_max_s:.6g} s for these parameters over 0–{b.u_max_V:g} V (limiting eigenvalue "
+            f"{b.eigenvalue.real:.6g}{b.eigenvalue.imag:+.6g}j 1/s at U = {b.voltage_V:g} V); "
+            f"use dt <= {b.dt_max_s:.4g} s")
+    return b

@@ -1,0 +1,390 @@
+"""The hot loop: fixed-step explicit Runge–Kutta on the KV-GM model, scalar code.
+
+This one source is executed two ways:
+
+* imported normally, its functions are compiled by numba (``fastmath=False``,
+  ``cache=True``), unless numba is missing or ``DEA_TWIN_DISABLE_NUMBA=1``;
+* loaded a second time by :func:`dea_twin.integrate.pure_kernel` under the name
+  ``dea_twin._kernel_pure``, it stays plain Python.
+
+Both run the same operations in the same order, with only ``+ - * /`` and
+``math.sin``, so they agree to the last bit. Arrays are indexed with a single
+integer everywhere, so the pure-Python path can be handed plain lists (much
+faster than numpy scalars) and the numba path numpy arrays.
+
+Nothing here knows about parameters objects or waveforms objects: the caller
+passes the packed parameter array (:func:`dea_twin.model.pack`), the tableau
+arrays and a waveform code with its parameter array.
+"""
+import math
+import os
+
+_PURE = __name__.endswith("_kernel_pure") or os.environ.get("DEA_TWIN_DISABLE_NUMBA", "") == "1"
+
+if not _PURE:
+    try:
+        import numba as _numba
+    except ImportError:  # pragma: no cover - exercised only without numba
+        _numba = None
+else:
+    _numba = None
+
+NUMBA = _numba is not None
+
+
+def _jit(fn):
+    if _numba is None:
+        return fn
+    return _numba.njit(cache=True, fastmath=False, nogil=True)(fn)
+
+
+# Status codes returned by run(); messages live in dea_twin.integrate.
+OK = 0
+GENT_LOCK = 1
+NON_FINITE = 2
+NON_PHYSICAL = 3
+
+# Waveform codes (see dea_twin.signals for the meaning of each parameter slot).
+W_HELD = -1
+W_CONSTANT = 0
+W_STEP = 1
+W_SINE = 2
+W_SQUARE = 3
+W_TRIANGLE = 4
+W_CHIRP = 5
+W_PWL = 6
+
+# Packed parameter slots, mirrored from dea_twin.model (kept literal for numba).
+_P_MASS = 0
+_P_ETA_A = 1
+_P_ELEC = 2
+_P_TWO_MU_A = 3
+_P_J_A = 4
+_P_TWO_MU_B = 5
+_P_J_B = 8
+_P_TWO_SIGMA = 9
+_P_RATE_B = 10
+
+_TWO_PI = 6.283185307179586
+
+
+@_jit
+def rhs5(lam, v, x1, x2, x3, u, P):
+    """dy/dt at y = (lam, v, x1, x2, x3) and voltage u; returns 5 rates and min Gent denominator."""
+    l2 = lam * lam
+    lm4 = 1.0 / (l2 * l2)
+    lm5 = lm4 / lam
+    d_a = 1.0 - (2.0 * l2 + lm4 - 3.0) / P[_P_J_A]
+    spring_a = P[_P_TWO_MU_A] * (lam - lm5) / d_a
+    J_b = P[_P_J_B]
+
+    x2_1 = x1 * x1
+    i2_1 = 1.0 / x2_1
+    x4_1 = x2_1 * x2_1
+    d_1 = 1.0 - (2.0 * l2 * i2_1 + lm4 * x4_1 - 3.0) / J_b
+    s_1 = P[_P_TWO_MU_B] * (lam * i2_1 - lm5 * x4_1) / d_1
+    r_1 = P[_P_RATE_B] * (l2 * i2_1 / x1 - lm4 * x2_1 * x1) / d_1
+
+    x2_2 = x2 * x2
+    i2_2 = 1.0 / x2_2
+    x4_2 = x2_2 * x2_2
+    d_2 = 1.0 - (2.0 * l2 * i2_2 + lm4 * x4_2 - 3.0) / J_b
+    s_2 = P[_P_TWO_MU_B + 1] * (lam * i2_2 - lm5 * x4_2) / d_2
+    r_2 = P[_P_RATE_B + 1] * (l2 * i2_2 / x2 - lm4 * x2_2 * x2) / d_2
+
+    x2_3 = x3 * x3
+    i2_3 = 1.0 / x2_3
+    x4_3 = x2_3 * x2_3
+    d_3 = 1.0 - (2.0 * l2 * i2_3 + lm4 * x4_3 - 3.0) / J_b
+    s_3 = P[_P_TWO_MU_B + 2] * (lam * i2_3 - lm5 * x4_3) / d_3
+    r_3 = P[_P_RATE_B + 2] * (l2 * i2_3 / x3 - lm4 * x2_3 * x3) / d_3
+
+    electro = P[_P_ELEC] * u * u * l2 * lam
+    acc = (electro - P[_P_ETA_A] * v - spring_a - ((s_1 + s_2) + s_3) + P[_P_TWO_SIGMA]) / P[_P_MASS]
+
+    d_min = d_a
+    if d_1 < d_min:
+        d_min = d_1
+    if d_2 < d_min:
+        d_min = d_2
+    if d_3 < d_min:
+        d_min = d_3
+    return v, acc, r_1, r_2, r_3, d_min
+
+
+@_jit
+def wave_piece(code, WP, TT, nT, tref):
+    """Index of the smooth piece of the waveform that contains time `tref` (s)."""
+    if code == W_STEP:
+        if tref >= WP[1]:
+            return 1
+        return 0
+    if code == W_SQUARE:
+        s = WP[2] * tref
+        n = math.floor(s)
+        frac = s - n
+        if frac < WP[3]:
+            return 2 * n + 1
+        return 2 * n
+    if code == W_TRIANGLE:
+        s = WP[2] * tref
+        n = math.floor(s)
+        frac = s - n
+        if frac < 0.25:
+            return 3 * n
+        if frac < 0.75:
+            return 3 * n + 1
+        return 3 * n + 2
+    if code == W_PWL:
+        if tref < TT[0]:
+            return -1
+        if tref >= TT[nT - 1]:
+            return nT - 1
+        lo = 0
+        hi = nT - 1
+        while hi - lo > 1:  # invariant: TT[lo] <= tref < TT[hi]
+            mid = (lo + hi) // 2
+            if TT[mid] <= tref:
+                lo = mid
+            else:
+                hi = mid
+        return lo
+    return 0
+
+
+@_jit
+def wave_eval(code, WP, TT, TU, nT, piece, t):
+    """Voltage (V) of the waveform at time `t` (s) on a given smooth piece."""
+    if code == W_CONSTANT:
+        return WP[0]
+    if code == W_STEP:
+        if piece == 1:
+            return WP[0]
+        return WP[2]
+    if code == W_SINE:
+        return WP[0] + WP[1] * math.sin(_TWO_PI * WP[2] * t + WP[3])
+    if code == W_SQUARE:
+        if piece % 2 == 1:
+            return WP[0] + WP[1]
+        return WP[0] - WP[1]
+    if code == W_TRIANGLE:
+        n = piece // 3
+        r = piece - 3 * n
+        s = WP[2] * t - n
+        if r == 0:
+            return WP[0] + WP[1] * (4.0 * s)
+        if r == 1:
+            return WP[0] + WP[1] * (2.0 - 4.0 * s)
+        return WP[0] + WP[1] * (4.0 * s - 4.0)
+    if code == W_CHIRP:
+        # f(t) rises linearly from f0 (t = 0) to f1 (t = t1)
+        k = (WP[3] - WP[2]) / WP[4]
+        return WP[0] + WP[1] * math.sin(_TWO_PI * (WP[2] * t + 0.5 * k * t * t))
+    if code == W_PWL:
+        if piece < 0:
+            return TU[0]
+        if piece >= nT - 1:
+            return TU[nT - 1]
+        t0 = TT[piece]
+        return TU[piece] + (TU[piece + 1] - TU[piece]) * ((t - t0) / (TT[piece + 1] - t0))
+    return 0.0
+
+
+@_jit
+def run(state, k0, n, dt, P, A, B, C, E, NS, code, WP, TT, TU, nT, u_steps,
+        stride, out_y, out_u, mon, err_steps, K, Y):
+    """Advance `n` fixed steps from step index `k0`, in place.
+
+    Parameters
+    ----------
+    state : array, shape (11,)
+        [y (5), f (5) = dy/dt at y from the last step (FSAL), u_f = the voltage
+        `f` was computed with (NaN: unknown, recompute)]. Updated on return.
+    k0, n : int
+        First step index (t = k0·dt) and number of steps.
+    dt : float
+        Step (s).
+    P : array
+        Packed parameters.
+    A, B, C, E : arrays
+        Tableau, flattened: A[s*NS + r], solution weights B, nodes C, error weights E.
+    NS : int
+        Number of stages (last one FSAL).
+    code, WP, TT, TU, nT : waveform
+        ``code = -1`` holds ``u_steps[i]`` constant over step i; otherwise the
+        waveform is evaluated at the stage times on the piece of the step midpoint.
+    stride : int
+        Record the state after every step whose end index is a multiple of `stride`
+        (0: never) into ``out_y[j*5 + c]`` and the voltage into ``out_u[j]``.
+    mon : array, shape (2,)
+        Monitors, updated: [max local error estimate, min Gent denominator].
+    err_steps : array
+        Per-step local error estimates when its length is at least `n`.
+    K, Y : scratch of length NS*5 and 10.
+
+    Returns
+    -------
+    n_done, status, n_samples : int
+    """
+    y0 = state[0]
+    y1 = state[1]
+    y2 = state[2]
+    y3 = state[3]
+    y4 = state[4]
+    uf = state[10]
+    K[0] = state[5]
+    K[1] = state[6]
+    K[2] = state[7]
+    K[3] = state[8]
+    K[4] = state[9]
+    n_out = 0
+    status = OK
+    done = 0
+    store_err = len(err_steps) >= n
+    last = NS - 1
+    # memo of the last waveform evaluation: stages with equal times share it, and the
+    # end of one step is the start of the next
+    t_memo = math.nan
+    p_memo = -1
+    u_memo = 0.0
+    for i in range(n):
+        k = k0 + i
+        tk = k * dt
+        t1 = (k + 1) * dt
+        piece = 0
+        if code < 0:
+            u1 = u_steps[i]
+        else:
+            piece = wave_piece(code, WP, TT, nT, tk + 0.5 * dt)
+            if tk == t_memo and piece == p_memo:
+                u1 = u_memo
+            else:
+                u1 = wave_eval(code, WP, TT, TU, nT, piece, tk)
+                t_memo = tk
+                p_memo = piece
+                u_memo = u1
+        if not (u1 == uf):
+            # FSAL would carry the derivative of the old voltage: re-evaluate stage 1.
+            f0, f1, f2, f3, f4, dmin = rhs5(y0, y1, y2, y3, y4, u1, P)
+            if not (dmin > 0.0):
+                status = GENT_LOCK
+                break
+            K[0] = f0
+            K[1] = f1
+            K[2] = f2
+            K[3] = f3
+            K[4] = f4
+            uf = u1
+        us = u1
+        bad = False
+        for s in range(1, NS):
+            for j in range(5):
+                acc = 0.0
+                for r in range(s):
+                    acc += A[s * NS + r] * K[r * 5 + j]
+                Y[j] = acc
+            if code >= 0:
+                c = C[s]
+                if c == 1.0:
+                    ts = t1
+                elif c == 0.0:
+                    ts = tk
+                else:
+                    ts = tk + c * dt
+                if ts == t_memo and piece == p_memo:
+                    us = u_memo
+                else:
+                    us = wave_eval(code, WP, TT, TU, nT, piece, ts)
+                    t_memo = ts
+                    p_memo = piece
+                    u_memo = us
+            g0, g1, g2, g3, g4, dmin = rhs5(y0 + dt * Y[0], y1 + dt * Y[1], y2 + dt * Y[2],
+                                            y3 + dt * Y[3], y4 + dt * Y[4], us, P)
+            if not (dmin > 0.0):
+                bad = True
+                status = GENT_LOCK
+                break
+            if dmin < mon[1]:
+                mon[1] = dmin
+            b = s * 5
+            K[b] = g0
+            K[b + 1] = g1
+            K[b + 2] = g2
+            K[b + 3] = g3
+            K[b + 4] = g4
+        if bad:
+            break
+        # 5th-order solution and embedded error estimate
+        for j in range(5):
+            acc = 0.0
+            err = 0.0
+            for r in range(NS):
+                acc += B[r] * K[r * 5 + j]
+                err += E[r] * K[r * 5 + j]
+            Y[j] = acc
+            Y[5 + j] = dt * err
+        n0 = y0 + dt * Y[0]
+        n1 = y1 + dt * Y[1]
+        n2 = y2 + dt * Y[2]
+        n3 = y3 + dt * Y[3]
+        n4 = y4 + dt * Y[4]
+        e0 = Y[5]
+        e1 = Y[6]
+        e2 = Y[7]
+        e3 = Y[8]
+        e4 = Y[9]
+        total = n0 + n1 + n2 + n3 + n4 + e0 + e1 + e2 + e3 + e4
+        if not (total - total == 0.0):
+            status = NON_FINITE
+            break
+        if not (n0 > 0.0 and n2 > 0.0 and n3 > 0.0 and n4 > 0.0):
+            status = NON_PHYSICAL
+            break
+        est = abs(e0) / max(1.0, abs(n0))
+        est = max(est, abs(e1) / max(1.0, abs(n1)))
+        est = max(est, abs(e2) / max(1.0, abs(n2)))
+        est = max(est, abs(e3) / max(1.0, abs(n3)))
+        est = max(est, abs(e4) / max(1.0, abs(n4)))
+        if est > mon[0]:
+            mon[0] = est
+        if store_err:
+            err_steps[i] = est
+        y0 = n0
+        y1 = n1
+        y2 = n2
+        y3 = n3
+        y4 = n4
+        # the last stage was evaluated at the new state (FSAL): it is the next stage 1
+        b = last * 5
+        K[0] = K[b]
+        K[1] = K[b + 1]
+        K[2] = K[b + 2]
+        K[3] = K[b + 3]
+        K[4] = K[b + 4]
+        uf = us
+        done += 1
+        if stride > 0 and (k + 1) % stride == 0:
+            o = n_out * 5
+            out_y[o] = y0
+            out_y[o + 1] = y1
+            out_y[o + 2] = y2
+            out_y[o + 3] = y3
+            out_y[o + 4] = y4
+            if code < 0:
+                out_u[n_out] = u1
+            else:
+                p2 = wave_piece(code, WP, TT, nT, t1 + 0.5 * dt)
+                out_u[n_out] = wave_eval(code, WP, TT, TU, nT, p2, t1)
+            n_out += 1
+    state[0] = y0
+    state[1] = y1
+    state[2] = y2
+    state[3] = y3
+    state[4] = y4
+    state[5] = K[0]
+    state[6] = K[1]
+    state[7] = K[2]
+    state[8] = K[3]
+    state[9] = K[4]
+    state[10] = uf
+    return done, status, n_out

@@ -1,0 +1,140 @@
+"""Offline simulation: a waveform in, a sampled trajectory out (fixed-step twin or reference)."""
+from __future__ import annotations
+
+import io
+import math
+import time
+from dataclasses import dataclass
+from typing import Callable, TextIO
+
+import numpy as np
+
+from .integrate import FixedStepDP5, StepFailure, check_dt
+from .model import Params, initial_state
+from .reference import reference_waveform
+
+__all__ = ["Trajectory", "simulate", "steps_for", "write_csv", "CSV_HEADER"]
+
+CSV_HEADER = ("t", "U", "lambda", "dlambda", "xi1", "xi2", "xi3")
+#: Steps per kernel call in long runs (keeps the progress bar alive; results do not depend on it).
+CHUNK_STEPS = 200_000
+
+
+@dataclass
+class Trajectory:
+    """Sampled trajectory.
+
+    Attributes
+    ----------
+    t_s : ndarray, shape (m,)
+    u_V : ndarray, shape (m,)
+        Voltage at each sample time (right limit at an edge: the value the next step starts with).
+    y : ndarray, shape (m, 5)
+        States [λ, dλ/dt, ξ1, ξ2, ξ3].
+    failure : StepFailure or None
+        Why the run stopped early, if it did.
+    wall_s : float
+        Wall time of the integration (s).
+    n_steps : int
+        Fixed steps taken (0 for the reference).
+    max_error_estimate : float
+        Largest embedded local error estimate of the fixed-step run.
+    """
+
+    t_s: np.ndarray
+    u_V: np.ndarray
+    y: np.ndarray
+    failure: StepFailure | None
+    wall_s: float
+    n_steps: int
+    max_error_estimate: float = float("nan")
+    solver: str = "fixed"
+    backend: str = ""
+
+
+def steps_for(duration_s: float, dt_s: float, what: str = "duration") -> int:
+    """Number of steps of length `dt_s` in `duration_s`; it must be a whole number."""
+    if not (math.isfinite(duration_s) and duration_s >= 0):
+        raise ValueError(f"`{what}` must be non-negative and finite, got {duration_s!r}")
+    n = round(duration_s / dt_s)
+    if abs(n * dt_s - duration_s) > 1e-9 * max(duration_s, dt_s):
+        raise ValueError(f"`{what}` = {duration_s!r} s must be a whole multiple of dt = {dt_s!r} s")
+    return int(n)
+
+
+def simulate(params: Params, waveform, duration_s: float, dt_s: float, sample_period_s: float,
+             *, solver: str = "fixed", backend: str = "auto", check_step: bool = True,
+             progress: Callable[[float], None] | None = None, y0=None) -> Trajectory:
+    """Simulate from the rest state (or `y0`) under `waveform` for `duration_s`.
+
+    For ``solver="fixed"`` the sample period must be a whole multiple of `dt_s`;
+    for ``solver="reference"`` (scipy DOP853, rtol 1e-10) `dt_s` only sets the step
+    guard and any sample period > 0 is accepted.
+
+    Raises
+    ------
+    ValueError
+        On bad durations, periods, or a `dt_s` beyond the stability bound
+        (:class:`~dea_twin.integrate.StepSizeError`).
+    """
+    if solver not in ("fixed", "reference"):
+        raise ValueError(f"`solver` must be 'fixed' or 'reference', got {solver!r}")
+    if not (math.isfinite(sample_period_s) and sample_period_s > 0):
+        raise ValueError(f"`sample_period` must be positive and finite, got {sample_period_s!r}")
+    if not (math.isfinite(dt_s) and dt_s > 0):
+        raise ValueError(f"`dt` must be positive and finite, got {dt_s!r}")
+    if check_step:
+        check_dt(params, dt_s, waveform.max_abs_V)
+    y_start = initial_state(params) if y0 is None else np.asarray(y0, dtype=np.float64)
+    if solver == "reference":
+        if not (math.isfinite(duration_s) and duration_s >= 0):
+            raise ValueError(f"`duration` must be non-negative and finite, got {duration_s!r}")
+        m = int(math.floor(duration_s / sample_period_s + 1e-9))
+        t = np.arange(m + 1) * sample_period_s
+        t0 = time.perf_counter()
+        y = reference_waveform(params, waveform, t, y0=y_start, progress=progress)
+        wall = time.perf_counter() - t0
+        return Trajectory(t, np.asarray(waveform(t)), y, None, wall, 0, solver="reference",
+                          backend="scipy-dop853")
+    n = steps_for(duration_s, dt_s)
+    stride = steps_for(sample_period_s, dt_s, "sample_period")
+    if stride == 0:
+        raise ValueError(f"`sample_period` must be at least dt = {dt_s!r} s")
+    integ = FixedStepDP5(params, dt_s, y0=y_start, backend=backend)
+    ts = [np.zeros(1)]
+    us = [np.array([waveform.value_on_piece(waveform.piece(0.5 * dt_s), 0.0)])]
+    ys = [y_start.reshape(1, 5).copy()]
+    done = 0
+    t0 = time.perf_counter()
+    while done < n:
+        batch = min(CHUNK_STEPS, n - done)
+        res = integ.advance_waveform(waveform, batch, stride=stride)
+        done += res.n_done
+        ts.append(res.sample_steps * dt_s)
+        us.append(res.samples_u)
+        ys.append(res.samples_y)
+        if progress is not None:
+            progress(done / n if n else 1.0)
+        if res.failure is not None:
+            break
+    wall = time.perf_counter() - t0
+    return Trajectory(np.concatenate(ts), np.concatenate(us), np.concatenate(ys), integ.failure,
+                      wall, done, integ.max_error_estimate, backend=integ.backend)
+
+
+def write_csv(traj: Trajectory, out: TextIO | str) -> None:
+    """Write ``t,U,lambda,dlambda,xi1,xi2,xi3`` rows (SI units, shortest exact floats)."""
+    close = False
+    if isinstance(out, str):
+        out = open(out, "w", newline="")
+        close = True
+    try:
+        buf = io.StringIO()
+        buf.write(",".join(CSV_HEADER) + "\n")
+        rows = np.column_stack([traj.t_s, traj.u_V, traj.y]).tolist()
+        for row in rows:
+            buf.write(",".join(map(repr, row)) + "\n")
+        out.write(buf.getvalue())
+    finally:
+        if close:
+            out.close()
