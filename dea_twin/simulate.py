@@ -105,6 +105,7 @@ def simulate(params: Params, waveform, duration_s: float, dt_s: float, sample_pe
     us = [np.array([waveform.value_on_piece(waveform.piece(0.5 * dt_s), 0.0)])]
     ys = [y_start.reshape(1, 5).copy()]
     done = 0
+    integ.advance_waveform(waveform, 0)  # load/compile the kernel outside the timed span
     t0 = time.perf_counter()
     while done < n:
         batch = min(CHUNK_STEPS, n - done)

@@ -1,0 +1,207 @@
+"""Fixed-step Dormand–Prince: accuracy against scipy, order, determinism, guards, failures."""
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from scipy.stats import linregress
+
+from dea_twin import kernel
+from dea_twin.integrate import (FixedStepDP5, StepSizeError, check_dt, numba_available,
+                                stability_bound)
+from dea_twin.model import gent_denominators
+from dea_twin.reference import reference_held, reference_waveform
+from dea_twin.signals import parse_waveform
+from dea_twin.simulate import simulate
+
+SINE_01 = "sine:offset=2000,amplitude=2000,freq=0.1"
+SINE_1 = "sine:offset=2000,amplitude=2000,freq=1"
+STEP_3K = "step:level=3000,at=0"
+
+
+# --- accuracy against the scipy reference ------------------------------------------
+@pytest.mark.parametrize("preset,spec,duration,dt", [
+    ("vhb4910", SINE_01, 10.0, 1e-4),
+    ("vhb4910", SINE_1, 2.0, 1e-4),
+    ("vhb4910", STEP_3K, 1.0, 1e-4),
+    ("seed-paper-trends", SINE_01, 1.5, 1e-5),
+    ("seed-paper-trends", SINE_1, 1.0, 1e-5),
+    ("seed-paper-trends", STEP_3K, 0.5, 1e-5),
+])
+def test_fixed_step_matches_reference(request, preset, spec, duration, dt):
+    rp = request.getfixturevalue("vhb" if preset == "vhb4910" else "seed")
+    w = parse_waveform(spec)
+    fixed = simulate(rp.params, w, duration, dt, 0.005)
+    ref = reference_waveform(rp.params, w, fixed.t_s)
+    err = np.abs(fixed.y - ref).max(axis=0)
+    assert err[0] < 1e-8, err          # stretch λ
+    assert err[2:].max() < 1e-8, err   # viscous stretches
+    assert err[1] < 1e-6, err          # stretch rate
+    assert fixed.failure is None
+
+
+def test_convergence_order_is_five(vhb):
+    w = parse_waveform(SINE_1)
+    T, sample = 0.1, 1e-3  # the start transient, where the error is largest
+
+    def run(dt):
+        return simulate(vhb.params, w, T, dt, sample).y
+
+    truth = run(1.5625e-6)
+    # h·|μ_fast| ≤ 0.8: the asymptotic range (at 1e-4 s the stiff mode, h·μ ≈ −1.5, still
+    # adds a faster-decaying error on top, and the apparent order is above 6)
+    dts = np.array([5e-5, 2.5e-5, 1.25e-5])
+    errs = [np.abs(run(dt) - truth)[:, 1].max() for dt in dts]  # stretch rate, the worst state
+    slope = linregress(np.log(dts), np.log(errs)).slope
+    assert 4.6 < slope < 5.4, (slope, errs)
+
+
+def test_held_square_wave_against_reference_split_at_edges(vhb):
+    dt = 1e-4
+    w = parse_waveform("square:offset=2000,amplitude=1000,freq=5")  # edges every 0.1 s
+    n = 10_000
+    k = np.arange(n)
+    u = np.array([w((i + 0.5) * dt) for i in k])
+    assert set(np.unique(u)) == {1000.0, 3000.0}
+    ig = FixedStepDP5(vhb.params, dt)
+    res = ig.advance_held(u, stride=50)
+    t = res.sample_steps * dt
+    ref = reference_held(vhb.params, dt, u, t)
+    err = np.abs(res.samples_y - ref).max(axis=0)
+    assert err[0] < 1e-8 and err[1] < 1e-6, err
+    # the same square wave as a waveform (edges on step boundaries keep full order)
+    fw = simulate(vhb.params, w, 1.0, dt, 0.005)
+    err_w = np.abs(fw.y - reference_waveform(vhb.params, w, fw.t_s)).max(axis=0)
+    assert err_w[0] < 1e-8, err_w
+
+
+def test_changed_held_value_reevaluates_first_stage(vhb):
+    u = np.array([2000.0] * 7 + [3500.0] * 7)
+    a = FixedStepDP5(vhb.params, 1e-4)
+    a.advance_held(u)
+    # fresh integrator from the mid state: it has no FSAL derivative and must evaluate stage 1
+    b = FixedStepDP5(vhb.params, 1e-4)
+    b.advance_held(u[:7])
+    c = FixedStepDP5(vhb.params, 1e-4, y0=b.y, k0=7)
+    c.advance_held(u[7:])
+    assert np.array_equal(a.y, c.y)
+    # a stepper that wrongly reused the old derivative would differ measurably
+    assert not np.array_equal(b.f, FixedStepDP5(vhb.params, 1e-4, y0=b.y).f)
+
+
+# --- determinism ----------------------------------------------------------------------
+def _chunked(params, w, sizes, backend="auto"):
+    ig = FixedStepDP5(params, 1e-4, backend=backend)
+    ys = []
+    for n in sizes:
+        r = ig.advance_waveform(w, n, stride=100)
+        ys.append(r.samples_y)
+    return ig.y, np.concatenate(ys)
+
+
+def test_bit_identical_across_runs_and_chunkings(vhb, paper_sine):
+    n = 20_000
+    y_one, s_one = _chunked(vhb.params, paper_sine, [n])
+    y_two, s_two = _chunked(vhb.params, paper_sine, [n])
+    assert np.array_equal(y_one, y_two) and np.array_equal(s_one, s_two)
+    rng = np.random.default_rng(7)
+    sizes = []
+    while sum(sizes) < n:
+        sizes.append(int(min(rng.integers(1, 900), n - sum(sizes))))
+    for chunks in ([1] * 500 + [n - 500], [37] * (n // 37) + [n % 37], sizes):
+        y_c, s_c = _chunked(vhb.params, paper_sine, chunks)
+        assert np.array_equal(y_c, y_one)
+        assert np.array_equal(s_c, s_one)
+
+
+@pytest.mark.skipif(not numba_available(), reason="numba not installed")
+def test_numba_and_pure_python_bit_identical(vhb, paper_sine):
+    n = 6_000
+    y_nb, s_nb = _chunked(vhb.params, paper_sine, [n], backend="numba")
+    y_py, s_py = _chunked(vhb.params, paper_sine, [n], backend="python")
+    assert np.array_equal(y_nb, y_py) and np.array_equal(s_nb, s_py)
+    u = np.repeat([0.0, 2500.0, 4000.0, 1000.0], n // 4)
+    a = FixedStepDP5(vhb.params, 1e-4, backend="numba")
+    b = FixedStepDP5(vhb.params, 1e-4, backend="python")
+    ra, rb = a.advance_held(u, stride=7, store_err=True), b.advance_held(u, stride=7, store_err=True)
+    assert np.array_equal(a.y, b.y) and np.array_equal(a.f, b.f)
+    assert np.array_equal(ra.samples_y, rb.samples_y)
+    assert np.array_equal(ra.err_steps, rb.err_steps)
+    assert a.max_error_estimate == b.max_error_estimate
+
+
+def test_pure_python_fallback_when_numba_disabled(vhb):
+    code = ("import dea_twin.kernel as k, sys; from dea_twin.integrate import FixedStepDP5;"
+            "from dea_twin.config import load_preset; p = load_preset('vhb4910').params;"
+            "i = FixedStepDP5(p, 1e-4); i.advance_held(3000.0, 300);"
+            "print(k.NUMBA, i.backend, repr(i.y.tolist()))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
+                         env={"DEA_TWIN_DISABLE_NUMBA": "1", "PATH": ""}).stdout.split(" ", 2)
+    assert out[:2] == ["False", "python"]
+    ig = FixedStepDP5(vhb.params, 1e-4)
+    ig.advance_held(3000.0, 300)
+    assert out[2].strip() == repr(ig.y.tolist())
+
+
+def test_time_is_step_count_times_dt(vhb, paper_sine):
+    ig = FixedStepDP5(vhb.params, 1e-4, k0=5)
+    r = ig.advance_waveform(paper_sine, 1000, stride=250)
+    assert ig.k == 1005 and ig.t_s == 1005 * 1e-4
+    assert r.sample_steps.tolist() == [250, 500, 750, 1000]
+
+
+# --- step-size guard -----------------------------------------------------------------
+def test_stability_bound_values(vhb, seed):
+    b = stability_bound(vhb.params, 4000.0)
+    assert 2.12e-4 < b.dt_max_s < 2.14e-4
+    bs = stability_bound(seed.params, 4000.0)
+    assert 2.095e-5 < bs.dt_max_s < 2.12e-5
+
+
+def test_dt_beyond_bound_refused(vhb, seed, paper_sine):
+    with pytest.raises(StepSizeError, match=r"stability bound 0\.0002129.* use dt <= 0\.000213"):
+        check_dt(vhb.params, 2.2e-4, 4000.0)
+    with pytest.raises(StepSizeError, match="beyond"):
+        simulate(seed.params, paper_sine, 1.0, 1e-4, 0.01)
+    check_dt(vhb.params, 2.1e-4, 4000.0)
+
+
+def test_bound_is_where_the_method_goes_unstable(vhb):
+    w = parse_waveform("step:level=4000")
+    b = stability_bound(vhb.params, 4000.0).dt_max_s
+    below = FixedStepDP5(vhb.params, 0.995 * b)
+    below.advance_waveform(w, int(2.0 / below.dt_s))
+    assert abs(below.y[1]) < 1.0  # settled
+    above = FixedStepDP5(vhb.params, 1.01 * b)
+    above.advance_waveform(w, int(2.0 / above.dt_s))
+    assert above.failure is not None or abs(above.y[1]) > 10.0
+
+
+# --- failures are statuses, not integrated through ----------------------------------
+def test_gent_lock_crossing_reported(vhb):
+    ig = FixedStepDP5(vhb.params, 1e-4)
+    r = ig.advance_held(30_000.0, 10_000)
+    assert r.failure is not None and r.n_done < 10_000
+    f = r.failure
+    assert f.code == kernel.GENT_LOCK and "Gent lock" in f.reason
+    assert f.step == ig.k == r.n_done and f.t_s == f.step * 1e-4
+    assert f.voltage_V == 30_000.0
+    assert np.all(gent_denominators(np.array(f.state), vhb.params) > 0)  # last valid state kept
+    assert np.array_equal(np.array(f.state), ig.y)
+    assert "not taken" in str(f)
+    with pytest.raises(RuntimeError, match="failed integrator"):
+        ig.advance_held(0.0, 1)
+    ig.reset()
+    assert ig.failure is None and ig.advance_held(0.0, 10).n_done == 10
+
+
+def test_bad_arguments(vhb, paper_sine):
+    with pytest.raises(ValueError, match="`dt_s` must be positive"):
+        FixedStepDP5(vhb.params, 0.0)
+    ig = FixedStepDP5(vhb.params, 1e-4)
+    with pytest.raises(ValueError, match="must be finite"):
+        ig.advance_held([1.0, float("nan")])
+    with pytest.raises(ValueError, match="`n` is required"):
+        ig.advance_held(1.0)
+    with pytest.raises(ValueError, match="whole multiple of dt"):
+        simulate(vhb.params, paper_sine, 1.0, 1e-4, 0.00015)

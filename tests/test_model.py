@@ -1,0 +1,128 @@
+"""The model: derived values, equilibria, Jacobian and parameter validation."""
+import math
+
+import numpy as np
+import pytest
+
+from dea_twin.model import (ParameterError, Params, gent_denominators, initial_state, jacobian,
+                            lock_stretch, relaxed_equilibrium, rhs, static_residual, stresses)
+
+
+def test_dead_load_and_derived_dashpots(vhb, seed):
+    p = vhb.params
+    assert p.sigma_Pa == pytest.approx(53724.455, rel=1e-7)
+    assert p.eta_beta_Ns_m == pytest.approx((21.105, 232.05, 884.45), rel=1e-4)
+    assert seed.params.eta_beta_Ns_m == pytest.approx((1.05526, 11.6025, 44.2225), rel=1e-5)
+    assert p.mass_factor_kg_m == pytest.approx(2 * 960 * 0.01 ** 2 / 3)
+    assert lock_stretch(p.J_alpha) == pytest.approx(7.336, abs=1e-3)
+
+
+def test_rest_state_is_equilibrium(vhb):
+    f = rhs(0.0, initial_state(vhb.params), 0.0, vhb.params)
+    assert np.max(np.abs(f)) < 1e-9
+
+
+def test_rhs_matches_the_equations_written_out(vhb):
+    # an independent transcription of the balance of forces and the flow rule
+    p = vhb.params
+    y = np.array([3.21, -0.7, 3.05, 3.12, 2.98])
+    U = 3100.0
+    lam, v, *xi = y
+    H = p.thickness_m
+    m = 2 * p.density_kg_m3 * p.side_length_m ** 2 / 3
+    gent_a = 2 * p.mu_alpha_Pa * (lam - lam ** -5) / (1 - (2 * lam ** 2 + lam ** -4 - 3) / p.J_alpha)
+    branch = 0.0
+    rates = []
+    for mu, eta, x in zip(p.mu_beta_Pa, p.eta_beta_Ns_m, xi):
+        d = 1 - (2 * lam ** 2 * x ** -2 + lam ** -4 * x ** 4 - 3) / p.J_beta
+        branch += 2 * mu * (lam * x ** -2 - lam ** -5 * x ** 4) / d
+        rates.append(2 * H * mu / eta * (lam ** 2 * x ** -3 - lam ** -4 * x ** 3) / d)
+    acc = (p.permittivity_F_m * (U / H) ** 2 * lam ** 3 - p.eta_alpha_Ns_m / H * v - gent_a
+           - branch + 2 * p.sigma_Pa) / m
+    expected = np.array([v, acc, *rates])
+    np.testing.assert_allclose(rhs(0.0, y, U, p), expected, rtol=1e-12, atol=1e-9)
+
+
+def test_jacobian_eigenvalues_at_rest(vhb, seed):
+    ev = np.sort(np.linalg.eigvals(jacobian(initial_state(vhb.params), 0.0, vhb.params)).real)
+    np.testing.assert_allclose(ev, [-15489, -136.7, -1.235, -0.0990, -0.0125], rtol=2e-3)
+    ev = np.sort(np.linalg.eigvals(jacobian(initial_state(seed.params), 0.0, seed.params)).real)
+    np.testing.assert_allclose(ev, [-156236, -37.7, -10.1, -1.76, -0.247], rtol=3e-3)
+
+
+def test_jacobian_matches_finite_differences(vhb):
+    p = vhb.params
+    y = np.array([3.3, 1.5, 3.1, 3.2, 3.05])
+    U = 3500.0
+    J = jacobian(y, U, p)
+    for j in range(5):
+        h = 1e-6 * max(1.0, abs(y[j]))
+        yp, ym = y.copy(), y.copy()
+        yp[j] += h
+        ym[j] -= h
+        col = (rhs(0, yp, U, p) - rhs(0, ym, U, p)) / (2 * h)
+        np.testing.assert_allclose(J[:, j], col, rtol=1e-6, atol=1e-6 * np.abs(J).max())
+
+
+def test_relaxed_equilibria(vhb):
+    for u, lam in [(2000, 3.095), (3000, 3.238), (4000, 3.510)]:
+        got = relaxed_equilibrium(u, vhb.params)
+        assert got == pytest.approx(lam, abs=1e-3)
+        assert abs(static_residual(got, u, vhb.params)) < 1e-6
+    assert relaxed_equilibrium(0.0, vhb.params) == pytest.approx(3.0, abs=1e-12)
+
+
+def test_stresses(vhb):
+    p = vhb.params
+    y = initial_state(p)
+    s = stresses(y, 2000.0, p)
+    assert s[0] == pytest.approx(p.permittivity_F_m * (2000 / 1e-3) ** 2 * 27)
+    assert np.all(s[1:] == 0.0)  # relaxed branches carry no stress
+    assert np.all(gent_denominators(y, p)[1:] == 1.0)
+
+
+# --- validation ----------------------------------------------------------------------
+@pytest.mark.parametrize("change,match", [
+    ({"mu_alpha_Pa": 0.0}, "`mu_alpha_Pa` must be positive"),
+    ({"mu_alpha_Pa": -5.0}, "`mu_alpha_Pa` must be positive"),
+    ({"thickness_m": -1e-3}, "`thickness_m` must be positive"),
+    ({"side_length_m": float("nan")}, "`side_length_m` must be finite"),
+    ({"density_kg_m3": float("inf")}, "`density_kg_m3` must be finite"),
+    ({"mu_beta_Pa": [1.0, 0.0, 2.0]}, r"`mu_beta_Pa\[1\]` must be positive"),
+    ({"mu_beta_Pa": [1.0, 2.0]}, "must have 3 entries"),
+    ({"tau_beta_s": [1.0, -2.0, 3.0]}, r"`tau_beta_s\[1\]` must be positive"),
+    ({"eta_alpha_Ns_m": -1.0}, "`eta_alpha_Ns_m` must be finite and non-negative"),
+    ({"J_alpha": 10.0}, "`J_alpha` = 10.0 is too small for `lambda0`"),
+    ({"J_beta": -1.0}, "`J_beta` must be positive"),
+    ({"lambda0": 0.5}, "`lambda0` must be >= 1"),
+    ({"mu_alpha_Pa": "soft"}, "`mu_alpha_Pa` must be a number"),
+    ({"eta_beta_Ns_m": [0.0, 1.0, 1.0]}, r"`eta_beta_Ns_m\[0\]` must be positive"),
+])
+def test_invalid_parameters_are_rejected(vhb, change, match):
+    with pytest.raises(ParameterError, match=match):
+        vhb.params.replace(**change)
+
+
+def test_unknown_and_missing_keys(vhb):
+    base = vhb.params.to_mapping()
+    with pytest.raises(ParameterError, match="unknown parameter `mu_alfa_Pa`; did you mean `mu_alpha_Pa`"):
+        Params.from_mapping({**base, "mu_alfa_Pa": 1.0})
+    del base["J_beta"]
+    with pytest.raises(ParameterError, match="missing parameter.*`J_beta`"):
+        Params.from_mapping(base)
+
+
+def test_tau_and_eta_exclusive(vhb):
+    m = vhb.params.to_mapping()
+    m["eta_beta_Ns_m"] = [1.0, 2.0, 3.0]
+    with pytest.raises(ParameterError, match="exactly one of `tau_beta_s`"):
+        Params.from_mapping(m)
+    # overriding eta on top of a tau-based preset replaces tau
+    p = vhb.params.replace(eta_beta_Ns_m=[21.105125333333337, 232.04906666666668, 884.45])
+    assert p.tau_beta_s == pytest.approx(vhb.params.tau_beta_s, rel=1e-12)
+
+
+def test_params_are_frozen(vhb):
+    with pytest.raises(Exception):
+        vhb.params.mu_alpha_Pa = 1.0
+    assert math.isfinite(vhb.params.sigma_Pa)

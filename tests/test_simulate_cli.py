@@ -1,0 +1,85 @@
+"""`dea-twin simulate` and `dea-twin params` as a user runs them."""
+import csv
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from dea_twin.cli import main
+from dea_twin.reference import reference_waveform
+from dea_twin.signals import parse_waveform
+
+
+def _run(*args):
+    return subprocess.run([sys.executable, "-m", "dea_twin", *args], capture_output=True, text=True)
+
+
+def test_simulate_csv_format(tmp_path, vhb):
+    out = tmp_path / "sim.csv"
+    r = _run("simulate", "--duration", "0.5", "--sample-period", "0.01", "--out", str(out))
+    assert r.returncode == 0, r.stderr
+    rows = list(csv.reader(out.open()))
+    assert rows[0] == ["t", "U", "lambda", "dlambda", "xi1", "xi2", "xi3"]
+    data = np.array(rows[1:], dtype=float)
+    assert data.shape == (51, 7)
+    np.testing.assert_allclose(data[:, 0], np.arange(51) * 0.01, rtol=0, atol=1e-12)
+    assert data[0].tolist() == [0.0, 2000.0, 3.0, 0.0, 3.0, 3.0, 3.0]
+    w = parse_waveform("sine:offset=2000,amplitude=2000,freq=0.1")
+    np.testing.assert_allclose(data[:, 1], w(data[:, 0]), rtol=1e-12)
+    ref = reference_waveform(vhb.params, w, data[:, 0])
+    assert np.abs(data[:, 2] - ref[:, 0]).max() < 1e-8
+    assert "simulated 0.5 s" in r.stderr and "rows ->" in r.stderr
+
+
+def test_simulate_to_stdout_and_reference_solver(capsys):
+    assert main(["simulate", "--duration", "0.02", "--sample-period", "0.01",
+                 "--waveform", "step:level=3000", "--solver", "reference"]) == 0
+    out = capsys.readouterr().out.splitlines()
+    assert out[0] == "t,U,lambda,dlambda,xi1,xi2,xi3" and len(out) == 4
+
+
+def test_simulate_seed_preset_uses_its_dt(tmp_path):
+    out = tmp_path / "s.csv"
+    r = _run("simulate", "--preset", "seed-paper-trends", "--duration", "0.01",
+             "--sample-period", "0.005", "--out", str(out))
+    assert r.returncode == 0, r.stderr
+    assert "dt=1e-05 s" in r.stderr
+
+
+@pytest.mark.parametrize("args,match", [
+    (["--dt", "3e-4"], "beyond the explicit Dormand–Prince stability bound"),
+    (["--sample-period", "0.00015"], "whole multiple of dt"),
+    (["--waveform", "sine:freq=1"], "sine waveform needs `amplitude`"),
+    (["--preset", "nope"], "unknown preset 'nope'"),
+    (["--params", "/nonexistent.toml"], "cannot read parameter file"),
+    (["--duration", "-1"], "`duration` must be non-negative"),
+])
+def test_simulate_bad_input_is_a_clear_error(args, match):
+    r = _run("simulate", "--duration", "0.01", *args) if "--duration" not in args else \
+        _run("simulate", *args)
+    assert r.returncode == 2
+    assert match in r.stderr and "Traceback" not in r.stderr
+
+
+def test_simulate_lock_is_exit_3(tmp_path):
+    f = tmp_path / "p.toml"
+    f.write_text('base = "vhb4910"\n')
+    r = _run("simulate", "--params", str(f), "--waveform", "constant:value=30000",
+             "--duration", "0.01", "--dt", "1e-5", "--sample-period", "1e-3",
+             "--out", str(tmp_path / "x.csv"))
+    assert r.returncode == 3, r.stderr
+    assert "Gent lock" in r.stderr
+
+
+def test_params_command_prints_derived(capsys):
+    assert main(["params", "--json"]) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert info["preset"] == "vhb4910"
+    assert info["derived"]["sigma_Pa"] == pytest.approx(53724.455, rel=1e-6)
+    assert info["derived"]["eta_beta_Ns_m"] == pytest.approx([21.105, 232.05, 884.45], rel=1e-4)
+    assert 2.12e-4 < info["stability"]["dt_max_s"] < 2.14e-4
+    assert main(["params", "--preset", "seed-paper-trends"]) == 0
+    text = capsys.readouterr().out
+    assert "sigma_Pa" in text and "tau_beta_s" in text and "0.03037" in text
