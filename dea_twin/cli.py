@@ -199,6 +199,8 @@ def _add_bench(sub) -> None:
     p.add_argument("--repeats", type=int, default=5, help="round-robin repeats (default 5)")
     p.add_argument("--sim-seconds", type=float, default=2.0,
                    help="simulated seconds per numba run (default 2)")
+    p.add_argument("--no-c", dest="with_c", action="store_false",
+                   help="skip the plain C reference loop (built with cc -O3 when a compiler exists)")
     p.add_argument("--json", action="store_true", help="machine-readable output")
     p.set_defaults(func=_cmd_bench)
 

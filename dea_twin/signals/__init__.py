@@ -82,6 +82,11 @@ class Waveform:
     table_t_s: np.ndarray = field(repr=False)
     table_u_V: np.ndarray = field(repr=False)
 
+    def __post_init__(self) -> None:
+        # plain-list copies for the pure-Python evaluator (numpy scalars are slow there)
+        object.__setattr__(self, "_lists", (self.wp.tolist(), self.table_t_s.tolist(),
+                                            self.table_u_V.tolist(), int(self.table_t_s.shape[0])))
+
     @property
     def spec(self) -> str:
         """Canonical spec string that parses back to this waveform."""
@@ -94,20 +99,18 @@ class Waveform:
 
     def piece(self, t_ref_s: float) -> int:
         """Index of the smooth piece containing `t_ref_s`."""
-        pk = _pure()
-        return pk.wave_piece(self.code, self.wp.tolist(), self.table_t_s.tolist(),
-                             self.n_table, float(t_ref_s))
+        wp, tt, _, n = self._lists
+        return _pure().wave_piece(self.code, wp, tt, n, float(t_ref_s))
 
     def value_on_piece(self, piece: int, t_s: float) -> float:
         """U (V) at `t_s` on the given piece (the kernel's own evaluation)."""
-        pk = _pure()
-        return pk.wave_eval(self.code, self.wp.tolist(), self.table_t_s.tolist(),
-                            self.table_u_V.tolist(), self.n_table, piece, float(t_s))
+        wp, tt, tu, n = self._lists
+        return _pure().wave_eval(self.code, wp, tt, tu, n, piece, float(t_s))
 
     def __call__(self, t_s):
         """U (V) at time(s) `t_s`, right-continuous at edges. Accepts scalars or arrays."""
         pk = _pure()
-        wp, tt, tu, n = self.wp.tolist(), self.table_t_s.tolist(), self.table_u_V.tolist(), self.n_table
+        wp, tt, tu, n = self._lists
         arr = np.asarray(t_s, dtype=np.float64)
         flat = [pk.wave_eval(self.code, wp, tt, tu, n, pk.wave_piece(self.code, wp, tt, n, t), t)
                 for t in arr.ravel().tolist()]
