@@ -208,7 +208,7 @@ def _add_bench(sub) -> None:
 # Subcommand builders defined here, and modules that define more: each of those has a
 # function `add_commands(subparsers)` and imports its heavy dependencies lazily.
 _BUILDERS: list[Callable] = [_add_simulate, _add_params, _add_bench]
-_COMMAND_MODULES: list[str] = []
+_COMMAND_MODULES: list[str] = ["dea_twin.analysis.commands"]
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -329,6 +329,8 @@ def stability_bound(params: Params, u_max_V: float, *, tableau: ButcherTableau =
     branches frozen at their initial stretch (where the membrane is stiffest,
     the start of a transient). For each eigenvalue μ the step limit is the
     stability radius of the method along the ray of μ divided by |μ|.
+    Eigenvalues with a positive real part (physically unstable equilibria) are
+    skipped: they limit no step size.
     """
     u_max = abs(float(u_max_V))
     xi0 = params.xi0[0]
@@ -348,7 +350,9 @@ def stability_bound(params: Params, u_max_V: float, *, tableau: ButcherTableau =
             states.append(initial_state(params))
         for y in states:
             for mu in np.linalg.eigvals(jacobian(y, u, P)):
-                if abs(mu) < 1e-300:
+                # a growing mode (Re μ > 0, e.g. past a pull-in limit point) is physics, not
+                # a step-size limit: no explicit step can make it decay, so it bounds nothing
+                if abs(mu) < 1e-300 or mu.real > 1e-9 * abs(mu):
                     continue
                 d = complex(round(mu.real / abs(mu), 12), round(mu.imag / abs(mu), 12))
                 if d not in cache:
@@ -356,7 +360,8 @@ def stability_bound(params: Params, u_max_V: float, *, tableau: ButcherTableau =
                 dt = cache[d] / abs(mu)
                 if best is None or dt < best[0]:
                     best = (dt, float(u), tuple(float(v) for v in y), complex(mu))
-    assert best is not None
+    if best is None:  # every mode grows: nothing to bound
+        return StabilityBound(math.inf, 0.0, tuple(initial_state(params).tolist()), 0j, u_max)
     return StabilityBound(best[0], best[1], best[2], best[3], u_max)
 
 
