@@ -208,7 +208,9 @@ def _add_bench(sub) -> None:
 # Subcommand builders defined here, and modules that define more: each of those has a
 # function `add_commands(subparsers)` and imports its heavy dependencies lazily.
 _BUILDERS: list[Callable] = [_add_simulate, _add_params, _add_bench]
-_COMMAND_MODULES: list[str] = ["dea_twin.analysis.commands"]
+_COMMAND_MODULES: list[str] = ["dea_twin.bag.commands", "dea_twin.analysis.commands",
+                               "dea_twin.node.commands", "dea_twin.viz.commands",
+                               "dea_twin.node.bag_tools"]
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -1,0 +1,138 @@
+"""CLI subcommands of the ROS layer: ``node``, ``drive`` and ``demo``.
+
+Only argparse wiring lives here; rclpy is imported inside the command functions,
+so ``dea-twin --help`` and the offline commands stay fast.
+"""
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+
+__all__ = ["add_commands"]
+
+
+def _fail(prog: str, message: str, code: int = 2) -> int:
+    print(f"{prog}: error: {message}", file=sys.stderr)
+    return code
+
+
+def _cmd_node(args) -> int:
+    try:
+        from .twin_node import main
+    except ImportError as exc:
+        return _fail("dea-twin node", f"cannot import rclpy ({exc}); install ros-jazzy-rclpy")
+    return main(["dea-twin-node", *_ros_argv(args)])
+
+
+def _positive(prog: str, name: str, value) -> str | None:
+    if value is not None and not (math.isfinite(value) and value > 0):
+        return f"`{name}` must be a positive number, got {value!r}"
+    return None
+
+
+def _cmd_drive(args) -> int:
+    prog = "dea-twin drive"
+    from ..signals import parse_waveform
+    try:
+        wave = parse_waveform(args.waveform)
+    except ValueError as exc:
+        return _fail(prog, str(exc))
+    for name, v in (("--rate", args.rate), ("--duration", args.duration)):
+        msg = _positive(prog, name, v)
+        if msg:
+            return _fail(prog, msg)
+    import signal
+    import threading
+
+    import rclpy
+    import rclpy.signals
+
+    from .driver import WaveformDriver
+    stop = threading.Event()
+    old = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
+    rclpy.init(args=["dea-twin-drive", *_ros_argv(args)],
+               signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
+    node = None
+    try:
+        node = WaveformDriver(wave, rate_hz=args.rate, reliability=args.reliability)
+        print(f"{prog}: waiting for a subscriber on {node.pub.topic_name}", file=sys.stderr, flush=True)
+        res = node.run(args.duration, stop)
+        if res.matched:
+            print(f"{prog}: sent {res.samples} samples of {wave.spec} at {args.rate:g} Hz over "
+                  f"{res.duration_s:.3f} s (latest sample {1e3 * res.late_max_s:.2f} ms late)",
+                  file=sys.stderr)
+        return 0
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+        for s, h in old.items():
+            signal.signal(s, h)
+
+
+def _cmd_demo(args) -> int:
+    prog = "dea-twin demo"
+    for name, v in (("--duration", args.duration), ("--rate", args.rate)):
+        msg = _positive(prog, name, v)
+        if msg:
+            return _fail(prog, msg)
+    from .demo import run_demo
+    try:
+        return run_demo(duration_s=args.duration, waveform_spec=args.waveform, out_dir=args.out,
+                        preset=args.preset, params_file=args.params_file, drive_rate_hz=args.rate)
+    except ValueError as exc:
+        return _fail(prog, str(exc))
+    except OSError as exc:
+        return _fail(prog, f"cannot write the output folder: {exc}")
+    except RuntimeError as exc:
+        return _fail(prog, str(exc), 1)
+
+
+def _split_ros_args(p: argparse.ArgumentParser) -> None:
+    # an option that swallows the rest, so `-r`/`-p` after it are not parsed by argparse
+    p.add_argument("--ros-args", dest="ros_args", nargs=argparse.REMAINDER, default=[],
+                   metavar="ARG", help="ROS arguments, last: --ros-args -r __ns:=/dea1 -p dt:=0.0001 ...")
+
+
+def _ros_argv(args) -> list[str]:
+    return ["--ros-args", *args.ros_args] if args.ros_args else []
+
+
+def add_commands(sub) -> None:
+    from ..signals import DEFAULT_WAVEFORM
+    p = sub.add_parser("node", help="run the twin as a ROS 2 node (real time)",
+                       description="Run the DEA twin as a managed ROS 2 node that activates itself: "
+                                   "voltage_cmd (std_msgs/Float64, V) in, state "
+                                   "(sensor_msgs/JointState) and /diagnostics out. Parameters, "
+                                   "remappings and namespaces go after --ros-args; see msgs_doc/node.md.")
+    _split_ros_args(p)
+    p.set_defaults(func=_cmd_node)
+
+    d = sub.add_parser("drive", help="publish a voltage waveform on voltage_cmd",
+                       description="Publish U(t) of a waveform spec on voltage_cmd as its own node. "
+                                   "t = 0 is the first sample, sent once a subscriber is matched.")
+    d.add_argument("--waveform", required=True, metavar="SPEC",
+                   help=f"KIND:key=value,... as for simulate (e.g. {DEFAULT_WAVEFORM})")
+    d.add_argument("--rate", type=float, default=500.0, metavar="HZ", help="samples per second (default 500)")
+    d.add_argument("--duration", type=float, default=None, metavar="S",
+                   help="seconds to drive (default: until Ctrl-C)")
+    d.add_argument("--reliability", choices=("reliable", "best_effort"), default="reliable",
+                   help="publisher QoS reliability (default reliable; the twin accepts both)")
+    _split_ros_args(d)
+    d.set_defaults(func=_cmd_drive)
+
+    m = sub.add_parser("demo", help="run the twin and a driver, record the states, print a summary",
+                       description="Start the twin (from rest) and a driver (the paper's 0.1 Hz sine "
+                                   "by default) in one process, record the received states into a "
+                                   "folder and print amplitude, phase lag and real-time figures.")
+    m.add_argument("--duration", type=float, default=60.0, metavar="S", help="seconds (default 60)")
+    m.add_argument("--waveform", default=DEFAULT_WAVEFORM, metavar="SPEC",
+                   help=f"voltage waveform (default {DEFAULT_WAVEFORM})")
+    m.add_argument("--out", default=None, metavar="DIR",
+                   help="output folder (default: a new dea_demo_<time> folder here)")
+    m.add_argument("--preset", default=None, help="parameter preset (default vhb4910)")
+    m.add_argument("--params", dest="params_file", default=None, metavar="FILE",
+                   help="TOML/YAML parameter file")
+    m.add_argument("--rate", type=float, default=500.0, metavar="HZ", help="driver rate (default 500)")
+    m.set_defaults(func=_cmd_demo)

@@ -1,0 +1,327 @@
+"""``dea-twin demo``: the twin and a waveform driver in one process, with a client that records.
+
+The twin (:class:`~dea_twin.node.twin_node.DeaTwinNode`) runs in real time from
+the rest state; the driver publishes the waveform on ``voltage_cmd`` once the
+twin's subscription is matched; a collector node receives ``state``,
+``~/applied_input`` and ``/diagnostics`` over ROS like any client. At the end
+the demo writes into the output folder
+
+* ``states.csv`` — every received state, with its step index and the applied voltage,
+* ``applied_inputs.csv`` — every change of the held voltage (step, voltage, cause),
+* ``summary.json`` — the run configuration and the figures printed at the end,
+
+plus whatever the sinks made by :data:`SINK_FACTORIES` write (the bag recorder
+and the Rerun view plug in there: ``SINK_FACTORIES.append(lambda ctx: MySink(ctx.out_dir))``;
+each factory gets a :class:`DemoContext` and returns a :class:`~dea_twin.node.sinks.Sink`
+or None, and may register files in ``ctx.outputs``).
+"""
+from __future__ import annotations
+
+import csv
+import json
+import math
+import resource
+import signal
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+__all__ = ["run_demo", "DemoContext", "SINK_FACTORIES", "phase_and_amplitude", "default_out_dir"]
+
+
+@dataclass
+class DemoContext:
+    """What a sink factory gets: where to write and what runs."""
+
+    out_dir: Path
+    waveform_spec: str
+    duration_s: float
+    preset: str | None
+    params_file: str | None
+    namespace: str
+    outputs: dict = field(default_factory=dict)   # label -> path, listed in summary.json
+
+
+#: Factories of extra twin sinks for the demo (bag recorder, Rerun view, ...).
+SINK_FACTORIES: list[Callable[[DemoContext], object]] = []
+
+
+def default_out_dir(base: Path | None = None) -> Path:
+    """A new folder ``dea_demo_YYYYmmdd-HHMMSS[-n]`` under `base` (the current directory)."""
+    base = Path.cwd() if base is None else Path(base)
+    stem = time.strftime("dea_demo_%Y%m%d-%H%M%S")
+    path = base / stem
+    n = 1
+    while path.exists():
+        path = base / f"{stem}-{n}"
+        n += 1
+    return path
+
+
+def phase_and_amplitude(step: np.ndarray, u: np.ndarray, lam: np.ndarray, dt_s: float,
+                        freq_hz: float, start_step: int, end_step: int | None = None) -> dict:
+    """Fundamental Fourier components of U and λ over whole periods in [`start_step`, `end_step`].
+
+    Skips the first period when at least two whole periods are available (the
+    start transient). Phase lag = arg Û − arg λ̂ in degrees, in (−180, 180],
+    positive when λ lags U.
+    """
+    period_steps = 1.0 / (freq_hz * dt_s)
+    last = step[-1] if step.size else start_step
+    if end_step is not None:
+        last = min(last, end_step)
+    avail = (last - start_step) / period_steps if step.size else 0.0
+    n_per = int(math.floor(avail + 1e-9))
+    if n_per < 1:
+        return {"periods": 0}
+    skip = 1 if n_per >= 2 else 0
+    a = start_step + skip * period_steps
+    b = start_step + n_per * period_steps
+    m = (step >= a) & (step < b)
+    if m.sum() < 8:
+        return {"periods": 0}
+    t = step[m] * dt_s
+    w = np.exp(-2j * math.pi * freq_hz * t)
+    U = np.sum(u[m] * w) * 2 / m.sum()
+    L = np.sum(lam[m] * w) * 2 / m.sum()
+    lag = math.degrees(np.angle(U) - np.angle(L))
+    lag = (lag + 180.0) % 360.0 - 180.0
+    if lag == -180.0:
+        lag = 180.0
+    return {"periods": n_per - skip, "window_s": [a * dt_s, b * dt_s],
+            "u_fundamental_V": float(abs(U)), "lambda_fundamental": float(abs(L)),
+            "lambda_pp": float(lam[m].max() - lam[m].min()),
+            "lambda_min": float(lam[m].min()), "lambda_max": float(lam[m].max()),
+            "phase_lag_deg": float(lag)}
+
+
+class _Collector:
+    def __init__(self, node, ns: str) -> None:
+        from diagnostic_msgs.msg import DiagnosticArray
+        from rclpy.qos import (DurabilityPolicy, QoSProfile, ReliabilityPolicy,
+                               qos_profile_sensor_data)
+        from sensor_msgs.msg import JointState
+        from std_msgs.msg import Float64MultiArray
+        self.rows: list[tuple] = []
+        self.applied: list[tuple[int, float, int]] = []
+        self.diag: dict = {}
+        self.recv_ns: list[int] = []
+        self.lock = threading.Lock()
+        node.create_subscription(JointState, f"{ns}/state", self._on_state,
+                                 QoSProfile(depth=200, reliability=ReliabilityPolicy.BEST_EFFORT))
+        node.create_subscription(Float64MultiArray, f"{ns}/dea_twin/applied_input", self._on_applied,
+                                 QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE,
+                                            durability=DurabilityPolicy.TRANSIENT_LOCAL))
+        node.create_subscription(DiagnosticArray, "/diagnostics", self._on_diag, 10)
+        self.twin_fqn = f"{ns}/dea_twin"
+        del qos_profile_sensor_data
+
+    def _on_state(self, m) -> None:
+        st = m.header.stamp
+        self.rows.append((st.sec * 1_000_000_000 + st.nanosec, *m.position, *m.velocity, *m.effort))
+        self.recv_ns.append(time.time_ns())
+
+    def _on_applied(self, m) -> None:
+        d = list(m.data)
+        for i in range(0, len(d) - 2, 3):
+            self.applied.append((int(d[i]), d[i + 1], int(d[i + 2])))
+
+    def _on_diag(self, m) -> None:
+        for s in m.status:
+            if s.name.startswith(self.twin_fqn + ":"):
+                self.diag[s.name.split(": ", 1)[1]] = {kv.key: kv.value for kv in s.values}
+
+
+def _clean(obj):
+    # JSON has no NaN/inf: write null
+    if isinstance(obj, dict):
+        return {k: _clean(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_clean(v) for v in obj]
+    if isinstance(obj, (np.floating, float)):
+        return float(obj) if math.isfinite(obj) else None
+    if isinstance(obj, np.integer):
+        return int(obj)
+    return obj
+
+
+def _num(text, default=math.nan):
+    try:
+        return float(text)
+    except (TypeError, ValueError):
+        return default
+
+
+def run_demo(*, duration_s: float = 60.0, waveform_spec: str | None = None,
+             out_dir: Path | None = None, preset: str | None = None,
+             params_file: str | None = None, drive_rate_hz: float = 500.0,
+             namespace: str = "/dea_demo", print_fn=print) -> int:
+    """Run the demo; returns 0, or 130 when interrupted (files are still written)."""
+    import rclpy
+    import rclpy.signals
+    from rclpy.node import Node
+    from rclpy.parameter import Parameter
+
+    from ..signals import DEFAULT_WAVEFORM, parse_waveform
+    from .driver import WaveformDriver
+    from .twin_node import CAUSE_CODES, DeaTwinNode, _make_executor
+
+    spec = waveform_spec or DEFAULT_WAVEFORM
+    wave = parse_waveform(spec)          # WaveformError (a ValueError) for a bad spec
+    if not (math.isfinite(duration_s) and duration_s > 0):
+        raise ValueError(f"`--duration` must be positive, got {duration_s!r}")
+    out = default_out_dir() if out_dir is None else Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    ctx = DemoContext(out, spec, duration_s, preset, params_file, namespace)
+    sinks = [s for s in (f(ctx) for f in SINK_FACTORIES) if s is not None]
+
+    overrides = []
+    if preset:
+        overrides.append(Parameter("preset", value=preset))
+    if params_file:
+        overrides.append(Parameter("params_file", value=str(params_file)))
+    overrides.append(Parameter("voltage_limit", value=max(5000.0, float(wave.max_abs_V))))
+
+    # a short GIL switch interval keeps the integration thread's wake-ups punctual
+    import sys
+    sys.setswitchinterval(2e-4)
+    stop = threading.Event()
+    old = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
+    rclpy.init(signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
+    cpu0 = resource.getrusage(resource.RUSAGE_SELF)
+    wall0 = time.monotonic()
+    twin = driver = client = executor = spin = None
+    interrupted = False
+    try:
+        twin = DeaTwinNode(namespace=namespace, sinks=sinks, parameter_overrides=overrides)
+        twin.trigger_configure()
+        if twin.engine is None:
+            raise ValueError(f"the twin could not be configured: {twin.config_error}")
+        client = Node("dea_demo_client", namespace=namespace)
+        col = _Collector(client, namespace)
+        driver = WaveformDriver(wave, rate_hz=drive_rate_hz, namespace=namespace)
+        executor = _make_executor()
+        for n in (twin, client):
+            executor.add_node(n)
+
+        def _spin():
+            while not stop.is_set() and rclpy.ok():
+                executor.spin_once(timeout_sec=0.05)
+        spin = threading.Thread(target=_spin, name="dea_demo-spin")
+        spin.start()
+        twin.trigger_activate()
+        print_fn(f"dea-twin demo: {spec} for {duration_s:g} s on preset "
+                 f"{twin.resolved.preset or 'custom'} (dt = {twin.engine.dt_ns * 1e-9:g} s), "
+                 f"writing to {out}", flush=True)
+        res = driver.run(duration_s, stop, match_timeout_s=10.0)
+        interrupted = stop.is_set()
+        drive_s = res.duration_s
+        if not res.matched and not interrupted:
+            raise RuntimeError("the twin's voltage_cmd subscription was not matched within 10 s")
+        # let the last states and a diagnostics message arrive
+        t_end = time.monotonic() + 1.2 * twin.get_parameter("diagnostics_period").value
+        n_diag = len(col.diag)
+        while time.monotonic() < t_end and not stop.is_set():
+            time.sleep(0.05)
+        del n_diag
+        eng_stats = twin.engine.stats(new_period=False)
+        epoch_ns, dt_ns = twin.engine.epoch_ns, twin.engine.dt_ns
+    finally:
+        stop.set()
+        if twin is not None:
+            twin.shutdown()
+        if executor is not None:
+            executor.shutdown(timeout_sec=1.0)
+        if spin is not None:
+            spin.join(2.0)
+        for n in (driver, client, twin):
+            if n is not None:
+                n.destroy_node()
+        rclpy.try_shutdown()
+        for s, h in old.items():
+            signal.signal(s, h)
+    wall = time.monotonic() - wall0
+    cpu1 = resource.getrusage(resource.RUSAGE_SELF)
+    cpu_pct = 100.0 * ((cpu1.ru_utime - cpu0.ru_utime) + (cpu1.ru_stime - cpu0.ru_stime)) / wall
+
+    # --- write what was received ---------------------------------------------------
+    rows = np.array(col.rows, dtype=np.float64).reshape(-1, 13) if col.rows else np.zeros((0, 13))
+    stamps = np.array([r[0] for r in col.rows], dtype=np.int64)
+    steps = (stamps - epoch_ns) // dt_ns
+    applied = sorted(set(col.applied))
+    a_steps = np.array([a[0] for a in applied], dtype=np.int64)
+    a_u = np.array([a[1] for a in applied])
+    idx = np.searchsorted(a_steps, steps, side="right") - 1 if a_steps.size else np.zeros(0, int)
+    u_at = np.where(idx >= 0, a_u[np.clip(idx, 0, None)], 0.0) if a_steps.size else np.zeros(len(steps))
+    names = {v: k for k, v in CAUSE_CODES.items()}
+    with open(out / "states.csv", "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["stamp_ns", "step", "t_s", "U_V", "lambda", "xi1", "xi2", "xi3", "dlambda_dt",
+                    "dxi1_dt", "dxi2_dt", "dxi3_dt", "stress_elec_Pa", "stress_b1_Pa",
+                    "stress_b2_Pa", "stress_b3_Pa"])
+        for i in range(len(steps)):
+            r = rows[i]
+            w.writerow([int(stamps[i]), int(steps[i]), repr(float(steps[i] * dt_ns * 1e-9)), repr(float(u_at[i])),
+                        *(repr(float(x)) for x in r[1:])])
+    with open(out / "applied_inputs.csv", "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["step", "t_s", "voltage_V", "cause"])
+        for k, u, c in applied:
+            w.writerow([k, repr(k * dt_ns * 1e-9), repr(u), names.get(c, str(c))])
+
+    # --- figures ---------------------------------------------------------------------------
+    cmd_steps = [a[0] for a in applied if a[2] == CAUSE_CODES["command"]]
+    analysis: dict = {"periods": 0}
+    freq = wave.values.get("freq") if wave.kind in ("sine", "square", "triangle") else None
+    if freq and cmd_steps and len(steps) > 8:
+        # only the driven span: after the driver stops, the last value is held
+        end = cmd_steps[0] + int(round(drive_s / (dt_ns * 1e-9)))
+        analysis = phase_and_amplitude(steps, u_at, rows[:, 1], dt_ns * 1e-9, float(freq),
+                                       cmd_steps[0], end)
+    di = col.diag.get("integrator", {})
+    span_s = (stamps[-1] - stamps[0]) * 1e-9 if len(stamps) > 1 else math.nan
+    expected = (steps[-1] - steps[0]) // max(1, int(di.get("publish_stride", 1) or 1)) + 1 \
+        if len(steps) > 1 else 0
+    rt = {
+        "sim_over_wall": eng_stats["sim_over_wall_run"],
+        "lag_p50_ms": eng_stats["lag_p50_run_ms"], "lag_p99_ms": eng_stats["lag_p99_run_ms"],
+        "lag_max_ms": eng_stats["lag_max_run_ms"], "step_overruns": eng_stats["overruns"],
+        "states_received": int(len(steps)), "states_expected": int(expected),
+        "publish_rate_received_hz": (len(steps) - 1) / span_s if span_s and span_s > 0 else math.nan,
+        "cpu_percent_process": cpu_pct, "wall_s": wall,
+        "diagnostics_sim_over_wall": _num(di.get("sim_over_wall_run")),
+    }
+    lam = rows[:, 1] if len(steps) else np.zeros(0)
+    summary = {
+        "waveform": spec, "duration_s": duration_s, "preset": twin.resolved.preset if twin else preset,
+        "params_file": params_file, "dt_s": dt_ns * 1e-9, "epoch_ns": int(epoch_ns),
+        "namespace": namespace, "interrupted": interrupted,
+        "fault": eng_stats.get("fault"),
+        "lambda_range": [float(lam.min()), float(lam.max())] if lam.size else None,
+        "analysis": analysis, "real_time": rt,
+        "outputs": {"states": "states.csv", "applied_inputs": "applied_inputs.csv",
+                    "summary": "summary.json", **{k: str(v) for k, v in ctx.outputs.items()}},
+    }
+    with open(out / "summary.json", "w") as fh:
+        json.dump(_clean(summary), fh, indent=2)
+    p = print_fn
+    p(f"received {rt['states_received']} states ({rt['publish_rate_received_hz']:.1f} Hz), "
+      f"{len(applied)} input changes")
+    if analysis.get("periods"):
+        p(f"stretch over {analysis['periods']} whole period(s) from t = {analysis['window_s'][0]:.3g} s: "
+          f"lambda {analysis['lambda_min']:.5f}..{analysis['lambda_max']:.5f} "
+          f"(p-p {analysis['lambda_pp']:.5f}, fundamental amplitude {analysis['lambda_fundamental']:.5f}); "
+          f"phase lag of lambda behind U {analysis['phase_lag_deg']:.2f} deg")
+    elif lam.size:
+        p(f"lambda range {lam.min():.5f}..{lam.max():.5f} (no whole period to analyse)")
+    p(f"real time: sim/wall {rt['sim_over_wall']:.5f}, lag p50 {rt['lag_p50_ms']:.3f} ms, "
+      f"p99 {rt['lag_p99_ms']:.3f} ms, max {rt['lag_max_ms']:.3f} ms, overruns {rt['step_overruns']}, "
+      f"CPU {cpu_pct:.0f} % (whole demo process)")
+    if summary["fault"]:
+        p(f"the twin faulted: {summary['fault']}")
+    p(f"output: {out}")
+    return 130 if interrupted else 0

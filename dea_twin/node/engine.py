@@ -1,0 +1,549 @@
+"""The twin's integration thread: fixed steps paced by wall time, commands applied at step boundaries.
+
+:class:`Engine` owns a :class:`~dea_twin.integrate.FixedStepDP5` and runs it on
+a thread of its own. Time is always t = k·dt from the integer step counter k;
+the wall clock decides only *how many* steps are due (catch-up), never dt. The
+numba kernel releases the GIL, so the ROS executor keeps running while a batch
+is computed.
+
+Pacing. In real-time mode the steps due at monotonic time ``now`` are
+``origin_k + (now − origin_mono) // dt_ns``; the thread sleeps until the next
+publish boundary (a multiple of ``publish_stride`` steps), integrates up to it
+and hands the state to ``on_publish``. In lockstep mode the same holds with
+time scaled by the real-time factor, or, with factor 0, the thread runs as fast
+as it can, one publish period per iteration. Pause and fault freeze k; on
+resume or reset the pacing origin moves to the current wall time (time keeps
+moving forward: k continues, it is never set back).
+
+Commands. :meth:`Engine.submit` queues a value with its monotonic receive time.
+In real-time mode a command received at ``r`` is applied at the first step
+boundary at or after it, ``ceil((r − origin_mono)/dt_ns) + origin_k`` (or the
+current step, if the integration has already passed that point); in lockstep
+mode it is applied at the current step of the thread when it picks it up.
+Two commands that map to the same step: the later one wins. Every change of the
+held voltage is reported as an :class:`~dea_twin.node.sinks.AppliedInput`.
+
+This module does not import rclpy.
+"""
+from __future__ import annotations
+
+import collections
+import math
+import os
+import threading
+import time
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+
+from ..integrate import FixedStepDP5
+from ..model import Params, pack, stresses
+from .sinks import AppliedInput, RunEvent, Sample, SinkDispatcher
+
+__all__ = ["Engine", "StateOut", "LAG_BIN_NS"]
+
+#: Lag histogram resolution (ns) and range (bins); beyond the range the last bin counts.
+LAG_BIN_NS = 5_000
+_LAG_BINS = 40_000   # 200 ms
+#: Longest batch per iteration (s of sim time) so that control requests stay responsive.
+_MAX_BATCH_S = 0.05
+#: The last part of each wait (ns) spent yielding rather than sleeping (0: off; it
+#: buys ~0.1 ms of median lag for a few % of CPU, and does not help the tail).
+_SPIN_NS = 0
+
+
+@dataclass(frozen=True)
+class StateOut:
+    """What the engine hands to the publisher for one state message."""
+
+    step: int
+    stamp_ns: int
+    y: tuple
+    dydt: tuple
+    u_V: float
+    stresses_Pa: tuple
+    fresh: bool        # False when a frozen state is republished (paused or faulted)
+
+
+class _Request:
+    __slots__ = ("kind", "arg", "done", "result")
+
+    def __init__(self, kind: str, arg=None) -> None:
+        self.kind = kind
+        self.arg = arg
+        self.done = threading.Event()
+        self.result = None
+
+
+def _percentile_ns(hist: np.ndarray, q: float) -> float:
+    total = int(hist.sum())
+    if total == 0:
+        return math.nan
+    idx = int(np.searchsorted(np.cumsum(hist), math.ceil(q * total)))
+    return float((idx + 1) * LAG_BIN_NS)   # upper edge of the bin: a conservative figure
+
+
+class Engine:
+    """Real-time (or lockstep) integration thread of the twin.
+
+    Parameters
+    ----------
+    integrator : FixedStepDP5
+        Its current step k is step 0 of the pacing; its state the initial state.
+    dt_ns : int
+        The step in integer nanoseconds (``integrator.dt_s == dt_ns * 1e-9``).
+    publish_stride : int
+        Steps between published states.
+    epoch_ns : int
+        Stamp of step 0: stamp_ns = epoch_ns + k·dt_ns.
+    on_publish : callable
+        ``on_publish(StateOut)``, called on the engine thread.
+    dispatcher : SinkDispatcher, optional
+        Where :class:`AppliedInput`, :class:`RunEvent` and :class:`Sample` records go.
+    lockstep : bool
+        Decouple from wall time (pace by `real_time_factor`, 0 = as fast as possible).
+    real_time_factor : float
+        Only in lockstep mode.
+    command_timeout_s : float
+        A command older than this falls back to 0 V (0 disables).
+    gent_margin : float
+        Fault when a Gent denominator falls below this (1 unloaded, 0 locked).
+    initial_voltage_V : float
+        Held voltage at start and after a reset.
+    nice_increment : int
+        Change of the integration thread's nice value where permitted (0: leave it).
+    """
+
+    def __init__(self, integrator: FixedStepDP5, *, dt_ns: int, publish_stride: int, epoch_ns: int,
+                 on_publish: Callable[[StateOut], None], dispatcher: SinkDispatcher | None = None,
+                 lockstep: bool = False, real_time_factor: float = 1.0,
+                 command_timeout_s: float = 0.0, gent_margin: float = 0.02,
+                 initial_voltage_V: float = 0.0, max_pending: int = 100_000,
+                 nice_increment: int = -10, log: Callable[[str], None] | None = None) -> None:
+        self.integ = integrator
+        self.params: Params = integrator.params
+        self._P = pack(self.params)
+        self.dt_ns = int(dt_ns)
+        self.epoch_ns = int(epoch_ns)
+        self.on_publish = on_publish
+        self.dispatcher = dispatcher or SinkDispatcher()
+        self.lockstep = bool(lockstep)
+        self.rtf = float(real_time_factor)
+        self.stride = max(1, int(publish_stride))
+        self.command_timeout_ns = int(round(command_timeout_s * 1e9))
+        self.gent_margin = float(gent_margin)
+        self.u0 = float(initial_voltage_V)
+        self.nice_increment = int(nice_increment)
+        self.priority = "normal"
+        self._log = log or (lambda text: None)
+        self._pending: collections.deque = collections.deque()
+        self._max_pending = int(max_pending)
+        self._requests: collections.deque = collections.deque()
+        self._wake = threading.Event()
+        self._stop = False
+        self._thread: threading.Thread | None = None
+        self._lock = threading.Lock()   # guards the statistics read by stats()
+        # run state
+        self.u_held = self.u0
+        self.u_since_step = integrator.k
+        self.paused = False
+        self.fault: str | None = None
+        self.fault_step: int | None = None
+        self._last_cmd_mono: int | None = None
+        self._timed_out = False
+        self.dropped_overflow = 0
+        self.timeouts = 0
+        self.first_step = integrator.k
+        self._reset_stats()
+
+    # -- statistics ------------------------------------------------------------
+    def _reset_stats(self) -> None:
+        self.hist_run = np.zeros(_LAG_BINS, dtype=np.int64)
+        self.hist_period = np.zeros(_LAG_BINS, dtype=np.int64)
+        self.lag_max_run_ns = 0
+        self.lag_max_period_ns = 0
+        self.overruns = 0
+        self.iterations = 0
+        self.published = 0
+        self.min_gent_period = math.inf
+        self.max_err_period = 0.0
+        self.min_gent_run = math.inf
+        self.max_err_run = 0.0
+        self.paused_total_ns = 0
+        self._pause_start_mono: int | None = None
+        now = time.monotonic_ns()
+        self._period_mono = now
+        self._period_k = self.integ.k
+        self._run_mono = now
+        self._run_k = self.integ.k
+
+    def stats(self, *, new_period: bool = True) -> dict:
+        """Counters and figures since the run start and over the period since the last call."""
+        with self._lock:
+            now = time.monotonic_ns()
+            k = self.integ.k
+            paused_ns = self.paused_total_ns + (now - self._pause_start_mono
+                                                if self._pause_start_mono is not None else 0)
+            wall_period = (now - self._period_mono) * 1e-9
+            wall_run = (now - self._run_mono - paused_ns) * 1e-9
+            out = {
+                "step": k,
+                "t_s": k * self.dt_ns * 1e-9,
+                "stamp_ns": self.epoch_ns + k * self.dt_ns,
+                "u_held_V": self.u_held,
+                "u_since_step": self.u_since_step,
+                "paused": self.paused,
+                "fault": self.fault,
+                "fault_step": self.fault_step,
+                "rtf_period": ((k - self._period_k) * self.dt_ns * 1e-9 / wall_period
+                               if wall_period > 0 else math.nan),
+                "sim_over_wall_run": ((k - self._run_k) * self.dt_ns * 1e-9 / wall_run
+                                      if wall_run > 0 else math.nan),
+                "lag_p50_ms": _percentile_ns(self.hist_period, 0.50) * 1e-6,
+                "lag_p99_ms": _percentile_ns(self.hist_period, 0.99) * 1e-6,
+                "lag_max_ms": self.lag_max_period_ns * 1e-6,
+                "lag_p50_run_ms": _percentile_ns(self.hist_run, 0.50) * 1e-6,
+                "lag_p99_run_ms": _percentile_ns(self.hist_run, 0.99) * 1e-6,
+                "lag_max_run_ms": self.lag_max_run_ns * 1e-6,
+                "overruns": self.overruns,
+                "iterations": self.iterations,
+                "published": self.published,
+                "min_gent_denominator": self.min_gent_period,
+                "min_gent_denominator_run": self.min_gent_run,
+                "max_error_estimate": self.max_err_period,
+                "max_error_estimate_run": self.max_err_run,
+                "paused_total_s": paused_ns * 1e-9,
+                "command_age_s": ((now - self._last_cmd_mono) * 1e-9
+                                  if self._last_cmd_mono is not None else math.inf),
+                "command_timed_out": self._timed_out,
+                "timeouts": self.timeouts,
+                "dropped_overflow": self.dropped_overflow,
+                "pending_commands": len(self._pending),
+                "stamp_offset_s": (time.time_ns() - (self.epoch_ns + k * self.dt_ns)) * 1e-9
+                if not self.lockstep and self.epoch_ns else math.nan,
+            }
+            if new_period:
+                self.hist_period = np.zeros(_LAG_BINS, dtype=np.int64)
+                self.lag_max_period_ns = 0
+                self.min_gent_period = math.inf
+                self.max_err_period = 0.0
+                self._period_mono = now
+                self._period_k = k
+            return out
+
+    # -- control (any thread) ----------------------------------------------------
+    def start(self, *, wall_epoch: bool = False, on_started: Callable[[], None] | None = None) -> None:
+        """Start the integration thread.
+
+        With `wall_epoch`, ``epoch_ns`` becomes the wall time at this step's
+        pacing origin (read back to back with the monotonic origin), so a stamp
+        equals the wall time at which the state is due. `on_started` runs after
+        that and before any record of the run is emitted (for run metadata).
+        """
+        if self._thread is not None:
+            return
+        self._stop = False
+        now = time.monotonic_ns()
+        wall = time.time_ns()
+        if wall_epoch:
+            self.epoch_ns = wall - self.integ.k * self.dt_ns
+        self._origin_mono = now
+        self._origin_k = self.integ.k
+        with self._lock:
+            self._run_mono = self._period_mono = now
+            self._run_k = self._period_k = self.integ.k
+        if on_started is not None:
+            on_started()
+        self.dispatcher.emit(AppliedInput(self.integ.k, self.u_held, "start"))
+        self._thread = threading.Thread(target=self._run_guarded, name="dea_twin-engine", daemon=True)
+        self._thread.start()
+
+    def stop(self, timeout_s: float = 2.0) -> None:
+        self._stop = True
+        self._wake.set()
+        if self._thread is not None:
+            self._thread.join(timeout_s)
+            self._thread = None
+
+    @property
+    def running(self) -> bool:
+        return self._thread is not None and self._thread.is_alive()
+
+    def submit(self, value_V: float, recv_mono_ns: int) -> bool:
+        """Queue an already validated command; False (counted) when the queue is full."""
+        if len(self._pending) >= self._max_pending:
+            self.dropped_overflow += 1
+            return False
+        self._pending.append((recv_mono_ns, float(value_V)))
+        if self.lockstep:
+            self._wake.set()
+        return True
+
+    def request(self, kind: str, arg=None, timeout_s: float = 2.0):
+        """Run a control action on the engine thread and wait for its result.
+
+        Kinds: ``reset`` → step of the reset; ``pause`` (arg bool) → step at which
+        the state is frozen or resumes; ``set`` (arg dict of settings) → None.
+        Returns None if the engine did not answer within `timeout_s`.
+        """
+        req = _Request(kind, arg)
+        if not self.running:
+            self._apply_request(req, time.monotonic_ns())
+            return req.result
+        self._requests.append(req)
+        self._wake.set()
+        if not req.done.wait(timeout_s):
+            return None
+        return req.result
+
+    # -- engine thread ---------------------------------------------------------------
+    def _apply_request(self, req: _Request, now: int) -> None:
+        k = self.integ.k
+        if req.kind == "reset":
+            was_frozen = self.fault is not None
+            self.integ.reset(k0=k)
+            self.integ.monitor_reset()
+            self.fault = None
+            self.fault_step = None
+            self._pending.clear()
+            self._last_cmd_mono = None
+            self._timed_out = False
+            self.timeouts = 0
+            self.dropped_overflow = 0
+            with self._lock:
+                self._reset_stats()
+            if self.paused:
+                self._pause_start_mono = now
+            self.u_held = self.u0
+            self.u_since_step = k
+            if was_frozen:
+                # k stood still during the fault: pace on from now (stamps then lag wall time
+                # by the time spent faulted, reported as stamp_offset_s)
+                self._origin_mono, self._origin_k = now, k
+            elif self.running and not self.paused:
+                # sim/wall since the reset counts from the time step k was due, not from now
+                with self._lock:
+                    self._run_mono = self._period_mono = int(self._mono_of_step(k))
+            self.dispatcher.emit(AppliedInput(k, self.u_held, "reset"))
+            self.dispatcher.emit(RunEvent("reset", k, time.time_ns()))
+            req.result = k
+        elif req.kind == "pause":
+            want = bool(req.arg)
+            if want and not self.paused:
+                self.paused = True
+                self._pause_start_mono = now
+                self.dispatcher.emit(RunEvent("pause", k, time.time_ns()))
+            elif not want and self.paused:
+                self.paused = False
+                with self._lock:
+                    if self._pause_start_mono is not None:
+                        self.paused_total_ns += now - self._pause_start_mono
+                    self._pause_start_mono = None
+                self._origin_mono, self._origin_k = now, k
+                self.dispatcher.emit(RunEvent("resume", k, time.time_ns()))
+            req.result = k
+        elif req.kind == "set":
+            for key, value in dict(req.arg).items():
+                if key == "publish_stride":
+                    self.stride = max(1, int(value))
+                elif key == "command_timeout_s":
+                    self.command_timeout_ns = int(round(float(value) * 1e9))
+                elif key == "gent_margin":
+                    self.gent_margin = float(value)
+                elif key == "real_time_factor":
+                    self.rtf = float(value)
+                    self._origin_mono, self._origin_k = now, k
+                else:
+                    raise ValueError(f"unknown engine setting `{key}`")
+            req.result = None
+        req.done.set()
+
+    def _raise_priority(self) -> None:
+        # A higher scheduling priority for this thread only (nice -10) when the
+        # process may do so (CAP_SYS_NICE); a busy machine then delays the wake-ups less.
+        self.priority = "normal"
+        if self.nice_increment:
+            try:
+                tid = threading.get_native_id()
+                os.setpriority(os.PRIO_PROCESS, tid, os.getpriority(os.PRIO_PROCESS, tid)
+                               + self.nice_increment)
+                self.priority = f"nice {os.getpriority(os.PRIO_PROCESS, tid)}"
+            except (OSError, AttributeError):
+                pass
+
+    def _run_guarded(self) -> None:
+        self._raise_priority()
+        try:
+            self._run()
+        except Exception as exc:  # keep the node alive and say why the twin stopped
+            self.fault = f"internal error in the integration thread: {exc!r}"
+            self.fault_step = self.integ.k
+            self._log(self.fault)
+
+    def _due(self, now: int) -> int:
+        if self.lockstep:
+            if self.rtf <= 0:
+                return self.integ.k + self.stride - (self.integ.k % self.stride)
+            return self._origin_k + int((now - self._origin_mono) * self.rtf // self.dt_ns)
+        return self._origin_k + (now - self._origin_mono) // self.dt_ns
+
+    def _mono_of_step(self, k: int) -> float:
+        if self.lockstep:
+            if self.rtf <= 0:
+                return time.monotonic_ns()
+            return self._origin_mono + (k - self._origin_k) * self.dt_ns / self.rtf
+        return self._origin_mono + (k - self._origin_k) * self.dt_ns
+
+    def _step_of_mono(self, t_mono: int) -> int:
+        # first step boundary at or after t_mono
+        if self.lockstep:
+            return self.integ.k
+        return self._origin_k + -((self._origin_mono - t_mono) // self.dt_ns)
+
+    def _publish(self, fresh: bool) -> None:
+        y = self.integ.y.tolist()
+        f = self.integ.f.tolist()
+        if not all(map(math.isfinite, f)):
+            f = [y[1], math.nan, math.nan, math.nan, math.nan]
+        s = stresses(y, self.u_held, self._P).tolist()
+        k = self.integ.k
+        out = StateOut(k, self.epoch_ns + k * self.dt_ns, tuple(y), tuple(f), self.u_held,
+                       tuple(s), fresh)
+        try:
+            self.on_publish(out)
+        except Exception as exc:   # publishing after shutdown started, etc.
+            self._log(f"state publish failed: {exc!r}")
+        self.published += 1
+        if self.dispatcher.wants_samples:
+            self.dispatcher.emit(Sample(k, k * self.dt_ns * 1e-9, self.u_held, out.y, out.dydt,
+                                        out.stresses_Pa, out.stamp_ns))
+
+    def _set_fault(self, reason: str) -> None:
+        self.fault = reason
+        self.fault_step = self.integ.k
+        self._pause_start_mono = None
+        self.dispatcher.emit(RunEvent("fault", self.integ.k, time.time_ns(), reason))
+        self._log(f"fault at step {self.integ.k}: {reason}")
+
+    def _frozen_wait(self) -> None:
+        # republish the frozen state at the publish rate (wall time), stay responsive
+        period_s = self.stride * self.dt_ns * 1e-9 / (self.rtf if self.lockstep and self.rtf > 0 else 1.0)
+        self._publish(fresh=False)
+        self._wake.wait(max(period_s, 1e-3))
+        self._wake.clear()
+
+    def _take_commands(self, target: int) -> list[tuple[int, float, str]]:
+        changes: list[tuple[int, float, str]] = []
+        k = self.integ.k
+        keep = []
+        while self._pending:
+            recv, v = self._pending.popleft()
+            ks = max(self._step_of_mono(recv), k)
+            if ks > target:
+                keep.append((recv, v))   # for the next iteration
+                continue
+            changes.append((ks, v, "command"))
+            self._last_cmd_mono = max(self._last_cmd_mono or recv, recv)
+        self._pending.extendleft(reversed(keep))
+        if changes:
+            self._timed_out = False
+        if self.command_timeout_ns > 0 and self._last_cmd_mono is not None and not self._timed_out:
+            kt = max(self._step_of_mono(self._last_cmd_mono + self.command_timeout_ns), k)
+            last_cmd_step = max((c[0] for c in changes), default=-1)
+            if kt <= target and kt > last_cmd_step:
+                changes.append((kt, 0.0, "timeout"))
+                self._timed_out = True
+                self.timeouts += 1
+        changes.sort(key=lambda c: c[0])   # stable: arrival order within a step
+        return changes
+
+    def _run(self) -> None:
+        integ = self.integ
+        while not self._stop:
+            now = time.monotonic_ns()
+            while self._requests:
+                self._apply_request(self._requests.popleft(), now)
+            if self.paused or self.fault is not None:
+                self._frozen_wait()
+                continue
+            target = self._due(now)
+            target -= target % self.stride   # wake and integrate at publish boundaries only
+            k = integ.k
+            if target <= k:
+                self._sleep_until_boundary()
+                continue
+            cap = k + max(self.stride, int(_MAX_BATCH_S * 1e9 // self.dt_ns))
+            capped = target > cap
+            target = min(target, cap)
+            changes = self._take_commands(target)
+            ci = 0
+            while integ.k < target:
+                k = integ.k
+                # apply every change due at this boundary (the last one of a step wins)
+                while ci < len(changes) and changes[ci][0] <= k:
+                    _, v, cause = changes[ci]
+                    ci += 1
+                    if v != self.u_held or cause == "timeout":
+                        self.u_held = v
+                        self.u_since_step = k
+                        self.dispatcher.emit(AppliedInput(k, v, cause))
+                b = min(target, (k // self.stride + 1) * self.stride)
+                if ci < len(changes):
+                    b = min(b, changes[ci][0])
+                res = integ.advance_held(self.u_held, b - k)
+                if res.failure is not None:
+                    self._set_fault(str(res.failure))
+                    break
+                if integ.k % self.stride == 0:
+                    # the voltage from this step on belongs with the published state
+                    while ci < len(changes) and changes[ci][0] <= integ.k:
+                        _, v, cause = changes[ci]
+                        ci += 1
+                        if v != self.u_held or cause == "timeout":
+                            self.u_held = v
+                            self.u_since_step = integ.k
+                            self.dispatcher.emit(AppliedInput(integ.k, v, cause))
+                    self._publish(fresh=True)
+            # changes mapped beyond a fault are dropped with the run; monitors per iteration
+            mg, me = integ.min_gent_denominator, integ.max_error_estimate
+            integ.monitor_reset()
+            after = time.monotonic_ns()
+            with self._lock:
+                self.iterations += 1
+                self.min_gent_period = min(self.min_gent_period, mg)
+                self.min_gent_run = min(self.min_gent_run, mg)
+                self.max_err_period = max(self.max_err_period, me)
+                self.max_err_run = max(self.max_err_run, me)
+                if not self.lockstep or self.rtf > 0:
+                    lag = int(after - self._mono_of_step(integ.k))
+                    lag = max(lag, 0)
+                    b = min(lag // LAG_BIN_NS, _LAG_BINS - 1)
+                    self.hist_run[b] += 1
+                    self.hist_period[b] += 1
+                    self.lag_max_run_ns = max(self.lag_max_run_ns, lag)
+                    self.lag_max_period_ns = max(self.lag_max_period_ns, lag)
+                    if capped or lag > self.stride * self.dt_ns:
+                        self.overruns += 1
+            if self.fault is None and mg < self.gent_margin:
+                self._set_fault(f"approaching the Gent lock: a Gent denominator reached {mg:.4g}, "
+                                f"below `gent_margin` = {self.gent_margin:g}")
+            if self.lockstep and self.rtf <= 0:
+                time.sleep(0)   # let the executor thread take the GIL
+        self.dispatcher.emit(RunEvent("stop", integ.k, time.time_ns()))
+
+    def _sleep_until_boundary(self) -> None:
+        k = self.integ.k
+        nb = (k // self.stride + 1) * self.stride
+        t_wake = self._mono_of_step(nb)
+        # time.sleep costs less CPU per wake-up than Event.wait here; sleep in slices
+        # of at most 10 ms so that requests and stop are seen soon at low publish rates
+        while not self._wake.is_set():
+            wait_ns = t_wake - time.monotonic_ns() - _SPIN_NS
+            if wait_ns <= 0:
+                break
+            time.sleep(min(wait_ns * 1e-9, 0.01))
+        # optionally yield-spin the last stretch (a timed sleep overshoots by ~0.1 ms)
+        while _SPIN_NS and time.monotonic_ns() < t_wake and not self._wake.is_set():
+            time.sleep(0)
+        self._wake.clear()

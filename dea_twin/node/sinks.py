@@ -1,0 +1,325 @@
+"""Observer (sink) interface of the twin node: how recorders and viewers plug in.
+
+The node never does slow work on its integration thread. Everything that a
+recorder or a viewer needs is put, as small immutable records, on a bounded
+queue; one dispatcher thread drains it and calls the sinks. A sink that is
+slow only makes the queue fill up: records are then dropped and counted
+(``SinkDispatcher.dropped``, reported in ``/diagnostics``), the integrator is
+never blocked. This module does not import rclpy.
+
+Records (all times are integer nanoseconds):
+
+:class:`RunInfo`
+    Once per activation, before any other record: resolved parameters
+    (``ResolvedParams.as_dict()``), ``dt_ns``, preset, package version,
+    ``epoch_ns`` (stamp of step 0; 0 in sim-time modes), the wall time at
+    start, the node's name and namespace, and the mode.
+:class:`CommandRecord`
+    Every message received on ``voltage_cmd``: the raw CDR bytes, the receive
+    time (``time.time_ns()``), the decoded value, and what the node did with
+    it (``accepted``, ``clamped``, ``rejected_nonfinite``, ``rejected_negative``,
+    ``ignored_inactive``, ``dropped_overflow``) together with the value it passed on.
+:class:`AppliedInput`
+    Each time the held voltage changes, and at step 0 and after each reset:
+    the voltage holds from step ``step`` on (t = step·dt) until the next record.
+    These records alone rebuild the per-step inputs of a run exactly.
+:class:`RunEvent`
+    ``reset`` (state restored at ``step``), ``pause``/``resume``, ``fault``
+    (with the reason), ``stop``.
+:class:`PublishedMessage`
+    Every message the node published on ``state``, ``/diagnostics`` or
+    ``/clock``: topic (fully resolved), message type name, the message object
+    and the publish time; ``cdr`` holds the serialized bytes when any sink has
+    ``wants_cdr = True`` (serialization happens on the dispatcher thread).
+:class:`Sample`
+    One per published state, for viewers: t_s, step, U, y, dy/dt, stresses.
+    The dispatcher throttles these per sink to ``sample_period_s`` of sim time.
+:class:`DiagnosticsRecord`
+    Once per diagnostics period: worst level (0 OK, 1 WARN, 2 ERROR, 3 STALE),
+    real-time factor, and the key-values that were published.
+
+A sink subclasses :class:`Sink` and overrides the hooks it needs; each hook
+runs on the dispatcher thread, and an exception in a hook is caught, counted
+(``SinkDispatcher.errors``) and logged once per sink, never propagated.
+"""
+from __future__ import annotations
+
+import collections
+import threading
+from dataclasses import dataclass, field
+from typing import Any, Callable, Sequence
+
+__all__ = ["RunInfo", "CommandRecord", "AppliedInput", "RunEvent", "PublishedMessage", "Sample",
+           "DiagnosticsRecord", "Sink", "SinkDispatcher", "CallbackSink"]
+
+
+@dataclass(frozen=True)
+class RunInfo:
+    """Run metadata, delivered first on every activation."""
+
+    params: dict
+    dt_ns: int
+    preset: str | None
+    version: str
+    epoch_ns: int
+    start_wall_ns: int
+    node_name: str
+    namespace: str
+    mode: str                 # "realtime" or "lockstep"
+    publish_clock: bool
+    first_step: int           # step index at activation (0 on the first one)
+    topics: dict = field(default_factory=dict)   # role -> resolved topic name
+
+
+@dataclass(frozen=True)
+class CommandRecord:
+    """A message received on ``voltage_cmd`` and what the node did with it."""
+
+    recv_ns: int
+    cdr: bytes
+    value_V: float            # decoded value (may be NaN/inf)
+    verdict: str              # accepted | clamped | rejected_nonfinite | rejected_negative | ignored_inactive | dropped_overflow
+    passed_V: float | None    # the value handed to the integrator (None when rejected)
+    topic: str = ""
+
+
+@dataclass(frozen=True)
+class AppliedInput:
+    """The held voltage is `voltage_V` from step `step` on."""
+
+    step: int
+    voltage_V: float
+    cause: str = "command"    # start | command | timeout | reset
+
+
+@dataclass(frozen=True)
+class RunEvent:
+    """A discrete event of the run (reset, pause, resume, fault, stop)."""
+
+    kind: str
+    step: int
+    wall_ns: int
+    detail: str = ""
+
+
+@dataclass(frozen=True)
+class PublishedMessage:
+    """A message the node published."""
+
+    topic: str
+    type_name: str            # e.g. "sensor_msgs/msg/JointState"
+    msg: Any
+    publish_ns: int           # wall time of the publish call
+    cdr: bytes | None = None  # filled in by the dispatcher when a sink wants it
+
+
+@dataclass(frozen=True)
+class Sample:
+    """A state sample for viewers (one per published state, throttled per sink)."""
+
+    step: int
+    t_s: float
+    u_V: float
+    y: tuple                  # [λ, dλ/dt, ξ1, ξ2, ξ3]
+    dydt: tuple               # d/dt of y
+    stresses_Pa: tuple        # [electrostatic, branch 1, branch 2, branch 3]
+    stamp_ns: int
+
+
+@dataclass(frozen=True)
+class DiagnosticsRecord:
+    """Summary of one diagnostics period."""
+
+    stamp_ns: int
+    level: int
+    message: str
+    real_time_factor: float
+    values: dict
+
+
+class Sink:
+    """Base class of the node's observers; override the hooks you need.
+
+    Attributes
+    ----------
+    wants_cdr : bool
+        Ask the dispatcher to serialize published messages to CDR.
+    sample_period_s : float or None
+        Deliver :class:`Sample` records at most this often (None: none at all;
+        0: every published state).
+    """
+
+    wants_cdr: bool = False
+    sample_period_s: float | None = None
+
+    def on_start(self, info: RunInfo) -> None: ...
+    def on_command(self, rec: CommandRecord) -> None: ...
+    def on_applied(self, rec: AppliedInput) -> None: ...
+    def on_event(self, rec: RunEvent) -> None: ...
+    def on_published(self, rec: PublishedMessage) -> None: ...
+    def on_sample(self, rec: Sample) -> None: ...
+    def on_diagnostics(self, rec: DiagnosticsRecord) -> None: ...
+
+    def close(self) -> None:
+        """Called once, on the dispatcher thread, after the last record."""
+
+
+class CallbackSink(Sink):
+    """A sink from plain functions, e.g. ``CallbackSink(on_applied=lst.append)``."""
+
+    def __init__(self, *, wants_cdr: bool = False, sample_period_s: float | None = None,
+                 **hooks: Callable) -> None:
+        self.wants_cdr = wants_cdr
+        self.sample_period_s = sample_period_s
+        for name, fn in hooks.items():
+            if not name.startswith("on_") and name != "close":
+                raise ValueError(f"unknown sink hook `{name}`; hooks are on_start, on_command, "
+                                 "on_applied, on_event, on_published, on_sample, on_diagnostics, close")
+            setattr(self, name, fn)
+
+
+_HOOK = {RunInfo: "on_start", CommandRecord: "on_command", AppliedInput: "on_applied",
+         RunEvent: "on_event", PublishedMessage: "on_published", Sample: "on_sample",
+         DiagnosticsRecord: "on_diagnostics"}
+
+_STOP = object()
+
+
+class SinkDispatcher:
+    """Fans records out to sinks on its own thread, off the integration path.
+
+    Parameters
+    ----------
+    serialize : callable, optional
+        ``serialize(msg) -> bytes`` (rclpy's ``serialize_message``); needed only
+        when a sink wants CDR.
+    maxsize : int
+        Queue bound; records beyond it are dropped and counted.
+    period_s : float
+        The dispatcher thread drains the queue this often (s).
+    log : callable, optional
+        ``log(text)`` for sink errors.
+    """
+
+    def __init__(self, sinks: Sequence[Sink] = (), *, serialize: Callable | None = None,
+                 maxsize: int = 100_000, period_s: float = 0.01,
+                 log: Callable[[str], None] | None = None) -> None:
+        self._sinks: list[Sink] = list(sinks)
+        self._serialize = serialize
+        # a deque drained in batches: emit() is one append, and the dispatcher wakes
+        # every `period_s` instead of once per record (fewer GIL hand-offs)
+        self._q: collections.deque = collections.deque()
+        self._maxsize = int(maxsize)
+        self._period_s = float(period_s)
+        self._wake = threading.Event()
+        self._stopping = False
+        self._log = log or (lambda text: None)
+        self._last_sample_t: dict[int, float] = {}
+        self._failed: set[int] = set()
+        self.dropped = 0
+        self.errors = 0
+        self._thread: threading.Thread | None = None
+        self._lock = threading.Lock()
+        self._recompute()
+
+    def _recompute(self) -> None:
+        self.active = bool(self._sinks)
+        self.wants_samples = any(s.sample_period_s is not None for s in self._sinks)
+        self.wants_cdr = any(s.wants_cdr for s in self._sinks)
+
+    def add(self, sink: Sink) -> None:
+        """Attach a sink (before :meth:`start`, or at any time: it sees records from then on)."""
+        with self._lock:
+            self._sinks.append(sink)
+            self._recompute()
+
+    @property
+    def sinks(self) -> tuple[Sink, ...]:
+        return tuple(self._sinks)
+
+    def start(self) -> None:
+        if self._thread is None:
+            self._thread = threading.Thread(target=self._run, name="dea_twin-sinks", daemon=True)
+            self._thread.start()
+
+    def emit(self, record: Any) -> None:
+        """Queue a record; never blocks (drops and counts when the queue is full)."""
+        if not self.active:
+            return
+        if len(self._q) >= self._maxsize:
+            self.dropped += 1
+            return
+        self._q.append(record)
+
+    def backlog(self) -> int:
+        return len(self._q)
+
+    def stop(self, timeout_s: float = 2.0) -> None:
+        """Deliver what is queued (up to `timeout_s`), call each sink's ``close``, end the thread."""
+        if self._thread is None:
+            for s in self._sinks:
+                self._call(s, "close")
+            return
+        self._q.append(_STOP)
+        self._wake.set()
+        self._thread.join(timeout_s)
+        self._thread = None
+
+    def flush(self, timeout_s: float = 2.0) -> bool:
+        """Wait until the queue has been drained (True) or `timeout_s` passed (False)."""
+        if self._thread is None:
+            return True
+        done = threading.Event()
+        self._q.append(done)
+        self._wake.set()
+        return done.wait(timeout_s)
+
+    # -- dispatcher thread -----------------------------------------------------
+    def _call(self, sink: Sink, hook: str, *args) -> None:
+        try:
+            getattr(sink, hook)(*args)
+        except Exception as exc:  # a broken sink must not stop the others
+            self.errors += 1
+            if id(sink) not in self._failed:
+                self._failed.add(id(sink))
+                self._log(f"sink {type(sink).__name__}.{hook} failed: {exc!r} "
+                          "(further errors of this sink are counted, not logged)")
+
+    def _run(self) -> None:
+        while True:
+            if not self._q:
+                self._wake.wait(self._period_s)
+                self._wake.clear()
+                continue
+            rec = self._q.popleft()
+            if rec is _STOP:
+                break
+            if isinstance(rec, threading.Event):
+                rec.set()
+                continue
+            hook = _HOOK.get(type(rec))
+            if hook is None:
+                continue
+            with self._lock:
+                sinks = list(self._sinks)
+                wants_cdr = self.wants_cdr
+            if hook == "on_published" and wants_cdr and rec.cdr is None and self._serialize:
+                try:
+                    rec = PublishedMessage(rec.topic, rec.type_name, rec.msg, rec.publish_ns,
+                                           self._serialize(rec.msg))
+                except Exception as exc:
+                    self.errors += 1
+                    self._log(f"cannot serialize {rec.type_name}: {exc!r}")
+            for s in sinks:
+                if hook == "on_sample":
+                    period = s.sample_period_s
+                    if period is None:
+                        continue
+                    # throttled on sim time, so lockstep runs are thinned the same way
+                    last = self._last_sample_t.get(id(s))
+                    if last is not None and rec.t_s - last < period * (1 - 1e-9):
+                        continue
+                    self._last_sample_t[id(s)] = rec.t_s
+                self._call(s, hook, rec)
+        for s in self._sinks:
+            self._call(s, "close")

@@ -1,0 +1,670 @@
+"""The twin as a ROS 2 managed (lifecycle) node: ``voltage_cmd`` in, ``state`` and ``/diagnostics`` out.
+
+The interface is documented in ``msgs_doc/node.md``. The node itself only
+translates: ROS parameters into a :class:`~dea_twin.model.Params` and an
+:class:`~dea_twin.node.engine.Engine`, messages into engine calls, engine
+states into messages. Integration runs on the engine's own thread; the
+executor thread serves the subscription, the services, the parameters and the
+1 Hz diagnostics timer.
+"""
+from __future__ import annotations
+
+import math
+import os
+import signal
+import sys
+import threading
+import time
+from typing import Sequence
+
+import rclpy
+import rclpy.signals
+from builtin_interfaces.msg import Time as TimeMsg
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from rcl_interfaces.msg import (FloatingPointRange, ParameterDescriptor,
+                                SetParametersResult)
+from rclpy.clock import Clock, ClockType
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
+from rclpy.qos import (DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy)
+from rclpy.serialization import deserialize_message, serialize_message
+from rosgraph_msgs.msg import Clock as ClockMsg
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64, Float64MultiArray, MultiArrayDimension
+from std_srvs.srv import SetBool, Trigger
+
+from .. import __version__
+from ..config import resolve
+from ..integrate import FixedStepDP5, StepSizeError, check_dt
+from ..model import ParameterError
+from .engine import Engine, StateOut
+from .sinks import (AppliedInput, CommandRecord, DiagnosticsRecord, PublishedMessage, RunEvent,
+                    RunInfo, Sink, SinkDispatcher)
+
+__all__ = ["DeaTwinNode", "JOINT_NAMES", "CAUSE_CODES", "main", "run_node"]
+
+JOINT_NAMES = ["stretch", "xi_1", "xi_2", "xi_3"]
+#: Codes of the third column of ``~/applied_input``.
+CAUSE_CODES = {"start": 0, "command": 1, "timeout": 2, "reset": 3}
+
+OK, WARN, ERROR, STALE = (DiagnosticStatus.OK, DiagnosticStatus.WARN, DiagnosticStatus.ERROR,
+                          DiagnosticStatus.STALE)
+_LEVEL_INT = {OK: 0, WARN: 1, ERROR: 2, STALE: 3}
+
+# Parameters that define the model: changeable only while the node is unconfigured.
+_CONFIGURE_TIME = ("preset", "params_file", "dt", "initial_stretch")
+
+
+def _stamp(ns: int) -> TimeMsg:
+    sec, nsec = divmod(int(ns), 1_000_000_000)
+    return TimeMsg(sec=sec, nanosec=nsec)
+
+
+def _fmt(v) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, float):
+        return f"{v:.6g}"
+    return str(v)
+
+
+def _reliability(name: str, value: str) -> ReliabilityPolicy:
+    if value == "best_effort":
+        return ReliabilityPolicy.BEST_EFFORT
+    if value == "reliable":
+        return ReliabilityPolicy.RELIABLE
+    raise ValueError(f"`{name}` must be 'best_effort' or 'reliable', got {value!r}")
+
+
+class _AppliedInputTopic(Sink):
+    """Publishes the applied-input records on ``~/applied_input`` (off the integration thread)."""
+
+    #: Commands are batched for up to this long (s of wall time) into one message.
+    BATCH_S = 0.02
+
+    def __init__(self, node: "DeaTwinNode") -> None:
+        self.node = node
+        self.buf: list[float] = []
+        self.first_ns = 0
+
+    def on_applied(self, rec: AppliedInput) -> None:
+        if not self.buf:
+            self.first_ns = time.monotonic_ns()
+        self.buf += [float(rec.step), rec.voltage_V, float(CAUSE_CODES.get(rec.cause, -1))]
+        if len(self.buf) >= 3 * 256 or rec.cause != "command":
+            self.flush()
+
+    def on_published(self, rec: PublishedMessage) -> None:
+        if self.buf and time.monotonic_ns() - self.first_ns >= self.BATCH_S * 1e9:
+            self.flush()
+
+    def on_event(self, rec: RunEvent) -> None:
+        if self.buf:
+            self.flush()
+
+    def flush(self) -> None:
+        pub = self.node._applied_pub
+        if pub is None or not self.buf:
+            self.buf = []
+            return
+        n = len(self.buf) // 3
+        msg = Float64MultiArray()
+        msg.layout.dim = [MultiArrayDimension(label="change", size=n, stride=3 * n),
+                          MultiArrayDimension(label="step,voltage_V,cause", size=3, stride=3)]
+        msg.data = self.buf
+        self.buf = []
+        pub.publish(msg)
+
+
+class DeaTwinNode(LifecycleNode):
+    """The DEA twin node (managed). Configure → build the model; activate → start integrating.
+
+    Parameters
+    ----------
+    node_name : str
+        Default ``dea_twin``; remappable with ``--ros-args -r __node:=...``.
+    sinks : sequence of Sink
+        Observers fed through :class:`~dea_twin.node.sinks.SinkDispatcher`.
+    **kwargs
+        Passed to :class:`rclpy.lifecycle.LifecycleNode` (e.g. ``parameter_overrides``).
+    """
+
+    def __init__(self, node_name: str = "dea_twin", *, sinks: Sequence[Sink] = (),
+                 **kwargs) -> None:
+        super().__init__(node_name, **kwargs)
+        self._declare_parameters()
+        self.dispatcher = SinkDispatcher(serialize=serialize_message,
+                                         log=lambda t: self.get_logger().error(t))
+        self.dispatcher.add(_AppliedInputTopic(self))
+        for s in sinks:
+            self.dispatcher.add(s)
+        self.dispatcher.start()
+        self.engine: Engine | None = None
+        self.resolved = None
+        self.config_error: str | None = None
+        self.lifecycle_label = "unconfigured"
+        self._state_pub = self._clock_pub = self._applied_pub = self._cmd_sub = None
+        self._counts_lock = threading.Lock()
+        self._reset_counts()
+        self.fqn = self.get_fully_qualified_name()
+        self._topics = {}
+        steady = Clock(clock_type=ClockType.STEADY_TIME)
+        self._diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+        self._diag_timer = self.create_timer(self.get_parameter("diagnostics_period").value,
+                                             self._publish_diagnostics, clock=steady)
+        self.create_service(Trigger, "~/reset", self._srv_reset)
+        self.create_service(SetBool, "~/pause", self._srv_pause)
+        self.add_on_set_parameters_callback(self._validate_parameters)
+        self.add_post_set_parameters_callback(self._apply_parameters)
+        self._last_diag_mono = time.monotonic_ns()
+        self._last_published = 0
+
+    # -- parameters --------------------------------------------------------------
+    def _declare_parameters(self) -> None:
+        def fr(lo, hi):
+            return [FloatingPointRange(from_value=float(lo), to_value=float(hi), step=0.0)]
+
+        def d(desc, *, ro=False, rng=None):
+            kw = {"description": desc, "read_only": ro}
+            if rng is not None:
+                kw["floating_point_range"] = rng
+            return ParameterDescriptor(**kw)
+
+        cfg = " Configure-time: changeable only while the node is unconfigured."
+        self.declare_parameter("preset", "vhb4910", d("Parameter preset (see `dea-twin presets`)." + cfg))
+        self.declare_parameter("params_file", "", d("TOML/YAML parameter file on top of `preset` "
+                                                   "('' = none)." + cfg))
+        self.declare_parameter("dt", 0.0, d("Fixed step (s), a whole number of nanoseconds; 0 = the "
+                                           "preset's recommended step. Must be within the explicit "
+                                           "stability bound for 0..voltage_limit." + cfg,
+                                           rng=fr(0.0, 0.01)))
+        self.declare_parameter("initial_stretch", 0.0, d("Pre-stretch λ0 (-): initial stretch and the "
+                                                        "U = 0 equilibrium (dead load re-derived); 0 = "
+                                                        "from the preset." + cfg, rng=fr(0.0, 20.0)))
+        self.declare_parameter("publish_rate", 500.0, d("State publish rate (Hz); the period is rounded "
+                                                       "to a whole number of steps.",
+                                                       rng=fr(0.1, 100000.0)))
+        self.declare_parameter("command_timeout", 0.0, d("A command older than this (s) falls back to "
+                                                        "0 V and is reported; 0 disables.",
+                                                        rng=fr(0.0, 3600.0)))
+        self.declare_parameter("voltage_limit", 5000.0, d("|U| above this (V) is clamped and counted; "
+                                                         "dt is checked against the stability bound up "
+                                                         "to this voltage.", rng=fr(1.0, 100000.0)))
+        self.declare_parameter("allow_negative", False, d("Accept negative voltages (the model depends "
+                                                         "on U² only); false: refuse and count them."))
+        self.declare_parameter("gent_margin", 0.02, d("Fault when a Gent denominator falls below this "
+                                                     "(1 unloaded, 0 locked).", rng=fr(0.0, 0.99)))
+        self.declare_parameter("real_time_factor", 1.0, d("Lockstep pace: N× real time; 0 = as fast as "
+                                                         "possible. Ignored in real-time mode.",
+                                                         rng=fr(0.0, 1e6)))
+        self.declare_parameter("lockstep", False, d("Run decoupled from wall time at `real_time_factor`, "
+                                                   "stamping with sim time.", ro=True))
+        self.declare_parameter("publish_clock", False, d("Publish /clock with the sim time and stamp "
+                                                        "with it (the node is the time source).",
+                                                        ro=True))
+        self.declare_parameter("cmd_reliability", "best_effort", d("QoS reliability of the voltage_cmd "
+                                                                  "subscription: best_effort|reliable.",
+                                                                  ro=True))
+        self.declare_parameter("state_reliability", "best_effort", d("QoS reliability of the state "
+                                                                    "publisher: best_effort|reliable.",
+                                                                    ro=True))
+        self.declare_parameter("diagnostics_period", 1.0, d("Period of /diagnostics (s).", ro=True,
+                                                           rng=fr(0.05, 60.0)))
+        self.declare_parameter("autostart", True, d("Configure and activate on start.", ro=True))
+        self.declare_parameter("hardware_id", "", d("DiagnosticStatus.hardware_id ('' = node name).",
+                                                   ro=True))
+        self.declare_parameter("frame_id", "", d("header.frame_id of the state messages.", ro=True))
+
+    def _p(self, name):
+        return self.get_parameter(name).value
+
+    def _dt_from(self, dt_param: float, rp) -> tuple[float, int]:
+        dt_s = float(dt_param) if dt_param > 0 else float(rp.recommended_dt_s)
+        dt_ns = round(dt_s * 1e9)
+        if dt_ns <= 0 or abs(dt_ns - dt_s * 1e9) > 1e-6:
+            raise ValueError(f"`dt` = {dt_s!r} s is not a whole number of nanoseconds; "
+                             "stamps are epoch + k·dt in integer ns, so use e.g. 1e-4 or 2.5e-5")
+        return dt_ns * 1e-9, dt_ns
+
+    def _validate_parameters(self, params) -> SetParametersResult:
+        changes = {p.name: p.value for p in params}
+        for name in changes:
+            if name in _CONFIGURE_TIME and self.lifecycle_label != "unconfigured":
+                return SetParametersResult(successful=False, reason=(
+                    f"`{name}` can only be changed while the node is unconfigured "
+                    f"(now {self.lifecycle_label}); deactivate and clean up first"))
+        try:
+            if "dt" in changes and changes["dt"] > 0:
+                self._dt_from(changes["dt"], None)
+            if self.engine is not None and ("voltage_limit" in changes or "publish_rate" in changes):
+                limit = changes.get("voltage_limit", self._p("voltage_limit"))
+                rate = changes.get("publish_rate", self._p("publish_rate"))
+                dt_s = self.engine.dt_ns * 1e-9
+                if rate * dt_s > 1.0 + 1e-12:
+                    return SetParametersResult(successful=False, reason=(
+                        f"`publish_rate` = {rate:g} Hz is faster than one state per step "
+                        f"(dt = {dt_s:g} s); use at most {1 / dt_s:g} Hz"))
+                if "voltage_limit" in changes:
+                    check_dt(self.resolved.params, dt_s, limit)
+        except (ValueError, StepSizeError) as exc:
+            return SetParametersResult(successful=False, reason=str(exc))
+        return SetParametersResult(successful=True)
+
+    def _apply_parameters(self, params) -> None:
+        if self.engine is None:
+            return
+        settings = {}
+        for p in params:
+            if p.name == "publish_rate":
+                settings["publish_stride"] = self._stride(p.value)
+            elif p.name == "command_timeout":
+                settings["command_timeout_s"] = p.value
+            elif p.name == "gent_margin":
+                settings["gent_margin"] = p.value
+            elif p.name == "real_time_factor":
+                settings["real_time_factor"] = p.value
+        if settings:
+            self.engine.request("set", settings)
+
+    def _stride(self, rate_hz: float) -> int:
+        return max(1, round(1.0 / (rate_hz * self.engine.dt_ns * 1e-9)))
+
+    # -- lifecycle ---------------------------------------------------------------
+    def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
+        try:
+            preset = self._p("preset") or None
+            pfile = self._p("params_file") or None
+            rp = resolve(preset, pfile)
+            lam0 = float(self._p("initial_stretch"))
+            if lam0 > 0:
+                params = rp.params.replace(lambda0=lam0)
+                rp = type(rp)(params, rp.preset, rp.recommended_dt_s,
+                              rp.sources + (f"initial_stretch={lam0:g}",), rp.description)
+            dt_s, dt_ns = self._dt_from(self._p("dt"), rp)
+            check_dt(rp.params, dt_s, self._p("voltage_limit"))
+            if self._p("publish_rate") * dt_s > 1.0 + 1e-12:
+                raise ValueError(f"`publish_rate` = {self._p('publish_rate'):g} Hz is faster than one "
+                                 f"state per step (dt = {dt_s:g} s)")
+            cmd_rel = _reliability("cmd_reliability", self._p("cmd_reliability"))
+            state_rel = _reliability("state_reliability", self._p("state_reliability"))
+        except (ValueError, ParameterError, StepSizeError) as exc:
+            self.config_error = str(exc)
+            self.get_logger().error(f"configuration failed: {exc}")
+            return TransitionCallbackReturn.FAILURE
+        self.config_error = None
+        self.resolved = rp
+        self.lockstep = bool(self._p("lockstep"))
+        self.publish_clock = bool(self._p("publish_clock"))
+        integ = FixedStepDP5(rp.params, dt_s)
+        # warm the kernel (numba compile or cache load) before the clock starts
+        integ.advance_held(0.0, 1)
+        integ.reset(k0=0)
+        self.frame_id = self._p("frame_id")
+        self._state_pub = self.create_publisher(
+            JointState, "state", QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
+                                            reliability=state_rel,
+                                            durability=DurabilityPolicy.VOLATILE))
+        self._applied_pub = self.create_publisher(
+            Float64MultiArray, "~/applied_input",
+            QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000,
+                       reliability=ReliabilityPolicy.RELIABLE,
+                       durability=DurabilityPolicy.TRANSIENT_LOCAL))
+        if self.publish_clock:
+            self._clock_pub = self.create_publisher(ClockMsg, "/clock", 10)
+        self._cmd_sub = self.create_subscription(
+            Float64, "voltage_cmd", self._on_cmd,
+            QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=cmd_rel), raw=True)
+        self._topics = {"state": self._state_pub.topic_name, "voltage_cmd": self._cmd_sub.topic_name,
+                        "applied_input": self._applied_pub.topic_name, "diagnostics": "/diagnostics"}
+        if self._clock_pub:
+            self._topics["clock"] = "/clock"
+        sim_time = self.lockstep or self.publish_clock
+        self.engine = Engine(
+            integ, dt_ns=dt_ns, publish_stride=1, epoch_ns=0, on_publish=self._on_state,
+            dispatcher=self.dispatcher, lockstep=self.lockstep,
+            real_time_factor=self._p("real_time_factor"),
+            command_timeout_s=self._p("command_timeout"), gent_margin=self._p("gent_margin"),
+            log=lambda t: self.get_logger().error(t))
+        self.engine.stride = self._stride(self._p("publish_rate"))
+        self._sim_time = sim_time
+        self.get_logger().info(
+            f"configured: preset {rp.preset or 'custom'}, dt = {dt_s:g} s, publish every "
+            f"{self.engine.stride} steps, {'lockstep' if self.lockstep else 'real time'}"
+            f"{', publishing /clock' if self.publish_clock else ''}, backend {integ.backend}")
+        self.lifecycle_label = "inactive"
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        eng = self.engine
+        first = eng.integ.k == 0
+        params = self.resolved.as_dict()
+
+        def run_info():
+            self.dispatcher.emit(RunInfo(
+                params=params, dt_ns=eng.dt_ns, preset=self.resolved.preset,
+                version=__version__, epoch_ns=eng.epoch_ns, start_wall_ns=time.time_ns(),
+                node_name=self.get_name(), namespace=self.get_namespace(),
+                mode="lockstep" if self.lockstep else "realtime",
+                publish_clock=self.publish_clock, first_step=eng.integ.k,
+                topics=dict(self._topics)))
+        # the epoch is fixed on the first activation: wall time at k = 0, or 0 for sim time
+        eng.start(wall_epoch=first and not self._sim_time, on_started=run_info)
+        self.lifecycle_label = "active"
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        if self.engine is not None:
+            self.engine.stop()
+        self.lifecycle_label = "inactive"
+        return TransitionCallbackReturn.SUCCESS
+
+    def _teardown(self) -> None:
+        if self.engine is not None:
+            self.engine.stop()
+        for ent in (self._state_pub, self._applied_pub, self._clock_pub):
+            if ent is not None:
+                self.destroy_publisher(ent)
+        if self._cmd_sub is not None:
+            self.destroy_subscription(self._cmd_sub)
+        self._state_pub = self._applied_pub = self._clock_pub = self._cmd_sub = None
+        self.engine = None
+
+    def on_cleanup(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self._teardown()
+        self.lifecycle_label = "unconfigured"
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_shutdown(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self._teardown()
+        self.lifecycle_label = "finalized"
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_error(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self._teardown()
+        self.lifecycle_label = "unconfigured"
+        return TransitionCallbackReturn.SUCCESS
+
+    def shutdown(self) -> None:
+        """Stop the engine, then deliver what the sinks have queued and close them (idempotent)."""
+        if self.engine is not None:
+            self.engine.stop()
+        self.dispatcher.stop(timeout_s=10.0)
+
+    # -- command input -----------------------------------------------------------
+    def _reset_counts(self) -> None:
+        self.counts = {"received": 0, "accepted": 0, "clamped": 0, "rejected_nonfinite": 0,
+                       "rejected_negative": 0, "ignored_inactive": 0, "undecodable": 0,
+                       "dropped_overflow": 0}
+        self.counts_period = dict(self.counts)
+
+    def _count(self, key: str) -> None:
+        with self._counts_lock:
+            self.counts[key] += 1
+            self.counts_period[key] += 1
+
+    def _on_cmd(self, raw: bytes) -> None:
+        recv_mono = time.monotonic_ns()
+        recv_ns = time.time_ns()
+        self._count("received")
+        try:
+            v = float(deserialize_message(raw, Float64).data)
+        except Exception:
+            self._count("undecodable")
+            return
+        eng = self.engine
+        limit = self._p_cached("voltage_limit")
+        passed: float | None
+        if not math.isfinite(v):
+            verdict, passed = "rejected_nonfinite", None
+        elif v < 0 and not self._p_cached("allow_negative"):
+            verdict, passed = "rejected_negative", None
+        elif abs(v) > limit:
+            verdict, passed = "clamped", math.copysign(limit, v)
+        else:
+            verdict, passed = "accepted", v
+        if passed is not None:
+            if eng is None or not eng.running:
+                verdict, passed = "ignored_inactive", None
+            elif not eng.submit(passed, recv_mono):
+                verdict, passed = "dropped_overflow", None
+        self._count(verdict)
+        self.dispatcher.emit(CommandRecord(recv_ns, bytes(raw), v, verdict, passed,
+                                           self._topics.get("voltage_cmd", "")))
+
+    def _p_cached(self, name):
+        # get_parameter takes a lock and builds an object; fine at 10 kHz, but keep it cheap
+        return self._parameters[name].value
+
+    # -- state output (engine thread) -----------------------------------------------
+    def _on_state(self, s: StateOut) -> None:
+        pub = self._state_pub
+        if pub is None:
+            return
+        msg = JointState()
+        msg.header.stamp = _stamp(s.stamp_ns)
+        msg.header.frame_id = self.frame_id
+        msg.name = JOINT_NAMES
+        y, f = s.y, s.dydt
+        msg.position = [y[0], y[2], y[3], y[4]]
+        msg.velocity = [y[1], f[2], f[3], f[4]]
+        msg.effort = list(s.stresses_Pa)
+        now = time.time_ns()
+        pub.publish(msg)
+        if self.dispatcher.active:
+            self.dispatcher.emit(PublishedMessage(self._topics["state"], "sensor_msgs/msg/JointState",
+                                                  msg, now))
+        if self._clock_pub is not None and s.fresh:
+            cm = ClockMsg(clock=_stamp(s.stamp_ns))
+            self._clock_pub.publish(cm)
+            self.dispatcher.emit(PublishedMessage("/clock", "rosgraph_msgs/msg/Clock", cm, now))
+
+    # -- services ------------------------------------------------------------------
+    def _srv_reset(self, request, response):
+        if self.engine is None:
+            response.success = False
+            response.message = f"not configured ({self.lifecycle_label}); nothing to reset"
+            return response
+        step = self.engine.request("reset")
+        if step is None:
+            response.success, response.message = False, "the integration thread did not answer"
+            return response
+        with self._counts_lock:
+            self._reset_counts()
+        response.success = True
+        response.message = (f"reset at step {step}: initial state restored, held command "
+                            f"{self.engine.u0:g} V, counters cleared")
+        return response
+
+    def _srv_pause(self, request, response):
+        if self.engine is None:
+            response.success = False
+            response.message = f"not configured ({self.lifecycle_label})"
+            return response
+        step = self.engine.request("pause", bool(request.data))
+        if step is None:
+            response.success, response.message = False, "the integration thread did not answer"
+            return response
+        response.success = True
+        response.message = (f"paused at step {step}" if request.data else f"running from step {step}")
+        return response
+
+    # -- diagnostics -----------------------------------------------------------------
+    def _publish_diagnostics(self) -> None:
+        hw = self._p("hardware_id") or self.fqn
+        now_mono = time.monotonic_ns()
+        period_s = (now_mono - self._last_diag_mono) * 1e-9
+        self._last_diag_mono = now_mono
+        with self._counts_lock:
+            cp = self.counts_period
+            self.counts_period = {k: 0 for k in self.counts}
+            totals = dict(self.counts)
+        integ = DiagnosticStatus(name=f"{self.fqn}: integrator", hardware_id=hw)
+        cmd = DiagnosticStatus(name=f"{self.fqn}: command input", hardware_id=hw)
+        eng = self.engine
+        values_i: dict = {"lifecycle_state": self.lifecycle_label}
+        values_c: dict = {}
+        stamp_ns = 0
+        rtf = math.nan
+        if eng is None:
+            if self.config_error:
+                integ.level, integ.message = ERROR, f"configuration failed: {self.config_error}"
+            else:
+                integ.level, integ.message = STALE, f"not configured ({self.lifecycle_label})"
+            cmd.level, cmd.message = STALE, "not configured"
+        else:
+            st = eng.stats()
+            stamp_ns = st["stamp_ns"]
+            rtf = st["rtf_period"]
+            published = st["published"]
+            rate = (published - self._last_published) / period_s if period_s > 0 else math.nan
+            self._last_published = published
+            mode = "lockstep" if self.lockstep else "realtime"
+            values_i.update({
+                "mode": mode, "backend": eng.integ.backend, "thread_priority": eng.priority,
+                "real_time_factor": rtf, "sim_over_wall_run": st["sim_over_wall_run"],
+                "lag_p50_ms": st["lag_p50_ms"], "lag_p99_ms": st["lag_p99_ms"],
+                "lag_max_ms": st["lag_max_ms"], "lag_p50_run_ms": st["lag_p50_run_ms"],
+                "lag_p99_run_ms": st["lag_p99_run_ms"], "lag_max_run_ms": st["lag_max_run_ms"],
+                "step_overruns": st["overruns"], "step": st["step"], "t_s": st["t_s"],
+                "epoch_ns": eng.epoch_ns, "dt_ns": eng.dt_ns, "publish_stride": eng.stride,
+                "publish_rate_hz": rate, "published": published,
+                "gent_min_denominator": st["min_gent_denominator"],
+                "gent_min_denominator_run": st["min_gent_denominator_run"],
+                "gent_margin": eng.gent_margin,
+                "integrator_error_estimate": st["max_error_estimate"],
+                "integrator_error_estimate_run": st["max_error_estimate_run"],
+                "paused": st["paused"], "paused_total_s": st["paused_total_s"],
+                "stamp_offset_s": st["stamp_offset_s"],
+                "fault": st["fault"] or "", "fault_step": st["fault_step"] if st["fault"] else "",
+                "sink_dropped": self.dispatcher.dropped, "sink_errors": self.dispatcher.errors,
+                "preset": self.resolved.preset or "custom",
+            })
+            if not eng.running and st["fault"] is None:
+                integ.level, integ.message = STALE, f"not integrating ({self.lifecycle_label})"
+            elif st["fault"] is not None:
+                integ.level, integ.message = ERROR, f"fault: {st['fault']} (call ~/reset)"
+            elif st["paused"]:
+                integ.level, integ.message = OK, f"paused at step {st['step']}"
+            elif not self.lockstep and (st["overruns"] and st["lag_max_ms"] > eng.stride * eng.dt_ns * 1e-6
+                                        or (math.isfinite(rtf) and rtf < 0.99)):
+                integ.level, integ.message = WARN, "falling behind real time"
+            elif st["min_gent_denominator"] < 5 * eng.gent_margin:
+                integ.level, integ.message = WARN, "close to the Gent lock"
+            else:
+                integ.level, integ.message = OK, "running"
+            values_c.update({
+                "applied_voltage_V": st["u_held_V"], "applied_since_step": st["u_since_step"],
+                "command_age_s": st["command_age_s"], "command_timeout_s": eng.command_timeout_ns * 1e-9,
+                "command_timed_out": st["command_timed_out"], "timeouts": st["timeouts"],
+                "voltage_limit_V": self._p("voltage_limit"),
+                "allow_negative": self._p("allow_negative"),
+                "pending_commands": st["pending_commands"],
+            })
+            for key, val in totals.items():
+                values_c[key] = val
+                values_c[key + "_period"] = cp[key]
+            rejected = cp["rejected_nonfinite"] + cp["rejected_negative"] + cp["undecodable"]
+            if rejected or cp["dropped_overflow"]:
+                cmd.level, cmd.message = WARN, f"rejected {rejected} command(s) in the last period"
+            elif cp["clamped"]:
+                cmd.level, cmd.message = WARN, f"clamped {cp['clamped']} command(s) to ±voltage_limit"
+            elif st["command_timed_out"]:
+                cmd.level, cmd.message = WARN, "command stale: timed out, holding 0 V"
+            else:
+                cmd.level, cmd.message = OK, "ok"
+        integ.values = [KeyValue(key=k, value=_fmt(v)) for k, v in values_i.items()]
+        cmd.values = [KeyValue(key=k, value=_fmt(v)) for k, v in values_c.items()]
+        arr = DiagnosticArray()
+        arr.header.stamp = _stamp(stamp_ns) if stamp_ns else self.get_clock().now().to_msg()
+        arr.status = [integ, cmd]
+        self._diag_pub.publish(arr)
+        worst = max(_LEVEL_INT[integ.level], _LEVEL_INT[cmd.level])
+        if self.dispatcher.active:
+            now = time.time_ns()
+            self.dispatcher.emit(PublishedMessage("/diagnostics", "diagnostic_msgs/msg/DiagnosticArray",
+                                                  arr, now))
+            merged = {**values_i, **values_c}
+            self.dispatcher.emit(DiagnosticsRecord(stamp_ns, worst, f"{integ.message}; {cmd.message}",
+                                                   rtf, merged))
+
+
+def run_node(argv: Sequence[str] | None = None, *, sinks: Sequence[Sink] = ()) -> int:
+    """Run the twin node until Ctrl-C / SIGTERM; returns the exit status (0 on a clean stop)."""
+    args = list(sys.argv if argv is None else argv)
+    rclpy.init(args=args, signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
+    stop = threading.Event()
+    node = None
+    executor = None
+    spin_thread = None
+
+    def _on_signal(signum, frame):
+        stop.set()
+
+    old = {s: signal.signal(s, _on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        node = DeaTwinNode(sinks=sinks)
+        executor = _make_executor()
+        executor.add_node(node)
+        if node.get_parameter("autostart").value:
+            node.trigger_configure()
+            if node.lifecycle_label == "inactive":
+                node.trigger_activate()
+        spin_thread = threading.Thread(target=_spin, args=(executor, stop), name="dea_twin-spin")
+        spin_thread.start()
+        stop.wait()
+        return 0
+    finally:
+        stop.set()
+        if node is not None:
+            node.shutdown()
+        # the spin loop sees `stop` within one spin_once timeout; then the executor is idle
+        if spin_thread is not None:
+            spin_thread.join(2.0)
+        if executor is not None:
+            executor.shutdown(timeout_sec=0.5)
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+        for s, h in old.items():
+            signal.signal(s, h)
+
+
+def _make_executor():
+    # The events executor costs far less CPU per callback than the wait-set based
+    # SingleThreadedExecutor (measured: see msgs_doc/node.md); DEA_TWIN_EXECUTOR=single
+    # selects the classic one.
+    if os.environ.get("DEA_TWIN_EXECUTOR", "events") == "events":
+        try:
+            from rclpy.experimental import EventsExecutor
+            return EventsExecutor()
+        except ImportError:
+            pass
+    return SingleThreadedExecutor()
+
+
+def _spin(executor, stop: threading.Event) -> None:
+    try:
+        while not stop.is_set() and rclpy.ok():
+            executor.spin_once(timeout_sec=0.05)
+    except (ExternalShutdownException, KeyboardInterrupt):
+        pass
+    except Exception as exc:  # an executor failure must still end the process cleanly
+        print(f"dea-twin node: executor stopped: {exc!r}", file=sys.stderr)
+        stop.set()
+
+
+def main(argv: Sequence[str] | None = None, *, fast_exit: bool = True) -> int:
+    """Entry point of ``dea-twin node`` and ``python -m dea_twin.node``.
+
+    With `fast_exit`, the process ends with ``os._exit`` once everything has been
+    closed explicitly: the interpreter's own teardown (numba, DDS) takes about
+    0.5 s here, and a node should stop within a second of SIGINT/SIGTERM.
+    """
+    # a shorter GIL switch interval keeps the integration thread's wake-ups punctual
+    sys.setswitchinterval(5e-4)
+    rc = run_node(argv)
+    if fast_exit:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(rc)
+    return rc

@@ -1,0 +1,375 @@
+"""The twin node in subprocesses, exercised over topics and services like a real client.
+
+Two instances run side by side in an isolated ROS domain with localhost-only
+discovery: ``/t1`` (the default vhb4910 preset) and ``/t2`` (started with a
+malformed parameter file, then repaired through its parameters and lifecycle
+services). Every wait is on an event (a matched endpoint, a message, a service
+reply) with a timeout, never a fixed sleep.
+"""
+from __future__ import annotations
+
+import math
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+import pytest
+
+rclpy = pytest.importorskip("rclpy", reason="rclpy (ROS 2 Jazzy wheels) is not importable")
+
+from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
+from lifecycle_msgs.msg import Transition  # noqa: E402
+from lifecycle_msgs.srv import ChangeState, GetState  # noqa: E402
+from rcl_interfaces.srv import SetParameters  # noqa: E402
+from rclpy.executors import SingleThreadedExecutor  # noqa: E402
+from rclpy.parameter import Parameter  # noqa: E402
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy  # noqa: E402
+from sensor_msgs.msg import JointState  # noqa: E402
+from std_msgs.msg import Float64, Float64MultiArray  # noqa: E402
+from std_srvs.srv import SetBool, Trigger  # noqa: E402
+
+from dea_twin.config import resolve  # noqa: E402
+from dea_twin.model import stresses  # noqa: E402
+from dea_twin.reference import reference_held  # noqa: E402
+
+DOMAIN = 100 + os.getpid() % 100
+TIMEOUT = 20.0
+DT_NS = 100_000
+
+
+def _env():
+    env = dict(os.environ, ROS_DOMAIN_ID=str(DOMAIN), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST",
+               PYTHONUNBUFFERED="1")
+    return env
+
+
+def _start(ns: str, *params: str) -> subprocess.Popen:
+    args = [sys.executable, "-m", "dea_twin.node", "--ros-args", "-r", f"__ns:={ns}"]
+    for p in params:
+        args += ["-p", p]
+    return subprocess.Popen(args, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+
+
+class Client:
+    """A client node in this process: subscriptions, a command publisher and service calls."""
+
+    def __init__(self, ns: str, context) -> None:
+        self.ns = ns
+        self.node = rclpy.create_node(f"client_{ns.strip('/')}", context=context)
+        self.cond = threading.Condition()
+        self.states: list[JointState] = []
+        self.applied: list[tuple[int, float, int]] = []
+        self.diag: list[dict] = []
+        n = self.node
+        n.create_subscription(JointState, f"{ns}/state", self._on_state,
+                              QoSProfile(depth=100, reliability=ReliabilityPolicy.BEST_EFFORT))
+        n.create_subscription(Float64MultiArray, f"{ns}/dea_twin/applied_input", self._on_applied,
+                              QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE,
+                                         durability=DurabilityPolicy.TRANSIENT_LOCAL))
+        n.create_subscription(DiagnosticArray, "/diagnostics", self._on_diag, 50)
+        self.pub = n.create_publisher(Float64, f"{ns}/voltage_cmd", 10)
+        self.pub_be = n.create_publisher(Float64, f"{ns}/voltage_cmd",
+                                         QoSProfile(depth=10, reliability=ReliabilityPolicy.BEST_EFFORT))
+        self.srv = {name: n.create_client(t, f"{ns}/dea_twin/{name}") for name, t in
+                    (("reset", Trigger), ("pause", SetBool), ("set_parameters", SetParameters),
+                     ("change_state", ChangeState), ("get_state", GetState))}
+
+    # -- callbacks
+    def _on_state(self, m):
+        with self.cond:
+            self.states.append(m)
+            self.cond.notify_all()
+
+    def _on_applied(self, m):
+        d = list(m.data)
+        with self.cond:
+            for i in range(0, len(d) - 2, 3):
+                self.applied.append((int(d[i]), d[i + 1], int(d[i + 2])))
+            self.cond.notify_all()
+
+    def _on_diag(self, m):
+        out = {}
+        for s in m.status:
+            if s.name.startswith(f"{self.ns}/dea_twin:"):
+                out[s.name.split(": ", 1)[1]] = (int.from_bytes(s.level, "little") if isinstance(
+                    s.level, bytes) else int(s.level), s.message, {kv.key: kv.value for kv in s.values})
+        if out:
+            with self.cond:
+                self.diag.append(out)
+                self.cond.notify_all()
+
+    # -- waiting
+    def wait(self, pred, what: str, timeout: float = TIMEOUT):
+        with self.cond:
+            ok = self.cond.wait_for(pred, timeout)
+        assert ok, f"timed out waiting for {what}"
+        return ok
+
+    def next_diag(self, pred=lambda d: True, what="a diagnostics message"):
+        with self.cond:
+            n0 = len(self.diag)
+        self.wait(lambda: any(pred(d) for d in self.diag[n0:]), what)
+        with self.cond:
+            return next(d for d in self.diag[n0:] if pred(d))
+
+    def state_after(self, step: int, epoch_ns: int):
+        def find():
+            return next((s for s in reversed(self.states) if _step(s, epoch_ns) > step), None)
+        self.wait(lambda: find() is not None, f"a state after step {step}")
+        with self.cond:
+            return find()
+
+    def call(self, name: str, request):
+        cli = self.srv[name]
+        assert cli.wait_for_service(timeout_sec=TIMEOUT), f"service {name} not available"
+        fut = cli.call_async(request)
+        done = threading.Event()
+        fut.add_done_callback(lambda f: done.set())
+        assert done.wait(TIMEOUT), f"no reply from {name}"
+        return fut.result()
+
+    def set_params(self, **values):
+        req = SetParameters.Request()
+        req.parameters = [Parameter(k, value=v).to_parameter_msg() for k, v in values.items()]
+        return self.call("set_parameters", req).results
+
+    def send_until_applied(self, value: float) -> tuple[int, float, int]:
+        """Publish `value` (reliable) until the node reports it applied; the record."""
+        with self.cond:
+            n0 = len(self.applied)
+        t_end = time.monotonic() + TIMEOUT
+
+        def found():
+            return next((a for a in self.applied[n0:] if a[1] == value and a[2] == 1), None)
+        self.sends = 0
+        while True:
+            self.pub.publish(Float64(data=value))
+            self.sends += 1
+            with self.cond:
+                if self.cond.wait_for(lambda: found() is not None, 0.2):
+                    return found()
+            assert time.monotonic() < t_end, f"{value} V was never applied"
+
+    def wait_matched(self):
+        t_end = time.monotonic() + TIMEOUT
+        while self.pub.get_subscription_count() == 0:
+            assert time.monotonic() < t_end, "the node's voltage_cmd subscription never matched"
+            self.cond.acquire()
+            self.cond.wait(0.05)
+            self.cond.release()
+
+
+def _step(m: JointState, epoch_ns: int) -> int:
+    ns = m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec
+    assert (ns - epoch_ns) % DT_NS == 0, "stamp is not on the step grid"
+    return (ns - epoch_ns) // DT_NS
+
+
+@pytest.fixture(scope="module")
+def ros(tmp_path_factory):
+    os.environ["ROS_DOMAIN_ID"] = str(DOMAIN)
+    os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+    bad = str(tmp_path_factory.mktemp("node") / "bad_params.toml")
+    with open(bad, "w") as fh:
+        fh.write("base = 'vhb4910'\n[params\nmu_alpha_Pa = = 3\n")   # not TOML
+    p1 = _start("/t1")
+    p2 = _start("/t2", f"params_file:={bad}")
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx, domain_id=DOMAIN)
+    ex = SingleThreadedExecutor(context=ctx)
+    c1, c2 = Client("/t1", ctx), Client("/t2", ctx)
+    ex.add_node(c1.node)
+    ex.add_node(c2.node)
+    th = threading.Thread(target=ex.spin, daemon=True)
+    th.start()
+    try:
+        yield {"p1": p1, "p2": p2, "c1": c1, "c2": c2, "bad": bad}
+    finally:
+        for p in (p1, p2):
+            if p.poll() is None:
+                p.kill()
+                p.wait(5)
+        ex.shutdown(timeout_sec=1.0)
+        th.join(2.0)
+        rclpy.try_shutdown(context=ctx)
+
+
+def _epoch(c: Client) -> int:
+    d = c.next_diag(lambda d: "integrator" in d and "epoch_ns" in d["integrator"][2],
+                    "diagnostics with epoch_ns")
+    return int(d["integrator"][2]["epoch_ns"])
+
+
+def test_voltage_step_matches_the_reference(ros):
+    c = ros["c1"]
+    c.wait(lambda: len(c.states) > 0, "a first state from /t1")
+    c.wait_matched()
+    epoch = _epoch(c)
+    r = c.call("reset", Trigger.Request())
+    assert r.success, r.message
+    k0 = int(r.message.split("step ")[1].split(":")[0])
+    c.wait(lambda: any(a[0] == k0 and a[2] == 3 for a in c.applied), "the reset record")
+    c.pub.publish(Float64(data=3000.0))
+    c.wait(lambda: any(a[1] == 3000.0 and a[2] == 1 and a[0] >= k0 for a in c.applied),
+           "the applied 3000 V record")
+    ks = next(a[0] for a in c.applied if a[1] == 3000.0 and a[2] == 1 and a[0] >= k0)
+    m = c.state_after(ks + 2000, epoch)
+    k = _step(m, epoch)
+    u = np.zeros(k - k0)
+    for step, v, cause in sorted(a for a in c.applied if a[0] >= k0):
+        u[step - k0:] = v
+    assert set(np.unique(u)) == {0.0, 3000.0}
+    p = resolve("vhb4910").params
+    dt_s = DT_NS * 1e-9
+    # t = k·dt computed exactly as the reference computes its span end ((k0 + n)·dt)
+    ref = reference_held(p, dt_s, u, np.array([k * dt_s]), k0=k0)[0]
+    assert np.all(np.isfinite(ref))
+    pos = np.array(m.position)
+    vel = np.array(m.velocity)
+    assert list(m.name) == ["stretch", "xi_1", "xi_2", "xi_3"]
+    assert len(m.position) == len(m.velocity) == len(m.effort) == 4
+    np.testing.assert_allclose(pos, ref[[0, 2, 3, 4]], rtol=0, atol=1e-8)
+    assert abs(vel[0] - ref[1]) < 1e-5
+    np.testing.assert_allclose(np.array(m.effort), stresses(ref, 3000.0, p), rtol=1e-6)
+    assert ref[0] > 3.05   # the step did stretch the membrane
+
+
+def test_pause_freezes_and_resume_continues(ros):
+    c = ros["c1"]
+    epoch = _epoch(c)
+    r = c.call("pause", SetBool.Request(data=True))
+    assert r.success, r.message
+    kp = int(r.message.split("step ")[1])
+    n0 = len(c.states)
+    c.wait(lambda: len(c.states) >= n0 + 5, "states while paused")
+    with c.cond:
+        frozen = c.states[n0 + 1:]
+    assert {_step(s, epoch) for s in frozen} == {kp}
+    d = c.next_diag(lambda d: "integrator" in d, "diagnostics while paused")
+    assert d["integrator"][2]["paused"] == "true"
+    r = c.call("pause", SetBool.Request(data=False))
+    assert r.success
+    c.state_after(kp + 100, epoch)
+
+
+def test_parameter_validation(ros):
+    c = ros["c1"]
+    res = c.set_params(voltage_limit=-1.0)
+    assert not res[0].successful
+    res = c.set_params(dt=0.0002)
+    assert not res[0].successful and "unconfigured" in res[0].reason
+    res = c.set_params(lockstep=True)
+    assert not res[0].successful and "read-only" in res[0].reason
+    res = c.set_params(publish_rate=20000.0)
+    assert not res[0].successful and "faster than one state per step" in res[0].reason
+    res = c.set_params(voltage_limit=30000.0)   # beyond the stability bound for dt = 1e-4
+    assert not res[0].successful and "use dt <=" in res[0].reason
+    res = c.set_params(publish_rate=250.0)
+    assert res[0].successful
+    d = c.next_diag(lambda d: d.get("integrator", (0, "", {}))[2].get("publish_stride") == "40",
+                    "publish_stride 40 after publish_rate 250")
+    assert d
+    assert c.set_params(publish_rate=500.0)[0].successful
+
+
+def test_command_timeout_falls_back_to_zero(ros):
+    c = ros["c1"]
+    assert c.set_params(command_timeout=0.2)[0].successful
+    # the earlier command is stale at once; the timeout of interest follows the new one
+    cmd = c.send_until_applied(1200.0)
+    c.wait(lambda: any(a[2] == 2 and a[0] > cmd[0] for a in c.applied), "a timeout record")
+    to = next(a for a in c.applied if a[2] == 2 and a[0] > cmd[0])
+    assert to[1] == 0.0
+    if c.sends == 1:   # 0.2 s after the (only) command, on the step grid
+        assert abs((to[0] - cmd[0]) - 2000) <= 2
+    else:              # a repeated command restarts the timeout
+        assert to[0] - cmd[0] >= 1998
+    assert c.set_params(command_timeout=0.0)[0].successful
+
+
+def test_bad_inputs_are_rejected_counted_and_the_node_keeps_publishing(ros):
+    c = ros["c1"]
+    assert c.call("reset", Trigger.Request()).success
+    epoch = _epoch(c)
+    for v in (math.nan, math.inf, -math.inf, -100.0, 1e9):
+        c.pub.publish(Float64(data=v))
+    c.wait(lambda: any(a[1] == 5000.0 for a in c.applied), "the clamped value applied")
+    # a 10 kHz flood for 0.5 s, best effort
+    t0 = time.monotonic_ns()
+    for i in range(5000):
+        due = t0 + i * 100_000
+        while time.monotonic_ns() < due:
+            pass
+        c.pub_be.publish(Float64(data=1000.0 + (i % 7) * 100.0))
+    c.send_until_applied(2000.0)
+    # best effort at 10 kHz: DDS drops part of the flood; what arrives is counted
+    d = c.next_diag(lambda d: "command input" in d and
+                    float(d["command input"][2]["applied_voltage_V"]) == 2000.0
+                    and int(d["command input"][2]["received"]) >= 100,
+                    "diagnostics after the flood")
+    v = d["command input"][2]
+    assert int(v["rejected_nonfinite"]) == 3
+    assert int(v["rejected_negative"]) == 1
+    assert int(v["clamped"]) == 1
+    # still alive: states keep coming, services answer
+    k = _step(c.states[-1], epoch)
+    c.state_after(k + 50, epoch)
+    assert c.call("pause", SetBool.Request(data=False)).success
+
+
+def test_gent_lock_margin_faults_until_reset(ros):
+    c = ros["c1"]
+    assert c.call("reset", Trigger.Request()).success
+    epoch = _epoch(c)
+    # D_alpha is about 0.857 at rest and 0.79 relaxed at 4 kV: 0.83 lies in between
+    assert c.set_params(gent_margin=0.83)[0].successful
+    c.send_until_applied(4000.0)
+    d = c.next_diag(lambda d: d.get("integrator", (0,))[0] == 2, "an ERROR diagnostic")
+    assert "Gent" in d["integrator"][1]
+    kf = int(d["integrator"][2]["fault_step"])
+    n0 = len(c.states)
+    c.wait(lambda: len(c.states) >= n0 + 5, "states while faulted")
+    with c.cond:
+        assert {_step(s, epoch) for s in c.states[n0 + 1:]} == {kf}
+    assert c.set_params(gent_margin=0.02)[0].successful
+    assert c.call("reset", Trigger.Request()).success
+    # fault cleared (the level may still be WARN if the loaded machine made the node lag)
+    d = c.next_diag(lambda d: "integrator" in d and d["integrator"][0] in (0, 1)
+                    and d["integrator"][2]["fault"] == "", "a diagnostic without fault after reset")
+    c.state_after(kf + 100, epoch)
+
+
+def test_malformed_params_file_then_repair_while_another_instance_runs(ros):
+    c1, c2 = ros["c1"], ros["c2"]
+    d = c2.next_diag(lambda d: "integrator" in d, "diagnostics from /t2")
+    level, msg, _ = d["integrator"]
+    assert level == 2 and "configuration failed" in msg and "cannot parse" in msg
+    assert c2.call("get_state", GetState.Request()).current_state.label == "unconfigured"
+    res = c2.set_params(params_file="", preset="seed-paper-trends")
+    assert all(r.successful for r in res)
+    for tid in (Transition.TRANSITION_CONFIGURE, Transition.TRANSITION_ACTIVATE):
+        r = c2.call("change_state", ChangeState.Request(transition=Transition(id=tid)))
+        assert r.success
+    c2.wait(lambda: len(c2.states) > 5, "states from the repaired /t2")
+    # commands to /t1 do not reach /t2
+    c1.send_until_applied(1500.0)
+    d2 = c2.next_diag(lambda d: "command input" in d, "/t2 diagnostics")
+    assert float(d2["command input"][2]["applied_voltage_V"]) == 0.0
+    assert d2["integrator"][2]["dt_ns"] == "10000"
+    res = c2.set_params(preset="vhb4910")
+    assert not res[0].successful and "unconfigured" in res[0].reason
+
+
+@pytest.mark.parametrize("which,sig", [("p1", signal.SIGINT), ("p2", signal.SIGTERM)])
+def test_clean_shutdown(ros, which, sig):
+    p = ros[which]
+    assert p.poll() is None, "the node died during the tests"
+    p.send_signal(sig)
+    out, err = p.communicate(timeout=10)
+    assert p.returncode == 0, err
+    assert "Traceback" not in err and "terminate called" not in err, err

@@ -1,0 +1,130 @@
+"""The integration thread and the sink dispatcher, without ROS (exact checks, lockstep)."""
+from __future__ import annotations
+
+import subprocess
+import sys
+import threading
+
+import numpy as np
+
+from dea_twin.config import resolve
+from dea_twin.integrate import FixedStepDP5
+from dea_twin.node.engine import Engine
+from dea_twin.node.sinks import AppliedInput, CallbackSink, RunEvent, Sample, SinkDispatcher
+
+
+def _engine(records, *, stride=10, timeout_s=0.0, sample_period_s=None):
+    rp = resolve("vhb4910")
+    integ = FixedStepDP5(rp.params, 1e-4)
+    states = []
+    disp = SinkDispatcher([CallbackSink(on_applied=records.append, on_event=records.append,
+                                        on_sample=records.append, sample_period_s=sample_period_s)])
+    disp.start()
+    eng = Engine(integ, dt_ns=100_000, publish_stride=stride, epoch_ns=0, on_publish=states.append,
+                 dispatcher=disp, lockstep=True, real_time_factor=0.0,
+                 command_timeout_s=timeout_s)
+    return rp, eng, disp, states
+
+
+def test_package_import_does_not_import_rclpy():
+    code = ("import sys, dea_twin.node, dea_twin.node.commands, dea_twin.node.sinks, "
+            "dea_twin.node.engine; assert 'rclpy' not in sys.modules, 'rclpy imported'")
+    subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def test_lockstep_run_is_bit_identical_to_the_recorded_inputs():
+    records = []
+    rp, eng, disp, states = _engine(records)
+    eng.start()
+    got = threading.Event()
+    # commands are applied at the engine's current step in lockstep mode
+    for v in (1000.0, 2500.0, 0.0, 4000.0):
+        eng.submit(v, 0)
+        while not eng.dispatcher.flush() or not any(
+                isinstance(r, AppliedInput) and r.voltage_V == v and r.cause == "command"
+                for r in records):
+            got.wait(0.001)
+    eng.stop()
+    disp.stop()
+    applied = [r for r in records if isinstance(r, AppliedInput)]
+    assert applied[0] == AppliedInput(0, 0.0, "start")
+    assert [r.voltage_V for r in applied[1:]] == [1000.0, 2500.0, 0.0, 4000.0]
+    assert all(a.step < b.step for a, b in zip(applied, applied[1:]))
+    assert [r.kind for r in records if isinstance(r, RunEvent)] == ["stop"]
+    # rebuild the per-step inputs from the records alone and integrate offline
+    last = states[-1]
+    u = np.zeros(last.step)
+    for a in applied:
+        u[a.step:] = a.voltage_V
+    ref = FixedStepDP5(rp.params, 1e-4)
+    ref.advance_held(u)
+    assert tuple(ref.y.tolist()) == last.y
+    assert all(s.step % 10 == 0 for s in states)
+    assert all(s.stamp_ns == s.step * 100_000 for s in states)
+
+
+def test_reset_keeps_time_moving_and_restores_the_state():
+    records = []
+    rp, eng, disp, states = _engine(records)
+    eng.start()
+    eng.submit(3000.0, 0)
+    while not (states and states[-1].step > 2000):
+        threading.Event().wait(0.001)
+    k = eng.request("reset")
+    assert k is not None and k >= 2000
+    assert eng.request("pause", True) is not None
+    eng.stop()
+    disp.stop()
+    assert AppliedInput(k, 0.0, "reset") in records
+    after = [s for s in states if s.step > k]
+    assert after, "no state after the reset"
+    # integrated from the initial (rest) state under 0 V: it stays at rest
+    y0 = [rp.params.lambda0, 0.0, *rp.params.xi0]
+    assert all(np.max(np.abs(np.array(s.y) - y0)) < 1e-12 for s in after)
+    assert all(s.u_V == 0.0 for s in after)
+
+
+def test_command_timeout_falls_back_to_zero():
+    records = []
+    rp, eng, disp, states = _engine(records, timeout_s=0.0)
+    # lockstep maps commands to the current step; the timeout needs wall-clock pacing
+    eng.lockstep = False
+    eng.command_timeout_ns = 50_000_000
+    eng.start()
+    import time
+    eng.submit(1500.0, time.monotonic_ns())
+    deadline = time.monotonic() + 5.0
+    while time.monotonic() < deadline and not any(
+            isinstance(r, AppliedInput) and r.cause == "timeout" for r in records):
+        eng.dispatcher.flush()
+        time.sleep(0.01)
+    eng.stop()
+    disp.stop()
+    applied = [r for r in records if isinstance(r, AppliedInput)]
+    cmd = next(r for r in applied if r.cause == "command")
+    to = next(r for r in applied if r.cause == "timeout")
+    assert cmd.voltage_V == 1500.0 and to.voltage_V == 0.0
+    # 50 ms after the command's receive time, on the step grid (500 steps at dt = 1e-4)
+    assert abs((to.step - cmd.step) - 500) <= 1
+
+
+def test_dispatcher_survives_a_broken_sink_and_throttles_samples():
+    seen = []
+
+    def broken(rec):
+        raise RuntimeError("boom")
+
+    logs = []
+    disp = SinkDispatcher([CallbackSink(on_applied=broken),
+                           CallbackSink(on_applied=seen.append, on_sample=seen.append,
+                                        sample_period_s=0.01)], log=logs.append)
+    disp.start()
+    for k in range(5):
+        disp.emit(AppliedInput(k, float(k)))
+    for k in range(100):
+        disp.emit(Sample(k, k * 1e-3, 0.0, (0.0,) * 5, (0.0,) * 5, (0.0,) * 4, k))
+    disp.stop()
+    assert [r.step for r in seen if isinstance(r, AppliedInput)] == list(range(5))
+    samples = [r.step for r in seen if isinstance(r, Sample)]
+    assert samples == list(range(0, 100, 10))
+    assert disp.errors == 5 and len(logs) == 1
