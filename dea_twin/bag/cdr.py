@@ -1,0 +1,244 @@
+"""Little-endian CDR (XCDR1, the ROS 2 default) for the few message types the bags use.
+
+Written by hand rather than through a generic encoder because the recorder
+encodes the applied-input channel on its writer thread and replay decodes every
+``state`` message: both are hot loops. The byte layout follows the rules rmw
+uses: a 4-byte encapsulation header ``00 01 00 00``, then every primitive
+aligned to its own size counted from the end of that header, strings as a
+uint32 length (including the terminating NUL) and the bytes, sequences as a
+uint32 count and the elements. Tests check byte equality with rclpy's
+``serialize_message``.
+"""
+from __future__ import annotations
+
+import struct
+from dataclasses import dataclass
+from typing import Sequence
+
+__all__ = ["CdrError", "encode_float64", "decode_float64", "encode_joint_state",
+           "decode_joint_state", "JointStateMsg", "encode_float64_multi_array",
+           "decode_float64_multi_array", "encode_clock", "encode_diagnostic_array",
+           "split_ns", "ENCAPSULATION"]
+
+ENCAPSULATION = b"\x00\x01\x00\x00"
+_NS = 1_000_000_000
+# Alignment padding is written as this byte (rmw leaves it uninitialised, so only
+# the non-padding bytes are defined; tests switch it to locate the padding).
+_PAD = b"\x00"
+
+
+class CdrError(ValueError):
+    """A payload is not valid CDR for the expected message type."""
+
+
+def split_ns(t_ns: int) -> tuple[int, int]:
+    """builtin_interfaces/Time (sec, nanosec) of an integer nanosecond time."""
+    sec, nsec = divmod(int(t_ns), _NS)
+    return sec, nsec
+
+
+class _W:
+    __slots__ = ("b",)
+
+    def __init__(self) -> None:
+        self.b = bytearray(ENCAPSULATION)
+
+    def _align(self, n: int) -> None:
+        pad = (-(len(self.b) - 4)) % n
+        if pad:
+            self.b += _PAD * pad
+
+    def u8(self, v: int) -> None:
+        self.b.append(v & 0xFF)
+
+    def i32(self, v: int) -> None:
+        self._align(4)
+        self.b += struct.pack("<i", v)
+
+    def u32(self, v: int) -> None:
+        self._align(4)
+        self.b += struct.pack("<I", v)
+
+    def f64(self, v: float) -> None:
+        self._align(8)
+        self.b += struct.pack("<d", v)
+
+    def string(self, s: str) -> None:
+        raw = s.encode("utf-8")
+        self.u32(len(raw) + 1)
+        self.b += raw + b"\x00"
+
+    def f64_seq(self, vals: Sequence[float]) -> None:
+        n = len(vals)
+        self.u32(n)
+        if n:
+            self._align(8)
+            self.b += struct.pack(f"<{n}d", *vals)
+
+    def string_seq(self, vals: Sequence[str]) -> None:
+        self.u32(len(vals))
+        for s in vals:
+            self.string(s)
+
+    def time(self, t_ns: int) -> None:
+        sec, nsec = split_ns(t_ns)
+        self.i32(sec)
+        self.u32(nsec)
+
+    def header(self, stamp_ns: int, frame_id: str) -> None:
+        self.time(stamp_ns)
+        self.string(frame_id)
+
+
+class _R:
+    __slots__ = ("b", "p")
+
+    def __init__(self, data: bytes) -> None:
+        if len(data) < 4 or data[:2] != b"\x00\x01":
+            raise CdrError("payload does not start with the little-endian CDR header 00 01")
+        self.b = memoryview(data)
+        self.p = 4
+
+    def _align(self, n: int) -> None:
+        self.p += (-(self.p - 4)) % n
+
+    def _take(self, n: int) -> memoryview:
+        if self.p + n > len(self.b):
+            raise CdrError(f"payload truncated: needs {self.p + n} bytes, has {len(self.b)}")
+        v = self.b[self.p:self.p + n]
+        self.p += n
+        return v
+
+    def i32(self) -> int:
+        self._align(4)
+        return struct.unpack("<i", self._take(4))[0]
+
+    def u32(self) -> int:
+        self._align(4)
+        return struct.unpack("<I", self._take(4))[0]
+
+    def f64(self) -> float:
+        self._align(8)
+        return struct.unpack("<d", self._take(8))[0]
+
+    def string(self) -> str:
+        n = self.u32()
+        if n == 0:
+            return ""
+        return bytes(self._take(n)[:-1]).decode("utf-8")
+
+    def f64_seq(self) -> tuple[float, ...]:
+        n = self.u32()
+        if not n:
+            return ()
+        self._align(8)
+        return struct.unpack(f"<{n}d", self._take(8 * n))
+
+    def string_seq(self) -> list[str]:
+        return [self.string() for _ in range(self.u32())]
+
+    def time_ns(self) -> int:
+        sec = self.i32()
+        nsec = self.u32()
+        return sec * _NS + nsec
+
+
+# --- std_msgs/msg/Float64 -------------------------------------------------------------
+def encode_float64(value: float) -> bytes:
+    """CDR of std_msgs/msg/Float64."""
+    return ENCAPSULATION + struct.pack("<d", value)
+
+
+def decode_float64(data: bytes) -> float:
+    r = _R(data)
+    return r.f64()
+
+
+# --- sensor_msgs/msg/JointState -------------------------------------------------------
+@dataclass(frozen=True)
+class JointStateMsg:
+    """A decoded sensor_msgs/msg/JointState (stamp as integer ns)."""
+
+    stamp_ns: int
+    frame_id: str
+    name: tuple[str, ...]
+    position: tuple[float, ...]
+    velocity: tuple[float, ...]
+    effort: tuple[float, ...]
+
+
+def encode_joint_state(stamp_ns: int, name: Sequence[str], position: Sequence[float],
+                       velocity: Sequence[float], effort: Sequence[float],
+                       frame_id: str = "") -> bytes:
+    """CDR of sensor_msgs/msg/JointState."""
+    w = _W()
+    w.header(stamp_ns, frame_id)
+    w.string_seq(name)
+    w.f64_seq(position)
+    w.f64_seq(velocity)
+    w.f64_seq(effort)
+    return bytes(w.b)
+
+
+def decode_joint_state(data: bytes) -> JointStateMsg:
+    r = _R(data)
+    stamp = r.time_ns()
+    frame = r.string()
+    return JointStateMsg(stamp, frame, tuple(r.string_seq()), r.f64_seq(), r.f64_seq(),
+                         r.f64_seq())
+
+
+# --- std_msgs/msg/Float64MultiArray ---------------------------------------------------
+def encode_float64_multi_array(data: Sequence[float],
+                               dims: Sequence[tuple[str, int, int]] = (),
+                               data_offset: int = 0) -> bytes:
+    """CDR of std_msgs/msg/Float64MultiArray; `dims` are (label, size, stride)."""
+    w = _W()
+    w.u32(len(dims))
+    for label, size, stride in dims:
+        w.string(label)
+        w.u32(size)
+        w.u32(stride)
+    w.u32(data_offset)
+    w.f64_seq(data)
+    return bytes(w.b)
+
+
+def decode_float64_multi_array(data: bytes) -> tuple[list[tuple[str, int, int]], int,
+                                                     tuple[float, ...]]:
+    r = _R(data)
+    dims = [(r.string(), r.u32(), r.u32()) for _ in range(r.u32())]
+    offset = r.u32()
+    return dims, offset, r.f64_seq()
+
+
+# --- rosgraph_msgs/msg/Clock ----------------------------------------------------------
+def encode_clock(t_ns: int) -> bytes:
+    """CDR of rosgraph_msgs/msg/Clock."""
+    w = _W()
+    w.time(t_ns)
+    return bytes(w.b)
+
+
+# --- diagnostic_msgs/msg/DiagnosticArray ----------------------------------------------
+def encode_diagnostic_array(stamp_ns: int,
+                            statuses: Sequence[tuple[int, str, str, str,
+                                                     Sequence[tuple[str, str]]]],
+                            frame_id: str = "") -> bytes:
+    """CDR of diagnostic_msgs/msg/DiagnosticArray.
+
+    Each status is ``(level, name, message, hardware_id, [(key, value), ...])``.
+    """
+    w = _W()
+    w.header(stamp_ns, frame_id)
+    w.u32(len(statuses))
+    for level, name, message, hardware_id, values in statuses:
+        w.u8(level)
+        w.string(name)
+        w.string(message)
+        w.string(hardware_id)
+        w.u32(len(values))
+        for k, v in values:
+            w.string(k)
+            w.string(v)
+    return bytes(w.b)

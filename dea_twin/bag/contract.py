@@ -1,0 +1,320 @@
+"""What a twin bag contains: topics, message layouts and the ``dea_twin`` metadata record.
+
+This module is the single definition shared by the recorder (what the node
+writes), the synthetic runs of the tests, and replay (what is read back). The
+layouts are documented in ``msgs_doc/bag.md``.
+
+Applied-input channel
+    ``std_msgs/msg/Float64MultiArray``, the layout of the node's live
+    ``~/applied_input`` topic: n rows ``[step, voltage_V, cause]`` in ``data``,
+    ``layout.dim = [("change", n, 3n), ("step,voltage_V,cause", 3, 3)]`` (the
+    recorder writes one row per message). ``step`` is the index k of
+    the first step that uses ``voltage_V`` (an integer stored exactly as a
+    float64, k < 2**53); ``voltage_V`` is the float64 the integrator used, bit
+    for bit; ``cause`` says why: :data:`EVENT_START` (0, start of the
+    recording: the state at step k is the start state of the metadata record),
+    :data:`EVENT_COMMAND` (1, a command), :data:`EVENT_TIMEOUT` (2, the command
+    timed out) or :data:`EVENT_RESET` (3, a reset: the state at step k is the
+    initial state). The voltage holds for every step from k up to the next
+    record's step; of several records at one step the last one holds.
+
+State messages
+    ``sensor_msgs/msg/JointState`` with the stamp ``epoch_ns + k·dt_ns``,
+    names :data:`STATE_NAMES`, and the arrays given by :func:`state_arrays`
+    (what the node publishes: the integrator's state and FSAL derivative at k,
+    the stresses at the voltage held from k on).
+"""
+from __future__ import annotations
+
+import json
+import math
+import struct
+from dataclasses import dataclass
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+
+from . import cdr
+
+__all__ = ["STATE_NAMES", "COMMAND_TOPIC", "STATE_TOPIC", "DIAGNOSTICS_TOPIC", "APPLIED_TOPIC",
+           "CLOCK_TOPIC", "COMMAND_TYPE", "STATE_TYPE", "DIAGNOSTICS_TYPE", "APPLIED_TYPE",
+           "CLOCK_TYPE", "EVENT_HOLD", "EVENT_COMMAND", "EVENT_START", "EVENT_RESET",
+           "EVENT_TIMEOUT", "CAUSES", "RESTARTS", "APPLIED_LABEL", "APPLIED_ROWS_LABEL",
+           "encode_applied_rows", "METADATA_NAME",
+           "FORMAT_VERSION", "state_arrays", "encode_state", "encode_applied", "decode_applied",
+           "AppliedRecord", "RunMetadata", "run_metadata_record", "parse_run_metadata",
+           "float_hex", "hex_float"]
+
+STATE_NAMES = ("stretch", "xi_1", "xi_2", "xi_3")
+
+COMMAND_TOPIC = "/voltage_cmd"
+STATE_TOPIC = "/state"
+DIAGNOSTICS_TOPIC = "/diagnostics"
+APPLIED_TOPIC = "/applied_input"
+CLOCK_TOPIC = "/clock"
+
+COMMAND_TYPE = "std_msgs/msg/Float64"
+STATE_TYPE = "sensor_msgs/msg/JointState"
+DIAGNOSTICS_TYPE = "diagnostic_msgs/msg/DiagnosticArray"
+APPLIED_TYPE = "std_msgs/msg/Float64MultiArray"
+CLOCK_TYPE = "rosgraph_msgs/msg/Clock"
+
+# Cause codes, the same as the node's live ``~/applied_input`` topic.
+EVENT_START = 0      # start of the recording: the state at this step is the start state
+EVENT_COMMAND = 1    # a new held value from a command
+EVENT_TIMEOUT = 2    # the command timed out and the node fell back to its initial voltage
+EVENT_RESET = 3      # reset: the state at this step is the initial state
+EVENT_HOLD = EVENT_COMMAND
+CAUSES = {"start": EVENT_START, "command": EVENT_COMMAND, "timeout": EVENT_TIMEOUT,
+          "reset": EVENT_RESET}
+RESTARTS = (EVENT_START, EVENT_RESET)
+APPLIED_ROWS_LABEL = "change"
+APPLIED_LABEL = "step,voltage_V,cause"
+_MAX_EXACT_STEP = 2 ** 53
+
+METADATA_NAME = "dea_twin"
+FORMAT_VERSION = "1"
+
+
+def float_hex(x: float) -> str:
+    """Exact text form of a float64 (``float.hex``)."""
+    return float(x).hex()
+
+
+def hex_float(s: str) -> float:
+    return float.fromhex(s)
+
+
+# --- state ------------------------------------------------------------------------------
+def state_arrays(y: Sequence[float], f: Sequence[float], voltage_V: float,
+                 params) -> tuple[list, list, list]:
+    """Position, velocity and effort arrays of the ``state`` message at step k.
+
+    Parameters
+    ----------
+    y : array_like, shape (5,)
+        State [λ, dλ/dt, ξ1, ξ2, ξ3] at step k (``FixedStepDP5.y``).
+    f : array_like, shape (5,)
+        dy/dt the integrator holds at k (``FixedStepDP5.f``, the FSAL
+        derivative of the last step; zeros right after a reset).
+    voltage_V : float
+        The voltage held from step k on (after the changes applied at k).
+    params : Params
+
+    Returns
+    -------
+    position : [λ, ξ1, ξ2, ξ3]
+    velocity : [dλ/dt, dξ1/dt, dξ2/dt, dξ3/dt] = [y[1], f[2], f[3], f[4]]
+        (NaN for the dξ/dt when `f` is not finite)
+    effort : :func:`dea_twin.model.stresses` at (`y`, `voltage_V`), Pa
+    """
+    from ..model import pack, stresses
+    yy = [float(v) for v in y]
+    ff = [float(v) for v in f]
+    if not all(map(math.isfinite, ff)):
+        ff = [yy[1], math.nan, math.nan, math.nan, math.nan]
+    position = [yy[0], yy[2], yy[3], yy[4]]
+    velocity = [yy[1], ff[2], ff[3], ff[4]]
+    P = params if isinstance(params, np.ndarray) else pack(params)
+    effort = stresses(yy, float(voltage_V), P).tolist()
+    return position, velocity, effort
+
+
+def encode_state(stamp_ns: int, y: Sequence[float], f: Sequence[float], voltage_V: float,
+                 params, frame_id: str = "") -> bytes:
+    """CDR of the ``state`` JointState (see :func:`state_arrays`)."""
+    pos, vel, eff = state_arrays(y, f, voltage_V, params)
+    return cdr.encode_joint_state(stamp_ns, STATE_NAMES, pos, vel, eff, frame_id)
+
+
+# --- applied input ----------------------------------------------------------------------
+@dataclass(frozen=True)
+class AppliedRecord:
+    """One applied-input record: `voltage_V` holds from step `step` on."""
+
+    step: int
+    voltage_V: float
+    event: int = EVENT_COMMAND
+
+
+def encode_applied(step: int, voltage_V: float, event: int = EVENT_COMMAND) -> bytes:
+    """CDR of one applied-input message with one row."""
+    return encode_applied_rows([(step, voltage_V, event)])
+
+
+def encode_applied_rows(rows: Sequence[tuple[int, float, int]]) -> bytes:
+    """CDR of one applied-input message with several rows (step, voltage_V, cause)."""
+    n = len(rows)
+    data = [float(v) for r in rows for v in (r[0], r[1], r[2])]
+    return cdr.encode_float64_multi_array(data, ((APPLIED_ROWS_LABEL, n, 3 * n),
+                                                 (APPLIED_LABEL, 3, 3)))
+
+
+def check_applied(step: int, voltage_V: float, event: int) -> None:
+    if not (0 <= step < _MAX_EXACT_STEP):
+        raise ValueError(f"`step` must be in [0, 2**53), got {step!r}")
+    if not math.isfinite(voltage_V):
+        raise ValueError(f"`voltage_V` must be finite, got {voltage_V!r}")
+    if event not in CAUSES.values():
+        raise ValueError(f"`event` must be one of {sorted(CAUSES.values())}, got {event!r}")
+
+
+def decode_applied(data: bytes) -> list[AppliedRecord]:
+    """Decode an applied-input message into its records (``CdrError`` on a wrong layout)."""
+    dims, _, values = cdr.decode_float64_multi_array(data)
+    if len(dims) != 2 or dims[1][0] != APPLIED_LABEL or dims[1][1] != 3 \
+            or len(values) != 3 * dims[0][1]:
+        raise cdr.CdrError(f"not an applied-input message (layout {dims}, "
+                           f"{len(values)} values)")
+    out = []
+    for i in range(0, len(values), 3):
+        step, u, cause = values[i:i + 3]
+        if step != math.floor(step) or step < 0 or cause not in _CAUSE_VALUES:
+            raise cdr.CdrError(f"bad applied-input row {values[i:i + 3]!r}")
+        out.append(AppliedRecord(int(step), u, int(cause)))
+    return out
+
+
+_CAUSE_VALUES = frozenset(float(v) for v in CAUSES.values())
+
+
+# --- the dea_twin metadata record --------------------------------------------------------
+@dataclass(frozen=True)
+class RunMetadata:
+    """Everything replay needs besides the applied inputs."""
+
+    params: Any                 # dea_twin.model.Params
+    dt_s: float
+    dt_ns: int
+    epoch_ns: int               # sim time of step 0 (stamp of state k = epoch_ns + k·dt_ns)
+    y0: tuple                   # initial state: the state after every reset
+    first_step: int             # step at which the recording starts
+    start_full_state: tuple | None   # FixedStepDP5.get_full_state() at first_step, if not y0
+    preset: str | None
+    package_version: str
+    start_wall_ns: int
+    topics: dict
+    resolved: dict              # ResolvedParams.as_dict() as recorded
+    extra: dict
+
+
+def _resolved_parts(resolved) -> tuple[Any, dict]:
+    from ..model import Params
+    if hasattr(resolved, "params") and hasattr(resolved, "as_dict"):
+        return resolved.params, resolved.as_dict()
+    if isinstance(resolved, Mapping) and "params" in resolved:
+        return Params.from_mapping(resolved["params"]), dict(resolved)
+    raise ValueError("`resolved` must be a ResolvedParams or its as_dict() mapping, got "
+                     f"{type(resolved).__name__}")
+
+
+def run_metadata_record(resolved, *, epoch_ns: int, start_wall_ns: int,
+                        dt_s: float | None = None, dt_ns: int | None = None,
+                        y0: Sequence[float] | None = None, first_step: int = 0,
+                        start_full_state: Sequence[float] | None = None,
+                        topics: Mapping[str, str] | None = None,
+                        extra: Mapping[str, Any] | None = None) -> dict[str, str]:
+    """The ``dea_twin`` metadata record (string map) for one run.
+
+    Parameters
+    ----------
+    resolved : ResolvedParams or mapping
+        The resolved parameters, or their ``as_dict()`` (as the node's
+        ``RunInfo.params``). The mapping is stored, and the packed float64
+        parameter vector in exact hex form, so replay can check it rebuilt the
+        same model.
+    epoch_ns : int
+        Stamp of step 0.
+    start_wall_ns : int
+        Wall-clock time the run started (``time.time_ns()``).
+    dt_s, dt_ns : float, int
+        The step exactly as given to ``FixedStepDP5`` and in integer ns; give
+        either (dt_s defaults to ``dt_ns * 1e-9``, the node's rule; dt_ns to
+        ``round(dt_s * 1e9)``).
+    y0 : array_like, shape (5,), optional
+        The initial state, restored by every reset (default: the rest state).
+    first_step : int
+        Step index at which the recording starts.
+    start_full_state : array_like, shape (12,), optional
+        ``FixedStepDP5.get_full_state()`` at `first_step` when the recording
+        starts in the middle of a run (default: `y0` with no derivative).
+    """
+    from .. import __version__
+    from ..model import initial_state, pack
+    params, as_dict = _resolved_parts(resolved)
+    if dt_s is None and dt_ns is None:
+        raise ValueError("give `dt_s` or `dt_ns`")
+    if dt_ns is not None and not (isinstance(dt_ns, int) and dt_ns > 0):
+        raise ValueError(f"`dt_ns` must be a positive integer, got {dt_ns!r}")
+    if dt_s is None:
+        dt_s = dt_ns * 1e-9
+    if not (isinstance(dt_s, float) and math.isfinite(dt_s) and dt_s > 0):
+        raise ValueError(f"`dt_s` must be a positive finite float, got {dt_s!r}")
+    dt_ns = round(dt_s * 1e9) if dt_ns is None else int(dt_ns)
+    if dt_ns <= 0:
+        raise ValueError(f"`dt_s` = {dt_s!r} is below one nanosecond")
+    y = initial_state(params) if y0 is None else np.asarray(y0, dtype=np.float64)
+    if y.shape != (5,):
+        raise ValueError(f"`y0` must have 5 entries, got shape {y.shape}")
+    rec = {
+        "format_version": FORMAT_VERSION,
+        "package_version": __version__,
+        "preset": as_dict.get("preset") or "",
+        "dt_s": float_hex(dt_s),
+        "dt_s_decimal": repr(dt_s),
+        "dt_ns": str(dt_ns),
+        "epoch_ns": str(int(epoch_ns)),
+        "start_wall_ns": str(int(start_wall_ns)),
+        "first_step": str(int(first_step)),
+        "initial_state": json.dumps([float_hex(v) for v in y]),
+        "params_packed": json.dumps([float_hex(v) for v in pack(params)]),
+        "resolved_params": json.dumps(as_dict, sort_keys=True),
+        "topics": json.dumps(dict(topics or {}), sort_keys=True),
+        "applied_input_layout": f"{APPLIED_TYPE} rows [{APPLIED_LABEL}], causes "
+                                + json.dumps(CAUSES, sort_keys=True),
+    }
+    if start_full_state is not None:
+        full = [float(v) for v in start_full_state]
+        if len(full) != 12:
+            raise ValueError(f"`start_full_state` must have 12 entries, got {len(full)}")
+        rec["start_full_state"] = json.dumps([float_hex(v) for v in full])
+    for k, v in (extra or {}).items():
+        rec[f"x_{k}"] = v if isinstance(v, str) else json.dumps(v)
+    return rec
+
+
+def parse_run_metadata(rec: Mapping[str, str]) -> RunMetadata:
+    """Rebuild :class:`RunMetadata` from a ``dea_twin`` record; ``ValueError`` if unusable."""
+    from ..model import Params, pack
+    try:
+        if rec.get("format_version") != FORMAT_VERSION:
+            raise ValueError(f"unsupported dea_twin record format_version "
+                             f"{rec.get('format_version')!r} (expected {FORMAT_VERSION})")
+        resolved = json.loads(rec["resolved_params"])
+        params = Params.from_mapping(resolved["params"])
+        packed = [hex_float(s) for s in json.loads(rec["params_packed"])]
+        if [float(v) for v in pack(params)] != packed:
+            diff = [i for i, (a, b) in enumerate(zip(pack(params), packed)) if a != b]
+            raise ValueError("the recorded parameters do not rebuild the same model bit for bit "
+                             f"(packed entries {diff} differ); replay would not be exact")
+        y0 = tuple(hex_float(s) for s in json.loads(rec["initial_state"]))
+        if len(y0) != 5:
+            raise ValueError(f"`initial_state` must have 5 entries, got {len(y0)}")
+        full = None
+        if "start_full_state" in rec:
+            full = tuple(hex_float(s) for s in json.loads(rec["start_full_state"]))
+            if len(full) != 12:
+                raise ValueError(f"`start_full_state` must have 12 entries, got {len(full)}")
+        extra = {k[2:]: v for k, v in rec.items() if k.startswith("x_")}
+        return RunMetadata(params=params, dt_s=hex_float(rec["dt_s"]), dt_ns=int(rec["dt_ns"]),
+                           epoch_ns=int(rec["epoch_ns"]), y0=y0,
+                           first_step=int(rec.get("first_step", "0")), start_full_state=full,
+                           preset=rec.get("preset") or None,
+                           package_version=rec.get("package_version", ""),
+                           start_wall_ns=int(rec.get("start_wall_ns", "0")),
+                           topics=json.loads(rec.get("topics", "{}")), resolved=resolved,
+                           extra=extra)
+    except KeyError as exc:
+        raise ValueError(f"the dea_twin metadata record lacks the key {exc.args[0]!r}") from None
+    except (json.JSONDecodeError, TypeError, struct.error) as exc:
+        raise ValueError(f"the dea_twin metadata record is malformed: {exc}") from None

@@ -1,0 +1,308 @@
+"""Re-run a recorded twin from its applied inputs and compare with the recorded ``state``.
+
+``against="twin"`` re-runs :class:`~dea_twin.integrate.FixedStepDP5` with the
+recorded parameters, step and initial state on the per-step voltages rebuilt
+from the applied-input channel; every recorded ``state`` message must then be
+reproduced bit for bit (compared by step index k = (stamp − epoch)/dt).
+
+``against="reference"`` integrates the same held inputs with scipy
+(:func:`dea_twin.reference.reference_held`) and reports, per state, the
+largest absolute difference and when it occurred.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from . import contract as C
+from .cdr import CdrError, decode_joint_state
+from .reader import ScanResult, scan
+
+__all__ = ["ReplayError", "RunData", "load_run", "replay_twin", "replay_reference", "replay",
+           "STATE_LABELS"]
+
+STATE_LABELS = ("stretch", "stretch_rate", "xi_1", "xi_2", "xi_3")
+_FIELDS = ("position", "velocity", "effort")
+
+
+class ReplayError(ValueError):
+    """The bag lacks what replay needs (metadata, applied inputs, states) or is inconsistent."""
+
+
+@dataclass
+class RunData:
+    """A recorded run, decoded."""
+
+    scan: ScanResult
+    meta: C.RunMetadata
+    applied: list[C.AppliedRecord]
+    state_steps: np.ndarray                  # (m,) step index of each state message
+    state_fields: np.ndarray                 # (m, 3, 4): position, velocity, effort
+    notes: list[str] = field(default_factory=list)
+
+    @property
+    def state_y(self) -> np.ndarray:
+        """Recorded states as y = [λ, dλ/dt, ξ1, ξ2, ξ3], shape (m, 5)."""
+        f = self.state_fields
+        return np.column_stack([f[:, 0, 0], f[:, 1, 0], f[:, 0, 1], f[:, 0, 2], f[:, 0, 3]])
+
+
+def load_run(path) -> RunData:
+    """Scan `path` and decode metadata, applied inputs and states."""
+    first = scan(path)
+    rec = first.metadata_record(C.METADATA_NAME)
+    if rec is None:
+        raise ReplayError(f"{path}: no `dea_twin` metadata record; this bag was not written by "
+                          "the twin's recorder, so it cannot be replayed")
+    try:
+        meta = C.parse_run_metadata(rec)
+    except ValueError as exc:
+        raise ReplayError(f"{path}: {exc}") from None
+    topics = meta.topics
+    applied_topic = topics.get("applied_input") or _only(first, C.APPLIED_TYPE, "applied-input")
+    state_topic = topics.get("state") or _only(first, C.STATE_TYPE, "state")
+    res = scan(path, keep_topics=(applied_topic, state_topic))
+    notes = []
+    if not res.complete:
+        notes.append(f"bag is incomplete ({res.error}); replaying the part up to the last "
+                     "complete chunk")
+    try:
+        applied = [r for m in res.messages.get(applied_topic, []) for r in C.decode_applied(m[2])]
+    except CdrError as exc:
+        raise ReplayError(f"{path}: bad applied-input message on {applied_topic}: {exc}") from None
+    if not applied:
+        raise ReplayError(f"{path}: no applied-input records on {applied_topic!r}")
+    order = sorted(range(len(applied)), key=lambda i: (applied[i].step, i))
+    applied = [applied[i] for i in order]
+    if applied[0].event not in C.RESTARTS:
+        notes.append("the first applied input is not marked as the start; "
+                     "starting from the recorded start state there")
+    steps, fields = [], []
+    for log_ns, _, data in res.messages.get(state_topic, []):
+        try:
+            js = decode_joint_state(data)
+        except CdrError as exc:
+            raise ReplayError(f"{path}: bad state message at log time {log_ns}: {exc}") from None
+        if len(js.position) != 4 or len(js.velocity) != 4 or len(js.effort) != 4:
+            raise ReplayError(f"{path}: state message at stamp {js.stamp_ns} has arrays of "
+                              f"lengths {len(js.position)}/{len(js.velocity)}/{len(js.effort)}, "
+                              "expected 4/4/4")
+        k, rem = divmod(js.stamp_ns - meta.epoch_ns, meta.dt_ns)
+        if rem or k < 0:
+            raise ReplayError(f"{path}: state stamp {js.stamp_ns} ns is not epoch_ns + k*dt_ns "
+                              f"(epoch {meta.epoch_ns}, dt {meta.dt_ns} ns)")
+        steps.append(k)
+        fields.append((js.position, js.velocity, js.effort))
+    if not steps:
+        raise ReplayError(f"{path}: no state messages on {state_topic!r}")
+    st = np.array(steps, dtype=np.int64)
+    fl = np.array(fields, dtype=np.float64).reshape(-1, 3, 4)
+    idx = np.argsort(st, kind="stable")
+    return RunData(res, meta, applied, st[idx], fl[idx], notes)
+
+
+def _only(res: ScanResult, type_name: str, what: str) -> str:
+    topics = res.topics_of_type(type_name)
+    if len(topics) != 1:
+        raise ReplayError(f"cannot tell the {what} topic: {len(topics)} topics of type "
+                          f"{type_name} and no topic map in the dea_twin record")
+    return topics[0]
+
+
+def _bits(a: np.ndarray) -> np.ndarray:
+    return np.ascontiguousarray(a, dtype=np.float64).view(np.uint64)
+
+
+def replay_twin(run: RunData) -> dict[str, Any]:
+    """Re-run the fixed-step twin and compare every state message bit for bit.
+
+    At a step boundary k the records of step k are applied (a reset restores
+    the initial state; the last value of a step holds), and the state at k is
+    expected with the integrator's y and f and the stresses at the voltage now
+    held. The node may also have published the state at k just before the
+    records of k were applied (in lockstep a command is picked up at the step
+    already published; a paused node republishes its frozen state before a
+    reset), so that exact alternative is accepted too. After a model failure
+    the state stays frozen until the next reset, as in the node.
+    """
+    from ..integrate import FixedStepDP5
+    from ..model import pack
+    meta = run.meta
+    P = pack(meta.params)
+    applied = run.applied
+    integ = FixedStepDP5(meta.params, meta.dt_s, y0=np.array(meta.y0), k0=applied[0].step)
+    if meta.start_full_state is not None and applied[0].event == C.EVENT_START:
+        integ.set_full_state(np.array(meta.start_full_state))
+    ai = 0
+    u_hold = applied[0].voltage_V
+    failure = None
+    failures = []
+    n_steps = 0
+    m = run.state_steps.size
+    expected = np.empty((m, 3, 4))
+    before: dict[int, np.ndarray] = {}   # state message at k as it was before k's records
+
+    def arrays() -> np.ndarray:
+        return np.array(C.state_arrays(integ._state[:5].tolist(), integ._state[5:10].tolist(),
+                                       u_hold, P))
+
+    def take_records(k: int) -> None:
+        nonlocal ai, u_hold, failure
+        while ai < len(applied) and applied[ai].step <= k:
+            r = applied[ai]
+            before.setdefault(integ.k, arrays())
+            if r.event == C.EVENT_RESET:
+                integ.reset()
+                failure = None
+            u_hold = r.voltage_V
+            ai += 1
+
+    for i in range(m):
+        k = int(run.state_steps[i])
+        if k < applied[0].step:
+            raise ReplayError(f"state at step {k} precedes the first applied input "
+                              f"(step {applied[0].step})")
+        while True:
+            take_records(integ.k)
+            if failure is not None or integ.k >= k:
+                break
+            nxt = applied[ai].step if ai < len(applied) else k
+            r = integ.advance_held(u_hold, min(k, nxt) - integ.k)
+            n_steps += r.n_done
+            if r.failure is not None:
+                failure = r.failure
+                failures.append(str(failure))
+        expected[i] = arrays()
+    got = run.state_fields
+    same = (_bits(got) == _bits(expected)).reshape(m, 12).all(axis=1)
+    for i in np.nonzero(~same)[0]:
+        alt = before.get(int(run.state_steps[i]))
+        if alt is not None and (_bits(got[i]) == _bits(alt)).all():
+            expected[i] = alt
+            same[i] = True
+    with np.errstate(invalid="ignore"):
+        diff = np.abs(got - expected)
+    state_same = (_bits(run.state_y) == _bits(_y_of(expected))).all(axis=1)
+    report: dict[str, Any] = {
+        "against": "twin",
+        "messages_compared": int(m),
+        "steps_replayed": int(n_steps),
+        "first_step": int(run.state_steps[0]), "last_step": int(run.state_steps[-1]),
+        "bitwise_equal": bool(same.all()),
+        "state_bitwise_equal": bool(state_same.all()),
+        "mismatched_messages": int((~same).sum()),
+        "max_abs_diff": {f: float(np.nanmax(diff[:, j, :], initial=0.0))
+                         for j, f in enumerate(_FIELDS)},
+        "passed": bool(same.all()),
+    }
+    if not same.all():
+        i = int(np.argmin(same))
+        neq = (_bits(got[i]) != _bits(expected[i])).reshape(12)
+        j, c = np.unravel_index(int(np.argmax(neq)), (3, 4))  # first differing component
+        report["first_mismatch"] = {"step": int(run.state_steps[i]),
+                                    "t_s": float(run.state_steps[i] * meta.dt_s),
+                                    "field": f"{_FIELDS[j]}[{c}]",
+                                    "recorded": float(got[i, j, c]),
+                                    "replayed": float(expected[i, j, c])}
+    if failures:
+        report["integrator_failures"] = failures
+    return report
+
+
+def _y_of(fields: np.ndarray) -> np.ndarray:
+    return np.column_stack([fields[:, 0, 0], fields[:, 1, 0], fields[:, 0, 1], fields[:, 0, 2],
+                            fields[:, 0, 3]])
+
+
+def replay_reference(run: RunData, tolerance: float, *, rate_tolerance: float | None = None,
+                     rtol: float = 1e-10) -> dict[str, Any]:
+    """Integrate the held inputs with scipy and compare the recorded states with it.
+
+    `tolerance` bounds the absolute error of the stretches λ, ξ1..3; the rate
+    dλ/dt is held to `rate_tolerance` (1/s), by default ``tolerance / dt`` (the
+    same bound on the change of λ over one step). A state published one step
+    after a voltage jump carries the fixed step's error on the fast mechanical
+    mode, which shows mostly in dλ/dt.
+
+    Each span between resets is integrated from the initial state. A state
+    stamped exactly at a reset step is compared with whichever of "just before
+    the reset" and "the initial state" is nearer (the node may publish either).
+    """
+    from ..reference import reference_held
+    meta = run.meta
+    applied = run.applied
+    steps = run.state_steps
+    k0 = applied[0].step
+    k_end = int(steps[-1])
+    rec_steps = np.array([r.step for r in applied], dtype=np.int64)
+    rec_u = np.array([r.voltage_V for r in applied])
+    ks = np.arange(k0, max(k_end, k0))
+    u_all = rec_u[np.searchsorted(rec_steps, ks, side="right") - 1]
+    resets = sorted({k0} | {r.step for r in applied if r.event == C.EVENT_RESET})
+    bounds = resets + [k_end + 1]
+    got = run.state_y
+    err = np.full((steps.size, 5), np.inf)
+    start_y = (meta.start_full_state[:5] if meta.start_full_state is not None
+               and applied[0].event == C.EVENT_START else meta.y0)
+    for s, e in zip(bounds[:-1], bounds[1:]):
+        sel = np.nonzero((steps >= s) & (steps <= min(e, k_end)))[0]
+        if sel.size == 0:
+            continue
+        last = int(steps[sel].max())
+        y_s = start_y if s == k0 and not any(r.step == k0 and r.event == C.EVENT_RESET
+                                             for r in applied) else meta.y0
+        # a paused node republishes the same step: integrate to each step once
+        uniq, inv = np.unique(steps[sel], return_inverse=True)
+        ref = reference_held(meta.params, meta.dt_s, u_all[s - k0:last - k0],
+                             uniq * meta.dt_s, k0=s, y0=y_s, rtol=rtol)[inv]
+        e_seg = np.abs(got[sel] - ref)
+        better = e_seg.max(axis=1) < err[sel].max(axis=1)
+        err[sel[better]] = e_seg[better]
+    per_state = {}
+    for j, name in enumerate(STATE_LABELS):
+        i = int(np.argmax(err[:, j]))
+        per_state[name] = {"max_abs_error": float(err[i, j]), "step": int(steps[i]),
+                           "t_s": float(steps[i] * meta.dt_s)}
+    rate_tol = tolerance / meta.dt_s if rate_tolerance is None else float(rate_tolerance)
+    passed = True
+    for name, v in per_state.items():
+        v["tolerance"] = rate_tol if name == "stretch_rate" else tolerance
+        err = v["max_abs_error"]
+        v["passed"] = bool(math.isfinite(err) and err <= v["tolerance"])
+        passed &= v["passed"]
+    worst = max(v["max_abs_error"] for k, v in per_state.items() if k != "stretch_rate")
+    return {"against": "reference", "messages_compared": int(steps.size),
+            "first_step": int(steps[0]), "last_step": k_end,
+            "reference": f"scipy DOP853 rtol {rtol:g}", "tolerance": tolerance,
+            "rate_tolerance": rate_tol, "max_abs_error": worst,
+            "max_abs_error_rate": per_state["stretch_rate"]["max_abs_error"],
+            "states": per_state, "passed": bool(passed)}
+
+
+def replay(path, against: str = "twin", tolerance: float = 1e-6,
+           rate_tolerance: float | None = None) -> dict[str, Any]:
+    """Load and replay `path`; the report dict also carries the bag, notes and metadata.
+
+    `tolerance` (stretches) and `rate_tolerance` (dλ/dt, default tolerance/dt) apply
+    to ``against="reference"`` only.
+    """
+    if against not in ("twin", "reference"):
+        raise ValueError(f"`against` must be 'twin' or 'reference', got {against!r}")
+    for name, v in (("tolerance", tolerance), ("rate_tolerance", rate_tolerance)):
+        if v is None and name == "rate_tolerance":
+            continue
+        if not (isinstance(v, (int, float)) and v >= 0 and math.isfinite(v)):
+            raise ValueError(f"`{name}` must be a finite number >= 0, got {v!r}")
+    run = load_run(path)
+    rep = (replay_twin(run) if against == "twin"
+           else replay_reference(run, float(tolerance), rate_tolerance=rate_tolerance))
+    rep["bag"] = str(path)
+    rep["complete"] = run.scan.complete
+    rep["preset"] = run.meta.preset
+    rep["dt_s"] = run.meta.dt_s
+    rep["applied_inputs"] = len(run.applied)
+    rep["notes"] = run.notes
+    return rep

@@ -1,0 +1,250 @@
+"""Bags against rclpy: CDR byte equality, deserialization, ``dea-twin record`` and ``play``.
+
+Graph tests use an isolated ROS_DOMAIN_ID and localhost-only discovery; the
+recorder and player run in subprocesses like a user would run them.
+"""
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+import pytest
+import yaml
+
+rclpy = pytest.importorskip("rclpy")
+from rclpy.serialization import deserialize_message, serialize_message  # noqa: E402
+
+from dea_twin.bag import cdr, contract as C  # noqa: E402
+from dea_twin.bag.reader import scan  # noqa: E402
+from dea_twin.bag.synth import write_synthetic_run  # noqa: E402
+
+DOMAIN = str(60 + os.getpid() % 40)
+ENV = {**os.environ, "ROS_DOMAIN_ID": DOMAIN, "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST",
+       "PYTHONUNBUFFERED": "1"}
+CLI = [sys.executable, "-m", "dea_twin"]
+
+
+def _messages():
+    from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+    from rosgraph_msgs.msg import Clock
+    from sensor_msgs.msg import JointState
+    from std_msgs.msg import Float64, Float64MultiArray, MultiArrayDimension
+    js = JointState()
+    js.header.stamp.sec, js.header.stamp.nanosec, js.header.frame_id = 17, 123, "dea0"
+    js.name = list(C.STATE_NAMES)
+    js.position, js.velocity, js.effort = [3.0, 3.1, 2.9, 3.2], [0.5, -1e-9, 2.0, 0.0], [1e3] * 4
+    fa = Float64MultiArray()
+    fa.layout.dim = [MultiArrayDimension(label="change", size=1, stride=3),
+                     MultiArrayDimension(label=C.APPLIED_LABEL, size=3, stride=3)]
+    fa.data = [42.0, 2000.5, float(C.EVENT_COMMAND)]
+    da = DiagnosticArray()
+    da.header.stamp.sec = 3
+    da.status = [DiagnosticStatus(level=b"\x01", name="dea: integrator", message="lag",
+                                  hardware_id="dea0",
+                                  values=[KeyValue(key="lag_p99_ms", value="0.8")]),
+                 DiagnosticStatus(level=b"\x00", name="x", message="", hardware_id="",
+                                  values=[])]
+    clock = Clock()
+    clock.clock.sec, clock.clock.nanosec = 9, 999_999_999
+    return [
+        (Float64(data=-2.5), lambda: cdr.encode_float64(-2.5)),
+        (js, lambda: cdr.encode_joint_state(17 * 10 ** 9 + 123, C.STATE_NAMES,
+                                            [3.0, 3.1, 2.9, 3.2], [0.5, -1e-9, 2.0, 0.0],
+                                            [1e3] * 4, "dea0")),
+        (fa, lambda: C.encode_applied(42, 2000.5, C.EVENT_COMMAND)),
+        (da, lambda: cdr.encode_diagnostic_array(3 * 10 ** 9, [
+            (1, "dea: integrator", "lag", "dea0", [("lag_p99_ms", "0.8")]),
+            (0, "x", "", "", [])])),
+        (clock, lambda: cdr.encode_clock(9 * 10 ** 9 + 999_999_999)),
+    ]
+
+
+@pytest.mark.parametrize("i", range(5))
+def test_cdr_bytes_equal_rclpy_except_padding(i, monkeypatch):
+    msg, ours = _messages()[i]
+    theirs = serialize_message(msg)
+    a = ours()
+    monkeypatch.setattr(cdr, "_PAD", b"\xff")
+    b = ours()
+    padding = {j for j in range(len(a)) if a[j] != b[j]}   # where our encoder pads
+    assert len(a) == len(theirs)
+    # rmw leaves alignment padding uninitialised: every other byte must be equal
+    assert [j for j in range(len(a)) if j not in padding and a[j] != theirs[j]] == []
+    assert deserialize_message(a, type(msg)) == msg
+
+
+def test_rclpy_deserializes_every_recorded_message(tmp_path):
+    from diagnostic_msgs.msg import DiagnosticArray
+    from sensor_msgs.msg import JointState
+    from std_msgs.msg import Float64, Float64MultiArray
+    run = write_synthetic_run(tmp_path / "r.mcap", n_steps=600, resets=[300],
+                              commands=[(100, 2000.0), (400, 1000.0)], diagnostics_every=200)
+    res = scan(tmp_path / "r.mcap", keep_all=True)
+    types = {C.COMMAND_TOPIC: Float64, C.STATE_TOPIC: JointState,
+             C.DIAGNOSTICS_TOPIC: DiagnosticArray, C.APPLIED_TOPIC: Float64MultiArray}
+    for topic, msgs in res.messages.items():
+        for _, _, data in msgs:
+            deserialize_message(data, types[topic])
+    states = [deserialize_message(d, JointState) for _, _, d in res.messages[C.STATE_TOPIC]]
+    assert [s.position[0] for s in states] == [y[0] for y in run.states]
+
+
+# --- the ROS graph ------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def ros_node():
+    ctx = rclpy.context.Context()
+    saved = {k: os.environ.get(k) for k in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE")}
+    os.environ["ROS_DOMAIN_ID"] = DOMAIN
+    os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+    try:
+        rclpy.init(context=ctx)
+    finally:  # the context has read them; leave the process environment as it was
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+    node = rclpy.create_node("bag_test_client", context=ctx)
+    from rclpy.executors import SingleThreadedExecutor
+    ex = SingleThreadedExecutor(context=ctx)
+    ex.add_node(node)
+    t = threading.Thread(target=ex.spin, daemon=True)
+    t.start()
+    yield node
+    ex.shutdown()
+    t.join(5)
+    node.destroy_node()
+    rclpy.try_shutdown(context=ctx)
+
+
+def _wait(pred, timeout_s=30.0, what=""):
+    ev = threading.Event()
+    t_end = time.monotonic() + timeout_s
+    while not pred():
+        if time.monotonic() > t_end:
+            raise AssertionError(f"timed out waiting for {what}")
+        ev.wait(0.02)
+
+
+def _reader(proc, lines):
+    for line in proc.stderr:
+        lines.append(line)
+
+
+def test_record_then_play(ros_node, tmp_path):
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from std_msgs.msg import Float64
+    topic = "/bagtest/voltage_cmd"
+    pub = ros_node.create_publisher(Float64, topic, QoSProfile(
+        depth=100, reliability=ReliabilityPolicy.RELIABLE))
+    out = tmp_path / "rec.mcap"
+    n = 40
+    p = subprocess.Popen(CLI + ["record", "-o", str(out), topic, "--max-messages", str(n)],
+                         env=ENV, stderr=subprocess.PIPE, text=True)
+    lines: list[str] = []
+    threading.Thread(target=_reader, args=(p, lines), daemon=True).start()
+    try:
+        _wait(lambda: any("subscribed to" in ln for ln in lines) and
+              pub.get_subscription_count() > 0, what="the recorder's subscription")
+        values = [1000.0 + 0.25 * i for i in range(n)]
+        for v in values:
+            pub.publish(Float64(data=v))
+            time.sleep(0.002)  # pacing of the stream, not synchronisation
+        assert p.wait(timeout=30) == 0, "".join(lines)
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+    res = scan(out, keep_all=True)
+    assert res.complete
+    ch = res.topic(topic)
+    assert ch.type_name == "std_msgs/msg/Float64" and ch.count == n
+    assert yaml.safe_load(ch.metadata["offered_qos_profiles"])[0]["reliability"] == "reliable"
+    assert [cdr.decode_float64(d) for _, _, d in res.messages[topic]] == values
+    times = [t for t, _, _ in res.messages[topic]]
+
+    # play it back onto another topic and receive it here
+    got: list[float] = []
+    ros_node.create_subscription(Float64, "/bagtest/replayed", lambda m: got.append(m.data),
+                                 QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE))
+    t0 = time.monotonic()
+    r = subprocess.run(CLI + ["play", str(out), "--topic", topic, "--to", "/bagtest/replayed",
+                              "--rate", "2"], env=ENV, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    assert "sent 40 of 40" in r.stderr
+    _wait(lambda: len(got) == n, 10, "the replayed messages")
+    assert got == values
+    assert time.monotonic() - t0 >= (times[-1] - times[0]) * 1e-9 / 2 * 0.9
+
+
+def test_record_stops_cleanly_on_sigint(ros_node, tmp_path):
+    from std_msgs.msg import Float64
+    topic = "/bagtest/sigint"
+    pub = ros_node.create_publisher(Float64, topic, 10)
+    out = tmp_path / "sigint.mcap"
+    p = subprocess.Popen(CLI + ["record", "-o", str(out), topic], env=ENV,
+                         stderr=subprocess.PIPE, text=True)
+    lines: list[str] = []
+    threading.Thread(target=_reader, args=(p, lines), daemon=True).start()
+    try:
+        _wait(lambda: pub.get_subscription_count() > 0, what="the recorder")
+        pub.publish(Float64(data=1.0))
+        p.send_signal(signal.SIGINT)
+        assert p.wait(timeout=30) == 0, "".join(lines)
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+    assert "Traceback" not in "".join(lines)
+    res = scan(out)
+    assert res.complete and res.metadata_record("rosbag2") is not None
+    assert res.topic(topic) is not None
+
+
+def test_play_errors_are_clear(tmp_path):
+    bad = tmp_path / "x.mcap"
+    bad.write_text("nope")
+    r = subprocess.run(CLI + ["play", str(bad)], env=ENV, capture_output=True, text=True,
+                       timeout=60)
+    assert r.returncode == 2 and "not an MCAP file" in r.stderr and "Traceback" not in r.stderr
+    run = write_synthetic_run(tmp_path / "ok.mcap", n_steps=100)
+    assert run.status.level == 0
+    r = subprocess.run(CLI + ["play", str(tmp_path / "ok.mcap"), "--topic", "/nope"], env=ENV,
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "is not in the bag" in r.stderr
+    r = subprocess.run(CLI + ["record", "-o", str(tmp_path / "no" / "x.mcap"), "/a"], env=ENV,
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "does not exist" in r.stderr
+
+
+def test_node_demo_bag_replays_bit_for_bit(tmp_path):
+    """The real node (via `dea-twin demo`'s runner) with the bag sink attached."""
+    pytest.importorskip("dea_twin.node.demo")
+    from rosbags.highlevel import AnyReader
+    from rosbags.typesys import Stores, get_typestore
+
+    from dea_twin.bag.replay import replay
+    out = tmp_path / "demo"
+    code = ("import sys; from dea_twin.node import demo; "
+            "from dea_twin.bag.sink import demo_sink_factory; "
+            "demo.SINK_FACTORIES.append(demo_sink_factory); "
+            f"sys.exit(demo.run_demo(duration_s=2.0, out_dir={str(out)!r}, "
+            "waveform_spec='sine:offset=2000,amplitude=2000,freq=1'))")
+    r = subprocess.run([sys.executable, "-c", code], env=ENV, capture_output=True, text=True,
+                       timeout=120)
+    assert r.returncode == 0, r.stderr[-2000:]
+    bag = out / "run.mcap"
+    rep = replay(bag, "twin")
+    assert rep["complete"] and rep["bitwise_equal"], rep
+    assert rep["messages_compared"] > 500 and rep["applied_inputs"] > 100
+    ref = replay(bag, "reference")
+    assert ref["passed"], ref["states"]
+    with AnyReader([bag], default_typestore=get_typestore(Stores.ROS2_JAZZY)) as reader:
+        counts = {c.topic: c.msgcount for c in reader.connections}
+        for c, _, raw in reader.messages():
+            reader.deserialize(raw, c.msgtype)
+    assert counts["/dea_demo/state"] == rep["messages_compared"]
