@@ -1,0 +1,174 @@
+"""``dea-twin view BAG``: the twin's Rerun views from a recorded bag.
+
+Registered through ``dea_twin.cli._COMMAND_MODULES``; rerun and mcap are imported
+only when the command runs.
+"""
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import time
+from pathlib import Path
+
+__all__ = ["add_commands"]
+
+PROG = "dea-twin view"
+
+
+def _fail(message: str, code: int = 2) -> int:
+    print(f"{PROG}: error: {message}", file=sys.stderr)
+    return code
+
+
+def _positive(what: str):
+    def conv(text: str) -> float:
+        try:
+            v = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{what} must be a number, got {text!r}") from None
+        if not (math.isfinite(v) and v > 0):
+            raise argparse.ArgumentTypeError(f"{what} must be positive and finite, got {text!r}")
+        return v
+    return conv
+
+
+def _port(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"a port must be an integer, got {text!r}") from None
+    if not 0 <= v <= 65535:
+        raise argparse.ArgumentTypeError(f"a port must be in 0..65535, got {v}")
+    return v
+
+
+def _at_least_2(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--max-points must be an integer, got {text!r}") from None
+    if v < 2:
+        raise argparse.ArgumentTypeError(f"--max-points must be at least 2, got {v}")
+    return v
+
+
+def _cmd_view(args) -> int:
+    from .bagview import BagError, log_bag, read_bag
+    from .cycles import PeriodEstimate
+    from .layout import EntityPaths, default_blueprint
+    from .sink import SinkOptions, open_recording
+    from .writer import ViewWriter
+
+    bag = Path(args.bag)
+    save = args.save
+    if not (save or args.serve or args.web or args.spawn or args.connect):
+        save = str(bag.with_suffix(".rrd"))  # no sink named: save beside the bag
+    if save and Path(save).resolve() == bag.resolve():
+        return _fail(f"`--save` {save!r} would overwrite the bag")
+    if args.no_period and args.period is not None:
+        return _fail("`--no-period` and `--period` exclude each other")
+    if args.t_ref is not None and args.period is None:
+        return _fail("`--t-ref` needs `--period`")
+    t0 = time.perf_counter()
+    try:
+        data = read_bag(bag, namespace=args.namespace)
+    except BagError as exc:
+        return _fail(str(exc))
+    t_read = time.perf_counter() - t0
+    if args.no_period:
+        period = None
+    elif args.period is not None:
+        period = PeriodEstimate(args.period, args.t_ref or 0.0)
+    else:
+        period = "auto"
+    paths = EntityPaths(args.root or data.namespace or "/dea")
+    problems = []
+    opened = open_recording(
+        SinkOptions(save_path=save, spawn=args.spawn, serve=args.serve or args.web,
+                    grpc_port=args.grpc_port, web=args.web, web_port=args.web_port,
+                    connect_url=args.connect, open_browser=args.open_browser),
+        app_id="dea_twin", recording_id=args.recording_id,
+        blueprint=default_blueprint(paths, with_stresses=data.stresses is not None),
+        report=lambda m: (problems.append(m), print(f"{PROG}: warning: {m}", file=sys.stderr)))
+    if opened.rec is None:
+        return _fail("no Rerun sink could be opened (see the warnings above)")
+    writer = ViewWriter(opened.rec, paths)
+    try:
+        info = log_bag(writer, data, period=period, trail_s=args.trail,
+                       max_points=args.max_points, frame_rate_hz=args.frame_rate)
+        opened.rec.flush(timeout_sec=30.0)
+    except Exception as exc:  # noqa: BLE001 - a Rerun error is reported, not a traceback
+        return _fail(f"logging to Rerun failed: {exc}", 1)
+    wall = time.perf_counter() - t0
+    per = info["period_s"]
+    how = (f"period {per:.6g} s, {info['cycles']} cycle starts, {info['strobe_points']} stroboscopic points"
+           if per else "no periodic drive found (no stroboscopic points; give --period S)")
+    print(f"{PROG}: {info['rows']} states from {data.topics['state']} "
+          f"({'voltage ' + data.topics['voltage_cmd'] if data.topics['voltage_cmd'] else 'no voltage_cmd: U = 0'}"
+          f", {info['diagnostics']} diagnostics), {info['frames']} frames, {how}; "
+          f"read {t_read:.2f} s, total {wall:.2f} s ({info['rows'] / wall:,.0f} rows/s)",
+          file=sys.stderr)
+    for name in opened.sinks:
+        print(f"{PROG}: -> {name}", file=sys.stderr)
+    if save and any(s.startswith("file") for s in opened.sinks):
+        print(f"{PROG}: open it with: rerun {save}", file=sys.stderr)
+    if opened.grpc_url or opened.web_url:
+        if opened.grpc_url:
+            print(f"{PROG}: connect a viewer with: rerun --connect {opened.grpc_url}", file=sys.stderr)
+        if opened.web_url:
+            print(f"{PROG}: web viewer: {opened.web_url}", file=sys.stderr)
+        print(f"{PROG}: serving; press Ctrl-C to stop", file=sys.stderr)
+        try:
+            while True:
+                time.sleep(3600)
+        except KeyboardInterrupt:
+            pass
+    opened.rec.disconnect()
+    return 0
+
+
+def add_commands(sub) -> None:
+    """Add ``view`` to the ``dea-twin`` subparsers."""
+    p = sub.add_parser(
+        "view", help="Rerun views (time series, phase portrait, hysteresis, Poincaré) from a bag",
+        description="Build the twin's Rerun views from a recorded MCAP bag: time series of U, λ, "
+                    "dλ/dt, ξ1..ξ3 (and the stresses), the phase portrait (λ, dλ/dt) with a trail, "
+                    "the (U, λ) hysteresis loop of the current and previous cycle, stroboscopic "
+                    "points and diagnostics, on the sim_time timeline. With no sink option the "
+                    "recording is saved beside the bag as BAG.rrd.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("bag", metavar="BAG", help="MCAP file with a `state` (or `NS/state`) JointState topic")
+    g = p.add_argument_group("sinks (any combination)")
+    g.add_argument("-o", "--save", metavar="OUT.rrd", default=None,
+                   help="save the recording to this .rrd file (default BAG.rrd when no sink is given)")
+    g.add_argument("--spawn", action="store_true", help="start a local Rerun viewer (needs a display)")
+    g.add_argument("--serve", action="store_true",
+                   help="serve gRPC on 127.0.0.1 and keep running until Ctrl-C")
+    g.add_argument("--grpc-port", type=_port, default=9877, metavar="N",
+                   help="port for --serve (0 picks a free one)")
+    g.add_argument("--web", action="store_true",
+                   help="also serve the web viewer on 127.0.0.1 (implies --serve)")
+    g.add_argument("--web-port", type=_port, default=9090, metavar="N", help="port for --web")
+    g.add_argument("--open-browser", action="store_true", help="open the web viewer in a browser")
+    g.add_argument("--connect", metavar="URL", default=None,
+                   help="stream to a running viewer, e.g. rerun+http://127.0.0.1:9876/proxy")
+    v = p.add_argument_group("views")
+    v.add_argument("--namespace", metavar="NS", default=None,
+                   help="which actuator when the bag has several NS/state topics")
+    v.add_argument("--root", metavar="ENTITY", default=None,
+                   help="entity root (default: the namespace, or /dea)")
+    v.add_argument("--period", type=_positive("--period"), default=None, metavar="S",
+                   help="excitation period in s (default: detected from the voltage)")
+    v.add_argument("--t-ref", type=float, default=None, metavar="S",
+                   help="a cycle start in s, with --period (default 0)")
+    v.add_argument("--no-period", action="store_true",
+                   help="do not assume a period; find cycle starts online as the live sink does")
+    v.add_argument("--trail", type=_positive("--trail"), default=2.0, metavar="S",
+                   help="phase-portrait trail length in simulated s")
+    v.add_argument("--frame-rate", type=_positive("--frame-rate"), default=30.0, metavar="HZ",
+                   help="2-D frames per simulated second (time series keep every row)")
+    v.add_argument("--max-points", type=_at_least_2, default=500, metavar="N",
+                   help="most points per drawn strip")
+    v.add_argument("--recording-id", default=None, help="Rerun recording id (default: a new UUID)")
+    p.set_defaults(func=_cmd_view)

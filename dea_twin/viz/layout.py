@@ -1,0 +1,207 @@
+"""Entity paths, series styles and the default blueprint of the twin's Rerun views.
+
+Every view logs under one root (``/dea`` by default, or the ROS namespace of the
+actuator, e.g. ``/dea1``), so that several actuators can share a viewer:
+
+=====================================  ==========================================
+entity                                  content
+=====================================  ==========================================
+``ROOT/series/voltage``                 U (V), Scalars
+``ROOT/series/stretch``                 λ (-), Scalars
+``ROOT/series/stretch_rate``            dλ/dt (1/s), Scalars
+``ROOT/series/xi/1`` … ``/3``           ξ1..ξ3 (-), Scalars
+``ROOT/stress/electrostatic`` …         stresses (Pa), Scalars (when given)
+``ROOT/phase``                          Transform3D: display scale of (λ, dλ/dt)
+``ROOT/phase/trail``                    LineStrips2D, the last `trail_s` of (λ, dλ/dt)
+``ROOT/phase/state``                    Points2D, the current (λ, dλ/dt)
+``ROOT/hysteresis``                     Transform3D: display scale of (U, λ)
+``ROOT/hysteresis/current``             LineStrips2D, (U, λ) since the last cycle start
+``ROOT/hysteresis/previous``            LineStrips2D, (U, λ) of the last full cycle
+``ROOT/hysteresis/state``               Points2D, the current (U, λ)
+``ROOT/poincare``                       Transform3D: display scale of the points
+``ROOT/poincare/points``                Points2D, (λ, dλ/dt) at each cycle start
+``ROOT/diagnostics/level``              0 OK, 1 WARN, 2 ERROR, 3 STALE, Scalars
+``ROOT/diagnostics/real_time_factor``   Scalars
+``ROOT/diagnostics/log``                TextLog of the diagnostic messages
+=====================================  ==========================================
+
+All of them are on the ``sim_time`` timeline (a duration, seconds of simulated
+time). The 2-D points are logged in physical units; the ``Transform3D`` of the
+parent scales them for display only (λ spans a few tenths while dλ/dt spans tens
+per second, and a Spatial2DView has one scale for both axes), and flips y so
+that it points up.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+__all__ = ["TIMELINE", "EntityPaths", "default_blueprint", "SERIES_STYLE", "STRESS_NAMES",
+           "LEVEL_NAMES"]
+
+#: The timeline every entity is logged on (seconds of simulated time, a duration).
+TIMELINE = "sim_time"
+
+#: Names of the four stresses of :func:`dea_twin.model.stresses`, in order.
+STRESS_NAMES = ("electrostatic", "branch_1", "branch_2", "branch_3")
+
+#: diagnostic_msgs/DiagnosticStatus levels, and the TextLog level each maps to.
+LEVEL_NAMES = {0: "OK", 1: "WARN", 2: "ERROR", 3: "STALE"}
+
+#: (series name, RGB colour) per time-series entity key.
+SERIES_STYLE = {
+    "voltage": ("U [V]", (230, 120, 30)),
+    "stretch": ("λ", (40, 120, 220)),
+    "stretch_rate": ("dλ/dt [1/s]", (40, 170, 90)),
+    "xi1": ("ξ1", (200, 60, 60)),
+    "xi2": ("ξ2", (150, 80, 200)),
+    "xi3": ("ξ3", (90, 90, 90)),
+    "electrostatic": ("electrostatic [Pa]", (230, 120, 30)),
+    "branch_1": ("branch 1 [Pa]", (200, 60, 60)),
+    "branch_2": ("branch 2 [Pa]", (150, 80, 200)),
+    "branch_3": ("branch 3 [Pa]", (90, 90, 90)),
+    "level": ("level", (220, 60, 60)),
+    "real_time_factor": ("real-time factor", (40, 120, 220)),
+}
+
+
+def _clean_root(root: str) -> str:
+    root = "/" + str(root).strip().strip("/")
+    if root == "/":
+        raise ValueError("`root` must name an entity below '/', e.g. '/dea'")
+    return root
+
+
+@dataclass(frozen=True)
+class EntityPaths:
+    """The entity paths under one root (see the module docstring for the table)."""
+
+    root: str = "/dea"
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "root", _clean_root(self.root))
+
+    # time series
+    @property
+    def series(self) -> str:
+        return f"{self.root}/series"
+
+    @property
+    def voltage(self) -> str:
+        return f"{self.root}/series/voltage"
+
+    @property
+    def stretch(self) -> str:
+        return f"{self.root}/series/stretch"
+
+    @property
+    def stretch_rate(self) -> str:
+        return f"{self.root}/series/stretch_rate"
+
+    def xi(self, i: int) -> str:
+        """Path of ξ_i, i = 1, 2, 3."""
+        return f"{self.root}/series/xi/{i}"
+
+    @property
+    def stress(self) -> str:
+        return f"{self.root}/stress"
+
+    def stress_of(self, name: str) -> str:
+        return f"{self.root}/stress/{name}"
+
+    # 2-D views
+    @property
+    def phase(self) -> str:
+        return f"{self.root}/phase"
+
+    @property
+    def phase_trail(self) -> str:
+        return f"{self.root}/phase/trail"
+
+    @property
+    def phase_state(self) -> str:
+        return f"{self.root}/phase/state"
+
+    @property
+    def hysteresis(self) -> str:
+        return f"{self.root}/hysteresis"
+
+    @property
+    def hysteresis_current(self) -> str:
+        return f"{self.root}/hysteresis/current"
+
+    @property
+    def hysteresis_previous(self) -> str:
+        return f"{self.root}/hysteresis/previous"
+
+    @property
+    def hysteresis_state(self) -> str:
+        return f"{self.root}/hysteresis/state"
+
+    @property
+    def poincare(self) -> str:
+        return f"{self.root}/poincare"
+
+    @property
+    def poincare_points(self) -> str:
+        return f"{self.root}/poincare/points"
+
+    # diagnostics
+    @property
+    def diagnostics(self) -> str:
+        return f"{self.root}/diagnostics"
+
+    @property
+    def level(self) -> str:
+        return f"{self.root}/diagnostics/level"
+
+    @property
+    def real_time_factor(self) -> str:
+        return f"{self.root}/diagnostics/real_time_factor"
+
+    @property
+    def diagnostics_log(self) -> str:
+        return f"{self.root}/diagnostics/log"
+
+
+def default_blueprint(paths: EntityPaths | None = None, *, with_stresses: bool = True):
+    """The default layout: time series left, the three 2-D views in the middle, diagnostics right.
+
+    Parameters
+    ----------
+    paths : EntityPaths, optional
+        Which root to show (default ``/dea``).
+    with_stresses : bool
+        Add a time-series view of the stresses.
+
+    Returns
+    -------
+    rerun.blueprint.Blueprint
+    """
+    import rerun.blueprint as rrb
+
+    p = paths or EntityPaths()
+    series = [
+        rrb.TimeSeriesView(origin=p.voltage, name="voltage U [V]"),
+        rrb.TimeSeriesView(origin=p.stretch, name="stretch λ"),
+        rrb.TimeSeriesView(origin=p.stretch_rate, name="stretch rate dλ/dt [1/s]"),
+        rrb.TimeSeriesView(origin=f"{p.series}/xi", name="viscous stretches ξ1..ξ3"),
+    ]
+    if with_stresses:
+        series.append(rrb.TimeSeriesView(origin=p.stress, name="stresses [Pa]"))
+    return rrb.Blueprint(
+        rrb.Horizontal(
+            rrb.Vertical(*series),
+            rrb.Vertical(
+                rrb.Spatial2DView(origin=p.phase, name="phase portrait (λ, dλ/dt)"),
+                rrb.Spatial2DView(origin=p.hysteresis, name="hysteresis (U, λ)"),
+            ),
+            rrb.Vertical(
+                rrb.Spatial2DView(origin=p.poincare, name="stroboscopic points (λ, dλ/dt)"),
+                rrb.TimeSeriesView(origin=p.level, name="diagnostic level (0 OK … 3 STALE)"),
+                rrb.TimeSeriesView(origin=p.real_time_factor, name="real-time factor"),
+                rrb.TextLogView(origin=p.diagnostics_log, name="diagnostic messages"),
+            ),
+            column_shares=[2, 2, 1.5],
+        ),
+        collapse_panels=True,
+    )

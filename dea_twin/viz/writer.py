@@ -1,0 +1,269 @@
+"""Turn samples, frames, cycle starts and diagnostics into Rerun log calls.
+
+One :class:`ViewWriter` is shared by the live sink (one small batch per worker
+tick) and by ``dea-twin view`` (the whole bag at once); both call the same
+methods, so the two produce the same entities. Time series and 2-D frames go
+out in columns (``send_columns``), one call per entity per batch.
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Mapping, Sequence
+
+import numpy as np
+import rerun as rr
+
+from .cycles import Boundary, Frame, display_scale
+from .layout import LEVEL_NAMES, SERIES_STYLE, STRESS_NAMES, TIMELINE, EntityPaths
+
+__all__ = ["ViewWriter", "Diagnostic", "TEXT_LEVEL"]
+
+#: DiagnosticStatus level -> Rerun TextLog level.
+TEXT_LEVEL = {0: "INFO", 1: "WARN", 2: "ERROR", 3: "WARN"}
+
+_TRAIL_COLOR = (40, 120, 220)
+_STATE_COLOR = (230, 60, 30)
+_CURRENT_COLOR = (230, 120, 30)
+_PREVIOUS_COLOR = (150, 150, 150)
+_STROBE_COLOR = (40, 170, 90)
+
+
+@dataclass
+class Diagnostic:
+    """One diagnostics report.
+
+    Attributes
+    ----------
+    t_s : float
+        Simulated time it refers to (s).
+    level : int
+        0 OK, 1 WARN, 2 ERROR, 3 STALE (diagnostic_msgs/DiagnosticStatus).
+    message : str
+    real_time_factor : float or None
+    values : dict of str to str
+        Extra key/value pairs, shown in the text log.
+    """
+
+    t_s: float
+    level: int
+    message: str = ""
+    real_time_factor: float | None = None
+    values: Mapping[str, str] = field(default_factory=dict)
+
+
+def _time(t_s) -> list:
+    # integer nanoseconds at the edge: the timeline holds round(t_s·1e9) exactly
+    t_ns = np.round(np.asarray(t_s, dtype=float) * 1e9).astype("timedelta64[ns]")
+    return [rr.TimeColumn(TIMELINE, duration=t_ns)]
+
+
+class ViewWriter:
+    """Writes the twin's entities (see :mod:`dea_twin.viz.layout`) to one recording stream.
+
+    Parameters
+    ----------
+    rec : rerun.RecordingStream
+    paths : EntityPaths
+    max_strobe : int
+        Most stroboscopic points shown (the oldest go first).
+    cooperative : bool
+        Release the GIL briefly after every Rerun call (the live sink sets it, so that
+        a real-time thread waiting for the GIL gets it within one call, not one batch).
+    """
+
+    def __init__(self, rec: rr.RecordingStream, paths: EntityPaths, *, max_strobe: int = 1000,
+                 cooperative: bool = False) -> None:
+        self.rec = rec
+        self.cooperative = bool(cooperative)
+        self.paths = paths
+        self.max_strobe = int(max_strobe)
+        self._strobe: list[tuple[float, float]] = []
+        self._scales: dict[str, tuple[float, float]] = {}
+        self._stress_styled = False
+
+    def _send(self, path: str, *, indexes, columns) -> None:
+        self.rec.send_columns(path, indexes=indexes, columns=columns)
+        if self.cooperative:
+            time.sleep(0)  # let a waiting (real-time) thread take the GIL
+
+    def reset_cycles(self) -> None:
+        """Forget the stroboscopic points (after a reset of the twin or a new period)."""
+        self._strobe.clear()
+
+    # -- static styling -----------------------------------------------------------------
+    def log_styles(self) -> None:
+        """Series names/colours, point radii and strip colours (static, once)."""
+        p, rec = self.paths, self.rec
+        for key, path in (("voltage", p.voltage), ("stretch", p.stretch),
+                          ("stretch_rate", p.stretch_rate), ("xi1", p.xi(1)), ("xi2", p.xi(2)),
+                          ("xi3", p.xi(3)), ("level", p.level),
+                          ("real_time_factor", p.real_time_factor)):
+            name, color = SERIES_STYLE[key]
+            rec.log(path, rr.SeriesLines(names=name, colors=[color]), static=True)
+        small, big = rr.Radius.ui_points(1.5), rr.Radius.ui_points(5.0)
+        rec.log(p.phase_trail, rr.LineStrips2D.from_fields(radii=small, colors=[_TRAIL_COLOR]), static=True)
+        rec.log(p.phase_state, rr.Points2D.from_fields(radii=big, colors=[_STATE_COLOR]), static=True)
+        rec.log(p.hysteresis_current, rr.LineStrips2D.from_fields(radii=small, colors=[_CURRENT_COLOR]),
+                static=True)
+        rec.log(p.hysteresis_previous, rr.LineStrips2D.from_fields(radii=small, colors=[_PREVIOUS_COLOR]),
+                static=True)
+        rec.log(p.hysteresis_state, rr.Points2D.from_fields(radii=big, colors=[_STATE_COLOR]), static=True)
+        rec.log(p.poincare_points, rr.Points2D.from_fields(radii=rr.Radius.ui_points(3.0),
+                                                           colors=[_STROBE_COLOR]), static=True)
+
+    def _style_stresses(self) -> None:
+        if not self._stress_styled:
+            for name in STRESS_NAMES:
+                label, color = SERIES_STYLE[name]
+                self.rec.log(self.paths.stress_of(name), rr.SeriesLines(names=label, colors=[color]),
+                             static=True)
+            self._stress_styled = True
+
+    # -- time series ----------------------------------------------------------------------
+    def log_series(self, t_s, u_V, y, stresses=None) -> None:
+        """Log U, λ, dλ/dt, ξ1..ξ3 (and the stresses) at `t_s`, one column per entity.
+
+        Parameters
+        ----------
+        t_s, u_V : array_like, shape (n,)
+        y : array_like, shape (n, 5)
+            States [λ, dλ/dt, ξ1, ξ2, ξ3].
+        stresses : array_like, shape (n, 4), optional
+            [electrostatic, branch 1, branch 2, branch 3] (Pa); rows with NaN are left out.
+        """
+        t = np.asarray(t_s, dtype=float)
+        if t.size == 0:
+            return
+        y = np.asarray(y, dtype=float).reshape(t.size, 5)
+        p, send, idx = self.paths, self._send, _time(t)
+        send(p.voltage, indexes=idx, columns=rr.Scalars.columns(scalars=np.asarray(u_V, dtype=float)))
+        send(p.stretch, indexes=idx, columns=rr.Scalars.columns(scalars=y[:, 0]))
+        send(p.stretch_rate, indexes=idx, columns=rr.Scalars.columns(scalars=y[:, 1]))
+        for i in (1, 2, 3):
+            send(p.xi(i), indexes=idx, columns=rr.Scalars.columns(scalars=y[:, 1 + i]))
+        if stresses is not None:
+            s = np.asarray(stresses, dtype=float).reshape(t.size, 4)
+            keep = np.isfinite(s).all(axis=1)
+            if keep.any():
+                self._style_stresses()
+                idx_s = _time(t[keep])
+                for j, name in enumerate(STRESS_NAMES):
+                    send(p.stress_of(name), indexes=idx_s, columns=rr.Scalars.columns(scalars=s[keep, j]))
+
+    # -- 2-D views --------------------------------------------------------------------------
+    def _scale(self, key: str, pts: Sequence[np.ndarray]) -> tuple[float, float] | None:
+        """New (sx, sy) for view `key` when the span of `pts` asks for one, else None."""
+        arrs = [a.reshape(-1, 2) for a in (np.asarray(p, dtype=float) for p in pts) if a.size]
+        if not arrs:
+            return None
+        lo = np.min([a.min(axis=0) for a in arrs], axis=0)
+        hi = np.max([a.max(axis=0) for a in arrs], axis=0)
+        prev = self._scales.get(key)
+        new = []
+        for j in (0, 1):
+            floor = 1e-9 * max(1.0, abs(float(hi[j])), abs(float(lo[j])))
+            span = max(float(hi[j] - lo[j]), floor)
+            new.append(display_scale(span, None if prev is None else prev[j]))
+        new = (new[0], new[1])
+        if new == prev:
+            return None
+        self._scales[key] = new
+        return new
+
+    def _log_scales(self, t_s: list[float], scales: list[tuple[float, float]], entities: Sequence[str]) -> None:
+        if not t_s:
+            return
+        # the scale is the display only; y is flipped so that it points up
+        sc = np.array([[sx, -sy, 1.0] for sx, sy in scales])
+        for path in entities:
+            self._send(path, indexes=_time(t_s), columns=rr.Transform3D.columns(scale=sc))
+
+    def log_frames(self, frames: Sequence[Frame]) -> None:
+        """Log the phase trail and point, the current (U, λ) loop and point, per frame."""
+        frames = [f for f in frames if f is not None]
+        if not frames:
+            return
+        p, send = self.paths, self._send
+        t = [f.t_s for f in frames]
+        idx = _time(t)
+        send(p.phase_trail, indexes=idx, columns=rr.LineStrips2D.columns(strips=[f.trail for f in frames]))
+        send(p.phase_state, indexes=idx,
+             columns=rr.Points2D.columns(positions=np.array([f.state for f in frames])))
+        send(p.hysteresis_current, indexes=idx,
+             columns=rr.LineStrips2D.columns(strips=[f.current for f in frames]))
+        send(p.hysteresis_state, indexes=idx,
+             columns=rr.Points2D.columns(positions=np.array([f.hysteresis_state for f in frames])))
+        for key, entities, pick in (
+                ("phase", (p.phase_trail, p.phase_state), lambda f: (f.trail, f.state)),
+                ("hysteresis", (p.hysteresis_current, p.hysteresis_previous, p.hysteresis_state),
+                 lambda f: (f.current, f.previous, f.hysteresis_state))):
+            ts, scs = [], []
+            # the scale changes rarely: look at most ~1000 frames of a long batch
+            step = max(1, len(frames) // 1000)
+            for f in frames[::step]:
+                s = self._scale(key, pick(f))
+                if s is not None:
+                    ts.append(f.t_s)
+                    scs.append(s)
+            self._log_scales(ts, scs, entities)
+
+    def log_boundaries(self, bounds: Sequence[Boundary]) -> None:
+        """Log the closed (U, λ) loop at each cycle start, and the stroboscopic points so far."""
+        if not bounds:
+            return
+        p, send = self.paths, self._send
+        loops = [b for b in bounds if b.previous.shape[0] >= 2]
+        if loops:
+            send(p.hysteresis_previous, indexes=_time([b.t_s for b in loops]),
+                 columns=rr.LineStrips2D.columns(strips=[b.previous for b in loops]))
+        ts, sets = [], []
+        for b in bounds:
+            if not b.periodic:
+                continue
+            self._strobe.append((float(b.point[2]), float(b.point[3])))
+            del self._strobe[:-self.max_strobe]
+            ts.append(b.t_s)
+            sets.append(np.array(self._strobe))
+        if ts:
+            send(p.poincare_points, indexes=_time(ts),
+                 columns=rr.Points2D.columns(positions=np.concatenate(sets)).partition(
+                     [len(s) for s in sets]))
+            sts, scs = [], []
+            for t, s in zip(ts, sets):
+                sc = self._scale("poincare", [s])
+                if sc is not None:
+                    sts.append(t)
+                    scs.append(sc)
+            self._log_scales(sts, scs, (p.poincare_points,))
+
+    # -- diagnostics ----------------------------------------------------------------------
+    def log_diagnostics(self, diags: Sequence[Diagnostic]) -> None:
+        """Level and real-time factor as scalars, the message as a text log entry."""
+        if not diags:
+            return
+        p, send = self.paths, self._send
+        send(p.level, indexes=_time([d.t_s for d in diags]),
+             columns=rr.Scalars.columns(scalars=np.array([float(d.level) for d in diags])))
+        with_rtf = [d for d in diags if d.real_time_factor is not None
+                    and math.isfinite(d.real_time_factor)]
+        if with_rtf:
+            send(p.real_time_factor, indexes=_time([d.t_s for d in with_rtf]),
+                 columns=rr.Scalars.columns(scalars=np.array([d.real_time_factor for d in with_rtf])))
+        texts = []
+        for d in diags:
+            extra = ", ".join(f"{k}={v}" for k, v in d.values.items())
+            texts.append(f"[{LEVEL_NAMES.get(d.level, str(d.level))}] {d.message}"
+                         + (f" ({extra})" if extra else ""))
+        send(p.diagnostics_log, indexes=_time([d.t_s for d in diags]),
+             columns=rr.TextLog.columns(text=texts,
+                                        level=[TEXT_LEVEL.get(d.level, "WARN") for d in diags]))
+
+    def log_events(self, events: Sequence[tuple[float, str, str]]) -> None:
+        """(t_s, text, Rerun level) lines for the diagnostics text log."""
+        if not events:
+            return
+        self._send(self.paths.diagnostics_log, indexes=_time([e[0] for e in events]),
+                   columns=rr.TextLog.columns(text=[e[1] for e in events],
+                                              level=[e[2] for e in events]))
