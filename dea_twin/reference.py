@@ -63,10 +63,13 @@ def _solve_piecewise(P: np.ndarray, y0: np.ndarray, segments, u_of, t_eval: np.n
     # t_eval values at or before the start belong to the start state
     at_start = t_eval <= segments[0][0] if segments else np.ones(t_eval.size, bool)
     out[at_start] = y
-    for i, a, b in cut:
+    for j, (i, a, b) in enumerate(cut):
         u = u_of(i)
         mask = (t_eval > a) & (t_eval <= b)
-        te = t_eval[mask]
+        if j == len(cut) - 1:
+            # times a few ulps past the end (k·dt rounding) belong to the last segment
+            mask = t_eval > a
+        te = np.minimum(t_eval[mask], b)
         if te.size and te[-1] != b:
             te_full = np.concatenate([te, [b]])
         else:

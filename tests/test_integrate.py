@@ -205,3 +205,16 @@ def test_bad_arguments(vhb, paper_sine):
         ig.advance_held(1.0)
     with pytest.raises(ValueError, match="whole multiple of dt"):
         simulate(vhb.params, paper_sine, 1.0, 1e-4, 0.00015)
+
+
+def test_reference_held_accepts_sample_times_rounded_past_the_end(vhb):
+    dt = 1e-4
+    k0, n = 37, 200
+    u = np.full(n, 2500.0)
+    t_end_ns = (k0 + n) * 100_000
+    t = np.array([(k0 + 100) * dt, t_end_ns * 1e-9])  # the ns-based time may round past (k0+n)·dt
+    ig = FixedStepDP5(vhb.params, dt, k0=k0)
+    ig.advance_held(u)
+    ref = reference_held(vhb.params, dt, u, t, k0=k0)
+    assert np.all(np.isfinite(ref))
+    assert np.abs(ref[-1] - ig.y).max() < 1e-6

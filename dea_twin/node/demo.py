@@ -9,6 +9,9 @@ the demo writes into the output folder
 * ``states.csv`` — every received state, with its step index and the applied voltage,
 * ``applied_inputs.csv`` — every change of the held voltage (step, voltage, cause),
 * ``summary.json`` — the run configuration and the figures printed at the end,
+* ``run.mcap`` — the rosbag2-compatible recording of the run (always made; replay it
+  with ``dea-twin replay``),
+* ``run.rrd`` — the Rerun views of that recording (open it with ``rerun run.rrd``),
 
 plus whatever the sinks made by :data:`SINK_FACTORIES` write (the bag recorder
 and the Rerun view plug in there: ``SINK_FACTORIES.append(lambda ctx: MySink(ctx.out_dir))``;
@@ -156,6 +159,20 @@ def _num(text, default=math.nan):
         return default
 
 
+def _views_from_bag(ctx: DemoContext) -> str:
+    """Write the Rerun views of the demo's bag beside it; returns a line for the summary."""
+    bag = ctx.outputs.get("bag")
+    if not bag or not Path(bag).exists():
+        return "Rerun views: no recording to show"
+    try:
+        from ..viz.bagview import bag_to_rrd
+        rrd, _ = bag_to_rrd(bag)
+    except Exception as exc:  # the views are a convenience: never lose the run over them
+        return f"Rerun views not written: {exc}"
+    ctx.outputs["rerun"] = str(rrd)
+    return f"Rerun views: {rrd}  (open with: rerun {rrd})"
+
+
 def run_demo(*, duration_s: float = 60.0, waveform_spec: str | None = None,
              out_dir: Path | None = None, preset: str | None = None,
              params_file: str | None = None, drive_rate_hz: float = 500.0,
@@ -177,7 +194,8 @@ def run_demo(*, duration_s: float = 60.0, waveform_spec: str | None = None,
     out = default_out_dir() if out_dir is None else Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     ctx = DemoContext(out, spec, duration_s, preset, params_file, namespace)
-    sinks = [s for s in (f(ctx) for f in SINK_FACTORIES) if s is not None]
+    from ..bag.sink import demo_sink_factory  # the demo always records
+    sinks = [s for s in (f(ctx) for f in [demo_sink_factory, *SINK_FACTORIES]) if s is not None]
 
     overrides = []
     if preset:
@@ -296,6 +314,7 @@ def run_demo(*, duration_s: float = 60.0, waveform_spec: str | None = None,
         "diagnostics_sim_over_wall": _num(di.get("sim_over_wall_run")),
     }
     lam = rows[:, 1] if len(steps) else np.zeros(0)
+    rrd_note = _views_from_bag(ctx)
     summary = {
         "waveform": spec, "duration_s": duration_s, "preset": twin.resolved.preset if twin else preset,
         "params_file": params_file, "dt_s": dt_ns * 1e-9, "epoch_ns": int(epoch_ns),
@@ -323,5 +342,8 @@ def run_demo(*, duration_s: float = 60.0, waveform_spec: str | None = None,
       f"CPU {cpu_pct:.0f} % (whole demo process)")
     if summary["fault"]:
         p(f"the twin faulted: {summary['fault']}")
+    if "bag" in ctx.outputs:
+        p(f"recording: {ctx.outputs['bag']}  (dea-twin replay {ctx.outputs['bag']})")
+    p(rrd_note)
     p(f"output: {out}")
     return 130 if interrupted else 0

@@ -360,9 +360,19 @@ class Engine:
         req.done.set()
 
     def _raise_priority(self) -> None:
-        # A higher scheduling priority for this thread only (nice -10) when the
-        # process may do so (CAP_SYS_NICE); a busy machine then delays the wake-ups less.
+        # A higher scheduling priority for this thread only when the process may do so
+        # (CAP_SYS_NICE): SCHED_FIFO in real-time mode (the thread sleeps between publish
+        # boundaries, so it cannot starve the machine; DEA_TWIN_RT_PRIORITY=0 turns it
+        # off), else nice -10; a busy machine then delays the wake-ups less.
         self.priority = "normal"
+        rt_prio = int(os.environ.get("DEA_TWIN_RT_PRIORITY", "10"))
+        if not self.lockstep and rt_prio > 0 and hasattr(os, "sched_setscheduler"):
+            try:
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(rt_prio))
+                self.priority = f"SCHED_FIFO {rt_prio}"
+                return
+            except (OSError, AttributeError):
+                pass
         if self.nice_increment:
             try:
                 tid = threading.get_native_id()

@@ -138,6 +138,10 @@ class DeaTwinNode(LifecycleNode):
         self.dispatcher.add(_AppliedInputTopic(self))
         for s in sinks:
             self.dispatcher.add(s)
+        self._bag_sinks, self._viewer_sinks = self._optional_sinks()
+        for s in self._bag_sinks + self._viewer_sinks:
+            self.dispatcher.add(s)
+        self._bag_sinks += [s for s in sinks if hasattr(s, "diagnostic_values")]
         self.dispatcher.start()
         self.engine: Engine | None = None
         self.resolved = None
@@ -214,9 +218,37 @@ class DeaTwinNode(LifecycleNode):
         self.declare_parameter("hardware_id", "", d("DiagnosticStatus.hardware_id ('' = node name).",
                                                    ro=True))
         self.declare_parameter("frame_id", "", d("header.frame_id of the state messages.", ro=True))
+        self.declare_parameter("record_path", "", d("Record the run to this MCAP bag (voltage_cmd, "
+                                                   "state, /diagnostics, applied inputs, metadata); "
+                                                   "'' = no recording.", ro=True))
+        self.declare_parameter("rerun_save", "", d("Stream the live Rerun views into this .rrd file; "
+                                                  "'' = off.", ro=True))
+        self.declare_parameter("rerun_serve", False, d("Serve the live Rerun views over gRPC (and the "
+                                                      "web viewer) on loopback.", ro=True))
+        self.declare_parameter("rerun_spawn", False, d("Spawn a local Rerun viewer (needs a display; "
+                                                      "reported once and ignored without one).",
+                                                      ro=True))
 
     def _p(self, name):
         return self.get_parameter(name).value
+
+    def _optional_sinks(self) -> tuple[list, list]:
+        """The bag recorder and Rerun sinks that the parameters ask for (ROS-free modules)."""
+        bags, viewers = [], []
+        path = self._p("record_path")
+        if path:
+            from ..bag.sink import BagSink
+            bags.append(BagSink(path))
+        save, serve, spawn = self._p("rerun_save"), self._p("rerun_serve"), self._p("rerun_spawn")
+        if save or serve or spawn:
+            try:
+                from ..viz import RerunNodeSink
+                viewers.append(RerunNodeSink(save_path=save or None, serve=bool(serve),
+                                             web=bool(serve), spawn=bool(spawn),
+                                             report=lambda t: self.get_logger().warning(t)))
+            except Exception as exc:  # a missing/broken rerun must not stop the twin
+                self.get_logger().warning(f"Rerun views unavailable: {exc}")
+        return bags, viewers
 
     def _dt_from(self, dt_param: float, rp) -> tuple[float, int]:
         dt_s = float(dt_param) if dt_param > 0 else float(rp.recommended_dt_s)
@@ -576,7 +608,7 @@ class DeaTwinNode(LifecycleNode):
         cmd.values = [KeyValue(key=k, value=_fmt(v)) for k, v in values_c.items()]
         arr = DiagnosticArray()
         arr.header.stamp = _stamp(stamp_ns) if stamp_ns else self.get_clock().now().to_msg()
-        arr.status = [integ, cmd]
+        arr.status = [integ, cmd] + self._recorder_statuses(hw)
         self._diag_pub.publish(arr)
         worst = max(_LEVEL_INT[integ.level], _LEVEL_INT[cmd.level])
         if self.dispatcher.active:
@@ -586,6 +618,21 @@ class DeaTwinNode(LifecycleNode):
             merged = {**values_i, **values_c}
             self.dispatcher.emit(DiagnosticsRecord(stamp_ns, worst, f"{integ.message}; {cmd.message}",
                                                    rtf, merged))
+
+
+    def _recorder_statuses(self, hw: str) -> list:
+        """One DiagnosticStatus per bag recorder: an unwritable path or a full disk is an ERROR."""
+        out = []
+        for i, sink in enumerate(self._bag_sinks):
+            st = DiagnosticStatus(name=f"{self.fqn}: recorder" + (f" {i}" if i else ""),
+                                  hardware_id=hw)
+            status = getattr(sink, "status", None)
+            level = 0 if status is None else int(status.level)
+            st.level = (OK, WARN, ERROR)[min(max(level, 0), 2)]
+            st.message = "waiting for activation" if status is None else str(status.message)
+            st.values = [KeyValue(key=str(k), value=str(v)) for k, v in sink.diagnostic_values()]
+            out.append(st)
+        return out
 
 
 def run_node(argv: Sequence[str] | None = None, *, sinks: Sequence[Sink] = ()) -> int:
