@@ -222,7 +222,7 @@ def test_play_errors_are_clear(tmp_path):
 
 
 def test_node_demo_bag_replays_bit_for_bit(tmp_path):
-    """The real node (via `dea-twin demo`'s runner) with the bag sink attached."""
+    """The real node via `dea-twin demo`'s runner, which always records run.mcap."""
     pytest.importorskip("dea_twin.node.demo")
     from rosbags.highlevel import AnyReader
     from rosbags.typesys import Stores, get_typestore
@@ -230,8 +230,6 @@ def test_node_demo_bag_replays_bit_for_bit(tmp_path):
     from dea_twin.bag.replay import replay
     out = tmp_path / "demo"
     code = ("import sys; from dea_twin.node import demo; "
-            "from dea_twin.bag.sink import demo_sink_factory; "
-            "demo.SINK_FACTORIES.append(demo_sink_factory); "
             f"sys.exit(demo.run_demo(duration_s=2.0, out_dir={str(out)!r}, "
             "waveform_spec='sine:offset=2000,amplitude=2000,freq=1'))")
     r = subprocess.run([sys.executable, "-c", code], env=ENV, capture_output=True, text=True,

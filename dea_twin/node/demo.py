@@ -195,7 +195,8 @@ def run_demo(*, duration_s: float = 60.0, waveform_spec: str | None = None,
     out.mkdir(parents=True, exist_ok=True)
     ctx = DemoContext(out, spec, duration_s, preset, params_file, namespace)
     from ..bag.sink import demo_sink_factory  # the demo always records
-    sinks = [s for s in (f(ctx) for f in [demo_sink_factory, *SINK_FACTORIES]) if s is not None]
+    factories = [demo_sink_factory, *(f for f in SINK_FACTORIES if f is not demo_sink_factory)]
+    sinks = [s for s in (f(ctx) for f in factories) if s is not None]
 
     overrides = []
     if preset:
