@@ -232,6 +232,13 @@ def _cmd_play(args) -> int:
             late_max = max(late_max, time.monotonic() - due)
             pub.publish(bytes(data))
             sent += 1
+        # a reliable writer retransmits only while it exists: wait for the readers' acks
+        # (a reader whose side of discovery was still catching up gets the early ones now)
+        from rclpy.duration import Duration
+        acked = pub.wait_for_all_acked(Duration(seconds=5.0))
+        if not acked:
+            print(f"{prog}: not every subscriber acknowledged every message within 5 s",
+                  file=sys.stderr)
         span = (msgs[-1][0] - t0_bag) * 1e-9
         print(f"{prog}: sent {sent} of {len(msgs)} messages from {topic} on {pub.topic_name} "
               f"over {span / args.rate:.3f} s (rate {args.rate:g}x, latest "
