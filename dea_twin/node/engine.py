@@ -8,10 +8,12 @@ is computed.
 
 Pacing. In real-time mode the steps due at monotonic time ``now`` are
 ``origin_k + (now − origin_mono) // dt_ns``; the thread sleeps until the next
-publish boundary (a multiple of ``publish_stride`` steps), integrates up to it
-and hands the state to ``on_publish``. In lockstep mode the same holds with
-time scaled by the real-time factor, or, with factor 0, the thread runs as fast
-as it can, one publish period per iteration. Pause and fault freeze k; on
+publish boundary (a multiple of ``publish_stride`` steps), then integrates up to
+the step due at that moment, handing the state at each boundary it crosses to
+``on_publish`` (so a late wake-up delays one state but leaves sim time no more
+behind wall time than the batch takes). In lockstep mode the thread advances by
+whole publish periods with time scaled by the real-time factor, or, with factor
+0, as fast as it can, one publish period per iteration. Pause and fault freeze k; on
 resume or reset the pacing origin moves to the current wall time (time keeps
 moving forward: k continues, it is never set back).
 
@@ -411,14 +413,16 @@ class Engine:
             return self.integ.k
         return self._origin_k + -((self._origin_mono - t_mono) // self.dt_ns)
 
-    def _publish(self, fresh: bool) -> None:
-        y = self.integ.y.tolist()
-        f = self.integ.f.tolist()
+    def _snapshot(self) -> tuple:
+        """(k, y, f, u) of the current step: what a state message is made of."""
+        return (self.integ.k, self.integ.y.tolist(), self.integ.f.tolist(), self.u_held)
+
+    def _publish(self, fresh: bool, snap: tuple | None = None) -> None:
+        k, y, f, u = self._snapshot() if snap is None else snap
         if not all(map(math.isfinite, f)):
             f = [y[1], math.nan, math.nan, math.nan, math.nan]
-        s = stresses(y, self.u_held, self._P).tolist()
-        k = self.integ.k
-        out = StateOut(k, self.epoch_ns + k * self.dt_ns, tuple(y), tuple(f), self.u_held,
+        s = stresses(y, u, self._P).tolist()
+        out = StateOut(k, self.epoch_ns + k * self.dt_ns, tuple(y), tuple(f), u,
                        tuple(s), fresh)
         try:
             self.on_publish(out)
@@ -426,7 +430,7 @@ class Engine:
             self._log(f"state publish failed: {exc!r}")
         self.published += 1
         if self.dispatcher.wants_samples:
-            self.dispatcher.emit(Sample(k, k * self.dt_ns * 1e-9, self.u_held, out.y, out.dydt,
+            self.dispatcher.emit(Sample(k, k * self.dt_ns * 1e-9, u, out.y, out.dydt,
                                         out.stresses_Pa, out.stamp_ns))
 
     def _set_fault(self, reason: str) -> None:
@@ -478,9 +482,13 @@ class Engine:
                 self._frozen_wait()
                 continue
             target = self._due(now)
-            target -= target % self.stride   # wake and integrate at publish boundaries only
+            if self.lockstep:
+                target -= target % self.stride   # lockstep advances by whole publish periods
+            # in real time, catch up to the step due now (publishing at each boundary on the
+            # way), so a late wake-up delays one state but never leaves sim time behind
             k = integ.k
-            if target <= k:
+            if target < (k // self.stride + 1) * self.stride:
+                # the next boundary is not due yet: never chase single steps between them
                 self._sleep_until_boundary()
                 continue
             cap = k + max(self.stride, int(_MAX_BATCH_S * 1e9 // self.dt_ns))
@@ -488,6 +496,7 @@ class Engine:
             target = min(target, cap)
             changes = self._take_commands(target)
             ci = 0
+            to_publish = []
             while integ.k < target:
                 k = integ.k
                 # apply every change due at this boundary (the last one of a step wins)
@@ -514,11 +523,15 @@ class Engine:
                             self.u_held = v
                             self.u_since_step = integ.k
                             self.dispatcher.emit(AppliedInput(integ.k, v, cause))
-                    self._publish(fresh=True)
+                    to_publish.append(self._snapshot())
+            # sim time has caught up: the lag is measured here, and the states of the
+            # boundaries crossed go out right after (their stamps are those of their steps)
+            after = time.monotonic_ns()
+            for snap in to_publish:
+                self._publish(fresh=True, snap=snap)
             # changes mapped beyond a fault are dropped with the run; monitors per iteration
             mg, me = integ.min_gent_denominator, integ.max_error_estimate
             integ.monitor_reset()
-            after = time.monotonic_ns()
             with self._lock:
                 self.iterations += 1
                 self.min_gent_period = min(self.min_gent_period, mg)
