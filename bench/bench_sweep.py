@@ -26,7 +26,6 @@ import math
 import sys
 import time
 
-import numpy as np
 
 
 def naive_wall(params, f, horizon_s, span_s, offset, amplitude, full):

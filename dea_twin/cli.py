@@ -51,9 +51,13 @@ class Progress:
             self.stream.flush()
 
 
-def _fail(prog: str, message: str, code: int = EXIT_USAGE) -> int:
+def fail(prog: str, message: str, code: int = EXIT_USAGE) -> int:
+    """Print ``PROG: error: MESSAGE`` on stderr and return the exit status (for every subcommand)."""
     print(f"{prog}: error: {message}", file=sys.stderr)
     return code
+
+
+_fail = fail
 
 
 def _add_param_args(p: argparse.ArgumentParser) -> None:

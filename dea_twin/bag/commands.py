@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import json
-import sys
 
 __all__ = ["add_commands"]
 
@@ -10,9 +9,7 @@ EXIT_USAGE = 2
 EXIT_MISMATCH = 1
 
 
-def _fail(prog: str, message: str, code: int = EXIT_USAGE) -> int:
-    print(f"{prog}: error: {message}", file=sys.stderr)
-    return code
+from ..cli import fail as _fail  # noqa: E402  (one error convention for every command)
 
 
 def _cmd_info(args) -> int:

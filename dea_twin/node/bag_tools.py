@@ -18,9 +18,7 @@ import time
 __all__ = ["add_commands"]
 
 
-def _fail(prog: str, message: str, code: int = 2) -> int:
-    print(f"{prog}: error: {message}", file=sys.stderr)
-    return code
+from ..cli import fail as _fail  # noqa: E402  (one error convention for every command)
 
 
 def _ros(extra: list[str]) -> list[str]:

@@ -12,9 +12,7 @@ import sys
 __all__ = ["add_commands"]
 
 
-def _fail(prog: str, message: str, code: int = 2) -> int:
-    print(f"{prog}: error: {message}", file=sys.stderr)
-    return code
+from ..cli import fail as _fail  # noqa: E402  (one error convention for every command)
 
 
 def _cmd_node(args) -> int:
