@@ -153,6 +153,8 @@ def measure(params, dt_s: float, n_numba: int, n_python: int, sim_ivp_s: float, 
     if c_lib is not None:
         variants["c_O3"] = []
     nb = FixedStepDP5(params, dt_s, backend="numba" if numba_available() else "python")
+    # the C loop is the plain fixed-step method: compare its bits with an unrefined run
+    nb_plain = FixedStepDP5(params, dt_s, backend=nb.backend, refine_factor=1)
     nb.advance_waveform(w, 10)  # compile / load the cache outside the timings
     py = FixedStepDP5(params, dt_s, backend="python")
     A, B, C, E = DORMAND_PRINCE.arrays()
@@ -180,7 +182,9 @@ def measure(params, dt_s: float, n_numba: int, n_python: int, sim_ivp_s: float, 
             c_lib.run_sine(_ptr(state), 0, n_numba, dt_s, _ptr(P), _ptr(A), _ptr(B), _ptr(C),
                            _ptr(E), _ptr(w.wp), _ptr(mon))
             variants["c_O3"].append((time.perf_counter() - t) / n_numba)
-            identical = bool(np.array_equal(state[:5], nb.y))
+            nb_plain.reset(k0=0)
+            nb_plain.advance_waveform(w, n_numba)
+            identical = bool(np.array_equal(state[:5], nb_plain.y))
     base = variants["numba"]
     out = {"dt_s": dt_s, "repeats": repeats, "numba_available": numba_available(),
            "solve_ivp_steps_per_sim_s": int(sol.t.size / sim_ivp_s), "variants": {}}
@@ -214,5 +218,6 @@ def main(args) -> int:
           "per simulated second; its µs/step is wall time per simulated dt)")
     if "c_O3" in res["variants"]:
         print(f"numba / C -O3: {1 / res['variants']['c_O3']['ratio_to_numba']:.2f}x;  C result "
-              f"bit-identical to numba: {res['c_bit_identical_to_numba']}")
+              f"bit-identical to numba (both without sub-step refinement): "
+              f"{res['c_bit_identical_to_numba']}")
     return 0

@@ -43,6 +43,10 @@ STATUS_MESSAGES = {
 
 _PURE_MODULE = None
 
+#: Sub-steps for a step whose embedded error estimate exceeds REFINE_TOL (see FixedStepDP5).
+REFINE_FACTOR = 8
+REFINE_TOL = 1e-7
+
 
 def pure_kernel():
     """The kernel module loaded as plain Python (same source, no numba)."""
@@ -112,11 +116,28 @@ class FixedStepDP5:
         Must be FSAL; Dormand–Prince by default.
     backend : {"auto", "numba", "python"}
         ``auto`` uses numba when it is importable.
+    refine_factor : int
+        A step whose embedded error estimate exceeds `refine_tol` is taken again as
+        this many equal sub-steps (1: a plain fixed-step method). Outputs stay on the
+        grid t = k·dt and the result is still deterministic: the decision depends
+        only on the state and the input.
+    refine_tol : float
+        Threshold on the per-step estimate (see :attr:`max_error_estimate`).
+
+    Notes
+    -----
+    Why refine at all: right after a jump of the input the fast Kelvin–Voigt mode
+    (about −1.5e4 1/s on ``vhb4910``, h·μ ≈ −1.5 at dt = 1e-4 s) is excited, and a
+    full explicit step, though stable, resolves it poorly: the first steps after a
+    3 kV jump carry up to 5e-6 in λ. Eight sub-steps on those few steps bring it
+    below 1e-9; elsewhere the estimate stays far below the threshold and nothing
+    changes.
     """
 
     def __init__(self, params: Params, dt_s: float, *, y0: Sequence[float] | None = None,
                  k0: int = 0, tableau: ButcherTableau = DORMAND_PRINCE,
-                 backend: str = "auto") -> None:
+                 backend: str = "auto", refine_factor: int = REFINE_FACTOR,
+                 refine_tol: float = REFINE_TOL) -> None:
         if not (isinstance(dt_s, (int, float)) and math.isfinite(dt_s) and dt_s > 0):
             raise ValueError(f"`dt_s` must be positive and finite, got {dt_s!r}")
         if not tableau.fsal:
@@ -126,6 +147,12 @@ class FixedStepDP5:
         if backend == "numba" and not _compiled.NUMBA:
             raise ValueError("`backend='numba'` requested but numba is not available; "
                              "install numba or use backend='python'")
+        if not (isinstance(refine_factor, int) and refine_factor >= 1):
+            raise ValueError(f"`refine_factor` must be an integer >= 1, got {refine_factor!r}")
+        if not (math.isfinite(refine_tol) and refine_tol > 0):
+            raise ValueError(f"`refine_tol` must be positive and finite, got {refine_tol!r}")
+        self.refine_factor = int(refine_factor)
+        self.refine_tol = float(refine_tol)
         self.params = params
         self.dt_s = float(dt_s)
         self.tableau = tableau
@@ -137,11 +164,11 @@ class FixedStepDP5:
         if self.backend == "python":
             self._arr = dict(P=P.tolist(), A=A.tolist(), B=B.tolist(), C=C.tolist(), E=E.tolist())
             self._K = [0.0] * (self._NS * 5)
-            self._Y = [0.0] * 10
+            self._Y = [0.0] * 15
         else:
             self._arr = dict(P=P, A=A, B=B, C=C, E=E)
             self._K = np.zeros(self._NS * 5)
-            self._Y = np.zeros(10)
+            self._Y = np.zeros(15)
         self._y_init = (initial_state(params) if y0 is None
                         else np.array(y0, dtype=np.float64).reshape(N_STATES))
         if not np.all(np.isfinite(self._y_init)):
@@ -220,7 +247,8 @@ class FixedStepDP5:
             errl = err.tolist()
             done, status, n_out = self._mod.run(
                 state, k0, n, self.dt_s, a["P"], a["A"], a["B"], a["C"], a["E"], self._NS,
-                code, wp, tt, tu, nT, u_steps, stride, out_y, out_u, mon, errl, self._K, self._Y)
+                code, wp, tt, tu, nT, u_steps, stride, out_y, out_u, mon, errl,
+                self.refine_factor, self.refine_tol, self._K, self._Y)
             self._state[:] = state
             self._mon[:] = mon
             if store_err:
@@ -229,7 +257,7 @@ class FixedStepDP5:
             done, status, n_out = self._mod.run(
                 self._state, k0, n, self.dt_s, a["P"], a["A"], a["B"], a["C"], a["E"], self._NS,
                 code, wp, tt, tu, nT, u_steps, stride, out_y, out_u, self._mon, err,
-                self._K, self._Y)
+                self.refine_factor, self.refine_tol, self._K, self._Y)
         self.k = k0 + int(done)
         failure = None
         if status != _compiled.OK:

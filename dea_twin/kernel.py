@@ -192,7 +192,7 @@ def wave_eval(code, WP, TT, TU, nT, piece, t):
 
 @_jit
 def run(state, k0, n, dt, P, A, B, C, E, NS, code, WP, TT, TU, nT, u_steps,
-        stride, out_y, out_u, mon, err_steps, K, Y):
+        stride, out_y, out_u, mon, err_steps, refine_factor, refine_tol, K, Y):
     """Advance `n` fixed steps from step index `k0`, in place.
 
     Parameters
@@ -220,7 +220,12 @@ def run(state, k0, n, dt, P, A, B, C, E, NS, code, WP, TT, TU, nT, u_steps,
         Monitors, updated: [max local error estimate, min Gent denominator].
     err_steps : array
         Per-step local error estimates when its length is at least `n`.
-    K, Y : scratch of length NS*5 and 10.
+    refine_factor, refine_tol : int, float
+        A step whose embedded error estimate exceeds `refine_tol` is taken again as
+        `refine_factor` equal sub-steps (1: never). This happens right after a jump of
+        the input, where the fast Kelvin–Voigt mode is excited and a full step
+        resolves it poorly; the outputs stay on the grid t = k·dt.
+    K, Y : scratch of length NS*5 and 15.
 
     Returns
     -------
@@ -275,92 +280,134 @@ def run(state, k0, n, dt, P, A, B, C, E, NS, code, WP, TT, TU, nT, u_steps,
             K[3] = f3
             K[4] = f4
             uf = u1
-        us = u1
-        bad = False
-        for s in range(1, NS):
-            for j in range(5):
-                acc = 0.0
-                for r in range(s):
-                    acc += A[s * NS + r] * K[r * 5 + j]
-                Y[j] = acc
-            if code >= 0:
-                c = C[s]
-                if c == 1.0:
-                    ts = t1
-                elif c == 0.0:
-                    ts = tk
-                else:
-                    ts = tk + c * dt
-                if ts == t_memo and piece == p_memo:
-                    us = u_memo
-                else:
-                    us = wave_eval(code, WP, TT, TU, nT, piece, ts)
-                    t_memo = ts
-                    p_memo = piece
-                    u_memo = us
-            g0, g1, g2, g3, g4, dmin = rhs5(y0 + dt * Y[0], y1 + dt * Y[1], y2 + dt * Y[2],
-                                            y3 + dt * Y[3], y4 + dt * Y[4], us, P)
-            if not (dmin > 0.0):
-                bad = True
-                status = GENT_LOCK
-                break
-            if dmin < mon[1]:
-                mon[1] = dmin
-            b = s * 5
-            K[b] = g0
-            K[b + 1] = g1
-            K[b + 2] = g2
-            K[b + 3] = g3
-            K[b + 4] = g4
+        # keep stage 1 of this step, in case the step is taken again in sub-steps
+        Y[10] = K[0]
+        Y[11] = K[1]
+        Y[12] = K[2]
+        Y[13] = K[3]
+        Y[14] = K[4]
+        nsub = 1
+        while True:
+            h = dt / nsub
+            z0 = y0
+            z1 = y1
+            z2 = y2
+            z3 = y3
+            z4 = y4
+            us = u1
+            est = 0.0
+            bad = False
+            for j in range(nsub):
+                ts0 = tk + j * h
+                for s in range(1, NS):
+                    for c5 in range(5):
+                        acc = 0.0
+                        for r in range(s):
+                            acc += A[s * NS + r] * K[r * 5 + c5]
+                        Y[c5] = acc
+                    if code >= 0:
+                        c = C[s]
+                        if c == 1.0:
+                            ts = t1 if j == nsub - 1 else tk + (j + 1) * h
+                        elif c == 0.0:
+                            ts = ts0
+                        else:
+                            ts = ts0 + c * h
+                        if ts == t_memo and piece == p_memo:
+                            us = u_memo
+                        else:
+                            us = wave_eval(code, WP, TT, TU, nT, piece, ts)
+                            t_memo = ts
+                            p_memo = piece
+                            u_memo = us
+                    g0, g1, g2, g3, g4, dmin = rhs5(z0 + h * Y[0], z1 + h * Y[1], z2 + h * Y[2],
+                                                    z3 + h * Y[3], z4 + h * Y[4], us, P)
+                    if not (dmin > 0.0):
+                        bad = True
+                        status = GENT_LOCK
+                        break
+                    if dmin < mon[1]:
+                        mon[1] = dmin
+                    b = s * 5
+                    K[b] = g0
+                    K[b + 1] = g1
+                    K[b + 2] = g2
+                    K[b + 3] = g3
+                    K[b + 4] = g4
+                if bad:
+                    break
+                # 5th-order solution and embedded error estimate
+                for c5 in range(5):
+                    acc = 0.0
+                    err = 0.0
+                    for r in range(NS):
+                        acc += B[r] * K[r * 5 + c5]
+                        err += E[r] * K[r * 5 + c5]
+                    Y[c5] = acc
+                    Y[5 + c5] = h * err
+                n0 = z0 + h * Y[0]
+                n1 = z1 + h * Y[1]
+                n2 = z2 + h * Y[2]
+                n3 = z3 + h * Y[3]
+                n4 = z4 + h * Y[4]
+                e0 = Y[5]
+                e1 = Y[6]
+                e2 = Y[7]
+                e3 = Y[8]
+                e4 = Y[9]
+                total = n0 + n1 + n2 + n3 + n4 + e0 + e1 + e2 + e3 + e4
+                if not (total - total == 0.0):
+                    bad = True
+                    status = NON_FINITE
+                    break
+                if not (n0 > 0.0 and n2 > 0.0 and n3 > 0.0 and n4 > 0.0):
+                    bad = True
+                    status = NON_PHYSICAL
+                    break
+                est = max(est, abs(e0) / max(1.0, abs(n0)))
+                est = max(est, abs(e1) / max(1.0, abs(n1)))
+                est = max(est, abs(e2) / max(1.0, abs(n2)))
+                est = max(est, abs(e3) / max(1.0, abs(n3)))
+                est = max(est, abs(e4) / max(1.0, abs(n4)))
+                z0 = n0
+                z1 = n1
+                z2 = n2
+                z3 = n3
+                z4 = n4
+                # the last stage was evaluated at the new state (FSAL): the next stage 1
+                b = last * 5
+                K[0] = K[b]
+                K[1] = K[b + 1]
+                K[2] = K[b + 2]
+                K[3] = K[b + 3]
+                K[4] = K[b + 4]
+            if nsub == 1 and refine_factor > 1 and (bad or est > refine_tol):
+                # take the step again in sub-steps, from the same start and stage 1
+                status = OK
+                nsub = refine_factor
+                K[0] = Y[10]
+                K[1] = Y[11]
+                K[2] = Y[12]
+                K[3] = Y[13]
+                K[4] = Y[14]
+                continue
+            break
         if bad:
+            K[0] = Y[10]
+            K[1] = Y[11]
+            K[2] = Y[12]
+            K[3] = Y[13]
+            K[4] = Y[14]
             break
-        # 5th-order solution and embedded error estimate
-        for j in range(5):
-            acc = 0.0
-            err = 0.0
-            for r in range(NS):
-                acc += B[r] * K[r * 5 + j]
-                err += E[r] * K[r * 5 + j]
-            Y[j] = acc
-            Y[5 + j] = dt * err
-        n0 = y0 + dt * Y[0]
-        n1 = y1 + dt * Y[1]
-        n2 = y2 + dt * Y[2]
-        n3 = y3 + dt * Y[3]
-        n4 = y4 + dt * Y[4]
-        e0 = Y[5]
-        e1 = Y[6]
-        e2 = Y[7]
-        e3 = Y[8]
-        e4 = Y[9]
-        total = n0 + n1 + n2 + n3 + n4 + e0 + e1 + e2 + e3 + e4
-        if not (total - total == 0.0):
-            status = NON_FINITE
-            break
-        if not (n0 > 0.0 and n2 > 0.0 and n3 > 0.0 and n4 > 0.0):
-            status = NON_PHYSICAL
-            break
-        est = abs(e0) / max(1.0, abs(n0))
-        est = max(est, abs(e1) / max(1.0, abs(n1)))
-        est = max(est, abs(e2) / max(1.0, abs(n2)))
-        est = max(est, abs(e3) / max(1.0, abs(n3)))
-        est = max(est, abs(e4) / max(1.0, abs(n4)))
         if est > mon[0]:
             mon[0] = est
         if store_err:
             err_steps[i] = est
-        y0 = n0
-        y1 = n1
-        y2 = n2
-        y3 = n3
-        y4 = n4
-        # the last stage was evaluated at the new state (FSAL): it is the next stage 1
-        b = last * 5
-        K[0] = K[b]
-        K[1] = K[b + 1]
-        K[2] = K[b + 2]
-        K[3] = K[b + 3]
-        K[4] = K[b + 4]
+        y0 = z0
+        y1 = z1
+        y2 = z2
+        y3 = z3
+        y4 = z4
         uf = us
         done += 1
         if stride > 0 and (k + 1) % stride == 0:

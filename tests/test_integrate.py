@@ -172,7 +172,8 @@ def test_bound_is_where_the_method_goes_unstable(vhb):
     below = FixedStepDP5(vhb.params, 0.995 * b)
     below.advance_waveform(w, int(2.0 / below.dt_s))
     assert abs(below.y[1]) < 1.0  # settled
-    above = FixedStepDP5(vhb.params, 1.01 * b)
+    # the bound is a property of the plain method (refinement would rescue the step)
+    above = FixedStepDP5(vhb.params, 1.01 * b, refine_factor=1)
     above.advance_waveform(w, int(2.0 / above.dt_s))
     assert above.failure is not None or abs(above.y[1]) > 10.0
 
@@ -218,3 +219,29 @@ def test_reference_held_accepts_sample_times_rounded_past_the_end(vhb):
     ref = reference_held(vhb.params, dt, u, t, k0=k0)
     assert np.all(np.isfinite(ref))
     assert np.abs(ref[-1] - ig.y).max() < 1e-6
+
+
+def test_steps_after_a_jump_are_refined_to_full_accuracy(vhb):
+    w = parse_waveform(STEP_3K)
+    t = np.arange(501) * 1e-4   # every step of the first 50 ms, where the fast mode rings
+    ref = reference_waveform(vhb.params, w, t, rtol=1e-12, atol=1e-14)
+
+    def run(**kw):
+        ig = FixedStepDP5(vhb.params, 1e-4, **kw)
+        r = ig.advance_waveform(w, 500, stride=1, store_err=True)
+        return np.vstack([ig._y_init, r.samples_y]), r.err_steps
+
+    y, err = run()
+    assert np.abs(y - ref)[:, 0].max() < 1e-9
+    assert np.abs(y - ref)[:, 1].max() < 1e-5
+    # the plain method at the same dt: stable, but the first steps miss the fast mode
+    y_plain, err_plain = run(refine_factor=1)
+    assert np.abs(y_plain - ref)[:, 0].max() > 1e-6
+    assert err_plain[0] > 1e-7 >= err_plain[-1]   # only the first steps are refined
+
+
+def test_refinement_arguments_checked(vhb):
+    with pytest.raises(ValueError, match="`refine_factor` must be an integer >= 1"):
+        FixedStepDP5(vhb.params, 1e-4, refine_factor=0)
+    with pytest.raises(ValueError, match="`refine_tol` must be positive"):
+        FixedStepDP5(vhb.params, 1e-4, refine_tol=float("nan"))

@@ -66,8 +66,9 @@ def test_simulate_bad_input_is_a_clear_error(args, match):
 def test_simulate_lock_is_exit_3(tmp_path):
     f = tmp_path / "p.toml"
     f.write_text('base = "vhb4910"\n')
-    r = _run("simulate", "--params", str(f), "--waveform", "constant:value=30000",
-             "--duration", "0.01", "--dt", "1e-5", "--sample-period", "1e-3",
+    # 35 kV at a dt just inside the guard: even the refined sub-steps jump the lock
+    r = _run("simulate", "--params", str(f), "--waveform", "constant:value=35000",
+             "--duration", "0.0099", "--dt", "3e-5", "--sample-period", "3e-4",
              "--out", str(tmp_path / "x.csv"))
     assert r.returncode == 3, r.stderr
     assert "Gent lock" in r.stderr
