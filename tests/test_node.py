@@ -8,6 +8,7 @@ reply) with a timeout, never a fixed sleep.
 """
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 import signal
@@ -170,33 +171,44 @@ def _step(m: JointState, epoch_ns: int) -> int:
     return (ns - epoch_ns) // DT_NS
 
 
-@pytest.fixture(scope="module")
-def ros(tmp_path_factory):
+@contextlib.contextmanager
+def twin_graph(instances: dict):
+    """One twin process per namespace (``{ns: (param, ...)}``) and a client for each, here.
+
+    Yields ``(processes, clients)`` keyed by namespace; kills what is left and shuts the
+    client context down on exit.
+    """
     os.environ["ROS_DOMAIN_ID"] = str(DOMAIN)
     os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
-    bad = str(tmp_path_factory.mktemp("node") / "bad_params.toml")
-    with open(bad, "w") as fh:
-        fh.write("base = 'vhb4910'\n[params\nmu_alpha_Pa = = 3\n")   # not TOML
-    p1 = _start("/t1")
-    p2 = _start("/t2", f"params_file:={bad}")
+    procs = {ns: _start(ns, *params) for ns, params in instances.items()}
     ctx = rclpy.Context()
     rclpy.init(context=ctx, domain_id=DOMAIN)
     ex = SingleThreadedExecutor(context=ctx)
-    c1, c2 = Client("/t1", ctx), Client("/t2", ctx)
-    ex.add_node(c1.node)
-    ex.add_node(c2.node)
+    clients = {ns: Client(ns, ctx) for ns in instances}
+    for c in clients.values():
+        ex.add_node(c.node)
     th = threading.Thread(target=ex.spin, daemon=True)
     th.start()
     try:
-        yield {"p1": p1, "p2": p2, "c1": c1, "c2": c2, "bad": bad}
+        yield procs, clients
     finally:
-        for p in (p1, p2):
+        for p in procs.values():
             if p.poll() is None:
                 p.kill()
                 p.wait(5)
         ex.shutdown(timeout_sec=1.0)
         th.join(2.0)
         rclpy.try_shutdown(context=ctx)
+
+
+@pytest.fixture(scope="module")
+def ros(tmp_path_factory):
+    bad = str(tmp_path_factory.mktemp("node") / "bad_params.toml")
+    with open(bad, "w") as fh:
+        fh.write("base = 'vhb4910'\n[params\nmu_alpha_Pa = = 3\n")   # not TOML
+    with twin_graph({"/t1": (), "/t2": (f"params_file:={bad}",)}) as (procs, clients):
+        yield {"p1": procs["/t1"], "p2": procs["/t2"], "c1": clients["/t1"],
+               "c2": clients["/t2"], "bad": bad}
 
 
 def _epoch(c: Client) -> int:

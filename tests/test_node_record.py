@@ -6,48 +6,30 @@ it must say so in /diagnostics and keep serving.
 """
 from __future__ import annotations
 
+import os
 import signal
-import threading
 
 import pytest
 
-rclpy = pytest.importorskip("rclpy", reason="rclpy (ROS 2 Jazzy wheels) is not importable")
+pytest.importorskip("rclpy", reason="rclpy (ROS 2 Jazzy wheels) is not importable")
 
-from rclpy.executors import SingleThreadedExecutor  # noqa: E402
-
-from test_node import DOMAIN, Client, _start  # noqa: E402
+from test_node import twin_graph  # noqa: E402
 
 
 @pytest.fixture(scope="module")
 def nodes(tmp_path_factory):
-    import os
-    os.environ["ROS_DOMAIN_ID"] = str(DOMAIN)
-    os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
     tmp = tmp_path_factory.mktemp("rec")
     bag, rrd = tmp / "r1.mcap", tmp / "r1.rrd"
-    env_display = os.environ.pop("DISPLAY", None)  # /r2 must find no display
-    p1 = _start("/r1", f"record_path:={bag}", f"rerun_save:={rrd}")
-    p2 = _start("/r2", f"record_path:={tmp / 'missing' / 'dir' / 'r2.mcap'}", "rerun_spawn:=true")
-    ctx = rclpy.Context()
-    rclpy.init(context=ctx, domain_id=DOMAIN)
-    ex = SingleThreadedExecutor(context=ctx)
-    c1, c2 = Client("/r1", ctx), Client("/r2", ctx)
-    ex.add_node(c1.node)
-    ex.add_node(c2.node)
-    th = threading.Thread(target=ex.spin, daemon=True)
-    th.start()
+    display = os.environ.pop("DISPLAY", None)  # /r2 must find no display
     try:
-        yield {"p1": p1, "p2": p2, "c1": c1, "c2": c2, "bag": bag, "rrd": rrd}
+        with twin_graph({"/r1": (f"record_path:={bag}", f"rerun_save:={rrd}"),
+                         "/r2": (f"record_path:={tmp / 'missing' / 'dir' / 'r2.mcap'}",
+                                 "rerun_spawn:=true")}) as (procs, clients):
+            yield {"p1": procs["/r1"], "p2": procs["/r2"], "c1": clients["/r1"],
+                   "c2": clients["/r2"], "bag": bag, "rrd": rrd}
     finally:
-        for p in (p1, p2):
-            if p.poll() is None:
-                p.kill()
-                p.wait(5)
-        ex.shutdown(timeout_sec=1.0)
-        th.join(2.0)
-        rclpy.try_shutdown(context=ctx)
-        if env_display is not None:
-            os.environ["DISPLAY"] = env_display
+        if display is not None:
+            os.environ["DISPLAY"] = display
 
 
 def test_unwritable_bag_and_missing_viewer_are_reported_and_the_node_keeps_serving(nodes):
