@@ -57,8 +57,6 @@ def fail(prog: str, message: str, code: int = EXIT_USAGE) -> int:
     return code
 
 
-_fail = fail
-
 
 def _add_param_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--preset", default=None,
@@ -89,7 +87,7 @@ def _cmd_simulate(args) -> int:
         finally:
             bar.close()
     except ValueError as exc:
-        return _fail(prog, str(exc))
+        return fail(prog, str(exc))
     try:
         if args.out in (None, "-"):
             write_csv(traj, sys.stdout)
@@ -99,7 +97,7 @@ def _cmd_simulate(args) -> int:
             write_csv(traj, args.out)
             dest = args.out
     except OSError as exc:
-        return _fail(prog, f"cannot write `--out` {args.out!r}: {exc.strerror}")
+        return fail(prog, f"cannot write `--out` {args.out!r}: {exc.strerror}")
     sim_s = float(traj.t_s[-1]) if traj.t_s.size else 0.0
     lam = traj.y[:, 0]
     rtf = sim_s / traj.wall_s if traj.wall_s > 0 else math.inf
@@ -112,7 +110,7 @@ def _cmd_simulate(args) -> int:
           f"lambda in [{lam.min():.6f}, {lam.max():.6f}]; {traj.t_s.size} rows -> {dest}",
           file=sys.stderr)
     if traj.failure is not None:
-        return _fail(prog, str(traj.failure), EXIT_MODEL_FAILURE)
+        return fail(prog, str(traj.failure), EXIT_MODEL_FAILURE)
     return 0
 
 
@@ -142,7 +140,7 @@ def _cmd_params(args) -> int:
     try:
         rp = _resolve(args)
     except ValueError as exc:
-        return _fail("dea-twin params", str(exc))
+        return fail("dea-twin params", str(exc))
     info = rp.as_dict()
     b = stability_bound(rp.params, args.u_max)
     info["stability"] = {"u_max_V": args.u_max, "dt_max_s": b.dt_max_s,

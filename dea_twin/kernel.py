@@ -281,11 +281,8 @@ def run(state, k0, n, dt, P, A, B, C, E, NS, code, WP, TT, TU, nT, u_steps,
             K[4] = f4
             uf = u1
         # keep stage 1 of this step, in case the step is taken again in sub-steps
-        Y[10] = K[0]
-        Y[11] = K[1]
-        Y[12] = K[2]
-        Y[13] = K[3]
-        Y[14] = K[4]
+        for c5 in range(5):
+            Y[10 + c5] = K[c5]
         nsub = 1
         while True:
             h = dt / nsub
@@ -385,19 +382,14 @@ def run(state, k0, n, dt, P, A, B, C, E, NS, code, WP, TT, TU, nT, u_steps,
                 # take the step again in sub-steps, from the same start and stage 1
                 status = OK
                 nsub = refine_factor
-                K[0] = Y[10]
-                K[1] = Y[11]
-                K[2] = Y[12]
-                K[3] = Y[13]
-                K[4] = Y[14]
-                continue
-            break
+            else:
+                break
+            for c5 in range(5):
+                K[c5] = Y[10 + c5]
         if bad:
-            K[0] = Y[10]
-            K[1] = Y[11]
-            K[2] = Y[12]
-            K[3] = Y[13]
-            K[4] = Y[14]
+            # the step is not taken: keep f = dy/dt at the unchanged start
+            for c5 in range(5):
+                K[c5] = Y[10 + c5]
             break
         if est > mon[0]:
             mon[0] = est

@@ -471,8 +471,7 @@ def relaxed_equilibrium(u: float, params: Params | np.ndarray, *, frozen_xi: flo
     def first_root_above(lam_start: float, v: float) -> float:
         # resid > 0 below the stable root and < 0 above it; scan right, then bisect
         a = lam_start
-        fa = resid(a, v)
-        if fa <= 0.0:
+        if resid(a, v) <= 0.0:
             return a
         step = 1e-4 * a
         while True:
@@ -482,7 +481,7 @@ def relaxed_equilibrium(u: float, params: Params | np.ndarray, *, frozen_xi: flo
                 return brentq(resid, a, b, args=(v,), xtol=1e-14, rtol=1e-15, maxiter=200)
             if b >= hi_cap:
                 return float("nan")
-            a, fa = b, fb
+            a = b
             step *= 1.5
 
     hi_cap = lam_lock * (1.0 - 1e-12)
