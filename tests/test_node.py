@@ -226,10 +226,10 @@ def test_voltage_step_matches_the_reference(ros):
     assert r.success, r.message
     k0 = int(r.message.split("step ")[1].split(":")[0])
     c.wait(lambda: any(a[0] == k0 and a[2] == 3 for a in c.applied), "the reset record")
-    c.pub.publish(Float64(data=3000.0))
-    c.wait(lambda: any(a[1] == 3000.0 and a[2] == 1 and a[0] >= k0 for a in c.applied),
-           "the applied 3000 V record")
-    ks = next(a[0] for a in c.applied if a[1] == 3000.0 and a[2] == 1 and a[0] >= k0)
+    # republished until applied: under load the first sample can go out before the node's
+    # best-effort reader has matched this writer, and one lost sample must not fail the test
+    ks = c.send_until_applied(3000.0)[0]
+    assert ks >= k0
     m = c.state_after(ks + 2000, epoch)
     k = _step(m, epoch)
     u = np.zeros(k - k0)
