@@ -66,20 +66,14 @@ def _cmd_record(args) -> int:
     parent = os.path.dirname(os.path.abspath(out))
     if not os.path.isdir(parent):
         return _fail(prog, f"`-o` {out!r}: the folder {parent} does not exist")
-    import signal
-    import threading
-
     import rclpy
-    import rclpy.signals
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
     from ..bag.recorder import TopicRecorder
+    from .session import start_ros
 
-    stop = threading.Event()
-    old = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
-    rclpy.init(args=["dea-twin-record", *_ros(args.ros_args)],
-               signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
+    stop, finish = start_ros(["dea-twin-record", *_ros(args.ros_args)])
     node = None
     rec = None
     try:
@@ -145,10 +139,8 @@ def _cmd_record(args) -> int:
     finally:
         if node is not None:
             node.destroy_node()
-        rclpy.try_shutdown()
         status = rec.close() if rec is not None else None
-        for s, h in old.items():
-            signal.signal(s, h)
+        finish()
     if status is not None and status.level == 2:
         return _fail(prog, status.message, 1)
     print(f"{prog}: wrote {status.written} messages to {out}", file=sys.stderr)
@@ -189,17 +181,12 @@ def _cmd_play(args) -> int:
                   key=lambda m: m[0])
     if not msgs:
         return _fail(prog, f"no messages on {topic} in {args.bag}")
-    import signal
-    import threading
-
     import rclpy
-    import rclpy.signals
     from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-    stop = threading.Event()
-    old = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
-    rclpy.init(args=["dea-twin-play", *_ros(args.ros_args)],
-               signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
+    from .session import start_ros
+
+    stop, finish = start_ros(["dea-twin-play", *_ros(args.ros_args)])
     node = None
     sent = 0
     try:
@@ -244,9 +231,7 @@ def _cmd_play(args) -> int:
     finally:
         if node is not None:
             node.destroy_node()
-        rclpy.try_shutdown()
-        for s, h in old.items():
-            signal.signal(s, h)
+        finish()
     return 0
 
 

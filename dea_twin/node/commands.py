@@ -40,17 +40,9 @@ def _cmd_drive(args) -> int:
         msg = _positive(prog, name, v)
         if msg:
             return _fail(prog, msg)
-    import signal
-    import threading
-
-    import rclpy
-    import rclpy.signals
-
     from .driver import WaveformDriver
-    stop = threading.Event()
-    old = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
-    rclpy.init(args=["dea-twin-drive", *_ros_argv(args)],
-               signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
+    from .session import start_ros
+    stop, finish = start_ros(["dea-twin-drive", *_ros_argv(args)])
     node = None
     try:
         node = WaveformDriver(wave, rate_hz=args.rate, reliability=args.reliability)
@@ -64,9 +56,7 @@ def _cmd_drive(args) -> int:
     finally:
         if node is not None:
             node.destroy_node()
-        rclpy.try_shutdown()
-        for s, h in old.items():
-            signal.signal(s, h)
+        finish()
 
 
 def _cmd_demo(args) -> int:
