@@ -24,13 +24,13 @@ from dea_twin.bag.writer import McapBagFile
 from dea_twin.cli import main
 
 TYPES = [C.COMMAND_TYPE, C.STATE_TYPE, C.DIAGNOSTICS_TYPE, C.APPLIED_TYPE, C.CLOCK_TYPE]
-EXPECTED_DEPS = {
+EXPECTED_DEPS = {  # rosbag2's names and order (see tests/test_bag_schemas.py for the exact texts)
     C.COMMAND_TYPE: [],
-    C.STATE_TYPE: ["std_msgs/msg/Header", "builtin_interfaces/msg/Time"],
-    C.DIAGNOSTICS_TYPE: ["std_msgs/msg/Header", "builtin_interfaces/msg/Time",
-                         "diagnostic_msgs/msg/DiagnosticStatus", "diagnostic_msgs/msg/KeyValue"],
-    C.APPLIED_TYPE: ["std_msgs/msg/MultiArrayLayout", "std_msgs/msg/MultiArrayDimension"],
-    C.CLOCK_TYPE: ["builtin_interfaces/msg/Time"],
+    C.STATE_TYPE: ["std_msgs/Header", "builtin_interfaces/Time"],
+    C.DIAGNOSTICS_TYPE: ["diagnostic_msgs/DiagnosticStatus", "diagnostic_msgs/KeyValue",
+                         "std_msgs/Header", "builtin_interfaces/Time"],
+    C.APPLIED_TYPE: ["std_msgs/MultiArrayLayout", "std_msgs/MultiArrayDimension"],
+    C.CLOCK_TYPE: ["builtin_interfaces/Time"],
 }
 COMMANDS = [(0, 0.0), (50, 2000.0), (700, 3000.0), (700, 3500.0), (1100, 1234.5678)]
 ENV = {**os.environ, "PYTHONUNBUFFERED": "1"}
@@ -62,10 +62,13 @@ def _blocks(text):
 def test_schema_text_is_the_wheel_files(type_name):
     text = msgdefs.schema_text(type_name)
     head, deps = _blocks(text)
-    assert head == msgdefs.msg_file(type_name).read_text().rstrip("\n") + "\n"
+    # each block is the wheel file as it is; a newline precedes every separator
+    blank = "\n" if deps else ""
+    assert head == msgdefs.msg_file(type_name).read_text() + blank
     assert [d for d, _ in deps] == EXPECTED_DEPS[type_name]
-    for dep, body in deps:
-        assert body == msgdefs.msg_file(dep).read_text().rstrip("\n") + "\n"
+    for i, (dep, body) in enumerate(deps):
+        blank = "\n" if i + 1 < len(deps) else ""
+        assert body == msgdefs.msg_file(dep).read_text() + blank
     wheel_json = json.loads(msgdefs.msg_file(type_name, ".json").read_text())
     assert msgdefs.type_hash(type_name) == wheel_json["type_hashes"][0]["hash_string"]
     assert msgdefs.type_hash(type_name).startswith("RIHS01_")

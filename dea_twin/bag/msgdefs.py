@@ -1,8 +1,15 @@
 """ROS 2 message definitions for MCAP schemas, read from the files the ROS wheels ship.
 
-A ``ros2msg`` schema is the top-level ``.msg`` text followed by every type it
-depends on, each after a separator line of 80 ``=`` and ``MSG: pkg/msg/Type``
-(the layout of rosbag2's ``rosbag2_storage_mcap`` and the MCAP ros2 profile).
+A ``ros2msg`` schema is what rosbag2 Jazzy's recorder stores for a type (its
+``LocalMessageDefinitionSource``, used by ``rosbag2_storage_mcap``), byte for
+byte: the installed ``.msg`` file of the type as it is (comments kept), then,
+for each complex field type not yet written, a newline, a line of 80 ``=``, a
+line ``MSG: <name>`` and that type's file, recursively (depth first). The
+dependency names are those spelled in the fields (``std_msgs/Header``,
+``builtin_interfaces/Time``; a bare ``KeyValue`` becomes
+``diagnostic_msgs/KeyValue``), taken per file in sorted order. Readers such as
+Foxglove's ``@foxglove/rosmsg`` resolve a field type by exactly that name.
+
 The RIHS01 type hash comes from the ``.json`` type description the wheel ships
 beside each ``.msg``. Nothing here imports rclpy: the share directories are found
 through the wheels' installed-file lists, with ``<prefix>/share`` as a fallback.
@@ -75,55 +82,61 @@ def msg_file(type_name: str, suffix: str = ".msg") -> Path:
     return path
 
 
+# The field-type pattern of rosbag2's definition source: the first word of a line
+# (after blanks), an optional array suffix, then blanks. Comment lines never match.
+_FIELD_RE = re.compile(r"(?:^|\n)\s*([a-zA-Z0-9_/]+)(?:\[[^\]]*\])?\s+", re.ASCII)
+
+# rosbag2's list (it has no wstring; no recorded type uses one)
+_ROSBAG2_PRIMITIVES = frozenset(PRIMITIVES - {"wstring"})
+
+
 def _field_types(text: str, package: str) -> list[str]:
-    """Complex field types referenced by a .msg text, as 'pkg/msg/Type', in order."""
-    out = []
-    for raw in text.splitlines():
-        line = raw.split("#", 1)[0].strip()
-        if not line:
+    """Complex field types of a .msg text, named as rosbag2 names them, sorted, unique."""
+    out = set()
+    for m in _FIELD_RE.finditer(text):
+        t = m.group(1)
+        if t in _ROSBAG2_PRIMITIVES:
             continue
-        tokens = line.split()
-        if len(tokens) < 2 or "=" in tokens[1] or (len(tokens) > 2 and tokens[2].startswith("=")):
-            continue  # not a field, or a constant (NAME=VALUE)
-        base = re.sub(r"\[.*\]$", "", tokens[0])
-        base = re.sub(r"<=\d+$", "", base)
-        if base in PRIMITIVES:
-            continue
-        if "/" in base:
-            pkg, name = _split(base)
-        elif base == "Header":
-            pkg, name = "std_msgs", "Header"
-        else:
-            pkg, name = package, base
-        out.append(f"{pkg}/msg/{name}")
-    return out
+        out.add(t if "/" in t else f"{package}/{t}")
+    return sorted(out)
+
+
+def _file_text(type_name: str) -> tuple[str, str]:
+    """(package, exact .msg text) of `type_name` ('pkg/Type' or 'pkg/msg/Type')."""
+    pkg, _ = _split(type_name)
+    return pkg, msg_file(type_name).read_text(encoding="utf-8")
 
 
 def dependencies(type_name: str) -> list[str]:
-    """All complex types `type_name` depends on, depth-first in order of first use."""
-    pkg, name = _split(type_name)
-    seen: list[str] = []
+    """The dependency names written after `type_name`'s text, in schema order."""
+    return [name for name, _ in _walk(type_name)]
 
-    def visit(t: str) -> None:
-        p, _ = _split(t)
-        for dep in _field_types(msg_file(t).read_text(encoding="utf-8"), p):
+
+def _walk(type_name: str) -> list[tuple[str, str]]:
+    seen: set[str] = set()
+    out: list[tuple[str, str]] = []
+
+    def visit(t: str, depth: int) -> None:
+        if depth <= 0:
+            raise MessageDefinitionError(f"definition of {type_name} nests too deeply")
+        pkg, text = _file_text(t)
+        for dep in _field_types(text, pkg):
             if dep not in seen:
-                seen.append(dep)
-                visit(dep)
+                seen.add(dep)
+                out.append((dep, _file_text(dep)[1]))
+                visit(dep, depth - 1)
 
-    visit(f"{pkg}/msg/{name}")
-    return seen
+    visit(type_name, 50)
+    return out
 
 
 @functools.lru_cache(maxsize=None)
 def schema_text(type_name: str) -> str:
-    """The ``ros2msg`` schema text of `type_name` with its dependencies, as rosbag2 writes it."""
+    """The ``ros2msg`` schema text of `type_name`, byte-identical to rosbag2 Jazzy's."""
     pkg, name = _split(type_name)
-    full = f"{pkg}/msg/{name}"
-    parts = [msg_file(full).read_text(encoding="utf-8").rstrip("\n") + "\n"]
-    for dep in dependencies(full):
-        body = msg_file(dep).read_text(encoding="utf-8").rstrip("\n") + "\n"
-        parts.append(f"{SEPARATOR}\nMSG: {dep}\n{body}")
+    parts = [_file_text(f"{pkg}/msg/{name}")[1]]
+    for dep, text in _walk(f"{pkg}/msg/{name}"):
+        parts.append(f"\n{SEPARATOR}\nMSG: {dep}\n{text}")
     return "".join(parts)
 
 
