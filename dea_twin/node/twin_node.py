@@ -26,6 +26,7 @@ from rcl_interfaces.msg import (FloatingPointRange, ParameterDescriptor,
 from rclpy.clock import Clock, ClockType
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
+from rclpy.parameter import Parameter
 from rclpy.qos import (DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy)
 from rclpy.serialization import deserialize_message, serialize_message
 from rosgraph_msgs.msg import Clock as ClockMsg
@@ -35,8 +36,10 @@ from std_srvs.srv import SetBool, Trigger
 
 from .. import __version__
 from ..config import resolve
-from ..integrate import FixedStepDP5, StepSizeError, check_dt
+from ..integrate import FixedStepDP5, StepSizeError, check_dt, default_dt
 from ..model import ParameterError
+from ..runtime import parameters as node_params
+from ..runtime.parameters import PARAMETERS
 from .engine import Engine, StateOut
 from .sinks import (AppliedInput, CommandRecord, DiagnosticsRecord, PublishedMessage, RunEvent,
                     RunInfo, Sink, SinkDispatcher)
@@ -52,7 +55,7 @@ OK, WARN, ERROR, STALE = (DiagnosticStatus.OK, DiagnosticStatus.WARN, Diagnostic
 _LEVEL_INT = {OK: 0, WARN: 1, ERROR: 2, STALE: 3}
 
 # Parameters that define the model: changeable only while the node is unconfigured.
-_CONFIGURE_TIME = ("preset", "params_file", "dt", "initial_stretch")
+_CONFIGURE_TIME = tuple(p.name for p in PARAMETERS if p.applies == "configure")
 
 
 def _stamp(ns: int) -> TimeMsg:
@@ -165,69 +168,33 @@ class DeaTwinNode(LifecycleNode):
 
     # -- parameters --------------------------------------------------------------
     def _declare_parameters(self) -> None:
-        def fr(lo, hi):
-            return [FloatingPointRange(from_value=float(lo), to_value=float(hi), step=0.0)]
+        """Declare every parameter of :data:`~dea_twin.runtime.parameters.PARAMETERS`.
 
-        def d(desc, *, ro=False, rng=None):
-            kw = {"description": desc, "read_only": ro}
-            if rng is not None:
-                kw["floating_point_range"] = rng
-            return ParameterDescriptor(**kw)
+        Values given at start (``--ros-args -p NAME:=VALUE``) are checked first: an
+        integer for a double is taken as that double, anything else that does not fit
+        raises :class:`~dea_twin.runtime.parameters.ParameterValueError` (one line).
+        """
+        overrides = self._parameter_overrides
+        for spec in PARAMETERS:
+            if spec.name in overrides:
+                value = node_params.coerce(spec.name, overrides[spec.name].value)
+                node_params.check(spec.name, value)
+                overrides[spec.name] = Parameter(spec.name, value=value)
+            kw = {"description": spec.full_description(), "read_only": spec.read_only}
+            if spec.kind == "double" and spec.low is not None:
+                kw["floating_point_range"] = [FloatingPointRange(
+                    from_value=spec.low, to_value=spec.high, step=0.0)]
+            self.declare_parameter(spec.name, spec.default, ParameterDescriptor(**kw))
+        self.add_pre_set_parameters_callback(self._coerce_parameters)
 
-        cfg = " Configure-time: changeable only while the node is unconfigured."
-        self.declare_parameter("preset", "vhb4910", d("Parameter preset (see `dea-twin presets`)." + cfg))
-        self.declare_parameter("params_file", "", d("TOML/YAML parameter file on top of `preset` "
-                                                   "('' = none)." + cfg))
-        self.declare_parameter("dt", 0.0, d("Fixed step (s), a whole number of nanoseconds; 0 = the "
-                                           "preset's recommended step. Must be within the explicit "
-                                           "stability bound for 0..voltage_limit." + cfg,
-                                           rng=fr(0.0, 0.01)))
-        self.declare_parameter("initial_stretch", 0.0, d("Pre-stretch λ0 (-): initial stretch and the "
-                                                        "U = 0 equilibrium (dead load re-derived); 0 = "
-                                                        "from the preset." + cfg, rng=fr(0.0, 20.0)))
-        self.declare_parameter("publish_rate", 500.0, d("State publish rate (Hz); the period is rounded "
-                                                       "to a whole number of steps.",
-                                                       rng=fr(0.1, 100000.0)))
-        self.declare_parameter("command_timeout", 0.0, d("A command older than this (s) falls back to "
-                                                        "0 V and is reported; 0 disables.",
-                                                        rng=fr(0.0, 3600.0)))
-        self.declare_parameter("voltage_limit", 5000.0, d("|U| above this (V) is clamped and counted; "
-                                                         "dt is checked against the stability bound up "
-                                                         "to this voltage.", rng=fr(1.0, 100000.0)))
-        self.declare_parameter("allow_negative", False, d("Accept negative voltages (the model depends "
-                                                         "on U² only); false: refuse and count them."))
-        self.declare_parameter("gent_margin", 0.02, d("Fault when a Gent denominator falls below this "
-                                                     "(1 unloaded, 0 locked).", rng=fr(0.0, 0.99)))
-        self.declare_parameter("real_time_factor", 1.0, d("Lockstep pace: N× real time; 0 = as fast as "
-                                                         "possible. Ignored in real-time mode.",
-                                                         rng=fr(0.0, 1e6)))
-        self.declare_parameter("lockstep", False, d("Run decoupled from wall time at `real_time_factor`, "
-                                                   "stamping with sim time.", ro=True))
-        self.declare_parameter("publish_clock", False, d("Publish /clock with the sim time and stamp "
-                                                        "with it (the node is the time source).",
-                                                        ro=True))
-        self.declare_parameter("cmd_reliability", "best_effort", d("QoS reliability of the voltage_cmd "
-                                                                  "subscription: best_effort|reliable.",
-                                                                  ro=True))
-        self.declare_parameter("state_reliability", "best_effort", d("QoS reliability of the state "
-                                                                    "publisher: best_effort|reliable.",
-                                                                    ro=True))
-        self.declare_parameter("diagnostics_period", 1.0, d("Period of /diagnostics (s).", ro=True,
-                                                           rng=fr(0.05, 60.0)))
-        self.declare_parameter("autostart", True, d("Configure and activate on start.", ro=True))
-        self.declare_parameter("hardware_id", "", d("DiagnosticStatus.hardware_id ('' = node name).",
-                                                   ro=True))
-        self.declare_parameter("frame_id", "", d("header.frame_id of the state messages.", ro=True))
-        self.declare_parameter("record_path", "", d("Record the run to this MCAP bag (voltage_cmd, "
-                                                   "state, /diagnostics, applied inputs, metadata); "
-                                                   "'' = no recording.", ro=True))
-        self.declare_parameter("rerun_save", "", d("Stream the live Rerun views into this .rrd file; "
-                                                  "'' = off.", ro=True))
-        self.declare_parameter("rerun_serve", False, d("Serve the live Rerun views over gRPC (and the "
-                                                      "web viewer) on loopback.", ro=True))
-        self.declare_parameter("rerun_spawn", False, d("Spawn a local Rerun viewer (needs a display; "
-                                                      "reported once and ignored without one).",
-                                                      ro=True))
+    @staticmethod
+    def _coerce_parameters(params: list) -> list:
+        # `ros2 param set /dea_twin publish_rate 250` sends an INTEGER: take it as 250.0
+        out = []
+        for p in params:
+            v = node_params.coerce(p.name, p.value)
+            out.append(p if v is p.value else Parameter(p.name, value=v))
+        return out
 
     def _p(self, name):
         return self.get_parameter(name).value
@@ -251,7 +218,13 @@ class DeaTwinNode(LifecycleNode):
         return bags, viewers
 
     def _dt_from(self, dt_param: float, rp) -> tuple[float, int]:
-        dt_s = float(dt_param) if dt_param > 0 else float(rp.recommended_dt_s)
+        if dt_param > 0:
+            dt_s = float(dt_param)
+        else:
+            choice = default_dt(rp.params, rp.recommended_dt_s, self._p("voltage_limit"))
+            dt_s = choice.dt_s
+            if choice.note:
+                self.get_logger().warning(f"`dt` = 0: {choice.note}")
         dt_ns = round(dt_s * 1e9)
         if dt_ns <= 0 or abs(dt_ns - dt_s * 1e9) > 1e-6:
             raise ValueError(f"`dt` = {dt_s!r} s is not a whole number of nanoseconds; "
@@ -321,7 +294,11 @@ class DeaTwinNode(LifecycleNode):
             state_rel = _reliability("state_reliability", self._p("state_reliability"))
         except (ValueError, ParameterError, StepSizeError) as exc:
             self.config_error = str(exc)
-            self.get_logger().error(f"configuration failed: {exc}")
+            self.get_logger().error(
+                f"configuration failed: {exc}. The node stays UNCONFIGURED and keeps serving its "
+                "parameters, lifecycle services and /diagnostics: fix the parameter (e.g. "
+                "`ros2 param set`), then request the lifecycle transitions configure and "
+                "activate, or stop it and start again with corrected --ros-args")
             return TransitionCallbackReturn.FAILURE
         self.config_error = None
         self.resolved = rp
@@ -638,7 +615,12 @@ class DeaTwinNode(LifecycleNode):
 def run_node(argv: Sequence[str] | None = None, *, sinks: Sequence[Sink] = ()) -> int:
     """Run the twin node until Ctrl-C / SIGTERM; returns the exit status (0 on a clean stop)."""
     args = list(sys.argv if argv is None else argv)
-    rclpy.init(args=args, signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
+    try:
+        rclpy.init(args=args, signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
+    except Exception as exc:  # malformed --ros-args: rcl says why
+        print(f"dea-twin node: error: cannot start ROS with these arguments: "
+              f"{str(exc).splitlines()[0] if str(exc) else type(exc).__name__}", file=sys.stderr)
+        return 2
     stop = threading.Event()
     node = None
     executor = None
@@ -649,7 +631,11 @@ def run_node(argv: Sequence[str] | None = None, *, sinks: Sequence[Sink] = ()) -
 
     old = {s: signal.signal(s, _on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
-        node = DeaTwinNode(sinks=sinks)
+        try:
+            node = DeaTwinNode(sinks=sinks)
+        except node_params.ParameterValueError as exc:
+            print(f"dea-twin node: error: {exc}", file=sys.stderr)
+            return 2
         executor = _make_executor()
         executor.add_node(node)
         if node.get_parameter("autostart").value:

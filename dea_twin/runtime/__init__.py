@@ -1,0 +1,5 @@
+"""The twin's ROS-free runtime: what the node runs, without rclpy.
+
+* :mod:`dea_twin.runtime.parameters` — the node's parameters as one table, with
+  the pure rules (type coercion, ranges) that the node applies.
+"""

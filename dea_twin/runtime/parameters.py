@@ -1,0 +1,163 @@
+"""The twin node's parameters as one table: name, default, range, read-only flag, when it applies.
+
+ROS-free. The node (:mod:`dea_twin.node.twin_node`) declares one ROS parameter
+per :class:`ParamSpec` (descriptor, range and read-only flag from the table),
+and every rule that depends only on the table lives here as a pure function
+that tests call without ROS: :func:`coerce` (an integer given for a double
+parameter is taken as that double, the way ROS users type ``-p rate:=500``),
+:func:`check` (type and range, one line naming the parameter and the remedy).
+
+``applies`` says when a change takes effect:
+
+* ``configure`` — read when the node is configured; changeable only while it is
+  unconfigured (deactivate and clean up first);
+* ``live`` — changeable at any time, applied by the running twin at once;
+* ``start`` — read once when the node is constructed (read-only).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+__all__ = ["ParamSpec", "PARAMETERS", "BY_NAME", "coerce", "check", "ParameterValueError"]
+
+
+class ParameterValueError(ValueError):
+    """A parameter value has the wrong type or is out of range; the message says which and why."""
+
+
+@dataclass(frozen=True)
+class ParamSpec:
+    """One node parameter.
+
+    Attributes
+    ----------
+    name : str
+    default : bool, float, str or tuple of str
+        Also fixes the type (a tuple is a string array).
+    description : str
+        What it does, with its unit.
+    applies : {"configure", "live", "start"}
+    low, high : float, optional
+        Inclusive range of a double parameter.
+    """
+
+    name: str
+    default: Any
+    description: str
+    applies: str = "start"
+    low: float | None = None
+    high: float | None = None
+
+    def __post_init__(self) -> None:
+        if self.applies not in ("configure", "live", "start"):
+            raise ValueError(f"`applies` of {self.name!r} must be configure, live or start")
+
+    @property
+    def kind(self) -> str:
+        """``bool``, ``double``, ``string`` or ``string_array``."""
+        d = self.default
+        if isinstance(d, bool):
+            return "bool"
+        if isinstance(d, float):
+            return "double"
+        if isinstance(d, tuple):
+            return "string_array"
+        return "string"
+
+    @property
+    def read_only(self) -> bool:
+        return self.applies == "start"
+
+    def full_description(self) -> str:
+        tail = {"configure": " Configure-time: changeable only while the node is unconfigured.",
+                "live": "", "start": " Read-only: set it at start (--ros-args -p NAME:=VALUE)."}
+        return self.description + tail[self.applies]
+
+
+_CFG, _LIVE = "configure", "live"
+
+#: Every parameter of the twin node, in declaration order.
+PARAMETERS: tuple[ParamSpec, ...] = (
+    ParamSpec("preset", "vhb4910", "Parameter preset (see `dea-twin presets`).", _CFG),
+    ParamSpec("params_file", "", "TOML/YAML parameter file on top of `preset` ('' = none).", _CFG),
+    ParamSpec("dt", 0.0, "Fixed step (s), a whole number of nanoseconds; 0 = the preset's "
+              "recommended step (or, when a params file makes that step unstable, a step "
+              "below the stability bound). Must be within the explicit stability bound for "
+              "0..voltage_limit.", _CFG, 0.0, 0.01),
+    ParamSpec("initial_stretch", 0.0, "Pre-stretch λ0 (-): initial stretch and the U = 0 "
+              "equilibrium (dead load re-derived); 0 = from the preset.", _CFG, 0.0, 20.0),
+    ParamSpec("publish_rate", 500.0, "State publish rate (Hz); the period is rounded to a whole "
+              "number of steps.", _LIVE, 0.1, 100000.0),
+    ParamSpec("command_timeout", 0.0, "A command older than this (s) falls back to 0 V and is "
+              "reported; 0 disables.", _LIVE, 0.0, 3600.0),
+    ParamSpec("voltage_limit", 5000.0, "|U| above this (V) is clamped and counted; dt is checked "
+              "against the stability bound up to this voltage.", _LIVE, 1.0, 100000.0),
+    ParamSpec("allow_negative", False, "Accept negative voltages (the model depends on U² "
+              "only); false: refuse and count them.", _LIVE),
+    ParamSpec("gent_margin", 0.02, "Fault when a Gent denominator falls below this (1 unloaded, "
+              "0 locked).", _LIVE, 0.0, 0.99),
+    ParamSpec("real_time_factor", 1.0, "Lockstep pace: N× real time; 0 = as fast as possible. "
+              "Ignored in real-time mode.", _LIVE, 0.0, 1e6),
+    ParamSpec("lockstep", False, "Run decoupled from wall time at `real_time_factor`, stamping "
+              "with sim time."),
+    ParamSpec("publish_clock", False, "Publish /clock with the sim time and stamp with it (the "
+              "node is the time source)."),
+    ParamSpec("cmd_reliability", "best_effort", "QoS reliability of the voltage_cmd "
+              "subscription: best_effort|reliable."),
+    ParamSpec("state_reliability", "best_effort", "QoS reliability of the state publisher: "
+              "best_effort|reliable."),
+    ParamSpec("diagnostics_period", 1.0, "Period of /diagnostics (s).", "start", 0.05, 60.0),
+    ParamSpec("autostart", True, "Configure and activate on start."),
+    ParamSpec("hardware_id", "", "DiagnosticStatus.hardware_id ('' = node name)."),
+    ParamSpec("frame_id", "", "header.frame_id of the state messages."),
+    ParamSpec("record_path", "", "Record the run to this MCAP bag (voltage_cmd, state, "
+              "/diagnostics, applied inputs, metadata); '' = no recording."),
+    ParamSpec("rerun_save", "", "Stream the live Rerun views into this .rrd file; '' = off."),
+    ParamSpec("rerun_serve", False, "Serve the live Rerun views over gRPC (and the web viewer) "
+              "on loopback."),
+    ParamSpec("rerun_spawn", False, "Spawn a local Rerun viewer (needs a display; reported once "
+              "and ignored without one)."),
+)
+
+BY_NAME: dict[str, ParamSpec] = {p.name: p for p in PARAMETERS}
+
+_CHOICES = {"cmd_reliability": ("best_effort", "reliable"),
+            "state_reliability": ("best_effort", "reliable")}
+
+
+def coerce(name: str, value: Any) -> Any:
+    """The value a parameter takes from `value`: an integer for a double becomes that double.
+
+    Values of another type are returned unchanged (:func:`check` refuses them).
+    """
+    spec = BY_NAME.get(name)
+    if (spec is not None and spec.kind == "double" and isinstance(value, int)
+            and not isinstance(value, bool)):
+        return float(value)
+    return value
+
+
+def check(name: str, value: Any) -> None:
+    """Raise :class:`ParameterValueError` when `value` does not fit parameter `name`."""
+    spec = BY_NAME.get(name)
+    if spec is None:
+        return
+    kind = spec.kind
+    ok = {"bool": isinstance(value, bool),
+          "double": isinstance(value, float),
+          "string": isinstance(value, str),
+          "string_array": isinstance(value, (list, tuple))
+          and all(isinstance(v, str) for v in value)}[kind]
+    if not ok:
+        raise ParameterValueError(f"`{name}` must be a {kind.replace('_', ' ')}, got {value!r}")
+    if kind == "double":
+        if not math.isfinite(value):
+            raise ParameterValueError(f"`{name}` must be finite, got {value!r}")
+        if (spec.low is not None and value < spec.low) or (spec.high is not None and value > spec.high):
+            raise ParameterValueError(f"`{name}` = {value:g} is out of range; use a value in "
+                                      f"[{spec.low:g}, {spec.high:g}]")
+    if name in _CHOICES and value not in _CHOICES[name]:
+        raise ParameterValueError(f"`{name}` must be one of {', '.join(_CHOICES[name])}, "
+                                  f"got {value!r}")
