@@ -72,6 +72,7 @@ def _resolve(args):
 
 # --- simulate ----------------------------------------------------------------------
 def _cmd_simulate(args) -> int:
+    from .integrate import default_dt
     from .signals import parse_waveform
     from .simulate import simulate, write_csv
 
@@ -79,7 +80,19 @@ def _cmd_simulate(args) -> int:
     try:
         rp = _resolve(args)
         wave = parse_waveform(args.waveform)
-        dt = rp.recommended_dt_s if args.dt is None else args.dt
+        if args.dt is None:
+            choice = default_dt(rp.params, rp.recommended_dt_s, wave.max_abs_V)
+            dt = choice.dt_s
+            if choice.note:
+                print(f"{prog}: note: {choice.note}", file=sys.stderr)
+        else:
+            dt = args.dt
+        u_min = wave.bounds()[0]
+        if u_min < 0:
+            print(f"{prog}: warning: the waveform goes down to {u_min:g} V; the model depends on "
+                  "U² only, so a negative voltage stretches the membrane like a positive one "
+                  "(the node refuses negative commands unless allow_negative is set; add an "
+                  "offset to keep U >= 0)", file=sys.stderr)
         bar = Progress("simulate")
         try:
             traj = simulate(rp.params, wave, args.duration, dt, args.sample_period,
@@ -136,21 +149,26 @@ def _add_simulate(sub) -> None:
 
 # --- params / presets --------------------------------------------------------------
 def _cmd_params(args) -> int:
-    from .integrate import stability_bound
+    from .integrate import default_dt
     try:
         rp = _resolve(args)
     except ValueError as exc:
         return fail("dea-twin params", str(exc))
     info = rp.as_dict()
-    b = stability_bound(rp.params, args.u_max)
+    choice = default_dt(rp.params, rp.recommended_dt_s, args.u_max)
+    b = choice.bound
     info["stability"] = {"u_max_V": args.u_max, "dt_max_s": b.dt_max_s,
-                         "limiting_eigenvalue_per_s": [b.eigenvalue.real, b.eigenvalue.imag]}
+                         "limiting_eigenvalue_per_s": [b.eigenvalue.real, b.eigenvalue.imag],
+                         "recommended_dt_stable": choice.note is None,
+                         "default_dt_s": choice.dt_s}
     if args.json:
         print(json.dumps(info, indent=2))
         return 0
     print(f"preset: {info['preset'] or '(none)'}   sources: {', '.join(info['sources'])}")
     print(f"recommended dt: {rp.recommended_dt_s:g} s   stability bound (0-{args.u_max:g} V): "
           f"{b.dt_max_s:.4g} s")
+    if choice.note:
+        print(f"WARNING: {choice.note} (simulate, node and demo use it when no dt is given)")
     print("parameters:")
     for k, v in info["params"].items():
         print(f"  {k:24s} {v}")

@@ -33,7 +33,8 @@ from .model import N_STATES, Params, initial_state, jacobian, pack, relaxed_equi
 from .tableau import DORMAND_PRINCE, ButcherTableau
 
 __all__ = ["FixedStepDP5", "StepFailure", "StepSizeError", "StabilityBound", "stability_bound",
-           "check_dt", "pure_kernel", "numba_available", "STATUS_MESSAGES"]
+           "check_dt", "default_dt", "DtChoice", "pure_kernel", "numba_available",
+           "STATUS_MESSAGES"]
 
 STATUS_MESSAGES = {
     _compiled.GENT_LOCK: "the step would cross a Gent lock (a denominator reached 0)",
@@ -411,3 +412,39 @@ def check_dt(params: Params, dt_s: float, u_max_V: float) -> StabilityBound:
             f"{b.eigenvalue.real:.6g}{b.eigenvalue.imag:+.6g}j 1/s at U = {b.voltage_V:g} V); "
             f"use dt <= {b.dt_max_s:.4g} s")
     return b
+
+
+@dataclass(frozen=True)
+class DtChoice:
+    """The step a run uses when none is given, and why."""
+
+    dt_s: float
+    bound: StabilityBound
+    note: str | None      # set when the recommended step was replaced
+
+
+def _round_down_nice(x: float) -> float:
+    """Largest m·10^e ≤ `x` with m in {1, 2, 2.5, 5}, at least 1 ns."""
+    e = math.floor(math.log10(x))
+    for m in (5.0, 2.5, 2.0, 1.0):
+        v = float(f"{m}e{e}")
+        if v <= x:
+            return max(v, 1e-9)
+    return max(float(f"1e{e - 1}"), 1e-9)
+
+
+def default_dt(params: Params, recommended_dt_s: float, u_max_V: float) -> DtChoice:
+    """The recommended step when it is stable for `params` over 0..`u_max_V`, else one below the bound.
+
+    A parameter file on top of a preset can make the preset's recommended step
+    unstable (a stiffer Kelvin–Voigt dashpot, say). Then the step becomes the
+    largest "round" value (1, 2, 2.5 or 5 × 10^e s) at or below 0.9 × the bound,
+    and `note` says so.
+    """
+    b = stability_bound(params, u_max_V)
+    if recommended_dt_s <= b.dt_max_s:
+        return DtChoice(float(recommended_dt_s), b, None)
+    dt = _round_down_nice(0.9 * b.dt_max_s)
+    return DtChoice(dt, b, f"the recommended dt {recommended_dt_s:g} s is beyond the stability "
+                           f"bound {b.dt_max_s:.4g} s of these parameters (0–{b.u_max_V:g} V); "
+                           f"using dt = {dt:g} s")

@@ -84,3 +84,42 @@ def test_params_command_prints_derived(capsys):
     assert main(["params", "--preset", "seed-paper-trends"]) == 0
     text = capsys.readouterr().out
     assert "sigma_Pa" in text and "tau_beta_s" in text and "0.03037" in text
+
+
+def test_params_flags_an_unstable_recommended_dt_and_simulate_follows_the_bound(tmp_path):
+    f = tmp_path / "stiff.toml"
+    f.write_text('base = "vhb4910"\n[params]\neta_alpha_Ns_m = 3\n')
+    r = _run("params", "--params", str(f))
+    assert r.returncode == 0, r.stderr
+    assert "WARNING: the recommended dt 0.0001 s is beyond the stability bound" in r.stdout
+    js = json.loads(_run("params", "--params", str(f), "--json").stdout)["stability"]
+    assert js["recommended_dt_stable"] is False
+    assert js["default_dt_s"] < js["dt_max_s"] < 1e-4
+    out = tmp_path / "s.csv"
+    r = _run("simulate", "--params", str(f), "--duration", "0.2", "--out", str(out))
+    assert r.returncode == 0, r.stderr
+    assert f"using dt = {js['default_dt_s']:g} s" in r.stderr
+    assert f"of dt={js['default_dt_s']:g} s" in r.stderr
+    # the shipped preset is unchanged: no note
+    r = _run("params")
+    assert "WARNING" not in r.stdout
+
+
+def test_default_dt_rounds_below_the_bound(vhb):
+    from dea_twin.integrate import default_dt, stability_bound
+    c = default_dt(vhb.params, 1e-4, 4000.0)
+    assert c.dt_s == 1e-4 and c.note is None
+    stiff = vhb.params.replace(eta_alpha_Ns_m=3.0)
+    c = default_dt(stiff, 1e-4, 4000.0)
+    b = stability_bound(stiff, 4000.0).dt_max_s
+    assert c.dt_s <= 0.9 * b and c.dt_s > 0.3 * b and c.note
+    assert round(c.dt_s * 1e9) == c.dt_s * 1e9   # a whole number of nanoseconds
+
+
+def test_simulate_warns_when_the_waveform_goes_negative(tmp_path):
+    r = _run("simulate", "--waveform", "triangle:amplitude=1000,freq=1", "--duration", "0.1",
+             "--out", str(tmp_path / "t.csv"))
+    assert r.returncode == 0, r.stderr
+    assert "warning: the waveform goes down to -1000 V" in r.stderr
+    r = _run("simulate", "--duration", "0.1", "--out", str(tmp_path / "u.csv"))
+    assert "warning" not in r.stderr
