@@ -159,6 +159,7 @@ def test_record_then_play(ros_node, tmp_path):
         if p.poll() is None:
             p.kill()
             p.wait()
+    assert any(f"wrote {n} messages" in ln for ln in lines), "".join(lines)
     res = scan(out, keep_all=True)
     assert res.complete
     ch = res.topic(topic)
@@ -179,6 +180,26 @@ def test_record_then_play(ros_node, tmp_path):
     _wait(lambda: len(got) == n, 10, "the replayed messages")
     assert got == values
     assert time.monotonic() - t0 >= (times[-1] - times[0]) * 1e-9 / 2 * 0.9
+
+    # with a namespace and no --to, the recorded topic's name moves into that namespace
+    moved: list[float] = []
+    ros_node.create_subscription(Float64, "/bagtest2/voltage_cmd", lambda m: moved.append(m.data),
+                                 QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE))
+    r = subprocess.run(CLI + ["play", str(out), "--topic", topic, "--rate", "4",
+                              "--ros-args", "-r", "__ns:=/bagtest2"],
+                       env=ENV, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    assert "on /bagtest2/voltage_cmd" in r.stderr
+    _wait(lambda: len(moved) == n, 10, "the messages played into /bagtest2")
+    assert moved == values
+
+
+def test_play_topic_rule():
+    from dea_twin.node.bag_tools import _play_topic
+    assert _play_topic("/dea1/voltage_cmd", None, "/") == "/dea1/voltage_cmd"
+    assert _play_topic("/dea1/voltage_cmd", None, "/dea2") == "voltage_cmd"
+    assert _play_topic("/dea1/voltage_cmd", "cmd", "/dea2") == "cmd"
+    assert _play_topic("/dea1/voltage_cmd", "/abs/cmd", "/dea2") == "/abs/cmd"
 
 
 def test_record_stops_cleanly_on_sigint(ros_node, tmp_path):

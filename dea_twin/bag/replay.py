@@ -55,6 +55,11 @@ def load_run(path) -> RunData:
     first = scan(path)
     rec = first.metadata_record(C.METADATA_NAME)
     if rec is None:
+        if not first.complete:
+            raise ReplayError(
+                f"{path}: {first.error} before its `dea_twin` metadata record, so there is "
+                f"nothing to replay; "
+                f"`dea-twin bag info {path}` shows what is readable")
         raise ReplayError(f"{path}: no `dea_twin` metadata record; this bag was not written by "
                           "the twin's recorder, so it cannot be replayed")
     try:

@@ -143,11 +143,22 @@ def _cmd_record(args) -> int:
         finish()
     if status is not None and status.level == 2:
         return _fail(prog, status.message, 1)
-    print(f"{prog}: wrote {status.written} messages to {out}", file=sys.stderr)
+    print(f"{prog}: wrote {status.flushed_messages} messages to {out}", file=sys.stderr)
     return 0
 
 
 # --- play -------------------------------------------------------------------------------
+def _play_topic(recorded: str, to: str | None, namespace: str) -> str:
+    """Where ``play`` publishes: `to` if given (relative names resolve in the player's
+    namespace); else, with a namespace (``--ros-args -r __ns:=/dea2``), the recorded
+    topic's last name in that namespace; else the recorded name itself."""
+    if to:
+        return to
+    if namespace and namespace != "/":
+        return recorded.rstrip("/").rsplit("/", 1)[-1]
+    return recorded
+
+
 def _cmd_play(args) -> int:
     prog = "dea-twin play"
     from ..bag import contract as C
@@ -191,7 +202,7 @@ def _cmd_play(args) -> int:
     sent = 0
     try:
         node = rclpy.create_node("dea_twin_player")
-        out_topic = args.to or topic
+        out_topic = _play_topic(topic, args.to, node.get_namespace())
         pub = node.create_publisher(cls, out_topic, QoSProfile(
             history=HistoryPolicy.KEEP_LAST, depth=100, reliability=ReliabilityPolicy.RELIABLE,
             durability=DurabilityPolicy.VOLATILE))
@@ -263,7 +274,9 @@ def add_commands(sub) -> None:
                    help="speed factor (default 1)")
     p.add_argument("--topic", default=None, help="topic in the bag (default: its voltage_cmd)")
     p.add_argument("--to", default=None, metavar="TOPIC",
-                   help="publish on this topic instead (default: the recorded name)")
+                   help="publish on this topic instead; a relative name resolves in the "
+                        "player's namespace (default: the recorded topic's name, moved into "
+                        "the namespace given with --ros-args -r __ns:=/NS, if any)")
     p.add_argument("--wait", type=float, default=10.0, metavar="S",
                    help="seconds to wait for a subscriber (0: do not wait; default 10)")
     p.add_argument("--ros-args", dest="ros_args", nargs=argparse.REMAINDER, default=[],

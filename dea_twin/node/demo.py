@@ -191,6 +191,9 @@ def run_demo(*, duration_s: float = 60.0, waveform_spec: str | None = None,
     wave = parse_waveform(spec)          # WaveformError (a ValueError) for a bad spec
     if not (math.isfinite(duration_s) and duration_s > 0):
         raise ValueError(f"`--duration` must be positive, got {duration_s!r}")
+    # refuse a misspelled preset or a bad parameter file before any folder is made
+    from ..config import resolve
+    resolve(preset, params_file)
     out = default_out_dir() if out_dir is None else Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     ctx = DemoContext(out, spec, duration_s, preset, params_file, namespace)
