@@ -37,7 +37,8 @@ from dea_twin.config import resolve  # noqa: E402
 from dea_twin.model import stresses  # noqa: E402
 from dea_twin.reference import reference_held  # noqa: E402
 
-DOMAIN = 100 + os.getpid() % 100
+# an isolated domain per test session (valid Fast DDS domain ids are 0..232)
+DOMAIN = 101 + os.getpid() % 100
 TIMEOUT = 20.0
 DT_NS = 100_000
 
@@ -156,6 +157,37 @@ class Client:
                     return found()
             assert time.monotonic() < t_end, f"{value} V was never applied"
 
+    def counters(self) -> dict:
+        """The command-input counters of a diagnostics message made after this call."""
+        # the first message may have been built before the call: take the second one
+        self.next_diag(lambda d: "command input" in d, "a command-input diagnostic")
+        d = self.next_diag(lambda d: "command input" in d, "a later command-input diagnostic")
+        return {k: int(v) for k, v in d["command input"][2].items()
+                if k in ("received", "accepted", "clamped", "rejected_nonfinite",
+                         "rejected_negative", "undecodable", "ignored_inactive",
+                         "dropped_overflow")}
+
+    def send_until_counted(self, want: dict) -> dict:
+        """Publish the values of each counter in `want` until the node has counted them all.
+
+        `want` maps a command-input counter to the values that must each raise it by one;
+        a value lost on the way (best effort) is sent again, one that arrived is not.
+        Returns the counters named in `want`.
+        """
+        base = self.counters()
+        t_end = time.monotonic() + 3 * TIMEOUT
+        missing = {k: len(v) for k, v in want.items()}
+        while True:
+            for key, n in missing.items():
+                for v in want[key][len(want[key]) - n:]:
+                    self.pub.publish(Float64(data=v))
+            now = self.counters()
+            got = {k: now[k] - base[k] for k in want}
+            missing = {k: len(want[k]) - got[k] for k in want if got[k] < len(want[k])}
+            if not missing:
+                return got
+            assert time.monotonic() < t_end, f"the node never counted {missing}"
+
     def wait_matched(self):
         t_end = time.monotonic() + TIMEOUT
         while self.pub.get_subscription_count() == 0:
@@ -178,11 +210,18 @@ def twin_graph(instances: dict):
     Yields ``(processes, clients)`` keyed by namespace; kills what is left and shuts the
     client context down on exit.
     """
-    os.environ["ROS_DOMAIN_ID"] = str(DOMAIN)
-    os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
     procs = {ns: _start(ns, *params) for ns, params in instances.items()}
     ctx = rclpy.Context()
-    rclpy.init(context=ctx, domain_id=DOMAIN)
+    saved = {k: os.environ.get(k) for k in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE")}
+    os.environ.update(ROS_DOMAIN_ID=str(DOMAIN), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
+    try:
+        rclpy.init(context=ctx, domain_id=DOMAIN)
+    finally:  # the context has read them; the rest of the session keeps its environment
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
     ex = SingleThreadedExecutor(context=ctx)
     clients = {ns: Client(ns, ctx) for ns in instances}
     for c in clients.values():
@@ -206,7 +245,9 @@ def ros(tmp_path_factory):
     bad = str(tmp_path_factory.mktemp("node") / "bad_params.toml")
     with open(bad, "w") as fh:
         fh.write("base = 'vhb4910'\n[params\nmu_alpha_Pa = = 3\n")   # not TOML
-    with twin_graph({"/t1": (), "/t2": (f"params_file:={bad}",)}) as (procs, clients):
+    # integers for double parameters, as ROS users type them: taken as those doubles
+    with twin_graph({"/t1": ("publish_rate:=500", "real_time_factor:=1"),
+                     "/t2": (f"params_file:={bad}",)}) as (procs, clients):
         yield {"p1": procs["/t1"], "p2": procs["/t2"], "c1": clients["/t1"],
                "c2": clients["/t2"], "bad": bad}
 
@@ -281,8 +322,8 @@ def test_parameter_validation(ros):
     assert not res[0].successful and "faster than one state per step" in res[0].reason
     res = c.set_params(voltage_limit=30000.0)   # beyond the stability bound for dt = 1e-4
     assert not res[0].successful and "use dt <=" in res[0].reason
-    res = c.set_params(publish_rate=250.0)
-    assert res[0].successful
+    res = c.set_params(publish_rate=250)   # an INTEGER for a double parameter
+    assert res[0].successful, res[0].reason
     d = c.next_diag(lambda d: d.get("integrator", (0, "", {}))[2].get("publish_stride") == "40",
                     "publish_stride 40 after publish_rate 250")
     assert d
@@ -308,8 +349,14 @@ def test_bad_inputs_are_rejected_counted_and_the_node_keeps_publishing(ros):
     c = ros["c1"]
     assert c.call("reset", Trigger.Request()).success
     epoch = _epoch(c)
-    for v in (math.nan, math.inf, -math.inf, -100.0, 1e9):
-        c.pub.publish(Float64(data=v))
+    c.wait_matched()
+    # the command topic is best effort: a sample can be lost (above all before the node's
+    # reader has matched this writer), so each kind of bad input is re-sent until the
+    # node's counters show it arrived, and only the missing ones are re-sent
+    want = {"rejected_nonfinite": [math.nan, math.inf, -math.inf], "rejected_negative": [-100.0],
+            "clamped": [1e9]}
+    counts = c.send_until_counted(want)
+    assert counts == {"rejected_nonfinite": 3, "rejected_negative": 1, "clamped": 1}
     c.wait(lambda: any(a[1] == 5000.0 for a in c.applied), "the clamped value applied")
     # a 10 kHz flood for 0.5 s, best effort
     t0 = time.monotonic_ns()
@@ -325,9 +372,12 @@ def test_bad_inputs_are_rejected_counted_and_the_node_keeps_publishing(ros):
                     and int(d["command input"][2]["received"]) >= 100,
                     "diagnostics after the flood")
     v = d["command input"][2]
+    # the flood was valid: the counts of bad inputs are still exactly those above
     assert int(v["rejected_nonfinite"]) == 3
     assert int(v["rejected_negative"]) == 1
     assert int(v["clamped"]) == 1
+    assert (int(v["accepted"]) + 5 + int(v["undecodable"]) + int(v["ignored_inactive"])
+            + int(v["dropped_overflow"])) == int(v["received"])
     # still alive: states keep coming, services answer
     k = _step(c.states[-1], epoch)
     c.state_after(k + 50, epoch)
@@ -385,3 +435,14 @@ def test_clean_shutdown(ros, which, sig):
     out, err = p.communicate(timeout=10)
     assert p.returncode == 0, err
     assert "Traceback" not in err and "terminate called" not in err, err
+
+
+@pytest.mark.parametrize("arg,text", [("publish_rate:=abc", "`publish_rate` must be a double"),
+                                      ("gent_margin:=5", "`gent_margin` = 5 is out of range"),
+                                      ("lockstep:=3", "`lockstep` must be a bool")])
+def test_bad_parameter_at_start_is_one_line_and_exit_2(arg, text):
+    p = subprocess.run([sys.executable, "-m", "dea_twin.node", "--ros-args", "-p", arg],
+                       env=_env(), capture_output=True, text=True, timeout=60)
+    assert p.returncode == 2, p.stderr
+    assert text in p.stderr and "Traceback" not in p.stderr
+    assert len(p.stderr.strip().splitlines()) == 1, p.stderr
