@@ -1,0 +1,414 @@
+"""A bank of N actuators with their own parameters and voltages, on one step counter.
+
+:class:`BankIntegrator` is to :func:`dea_twin.bank.kernel.run_bank` what
+:class:`~dea_twin.integrate.FixedStepDP5` is to the scalar kernel: it owns the
+states (structure of arrays, one column per actuator), the global step counter k
+(time is always k·dt), the per-actuator FSAL derivatives, monitors and failure
+statuses, and it advances in batches of steps with held voltages.
+
+Determinism: each actuator's trajectory is bit-identical to a single-actuator
+``FixedStepDP5(params_i, dt).advance_held(u_i)`` with the same voltages, whatever
+the number of actuators, their order, the split into batches or the backend.
+"""
+from __future__ import annotations
+
+import importlib.util
+import math
+import sys
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+
+from ..integrate import (REFINE_FACTOR, REFINE_TOL, STATUS_MESSAGES, FixedStepDP5, StepFailure)
+from ..model import N_STATES, Params, initial_state, pack
+from ..tableau import DORMAND_PRINCE, ButcherTableau
+from . import kernel as _compiled
+
+__all__ = ["BankIntegrator", "BankResult", "pure_bank_kernel", "FULL_STATE_SIZE"]
+
+#: Length of :meth:`BankIntegrator.get_full_state`: [y (5), f (5), u_f, k], as FixedStepDP5's.
+FULL_STATE_SIZE = 12
+
+_PURE_MODULE = None
+
+
+def pure_bank_kernel():
+    """The bank kernel module loaded as plain Python (same source, no numba)."""
+    global _PURE_MODULE
+    if _PURE_MODULE is None:
+        name = "dea_twin.bank._kernel_pure"
+        spec = importlib.util.spec_from_file_location(name, _compiled.__file__)
+        mod = importlib.util.module_from_spec(spec)
+        sys.modules[name] = mod
+        spec.loader.exec_module(mod)
+        _PURE_MODULE = mod
+    return _PURE_MODULE
+
+
+@dataclass
+class BankResult:
+    """Outcome of one :meth:`BankIntegrator.advance_held` batch.
+
+    Attributes
+    ----------
+    n_steps : int
+        Steps of the global counter advanced (always the `n` asked for).
+    n_done : ndarray of int, shape (N,)
+        Steps each actuator actually took: `n_steps` unless it failed (or was
+        already frozen) in this batch.
+    failures : dict of int to StepFailure
+        The actuators that failed in this batch, by index, with the step not taken.
+    samples_y : ndarray, shape (m, N, 5)
+        State of every actuator after each step whose end index is a multiple of
+        `stride`. A frozen actuator repeats its last valid state; its samples at
+        steps after its failure step are not part of its trajectory.
+    samples_u : ndarray, shape (m, N)
+        The held voltage (V) of the step that ended at each sample.
+    sample_steps : ndarray of int, shape (m,)
+        Global step index k of each sample (state at t = k·dt).
+    """
+
+    n_steps: int
+    n_done: np.ndarray
+    failures: dict
+    samples_y: np.ndarray
+    samples_u: np.ndarray
+    sample_steps: np.ndarray
+
+
+class BankIntegrator:
+    """N actuators stepped together by fixed-step Dormand–Prince with held voltages.
+
+    Parameters
+    ----------
+    params_list : sequence of Params, length N >= 1
+        Each actuator's parameters (heterogeneous allowed).
+    dt_s : float
+        Step (s), shared by all actuators. Not checked against the stability
+        bound; use :func:`dea_twin.integrate.check_dt` per parameter set.
+    y0 : array_like, shape (N, 5), optional
+        Initial states; each actuator's rest state by default.
+    k0 : int
+        Initial global step index (t0 = k0·dt).
+    tableau : ButcherTableau
+        Must be FSAL; Dormand–Prince by default.
+    backend : {"auto", "numba", "python"}
+        ``auto`` uses numba when it is importable; both give identical bits.
+    refine_factor, refine_tol : int, float
+        As in :class:`~dea_twin.integrate.FixedStepDP5`: a step whose embedded
+        estimate exceeds `refine_tol` is redone as `refine_factor` sub-steps, per
+        actuator.
+
+    Notes
+    -----
+    An actuator whose step would cross a Gent lock, give a non-finite state or a
+    non-positive stretch is **frozen** at its last valid state from that step on
+    (its status, step and reason in :attr:`failures`); the others go on. Only
+    :meth:`reset` (of that actuator or of all) or :meth:`set_full_state` revives it.
+
+    Publishing states at given steps: pass ``stride`` to :meth:`advance_held`
+    (samples at every global step index multiple of `stride`, as FixedStepDP5
+    does), or split the batches at the publish boundaries and read :attr:`y`.
+    """
+
+    def __init__(self, params_list: Sequence[Params], dt_s: float, *, y0=None, k0: int = 0,
+                 tableau: ButcherTableau = DORMAND_PRINCE, backend: str = "auto",
+                 refine_factor: int = REFINE_FACTOR, refine_tol: float = REFINE_TOL) -> None:
+        params_list = tuple(params_list)
+        if len(params_list) == 0:
+            raise ValueError("`params_list` must hold at least one Params")
+        for i, p in enumerate(params_list):
+            if not isinstance(p, Params):
+                raise TypeError(f"`params_list[{i}]` must be a Params, got {type(p).__name__}")
+        if not (isinstance(dt_s, (int, float)) and math.isfinite(dt_s) and dt_s > 0):
+            raise ValueError(f"`dt_s` must be positive and finite, got {dt_s!r}")
+        if not tableau.fsal:
+            raise ValueError(f"tableau {tableau.name!r} is not FSAL; this integrator needs FSAL")
+        if backend not in ("auto", "numba", "python"):
+            raise ValueError(f"`backend` must be 'auto', 'numba' or 'python', got {backend!r}")
+        if backend == "numba" and not _compiled.NUMBA:
+            raise ValueError("`backend='numba'` requested but numba is not available; "
+                             "install numba or use backend='python'")
+        if not (isinstance(refine_factor, (int, np.integer)) and not isinstance(refine_factor, bool)
+                and refine_factor >= 1):
+            raise ValueError(f"`refine_factor` must be an integer >= 1, got {refine_factor!r}")
+        if not (isinstance(refine_tol, (int, float)) and math.isfinite(refine_tol) and refine_tol > 0):
+            raise ValueError(f"`refine_tol` must be positive and finite, got {refine_tol!r}")
+        if not isinstance(k0, (int, np.integer)) or isinstance(k0, bool):
+            raise ValueError(f"`k0` must be an integer, got {k0!r}")
+        self.params = params_list
+        self.n_actuators = N = len(params_list)
+        self.dt_s = float(dt_s)
+        self.tableau = tableau
+        self.refine_factor = int(refine_factor)
+        self.refine_tol = float(refine_tol)
+        self.backend = "numba" if (backend != "python" and _compiled.NUMBA) else "python"
+        self._mod = _compiled if self.backend == "numba" else pure_bank_kernel()
+        A, B, C, E = tableau.arrays()
+        self._NS = NS = tableau.n_stages
+        self._A, self._B, self._E = A, B, E
+        self._PT = np.ascontiguousarray(np.stack([pack(p) for p in params_list], axis=1))
+        if y0 is None:
+            self._y_init = np.stack([initial_state(p) for p in params_list], axis=0)
+        else:
+            self._y_init = self._check_states(y0, "y0")
+        # scratch, reused by every call (numba backend)
+        self._K = np.zeros((NS * 5, N))
+        self._Z = np.zeros((5, N))
+        self._S = np.zeros((5, N))
+        self._SE = np.zeros((5, N))
+        self._EST = np.zeros(N)
+        self._BAD = np.zeros(N, dtype=np.int64)
+        self._Yc = np.zeros((5, N))
+        self._Uc = np.zeros(N)
+        self._PTc = np.zeros((_compiled.P_ROWS, N))
+        self._MON1c = np.zeros(N)
+        self._BADc = np.zeros(N, dtype=np.int64)
+        self._R = np.zeros(N, dtype=np.int64)
+        self._Y = np.empty((5, N))
+        self._F = np.zeros((5, N))
+        self._UF = np.full(N, math.nan)
+        self._ST = np.zeros(N, dtype=np.int64)
+        self._FK = np.zeros(N, dtype=np.int64)
+        self._MON0 = np.zeros(N)
+        self._MON1 = np.full(N, math.inf)
+        self.failures: list[StepFailure | None] = [None] * N
+        self.k = int(k0)
+        self.reset(k0=k0)
+
+    def _check_states(self, y, name: str) -> np.ndarray:
+        arr = np.array(y, dtype=np.float64)
+        if arr.shape != (self.n_actuators, N_STATES):
+            raise ValueError(f"`{name}` must have shape ({self.n_actuators}, {N_STATES}), "
+                             f"got {arr.shape}")
+        if not np.all(np.isfinite(arr)):
+            raise ValueError(f"all components of the initial states `{name}` must be finite")
+        return arr
+
+    def _index(self, i) -> int:
+        if not isinstance(i, (int, np.integer)) or isinstance(i, bool):
+            raise TypeError(f"actuator index `i` must be an integer, got {i!r}")
+        if not -self.n_actuators <= i < self.n_actuators:
+            raise IndexError(f"actuator index `i` = {i} is out of range for "
+                             f"{self.n_actuators} actuators")
+        return int(i) % self.n_actuators
+
+    # -- state ------------------------------------------------------------------
+    def reset(self, i: int | None = None, *, k0: int | None = None, y0=None) -> None:
+        """Restore the initial state (or `y0`) of all actuators or of actuator `i`.
+
+        Clears the failure and the monitors of the actuators reset and marks their
+        FSAL derivative unknown (the next step evaluates stage 1).
+
+        Parameters
+        ----------
+        i : int, optional
+            One actuator; all of them when None.
+        k0 : int, optional
+            New global step index (only when resetting all).
+        y0 : array_like, shape (N, 5), or (5,) with `i`; optional
+            New initial state(s), kept for later resets.
+        """
+        if i is None:
+            if y0 is not None:
+                self._y_init = self._check_states(y0, "y0")
+            if k0 is not None:
+                if not isinstance(k0, (int, np.integer)) or isinstance(k0, bool):
+                    raise ValueError(f"`k0` must be an integer, got {k0!r}")
+                self.k = int(k0)
+            lanes = range(self.n_actuators)
+        else:
+            if k0 is not None:
+                raise ValueError("`k0` applies to the whole bank: reset one actuator without it")
+            a = self._index(i)
+            if y0 is not None:
+                row = np.array(y0, dtype=np.float64)
+                if row.shape != (N_STATES,) or not np.all(np.isfinite(row)):
+                    raise ValueError(f"`y0` for one actuator must be {N_STATES} finite values")
+                self._y_init[a] = row
+            lanes = [a]
+        for a in lanes:
+            self._Y[:, a] = self._y_init[a]
+            self._F[:, a] = 0.0
+            self._UF[a] = math.nan
+            self._ST[a] = _compiled.OK
+            self._FK[a] = 0
+            self.failures[a] = None
+        self.monitor_reset(i)
+
+    def monitor_reset(self, i: int | None = None) -> None:
+        """Reset the monitors (max error estimate, min Gent denominator) of all or of `i`."""
+        if i is None:
+            self._MON0[:] = 0.0
+            self._MON1[:] = math.inf
+        else:
+            a = self._index(i)
+            self._MON0[a] = 0.0
+            self._MON1[a] = math.inf
+
+    @property
+    def y(self) -> np.ndarray:
+        """Current states, shape (N, 5) (a copy)."""
+        return self._Y.T.copy()
+
+    @property
+    def f(self) -> np.ndarray:
+        """dy/dt at the current states from the last step (FSAL), shape (N, 5) (a copy)."""
+        return self._F.T.copy()
+
+    @property
+    def u_f(self) -> np.ndarray:
+        """Voltage (V) each row of :attr:`f` was computed with (NaN: unknown), shape (N,)."""
+        return self._UF.copy()
+
+    @property
+    def t_s(self) -> float:
+        """Current time k·dt (s)."""
+        return self.k * self.dt_s
+
+    @property
+    def status(self) -> np.ndarray:
+        """Per-actuator status code, shape (N,): 0 running, else the kernel's failure code."""
+        return self._ST.copy()
+
+    @property
+    def max_error_estimate(self) -> np.ndarray:
+        """Per-actuator largest local error estimate since its monitor reset, shape (N,)."""
+        return self._MON0.copy()
+
+    @property
+    def min_gent_denominator(self) -> np.ndarray:
+        """Per-actuator smallest Gent denominator since its monitor reset, shape (N,)."""
+        return self._MON1.copy()
+
+    def get_full_state(self, i: int) -> np.ndarray:
+        """[y (5), f (5), u_f, k] of actuator `i`: FixedStepDP5's 12-entry layout.
+
+        ``FixedStepDP5(params_i, dt).set_full_state(bank.get_full_state(i))`` continues
+        the actuator bit for bit as a single twin.
+        """
+        a = self._index(i)
+        return np.concatenate([self._Y[:, a], self._F[:, a], [self._UF[a], float(self.k)]])
+
+    def set_full_state(self, i: int, full) -> None:
+        """Set actuator `i` from a 12-entry [y, f, u_f, k] (e.g. FixedStepDP5.get_full_state()).
+
+        Its k must be the bank's step index. Clears the actuator's failure; keeps its monitors.
+        """
+        a = self._index(i)
+        arr = np.array(full, dtype=np.float64)
+        if arr.shape != (FULL_STATE_SIZE,):
+            raise ValueError(f"`full` must have {FULL_STATE_SIZE} entries [y, f, u_f, k], "
+                             f"got shape {arr.shape}")
+        if int(arr[11]) != self.k:
+            raise ValueError(f"`full` is at step {int(arr[11])}, the bank at step {self.k}")
+        if not np.all(np.isfinite(arr[:5])):
+            raise ValueError("the state in `full` must be finite")
+        self._Y[:, a] = arr[:5]
+        self._F[:, a] = arr[5:10]
+        self._UF[a] = arr[10]
+        self._ST[a] = _compiled.OK
+        self._FK[a] = 0
+        self.failures[a] = None
+
+    def single(self, i: int, *, backend: str | None = None) -> FixedStepDP5:
+        """A FixedStepDP5 for actuator `i`, continuing from its current full state."""
+        ig = FixedStepDP5(self.params[self._index(i)], self.dt_s, tableau=self.tableau,
+                          backend=backend or self.backend, refine_factor=self.refine_factor,
+                          refine_tol=self.refine_tol)
+        ig.set_full_state(self.get_full_state(i))
+        return ig
+
+    # -- stepping ---------------------------------------------------------------
+    def advance_held(self, u_V, n: int | None = None, *, stride: int = 0) -> BankResult:
+        """Advance the bank with each actuator's voltage held over each step.
+
+        Parameters
+        ----------
+        u_V : array_like, shape (N,) or (n, N)
+            One voltage (V) per actuator held for all `n` steps, or one per step
+            and actuator.
+        n : int, optional
+            Number of steps (required with shape (N,)).
+        stride : int
+            Record the states every `stride` steps of the global step index (0: never).
+
+        Returns
+        -------
+        BankResult
+        """
+        N = self.n_actuators
+        u = np.ascontiguousarray(u_V, dtype=np.float64)
+        if u.ndim == 1:
+            if u.shape[0] != N:
+                raise ValueError(f"`u_V` must have shape ({N},) or (n, {N}), got {u.shape}")
+            if n is None:
+                raise ValueError("`n` is required when `u_V` has one voltage per actuator")
+            per_step = False
+            u = u.reshape(1, N)
+        elif u.ndim == 2:
+            if u.shape[1] != N:
+                raise ValueError(f"`u_V` must have shape ({N},) or (n, {N}), got {u.shape}")
+            if n is not None and n != u.shape[0]:
+                raise ValueError(f"`n` = {n} does not match len(`u_V`) = {u.shape[0]}")
+            n = u.shape[0]
+            per_step = True
+        else:
+            raise ValueError(f"`u_V` must have shape ({N},) or (n, {N}), got {u.shape}")
+        if not isinstance(n, (int, np.integer)) or isinstance(n, bool) or n < 0:
+            raise ValueError(f"`n` must be an integer >= 0, got {n!r}")
+        n = int(n)
+        if not np.all(np.isfinite(u)):
+            raise ValueError("held voltages `u_V` must be finite")
+        if not isinstance(stride, (int, np.integer)) or stride < 0:
+            raise ValueError(f"`stride` must be an integer >= 0, got {stride!r}")
+        stride = int(stride)
+        k0 = self.k
+        m = (k0 + n) // stride - k0 // stride if stride > 0 else 0
+        out_y = np.zeros((max(m, 1) * 5, N))
+        out_u = np.zeros((max(m, 1), N))
+        nd = np.zeros(N, dtype=np.int64)
+        st_before = self._ST.copy()
+        if n > 0:
+            self._run(k0, n, u, per_step, stride, out_y, out_u, nd)
+        self.k = k0 + n
+        failures = {}
+        for a in np.flatnonzero(self._ST != st_before):
+            a = int(a)
+            kf = int(self._FK[a])
+            code = int(self._ST[a])
+            uf = float(u[kf - k0, a] if per_step else u[0, a])
+            failures[a] = StepFailure(step=kf, t_s=kf * self.dt_s,
+                                      state=tuple(self._Y[:, a].tolist()), voltage_V=uf,
+                                      code=code, reason=STATUS_MESSAGES[code])
+            self.failures[a] = failures[a]
+        samples = out_y[: m * 5].reshape(m, 5, N).transpose(0, 2, 1).copy()
+        steps = np.empty(m, dtype=np.int64)
+        if m:
+            first = ((k0 // stride) + 1) * stride
+            steps[:] = first + stride * np.arange(m)
+        return BankResult(n, nd, failures, samples, out_u[:m].copy(), steps)
+
+    def _run(self, k0, n, u, per_step, stride, out_y, out_u, nd) -> None:
+        N = self.n_actuators
+        args = (self._Y, self._F, self._UF, self._ST, self._FK, nd, self._MON0, self._MON1,
+                self._PT, u)
+        scratch = (self._K, self._Z, self._S, self._SE, self._EST, self._BAD, self._Yc,
+                   self._Uc, self._PTc, self._MON1c, self._BADc, self._R)
+        if self.backend == "numba":
+            self._mod.run_bank(N, k0, n, self.dt_s, *args, per_step, self._A, self._B, self._E,
+                               self._NS, stride, out_y, out_u, self.refine_factor,
+                               self.refine_tol, *scratch)
+            return
+        # plain Python: rows as lists (numpy scalars are slow), copied back afterwards
+        la = [x.tolist() for x in args]
+        ls = [x.tolist() for x in scratch]
+        lo_y, lo_u = out_y.tolist(), out_u.tolist()
+        self._mod.run_bank(N, k0, n, self.dt_s, *la, per_step, self._A.tolist(),
+                           self._B.tolist(), self._E.tolist(), self._NS, stride, lo_y, lo_u,
+                           self.refine_factor, self.refine_tol, *ls)
+        for dst, src in zip(args[:8], la[:8]):
+            dst[...] = src
+        out_y[...] = lo_y
+        out_u[...] = lo_u
