@@ -6,7 +6,8 @@ Variants, on the same problem (the paper's 0.1 Hz sine from rest):
 * the same kernel source run as plain Python (the no-numba fallback);
 * ``scipy.integrate.solve_ivp`` RK45 at rtol 1e-8, atol 1e-10 (what a user would pick);
 * optionally a plain C loop with the same operations in the same order, compiled
-  with ``cc -O3`` (``--with-c``; needs a C compiler), the compiled limit.
+  with ``cc -O3`` (on by default when a C compiler exists; ``--no-c`` skips it), the
+  compiled limit.
 
 Each repeat runs every variant once (round robin), and each ratio is the median of
 the per-repeat ratios against the numba run of the same repeat, so the figures

@@ -38,7 +38,7 @@ from . import cdr
 
 __all__ = ["STATE_NAMES", "COMMAND_TOPIC", "STATE_TOPIC", "DIAGNOSTICS_TOPIC", "APPLIED_TOPIC",
            "CLOCK_TOPIC", "COMMAND_TYPE", "STATE_TYPE", "DIAGNOSTICS_TYPE", "APPLIED_TYPE",
-           "CLOCK_TYPE", "EVENT_HOLD", "EVENT_COMMAND", "EVENT_START", "EVENT_RESET",
+           "CLOCK_TYPE", "EVENT_COMMAND", "EVENT_START", "EVENT_RESET",
            "EVENT_TIMEOUT", "CAUSES", "RESTARTS", "APPLIED_LABEL", "APPLIED_ROWS_LABEL",
            "encode_applied_rows", "METADATA_NAME",
            "FORMAT_VERSION", "state_arrays", "encode_state", "encode_applied", "decode_applied",
@@ -62,9 +62,8 @@ CLOCK_TYPE = "rosgraph_msgs/msg/Clock"
 # Cause codes, the same as the node's live ``~/applied_input`` topic.
 EVENT_START = 0      # start of the recording: the state at this step is the start state
 EVENT_COMMAND = 1    # a new held value from a command
-EVENT_TIMEOUT = 2    # the command timed out and the node fell back to its initial voltage
+EVENT_TIMEOUT = 2    # the command timed out and the node fell back to 0 V
 EVENT_RESET = 3      # reset: the state at this step is the initial state
-EVENT_HOLD = EVENT_COMMAND
 CAUSES = {"start": EVENT_START, "command": EVENT_COMMAND, "timeout": EVENT_TIMEOUT,
           "reset": EVENT_RESET}
 RESTARTS = (EVENT_START, EVENT_RESET)

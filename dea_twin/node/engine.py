@@ -50,9 +50,6 @@ LAG_BIN_NS = 5_000
 _LAG_BINS = 40_000   # 200 ms
 #: Longest batch per iteration (s of sim time) so that control requests stay responsive.
 _MAX_BATCH_S = 0.05
-#: The last part of each wait (ns) spent yielding rather than sleeping (0: off; it
-#: buys ~0.1 ms of median lag for a few % of CPU, and does not help the tail).
-_SPIN_NS = 0
 
 
 @dataclass(frozen=True)
@@ -562,11 +559,8 @@ class Engine:
         # time.sleep costs less CPU per wake-up than Event.wait here; sleep in slices
         # of at most 10 ms so that requests and stop are seen soon at low publish rates
         while not self._wake.is_set():
-            wait_ns = t_wake - time.monotonic_ns() - _SPIN_NS
+            wait_ns = t_wake - time.monotonic_ns()
             if wait_ns <= 0:
                 break
             time.sleep(min(wait_ns * 1e-9, 0.01))
-        # optionally yield-spin the last stretch (a timed sleep overshoots by ~0.1 ms)
-        while _SPIN_NS and time.monotonic_ns() < t_wake and not self._wake.is_set():
-            time.sleep(0)
         self._wake.clear()

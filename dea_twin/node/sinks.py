@@ -251,9 +251,6 @@ class SinkDispatcher:
             return
         self._q.append(record)
 
-    def backlog(self) -> int:
-        return len(self._q)
-
     def stop(self, timeout_s: float = 2.0) -> None:
         """Deliver what is queued (up to `timeout_s`), call each sink's ``close``, end the thread."""
         if self._thread is None:
