@@ -5,11 +5,22 @@ Attach it to the node (``DeaTwinNode(sinks=[BagSink(path)])``, or append
 is created when the node activates (:class:`RunInfo` gives the resolved topic
 names); every hook only queues work for the recorder's writer thread. ROS-free:
 the sink interface module does not import rclpy.
+
+Lifecycle. One file holds one run of one integrator: a deactivation followed
+by an activation continues the same run (same epoch and step, k goes on), so
+it stays in the same file, and so do pauses, resumes and resets. An
+activation that does not continue the file's run (after cleanup/configure: k
+back at 0, a new epoch, other parameters or topics) finishes the file and
+starts the next one, ``run.mcap``, ``run.1.mcap``, ``run.2.mcap``, ... Each
+file has its own ``dea_twin`` metadata record and replays on its own. The
+activations and the node's run events (reset, pause, resume, fault, stop) of a
+file are listed in its ``dea_twin_events`` record.
 """
 from __future__ import annotations
 
 import json
 import os
+from pathlib import Path
 from typing import Any
 
 from ..node.sinks import AppliedInput, CommandRecord, PublishedMessage, RunEvent, RunInfo, Sink
@@ -17,16 +28,26 @@ from . import contract as C
 from .recorder import Recorder
 from .writer import SENSOR_DATA_QOS, QosProfile, WriterStatus
 
-__all__ = ["BagSink", "demo_sink_factory"]
+__all__ = ["BagSink", "demo_sink_factory", "numbered_path"]
+
+
+def numbered_path(path: str | os.PathLike, index: int) -> Path:
+    """``run.mcap`` for index 0, then ``run.1.mcap``, ``run.2.mcap``, ..."""
+    p = Path(path)
+    if index == 0:
+        return p
+    return p.with_name(f"{p.stem}.{index}{p.suffix}") if p.suffix else p.with_name(f"{p.name}.{index}")
 
 
 class BagSink(Sink):
-    """Record what the node receives, applies and publishes into one MCAP file.
+    """Record what the node receives, applies and publishes into MCAP files, one per run.
 
     Parameters
     ----------
     path : str or Path
-        The ``.mcap`` file (created on the first activation).
+        The first ``.mcap`` file (created on the first activation); later runs of the
+        node (after cleanup/configure) go to :func:`numbered_path` ``(path, 1)``, ...
+        Existing files of those names are replaced.
     command_qos, state_qos : QosProfile
         Stored as ``offered_qos_profiles`` of those channels.
     **recorder_options
@@ -41,28 +62,48 @@ class BagSink(Sink):
         self.path = path
         self._opts = dict(recorder_options, command_qos=command_qos, state_qos=state_qos)
         self.recorder: Recorder | None = None
-        self.events: list[dict] = []
-        self._state_topic = None
+        self.paths: list[Path] = []          # every file started so far, in order
+        self.events: list[dict] = []         # events of the current file
+        self._run_key: tuple | None = None
+        self._last_step = 0
 
     # -- hooks (dispatcher thread) --------------------------------------------------------------
+    @staticmethod
+    def _key(info: RunInfo) -> tuple:
+        return (int(info.epoch_ns), int(info.dt_ns),
+                json.dumps(info.params, sort_keys=True, default=str),
+                json.dumps(dict(info.topics or {}), sort_keys=True), bool(info.publish_clock))
+
     def on_start(self, info: RunInfo) -> None:
+        key = self._key(info)
+        first_step = int(info.first_step)
+        if self.recorder is not None and key == self._run_key and first_step >= self._last_step:
+            # the same run goes on (deactivate/activate): same file, no second metadata record
+            self._event("activate", first_step, int(info.start_wall_ns), info.mode)
+            self._last_step = first_step
+            return
+        if self.recorder is not None:
+            self._finish_file()
         t = dict(info.topics or {})
-        if self.recorder is None:
-            self.recorder = Recorder(
-                self.path, command_topic=t.get("voltage_cmd", C.COMMAND_TOPIC),
-                state_topic=t.get("state", C.STATE_TOPIC),
-                diagnostics_topic=t.get("diagnostics", C.DIAGNOSTICS_TOPIC),
-                applied_topic=t.get("applied_input", C.APPLIED_TOPIC),
-                clock_topic=t.get("clock"), **self._opts)
-        self._state_topic = self.recorder.topics["state"]
-        full = getattr(info, "full_state", None)
+        path = numbered_path(self.path, len(self.paths))
+        self.paths.append(path)
+        self.recorder = Recorder(
+            path, command_topic=t.get("voltage_cmd", C.COMMAND_TOPIC),
+            state_topic=t.get("state", C.STATE_TOPIC),
+            diagnostics_topic=t.get("diagnostics", C.DIAGNOSTICS_TOPIC),
+            applied_topic=t.get("applied_input", C.APPLIED_TOPIC),
+            clock_topic=t.get("clock"), **self._opts)
+        self._run_key = key
+        self._last_step = first_step
+        self.events = []
+        self._event("activate", first_step, int(info.start_wall_ns), info.mode)
         self.recorder.record_metadata(
             info.params, dt_ns=int(info.dt_ns), epoch_ns=int(info.epoch_ns),
-            start_wall_ns=int(info.start_wall_ns), first_step=int(info.first_step),
-            start_full_state=None if full is None else list(full),
+            start_wall_ns=int(info.start_wall_ns), first_step=first_step,
             extra={"node_name": info.node_name, "namespace": info.namespace,
                    "mode": info.mode, "publish_clock": bool(info.publish_clock),
-                   "recorded_package_version": info.version})
+                   "recorded_package_version": info.version,
+                   "file_index": len(self.paths) - 1})
 
     def on_command(self, rec: CommandRecord) -> None:
         if self.recorder is not None:
@@ -70,6 +111,7 @@ class BagSink(Sink):
 
     def on_applied(self, rec: AppliedInput) -> None:
         if self.recorder is not None:
+            self._last_step = max(self._last_step, int(rec.step))
             self.recorder.record_applied(rec.step, rec.voltage_V, rec.cause)
 
     def on_published(self, rec: PublishedMessage) -> None:
@@ -86,13 +128,21 @@ class BagSink(Sink):
             r.record_message(rec.topic, rec.type_name, rec.cdr, rec.publish_ns)
 
     def on_event(self, rec: RunEvent) -> None:
-        self.events.append({"kind": rec.kind, "step": rec.step, "wall_ns": rec.wall_ns,
-                            "detail": rec.detail})
+        if self.recorder is not None:
+            self._last_step = max(self._last_step, int(rec.step))
+            self._event(rec.kind, rec.step, rec.wall_ns, rec.detail)
+
+    def _event(self, kind: str, step: int, wall_ns: int, detail: str = "") -> None:
+        self.events.append({"kind": kind, "step": int(step), "wall_ns": int(wall_ns),
+                            "detail": detail})
+
+    def _finish_file(self) -> None:
+        self.recorder.add_metadata("dea_twin_events", {"events": json.dumps(self.events)})
+        self.recorder.close()
 
     def close(self) -> None:
         if self.recorder is not None:
-            self.recorder.add_metadata("dea_twin_events", {"events": json.dumps(self.events)})
-            self.recorder.close()
+            self._finish_file()
 
     # -- for the node's diagnostics (any thread) ---------------------------------------------------
     @property
@@ -102,7 +152,7 @@ class BagSink(Sink):
     def diagnostic_values(self) -> list[tuple[str, str]]:
         if self.recorder is None:
             return [("bag_path", str(self.path)), ("bag_state", "waiting for activation")]
-        return self.recorder.diagnostic_values()
+        return self.recorder.diagnostic_values() + [("bag_files", str(len(self.paths)))]
 
 
 def demo_sink_factory(ctx) -> BagSink:

@@ -132,7 +132,9 @@ class McapBagFile:
             self.path = Path(getattr(path, "name", "memory.mcap") or "memory.mcap")
             self._fh = path
             fsync = metadata_yaml = False
-        self._writer = Writer(self._fh, chunk_size=chunk_size, compression=CompressionType.ZSTD)
+        # data-section CRC on too (DataEnd), so readers can check every byte before the summary
+        self._writer = Writer(self._fh, chunk_size=chunk_size, compression=CompressionType.ZSTD,
+                              enable_crcs=True, enable_data_crcs=True)
         self._writer.start(profile=Profile.ROS2, library=LIBRARY)
         self._schemas: dict[str, int] = {}
         self._topics: dict[str, _Topic] = {}
