@@ -34,6 +34,7 @@ class Watch:
         self.applied: list = []
         self.events: list = []
         self.states = 0
+        self.diagnostics = 0
         self.infos: list = []
 
     def sink(self) -> CallbackSink:
@@ -45,10 +46,12 @@ class Watch:
             return f
 
         def pub(rec):
-            if rec.type_name == "sensor_msgs/msg/JointState":
-                with self.cv:
+            with self.cv:
+                if rec.type_name == "sensor_msgs/msg/JointState":
                     self.states += 1
-                    self.cv.notify_all()
+                elif rec.type_name == "diagnostic_msgs/msg/DiagnosticArray":
+                    self.diagnostics += 1
+                self.cv.notify_all()
         return CallbackSink(on_applied=add(self.applied), on_event=add(self.events),
                             on_start=add(self.infos), on_published=pub)
 
@@ -65,6 +68,11 @@ class Watch:
         with self.cv:
             n0 = self.states
         self.wait(lambda: self.states >= n0 + n, f"{n} more states")
+
+    def more_diagnostics(self, n: int = 1) -> None:
+        with self.cv:
+            n0 = self.diagnostics
+        self.wait(lambda: self.diagnostics >= n0 + n, f"{n} more /diagnostics messages")
 
 
 @contextlib.contextmanager
@@ -156,6 +164,7 @@ def run_lifecycle_session(tmp_path, **params):
         transition(node, "activate", "active")
         command(node, w, 2500.0)
         w.more_states(20)
+        w.more_diagnostics()
         # cleanup/configure: a new integrator (k = 0, new epoch): the next file
         transition(node, "deactivate", "inactive")
         transition(node, "cleanup", "unconfigured")
@@ -166,6 +175,7 @@ def run_lifecycle_session(tmp_path, **params):
         service(node, "pause", True)
         service(node, "pause", False)
         w.more_states(10)
+        w.more_diagnostics()
         transition(node, "deactivate", "inactive")
     return bag, w
 
