@@ -119,8 +119,8 @@ def throughput(rp, tmp: Path, n: int) -> dict:
 
 
 def rt_lag(rp, tmp: Path, seconds: float, with_bag: bool) -> dict:
-    from dea_twin.node.engine import Engine
-    from dea_twin.node.sinks import PublishedMessage, RunInfo, SinkDispatcher
+    from dea_twin.runtime.engine import Engine
+    from dea_twin.runtime.sinks import PublishedMessage, RunInfo, SinkDispatcher
     integ = FixedStepDP5(rp.params, 1e-4)
     integ.advance_held(0.0, 1)
     integ.reset(k0=0)
@@ -155,8 +155,8 @@ def rt_lag(rp, tmp: Path, seconds: float, with_bag: bool) -> dict:
     st = eng.stats(new_period=False)
     eng.stop()
     disp.stop(timeout_s=10)
-    return {"lag_p50_ms": st["lag_p50_run_ms"], "lag_p99_ms": st["lag_p99_run_ms"],
-            "lag_max_ms": st["lag_max_run_ms"], "sim_over_wall": st["sim_over_wall_run"]}
+    return {"lag_p50_ms": st.lag_p50_run_ms, "lag_p99_ms": st.lag_p99_run_ms,
+            "lag_max_ms": st.lag_max_run_ms, "sim_over_wall": st.sim_over_wall_run}
 
 
 def main() -> int:

@@ -1,6 +1,6 @@
 """The bag sink on the node's real integration engine (ROS-free): replay must be bit for bit.
 
-The engine (`dea_twin.node.engine`) runs in lockstep as fast as it can; commands,
+The engine (`dea_twin.runtime.engine`) runs in lockstep as fast as it can; commands,
 a reset and a pause arrive from this thread at whatever step the engine has reached,
 so the applied steps differ from run to run. The bag must reproduce each run exactly.
 """
@@ -15,8 +15,8 @@ from dea_twin.bag import cdr, contract as C
 from dea_twin.bag.reader import scan
 from dea_twin.bag.replay import replay
 
-engine_mod = pytest.importorskip("dea_twin.node.engine")
-sinks_mod = pytest.importorskip("dea_twin.node.sinks")
+engine_mod = pytest.importorskip("dea_twin.runtime.engine")
+sinks_mod = pytest.importorskip("dea_twin.runtime.sinks")
 from dea_twin.bag.sink import BagSink  # noqa: E402
 
 
@@ -24,8 +24,8 @@ def _run_engine(path, steps_between: int = 400):
     from dea_twin import __version__
     from dea_twin.config import resolve
     from dea_twin.integrate import FixedStepDP5
-    from dea_twin.node.engine import Engine
-    from dea_twin.node.sinks import PublishedMessage, RunInfo, SinkDispatcher
+    from dea_twin.runtime.engine import Engine
+    from dea_twin.runtime.sinks import PublishedMessage, RunInfo, SinkDispatcher
 
     rp = resolve("vhb4910")
     dt_ns = 100_000

@@ -9,8 +9,8 @@ import numpy as np
 
 from dea_twin.config import resolve
 from dea_twin.integrate import FixedStepDP5
-from dea_twin.node.engine import Engine
-from dea_twin.node.sinks import AppliedInput, CallbackSink, RunEvent, Sample, SinkDispatcher
+from dea_twin.runtime.engine import Engine
+from dea_twin.runtime.sinks import AppliedInput, CallbackSink, RunEvent, Sample, SinkDispatcher
 
 
 def _engine(records, *, stride=10, timeout_s=0.0, sample_period_s=None):
@@ -27,8 +27,8 @@ def _engine(records, *, stride=10, timeout_s=0.0, sample_period_s=None):
 
 
 def test_package_import_does_not_import_rclpy():
-    code = ("import sys, dea_twin.node, dea_twin.node.commands, dea_twin.node.sinks, "
-            "dea_twin.node.engine; assert 'rclpy' not in sys.modules, 'rclpy imported'")
+    code = ("import sys, dea_twin.node, dea_twin.node.commands, dea_twin.runtime.sinks, "
+            "dea_twin.runtime.engine; assert 'rclpy' not in sys.modules, 'rclpy imported'")
     subprocess.run([sys.executable, "-c", code], check=True)
 
 

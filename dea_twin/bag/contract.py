@@ -34,6 +34,8 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
+from ..runtime.layout import (APPLIED_LABEL, APPLIED_ROWS_LABEL, CAUSES, JOINT_NAMES,
+                              applied_dims, state_arrays)
 from . import cdr
 
 __all__ = ["STATE_NAMES", "COMMAND_TOPIC", "STATE_TOPIC", "DIAGNOSTICS_TOPIC", "APPLIED_TOPIC",
@@ -45,7 +47,7 @@ __all__ = ["STATE_NAMES", "COMMAND_TOPIC", "STATE_TOPIC", "DIAGNOSTICS_TOPIC", "
            "AppliedRecord", "RunMetadata", "run_metadata_record", "parse_run_metadata",
            "float_hex", "hex_float"]
 
-STATE_NAMES = ("stretch", "xi_1", "xi_2", "xi_3")
+STATE_NAMES = JOINT_NAMES
 
 COMMAND_TOPIC = "/voltage_cmd"
 STATE_TOPIC = "/state"
@@ -59,16 +61,12 @@ DIAGNOSTICS_TYPE = "diagnostic_msgs/msg/DiagnosticArray"
 APPLIED_TYPE = "std_msgs/msg/Float64MultiArray"
 CLOCK_TYPE = "rosgraph_msgs/msg/Clock"
 
-# Cause codes, the same as the node's live ``~/applied_input`` topic.
-EVENT_START = 0      # start of the recording: the state at this step is the start state
-EVENT_COMMAND = 1    # a new held value from a command
-EVENT_TIMEOUT = 2    # the command timed out and the node fell back to 0 V
-EVENT_RESET = 3      # reset: the state at this step is the initial state
-CAUSES = {"start": EVENT_START, "command": EVENT_COMMAND, "timeout": EVENT_TIMEOUT,
-          "reset": EVENT_RESET}
+# Cause codes, the same as the node's live ``~/applied_input`` topic (runtime.layout).
+EVENT_START = CAUSES["start"]      # start of the recording: the state at this step is the start state
+EVENT_COMMAND = CAUSES["command"]  # a new held value from a command
+EVENT_TIMEOUT = CAUSES["timeout"]  # the command timed out and the node fell back to 0 V
+EVENT_RESET = CAUSES["reset"]      # reset: the state at this step is the initial state
 RESTARTS = (EVENT_START, EVENT_RESET)
-APPLIED_ROWS_LABEL = "change"
-APPLIED_LABEL = "step,voltage_V,cause"
 _MAX_EXACT_STEP = 2 ** 53
 
 METADATA_NAME = "dea_twin"
@@ -85,40 +83,6 @@ def hex_float(s: str) -> float:
 
 
 # --- state ------------------------------------------------------------------------------
-def state_arrays(y: Sequence[float], f: Sequence[float], voltage_V: float,
-                 params) -> tuple[list, list, list]:
-    """Position, velocity and effort arrays of the ``state`` message at step k.
-
-    Parameters
-    ----------
-    y : array_like, shape (5,)
-        State [λ, dλ/dt, ξ1, ξ2, ξ3] at step k (``FixedStepDP5.y``).
-    f : array_like, shape (5,)
-        dy/dt the integrator holds at k (``FixedStepDP5.f``, the FSAL
-        derivative of the last step; zeros right after a reset).
-    voltage_V : float
-        The voltage held from step k on (after the changes applied at k).
-    params : Params
-
-    Returns
-    -------
-    position : [λ, ξ1, ξ2, ξ3]
-    velocity : [dλ/dt, dξ1/dt, dξ2/dt, dξ3/dt] = [y[1], f[2], f[3], f[4]]
-        (NaN for the dξ/dt when `f` is not finite)
-    effort : :func:`dea_twin.model.stresses` at (`y`, `voltage_V`), Pa
-    """
-    from ..model import pack, stresses
-    yy = [float(v) for v in y]
-    ff = [float(v) for v in f]
-    if not all(map(math.isfinite, ff)):
-        ff = [yy[1], math.nan, math.nan, math.nan, math.nan]
-    position = [yy[0], yy[2], yy[3], yy[4]]
-    velocity = [yy[1], ff[2], ff[3], ff[4]]
-    P = params if isinstance(params, np.ndarray) else pack(params)
-    effort = stresses(yy, float(voltage_V), P).tolist()
-    return position, velocity, effort
-
-
 def encode_state(stamp_ns: int, y: Sequence[float], f: Sequence[float], voltage_V: float,
                  params, frame_id: str = "") -> bytes:
     """CDR of the ``state`` JointState (see :func:`state_arrays`)."""
@@ -145,8 +109,7 @@ def encode_applied_rows(rows: Sequence[tuple[int, float, int]]) -> bytes:
     """CDR of one applied-input message with several rows (step, voltage_V, cause)."""
     n = len(rows)
     data = [float(v) for r in rows for v in (r[0], r[1], r[2])]
-    return cdr.encode_float64_multi_array(data, ((APPLIED_ROWS_LABEL, n, 3 * n),
-                                                 (APPLIED_LABEL, 3, 3)))
+    return cdr.encode_float64_multi_array(data, applied_dims(n))
 
 
 def check_applied(step: int, voltage_V: float, event: int) -> None:

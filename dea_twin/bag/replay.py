@@ -19,6 +19,7 @@ import numpy as np
 
 from . import contract as C
 from .cdr import CdrError, decode_joint_state
+from ..runtime.layout import y_from_arrays
 from .reader import ScanResult, scan
 
 __all__ = ["ReplayError", "RunData", "load_run", "replay_twin", "replay_reference", "replay",
@@ -46,8 +47,7 @@ class RunData:
     @property
     def state_y(self) -> np.ndarray:
         """Recorded states as y = [λ, dλ/dt, ξ1, ξ2, ξ3], shape (m, 5)."""
-        f = self.state_fields
-        return np.column_stack([f[:, 0, 0], f[:, 1, 0], f[:, 0, 1], f[:, 0, 2], f[:, 0, 3]])
+        return _y_of(self.state_fields)
 
 
 def load_run(path) -> RunData:
@@ -218,8 +218,8 @@ def replay_twin(run: RunData) -> dict[str, Any]:
 
 
 def _y_of(fields: np.ndarray) -> np.ndarray:
-    return np.column_stack([fields[:, 0, 0], fields[:, 1, 0], fields[:, 0, 1], fields[:, 0, 2],
-                            fields[:, 0, 3]])
+    """y of messages stored as (m, 3, 4) [position, velocity, effort] arrays."""
+    return y_from_arrays(fields[:, 0, :], fields[:, 1, :])
 
 
 def replay_reference(run: RunData, tolerance: float, *, rate_tolerance: float | None = None,

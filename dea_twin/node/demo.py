@@ -15,7 +15,7 @@ the demo writes into the output folder
 
 plus whatever the sinks made by :data:`SINK_FACTORIES` write (the bag recorder
 and the Rerun view plug in there: ``SINK_FACTORIES.append(lambda ctx: MySink(ctx.out_dir))``;
-each factory gets a :class:`DemoContext` and returns a :class:`~dea_twin.node.sinks.Sink`
+each factory gets a :class:`DemoContext` and returns a :class:`~dea_twin.runtime.sinks.Sink`
 or None, and may register files in ``ctx.outputs``).
 """
 from __future__ import annotations
@@ -185,7 +185,8 @@ def run_demo(*, duration_s: float = 60.0, waveform_spec: str | None = None,
 
     from ..signals import DEFAULT_WAVEFORM, parse_waveform
     from .driver import WaveformDriver
-    from .twin_node import CAUSE_CODES, DeaTwinNode, _make_executor
+    from ..runtime.layout import CAUSES
+    from .twin_node import DeaTwinNode, _make_executor
 
     spec = waveform_spec or DEFAULT_WAVEFORM
     wave = parse_waveform(spec)          # WaveformError (a ValueError) for a bad spec
@@ -279,7 +280,7 @@ def run_demo(*, duration_s: float = 60.0, waveform_spec: str | None = None,
     a_u = np.array([a[1] for a in applied])
     idx = np.searchsorted(a_steps, steps, side="right") - 1 if a_steps.size else np.zeros(0, int)
     u_at = np.where(idx >= 0, a_u[np.clip(idx, 0, None)], 0.0) if a_steps.size else np.zeros(len(steps))
-    names = {v: k for k, v in CAUSE_CODES.items()}
+    names = {v: k for k, v in CAUSES.items()}
     with open(out / "states.csv", "w", newline="") as fh:
         w = csv.writer(fh)
         w.writerow(["stamp_ns", "step", "t_s", "U_V", "lambda", "xi1", "xi2", "xi3", "dlambda_dt",
@@ -296,7 +297,7 @@ def run_demo(*, duration_s: float = 60.0, waveform_spec: str | None = None,
             w.writerow([k, repr(k * dt_ns * 1e-9), repr(u), names.get(c, str(c))])
 
     # --- figures ---------------------------------------------------------------------------
-    cmd_steps = [a[0] for a in applied if a[2] == CAUSE_CODES["command"]]
+    cmd_steps = [a[0] for a in applied if a[2] == CAUSES["command"]]
     analysis: dict = {"periods": 0}
     freq = wave.values.get("freq") if wave.kind in ("sine", "square", "triangle") else None
     if freq and cmd_steps and len(steps) > 8:
@@ -309,9 +310,9 @@ def run_demo(*, duration_s: float = 60.0, waveform_spec: str | None = None,
     expected = (steps[-1] - steps[0]) // max(1, int(di.get("publish_stride", 1) or 1)) + 1 \
         if len(steps) > 1 else 0
     rt = {
-        "sim_over_wall": eng_stats["sim_over_wall_run"],
-        "lag_p50_ms": eng_stats["lag_p50_run_ms"], "lag_p99_ms": eng_stats["lag_p99_run_ms"],
-        "lag_max_ms": eng_stats["lag_max_run_ms"], "step_overruns": eng_stats["overruns"],
+        "sim_over_wall": eng_stats.sim_over_wall_run,
+        "lag_p50_ms": eng_stats.lag_p50_run_ms, "lag_p99_ms": eng_stats.lag_p99_run_ms,
+        "lag_max_ms": eng_stats.lag_max_run_ms, "step_overruns": eng_stats.step_overruns,
         "states_received": int(len(steps)), "states_expected": int(expected),
         "publish_rate_received_hz": (len(steps) - 1) / span_s if span_s and span_s > 0 else math.nan,
         "cpu_percent_process": cpu_pct, "wall_s": wall,
@@ -323,7 +324,7 @@ def run_demo(*, duration_s: float = 60.0, waveform_spec: str | None = None,
         "waveform": spec, "duration_s": duration_s, "preset": twin.resolved.preset if twin else preset,
         "params_file": params_file, "dt_s": dt_ns * 1e-9, "epoch_ns": int(epoch_ns),
         "namespace": namespace, "interrupted": interrupted,
-        "fault": eng_stats.get("fault"),
+        "fault": eng_stats.fault,
         "lambda_range": [float(lam.min()), float(lam.max())] if lam.size else None,
         "analysis": analysis, "real_time": rt,
         "outputs": {"states": "states.csv", "applied_inputs": "applied_inputs.csv",

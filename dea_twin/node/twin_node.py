@@ -2,7 +2,7 @@
 
 The interface is documented in ``msgs_doc/node.md``. The node itself only
 translates: ROS parameters into a :class:`~dea_twin.model.Params` and an
-:class:`~dea_twin.node.engine.Engine`, messages into engine calls, engine
+:class:`~dea_twin.runtime.engine.Engine`, messages into engine calls, engine
 states into messages. Integration runs on the engine's own thread; the
 executor thread serves the subscription, the services, the parameters and the
 1 Hz diagnostics timer.
@@ -38,21 +38,19 @@ from .. import __version__
 from ..config import resolve
 from ..integrate import FixedStepDP5, StepSizeError, check_dt, default_dt
 from ..model import ParameterError
+from ..runtime import diagnostics as diag
 from ..runtime import parameters as node_params
+from ..runtime.layout import CAUSES, JOINT_NAMES, applied_dims
 from ..runtime.parameters import PARAMETERS
-from .engine import Engine, StateOut
-from .sinks import (AppliedInput, CommandRecord, DiagnosticsRecord, PublishedMessage, RunEvent,
+from ..runtime.engine import Engine, StateOut
+from ..runtime.sinks import (AppliedInput, CommandRecord, DiagnosticsRecord, PublishedMessage, RunEvent,
                     RunInfo, Sink, SinkDispatcher)
 
 __all__ = ["DeaTwinNode", "JOINT_NAMES", "CAUSE_CODES", "main", "run_node"]
 
-JOINT_NAMES = ["stretch", "xi_1", "xi_2", "xi_3"]
-#: Codes of the third column of ``~/applied_input``.
-CAUSE_CODES = {"start": 0, "command": 1, "timeout": 2, "reset": 3}
+#: Codes of the third column of ``~/applied_input`` (kept for old imports).
+CAUSE_CODES = CAUSES
 
-OK, WARN, ERROR, STALE = (DiagnosticStatus.OK, DiagnosticStatus.WARN, DiagnosticStatus.ERROR,
-                          DiagnosticStatus.STALE)
-_LEVEL_INT = {OK: 0, WARN: 1, ERROR: 2, STALE: 3}
 
 # Parameters that define the model: changeable only while the node is unconfigured.
 _CONFIGURE_TIME = tuple(p.name for p in PARAMETERS if p.applies == "configure")
@@ -61,14 +59,6 @@ _CONFIGURE_TIME = tuple(p.name for p in PARAMETERS if p.applies == "configure")
 def _stamp(ns: int) -> TimeMsg:
     sec, nsec = divmod(int(ns), 1_000_000_000)
     return TimeMsg(sec=sec, nanosec=nsec)
-
-
-def _fmt(v) -> str:
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, float):
-        return f"{v:.6g}"
-    return str(v)
 
 
 def _reliability(name: str, value: str) -> ReliabilityPolicy:
@@ -93,7 +83,7 @@ class _AppliedInputTopic(Sink):
     def on_applied(self, rec: AppliedInput) -> None:
         if not self.buf:
             self.first_ns = time.monotonic_ns()
-        self.buf += [float(rec.step), rec.voltage_V, float(CAUSE_CODES.get(rec.cause, -1))]
+        self.buf += [float(rec.step), rec.voltage_V, float(CAUSES.get(rec.cause, -1))]
         if len(self.buf) >= 3 * 256 or rec.cause != "command":
             self.flush()
 
@@ -112,8 +102,8 @@ class _AppliedInputTopic(Sink):
             return
         n = len(self.buf) // 3
         msg = Float64MultiArray()
-        msg.layout.dim = [MultiArrayDimension(label="change", size=n, stride=3 * n),
-                          MultiArrayDimension(label="step,voltage_V,cause", size=3, stride=3)]
+        msg.layout.dim = [MultiArrayDimension(label=label, size=size, stride=stride)
+                          for label, size, stride in applied_dims(n)]
         msg.data = self.buf
         self.buf = []
         pub.publish(msg)
@@ -127,7 +117,7 @@ class DeaTwinNode(LifecycleNode):
     node_name : str
         Default ``dea_twin``; remappable with ``--ros-args -r __node:=...``.
     sinks : sequence of Sink
-        Observers fed through :class:`~dea_twin.node.sinks.SinkDispatcher`.
+        Observers fed through :class:`~dea_twin.runtime.sinks.SinkDispatcher`.
     **kwargs
         Passed to :class:`rclpy.lifecycle.LifecycleNode` (e.g. ``parameter_overrides``).
     """
@@ -401,9 +391,7 @@ class DeaTwinNode(LifecycleNode):
 
     # -- command input -----------------------------------------------------------
     def _reset_counts(self) -> None:
-        self.counts = {"received": 0, "accepted": 0, "clamped": 0, "rejected_nonfinite": 0,
-                       "rejected_negative": 0, "ignored_inactive": 0, "undecodable": 0,
-                       "dropped_overflow": 0}
+        self.counts = dict.fromkeys(diag.COUNTERS, 0)
         self.counts_period = dict(self.counts)
 
     def _count(self, key: str) -> None:
@@ -452,10 +440,9 @@ class DeaTwinNode(LifecycleNode):
         msg = JointState()
         msg.header.stamp = _stamp(s.stamp_ns)
         msg.header.frame_id = self.frame_id
-        msg.name = JOINT_NAMES
-        y, f = s.y, s.dydt
-        msg.position = [y[0], y[2], y[3], y[4]]
-        msg.velocity = [y[1], f[2], f[3], f[4]]
+        msg.name = list(JOINT_NAMES)
+        msg.position = list(s.position)
+        msg.velocity = list(s.velocity)
         msg.effort = list(s.stresses_Pa)
         now = time.time_ns()
         pub.publish(msg)
@@ -507,109 +494,48 @@ class DeaTwinNode(LifecycleNode):
             cp = self.counts_period
             self.counts_period = {k: 0 for k in self.counts}
             totals = dict(self.counts)
-        integ = DiagnosticStatus(name=f"{self.fqn}: integrator", hardware_id=hw)
-        cmd = DiagnosticStatus(name=f"{self.fqn}: command input", hardware_id=hw)
         eng = self.engine
-        values_i: dict = {"lifecycle_state": self.lifecycle_label}
-        values_c: dict = {}
-        stamp_ns = 0
-        rtf = math.nan
-        if eng is None:
-            if self.config_error:
-                integ.level, integ.message = ERROR, f"configuration failed: {self.config_error}"
-            else:
-                integ.level, integ.message = STALE, f"not configured ({self.lifecycle_label})"
-            cmd.level, cmd.message = STALE, "not configured"
-        else:
+        st = info = None
+        rate = math.nan
+        if eng is not None:
             st = eng.stats()
-            stamp_ns = st["stamp_ns"]
-            rtf = st["rtf_period"]
-            published = st["published"]
-            rate = (published - self._last_published) / period_s if period_s > 0 else math.nan
-            self._last_published = published
-            mode = "lockstep" if self.lockstep else "realtime"
-            values_i.update({
-                "mode": mode, "backend": eng.integ.backend, "thread_priority": eng.priority,
-                "real_time_factor": rtf, "sim_over_wall_run": st["sim_over_wall_run"],
-                "lag_p50_ms": st["lag_p50_ms"], "lag_p99_ms": st["lag_p99_ms"],
-                "lag_max_ms": st["lag_max_ms"], "lag_p50_run_ms": st["lag_p50_run_ms"],
-                "lag_p99_run_ms": st["lag_p99_run_ms"], "lag_max_run_ms": st["lag_max_run_ms"],
-                "step_overruns": st["overruns"], "step": st["step"], "t_s": st["t_s"],
-                "epoch_ns": eng.epoch_ns, "dt_ns": eng.dt_ns, "publish_stride": eng.stride,
-                "publish_rate_hz": rate, "published": published,
-                "gent_min_denominator": st["min_gent_denominator"],
-                "gent_min_denominator_run": st["min_gent_denominator_run"],
-                "gent_margin": eng.gent_margin,
-                "integrator_error_estimate": st["max_error_estimate"],
-                "integrator_error_estimate_run": st["max_error_estimate_run"],
-                "paused": st["paused"], "paused_total_s": st["paused_total_s"],
-                "stamp_offset_s": st["stamp_offset_s"],
-                "fault": st["fault"] or "", "fault_step": st["fault_step"] if st["fault"] else "",
-                "sink_dropped": self.dispatcher.dropped, "sink_errors": self.dispatcher.errors,
-                "preset": self.resolved.preset or "custom",
-            })
-            if not eng.running and st["fault"] is None:
-                integ.level, integ.message = STALE, f"not integrating ({self.lifecycle_label})"
-            elif st["fault"] is not None:
-                integ.level, integ.message = ERROR, f"fault: {st['fault']} (call ~/reset)"
-            elif st["paused"]:
-                integ.level, integ.message = OK, f"paused at step {st['step']}"
-            elif not self.lockstep and (st["overruns"] and st["lag_max_ms"] > eng.stride * eng.dt_ns * 1e-6
-                                        or (math.isfinite(rtf) and rtf < 0.99)):
-                integ.level, integ.message = WARN, "falling behind real time"
-            elif st["min_gent_denominator"] < 5 * eng.gent_margin:
-                integ.level, integ.message = WARN, "close to the Gent lock"
-            else:
-                integ.level, integ.message = OK, "running"
-            values_c.update({
-                "applied_voltage_V": st["u_held_V"], "applied_since_step": st["u_since_step"],
-                "command_age_s": st["command_age_s"], "command_timeout_s": eng.command_timeout_ns * 1e-9,
-                "command_timed_out": st["command_timed_out"], "timeouts": st["timeouts"],
-                "voltage_limit_V": self._p("voltage_limit"),
-                "allow_negative": self._p("allow_negative"),
-                "pending_commands": st["pending_commands"],
-            })
-            for key, val in totals.items():
-                values_c[key] = val
-                values_c[key + "_period"] = cp[key]
-            rejected = cp["rejected_nonfinite"] + cp["rejected_negative"] + cp["undecodable"]
-            if rejected or cp["dropped_overflow"]:
-                cmd.level, cmd.message = WARN, f"rejected {rejected} command(s) in the last period"
-            elif cp["clamped"]:
-                cmd.level, cmd.message = WARN, f"clamped {cp['clamped']} command(s) to ±voltage_limit"
-            elif st["command_timed_out"]:
-                cmd.level, cmd.message = WARN, "command stale: timed out, holding 0 V"
-            else:
-                cmd.level, cmd.message = OK, "ok"
-        integ.values = [KeyValue(key=k, value=_fmt(v)) for k, v in values_i.items()]
-        cmd.values = [KeyValue(key=k, value=_fmt(v)) for k, v in values_c.items()]
+            rate = (st.published - self._last_published) / period_s if period_s > 0 else math.nan
+            self._last_published = st.published
+            info = diag.EngineInfo(
+                running=eng.running, lockstep=self.lockstep, backend=eng.integ.backend,
+                thread_priority=eng.priority, epoch_ns=eng.epoch_ns, dt_ns=eng.dt_ns,
+                publish_stride=eng.stride, gent_margin=eng.gent_margin,
+                command_timeout_s=eng.command_timeout_ns * 1e-9,
+                preset=self.resolved.preset or "custom")
+        integ = diag.integrator_status(
+            f"{self.fqn}: integrator", hw, lifecycle=self.lifecycle_label,
+            config_error=self.config_error, stats=st, info=info, publish_rate_hz=rate,
+            sink_dropped=self.dispatcher.dropped, sink_errors=self.dispatcher.errors)
+        cmd = diag.command_status(
+            f"{self.fqn}: command input", hw, stats=st, info=info, totals=totals, period=cp,
+            voltage_limit_V=self._p("voltage_limit"), allow_negative=self._p("allow_negative"))
+        recorders = [diag.recorder_status(f"{self.fqn}: recorder" + (f" {i}" if i else ""), hw,
+                                          getattr(sink, "status", None), sink.diagnostic_values())
+                     for i, sink in enumerate(self._bag_sinks)]
+        stamp_ns = st.stamp_ns if st is not None else 0
         arr = DiagnosticArray()
         arr.header.stamp = _stamp(stamp_ns) if stamp_ns else self.get_clock().now().to_msg()
-        arr.status = [integ, cmd] + self._recorder_statuses(hw)
+        arr.status = [_to_msg(s) for s in [integ, cmd, *recorders]]
         self._diag_pub.publish(arr)
-        worst = max(_LEVEL_INT[integ.level], _LEVEL_INT[cmd.level])
         if self.dispatcher.active:
             now = time.time_ns()
             self.dispatcher.emit(PublishedMessage("/diagnostics", "diagnostic_msgs/msg/DiagnosticArray",
                                                   arr, now))
-            merged = {**values_i, **values_c}
-            self.dispatcher.emit(DiagnosticsRecord(stamp_ns, worst, f"{integ.message}; {cmd.message}",
-                                                   rtf, merged))
+            self.dispatcher.emit(DiagnosticsRecord(
+                stamp_ns, max(integ.level, cmd.level), f"{integ.message}; {cmd.message}",
+                st.real_time_factor if st is not None else math.nan,
+                {**integ.as_dict(), **cmd.as_dict()}))
 
 
-    def _recorder_statuses(self, hw: str) -> list:
-        """One DiagnosticStatus per bag recorder: an unwritable path or a full disk is an ERROR."""
-        out = []
-        for i, sink in enumerate(self._bag_sinks):
-            st = DiagnosticStatus(name=f"{self.fqn}: recorder" + (f" {i}" if i else ""),
-                                  hardware_id=hw)
-            status = getattr(sink, "status", None)
-            level = 0 if status is None else int(status.level)
-            st.level = (OK, WARN, ERROR)[min(max(level, 0), 2)]
-            st.message = "waiting for activation" if status is None else str(status.message)
-            st.values = [KeyValue(key=str(k), value=str(v)) for k, v in sink.diagnostic_values()]
-            out.append(st)
-        return out
+def _to_msg(s: "diag.Status") -> DiagnosticStatus:
+    return DiagnosticStatus(level=bytes([s.level]), name=s.name, message=s.message,
+                            hardware_id=s.hardware_id,
+                            values=[KeyValue(key=k, value=v) for k, v in s.values])
 
 
 def run_node(argv: Sequence[str] | None = None, *, sinks: Sequence[Sink] = ()) -> int:

@@ -40,10 +40,11 @@ from typing import Callable
 import numpy as np
 
 from ..integrate import FixedStepDP5
-from ..model import Params, pack, stresses
+from ..model import Params, pack
+from .layout import finite_derivative, state_arrays
 from .sinks import AppliedInput, RunEvent, Sample, SinkDispatcher
 
-__all__ = ["Engine", "StateOut", "LAG_BIN_NS"]
+__all__ = ["Engine", "EngineStats", "StateOut", "LAG_BIN_NS"]
 
 #: Lag histogram resolution (ns) and range (bins); beyond the range the last bin counts.
 LAG_BIN_NS = 5_000
@@ -54,15 +55,58 @@ _MAX_BATCH_S = 0.05
 
 @dataclass(frozen=True)
 class StateOut:
-    """What the engine hands to the publisher for one state message."""
+    """What the engine hands to the publisher for one state message (see :mod:`.layout`)."""
 
     step: int
     stamp_ns: int
     y: tuple
-    dydt: tuple
+    dydt: tuple        # f of the integrator, or [dλ/dt, nan, ...] when unknown
     u_V: float
     stresses_Pa: tuple
     fresh: bool        # False when a frozen state is republished (paused or faulted)
+    position: tuple = ()   # the JointState arrays, in JOINT_NAMES order
+    velocity: tuple = ()
+
+
+@dataclass(frozen=True)
+class EngineStats:
+    """A snapshot of the engine's figures (:meth:`Engine.stats`).
+
+    ``*_run`` figures cover the run since its start (or the last reset); the others
+    the period since the previous snapshot. Field names are the keys the node
+    publishes in ``/diagnostics``.
+    """
+
+    step: int                       # current step k
+    t_s: float                      # k·dt (s)
+    stamp_ns: int                   # epoch_ns + k·dt_ns
+    u_held_V: float                 # the voltage held now
+    u_since_step: int               # ... since this step
+    paused: bool
+    fault: str | None               # why the twin is frozen, or None
+    fault_step: int | None
+    real_time_factor: float         # sim time / wall time over the period
+    sim_over_wall_run: float        # the same since the run started (pauses excluded)
+    lag_p50_ms: float               # sim-time lag behind wall time once caught up
+    lag_p99_ms: float
+    lag_max_ms: float
+    lag_p50_run_ms: float
+    lag_p99_run_ms: float
+    lag_max_run_ms: float
+    step_overruns: int              # iterations capped or later than one publish period
+    iterations: int
+    published: int                  # state messages handed to the publisher
+    gent_min_denominator: float     # smallest Gent denominator (1 unloaded, 0 locked)
+    gent_min_denominator_run: float
+    integrator_error_estimate: float
+    integrator_error_estimate_run: float
+    paused_total_s: float
+    command_age_s: float            # since the last command was applied (inf: none yet)
+    command_timed_out: bool
+    timeouts: int
+    dropped_overflow: int           # commands refused because the queue was full
+    pending_commands: int
+    stamp_offset_s: float           # wall time − stamp of the current step (real time only)
 
 
 class _Request:
@@ -177,7 +221,7 @@ class Engine:
         self._run_mono = now
         self._run_k = self.integ.k
 
-    def stats(self, *, new_period: bool = True) -> dict:
+    def stats(self, *, new_period: bool = True) -> "EngineStats":
         """Counters and figures since the run start and over the period since the last call."""
         with self._lock:
             now = time.monotonic_ns()
@@ -186,42 +230,42 @@ class Engine:
                                                 if self._pause_start_mono is not None else 0)
             wall_period = (now - self._period_mono) * 1e-9
             wall_run = (now - self._run_mono - paused_ns) * 1e-9
-            out = {
-                "step": k,
-                "t_s": k * self.dt_ns * 1e-9,
-                "stamp_ns": self.epoch_ns + k * self.dt_ns,
-                "u_held_V": self.u_held,
-                "u_since_step": self.u_since_step,
-                "paused": self.paused,
-                "fault": self.fault,
-                "fault_step": self.fault_step,
-                "rtf_period": ((k - self._period_k) * self.dt_ns * 1e-9 / wall_period
-                               if wall_period > 0 else math.nan),
-                "sim_over_wall_run": ((k - self._run_k) * self.dt_ns * 1e-9 / wall_run
-                                      if wall_run > 0 else math.nan),
-                "lag_p50_ms": _percentile_ns(self.hist_period, 0.50) * 1e-6,
-                "lag_p99_ms": _percentile_ns(self.hist_period, 0.99) * 1e-6,
-                "lag_max_ms": self.lag_max_period_ns * 1e-6,
-                "lag_p50_run_ms": _percentile_ns(self.hist_run, 0.50) * 1e-6,
-                "lag_p99_run_ms": _percentile_ns(self.hist_run, 0.99) * 1e-6,
-                "lag_max_run_ms": self.lag_max_run_ns * 1e-6,
-                "overruns": self.overruns,
-                "iterations": self.iterations,
-                "published": self.published,
-                "min_gent_denominator": self.min_gent_period,
-                "min_gent_denominator_run": self.min_gent_run,
-                "max_error_estimate": self.max_err_period,
-                "max_error_estimate_run": self.max_err_run,
-                "paused_total_s": paused_ns * 1e-9,
-                "command_age_s": ((now - self._last_cmd_mono) * 1e-9
-                                  if self._last_cmd_mono is not None else math.inf),
-                "command_timed_out": self._timed_out,
-                "timeouts": self.timeouts,
-                "dropped_overflow": self.dropped_overflow,
-                "pending_commands": len(self._pending),
-                "stamp_offset_s": (time.time_ns() - (self.epoch_ns + k * self.dt_ns)) * 1e-9
-                if not self.lockstep and self.epoch_ns else math.nan,
-            }
+            out = EngineStats(
+                step=k,
+                t_s=k * self.dt_ns * 1e-9,
+                stamp_ns=self.epoch_ns + k * self.dt_ns,
+                u_held_V=self.u_held,
+                u_since_step=self.u_since_step,
+                paused=self.paused,
+                fault=self.fault,
+                fault_step=self.fault_step,
+                real_time_factor=((k - self._period_k) * self.dt_ns * 1e-9 / wall_period
+                                  if wall_period > 0 else math.nan),
+                sim_over_wall_run=((k - self._run_k) * self.dt_ns * 1e-9 / wall_run
+                                   if wall_run > 0 else math.nan),
+                lag_p50_ms=_percentile_ns(self.hist_period, 0.50) * 1e-6,
+                lag_p99_ms=_percentile_ns(self.hist_period, 0.99) * 1e-6,
+                lag_max_ms=self.lag_max_period_ns * 1e-6,
+                lag_p50_run_ms=_percentile_ns(self.hist_run, 0.50) * 1e-6,
+                lag_p99_run_ms=_percentile_ns(self.hist_run, 0.99) * 1e-6,
+                lag_max_run_ms=self.lag_max_run_ns * 1e-6,
+                step_overruns=self.overruns,
+                iterations=self.iterations,
+                published=self.published,
+                gent_min_denominator=self.min_gent_period,
+                gent_min_denominator_run=self.min_gent_run,
+                integrator_error_estimate=self.max_err_period,
+                integrator_error_estimate_run=self.max_err_run,
+                paused_total_s=paused_ns * 1e-9,
+                command_age_s=((now - self._last_cmd_mono) * 1e-9
+                               if self._last_cmd_mono is not None else math.inf),
+                command_timed_out=self._timed_out,
+                timeouts=self.timeouts,
+                dropped_overflow=self.dropped_overflow,
+                pending_commands=len(self._pending),
+                stamp_offset_s=((time.time_ns() - (self.epoch_ns + k * self.dt_ns)) * 1e-9
+                                if not self.lockstep and self.epoch_ns else math.nan),
+            )
             if new_period:
                 self.hist_period = np.zeros(_LAG_BINS, dtype=np.int64)
                 self.lag_max_period_ns = 0
@@ -416,11 +460,9 @@ class Engine:
 
     def _publish(self, fresh: bool, snap: tuple | None = None) -> None:
         k, y, f, u = self._snapshot() if snap is None else snap
-        if not all(map(math.isfinite, f)):
-            f = [y[1], math.nan, math.nan, math.nan, math.nan]
-        s = stresses(y, u, self._P).tolist()
-        out = StateOut(k, self.epoch_ns + k * self.dt_ns, tuple(y), tuple(f), u,
-                       tuple(s), fresh)
+        pos, vel, eff = state_arrays(y, f, u, self._P)
+        out = StateOut(k, self.epoch_ns + k * self.dt_ns, tuple(y), tuple(finite_derivative(y, f)),
+                       u, tuple(eff), fresh, tuple(pos), tuple(vel))
         try:
             self.on_publish(out)
         except Exception as exc:   # publishing after shutdown started, etc.

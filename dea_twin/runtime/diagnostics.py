@@ -1,0 +1,165 @@
+"""What the twin says in ``/diagnostics``: pure functions from its figures to statuses.
+
+ROS-free: each rule (when the integrator is OK, WARN, ERROR or STALE, when the
+command input warns) is a function of plain values that tests call without a
+ROS graph; the node only turns the returned :class:`Status` records into
+``diagnostic_msgs/msg/DiagnosticStatus``. Levels are those of diagnostic_msgs.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any, Mapping
+
+from .engine import EngineStats
+
+__all__ = ["OK", "WARN", "ERROR", "STALE", "Status", "EngineInfo", "fmt", "integrator_status",
+           "command_status", "recorder_status", "COUNTERS"]
+
+OK, WARN, ERROR, STALE = 0, 1, 2, 3
+
+#: The command-input counters of the node, in the order they are published.
+COUNTERS = ("received", "accepted", "clamped", "rejected_nonfinite", "rejected_negative",
+            "ignored_inactive", "undecodable", "dropped_overflow")
+
+
+@dataclass(frozen=True)
+class Status:
+    """One diagnostic status: level, name, message, hardware id and key/value pairs (text)."""
+
+    level: int
+    name: str
+    message: str
+    hardware_id: str = ""
+    values: tuple[tuple[str, str], ...] = ()
+
+    def as_dict(self) -> dict[str, str]:
+        return dict(self.values)
+
+
+@dataclass(frozen=True)
+class EngineInfo:
+    """The engine's settings that the integrator status reports next to its figures."""
+
+    running: bool
+    lockstep: bool
+    backend: str
+    thread_priority: str
+    epoch_ns: int
+    dt_ns: int
+    publish_stride: int
+    gent_margin: float
+    command_timeout_s: float
+    preset: str
+
+
+def fmt(v: Any) -> str:
+    """Text of a diagnostic value: ``true``/``false``, 6 significant digits, or str()."""
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, float):
+        return f"{v:.6g}"
+    return str(v)
+
+
+def _values(d: Mapping[str, Any]) -> tuple[tuple[str, str], ...]:
+    return tuple((k, fmt(v)) for k, v in d.items())
+
+
+def integrator_level(stats: EngineStats, info: EngineInfo, lifecycle: str) -> tuple[int, str]:
+    """The integrator's level and message for a running or configured engine."""
+    if not info.running and stats.fault is None:
+        return STALE, f"not integrating ({lifecycle})"
+    if stats.fault is not None:
+        return ERROR, f"fault: {stats.fault} (call ~/reset)"
+    if stats.paused:
+        return OK, f"paused at step {stats.step}"
+    period_ms = info.publish_stride * info.dt_ns * 1e-6
+    rtf = stats.real_time_factor
+    if not info.lockstep and (stats.step_overruns and stats.lag_max_ms > period_ms
+                              or (math.isfinite(rtf) and rtf < 0.99)):
+        return WARN, "falling behind real time"
+    if stats.gent_min_denominator < 5 * info.gent_margin:
+        return WARN, "close to the Gent lock"
+    return OK, "running"
+
+
+def integrator_status(name: str, hardware_id: str, *, lifecycle: str,
+                      config_error: str | None = None, stats: EngineStats | None = None,
+                      info: EngineInfo | None = None, publish_rate_hz: float = math.nan,
+                      sink_dropped: int = 0, sink_errors: int = 0) -> Status:
+    """The ``<node>: integrator`` status; without `stats` (not configured) STALE or ERROR."""
+    values: dict[str, Any] = {"lifecycle_state": lifecycle}
+    if stats is None or info is None:
+        if config_error:
+            return Status(ERROR, name, f"configuration failed: {config_error}", hardware_id,
+                          _values(values))
+        return Status(STALE, name, f"not configured ({lifecycle})", hardware_id, _values(values))
+    st = stats
+    values.update({
+        "mode": "lockstep" if info.lockstep else "realtime", "backend": info.backend,
+        "thread_priority": info.thread_priority,
+        "real_time_factor": st.real_time_factor, "sim_over_wall_run": st.sim_over_wall_run,
+        "lag_p50_ms": st.lag_p50_ms, "lag_p99_ms": st.lag_p99_ms, "lag_max_ms": st.lag_max_ms,
+        "lag_p50_run_ms": st.lag_p50_run_ms, "lag_p99_run_ms": st.lag_p99_run_ms,
+        "lag_max_run_ms": st.lag_max_run_ms, "step_overruns": st.step_overruns,
+        "step": st.step, "t_s": st.t_s, "epoch_ns": info.epoch_ns, "dt_ns": info.dt_ns,
+        "publish_stride": info.publish_stride, "publish_rate_hz": publish_rate_hz,
+        "published": st.published,
+        "gent_min_denominator": st.gent_min_denominator,
+        "gent_min_denominator_run": st.gent_min_denominator_run, "gent_margin": info.gent_margin,
+        "integrator_error_estimate": st.integrator_error_estimate,
+        "integrator_error_estimate_run": st.integrator_error_estimate_run,
+        "paused": st.paused, "paused_total_s": st.paused_total_s,
+        "stamp_offset_s": st.stamp_offset_s,
+        "fault": st.fault or "", "fault_step": st.fault_step if st.fault else "",
+        "sink_dropped": sink_dropped, "sink_errors": sink_errors, "preset": info.preset,
+    })
+    level, message = integrator_level(st, info, lifecycle)
+    return Status(level, name, message, hardware_id, _values(values))
+
+
+def command_level(period: Mapping[str, int], timed_out: bool) -> tuple[int, str]:
+    """The command input's level and message from the counters of the last period."""
+    rejected = period["rejected_nonfinite"] + period["rejected_negative"] + period["undecodable"]
+    if rejected or period["dropped_overflow"]:
+        return WARN, f"rejected {rejected} command(s) in the last period"
+    if period["clamped"]:
+        return WARN, f"clamped {period['clamped']} command(s) to ±voltage_limit"
+    if timed_out:
+        return WARN, "command stale: timed out, holding 0 V"
+    return OK, "ok"
+
+
+def command_status(name: str, hardware_id: str, *, stats: EngineStats | None = None,
+                   info: EngineInfo | None = None, totals: Mapping[str, int] | None = None,
+                   period: Mapping[str, int] | None = None, voltage_limit_V: float = math.nan,
+                   allow_negative: bool = False) -> Status:
+    """The ``<node>: command input`` status (STALE without a configured engine)."""
+    if stats is None or info is None:
+        return Status(STALE, name, "not configured", hardware_id, ())
+    totals = dict(totals or {k: 0 for k in COUNTERS})
+    period = dict(period or {k: 0 for k in COUNTERS})
+    values: dict[str, Any] = {
+        "applied_voltage_V": stats.u_held_V, "applied_since_step": stats.u_since_step,
+        "command_age_s": stats.command_age_s, "command_timeout_s": info.command_timeout_s,
+        "command_timed_out": stats.command_timed_out, "timeouts": stats.timeouts,
+        "voltage_limit_V": voltage_limit_V, "allow_negative": allow_negative,
+        "pending_commands": stats.pending_commands,
+    }
+    for key in COUNTERS:
+        values[key] = totals[key]
+        values[key + "_period"] = period[key]
+    level, message = command_level(period, stats.command_timed_out)
+    return Status(level, name, message, hardware_id, _values(values))
+
+
+def recorder_status(name: str, hardware_id: str, writer_status,
+                    values: list[tuple[str, str]]) -> Status:
+    """A bag recorder's status: its writer's level (an unwritable path or full disk is ERROR)."""
+    if writer_status is None:
+        return Status(OK, name, "waiting for activation", hardware_id,
+                      tuple((str(k), str(v)) for k, v in values))
+    level = min(max(int(writer_status.level), OK), ERROR)
+    return Status(level, name, str(writer_status.message), hardware_id,
+                  tuple((str(k), str(v)) for k, v in values))

@@ -1,0 +1,94 @@
+"""The one definition of what the twin's messages hold: joint names, arrays, cause codes.
+
+ROS-free. The node publishes with it, the recorder and replay encode and decode
+with it (:mod:`dea_twin.bag.contract` re-exports these names), and the viewers
+read with it.
+
+State (``sensor_msgs/msg/JointState``), one joint per state of the membrane:
+
+=========  ====================  ======================  =============================
+joint      position              velocity                effort (Pa)
+=========  ====================  ======================  =============================
+stretch    λ                     dλ/dt (1/s)             electrostatic e·ε(U/H)²λ³
+xi_1..3    ξ_i                   dξ_i/dt (1/s)           stress of Maxwell branch i
+=========  ====================  ======================  =============================
+
+Applied input (``std_msgs/msg/Float64MultiArray``): n rows ``[step, voltage_V, cause]``,
+``layout.dim = [("change", n, 3n), ("step,voltage_V,cause", 3, 3)]``; the voltage
+holds from step k on; :data:`CAUSES` says why it changed.
+"""
+from __future__ import annotations
+
+import math
+from typing import Sequence
+
+import numpy as np
+
+__all__ = ["JOINT_NAMES", "CAUSES", "CAUSE_NAMES", "APPLIED_ROWS_LABEL", "APPLIED_LABEL",
+           "applied_dims", "finite_derivative", "state_arrays", "y_from_arrays"]
+
+#: Joint names of the ``state`` message, in the order of its arrays.
+JOINT_NAMES = ("stretch", "xi_1", "xi_2", "xi_3")
+
+#: Cause codes of the applied-input rows (live topic and bag channel alike).
+CAUSES = {"start": 0, "command": 1, "timeout": 2, "reset": 3}
+CAUSE_NAMES = {v: k for k, v in CAUSES.items()}
+
+APPLIED_ROWS_LABEL = "change"
+APPLIED_LABEL = "step,voltage_V,cause"
+
+
+def applied_dims(n: int) -> tuple[tuple[str, int, int], tuple[str, int, int]]:
+    """``layout.dim`` (label, size, stride) of an applied-input message with `n` rows."""
+    return ((APPLIED_ROWS_LABEL, n, 3 * n), (APPLIED_LABEL, 3, 3))
+
+
+def finite_derivative(y: Sequence[float], f: Sequence[float]) -> list[float]:
+    """`f` as floats, or ``[y[1], nan, nan, nan, nan]`` when it is not finite (unknown)."""
+    ff = [float(v) for v in f]
+    if not all(map(math.isfinite, ff)):
+        ff = [float(y[1]), math.nan, math.nan, math.nan, math.nan]
+    return ff
+
+
+def state_arrays(y: Sequence[float], f: Sequence[float], voltage_V: float,
+                 params) -> tuple[list, list, list]:
+    """Position, velocity and effort arrays of the ``state`` message at step k.
+
+    Parameters
+    ----------
+    y : array_like, shape (5,)
+        State [λ, dλ/dt, ξ1, ξ2, ξ3] at step k (``FixedStepDP5.y``).
+    f : array_like, shape (5,)
+        dy/dt the integrator holds at k (``FixedStepDP5.f``, the FSAL derivative of
+        the last step; zeros right after a reset).
+    voltage_V : float
+        The voltage held from step k on (after the changes applied at k).
+    params : Params or ndarray
+        The parameters, or their packed array (:func:`dea_twin.model.pack`).
+
+    Returns
+    -------
+    position : [λ, ξ1, ξ2, ξ3]
+    velocity : [dλ/dt, dξ1/dt, dξ2/dt, dξ3/dt] = [y[1], f[2], f[3], f[4]]
+        (NaN for the dξ/dt when `f` is not finite)
+    effort : :func:`dea_twin.model.stresses` at (`y`, `voltage_V`), Pa
+    """
+    from ..model import pack, stresses
+    yy = [float(v) for v in y]
+    ff = finite_derivative(yy, f)
+    position = [yy[0], yy[2], yy[3], yy[4]]
+    velocity = [yy[1], ff[2], ff[3], ff[4]]
+    P = params if isinstance(params, np.ndarray) else pack(params)
+    effort = stresses(yy, float(voltage_V), P).tolist()
+    return position, velocity, effort
+
+
+def y_from_arrays(position, velocity) -> np.ndarray:
+    """The states y = [λ, dλ/dt, ξ1, ξ2, ξ3] of state messages, shape (m, 5).
+
+    `position` and `velocity` are arrays of shape (m, 4) (or (4,) for one message).
+    """
+    p = np.atleast_2d(np.asarray(position, dtype=np.float64))
+    v = np.atleast_2d(np.asarray(velocity, dtype=np.float64))
+    return np.column_stack([p[:, 0], v[:, 0], p[:, 1], p[:, 2], p[:, 3]])

@@ -1,0 +1,86 @@
+"""The diagnostics rules as pure functions (no ROS graph)."""
+import dataclasses
+import math
+
+from dea_twin.runtime import diagnostics as D
+from dea_twin.runtime.engine import EngineStats
+
+
+def _stats(**kw) -> EngineStats:
+    base = dict(step=1000, t_s=0.1, stamp_ns=10**8, u_held_V=2000.0, u_since_step=900,
+                paused=False, fault=None, fault_step=None, real_time_factor=1.0,
+                sim_over_wall_run=1.0, lag_p50_ms=0.2, lag_p99_ms=0.5, lag_max_ms=0.8,
+                lag_p50_run_ms=0.2, lag_p99_run_ms=0.5, lag_max_run_ms=0.8, step_overruns=0,
+                iterations=50, published=50, gent_min_denominator=0.85,
+                gent_min_denominator_run=0.85, integrator_error_estimate=1e-9,
+                integrator_error_estimate_run=1e-9, paused_total_s=0.0, command_age_s=0.01,
+                command_timed_out=False, timeouts=0, dropped_overflow=0, pending_commands=0,
+                stamp_offset_s=0.0)
+    base.update(kw)
+    return EngineStats(**base)
+
+
+INFO = D.EngineInfo(running=True, lockstep=False, backend="numba", thread_priority="normal",
+                    epoch_ns=0, dt_ns=100_000, publish_stride=20, gent_margin=0.02,
+                    command_timeout_s=0.0, preset="vhb4910")
+
+
+def _level(stats, info=INFO):
+    return D.integrator_status("n: integrator", "hw", lifecycle="active", stats=stats, info=info)
+
+
+def test_integrator_levels():
+    assert _level(_stats()).level == D.OK and _level(_stats()).message == "running"
+    s = _level(_stats(fault="the step would cross a Gent lock", fault_step=7))
+    assert s.level == D.ERROR and "call ~/reset" in s.message and s.as_dict()["fault_step"] == "7"
+    assert _level(_stats(paused=True)).message == "paused at step 1000"
+    assert _level(_stats(real_time_factor=0.9)).level == D.WARN
+    # behind by more than one publish period (2 ms) with overruns: falling behind
+    assert _level(_stats(step_overruns=3, lag_max_ms=2.5)).message == "falling behind real time"
+    assert _level(_stats(step_overruns=3, lag_max_ms=1.5)).level == D.OK
+    # lockstep never falls behind real time
+    lock = dataclasses.replace(INFO, lockstep=True)
+    assert _level(_stats(real_time_factor=0.5), lock).level == D.OK
+    assert _level(_stats(gent_min_denominator=0.09)).message == "close to the Gent lock"
+    stopped = dataclasses.replace(INFO, running=False)
+    assert _level(_stats(), stopped).level == D.STALE
+
+
+def test_not_configured_and_failed_configuration():
+    s = D.integrator_status("n: integrator", "hw", lifecycle="unconfigured")
+    assert s.level == D.STALE and s.as_dict() == {"lifecycle_state": "unconfigured"}
+    s = D.integrator_status("n: integrator", "hw", lifecycle="unconfigured",
+                            config_error="unknown preset 'x'")
+    assert s.level == D.ERROR and s.message == "configuration failed: unknown preset 'x'"
+    assert D.command_status("n: command input", "hw").level == D.STALE
+
+
+def test_command_levels_and_values():
+    zero = dict.fromkeys(D.COUNTERS, 0)
+    st = _stats()
+    ok = D.command_status("c", "hw", stats=st, info=INFO, totals=zero, period=zero,
+                          voltage_limit_V=5000.0)
+    assert ok.level == D.OK and ok.as_dict()["applied_voltage_V"] == "2000"
+    assert [k for k, _ in ok.values][-2:] == ["dropped_overflow", "dropped_overflow_period"]
+    for key, text in (("rejected_nonfinite", "rejected 1"), ("undecodable", "rejected 1"),
+                      ("dropped_overflow", "rejected 0"), ("clamped", "clamped 1")):
+        period = dict(zero, **{key: 1})
+        s = D.command_status("c", "hw", stats=st, info=INFO, totals=period, period=period)
+        assert s.level == D.WARN and s.message.startswith(text), (key, s.message)
+    s = D.command_status("c", "hw", stats=_stats(command_timed_out=True), info=INFO,
+                         totals=zero, period=zero)
+    assert s.level == D.WARN and "timed out" in s.message
+
+
+def test_values_are_text():
+    assert D.fmt(True) == "true" and D.fmt(0.123456789) == "0.123457" and D.fmt(3) == "3"
+    assert D.fmt(math.inf) == "inf"
+    s = _level(_stats())
+    assert all(isinstance(k, str) and isinstance(v, str) for k, v in s.values)
+
+
+def test_recorder_status():
+    class W:
+        level, message = 2, "recording stopped: disk full"
+    assert D.recorder_status("r", "hw", W(), [("bag_path", "/x")]).level == D.ERROR
+    assert D.recorder_status("r", "hw", None, []).message == "waiting for activation"
