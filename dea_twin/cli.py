@@ -11,63 +11,14 @@ import argparse
 import json
 import math
 import sys
-import time
 from typing import Callable
 
 __all__ = ["main", "build_parser"]
 
-EXIT_USAGE = 2
-EXIT_MODEL_FAILURE = 3
-
-
-class Progress:
-    """A progress bar on stderr that appears only once a run has lasted `delay_s`."""
-
-    def __init__(self, label: str, *, delay_s: float = 1.0, stream=None) -> None:
-        self.label = label
-        self.delay_s = delay_s
-        self.stream = stream if stream is not None else sys.stderr
-        self.t0 = time.perf_counter()
-        self.shown = False
-        self.last = 0.0
-
-    def __call__(self, fraction: float) -> None:
-        now = time.perf_counter()
-        if now - self.t0 < self.delay_s or (now - self.last < 0.1 and fraction < 1.0):
-            return
-        self.last = now
-        self.shown = True
-        width = 30
-        filled = int(round(width * min(max(fraction, 0.0), 1.0)))
-        elapsed = now - self.t0
-        eta = elapsed * (1 - fraction) / fraction if fraction > 0 else float("nan")
-        self.stream.write(f"\r{self.label} [{'#' * filled}{'.' * (width - filled)}] "
-                          f"{100 * fraction:5.1f}%  {elapsed:5.1f} s elapsed, ~{eta:4.1f} s left ")
-        self.stream.flush()
-
-    def close(self) -> None:
-        if self.shown:
-            self.stream.write("\n")
-            self.stream.flush()
-
-
-def fail(prog: str, message: str, code: int = EXIT_USAGE) -> int:
-    """Print ``PROG: error: MESSAGE`` on stderr and return the exit status (for every subcommand)."""
-    print(f"{prog}: error: {message}", file=sys.stderr)
-    return code
-
-
-
-def _add_param_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--preset", default=None,
-                   help="parameter preset (default vhb4910; see `dea-twin presets`)")
-    p.add_argument("--params", dest="params_file", default=None, metavar="FILE",
-                   help="TOML/YAML parameter file; overrides --preset (or its own `base`)")
-
-
-def _resolve(args):
-    from .config import resolve
-    return resolve(args.preset, args.params_file)
+# fail and Progress stay importable from here for older command modules; new ones use
+# dea_twin.cli_support directly
+from .cli_support import (EXIT_MODEL_FAILURE, Progress, add_param_args, fail,  # noqa: F401
+                          nonnegative_float, positive_float, positive_int, resolve_args)
 
 
 # --- simulate ----------------------------------------------------------------------
@@ -78,7 +29,7 @@ def _cmd_simulate(args) -> int:
 
     prog = "dea-twin simulate"
     try:
-        rp = _resolve(args)
+        rp = resolve_args(args)
         wave = parse_waveform(args.waveform)
         if args.dt is None:
             choice = default_dt(rp.params, rp.recommended_dt_s, wave.max_abs_V)
@@ -132,13 +83,14 @@ def _add_simulate(sub) -> None:
     p = sub.add_parser("simulate", help="simulate offline and write CSV",
                        description="Integrate the model under a voltage waveform from the rest "
                                    "state and write t,U,lambda,dlambda,xi1,xi2,xi3 as CSV.")
-    _add_param_args(p)
+    add_param_args(p)
     p.add_argument("--waveform", default=DEFAULT_WAVEFORM, metavar="SPEC",
                    help=f"voltage waveform KIND:key=value,... (default {DEFAULT_WAVEFORM})")
     p.add_argument("--duration", type=float, default=100.0, metavar="S",
                    help="simulated time in s (default 100)")
     p.add_argument("--dt", type=float, default=None, metavar="S",
-                   help="fixed step in s (default: the preset's recommended step)")
+                   help="fixed step in s (default: the preset's recommended step, or one below "
+                        "the stability bound when a params file makes that one unstable)")
     p.add_argument("--sample-period", type=float, default=0.01, metavar="S",
                    help="time between CSV rows in s, a multiple of dt (default 0.01)")
     p.add_argument("--solver", choices=("fixed", "reference"), default="fixed",
@@ -151,7 +103,7 @@ def _add_simulate(sub) -> None:
 def _cmd_params(args) -> int:
     from .integrate import default_dt
     try:
-        rp = _resolve(args)
+        rp = resolve_args(args)
     except ValueError as exc:
         return fail("dea-twin params", str(exc))
     info = rp.as_dict()
@@ -195,8 +147,8 @@ def _add_params(sub) -> None:
                        description="Resolve a preset and/or parameter file and print every "
                                    "parameter, the derived dead load σ, η_βi, τ_i, and the "
                                    "explicit step-size bound.")
-    _add_param_args(p)
-    p.add_argument("--u-max", type=float, default=4000.0, metavar="V",
+    add_param_args(p)
+    p.add_argument("--u-max", type=nonnegative_float, default=4000.0, metavar="V",
                    help="voltage range for the stability bound (default 4000)")
     p.add_argument("--json", action="store_true", help="machine-readable output")
     p.set_defaults(func=_cmd_params)
@@ -215,9 +167,10 @@ def _add_bench(sub) -> None:
                        description="Time the fixed-step kernel (numba and pure Python) and "
                                    "scipy's RK45 at rtol 1e-8 on the same problem, round-robin, "
                                    "and print µs/step, real-time factors and ratios.")
-    _add_param_args(p)
-    p.add_argument("--repeats", type=int, default=5, help="round-robin repeats (default 5)")
-    p.add_argument("--sim-seconds", type=float, default=2.0,
+    add_param_args(p)
+    p.add_argument("--repeats", type=positive_int, default=5,
+                   help="round-robin repeats (default 5)")
+    p.add_argument("--sim-seconds", type=positive_float, default=2.0,
                    help="simulated seconds per numba run (default 2)")
     p.add_argument("--no-c", dest="with_c", action="store_false",
                    help="skip the plain C reference loop (built with cc -O3 when a compiler exists)")
@@ -233,8 +186,15 @@ _COMMAND_MODULES: list[str] = ["dea_twin.bag.commands", "dea_twin.analysis.comma
                                "dea_twin.node.bag_tools"]
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse with one-line errors: ``PROG: error: MESSAGE (see PROG --help)``, exit 2."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {message} (see `{self.prog} --help`)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="dea-twin",
         description="Digital twin of a viscoelastic dielectric elastomer actuator (KV-GM model).")
     from . import __version__

@@ -17,7 +17,7 @@ EXIT_USAGE = 2
 DEFAULT_FREQS = "0.01,0.02,0.05,0.1,0.2,1,10"
 
 
-from ..cli import fail as _fail  # noqa: E402  (one error convention for every command)
+from ..cli_support import fail as _fail  # noqa: E402  (one error convention for every command)
 
 
 def _floats(text: str, flag: str, positive: bool = False) -> list[float]:

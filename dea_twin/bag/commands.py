@@ -5,11 +5,7 @@ import json
 
 __all__ = ["add_commands"]
 
-EXIT_USAGE = 2
-EXIT_MISMATCH = 1
-
-
-from ..cli import fail as _fail  # noqa: E402  (one error convention for every command)
+from ..cli_support import EXIT_MISMATCH, fail as _fail, nonnegative_float  # noqa: E402
 
 
 def _cmd_info(args) -> int:
@@ -93,18 +89,6 @@ def _cmd_replay(args) -> int:
     return 0 if rep["passed"] else EXIT_MISMATCH
 
 
-def _tolerance(text: str) -> float:
-    import argparse
-    import math
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not (math.isfinite(v) and v >= 0):
-        raise argparse.ArgumentTypeError(f"must be a finite number >= 0, got {text!r}")
-    return v
-
-
 def add_commands(sub) -> None:
     """Register ``bag`` (info, recover) and ``replay``."""
     p = sub.add_parser("bag", help="inspect or repair an MCAP bag",
@@ -136,10 +120,10 @@ def add_commands(sub) -> None:
     r.add_argument("bag", metavar="BAG", help="the .mcap file")
     r.add_argument("--against", choices=("twin", "reference"), default="twin",
                    help="twin (bit for bit, default) or reference (scipy DOP853)")
-    r.add_argument("--tolerance", type=_tolerance, default=1e-6, metavar="X",
+    r.add_argument("--tolerance", type=nonnegative_float, default=1e-6, metavar="X",
                    help="largest absolute error of the stretches λ, ξ1..3 allowed against the "
                         "reference (default 1e-6)")
-    r.add_argument("--rate-tolerance", type=_tolerance, default=None, metavar="Y",
+    r.add_argument("--rate-tolerance", type=nonnegative_float, default=None, metavar="Y",
                    help="largest absolute error of dλ/dt in 1/s (default X/dt: the same bound "
                         "on the change of λ over one step)")
     r.add_argument("--json", action="store_true", help="machine-readable report")

@@ -10,7 +10,6 @@ rclpy is imported inside the command functions only.
 """
 from __future__ import annotations
 
-import argparse
 import math
 import sys
 import time
@@ -18,11 +17,8 @@ import time
 __all__ = ["add_commands"]
 
 
-from ..cli import fail as _fail  # noqa: E402  (one error convention for every command)
-
-
-def _ros(extra: list[str]) -> list[str]:
-    return ["--ros-args", *extra] if extra else []
+from ..cli_support import (fail as _fail, nonnegative_float, positive_float, positive_int,  # noqa: E402
+                           ros_args_option, ros_argv)
 
 
 def _msg_class(type_name: str):
@@ -44,20 +40,6 @@ def _qos_of(info) -> "object":
                       history=name(q.history), depth=int(q.depth))
 
 
-def _positive_or_none(text: str) -> float:
-    v = float(text)
-    if not (math.isfinite(v) and v > 0):
-        raise argparse.ArgumentTypeError(f"must be a positive number, got {text!r}")
-    return v
-
-
-def _positive_int(text: str) -> int:
-    v = int(text)
-    if v <= 0:
-        raise argparse.ArgumentTypeError(f"must be a positive integer, got {text!r}")
-    return v
-
-
 # --- record -----------------------------------------------------------------------------
 def _cmd_record(args) -> int:
     prog = "dea-twin record"
@@ -73,7 +55,7 @@ def _cmd_record(args) -> int:
     from ..bag.recorder import TopicRecorder
     from .session import start_ros
 
-    stop, finish = start_ros(["dea-twin-record", *_ros(args.ros_args)])
+    stop, finish = start_ros(["dea-twin-record", *ros_argv(args)])
     node = None
     rec = None
     try:
@@ -197,7 +179,7 @@ def _cmd_play(args) -> int:
 
     from .session import start_ros
 
-    stop, finish = start_ros(["dea-twin-play", *_ros(args.ros_args)])
+    stop, finish = start_ros(["dea-twin-play", *ros_argv(args)])
     node = None
     sent = 0
     try:
@@ -255,14 +237,13 @@ def add_commands(sub) -> None:
                                    "recording and completes the file.")
     r.add_argument("-o", "--output", required=True, metavar="FILE.mcap")
     r.add_argument("topics", nargs="+", metavar="TOPIC")
-    r.add_argument("--duration", type=_positive_or_none, default=None, metavar="S",
+    r.add_argument("--duration", type=positive_float, default=None, metavar="S",
                    help="stop after S seconds (default: until Ctrl-C)")
-    r.add_argument("--max-messages", type=_positive_int, default=None, metavar="N",
+    r.add_argument("--max-messages", type=positive_int, default=None, metavar="N",
                    help="stop after N messages")
     r.add_argument("--metadata-yaml", action="store_true",
                    help="also write metadata.yaml beside the file (rosbag2 folder layout)")
-    r.add_argument("--ros-args", dest="ros_args", nargs=argparse.REMAINDER, default=[],
-                   help="ROS arguments (last): --ros-args -r __ns:=/dea1 ...")
+    ros_args_option(r)
     r.set_defaults(func=_cmd_record)
 
     p = sub.add_parser("play", help="republish a bag's voltage_cmd with its original timing",
@@ -270,15 +251,14 @@ def add_commands(sub) -> None:
                                    "recorded bytes) with their original spacing divided by "
                                    "--rate, after a subscriber is matched.")
     p.add_argument("bag", metavar="BAG")
-    p.add_argument("--rate", type=_positive_or_none, default=1.0, metavar="X",
+    p.add_argument("--rate", type=positive_float, default=1.0, metavar="X",
                    help="speed factor (default 1)")
     p.add_argument("--topic", default=None, help="topic in the bag (default: its voltage_cmd)")
     p.add_argument("--to", default=None, metavar="TOPIC",
                    help="publish on this topic instead; a relative name resolves in the "
                         "player's namespace (default: the recorded topic's name, moved into "
                         "the namespace given with --ros-args -r __ns:=/NS, if any)")
-    p.add_argument("--wait", type=float, default=10.0, metavar="S",
+    p.add_argument("--wait", type=nonnegative_float, default=10.0, metavar="S",
                    help="seconds to wait for a subscriber (0: do not wait; default 10)")
-    p.add_argument("--ros-args", dest="ros_args", nargs=argparse.REMAINDER, default=[],
-                   help="ROS arguments (last): --ros-args -r __ns:=/dea1 ...")
+    ros_args_option(p)
     p.set_defaults(func=_cmd_play)

@@ -5,14 +5,12 @@ so ``dea-twin --help`` and the offline commands stay fast.
 """
 from __future__ import annotations
 
-import argparse
-import math
 import sys
 
 __all__ = ["add_commands"]
 
 
-from ..cli import fail as _fail  # noqa: E402  (one error convention for every command)
+from ..cli_support import fail as _fail, positive_float, ros_args_option, ros_argv  # noqa: E402
 
 
 def _cmd_node(args) -> int:
@@ -20,13 +18,7 @@ def _cmd_node(args) -> int:
         from .twin_node import main
     except ImportError as exc:
         return _fail("dea-twin node", f"cannot import rclpy ({exc}); install ros-jazzy-rclpy")
-    return main(["dea-twin-node", *_ros_argv(args)])
-
-
-def _positive(prog: str, name: str, value) -> str | None:
-    if value is not None and not (math.isfinite(value) and value > 0):
-        return f"`{name}` must be a positive number, got {value!r}"
-    return None
+    return main(["dea-twin-node", *ros_argv(args)])
 
 
 def _cmd_drive(args) -> int:
@@ -36,13 +28,9 @@ def _cmd_drive(args) -> int:
         wave = parse_waveform(args.waveform)
     except ValueError as exc:
         return _fail(prog, str(exc))
-    for name, v in (("--rate", args.rate), ("--duration", args.duration)):
-        msg = _positive(prog, name, v)
-        if msg:
-            return _fail(prog, msg)
     from .driver import WaveformDriver
     from .session import start_ros
-    stop, finish = start_ros(["dea-twin-drive", *_ros_argv(args)])
+    stop, finish = start_ros(["dea-twin-drive", *ros_argv(args)])
     node = None
     try:
         node = WaveformDriver(wave, rate_hz=args.rate, reliability=args.reliability)
@@ -61,10 +49,6 @@ def _cmd_drive(args) -> int:
 
 def _cmd_demo(args) -> int:
     prog = "dea-twin demo"
-    for name, v in (("--duration", args.duration), ("--rate", args.rate)):
-        msg = _positive(prog, name, v)
-        if msg:
-            return _fail(prog, msg)
     from .demo import run_demo
     try:
         return run_demo(duration_s=args.duration, waveform_spec=args.waveform, out_dir=args.out,
@@ -77,16 +61,6 @@ def _cmd_demo(args) -> int:
         return _fail(prog, str(exc), 1)
 
 
-def _split_ros_args(p: argparse.ArgumentParser) -> None:
-    # an option that swallows the rest, so `-r`/`-p` after it are not parsed by argparse
-    p.add_argument("--ros-args", dest="ros_args", nargs=argparse.REMAINDER, default=[],
-                   metavar="ARG", help="ROS arguments, last: --ros-args -r __ns:=/dea1 -p dt:=0.0001 ...")
-
-
-def _ros_argv(args) -> list[str]:
-    return ["--ros-args", *args.ros_args] if args.ros_args else []
-
-
 def add_commands(sub) -> None:
     from ..signals import DEFAULT_WAVEFORM
     p = sub.add_parser("node", help="run the twin as a ROS 2 node (real time)",
@@ -94,7 +68,7 @@ def add_commands(sub) -> None:
                                    "voltage_cmd (std_msgs/Float64, V) in, state "
                                    "(sensor_msgs/JointState) and /diagnostics out. Parameters, "
                                    "remappings and namespaces go after --ros-args; see msgs_doc/node.md.")
-    _split_ros_args(p)
+    ros_args_option(p)
     p.set_defaults(func=_cmd_node)
 
     d = sub.add_parser("drive", help="publish a voltage waveform on voltage_cmd",
@@ -102,19 +76,21 @@ def add_commands(sub) -> None:
                                    "t = 0 is the first sample, sent once a subscriber is matched.")
     d.add_argument("--waveform", required=True, metavar="SPEC",
                    help=f"KIND:key=value,... as for simulate (e.g. {DEFAULT_WAVEFORM})")
-    d.add_argument("--rate", type=float, default=500.0, metavar="HZ", help="samples per second (default 500)")
-    d.add_argument("--duration", type=float, default=None, metavar="S",
+    d.add_argument("--rate", type=positive_float, default=500.0, metavar="HZ",
+                   help="samples per second (default 500)")
+    d.add_argument("--duration", type=positive_float, default=None, metavar="S",
                    help="seconds to drive (default: until Ctrl-C)")
     d.add_argument("--reliability", choices=("reliable", "best_effort"), default="reliable",
                    help="publisher QoS reliability (default reliable; the twin accepts both)")
-    _split_ros_args(d)
+    ros_args_option(d)
     d.set_defaults(func=_cmd_drive)
 
     m = sub.add_parser("demo", help="run the twin and a driver, record the states, print a summary",
                        description="Start the twin (from rest) and a driver (the paper's 0.1 Hz sine "
                                    "by default) in one process, record the received states into a "
                                    "folder and print amplitude, phase lag and real-time figures.")
-    m.add_argument("--duration", type=float, default=60.0, metavar="S", help="seconds (default 60)")
+    m.add_argument("--duration", type=positive_float, default=60.0, metavar="S",
+                   help="seconds (default 60)")
     m.add_argument("--waveform", default=DEFAULT_WAVEFORM, metavar="SPEC",
                    help=f"voltage waveform (default {DEFAULT_WAVEFORM})")
     m.add_argument("--out", default=None, metavar="DIR",
@@ -122,5 +98,6 @@ def add_commands(sub) -> None:
     m.add_argument("--preset", default=None, help="parameter preset (default vhb4910)")
     m.add_argument("--params", dest="params_file", default=None, metavar="FILE",
                    help="TOML/YAML parameter file")
-    m.add_argument("--rate", type=float, default=500.0, metavar="HZ", help="driver rate (default 500)")
+    m.add_argument("--rate", type=positive_float, default=500.0, metavar="HZ",
+                   help="driver rate (default 500)")
     m.set_defaults(func=_cmd_demo)

@@ -1,0 +1,128 @@
+"""What every ``dea-twin`` subcommand shares: exit codes, errors, progress, options, number types.
+
+Command modules (``dea_twin/*/commands.py``) import from here, never from
+:mod:`dea_twin.cli` (which only builds the parser from them). Errors in user input
+end with exit status 2 and one line ``dea-twin CMD: error: MESSAGE``; a run that stops
+on a model failure (Gent lock, non-finite state) ends with status 3.
+"""
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import time
+
+__all__ = ["EXIT_OK", "EXIT_MISMATCH", "EXIT_USAGE", "EXIT_MODEL_FAILURE", "fail", "Progress",
+           "add_param_args", "resolve_args", "finite_float", "positive_float",
+           "nonnegative_float", "positive_int", "ros_args_option", "ros_argv"]
+
+EXIT_OK = 0
+EXIT_MISMATCH = 1        # replay found a difference; a run did not reach its goal
+EXIT_USAGE = 2           # bad input: one line on stderr says what and how to fix it
+EXIT_MODEL_FAILURE = 3   # the model failed (Gent lock, non-finite state)
+
+
+def fail(prog: str, message: str, code: int = EXIT_USAGE) -> int:
+    """Print ``PROG: error: MESSAGE`` (one line) on stderr and return the exit status."""
+    text = " ".join(str(message).split("\n"))
+    print(f"{prog}: error: {text}", file=sys.stderr)
+    return code
+
+
+class Progress:
+    """A progress bar on stderr that appears only once a run has lasted `delay_s`."""
+
+    def __init__(self, label: str, *, delay_s: float = 1.0, stream=None) -> None:
+        self.label = label
+        self.delay_s = delay_s
+        self.stream = stream if stream is not None else sys.stderr
+        self.t0 = time.perf_counter()
+        self.shown = False
+        self.last = 0.0
+
+    def __call__(self, fraction: float) -> None:
+        now = time.perf_counter()
+        if now - self.t0 < self.delay_s or (now - self.last < 0.1 and fraction < 1.0):
+            return
+        self.last = now
+        self.shown = True
+        width = 30
+        filled = int(round(width * min(max(fraction, 0.0), 1.0)))
+        elapsed = now - self.t0
+        eta = elapsed * (1 - fraction) / fraction if fraction > 0 else float("nan")
+        self.stream.write(f"\r{self.label} [{'#' * filled}{'.' * (width - filled)}] "
+                          f"{100 * fraction:5.1f}%  {elapsed:5.1f} s elapsed, ~{eta:4.1f} s left ")
+        self.stream.flush()
+
+    def close(self) -> None:
+        if self.shown:
+            self.stream.write("\n")
+            self.stream.flush()
+
+
+def add_param_args(p: argparse.ArgumentParser) -> None:
+    """``--preset NAME`` and ``--params FILE``, as every command that loads parameters has them."""
+    p.add_argument("--preset", default=None,
+                   help="parameter preset (default vhb4910; see `dea-twin presets`)")
+    p.add_argument("--params", dest="params_file", default=None, metavar="FILE",
+                   help="TOML/YAML parameter file; overrides --preset (or its own `base`)")
+
+
+def resolve_args(args):
+    """The :class:`~dea_twin.config.ResolvedParams` of ``--preset``/``--params``."""
+    from .config import resolve
+    return resolve(args.preset, args.params_file)
+
+
+def _number(text: str) -> float:
+    try:
+        return float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+
+
+def finite_float(text: str) -> float:
+    """argparse type: any finite number."""
+    v = _number(text)
+    if not math.isfinite(v):
+        raise argparse.ArgumentTypeError(f"must be a finite number, got {text!r}")
+    return v
+
+
+def positive_float(text: str) -> float:
+    """argparse type: a finite number > 0."""
+    v = _number(text)
+    if not (math.isfinite(v) and v > 0):
+        raise argparse.ArgumentTypeError(f"must be a positive number, got {text!r}")
+    return v
+
+
+def nonnegative_float(text: str) -> float:
+    """argparse type: a finite number >= 0."""
+    v = _number(text)
+    if not (math.isfinite(v) and v >= 0):
+        raise argparse.ArgumentTypeError(f"must be a finite number >= 0, got {text!r}")
+    return v
+
+
+def positive_int(text: str) -> int:
+    """argparse type: an integer > 0."""
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+    if v <= 0:
+        raise argparse.ArgumentTypeError(f"must be a positive integer, got {text!r}")
+    return v
+
+
+def ros_args_option(p: argparse.ArgumentParser) -> None:
+    """``--ros-args ...`` last on the line: everything after it goes to ROS untouched."""
+    p.add_argument("--ros-args", dest="ros_args", nargs=argparse.REMAINDER, default=[],
+                   metavar="ARG",
+                   help="ROS arguments, last: --ros-args -r __ns:=/dea1 -p dt:=0.0001 ...")
+
+
+def ros_argv(args) -> list[str]:
+    """The ``--ros-args ...`` part of the command line, to hand to rclpy."""
+    return ["--ros-args", *args.ros_args] if args.ros_args else []
