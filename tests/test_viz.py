@@ -90,8 +90,12 @@ def test_online_detector_confirms_after_two_equal_intervals():
     d = PeriodDetector()
     found = d.update(t, 2000 + 2000 * np.sin(2 * np.pi * 0.1 * t))
     assert [round(c, 6) for c, _ in found] == [10.0, 20.0, 30.0]
+    # the first downward crossing (at 5 s) comes while the mid level still moves: the
+    # period is confirmed by the up intervals 10, 10 and the down interval 25 - 15
     assert [p for _, p in found] == [False, False, True]
     assert abs(d.period_s - 10.0) < 1e-9
+    assert [round(c, 6) for c in d.down_crossings[1:]] == [15.0, 25.0]
+    assert abs(d.down_crossings[0] - 25 / 6) < 1e-3  # mid 3000 V then: 2000 + 2000 sin = 3000
 
 
 def test_viewstate_boundaries_strobe_and_loops_do_not_depend_on_chunking():
@@ -320,7 +324,7 @@ def test_view_errors_exit_2_with_a_message(tmp_path, capsys):
     bad = tmp_path / "x.mcap"
     bad.write_bytes(b"not an mcap file")
     assert cli_main(["view", str(tmp_path / "missing.mcap")]) == 2
-    assert "cannot open bag" in capsys.readouterr().err
+    assert "does not exist" in capsys.readouterr().err
     assert cli_main(["view", str(bad)]) == 2
     assert "dea-twin view: error:" in capsys.readouterr().err
     bag = tmp_path / "two.mcap"
@@ -369,8 +373,6 @@ def test_bulk_and_per_message_state_decoding_agree(tmp_path, run, monkeypatch):
     assert np.array_equal(bulk.y, y[:50]) and np.array_equal(bulk.stresses, S[:50])
     assert np.array_equal(single.y, bulk.y) and np.array_equal(single.stresses, bulk.stresses)
     assert np.array_equal(single.stamp_ns, bulk.stamp_ns)
-    monkeypatch.setattr(bv, "_parse_joint_state", lambda data: None)  # the mcap_ros2 decoder
-    assert np.array_equal(bv.read_bag(bag).y, bulk.y)
 
 
 def test_live_sink_detects_the_period_and_restarts_cycles_on_a_reset(tmp_path):
@@ -386,9 +388,10 @@ def test_live_sink_detects_the_period_and_restarts_cycles_on_a_reset(tmp_path):
     assert sink.views.period_s is None and sink.views.n_boundaries == 1
     data, _ = read_rrd(out)
     ts, sets = data[("/dea/poincare/points", "Points2D:positions")]
-    # crossings at 1, 2, 3 s; the third confirms the period: one stroboscopic point at 3 s
-    assert ts.tolist() == [3_000_000_000] and len(sets[0]) == 1
-    assert np.allclose(sets[0][0], [3.0, 1.0], atol=1e-6)
+    # upward crossings at 1, 2, 3 s; the down interval 1.5 -> 2.5 s confirms the period, so
+    # 3 s is stroboscopic and 2 s (one period before) is reported again as one
+    assert ts.tolist() == [2_000_000_000, 3_000_000_000] and [len(x) for x in sets] == [1, 2]
+    assert np.allclose(sets[-1], [[3.0, 1.0], [3.0, 1.0]], atol=1e-6)
     ts, loops = data[("/dea/hysteresis/previous", "LineStrips2D:strips")]
     assert [round(x / 1e9, 6) for x in ts] == [1.0, 1.0, 2.0, 3.0]  # sorted by time: 1 s twice
 

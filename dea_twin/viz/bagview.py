@@ -1,4 +1,4 @@
-"""The twin's Rerun views from a recorded MCAP bag (no rclpy: ``mcap`` + ``mcap_ros2``).
+"""The twin's Rerun views from a recorded MCAP bag (no rclpy).
 
 Topics used (a namespace prefix such as ``/dea1`` is allowed):
 
@@ -8,22 +8,28 @@ Topics used (a namespace prefix such as ``/dea1`` is allowed):
 * ``NS/voltage_cmd`` — std_msgs/msg/Float64 (V). Optional; U at a state is the last
   command received before it (zero-order hold), 0 V before the first.
 * ``/diagnostics`` or ``NS/diagnostics`` — diagnostic_msgs/msg/DiagnosticArray. Optional.
-* ``NS/applied_input`` — std_msgs/msg/Float64MultiArray ``[step, voltage_V, event]``, the
-  voltage the integrator held from step k on (see :mod:`dea_twin.bag.contract`), with
-  the ``dea_twin`` metadata record (``epoch_ns``, ``dt_ns``). Optional; when present
-  it gives U exactly and ``sim_time = (stamp − epoch_ns)``, and ``voltage_cmd`` is
-  not needed for U.
+* the applied input — std_msgs/msg/Float64MultiArray rows ``[step, voltage_V, cause]``,
+  the voltage the integrator held from step k on (see :mod:`dea_twin.bag.contract`):
+  the topic named in the ``dea_twin`` metadata record (``topics``), or
+  ``NS/applied_input``, with that record's ``epoch_ns`` and ``dt_ns``. Optional; when
+  present it gives U exactly and ``sim_time = (stamp − epoch_ns)``, and
+  ``voltage_cmd`` is not needed for U.
 
 Time: ``sim_time`` is the state's header stamp. Commands and diagnostics are put on
 the same clock through their MCAP log times (mapped onto the stamps of the state
 messages logged around them), so the recorder's clock does not matter. Stamps that
 look like wall-clock time (more than 10⁶ s) are taken relative to the first state.
 
-JointState messages are parsed straight from their CDR bytes (a few µs each); any
-message that does not fit that fast path goes through ``mcap_ros2``'s decoder.
+Reading goes through the project's tolerant reader :func:`dea_twin.bag.reader.scan`,
+so a bag cut short (a kill, a full disk) shows what was written up to its last
+complete chunk, with a note, as ``replay`` does; messages are decoded by
+:mod:`dea_twin.bag.cdr` and :mod:`dea_twin.bag.contract`. JointState messages with
+one layout are read all at once with numpy at the byte offsets that the project's
+encoder gives for that layout (checked against the first message).
 """
 from __future__ import annotations
 
+import json
 import math
 import struct
 from dataclasses import dataclass, field
@@ -34,13 +40,20 @@ import numpy as np
 from .cycles import PeriodEstimate, ViewState, detect_period
 from .writer import Diagnostic
 
-__all__ = ["BagData", "BagError", "read_bag", "log_bag", "bag_to_rrd", "STATE_NAMES"]
+__all__ = ["BagData", "BagError", "read_bag", "log_bag", "bag_to_rrd", "STATE_NAMES",
+           "drive_period"]
 
 #: JointState names of the state topic, in the order of the state vector.
 STATE_NAMES = ("stretch", "xi_1", "xi_2", "xi_3")
 #: Stamps above this many seconds are read as wall-clock time.
 WALL_CLOCK_S = 1e6
 _RTF_KEYS = {"real_time_factor", "realtimefactor", "rtf", "real-time factor", "real_time"}
+_STATE_TYPE = "sensor_msgs/msg/JointState"
+_FLOAT64 = "std_msgs/msg/Float64"
+_MULTI = "std_msgs/msg/Float64MultiArray"
+_DIAG = "diagnostic_msgs/msg/DiagnosticArray"
+_TYPES = frozenset((_STATE_TYPE, _FLOAT64, _MULTI, _DIAG))
+RECOVER_HINT = "`dea-twin bag recover IN OUT` rewrites the readable part into a complete bag"
 
 
 class BagError(ValueError):
@@ -72,6 +85,15 @@ class BagData:
         What was subtracted from the stamps (0 for sim-time stamps).
     topics : dict
         Topic used for each role.
+    input_t_s, input_u_V : ndarray
+        The recorded drive: the applied-input changes (each value holds from its time
+        on), else the voltage commands; what the period is detected from.
+    drive_spec : str or None
+        The waveform spec of the drive when the bag records it (metadata).
+    complete : bool
+        False when the bag is cut short (the arrays hold its readable part).
+    notes : list of str
+        What the reader had to say (e.g. that the bag is cut short).
     """
 
     namespace: str
@@ -85,90 +107,64 @@ class BagData:
     diagnostics: list[Diagnostic] = field(default_factory=list)
     time_origin_ns: int = 0
     topics: dict = field(default_factory=dict)
+    input_t_s: np.ndarray = field(default_factory=lambda: np.empty(0))
+    input_u_V: np.ndarray = field(default_factory=lambda: np.empty(0))
+    drive_spec: str | None = None
+    complete: bool = True
+    notes: list[str] = field(default_factory=list)
 
 
-# --- CDR fast path for JointState ----------------------------------------------------------
-_U32 = struct.Struct("<I")
-_HDR = struct.Struct("<iI")
-
-
-def _joint_state_layout(data: bytes):
-    """Parse one little-endian CDR JointState; None if it is not one.
-
-    Returns (stamp_ns, names, [position, velocity, effort], offsets, counts), the offsets
-    being byte positions of the three float64 arrays in `data`.
-    """
-    if len(data) < 16 or data[0:2] != b"\x00\x01":  # encapsulation: plain CDR, little endian
-        return None
-    b = memoryview(data)[4:]
-    sec, nsec = _HDR.unpack_from(b, 0)
-    o = 8
-    (n,) = _U32.unpack_from(b, o)
-    o += 4 + n  # frame_id
-    o = (o + 3) & ~3
-    (count,) = _U32.unpack_from(b, o)
-    o += 4
-    names = []
-    for _ in range(count):
-        o = (o + 3) & ~3
-        (n,) = _U32.unpack_from(b, o)
-        names.append(bytes(b[o + 4:o + 3 + n]).decode("utf-8"))
-        o += 4 + n
-    arrays, offsets, counts = [], [], []
-    for _ in range(3):
-        o = (o + 3) & ~3
-        (n,) = _U32.unpack_from(b, o)
-        o += 4
-        if n:
-            o = (o + 7) & ~7
-        if o + 8 * n > len(b):
-            return None
-        arrays.append(np.frombuffer(b, dtype="<f8", count=n, offset=o))
-        offsets.append(4 + o)
-        counts.append(n)
-        o += 8 * n
-    if 4 + o != len(data):
-        return None
-    return sec * 1_000_000_000 + nsec, names, arrays, offsets, counts
-
-
-def _parse_joint_state(data: bytes):
-    """(stamp_ns, names, position, velocity, effort) from little-endian CDR, or None."""
-    r = _joint_state_layout(data)
-    return None if r is None else (r[0], r[1], *r[2])
+# --- JointState: the project's CDR codec, and numpy for a constant layout ------------------
+_SENTINEL_SEC, _SENTINEL_NSEC = 0x12345678, 0x1ABCDEF0
 
 
 def _bulk_joint_states(raw: list[bytes]):
     """All states at once when every message has the first one's layout (same names, frame).
 
+    The byte offsets of the stamp and of the three float64 arrays are found by encoding a
+    message of that layout with distinct sentinel values through
+    :func:`dea_twin.bag.cdr.encode_joint_state`; the first message must re-encode to its
+    own bytes, every message must have its size, and the bytes outside the stamp and the
+    arrays must be the same in all.
+
     Returns (stamp_ns (n,), names, position (n, p), velocity (n, v), effort (n, e)) or None.
     """
-    first = _joint_state_layout(raw[0])
-    if first is None:
+    from ..bag.cdr import CdrError, decode_joint_state, encode_joint_state
+    try:
+        m = decode_joint_state(raw[0])
+    except (CdrError, struct.error, ValueError, UnicodeDecodeError):
         return None
-    _, names, _, offsets, counts = first
+    if encode_joint_state(m.stamp_ns, m.name, m.position, m.velocity, m.effort,
+                          m.frame_id) != bytes(raw[0]):
+        return None
+    counts = (len(m.position), len(m.velocity), len(m.effort))
+    probes = [1e300 * (j + 1) + np.arange(k) * 1e290 for j, k in enumerate(counts)]
+    probe = encode_joint_state(_SENTINEL_SEC * 1_000_000_000 + _SENTINEL_NSEC, m.name,
+                               *[p.tolist() for p in probes], m.frame_id)
     size = len(raw[0])
+    if len(probe) != size:
+        return None
+    t_off = probe.find(struct.pack("<iI", _SENTINEL_SEC, _SENTINEL_NSEC))
+    offsets = []
+    for p in probes:
+        packed = np.asarray(p, "<f8").tobytes()
+        offsets.append(probe.find(packed) if p.size else 0)
+    if t_off < 0 or any(o < 0 for o in offsets):
+        return None
     if any(len(d) != size for d in raw):
         return None
     buf = np.frombuffer(b"".join(raw), dtype=np.uint8).reshape(len(raw), size)
     fixed = np.ones(size, dtype=bool)
-    fixed[4:12] = False  # the stamp
+    fixed[t_off:t_off + 8] = False
     for off, n in zip(offsets, counts):
         fixed[off:off + 8 * n] = False
     if not (buf[:, fixed] == buf[0, fixed]).all():
         return None
-    sec = np.ascontiguousarray(buf[:, 4:8]).view("<i4")[:, 0].astype(np.int64)
-    nsec = np.ascontiguousarray(buf[:, 8:12]).view("<u4")[:, 0].astype(np.int64)
-    cols = [np.ascontiguousarray(buf[:, off:off + 8 * n]).view("<f8").astype(float)
+    sec = np.ascontiguousarray(buf[:, t_off:t_off + 4]).view("<i4")[:, 0].astype(np.int64)
+    nsec = np.ascontiguousarray(buf[:, t_off + 4:t_off + 8]).view("<u4")[:, 0].astype(np.int64)
+    cols = [np.ascontiguousarray(buf[:, off:off + 8 * n]).view("<f8").astype(float).reshape(len(raw), n)
             for off, n in zip(offsets, counts)]
-    return sec * 1_000_000_000 + nsec, names, cols[0], cols[1], cols[2]
-
-
-def _decoded_joint_state(msg):
-    st = msg.header.stamp
-    return (int(st.sec) * 1_000_000_000 + int(st.nanosec), list(msg.name),
-            np.asarray(msg.position, float), np.asarray(msg.velocity, float),
-            np.asarray(msg.effort, float))
+    return sec * 1_000_000_000 + nsec, list(m.name), cols[0], cols[1], cols[2]
 
 
 _ORDER_CACHE: dict[tuple, list[int] | None] = {}
@@ -183,12 +179,12 @@ def _order(names: list[str], size: int) -> list[int] | None:
     return _ORDER_CACHE[key]
 
 
-def _pick(names: list[str], arr: np.ndarray, fallback_len: int) -> list[float]:
+def _pick(names: list[str], arr, fallback_len: int) -> list[float]:
     """Values of `arr` in STATE_NAMES order (by name when the names are given), NaN-padded."""
-    if arr.size == 0:
+    vals = list(arr)
+    if not vals:
         return [math.nan] * fallback_len
-    idx = _order(names, arr.size)
-    vals = arr.tolist()
+    idx = _order(names, len(vals))
     if idx is not None:
         return [vals[i] for i in idx]
     vals = vals[:fallback_len]
@@ -211,8 +207,51 @@ def _rtf_of(values: dict) -> float | None:
     return None
 
 
+def _applied_rows(data: bytes) -> list[tuple[int, float]]:
+    """(step, voltage) rows of one applied-input message: the contract's layout, or bare rows of 3."""
+    from ..bag import cdr
+    from ..bag.contract import decode_applied
+    try:
+        return [(r.step, r.voltage_V) for r in decode_applied(data)]
+    except (cdr.CdrError, struct.error, ValueError):
+        pass
+    try:
+        _, _, vals = cdr.decode_float64_multi_array(data)
+    except (cdr.CdrError, struct.error, ValueError, UnicodeDecodeError):
+        return []
+    if len(vals) % 3:
+        return []
+    return [(int(vals[i]), float(vals[i + 1])) for i in range(0, len(vals), 3)
+            if math.isfinite(vals[i]) and vals[i] >= 0 and math.isfinite(vals[i + 1])]
+
+
+def _drive_spec(run: dict | None, metadata) -> str | None:
+    """The waveform spec of the drive, if the bag records one (``dea_twin`` ``x_waveform``, or a
+    ``dea_twin_drive`` record with ``waveform``)."""
+    for name, rec in metadata:
+        if name == "dea_twin_drive" and rec.get("waveform"):
+            return str(rec["waveform"])
+    if run:
+        for key in ("x_waveform", "x_drive", "waveform"):
+            v = run.get(key)
+            if v:
+                try:
+                    v = json.loads(v) if v.startswith('"') else v
+                except json.JSONDecodeError:
+                    pass
+                return str(v)
+    return None
+
+
+def _where(res, path: Path) -> str:
+    return f"{str(path)!r} is incomplete ({res.error} at byte {res.stop_offset})"
+
+
 def read_bag(path, *, namespace: str | None = None) -> BagData:
     """Read the state, voltage and diagnostics of one actuator from an MCAP bag.
+
+    A bag cut short is read up to its last complete chunk; ``complete`` is then
+    False and ``notes`` says where it stopped.
 
     Parameters
     ----------
@@ -223,114 +262,122 @@ def read_bag(path, *, namespace: str | None = None) -> BagData:
     Raises
     ------
     BagError
-        If the file cannot be read as MCAP, has no usable state topic, or has several
-        and `namespace` does not choose one.
+        If the file cannot be read as MCAP, has no usable state topic (or no state
+        message before it is cut short), or has several and `namespace` does not
+        choose one. The message is one line, with the ``bag recover`` hint for a bag
+        cut short.
     """
-    from mcap.exceptions import McapError
-    from mcap.reader import make_reader
-    from mcap_ros2.decoder import DecoderFactory
+    from ..bag import cdr
+    from ..bag.reader import BagReadError, scan
 
     path = Path(path)
+    msgs: dict[str, list] = {}
+
+    def on_record(kind, rec) -> None:
+        if kind == "message":
+            ch, m = rec
+            if ch.type_name in _TYPES:
+                lst = msgs.get(ch.topic)
+                if lst is None:
+                    lst = msgs[ch.topic] = []
+                lst.append((m.log_time, m.data))
+
     try:
-        f = open(path, "rb")
-    except OSError as exc:
-        raise BagError(f"cannot open bag {str(path)!r}: {exc.strerror}") from None
-    with f:
+        res = scan(path, on_record=on_record)
+    except BagReadError as exc:
+        text = str(exc)
         try:
-            reader = make_reader(f, decoder_factories=[DecoderFactory()])
-            summary = reader.get_summary()
-        except (McapError, struct.error, ValueError, EOFError) as exc:
-            raise BagError(f"{str(path)!r} is not a readable MCAP file: {exc}") from None
-        if summary is None:
-            raise BagError(f"{str(path)!r} has no MCAP summary; it may be truncated "
-                           "(re-record it, or run `mcap recover`)")
-        schemas = summary.schemas
-        by_topic = {ch.topic: (schemas[ch.schema_id].name if ch.schema_id in schemas else "")
-                    for ch in summary.channels.values()}
-        states = {t: _namespace_of(t, "state") for t, ty in by_topic.items()
-                  if _namespace_of(t, "state") is not None and ty == "sensor_msgs/msg/JointState"}
-        if not states:
-            found = ", ".join(f"{t} ({ty})" for t, ty in sorted(by_topic.items())) or "none"
-            raise BagError(f"{str(path)!r} has no sensor_msgs/msg/JointState topic named "
-                           f"`state` or `NS/state`; its topics: {found}")
-        if namespace is not None:
-            ns = "/" + namespace.strip("/") if namespace.strip("/") else ""
-            chosen = [t for t, n in states.items() if n.rstrip("/") == ns]
-            if not chosen:
-                raise BagError(f"`namespace` {namespace!r} matches none of the state topics "
-                               f"{sorted(states)}")
-        elif len(states) > 1:
-            raise BagError(f"{str(path)!r} holds several state topics {sorted(states)}; choose one "
-                           "with --namespace")
-        else:
-            chosen = list(states)
-        state_topic = chosen[0]
-        ns = states[state_topic]
+            empty = path.is_file() and path.stat().st_size == 0
+        except OSError:
+            empty = False
+        if empty:
+            text = f"`BAG` {str(path)!r} is empty (0 bytes): nothing was recorded in it"
+        raise BagError(text) from None
+    cut = "" if res.complete else _where(res, path)
+    by_topic = {c.topic: c.type_name for c in res.channels.values()}
+    states = {t: _namespace_of(t, "state") for t, ty in by_topic.items()
+              if _namespace_of(t, "state") is not None and ty == _STATE_TYPE}
+    if not states:
+        if cut:
+            raise BagError(f"{cut} and holds no state message before that point: nothing to show "
+                           f"({RECOVER_HINT})")
+        found = ", ".join(f"{t} ({ty})" for t, ty in sorted(by_topic.items())) or "none"
+        raise BagError(f"{str(path)!r} has no {_STATE_TYPE} topic named `state` or `NS/state`; "
+                       f"its topics: {found}")
+    if namespace is not None:
+        ns = "/" + namespace.strip("/") if namespace.strip("/") else ""
+        chosen = [t for t, n in states.items() if n.rstrip("/") == ns]
+        if not chosen:
+            raise BagError(f"`namespace` {namespace!r} matches none of the state topics "
+                           f"{sorted(states)}")
+    elif len(states) > 1:
+        raise BagError(f"{str(path)!r} holds several state topics {sorted(states)}; choose one "
+                       "with --namespace")
+    else:
+        chosen = list(states)
+    state_topic = chosen[0]
+    ns = states[state_topic]
+    run = res.metadata_record("dea_twin") or {}
+    try:
+        named = json.loads(run.get("topics", "{}")) if run else {}
+        named = named if isinstance(named, dict) else {}
+    except json.JSONDecodeError:
+        named = {}
+    recorded_for_ns = named.get("state") == state_topic
+    cmd_topic = named.get("command") if recorded_for_ns else None
+    if by_topic.get(cmd_topic) != _FLOAT64:
         cmd_topic = f"{ns}/voltage_cmd"
-        if by_topic.get(cmd_topic) != "std_msgs/msg/Float64":
+        if by_topic.get(cmd_topic) != _FLOAT64:
             cmd_topic = None
+    applied_topic = named.get("applied_input") if recorded_for_ns else None
+    if by_topic.get(applied_topic) != _MULTI:
         applied_topic = f"{ns}/applied_input"
-        if by_topic.get(applied_topic) != "std_msgs/msg/Float64MultiArray":
+        if by_topic.get(applied_topic) != _MULTI:
             applied_topic = None
-        epoch_ns = dt_ns = None
-        if applied_topic:
-            try:
-                for md in reader.iter_metadata():
-                    if md.name == "dea_twin" and "epoch_ns" in md.metadata and "dt_ns" in md.metadata:
-                        epoch_ns, dt_ns = int(md.metadata["epoch_ns"]), int(md.metadata["dt_ns"])
-            except (McapError, ValueError, KeyError, struct.error):
-                epoch_ns = dt_ns = None
-            if epoch_ns is None or not dt_ns or dt_ns <= 0:
-                applied_topic = None
-        diag_topic = next((t for t in (f"{ns}/diagnostics", "/diagnostics", "diagnostics")
-                           if by_topic.get(t) == "diagnostic_msgs/msg/DiagnosticArray"), None)
-
-        raw, logs, state_schema = [], [], None
-        cmd_log, cmd_u = [], []
-        diag_raw = []
-        decoder = DecoderFactory()
-        dec_cache = {}
-        applied = []
-        wanted = [t for t in (state_topic, cmd_topic, diag_topic, applied_topic) if t]
+    epoch_ns = dt_ns = None
+    if applied_topic:
         try:
-            for schema, channel, message in reader.iter_messages(topics=wanted, log_time_order=False):
-                topic = channel.topic
-                if topic == state_topic:
-                    raw.append(message.data)
-                    logs.append(message.log_time)
-                    state_schema = schema
-                elif topic == cmd_topic:
-                    data = message.data
-                    if len(data) >= 12 and data[0:2] == b"\x00\x01":
-                        (u,) = struct.unpack_from("<d", data, 4)  # float64 at payload offset 0
-                    else:
-                        fn = dec_cache.get(schema.id) or decoder.decoder_for("cdr", schema)
-                        dec_cache[schema.id] = fn
-                        u = float(fn(data).data)
-                    cmd_log.append(message.log_time)
-                    cmd_u.append(u)
-                elif topic == applied_topic:
-                    fn = dec_cache.get(schema.id) or decoder.decoder_for("cdr", schema)
-                    dec_cache[schema.id] = fn
-                    vals = list(fn(message.data).data)
-                    if len(vals) >= 2 and math.isfinite(vals[0]):
-                        applied.append((int(vals[0]), float(vals[1])))
-                else:
-                    fn = dec_cache.get(schema.id) or decoder.decoder_for("cdr", schema)
-                    dec_cache[schema.id] = fn
-                    diag_raw.append((message.log_time, fn(message.data)))
-        except (McapError, struct.error, EOFError) as exc:
-            if not raw:
-                raise BagError(f"cannot read messages from {str(path)!r}: {exc}") from None
-            # a truncated tail: keep what was read
+            epoch_ns, dt_ns = int(run["epoch_ns"]), int(run["dt_ns"])
+        except (KeyError, ValueError, TypeError):
+            epoch_ns = dt_ns = None
+        if epoch_ns is None or not dt_ns or dt_ns <= 0:
+            applied_topic = None
+    diag_topic = next((t for t in (f"{ns}/diagnostics", "/diagnostics", "diagnostics")
+                       if by_topic.get(t) == _DIAG), None)
 
-    if not raw:
+    state_msgs = msgs.get(state_topic, [])
+    if not state_msgs:
+        if cut:
+            raise BagError(f"{cut} and holds no message on {state_topic!r} before that point: "
+                           f"nothing to show ({RECOVER_HINT})")
         raise BagError(f"the state topic {state_topic!r} in {str(path)!r} has no messages")
-    stamp_ns, y, stresses = _states(raw, state_schema, decoder)
+    raw = [d for _, d in state_msgs]
+    logs = [lt for lt, _ in state_msgs]
+    notes = []
+    if cut:
+        notes.append(f"{cut}; showing the {len(raw)} states read before that point ({RECOVER_HINT})")
+    stamp_ns, y, stresses, good = _states(raw)
+    if good.size < len(raw):
+        notes.append(f"{len(raw) - good.size} of {len(raw)} state messages could not be decoded "
+                     "and were left out")
+    if stamp_ns.size == 0:
+        raise BagError(f"none of the {len(raw)} messages on {state_topic!r} in {str(path)!r} "
+                       "decodes as a sensor_msgs/msg/JointState")
     order = np.argsort(stamp_ns, kind="stable")
     stamp_ns, y = stamp_ns[order], y[order]
-    log_ns = np.array(logs, dtype=np.int64)[order]
+    log_ns = np.array(logs, dtype=np.int64)[good][order]
     stresses = None if stresses is None else stresses[order]
+
+    cmd_log, cmd_u = [], []
+    for lt, data in msgs.get(cmd_topic, []) if cmd_topic else []:
+        try:
+            cmd_u.append(cdr.decode_float64(data))
+            cmd_log.append(lt)
+        except (cdr.CdrError, struct.error, ValueError):
+            continue
+    applied = []
+    for _, data in msgs.get(applied_topic, []) if applied_topic else []:
+        applied += _applied_rows(data)
     if applied_topic and applied:
         origin = epoch_ns
     else:
@@ -368,39 +415,65 @@ def read_bag(path, *, namespace: str | None = None) -> BagData:
         k = (stamp_ns - epoch_ns + dt_ns // 2) // dt_ns  # step index of each state
         i = np.searchsorted(steps, k, side="right") - 1
         u_V = np.where(i >= 0, volts[np.clip(i, 0, None)], 0.0)
+        input_t, input_u = steps * dt_ns / 1e9, volts
     elif cmd_t.size:
         i = np.searchsorted(cmd_t, t_s, side="right") - 1
         u_V = np.where(i >= 0, cmd_v[np.clip(i, 0, None)], 0.0)
+        input_t, input_u = cmd_t, cmd_v
     else:
         u_V = np.zeros(t_s.size)
+        input_t, input_u = np.empty(0), np.empty(0)
 
     diags = []
-    if diag_raw:
-        dts = to_sim([lt for lt, _ in diag_raw])
-        for t_d, (_, msg) in zip(dts, diag_raw):
-            statuses = list(getattr(msg, "status", []) or [])
-            if not statuses:
-                continue
-            levels = [s.level if isinstance(s.level, int) else int.from_bytes(bytes(s.level), "little")
-                      for s in statuses]
-            values = {}
-            for s in statuses:
-                for kv in s.values:
-                    values[str(kv.key)] = str(kv.value)
-            text = "; ".join(f"{s.name}: {s.message}" if s.name else str(s.message) for s in statuses)
-            diags.append(Diagnostic(float(t_d), int(max(levels)), text, _rtf_of(values), values))
+    if diag_topic and msgs.get(diag_topic):
+        diags = _diagnostics(res, diag_topic, msgs[diag_topic], to_sim)
     return BagData(ns, t_s, stamp_ns, u_V, y, stresses, cmd_t, cmd_v, diags, origin,
                    {"state": state_topic, "voltage_cmd": cmd_topic, "diagnostics": diag_topic,
-                    "applied_input": applied_topic})
+                    "applied_input": applied_topic},
+                   input_t_s=np.asarray(input_t, float), input_u_V=np.asarray(input_u, float),
+                   drive_spec=_drive_spec(run, res.metadata), complete=res.complete, notes=notes)
 
 
-def _states(raw: list[bytes], schema, decoder):
-    """stamp_ns (n,), y (n, 5) and effort (n, 4) or None from the state payloads."""
-    bulk = None
+def _diagnostics(res, topic: str, items, to_sim) -> list[Diagnostic]:
+    """DiagnosticArray messages, decoded by ``mcap_ros2`` from the schema in the bag."""
+    from mcap.records import Schema
+    from mcap_ros2.decoder import DecoderFactory
+    ch = res.topic(topic)
     try:
-        bulk = _bulk_joint_states(raw)
-    except (struct.error, ValueError, UnicodeDecodeError):
-        bulk = None
+        fn = DecoderFactory().decoder_for(ch.message_encoding or "cdr", Schema(
+            id=ch.id, name=ch.type_name, encoding=ch.schema_encoding or "ros2msg",
+            data=ch.schema_text.encode()))
+    except Exception:  # noqa: BLE001 - a broken schema: no diagnostics, not an error
+        return []
+    if fn is None:
+        return []
+    decoded = []
+    for lt, data in items:
+        try:
+            decoded.append((lt, fn(data)))
+        except Exception:  # noqa: BLE001 - skip a damaged message
+            continue
+    out = []
+    dts = to_sim([lt for lt, _ in decoded])
+    for t_d, (_, msg) in zip(dts, decoded):
+        statuses = list(getattr(msg, "status", []) or [])
+        if not statuses:
+            continue
+        levels = [s.level if isinstance(s.level, int) else int.from_bytes(bytes(s.level), "little")
+                  for s in statuses]
+        values = {}
+        for s in statuses:
+            for kv in s.values:
+                values[str(kv.key)] = str(kv.value)
+        text = "; ".join(f"{s.name}: {s.message}" if s.name else str(s.message) for s in statuses)
+        out.append(Diagnostic(float(t_d), int(max(levels)), text, _rtf_of(values), values))
+    return out
+
+
+def _states(raw: list[bytes]):
+    """stamp_ns (n,), y (n, 5), effort (n, 4) or None, and the indices of the messages decoded."""
+    from ..bag.cdr import CdrError, decode_joint_state
+    bulk = _bulk_joint_states(raw)
     if bulk is not None:
         stamp_ns, names, pos, vel, eff = bulk
         idx = _order(names, pos.shape[1])
@@ -408,25 +481,24 @@ def _states(raw: list[bytes], schema, decoder):
             p4, v4 = pos[:, idx], vel[:, idx]
             y = np.column_stack([p4[:, 0], v4[:, 0], p4[:, 1], p4[:, 2], p4[:, 3]])
             eff4 = eff[:, _order(names, eff.shape[1])] if eff.shape[1] == pos.shape[1] else None
-            return stamp_ns, y, eff4
-    fn = decoder.decoder_for("cdr", schema)
-    stamps, ys, effs = [], [], []
-    for data in raw:
+            return stamp_ns, y, eff4, np.arange(len(raw))
+    stamps, ys, effs, good = [], [], [], []
+    for i, data in enumerate(raw):
         try:
-            parsed = _parse_joint_state(data)
-        except (struct.error, ValueError, UnicodeDecodeError):
-            parsed = None
-        if parsed is None:
-            parsed = _decoded_joint_state(fn(data))
-        stamp, names, pos, vel, eff = parsed
-        p4, v4 = _pick(names, pos, 4), _pick(names, vel, 4)
-        stamps.append(stamp)
+            m = decode_joint_state(data)
+        except (CdrError, struct.error, ValueError, UnicodeDecodeError):
+            continue
+        names = list(m.name)
+        p4, v4 = _pick(names, m.position, 4), _pick(names, m.velocity, 4)
+        stamps.append(m.stamp_ns)
         ys.append((p4[0], v4[0], p4[1], p4[2], p4[3]))
-        effs.append(_pick(names, eff, 4) if eff.size else None)
+        effs.append(_pick(names, m.effort, 4) if m.effort else None)
+        good.append(i)
     stresses = None
     if any(e is not None for e in effs):
         stresses = np.array([e if e is not None else [math.nan] * 4 for e in effs], dtype=float)
-    return np.array(stamps, dtype=np.int64), np.array(ys, dtype=float), stresses
+    return (np.array(stamps, dtype=np.int64), np.array(ys, dtype=float).reshape(-1, 5), stresses,
+            np.array(good, dtype=np.int64))
 
 
 def frame_times(t_s: np.ndarray, frame_rate_hz: float, max_frames: int) -> np.ndarray:
@@ -444,6 +516,39 @@ def frame_times(t_s: np.ndarray, frame_rate_hz: float, max_frames: int) -> np.nd
     return idx
 
 
+def drive_period(data: BagData) -> PeriodEstimate | None:
+    """The period of the bag's drive: from its recorded waveform spec, else detected.
+
+    A recorded spec (see :func:`_drive_spec`) with a period gives cycle starts from the
+    first change of the recorded input on. Otherwise the period is detected
+    (:func:`~dea_twin.viz.cycles.detect_period`) from the recorded input (the
+    applied-input changes or the voltage commands), and from the held voltage at the
+    states when that finds none.
+    """
+    t_in, u_in = data.input_t_s, data.input_u_V
+    if data.drive_spec:
+        try:
+            from ..signals import parse_waveform
+            T = parse_waveform(data.drive_spec).period_s
+        except Exception:  # noqa: BLE001 - an unreadable spec: detect instead
+            T = None
+        if T and math.isfinite(T) and T > 0:
+            changed = np.flatnonzero(np.diff(u_in) != 0) if u_in.size > 1 else np.empty(0, int)
+            t0 = float(t_in[changed[0] + 1]) if changed.size else float(data.t_s[0])
+            t1 = float(t_in[changed[-1] + 1]) if changed.size else float(data.t_s[-1])
+            return PeriodEstimate(float(T), t0, 0, t0, max(t0, t1))
+    est = detect_period(t_in, u_in) if t_in.size >= 4 else None
+    return est if est is not None else detect_period(data.t_s, data.u_V)
+
+
+def _extent(*arrays) -> tuple | None:
+    a = np.concatenate([np.asarray(x, float).reshape(-1, 2) for x in arrays])
+    a = a[np.isfinite(a).all(axis=1)]
+    if a.size == 0:
+        return None
+    return tuple(a.min(axis=0)), tuple(a.max(axis=0))
+
+
 def log_bag(writer, data: BagData, *, period: PeriodEstimate | None | str = "auto",
             trail_s: float = 2.0, max_points: int = 500, frame_rate_hz: float = 30.0,
             max_frames: int = 20_000) -> dict:
@@ -454,8 +559,8 @@ def log_bag(writer, data: BagData, *, period: PeriodEstimate | None | str = "aut
     writer : ViewWriter
     data : BagData
     period : PeriodEstimate, None or "auto"
-        The excitation period; ``"auto"`` detects it from the held voltage, ``None``
-        finds cycle starts online as the live sink does.
+        The excitation period; ``"auto"`` takes it from the drive (:func:`drive_period`),
+        ``None`` finds cycle starts online as the live sink does.
     trail_s, max_points : as for :class:`~dea_twin.viz.cycles.ViewState`
     frame_rate_hz : float
         2-D frames per simulated second (time series keep every row).
@@ -466,9 +571,12 @@ def log_bag(writer, data: BagData, *, period: PeriodEstimate | None | str = "aut
     -------
     dict
         ``rows``, ``frames``, ``cycles``, ``strobe_points``, ``period_s``, ``diagnostics``.
+
+    The 2-D views get one data box each for the whole recording (all the states, all
+    the stroboscopic points), with axes and tick labels.
     """
     if period == "auto":
-        period = detect_period(data.t_s, data.u_V)
+        period = drive_period(data)
     writer.log_styles()
     writer.log_series(data.t_s, data.u_V, data.y, data.stresses)
     views = ViewState(period, trail_s=trail_s, max_points=max_points,
@@ -481,6 +589,12 @@ def log_bag(writer, data: BagData, *, period: PeriodEstimate | None | str = "aut
         bounds += views.push(t[lo:hi], u[lo:hi], lam[lo:hi], dlam[lo:hi])
         frames.append(views.frame())
         lo = hi
+    extents = {"phase": _extent(np.column_stack([lam, dlam])),
+               "hysteresis": _extent(np.column_stack([u, lam]))}
+    strobe = [b.point[2:4] for b in bounds if b.periodic]
+    if strobe:
+        extents["poincare"] = _extent(np.array(strobe))
+    writer.set_boxes({k: v for k, v in extents.items() if v is not None})
     writer.log_boundaries(bounds)
     writer.log_frames(frames)
     writer.log_diagnostics(data.diagnostics)

@@ -1,7 +1,9 @@
-"""``dea-twin view BAG``: the twin's Rerun views from a recorded bag.
+"""``dea-twin view BAG`` (the twin's Rerun views from a recorded bag) and
+``dea-twin screenshot FILE.rrd`` (a PNG of a recording's views, rendered by Rerun's
+web viewer in headless Chromium).
 
 Registered through ``dea_twin.cli._COMMAND_MODULES``; rerun and mcap are imported
-only when the command runs.
+only when a command runs.
 """
 from __future__ import annotations
 
@@ -11,14 +13,16 @@ import sys
 import time
 from pathlib import Path
 
+from ..cli_support import fail
+
 __all__ = ["add_commands"]
 
 PROG = "dea-twin view"
+SHOT_PROG = "dea-twin screenshot"
 
 
 def _fail(message: str, code: int = 2) -> int:
-    print(f"{PROG}: error: {message}", file=sys.stderr)
-    return code
+    return fail(PROG, message, code)
 
 
 def _positive(what: str):
@@ -76,6 +80,8 @@ def _cmd_view(args) -> int:
     except BagError as exc:
         return _fail(str(exc))
     t_read = time.perf_counter() - t0
+    for note in data.notes:
+        print(f"{PROG}: warning: {note}", file=sys.stderr)
     if args.no_period:
         period = None
     elif args.period is not None:
@@ -103,7 +109,8 @@ def _cmd_view(args) -> int:
     wall = time.perf_counter() - t0
     per = info["period_s"]
     how = (f"period {per:.6g} s, {info['cycles']} cycle starts, {info['strobe_points']} stroboscopic points"
-           if per else "no periodic drive found (no stroboscopic points; give --period S)")
+           if per else "no periodic drive found in the recorded input (no stroboscopic points; "
+                       "give --period S)")
     print(f"{PROG}: {info['rows']} states from {data.topics['state']} "
           f"({'voltage ' + data.topics['voltage_cmd'] if data.topics['voltage_cmd'] else 'no voltage_cmd: U = 0'}"
           f", {info['diagnostics']} diagnostics), {info['frames']} frames, {how}; "
@@ -128,8 +135,43 @@ def _cmd_view(args) -> int:
     return 0
 
 
+def _size(text: str) -> tuple[int, int]:
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--size must look like 1600x1000, got {text!r}") from None
+    if not (100 <= w <= 8000 and 100 <= h <= 8000):
+        raise argparse.ArgumentTypeError(f"--size must be within 100..8000 a side, got {text!r}")
+    return w, h
+
+
+def _cmd_screenshot(args) -> int:
+    from .screenshot import ScreenshotError, screenshot
+
+    rrd = Path(args.file)
+    out = Path(args.output) if args.output else rrd.with_suffix(".png")
+    if args.wait is not None and args.wait > args.max_wait:
+        return fail(SHOT_PROG, f"`--wait` {args.wait:g} s exceeds `--max-wait` {args.max_wait:g} s")
+    if rrd.suffix.lower() != ".rrd" and rrd.is_file():
+        return fail(SHOT_PROG, f"`FILE` {str(rrd)!r} is not an .rrd recording "
+                               "(make one with `dea-twin view BAG`)")
+    w, h = args.size
+    try:
+        res = screenshot(rrd, out, width=w, height=h,
+                         min_wait_s=args.wait if args.wait is not None else 8.0,
+                         max_wait_s=args.max_wait, chromium=args.chromium, rerun=args.rerun,
+                         report=(lambda m: print(f"{SHOT_PROG}: {m}", file=sys.stderr))
+                         if args.verbose else None)
+    except ScreenshotError as exc:
+        return fail(SHOT_PROG, str(exc))
+    how = "the views had settled" if res.stable else f"still changing at --max-wait {args.max_wait:g} s"
+    print(f"{SHOT_PROG}: wrote {res.path} ({res.width}x{res.height}, after {res.waited_s:.0f} s; {how})",
+          file=sys.stderr)
+    return 0
+
+
 def add_commands(sub) -> None:
-    """Add ``view`` to the ``dea-twin`` subparsers."""
+    """Add ``view`` and ``screenshot`` to the ``dea-twin`` subparsers."""
     p = sub.add_parser(
         "view", help="Rerun views (time series, phase portrait, hysteresis, Poincaré) from a bag",
         description="Build the twin's Rerun views from a recorded MCAP bag: time series of U, λ, "
@@ -172,3 +214,27 @@ def add_commands(sub) -> None:
                    help="most points per drawn strip")
     v.add_argument("--recording-id", default=None, help="Rerun recording id (default: a new UUID)")
     p.set_defaults(func=_cmd_view)
+
+    q = sub.add_parser(
+        "screenshot", help="PNG of a recording's Rerun views (web viewer in headless Chromium)",
+        description="Render the default blueprint of FILE.rrd in Rerun's web viewer (the `rerun` "
+                    "binary of rerun-sdk) in headless Chromium with software rendering, and write "
+                    "a PNG once the views have drawn: when two screenshots a few seconds apart "
+                    "agree, after --wait and before --max-wait. Needs `chromium` (Debian: "
+                    "apt-get install chromium); everything stays on 127.0.0.1.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    q.add_argument("file", metavar="FILE.rrd", help="the recording (e.g. from `dea-twin view BAG`)")
+    q.add_argument("-o", "--output", metavar="OUT.png", default=None,
+                   help="the PNG to write (default: FILE.png)")
+    q.add_argument("--size", type=_size, default=(1600, 1000), metavar="WxH",
+                   help="viewport in pixels")
+    q.add_argument("--wait", type=_positive("--wait"), default=None, metavar="S",
+                   help="wait at least this long (default 8 s)")
+    q.add_argument("--max-wait", type=_positive("--max-wait"), default=120.0, metavar="S",
+                   help="take the screenshot at the latest after this long")
+    q.add_argument("--chromium", metavar="PATH", default=None,
+                   help="the Chromium binary (default: chromium on PATH)")
+    q.add_argument("--rerun", metavar="PATH", default=None,
+                   help="the rerun viewer binary (default: on PATH or beside Python)")
+    q.add_argument("-v", "--verbose", action="store_true", help="say what it is doing")
+    q.set_defaults(func=_cmd_screenshot)

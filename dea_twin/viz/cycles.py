@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 __all__ = ["PeriodEstimate", "detect_period", "PeriodDetector", "Boundary", "Frame",
-           "ViewState", "decimate", "display_scale"]
+           "ViewState", "decimate"]
 
 #: Cycle-to-cycle spread (relative) up to which a drive counts as periodic.
 PERIOD_REL_TOL = 0.02
@@ -36,20 +36,31 @@ class PeriodEstimate:
     period_s : float
         Excitation period (s).
     t_ref_s : float
-        One cycle start (s): an upward crossing of the mid level, or 0 when given.
+        One cycle start (s): the first upward crossing of the mid level moved back by
+        whole periods to the start of the drive, or 0 when given.
     n_cycles : int
         Full cycles seen when detected (0 when the period was given).
+    t_start_s, t_end_s : float
+        The span of the periodic drive (detected: from the first to the last change of
+        the input, within the crossings that agree). There are no cycle starts outside
+        it (5 % of a period of slack): one stroboscopic point at the start of the drive
+        and one at the end of each completed period; after the drive the last full
+        (U, λ) loop stays on show.
     """
 
     period_s: float
     t_ref_s: float = 0.0
     n_cycles: int = 0
+    t_start_s: float = -math.inf
+    t_end_s: float = math.inf
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.period_s) and self.period_s > 0):
             raise ValueError(f"`period_s` must be positive and finite, got {self.period_s!r}")
         if not math.isfinite(self.t_ref_s):
             raise ValueError(f"`t_ref_s` must be finite, got {self.t_ref_s!r}")
+        if math.isnan(self.t_start_s) or math.isnan(self.t_end_s) or self.t_end_s < self.t_start_s:
+            raise ValueError(f"the drive span [{self.t_start_s!r}, {self.t_end_s!r}] is not an interval")
 
     def boundaries(self, t0_s: float, t1_s: float) -> np.ndarray:
         """Cycle starts in ``[t0_s, t1_s]`` (a start within 1e-9 periods of `t0_s` counts)."""
@@ -57,6 +68,11 @@ class PeriodEstimate:
         k0 = math.ceil((t0_s - self.t_ref_s) / T - 1e-9)
         k1 = math.floor((t1_s - self.t_ref_s) / T + 1e-9)
         return self.t_ref_s + np.arange(k0, k1 + 1) * T
+
+    def in_drive(self, t_s: float) -> bool:
+        """Whether a cycle start at `t_s` lies in the drive's span (5 % of a period of slack)."""
+        slack = 0.05 * self.period_s
+        return self.t_start_s - slack <= t_s <= self.t_end_s + slack
 
 
 def _mid_crossings(t: np.ndarray, u: np.ndarray, mid: float, half_band: float) -> np.ndarray:
@@ -80,14 +96,48 @@ def _mid_crossings(t: np.ndarray, u: np.ndarray, mid: float, half_band: float) -
     return out
 
 
+def _agreeing(groups: list[np.ndarray], tol) -> list[np.ndarray] | None:
+    """The crossing lists with at most one edge crossing dropped at each end, so that all
+    intervals agree with their median within `tol(median)`; None if they cannot."""
+    for trim in range(3):  # 0: as is; 1: drop outlying edge intervals; 2: again
+        d = [np.diff(c) for c in groups]
+        all_d = np.concatenate(d) if d else np.empty(0)
+        if all_d.size == 0:
+            return None
+        med = float(np.median(all_d))
+        if med <= 0:
+            return None
+        bad = [np.abs(x - med) > tol(med) for x in d]
+        if not any(b.any() for b in bad):
+            return groups
+        if trim == 2:
+            return None
+        new = []
+        for c, b in zip(groups, bad):
+            lo, hi = 0, c.size
+            if b.size and b[0]:
+                lo = 1
+            if b.size > 1 and b[-1]:
+                hi = c.size - 1
+            new.append(c[lo:hi])
+        groups = new
+    return None
+
+
 def detect_period(t_s, u_V, *, rel_tol: float = PERIOD_REL_TOL,
                   min_swing_V: float = 1.0) -> PeriodEstimate | None:
     """Detect the excitation period of a recorded voltage.
 
-    The upward crossings of the mid level ((max + min)/2, with a Schmitt band of
-    10 % of the swing) must come at least three times, with intervals that agree
-    to `rel_tol` (plus two sample spacings). Constant, step and chirp drives give
-    ``None``.
+    The upward and the downward crossings of the mid level ((max + min)/2, with a
+    Schmitt band of 10 % of the swing) are found; the intervals between crossings of
+    the same direction must agree to `rel_tol` (plus two sample spacings), and there
+    must be at least two of them (about two cycles). One crossing at each end of each
+    direction may be left out if it does not agree (the start or stop of the drive).
+    Constant, step and chirp drives give ``None``.
+
+    The input may be sampled (states at their held voltage) or given as the change
+    points of a zero-order hold (the applied input: each value holds from its time
+    on): both are interpolated linearly between samples.
 
     Parameters
     ----------
@@ -101,6 +151,11 @@ def detect_period(t_s, u_V, *, rel_tol: float = PERIOD_REL_TOL,
     Returns
     -------
     PeriodEstimate or None
+        With ``t_ref_s`` the first upward crossing moved back by whole periods towards
+        the first change of the voltage, and ``t_start_s``/``t_end_s`` the span of the
+        periodic drive: from the first change of the voltage (or one period before the
+        first agreeing crossing, whichever is later) to its last change (or one period
+        after the last agreeing crossing, whichever is earlier).
     """
     t = np.asarray(t_s, dtype=float)
     u = np.asarray(u_V, dtype=float)
@@ -113,24 +168,38 @@ def detect_period(t_s, u_V, *, rel_tol: float = PERIOD_REL_TOL,
     lo, hi = float(u.min()), float(u.max())
     if hi - lo < min_swing_V:
         return None
-    c = _mid_crossings(t, u, 0.5 * (lo + hi), HYSTERESIS_FRACTION * (hi - lo))
-    if c.size < 3:
-        return None
-    d = np.diff(c)
-    med = float(np.median(d))
+    mid, band = 0.5 * (lo + hi), HYSTERESIS_FRACTION * (hi - lo)
+    ups = _mid_crossings(t, u, mid, band)
+    downs = _mid_crossings(t, -u, -mid, band)
     spacing = float(np.median(np.diff(t)))
-    if med <= 0 or np.max(np.abs(d - med)) > rel_tol * med + 2 * spacing:
+    groups = _agreeing([ups, downs], lambda med: rel_tol * med + 2 * spacing)
+    if groups is None:
         return None
-    period = float((c[-1] - c[0]) / (c.size - 1))
-    return PeriodEstimate(period, float(c[0]), int(c.size - 1))
+    n_int = sum(max(c.size - 1, 0) for c in groups)
+    if n_int < 2:
+        return None
+    period = (sum(float(c[-1] - c[0]) for c in groups if c.size > 1)
+              / sum(c.size - 1 for c in groups if c.size > 1))
+    kept = np.concatenate(groups)
+    changed = np.flatnonzero(np.diff(u) != 0)
+    first_change = float(t[changed[0] + 1]) if changed.size else float(t[0])
+    last_change = float(t[changed[-1] + 1]) if changed.size else float(t[-1])
+    t_start = max(first_change if changed.size else -math.inf, float(kept.min()) - period)
+    t_end = min(last_change, float(kept.max()) + period)
+    t_ref = float(groups[0][0]) if groups[0].size else float(groups[1][0])
+    slack = rel_tol * period + 2 * spacing
+    t_ref -= period * math.floor((t_ref - t_start + slack) / period)
+    return PeriodEstimate(period, t_ref, int(n_int), t_start, max(t_end, t_start))
 
 
 class PeriodDetector:
-    """Online version of :func:`detect_period`: feed samples, get mid-level crossings.
+    """Online version of :func:`detect_period`: feed samples, get upward mid-level crossings.
 
-    The mid level and the band follow the running min and max of the voltage.
-    :attr:`period_s` is set once the last two crossing intervals agree to
-    `rel_tol` and cleared when an interval does not.
+    The mid level and the band follow the running min and max of the voltage. Both
+    the upward and the downward crossings are timed; :attr:`period_s` is set once
+    the latest intervals between crossings of the same direction (the last two
+    upward and the last downward, at least two of them: about 1.5 cycles) agree to
+    `rel_tol`, and cleared when a new interval does not.
     """
 
     def __init__(self, *, rel_tol: float = PERIOD_REL_TOL, min_swing_V: float = 1.0) -> None:
@@ -140,8 +209,10 @@ class PeriodDetector:
         self.hi = -math.inf
         self._state = 0  # -1 below the band, +1 above, 0 not known yet
         self._prev: tuple[float, float] | None = None
-        self._cand: float | None = None  # last upward crossing of mid, not yet confirmed
-        self.crossings: list[float] = []
+        self._cand_up: float | None = None  # last upward crossing of mid, not yet confirmed
+        self._cand_down: float | None = None
+        self.crossings: list[float] = []  # the latest upward crossings
+        self.down_crossings: list[float] = []
         self.period_s: float | None = None
 
     def update(self, t_s, u_V) -> list[tuple[float, bool]]:
@@ -150,7 +221,7 @@ class PeriodDetector:
         Returns
         -------
         list of (float, bool)
-            Each crossing these samples confirmed: its time (s), and whether the
+            Each upward crossing these samples confirmed: its time (s), and whether the
             drive counted as periodic with it.
         """
         found = []
@@ -168,25 +239,32 @@ class PeriodDetector:
             mid = 0.5 * (self.lo + self.hi)
             band = HYSTERESIS_FRACTION * swing
             if prev is not None and prev[1] <= mid < u:
-                self._cand = prev[0] + (t - prev[0]) * (mid - prev[1]) / (u - prev[1])
+                self._cand_up = prev[0] + (t - prev[0]) * (mid - prev[1]) / (u - prev[1])
+            elif prev is not None and prev[1] >= mid > u:
+                self._cand_down = prev[0] + (t - prev[0]) * (prev[1] - mid) / (prev[1] - u)
             if u < mid - band:
+                if self._state == 1 and self._cand_down is not None:
+                    self._note(self.down_crossings, self._cand_down)
                 self._state = -1
             elif u > mid + band:
-                if self._state == -1 and self._cand is not None:
-                    self._note(self._cand)
-                    found.append((self._cand, self.period_s is not None))
+                if self._state == -1 and self._cand_up is not None:
+                    self._note(self.crossings, self._cand_up)
+                    found.append((self._cand_up, self.period_s is not None))
                 self._state = 1
         return found
 
-    def _note(self, tc: float) -> None:
-        c = self.crossings
-        c.append(tc)
-        del c[:-3]
+    def _note(self, which: list[float], tc: float) -> None:
+        which.append(tc)
+        del which[:-3]
+        up, down = self.crossings, self.down_crossings
+        d = [up[i] - up[i - 1] for i in (-1, -2) if len(up) >= 1 - i]
+        if len(down) >= 2:
+            d.append(down[-1] - down[-2])
         self.period_s = None
-        if len(c) == 3:
-            d1, d2 = c[1] - c[0], c[2] - c[1]
-            if d1 > 0 and abs(d2 - d1) <= self.rel_tol * d1:
-                self.period_s = 0.5 * (d1 + d2)
+        if len(d) >= 2:
+            med = float(np.median(d))
+            if med > 0 and all(abs(x - med) <= self.rel_tol * med for x in d):
+                self.period_s = float(np.mean(d))
 
 
 def decimate(points: np.ndarray, max_points: int) -> np.ndarray:
@@ -196,20 +274,6 @@ def decimate(points: np.ndarray, max_points: int) -> np.ndarray:
         return points
     idx = (np.arange(max_points, dtype=np.int64) * (n - 1)) // (max_points - 1)  # strictly increasing
     return points[idx]
-
-
-def display_scale(span: float, previous: float | None = None) -> float:
-    """A power of two close to 1/`span` (so a view of that span is about one unit wide).
-
-    Keeps `previous` while the span is within a factor 2 of what it was chosen for,
-    so the display does not jump on every frame.
-    """
-    if not (math.isfinite(span) and span > 0):
-        return 1.0 if previous is None else previous
-    target = -math.log2(span)
-    if previous is not None and abs(target - math.log2(previous)) <= 1.0:
-        return previous
-    return 2.0 ** round(target)
 
 
 @dataclass
@@ -229,6 +293,9 @@ class Boundary:
         first retained sample), with the interpolated end point.
     periodic : bool
         Whether the drive counts as periodic here (then `point` is a stroboscopic point).
+    late : bool
+        A cycle start reported again, as periodic, once the online detector confirmed
+        the period with the next one (its loop was reported the first time).
     """
 
     t_s: float
@@ -236,6 +303,7 @@ class Boundary:
     point: np.ndarray
     previous: np.ndarray
     periodic: bool
+    late: bool = False
 
 
 @dataclass
@@ -304,6 +372,7 @@ class ViewState:
         self._start: float | None = None  # current cycle start (None: since the first sample)
         self._start_pt: np.ndarray | None = None
         self._previous = np.empty((0, 2))
+        self._last_boundary: Boundary | None = None
         self.n_boundaries = 0
 
     # -- buffer -------------------------------------------------------------------
@@ -366,10 +435,21 @@ class ViewState:
             starts = self.period.boundaries(float(t_new[0]) if was_empty else last, float(t_new[-1]))
             if not was_empty:
                 starts = starts[starts > last]  # a start at `last` was reported with it
-            found = [(float(b), True) for b in starts]
+            # outside the drive's span there are no cycles (a loop, a point) to show
+            found = [(float(b), True) for b in starts if self.period.in_drive(float(b))]
         else:
             found = self.detector.update(t_new, block[:, 1])
-        out = [self._boundary(b, p) for b, p in found]
+        out = []
+        for b, p in found:
+            last_b = self._last_boundary
+            if (p and last_b is not None and not last_b.periodic and self.detector is not None
+                    and abs((b - last_b.t_s) - self.detector.period_s)
+                    <= self.detector.rel_tol * self.detector.period_s):
+                # the period was confirmed with this start: the one before was periodic too
+                out.append(Boundary(last_b.t_s, last_b.index, last_b.point, last_b.previous,
+                                    True, late=True))
+            out.append(self._boundary(b, p))
+            self._last_boundary = out[-1]
         self._trim(float(t_new[-1]))
         return out
 

@@ -11,32 +11,34 @@ entity                                  content
 ``ROOT/series/stretch_rate``            dλ/dt (1/s), Scalars
 ``ROOT/series/xi/1`` … ``/3``           ξ1..ξ3 (-), Scalars
 ``ROOT/stress/electrostatic`` …         stresses (Pa), Scalars (when given)
-``ROOT/phase``                          Transform3D: display scale of (λ, dλ/dt)
 ``ROOT/phase/trail``                    LineStrips2D, the last `trail_s` of (λ, dλ/dt)
 ``ROOT/phase/state``                    Points2D, the current (λ, dλ/dt)
-``ROOT/hysteresis``                     Transform3D: display scale of (U, λ)
+``ROOT/phase/axes``                     LineStrips2D: frame and ticks (``/grid``,
+                                        ``/labels``: grid lines, tick labels, titles)
 ``ROOT/hysteresis/current``             LineStrips2D, (U, λ) since the last cycle start
 ``ROOT/hysteresis/previous``            LineStrips2D, (U, λ) of the last full cycle
 ``ROOT/hysteresis/state``               Points2D, the current (U, λ)
-``ROOT/poincare``                       Transform3D: display scale of the points
+``ROOT/hysteresis/axes``                as for the phase portrait
 ``ROOT/poincare/points``                Points2D, (λ, dλ/dt) at each cycle start
+``ROOT/poincare/axes``                  as for the phase portrait
 ``ROOT/diagnostics/level``              0 OK, 1 WARN, 2 ERROR, 3 STALE, Scalars
 ``ROOT/diagnostics/real_time_factor``   Scalars
 ``ROOT/diagnostics/log``                TextLog of the diagnostic messages
 =====================================  ==========================================
 
 All of them are on the ``sim_time`` timeline (a duration, seconds of simulated
-time). The 2-D points are logged in physical units; the ``Transform3D`` of the
-parent scales them for display only (λ spans a few tenths while dλ/dt spans tens
-per second, and a Spatial2DView has one scale for both axes), and flips y so
-that it points up.
+time). The 2-D data are logged in physical units. Every entity of a 2-D view
+(data and axes) also has a ``Transform3D`` that maps the view's data box onto one
+fixed display rectangle (see :mod:`dea_twin.viz.axes`); the blueprint gives each
+2-D view the same ``VisualBounds2D`` around that rectangle, so the axes, ticks and
+labels are always in view and the curves are neither clipped nor squashed.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
 
 __all__ = ["TIMELINE", "EntityPaths", "default_blueprint", "SERIES_STYLE", "STRESS_NAMES",
-           "LEVEL_NAMES"]
+           "LEVEL_NAMES", "VIEW_AXES"]
 
 #: The timeline every entity is logged on (seconds of simulated time, a duration).
 TIMELINE = "sim_time"
@@ -61,6 +63,15 @@ SERIES_STYLE = {
     "branch_3": ("branch 3 [Pa]", (90, 90, 90)),
     "level": ("level", (220, 60, 60)),
     "real_time_factor": ("real-time factor", (40, 120, 220)),
+}
+
+
+#: Per 2-D view: x-axis title, y-axis title, smallest (x, y) span of its box, padding
+#: (fraction of the span on each side).
+VIEW_AXES = {
+    "phase": ("stretch λ [–]", "dλ/dt [1/s]", (1e-3, 1e-3), 0.06),
+    "hysteresis": ("voltage U [V]", "stretch λ [–]", (1.0, 1e-3), 0.06),
+    "poincare": ("stretch λ [–]", "dλ/dt [1/s]", (1e-3, 1e-3), 0.15),
 }
 
 
@@ -145,6 +156,12 @@ class EntityPaths:
     def poincare_points(self) -> str:
         return f"{self.root}/poincare/points"
 
+    def axes(self, view: str) -> str:
+        """The axes of 2-D view `view` (``phase``, ``hysteresis`` or ``poincare``)."""
+        if view not in VIEW_AXES:
+            raise ValueError(f"`view` must be one of {sorted(VIEW_AXES)}, got {view!r}")
+        return f"{self.root}/{view}/axes"
+
     # diagnostics
     @property
     def diagnostics(self) -> str:
@@ -179,7 +196,15 @@ def default_blueprint(paths: EntityPaths | None = None, *, with_stresses: bool =
     """
     import rerun.blueprint as rrb
 
+    from .axes import visual_bounds
+
     p = paths or EntityPaths()
+    xr, yr = visual_bounds()
+
+    def view2d(origin: str, name: str):
+        return rrb.Spatial2DView(origin=origin, name=name,
+                                 visual_bounds=rrb.VisualBounds2D(x_range=xr, y_range=yr))
+
     series = [
         rrb.TimeSeriesView(origin=p.voltage, name="voltage U [V]"),
         rrb.TimeSeriesView(origin=p.stretch, name="stretch λ"),
@@ -192,14 +217,15 @@ def default_blueprint(paths: EntityPaths | None = None, *, with_stresses: bool =
         rrb.Horizontal(
             rrb.Vertical(*series),
             rrb.Vertical(
-                rrb.Spatial2DView(origin=p.phase, name="phase portrait (λ, dλ/dt)"),
-                rrb.Spatial2DView(origin=p.hysteresis, name="hysteresis (U, λ)"),
+                view2d(p.phase, "phase portrait: dλ/dt [1/s] vs stretch λ [–]"),
+                view2d(p.hysteresis, "hysteresis: stretch λ [–] vs voltage U [V]"),
             ),
             rrb.Vertical(
-                rrb.Spatial2DView(origin=p.poincare, name="stroboscopic points (λ, dλ/dt)"),
+                view2d(p.poincare, "stroboscopic, 1 per period: dλ/dt [1/s] vs λ"),
                 rrb.TimeSeriesView(origin=p.level, name="diagnostic level (0 OK … 3 STALE)"),
                 rrb.TimeSeriesView(origin=p.real_time_factor, name="real-time factor"),
                 rrb.TextLogView(origin=p.diagnostics_log, name="diagnostic messages"),
+                row_shares=[2.2, 1, 1, 1.2],
             ),
             column_shares=[2, 2, 1.5],
         ),

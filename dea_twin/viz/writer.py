@@ -15,8 +15,9 @@ from typing import Mapping, Sequence
 import numpy as np
 import rerun as rr
 
-from .cycles import Boundary, Frame, display_scale
-from .layout import LEVEL_NAMES, SERIES_STYLE, STRESS_NAMES, TIMELINE, EntityPaths
+from .axes import AxisBox, fit_box
+from .cycles import Boundary, Frame
+from .layout import LEVEL_NAMES, SERIES_STYLE, STRESS_NAMES, TIMELINE, VIEW_AXES, EntityPaths
 
 __all__ = ["ViewWriter", "Diagnostic", "TEXT_LEVEL"]
 
@@ -28,6 +29,9 @@ _STATE_COLOR = (230, 60, 30)
 _CURRENT_COLOR = (230, 120, 30)
 _PREVIOUS_COLOR = (150, 150, 150)
 _STROBE_COLOR = (40, 170, 90)
+_AXIS_COLOR = (128, 128, 128)
+_GRID_COLOR = (128, 128, 128, 70)
+_LABEL_COLOR = (20, 20, 20)
 
 
 @dataclass
@@ -80,7 +84,8 @@ class ViewWriter:
         self.paths = paths
         self.max_strobe = int(max_strobe)
         self._strobe: list[tuple[float, float]] = []
-        self._scales: dict[str, tuple[float, float]] = {}
+        self._boxes: dict[str, AxisBox] = {}
+        self._fixed: set[str] = set()
         self._stress_styled = False
 
     def _send(self, path: str, *, indexes, columns) -> None:
@@ -110,7 +115,7 @@ class ViewWriter:
         rec.log(p.hysteresis_previous, rr.LineStrips2D.from_fields(radii=small, colors=[_PREVIOUS_COLOR]),
                 static=True)
         rec.log(p.hysteresis_state, rr.Points2D.from_fields(radii=big, colors=[_STATE_COLOR]), static=True)
-        rec.log(p.poincare_points, rr.Points2D.from_fields(radii=rr.Radius.ui_points(3.0),
+        rec.log(p.poincare_points, rr.Points2D.from_fields(radii=rr.Radius.ui_points(4.0),
                                                            colors=[_STROBE_COLOR]), static=True)
 
     def _style_stresses(self) -> None:
@@ -152,33 +157,87 @@ class ViewWriter:
                 for j, name in enumerate(STRESS_NAMES):
                     send(p.stress_of(name), indexes=idx_s, columns=rr.Scalars.columns(scalars=s[keep, j]))
 
-    # -- 2-D views --------------------------------------------------------------------------
-    def _scale(self, key: str, pts: Sequence[np.ndarray]) -> tuple[float, float] | None:
-        """New (sx, sy) for view `key` when the span of `pts` asks for one, else None."""
+    # -- 2-D views: boxes, axes and their transforms ----------------------------------------
+    def _view_entities(self, key: str) -> tuple[str, ...]:
+        p = self.paths
+        return {"phase": (p.phase_trail, p.phase_state),
+                "hysteresis": (p.hysteresis_current, p.hysteresis_previous, p.hysteresis_state),
+                "poincare": (p.poincare_points,)}[key] + (p.axes(key),)
+
+    def set_boxes(self, extents: Mapping[str, tuple]) -> None:
+        """Fix the data box of views for the whole recording (``view`` knows all the data).
+
+        Parameters
+        ----------
+        extents : mapping of view key to ((x_lo, y_lo), (x_hi, y_hi))
+            Keys ``phase``, ``hysteresis``, ``poincare``; the boxes are padded and put on
+            tick values, and logged once, as static data.
+        """
+        for key, (lo, hi) in extents.items():
+            box = fit_box(lo, hi, min_span=VIEW_AXES[key][2], pad=VIEW_AXES[key][3])
+            self._boxes[key] = box
+            self._fixed.add(key)
+            self._log_box(key, box, None)
+
+    def _update_box(self, key: str, pts: Sequence[np.ndarray]) -> AxisBox | None:
+        """A new box for view `key` when the points leave it or fill under a quarter of it."""
+        if key in self._fixed:
+            return None
         arrs = [a.reshape(-1, 2) for a in (np.asarray(p, dtype=float) for p in pts) if a.size]
+        arrs = [a[np.isfinite(a).all(axis=1)] for a in arrs]
+        arrs = [a for a in arrs if a.size]
         if not arrs:
             return None
         lo = np.min([a.min(axis=0) for a in arrs], axis=0)
         hi = np.max([a.max(axis=0) for a in arrs], axis=0)
-        prev = self._scales.get(key)
-        new = []
-        for j in (0, 1):
-            floor = 1e-9 * max(1.0, abs(float(hi[j])), abs(float(lo[j])))
-            span = max(float(hi[j] - lo[j]), floor)
-            new.append(display_scale(span, None if prev is None else prev[j]))
-        new = (new[0], new[1])
-        if new == prev:
+        box = self._boxes.get(key)
+        if box is not None and box.contains(lo, hi) and not box.too_big_for(lo, hi):
             return None
-        self._scales[key] = new
+        span = hi - lo
+        if box is not None:  # growing or shrinking live: leave room so it does not jump often
+            lo, hi = lo - 0.15 * span, hi + 0.15 * span
+        new = fit_box(lo, hi, min_span=VIEW_AXES[key][2], pad=VIEW_AXES[key][3])
+        if new == box:
+            return None
+        self._boxes[key] = new
         return new
 
-    def _log_scales(self, t_s: list[float], scales: list[tuple[float, float]], entities: Sequence[str]) -> None:
-        if not t_s:
+    def _log_box(self, key: str, box: AxisBox, t_s: float | None) -> None:
+        """The transform of the view's entities, the frame, ticks, grid and labels, at `t_s`
+        (static when None)."""
+        rec, axes = self.rec, self.paths.axes(key)
+        scale, translation = box.transform()
+        x_title, y_title = VIEW_AXES[key][:2]
+        pos, text = box.labels(x_title, y_title)
+        static = t_s is None
+        if not static:
+            rec.set_time(TIMELINE, duration=np.timedelta64(int(round(t_s * 1e9)), "ns"))
+        try:
+            for path in self._view_entities(key):
+                rec.log(path, rr.Transform3D(scale=scale, translation=translation), static=static)
+            rec.log(axes, rr.LineStrips2D(box.lines(), colors=[_AXIS_COLOR],
+                                          radii=rr.Radius.ui_points(1.0), draw_order=5.0),
+                    static=static)
+            rec.log(f"{axes}/grid", rr.LineStrips2D(box.grid(), colors=[_GRID_COLOR],
+                                                    radii=rr.Radius.ui_points(0.5), draw_order=1.0),
+                    static=static)
+            rec.log(f"{axes}/labels", rr.Points2D(pos, labels=text, colors=[_LABEL_COLOR],
+                                                  radii=rr.Radius.ui_points(0.1), show_labels=True),
+                    static=static)
+        finally:
+            if not static:
+                rec.reset_time()
+        if self.cooperative:
+            time.sleep(0)
+
+    def _boxes_over(self, key: str, frames, pick) -> None:
+        if key in self._fixed:
             return
-        # the scale is the display only; y is flipped so that it points up
-        sc = np.array([[sx, -sy, 1.0] for sx, sy in scales])
-        for path in entities:
-            self._send(path, indexes=_time(t_s), columns=rr.Transform3D.columns(scale=sc))
+        step = max(1, len(frames) // 1000)  # a long batch: look at most ~1000 frames
+        for f in frames[::step]:
+            box = self._update_box(key, pick(f))
+            if box is not None:
+                self._log_box(key, box, f.t_s)
 
     def log_frames(self, frames: Sequence[Frame]) -> None:
         """Log the phase trail and point, the current (U, λ) loop and point, per frame."""
@@ -195,26 +254,15 @@ class ViewWriter:
              columns=rr.LineStrips2D.columns(strips=[f.current for f in frames]))
         send(p.hysteresis_state, indexes=idx,
              columns=rr.Points2D.columns(positions=np.array([f.hysteresis_state for f in frames])))
-        for key, entities, pick in (
-                ("phase", (p.phase_trail, p.phase_state), lambda f: (f.trail, f.state)),
-                ("hysteresis", (p.hysteresis_current, p.hysteresis_previous, p.hysteresis_state),
-                 lambda f: (f.current, f.previous, f.hysteresis_state))):
-            ts, scs = [], []
-            # the scale changes rarely: look at most ~1000 frames of a long batch
-            step = max(1, len(frames) // 1000)
-            for f in frames[::step]:
-                s = self._scale(key, pick(f))
-                if s is not None:
-                    ts.append(f.t_s)
-                    scs.append(s)
-            self._log_scales(ts, scs, entities)
+        self._boxes_over("phase", frames, lambda f: (f.trail, f.state))
+        self._boxes_over("hysteresis", frames, lambda f: (f.current, f.previous, f.hysteresis_state))
 
     def log_boundaries(self, bounds: Sequence[Boundary]) -> None:
         """Log the closed (U, λ) loop at each cycle start, and the stroboscopic points so far."""
         if not bounds:
             return
         p, send = self.paths, self._send
-        loops = [b for b in bounds if b.previous.shape[0] >= 2]
+        loops = [b for b in bounds if b.previous.shape[0] >= 2 and not b.late]
         if loops:
             send(p.hysteresis_previous, indexes=_time([b.t_s for b in loops]),
                  columns=rr.LineStrips2D.columns(strips=[b.previous for b in loops]))
@@ -230,13 +278,11 @@ class ViewWriter:
             send(p.poincare_points, indexes=_time(ts),
                  columns=rr.Points2D.columns(positions=np.concatenate(sets)).partition(
                      [len(s) for s in sets]))
-            sts, scs = [], []
-            for t, s in zip(ts, sets):
-                sc = self._scale("poincare", [s])
-                if sc is not None:
-                    sts.append(t)
-                    scs.append(sc)
-            self._log_scales(sts, scs, (p.poincare_points,))
+            if "poincare" not in self._fixed:
+                for t, pts in zip(ts, sets):
+                    box = self._update_box("poincare", [pts])
+                    if box is not None:
+                        self._log_box("poincare", box, t)
 
     # -- diagnostics ----------------------------------------------------------------------
     def log_diagnostics(self, diags: Sequence[Diagnostic]) -> None:
