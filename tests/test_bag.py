@@ -472,6 +472,9 @@ _CHILD = textwrap.dedent("""
     from dea_twin.integrate import FixedStepDP5
     if sys.argv[2] == "term":
         signal.signal(signal.SIGTERM, lambda *a: sys.exit(0))   # what the node does
+    if sys.argv[2] == "int":
+        # Ctrl-C as in a terminal; a background job of a shell starts with SIGINT ignored
+        signal.signal(signal.SIGINT, signal.default_int_handler)
     rp = resolve("vhb4910")
     rec = Recorder(sys.argv[1], flush_interval_s=0.05, chunk_size=2048)
     rec.record_metadata(rp, dt_s=1e-4, epoch_ns=0, start_wall_ns=0)

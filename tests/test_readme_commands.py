@@ -139,6 +139,7 @@ def test_ros_commands_run_as_written(tmp_path):
         drive = _Proc(_argv(by["drive"][0]), tmp_path, env)
         procs.append(drive)
         record.wait_for("subscribed to", count=2)
+        drive.wait_for("subscriber matched, sending")
         time.sleep(2.0)   # drive for a while (pacing of the run, not synchronisation)
         for p in (drive, record, node):
             p.stop()

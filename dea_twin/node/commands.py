@@ -35,6 +35,8 @@ def _cmd_drive(args) -> int:
     try:
         node = WaveformDriver(wave, rate_hz=args.rate, reliability=args.reliability)
         print(f"{prog}: waiting for a subscriber on {node.pub.topic_name}", file=sys.stderr, flush=True)
+        node.on_matched = lambda: print(f"{prog}: subscriber matched, sending {wave.spec} at "
+                                        f"{args.rate:g} Hz", file=sys.stderr, flush=True)
         res = node.run(args.duration, stop)
         if res.matched:
             print(f"{prog}: sent {res.samples} samples of {wave.spec} at {args.rate:g} Hz over "

@@ -42,6 +42,8 @@ class WaveformDriver(Node):
         self.rate_hz = float(rate_hz)
         rel = ReliabilityPolicy.RELIABLE if reliability == "reliable" else ReliabilityPolicy.BEST_EFFORT
         self.pub = self.create_publisher(Float64, "voltage_cmd", QoSProfile(depth=10, reliability=rel))
+        #: Called once a subscriber is matched, right before the first sample.
+        self.on_matched = None
 
     def wait_matched(self, stop: threading.Event, timeout_s: float | None = None) -> bool:
         """Wait until a subscription on ``voltage_cmd`` is matched (no executor needed)."""
@@ -59,6 +61,8 @@ class WaveformDriver(Node):
         """Publish until `duration_s` (None: until `stop`) after the first sample."""
         if not self.wait_matched(stop, match_timeout_s):
             return DriveResult(0, None, None, 0.0, 0.0, False)
+        if self.on_matched is not None:
+            self.on_matched()
         period_ns = 1e9 / self.rate_hz
         n_total = None if duration_s is None else int(round(duration_s * self.rate_hz)) + 1
         start = time.monotonic_ns()
