@@ -183,7 +183,7 @@ def _add_bench(sub) -> None:
 _BUILDERS: list[Callable] = [_add_simulate, _add_params, _add_bench]
 _COMMAND_MODULES: list[str] = ["dea_twin.bag.commands", "dea_twin.analysis.commands",
                                "dea_twin.node.commands", "dea_twin.viz.commands",
-                               "dea_twin.node.bag_tools"]
+                               "dea_twin.node.bag_tools", "dea_twin.calibration.commands"]
 
 
 class _Parser(argparse.ArgumentParser):

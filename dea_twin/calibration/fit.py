@@ -1,0 +1,646 @@
+"""Fitting the twin's parameters to measured data, with honest uncertainty.
+
+The unknowns are fields of :class:`~dea_twin.model.Params` (names as ``dea-twin
+params`` prints them; ``mu_beta_Pa`` frees all three entries, ``mu_beta_Pa[1]``
+one). They are fitted as natural logarithms inside bounds, with
+:func:`scipy.optimize.least_squares` (trust-region reflective) from several
+starts. Each file's residuals are divided by its noise level (estimated from
+the data's second differences) and multiplied by √weight, so files in different
+units (kPa, stretch) share one cost and the residual scale s² = cost/(N − p)
+is about 1 when the model fits to noise.
+
+At the optimum, the Jacobian J (columns ∂r/∂ln p) gives the covariance
+s²(JᵀJ)⁺ through its singular value decomposition. Directions whose standard
+error in log space exceeds :data:`NOT_IDENTIFIED_LOG_SE` are reported as not
+identified (with the parameter combination), and the parameters that load on
+them get no meaningful digits; parameters at a bound are reported as such. A
+bootstrap (over files when there are enough, else over blocks of residuals)
+can run on Dask.
+
+Forward models: tensile files through :mod:`.tensile` (compiled), actuator
+files through :class:`~dea_twin.integrate.FixedStepDP5` (the twin's kernel).
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+import re
+import time
+from dataclasses import dataclass, field
+from typing import Sequence
+
+import numpy as np
+
+from ..integrate import FixedStepDP5, stability_bound
+from ..model import N_BRANCHES, Params, ParameterError, initial_state, relaxed_equilibrium
+from . import tensile as T
+from .data import ACTUATOR, TENSILE, Dataset
+
+__all__ = ["FitError", "FreeParam", "Problem", "FitResult", "fit", "parse_names",
+           "default_free", "bootstrap", "NOT_IDENTIFIED_LOG_SE", "predict"]
+
+#: A parameter whose 1σ error in ln p exceeds this is reported as not identified (a 2σ
+#: interval wider than a factor e² ≈ 7.4).
+NOT_IDENTIFIED_LOG_SE = 0.5
+#: Relative singular value below which a direction is treated as exactly singular.
+RCOND = 1e-10
+#: Log-space step of the finite-difference Jacobian.
+FD_STEP = 1e-6
+
+_LIST_FIELDS = ("mu_beta_Pa", "tau_beta_s")
+_TENSILE_DEFAULT = ("mu_alpha_Pa", "J_alpha", "mu_beta_Pa", "tau_beta_s", "J_beta")
+_ACTUATOR_EXTRA = ("eta_alpha_Ns_m", "electrostatic_factor")
+_FITTABLE = ("mu_alpha_Pa", "J_alpha", "mu_beta_Pa", "tau_beta_s", "J_beta", "eta_alpha_Ns_m",
+             "electrostatic_factor", "permittivity_F_m", "density_kg_m3", "lambda0")
+
+
+class FitError(ValueError):
+    """A fit cannot be set up (bad names, no data); the message names the remedy."""
+
+
+@dataclass(frozen=True)
+class FreeParam:
+    """One fitted scalar: a Params field, or one entry of a list field."""
+
+    field: str
+    index: int | None
+    lo: float
+    hi: float
+
+    @property
+    def label(self) -> str:
+        return self.field if self.index is None else f"{self.field}[{self.index}]"
+
+
+def _expand(names: Sequence[str]) -> list[tuple[str, int | None]]:
+    out = []
+    for raw in names:
+        name = raw.strip()
+        if not name:
+            continue
+        if name == "eta_beta_Ns_m":
+            name = "tau_beta_s"      # the same unknowns: η_βi and τ_i are tied by fixed H, μ
+        m = re.fullmatch(r"([A-Za-z_]+)\[(\d)\]", name)
+        if m:
+            base, idx = m.group(1), int(m.group(2))
+            if base not in _LIST_FIELDS or idx >= N_BRANCHES:
+                raise FitError(f"`{name}`: only {', '.join(_LIST_FIELDS)} take an index 0..2")
+            out.append((base, idx))
+            continue
+        if name not in _FITTABLE:
+            known = Params.field_names()
+            hint = " (a fixed input of the model)" if name in known else ""
+            raise FitError(f"`{name}` cannot be fitted{hint}; fittable names: "
+                           f"{', '.join(_FITTABLE)} (see `dea-twin params`)")
+        if name in _LIST_FIELDS:
+            out += [(name, i) for i in range(N_BRANCHES)]
+        else:
+            out.append((name, None))
+    return out
+
+
+def parse_names(text: str | None) -> list[str]:
+    """Comma-separated names -> list (empty for None)."""
+    return [s.strip() for s in (text or "").split(",") if s.strip()]
+
+
+def default_free(datasets: Sequence[Dataset]) -> list[str]:
+    """The default unknowns for the kinds of data present."""
+    names = list(_TENSILE_DEFAULT)
+    if any(d.kind == ACTUATOR for d in datasets):
+        names += list(_ACTUATOR_EXTRA)
+    return names
+
+
+def noise_level(y: np.ndarray) -> float:
+    """Robust noise estimate of a sampled signal from its second differences."""
+    y = np.asarray(y, dtype=np.float64)
+    span = float(np.ptp(y)) if y.size else 0.0
+    floor = max(1e-9 * max(span, float(np.max(np.abs(y))) if y.size else 0.0), 1e-300)
+    if y.size < 5:
+        return max(span * 1e-3, floor)
+    d2 = y[2:] - 2.0 * y[1:-1] + y[:-2]
+    mad = float(np.median(np.abs(d2 - np.median(d2))))
+    return max(1.4826 * mad / math.sqrt(6.0), floor)
+
+
+# --- forward models ---------------------------------------------------------------------------
+def _actuator_grid(ds: Dataset, dt_s: float):
+    """(dt, per-step voltages, sample step indices) of an actuator run on a grid of `dt_s`."""
+    if ds.held is not None and ds.held[0] == "steps":
+        _, dt_bag, u_steps, steps = ds.held
+        rep = max(1, int(round(dt_bag / dt_s)))
+        return dt_bag / rep, np.repeat(u_steps, rep), steps * rep
+    t = ds.t_s - ds.t_s[0]
+    steps = np.rint(t / dt_s).astype(np.int64)
+    n = int(steps[-1])
+    mid = (np.arange(n) + 0.5) * dt_s
+    if ds.held is not None and ds.held[0] == "zoh":
+        _, tv, v = ds.held
+        idx = np.searchsorted(tv - ds.t_s[0], np.arange(n) * dt_s, side="right") - 1
+        u = np.where(idx >= 0, v[np.maximum(idx, 0)], 0.0)
+    else:
+        u = np.interp(mid, t, ds.drive)
+    return dt_s, u, steps
+
+
+def _run_actuator(p: Params, ds: Dataset, dt_s: float, initial: str) -> np.ndarray:
+    dt, u, steps = _actuator_grid(ds, dt_s)
+    y0 = initial_state(p)
+    if initial == "equilibrium" and u.size:
+        lam = relaxed_equilibrium(float(u[0]), p)
+        if math.isfinite(lam):
+            y0 = np.array([lam, 0.0, lam, lam, lam])
+    integ = FixedStepDP5(p, dt, y0=y0, refine_factor=1)
+    g = int(np.gcd.reduce(np.diff(steps))) if steps.size > 1 else 1
+    g = max(g, 1)
+    res = integ.advance_held(u, stride=g)
+    if res.failure is not None:
+        raise T.TensileError(f"{ds.name}: the membrane model stopped: {res.failure.reason} at "
+                             f"t = {res.failure.t_s:.6g} s")
+    lam_rec = np.concatenate([[y0[0]], res.samples_y[:, 0]])
+    idx = steps // g
+    return lam_rec[idx]
+
+
+@dataclass
+class Problem:
+    """A calibration problem: base parameters, data, unknowns and their bounds.
+
+    Parameters
+    ----------
+    base : Params
+        Starting parameters; fixed fields stay at their values.
+    datasets : list of Dataset
+        The files fitted.
+    free : list of FreeParam
+    law : str
+        Dashpot law of the tensile model (:data:`~.tensile.LAWS`).
+    dt_s : float
+        Fixed step of the membrane model for actuator files (refined when the trial
+        parameters need a smaller stable step).
+    initial : {"rest", "equilibrium"}
+        Actuator runs start at rest at λ0 (U = 0 before the first sample), or at the
+        relaxed equilibrium of the first sample's voltage.
+    """
+
+    base: Params
+    datasets: list
+    free: list
+    law: str = T.DEFAULT_LAW
+    dt_s: float = 1e-4
+    initial: str = "rest"
+    sigma: list = field(default_factory=list)
+    accuracy: float = 0.5
+
+    def __post_init__(self) -> None:
+        if not self.sigma:
+            self.sigma = [noise_level(d.measured) for d in self.datasets]
+        self._cache: dict = {}
+
+    # -- parameter vector ----------------------------------------------------------------
+    @property
+    def labels(self) -> list[str]:
+        return [f.label for f in self.free]
+
+    def z_of(self, p: Params) -> np.ndarray:
+        vals = []
+        for f in self.free:
+            v = getattr(p, f.field)
+            vals.append(math.log(v if f.index is None else v[f.index]))
+        return np.array(vals)
+
+    def bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        return (np.log([f.lo for f in self.free]), np.log([f.hi for f in self.free]))
+
+    def params_at(self, z: np.ndarray) -> Params:
+        changes: dict = {}
+        for f, zi in zip(self.free, z):
+            v = math.exp(float(zi))
+            if f.index is None:
+                changes[f.field] = v
+            else:
+                cur = changes.get(f.field, list(getattr(self.base, f.field)))
+                cur[f.index] = v
+                changes[f.field] = cur
+        return self.base.replace(**changes) if changes else self.base
+
+    # -- model ----------------------------------------------------------------------------
+    def actuator_dt(self, p: Params) -> float:
+        """Fixed step for the actuator files: `dt_s`, halved until stable for `p`."""
+        u_max = max([float(np.max(np.abs(d.drive))) for d in self.datasets
+                     if d.kind == ACTUATOR] + [1.0])
+        dt = self.dt_s
+        bound = stability_bound(p, u_max).dt_max_s
+        while dt > 0.8 * bound and dt > 1e-9:
+            dt /= 2.0
+        return dt
+
+    def predict(self, p: Params, grid: list | None = None,
+                datasets: Sequence[Dataset] | None = None) -> tuple[list, list]:
+        """Model output (SI) at every sample of each dataset, and the grid used.
+
+        The grid holds, per file, the tensile sub-step counts or the actuator step;
+        pass it back to evaluate nearby parameters on the same discretisation.
+        """
+        sets = self.datasets if datasets is None else datasets
+        out, used = [], []
+        dt_act = None
+        for j, d in enumerate(sets):
+            g = None if grid is None else grid[j]
+            if d.kind == TENSILE:
+                Q = T.pack_uniaxial(p, self.law)
+                t, lam = T.check_history(d.t_s, d.drive)
+                res = T.simulate_tensile(p, t, lam, Q=Q, accuracy=self.accuracy, nsub=g)
+                out.append(res.stress_Pa)
+                used.append(res.nsub)
+            else:
+                if g is None:
+                    if dt_act is None:
+                        dt_act = self.actuator_dt(p)
+                    g = dt_act
+                out.append(_run_actuator(p, d, g, self.initial))
+                used.append(g)
+        return out, used
+
+    def residuals(self, z: np.ndarray, grid: list | None = None, measured=None,
+                  want_grid: bool = False):
+        """Weighted, noise-normalised residuals (model − data) of all files."""
+        r, g = self._residuals(z, grid, measured)
+        return (r, g) if want_grid else r
+
+    def _residuals(self, z, grid, measured):
+        try:
+            p = self.params_at(z)
+            preds, used = self.predict(p, grid)
+        except (ValueError, ParameterError, FloatingPointError):
+            # a trial point outside the model's domain (Gent lock, unstable): a large,
+            # bounded cost that the trust region rejects
+            return np.full(self.n_points, 1e6), grid
+        meas = measured if measured is not None else [d.measured for d in self.datasets]
+        parts = [(math.sqrt(d.weight) * (m - y) / s)[d.used]
+                 for d, m, y, s in zip(self.datasets, preds, meas, self.sigma)]
+        r = np.concatenate(parts)
+        if not np.all(np.isfinite(r)):
+            return np.full(self.n_points, 1e6), grid
+        return r, used
+
+    @property
+    def n_points(self) -> int:
+        return int(sum(int(d.used.sum()) for d in self.datasets))
+
+    def jacobian(self, z: np.ndarray, measured=None) -> np.ndarray:
+        """Forward-difference Jacobian in log space, on the discretisation of `z`."""
+        r0, grid = self.residuals(z, None, measured, want_grid=True)
+        J = np.empty((r0.size, z.size))
+        lo, hi = self.bounds()
+        for j in range(z.size):
+            step = FD_STEP if z[j] + FD_STEP <= hi[j] else -FD_STEP
+            zz = z.copy()
+            zz[j] += step
+            J[:, j] = (self.residuals(zz, grid, measured) - r0) / step
+        return J
+
+
+def make_free(names: Sequence[str], base: Params, datasets: Sequence[Dataset],
+              fixed: Sequence[str] = ()) -> list[FreeParam]:
+    """FreeParams with bounds from the data (stretch range, time scales)."""
+    picked = _expand(names)
+    drop = set(_expand(fixed)) if fixed else set()
+    picked = [x for x in picked if x not in drop]
+    seen = []
+    for x in picked:
+        if x not in seen:
+            seen.append(x)
+    if not seen:
+        raise FitError("no parameter is left free; check --free and --fixed")
+    # data scales
+    dts = [float(np.min(np.diff(d.t_s))) for d in datasets]
+    spans = [float(d.t_s[-1] - d.t_s[0]) for d in datasets]
+    lam0_sq = base.lambda0 ** 2
+    inv_needed = 0.0
+    for d in datasets:
+        if d.kind == TENSILE:
+            lmax, lmin = float(d.drive.max()), float(d.drive.min())
+            inv_needed = max(inv_needed, lmax ** 2 + 2.0 / lmax - 3.0)
+            r = lmax / max(lmin, 1e-9)
+            inv_needed = max(inv_needed, r ** 2 + 2.0 / r - 3.0)
+        else:
+            lmax = float(d.measured.max())
+            inv_needed = max(inv_needed, 2 * lmax ** 2 + lmax ** -4 - 3.0)
+    inv_needed = max(inv_needed, 2 * base.lambda0 ** 2 + base.lambda0 ** -4 - 3.0)
+    tau_lo = max(min(dts) / 10.0, 1e-4) * lam0_sq
+    tau_hi = max(spans) * 100.0 * lam0_sq
+    out = []
+    for fld, idx in seen:
+        if fld in ("mu_alpha_Pa", "mu_beta_Pa"):
+            lo, hi = 10.0, 1e8
+        elif fld in ("J_alpha", "J_beta"):
+            lo, hi = max(inv_needed * 1.02, 1e-3), 1e5
+        elif fld == "tau_beta_s":
+            lo, hi = tau_lo, tau_hi
+        elif fld == "eta_alpha_Ns_m":
+            lo, hi = 1e-3, 30.0
+        elif fld == "electrostatic_factor":
+            lo, hi = 1e-2, 1e2
+        elif fld == "lambda0":
+            lo, hi = 1.0 + 1e-6, 10.0
+        else:
+            v = getattr(base, fld)
+            lo, hi = v / 1e3, v * 1e3
+        out.append(FreeParam(fld, idx, lo, hi))
+    return out
+
+
+# --- the fit ------------------------------------------------------------------------------------
+@dataclass
+class FitResult:
+    """Outcome of :func:`fit` (see :func:`~.report.report_dict` for the file layout)."""
+
+    problem: Problem
+    params: Params
+    z: np.ndarray
+    residuals: np.ndarray
+    jac: np.ndarray
+    cost: float
+    residual_scale: float
+    cov_log: np.ndarray
+    stderr_log: np.ndarray
+    status: list
+    directions: list
+    starts: list
+    wall_s: float
+    nfev: int
+    njev: int
+    predictions: list
+    outliers: list = field(default_factory=list)
+    bootstrap: dict | None = None
+
+    @property
+    def labels(self) -> list[str]:
+        return self.problem.labels
+
+    @property
+    def values(self) -> np.ndarray:
+        return np.exp(self.z)
+
+    @property
+    def stderr(self) -> np.ndarray:
+        return self.values * self.stderr_log
+
+    def correlation(self) -> np.ndarray:
+        se = np.sqrt(np.abs(np.diag(self.cov_log)))
+        with np.errstate(invalid="ignore", divide="ignore"):
+            c = self.cov_log / np.outer(se, se)
+        bad = ~np.isfinite(self.stderr_log)
+        c[bad, :] = np.nan
+        c[:, bad] = np.nan
+        return c
+
+
+def _starts(problem: Problem, n_starts: int, seed: int) -> list[np.ndarray]:
+    lo, hi = problem.bounds()
+    z0 = np.clip(problem.z_of(problem.base), lo + 1e-9, hi - 1e-9)
+    out = [z0]
+    rng = np.random.default_rng(seed)
+    tau_idx = [j for j, f in enumerate(problem.free) if f.field == "tau_beta_s"]
+    # time scales the data can resolve, for the relaxation-time starts
+    dts = [float(np.median(np.diff(d.t_s))) for d in problem.datasets]
+    spans = [float(d.t_s[-1] - d.t_s[0]) for d in problem.datasets]
+    lam0_sq = problem.base.lambda0 ** 2
+    t_lo = math.log(max(min(dts) * 2.0, 1e-4) * lam0_sq)
+    t_hi = math.log(max(spans) * lam0_sq)
+    for _ in range(max(0, n_starts - 1)):
+        z = z0 + rng.uniform(-1.0, 1.0, z0.size) * math.log(10.0)
+        if tau_idx:
+            taus = np.sort(rng.uniform(t_lo, t_hi, len(tau_idx)))
+            for j, v in zip(tau_idx, taus):
+                z[j] = v
+        out.append(np.clip(z, lo + 1e-9, hi - 1e-9))
+    return out
+
+
+def _solve(problem: Problem, z0: np.ndarray, measured=None, max_nfev: int = 200):
+    from scipy.optimize import least_squares
+    lo, hi = problem.bounds()
+    res = least_squares(lambda z: problem.residuals(z, None, measured), z0,
+                        jac=lambda z: problem.jacobian(z, measured), bounds=(lo, hi),
+                        method="trf", x_scale=1.0, ftol=1e-10, xtol=1e-10, gtol=1e-10,
+                        max_nfev=max_nfev)
+    return res
+
+
+def _sort_branches(problem: Problem, z: np.ndarray) -> np.ndarray:
+    """Order the Maxwell branches by relaxation time (they are interchangeable)."""
+    idx_mu = {f.index: j for j, f in enumerate(problem.free) if f.field == "mu_beta_Pa"}
+    idx_tau = {f.index: j for j, f in enumerate(problem.free) if f.field == "tau_beta_s"}
+    if len(idx_mu) != N_BRANCHES or len(idx_tau) != N_BRANCHES:
+        return z
+    taus = [z[idx_tau[i]] for i in range(N_BRANCHES)]
+    order = np.argsort(taus, kind="stable")
+    out = z.copy()
+    for new, old in enumerate(order):
+        out[idx_tau[new]] = z[idx_tau[old]]
+        out[idx_mu[new]] = z[idx_mu[old]]
+    return out
+
+
+def uncertainty(problem: Problem, z: np.ndarray, J: np.ndarray, r: np.ndarray):
+    """(cov_log, stderr_log, residual scale, status per parameter, weak directions)."""
+    n, p = J.shape
+    dof = max(n - p, 1)
+    s2 = float(r @ r) / dof
+    U, S, Vt = np.linalg.svd(J, full_matrices=False)
+    keep = S > RCOND * (S[0] if S.size else 0.0)
+    inv = np.where(keep, 1.0 / np.where(keep, S, 1.0) ** 2, 0.0)
+    cov = s2 * (Vt.T * inv) @ Vt
+    se = np.sqrt(np.maximum(np.diag(cov), 0.0))
+    directions = []
+    lo, hi = problem.bounds()
+    labels = problem.labels
+    weak = np.zeros(p, bool)
+    for k in range(S.size):
+        se_dir = math.sqrt(s2) / S[k] if keep[k] else math.inf
+        if se_dir > NOT_IDENTIFIED_LOG_SE:
+            v = Vt[k]
+            comp = {labels[j]: float(v[j]) for j in np.argsort(-np.abs(v)) if abs(v[j]) >= 0.1}
+            directions.append({"stderr_log": se_dir,
+                               "singular_value_ratio": float(S[k] / S[0]) if S[0] > 0 else 0.0,
+                               "components": comp})
+            if not keep[k]:
+                weak |= np.abs(v) >= 0.1
+    se = np.where(weak, math.inf, se)
+    status = []
+    for j in range(p):
+        at_lo = z[j] - lo[j] < 1e-3
+        at_hi = hi[j] - z[j] < 1e-3
+        if at_lo or at_hi:
+            status.append("at lower bound" if at_lo else "at upper bound")
+        elif not (se[j] <= NOT_IDENTIFIED_LOG_SE):
+            status.append("not identified")
+        else:
+            status.append("identified")
+    return cov, se, math.sqrt(s2), status, directions
+
+
+def fit(problem: Problem, *, n_starts: int = 4, seed: int = 0, outlier_sigma: float = 6.0,
+        progress=None) -> FitResult:
+    """Fit `problem` by bounded least squares in log space from `n_starts` starts.
+
+    Parameters
+    ----------
+    n_starts : int
+        Starts: the base parameters, then random ones (fixed `seed`) spread a decade
+        around them, with relaxation times spread over the data's time scales.
+    outlier_sigma : float
+        After the fit, points farther than this many robust standard deviations from
+        the model are dropped (if they are few: at most 2 % of a file) and the fit is
+        repeated from the optimum; 0 disables.
+    """
+    if n_starts < 1:
+        raise FitError(f"`--starts` must be >= 1, got {n_starts}")
+    t0 = time.perf_counter()
+    runs = []
+    best = None
+    for i, z0 in enumerate(_starts(problem, n_starts, seed)):
+        res = _solve(problem, z0)
+        runs.append({"start": i, "cost": float(res.cost), "nfev": int(res.nfev),
+                     "njev": int(res.njev or 0), "status": int(res.status),
+                     "message": str(res.message)})
+        if best is None or res.cost < best.cost:
+            best = res
+        if progress is not None:
+            progress((i + 1) / n_starts)
+    z = _sort_branches(problem, best.x)
+    nfev, njev = int(sum(r["nfev"] for r in runs)), int(sum(r["njev"] for r in runs))
+    outliers = []
+    if outlier_sigma and outlier_sigma > 0:
+        problem, dropped = _drop_outliers(problem, z, outlier_sigma)
+        outliers = dropped
+        if any(o["dropped"] for o in dropped):
+            res = _solve(problem, z)
+            z = _sort_branches(problem, res.x)
+            nfev += int(res.nfev)
+            njev += int(res.njev or 0)
+            runs.append({"start": "after dropping outliers", "cost": float(res.cost),
+                         "nfev": int(res.nfev), "njev": int(res.njev or 0),
+                         "status": int(res.status), "message": str(res.message)})
+    r = problem.residuals(z)
+    J = problem.jacobian(z)
+    cov, se, scale, status, directions = uncertainty(problem, z, J, r)
+    p = problem.params_at(z)
+    preds, _ = problem.predict(p)
+    return FitResult(problem, p, z, r, J, 0.5 * float(r @ r), scale, cov, se, status,
+                     directions, runs, time.perf_counter() - t0, nfev, njev, preds, outliers)
+
+
+def _drop_outliers(problem: Problem, z: np.ndarray, k: float):
+    p = problem.params_at(z)
+    preds, _ = problem.predict(p)
+    new_sets, report = [], []
+    for d, m in zip(problem.datasets, preds):
+        res = d.measured - m
+        use = d.used
+        med = float(np.median(res[use]))
+        sd = 1.4826 * float(np.median(np.abs(res[use] - med)))
+        entry = {"file": d.name, "dropped": 0, "note": ""}
+        if sd > 0:
+            bad = (np.abs(res - med) > k * sd) & use
+            nb = int(bad.sum())
+            if 0 < nb <= max(1, int(0.02 * d.n)):
+                times = ", ".join(f"{t:g}" for t in d.t_s[bad][:6])
+                entry.update(dropped=nb, note=f"dropped {nb} outlier(s) beyond {k:g} robust σ "
+                                              f"at t = {times} s")
+                d = dataclasses.replace(d, mask=use & ~bad, notes=list(d.notes) + [entry["note"]])
+            elif nb:
+                entry["note"] = (f"{nb} points beyond {k:g} robust σ were kept: too many to be "
+                                 "outliers; the model misses part of this file")
+        new_sets.append(d)
+        report.append(entry)
+    if not any(e["dropped"] for e in report):
+        return problem, report
+    prob = Problem(problem.base, new_sets, problem.free, problem.law, problem.dt_s,
+                   problem.initial, sigma=list(problem.sigma), accuracy=problem.accuracy)
+    return prob, report
+
+
+def predict(problem: Problem, p: Params, datasets: Sequence[Dataset]) -> list[np.ndarray]:
+    """Model output (SI) for other files (validation) with the same settings."""
+    return problem.predict(p, None, datasets)[0]
+
+
+# --- bootstrap ----------------------------------------------------------------------------------
+def _boot_one(problem: Problem, z_opt: np.ndarray, preds: list, seed: int, mode: str,
+              block: int) -> list:
+    rng = np.random.default_rng(seed)
+    if mode == "files":
+        idx = rng.integers(0, len(problem.datasets), len(problem.datasets))
+        sets = [problem.datasets[i] for i in idx]
+        sig = [problem.sigma[i] for i in idx]
+        prob = Problem(problem.base, sets, problem.free, problem.law, problem.dt_s,
+                       problem.initial, sigma=sig, accuracy=problem.accuracy)
+        res = _solve(prob, z_opt, max_nfev=100)
+    else:
+        meas = []
+        for d, m in zip(problem.datasets, preds):
+            resid = d.measured - m
+            n = resid.size
+            L = max(1, min(block, n))
+            starts = rng.integers(0, n - L + 1, int(math.ceil(n / L)))
+            boot = np.concatenate([resid[s:s + L] for s in starts])[:n]
+            meas.append(m + boot)
+        res = _solve(problem, z_opt, measured=meas, max_nfev=100)
+    return _sort_branches(problem, res.x).tolist()
+
+
+def bootstrap(result: FitResult, n: int, *, scheduler: str | None = None, client=None,
+              n_workers: int | None = None, seed: int = 1, block: int | None = None) -> dict:
+    """Bootstrap replicates of the fit on Dask; returns a summary dict.
+
+    Over files (resampled with replacement) when there are at least 4 fit files, else
+    over blocks of residuals (moving blocks of `block` samples, default n/10 per file,
+    added back to the fitted curves). Each replicate refits from the optimum.
+
+    Parameters
+    ----------
+    scheduler : str, optional
+        ``tcp://host:port`` of a running scheduler, ``"sync"`` to run in this process,
+        or None for a local cluster.
+    """
+    prob = result.problem
+    mode = "files" if len(prob.datasets) >= 4 else "residual-blocks"
+    blk = block or max(5, min(d.n for d in prob.datasets) // 10)
+    seeds = [seed * 100003 + i for i in range(n)]
+    t0 = time.perf_counter()
+    if scheduler == "sync":
+        reps = [_boot_one(prob, result.z, result.predictions, s, mode, blk) for s in seeds]
+    else:
+        from dask.distributed import Client, LocalCluster
+        own_cluster = own_client = None
+        try:
+            if client is None:
+                if scheduler:
+                    own_client = client = Client(scheduler)
+                else:
+                    own_cluster = LocalCluster(n_workers=n_workers or os.cpu_count() or 1,
+                                               threads_per_worker=1, dashboard_address=None)
+                    own_client = client = Client(own_cluster)
+            pf = client.scatter(prob, broadcast=True)
+            futs = [client.submit(_boot_one, pf, result.z, result.predictions, s, mode, blk,
+                                  pure=False) for s in seeds]
+            reps = client.gather(futs)
+        finally:
+            if own_client is not None:
+                own_client.close()
+            if own_cluster is not None:
+                own_cluster.close()
+    Z = np.array(reps)
+    labels = prob.labels
+    sd = Z.std(axis=0, ddof=1) if n > 1 else np.full(len(labels), math.nan)
+    lo = np.exp(np.percentile(Z, 2.5, axis=0))
+    hi = np.exp(np.percentile(Z, 97.5, axis=0))
+    return {"replicates": int(n), "mode": mode, "block_samples": blk if mode != "files" else None,
+            "wall_s": time.perf_counter() - t0,
+            "stderr_log": dict(zip(labels, map(float, sd))),
+            "interval_95": {k: [float(a), float(b)] for k, a, b in zip(labels, lo, hi)}}

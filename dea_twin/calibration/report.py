@@ -1,0 +1,285 @@
+"""What a fit leaves behind: ``fitted.toml``, ``report.json``, the summary table and plots."""
+from __future__ import annotations
+
+import json
+import math
+import os
+from typing import Sequence
+
+import numpy as np
+
+from ..integrate import default_dt
+from . import tensile as T
+from .data import ACTUATOR, TENSILE, Dataset
+
+__all__ = ["report_dict", "format_summary", "write_fitted_toml", "write_plots", "file_rows",
+           "format_value"]
+
+
+def format_value(x: float, se: float) -> str:
+    """`x` with as many significant digits as its standard error `se` supports."""
+    if not math.isfinite(x):
+        return str(x)
+    if x == 0:
+        return "0"
+    if not (math.isfinite(se) and se > 0):
+        return f"{x:.2g}"
+    digits = int(math.floor(math.log10(abs(x) / se))) + 2
+    digits = min(max(digits, 2), 8)
+    return f"{x:.{digits}g}"
+
+
+def _rms(a: np.ndarray) -> float:
+    return float(np.sqrt(np.mean(np.square(a)))) if a.size else math.nan
+
+
+def file_rows(datasets: Sequence[Dataset], preds: Sequence[np.ndarray], role: str,
+              sigma: Sequence[float] | None = None) -> list[dict]:
+    """Per-file RMS in the data's own units (kPa, MPa, Pa, or stretch)."""
+    rows = []
+    for i, (d, m) in enumerate(zip(datasets, preds)):
+        use = d.used
+        res = (m - d.measured)[use] / d.unit_scale
+        rows.append({"file": d.name, "path": d.path, "kind": d.kind, "role": role,
+                     "n": int(use.sum()), "unit": d.unit, "weight": d.weight,
+                     "rms": _rms(res), "max_abs": float(np.max(np.abs(res))) if res.size else math.nan,
+                     "noise_estimate": (float(sigma[i]) / d.unit_scale) if sigma is not None
+                     else None,
+                     "notes": list(d.notes)})
+    return rows
+
+
+def report_dict(result, validation: Sequence[Dataset] = (), val_preds: Sequence = (),
+                *, base_info: dict | None = None, extra: dict | None = None) -> dict:
+    """The content of ``report.json`` (plain data)."""
+    prob = result.problem
+    labels = result.labels
+    vals = result.values
+    se_log = result.stderr_log
+    corr = result.correlation()
+    p = result.params
+
+    def num(x):
+        x = float(x)
+        return x if math.isfinite(x) else None
+
+    interval = {}
+    for l, z, s in zip(labels, result.z, se_log):
+        interval[l] = [num(math.exp(z - 2 * s)) if math.isfinite(s) else None,
+                       num(math.exp(z + 2 * s)) if math.isfinite(s) else None]
+    rep = {
+        "base": base_info or {},
+        "law": prob.law,
+        "free": labels,
+        "values": {l: float(v) for l, v in zip(labels, vals)},
+        "stderr": {l: num(v * s) for l, v, s in zip(labels, vals, se_log)},
+        "stderr_log": {l: num(s) for l, s in zip(labels, se_log)},
+        "interval_2sigma": interval,
+        "status": dict(zip(labels, result.status)),
+        "not_identified": [l for l, s in zip(labels, result.status) if s != "identified"],
+        "near_singular_directions": [
+            {"stderr_log": num(d["stderr_log"]), "singular_value_ratio": d["singular_value_ratio"],
+             "components": d["components"]} for d in result.directions],
+        "correlation": {"labels": labels,
+                        "matrix": [[num(c) for c in row] for row in corr]},
+        "residual_scale": result.residual_scale,
+        "cost": result.cost,
+        "n_points": int(result.residuals.size),
+        "n_free": len(labels),
+        "starts": result.starts,
+        "iterations": {"function_evaluations": result.nfev, "jacobian_evaluations": result.njev},
+        "wall_s": result.wall_s,
+        "outliers": result.outliers,
+        "files": (file_rows(prob.datasets, result.predictions, "fit", prob.sigma)
+                  + file_rows(validation, val_preds, "validate")),
+        "derived": {
+            "tau_small_strain_s": list(T.small_strain_tau_s(p)),
+            "tau_beta_s_at_lambda0": list(p.tau_beta_s),
+            "eta_beta_Ns_m": list(p.eta_beta_Ns_m),
+            "eta_alpha_over_H_Pa_s": p.eta_alpha_Ns_m / p.thickness_m,
+        },
+        "params": p.to_mapping(),
+        "bootstrap": result.bootstrap,
+    }
+    rep.update(extra or {})
+    return rep
+
+
+def format_summary(rep: dict) -> str:
+    """A one-screen table of the fit."""
+    lines = []
+    files = rep["files"]
+    fit_files = [f for f in files if f["role"] == "fit"]
+    kinds = sorted({f["kind"] for f in fit_files})
+    lines.append(f"fit: {len(fit_files)} file(s) ({', '.join(kinds)}; {rep['n_points']} points), "
+                 f"{rep['n_free']} free parameters, {len(rep['starts'])} run(s), "
+                 f"{rep['wall_s']:.1f} s; residual scale {rep['residual_scale']:.3g} "
+                 "(1 = fits to the noise)")
+    boot = rep.get("bootstrap") or {}
+    bse = boot.get("stderr_log") or {}
+    head = f"  {'parameter':22s} {'value':>12s} {'std.err':>10s} {'2σ interval':>25s}"
+    if bse:
+        head += f" {'boot σ(ln)':>10s}"
+    lines.append(head + "  status")
+    for l in rep["free"]:
+        v, se = rep["values"][l], rep["stderr"][l]
+        lo, hi = rep["interval_2sigma"][l]
+        sev = se if se is not None else math.inf
+        vs = format_value(v, sev)
+        ses = f"{se:.2g}" if se is not None and rep["status"][l] == "identified" else "—"
+        iv = (f"[{format_value(lo, sev)}, {format_value(hi, sev)}]"
+              if lo is not None and rep["status"][l] == "identified" else "—")
+        row = f"  {l:22s} {vs:>12s} {ses:>10s} {iv:>25s}"
+        if bse:
+            b = bse.get(l)
+            row += f" {b:10.3g}" if b is not None and math.isfinite(b) else f" {'—':>10s}"
+        lines.append(row + "  " + rep["status"][l])
+    for d in rep["near_singular_directions"]:
+        comp = " ".join(f"{w:+.2f}·ln {k}" for k, w in d["components"].items())
+        se = d["stderr_log"]
+        lines.append(f"  not determined by the data: {comp} (σ = "
+                     f"{'∞' if se is None else f'{se:.3g}'} in log space)")
+    lines.append(f"  {'file':30s} {'kind':8s} {'role':8s} {'n':>5s} {'RMS':>10s} "
+                 f"{'noise':>10s} unit")
+    for f in files:
+        noise = f"{f['noise_estimate']:.4g}" if f.get("noise_estimate") is not None else ""
+        lines.append(f"  {f['file'][:30]:30s} {f['kind']:8s} {f['role']:8s} {f['n']:5d} "
+                     f"{f['rms']:10.4g} {noise:>10s} {f['unit']}")
+    d = rep["derived"]
+    lines.append("  small-strain relaxation times τ_i = "
+                 + ", ".join(f"{t:.4g}" for t in d["tau_small_strain_s"])
+                 + " s  ->  twin η_βi = " + ", ".join(f"{e:.4g}" for e in d["eta_beta_Ns_m"])
+                 + " N·s/m (tau_beta_s at λ0 = "
+                 + ", ".join(f"{t:.4g}" for t in d["tau_beta_s_at_lambda0"]) + " s)")
+    return "\n".join(lines)
+
+
+def _toml_value(v) -> str:
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (int, float)):
+        return repr(float(v))
+    return json.dumps(str(v))
+
+
+def write_fitted_toml(path: str, result, *, preset: str | None, recommended_dt_s: float,
+                      sources: Sequence[str] = ()) -> float:
+    """Write the fitted parameters as a file for ``--params`` / the node's ``params_file``.
+
+    Every parameter is written (the fitted ones and the fixed ones they were fitted
+    with), on top of the base preset when there was one. Returns the recommended step,
+    reduced below the stability bound of the fitted set when the preset's is too large.
+    """
+    p = result.params
+    dt = default_dt(p, recommended_dt_s, 4000.0).dt_s
+    lines = ["# Parameters fitted by `dea-twin fit` (see report.json next to this file).",
+             f"# Data: {', '.join(os.path.basename(s) for s in sources)}",
+             f"# Fitted: {', '.join(result.labels)}",
+             "# Small-strain relaxation times of the film: "
+             + ", ".join(f"{t:.6g}" for t in T.small_strain_tau_s(p)) + " s; the twin's",
+             "# tau_beta_s below are the same branches at the pre-stretch (x lambda0^2), i.e.",
+             "# eta_beta_Ns_m = " + ", ".join(f"{e:.6g}" for e in p.eta_beta_Ns_m) + "."]
+    if preset:
+        lines.append(f'base = "{preset}"')
+    lines.append(f"recommended_dt_s = {dt!r}")
+    lines.append("")
+    lines.append("[params]")
+    for k, v in p.to_mapping().items():
+        lines.append(f"{k} = {_toml_value(v)}")
+    with open(path, "w") as fh:
+        fh.write("\n".join(lines) + "\n")
+    return dt
+
+
+# --- plots ------------------------------------------------------------------------------------
+def _plt():
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    return plt
+
+
+def _grid(n: int):
+    cols = min(n, 3)
+    rows = int(math.ceil(n / cols))
+    return rows, cols
+
+
+def write_plots(out_dir: str, result, validation: Sequence[Dataset] = (),
+                val_preds: Sequence = (), *, title: str = "") -> list[str]:
+    """``fit_files.png`` (measured vs model per file), ``residuals.png``, ``correlations.png``."""
+    plt = _plt()
+    prob = result.problem
+    items = ([(d, m, "fit") for d, m in zip(prob.datasets, result.predictions)]
+             + [(d, m, "validation") for d, m in zip(validation, val_preds)])
+    paths = []
+    rows, cols = _grid(len(items))
+    fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 3.4 * rows), squeeze=False)
+    for ax, (d, m, role) in zip(axes.ravel(), items):
+        use = d.used
+        if d.kind == TENSILE:
+            ax.plot(d.drive[use], d.measured[use] / d.unit_scale, ".", ms=2.5, color="0.55",
+                    label="measured")
+            if (~use).any():
+                ax.plot(d.drive[~use], d.measured[~use] / d.unit_scale, "x", color="tab:red",
+                        label="outlier (dropped)")
+            ax.plot(d.drive, m / d.unit_scale, "-", lw=1.4,
+                    color="tab:blue" if role == "fit" else "tab:orange", label=f"model ({role})")
+            ax.set_xlabel("stretch λ")
+            ax.set_ylabel(f"nominal stress ({d.unit})")
+        else:
+            ax.plot(d.t_s[use], d.measured[use], ".", ms=2.5, color="0.55", label="measured")
+            ax.plot(d.t_s, m, "-", lw=1.2, color="tab:blue" if role == "fit" else "tab:orange",
+                    label=f"model ({role})")
+            ax.set_xlabel("t (s)")
+            ax.set_ylabel("stretch λ")
+        ax.set_title(f"{d.name} [{role}]", fontsize=9)
+        ax.legend(fontsize=7, loc="best")
+        ax.grid(alpha=0.3)
+    for ax in axes.ravel()[len(items):]:
+        ax.axis("off")
+    if title:
+        fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    p = os.path.join(out_dir, "fit_files.png")
+    fig.savefig(p, dpi=110)
+    plt.close(fig)
+    paths.append(p)
+
+    fig, axes = plt.subplots(len(items), 1, figsize=(8, 1.9 * len(items) + 0.4), squeeze=False)
+    for ax, (d, m, role) in zip(axes[:, 0], items):
+        use = d.used
+        res = (m - d.measured) / d.unit_scale
+        ax.plot(d.t_s[use], res[use], ".", ms=2, color="tab:blue" if role == "fit" else "tab:orange")
+        ax.axhline(0.0, color="k", lw=0.6)
+        ax.set_ylabel(f"model − data\n({d.unit})", fontsize=8)
+        ax.set_title(f"{d.name} [{role}]  RMS {_rms(res[use]):.3g} {d.unit}", fontsize=8)
+        ax.grid(alpha=0.3)
+    axes[-1, 0].set_xlabel("t (s)")
+    fig.tight_layout()
+    p = os.path.join(out_dir, "residuals.png")
+    fig.savefig(p, dpi=110)
+    plt.close(fig)
+    paths.append(p)
+
+    labels = result.labels
+    c = result.correlation()
+    n = len(labels)
+    fig, ax = plt.subplots(figsize=(1.0 + 0.55 * n, 0.6 + 0.5 * n))
+    im = ax.imshow(np.nan_to_num(c, nan=0.0), vmin=-1, vmax=1, cmap="RdBu_r")
+    ax.set_xticks(range(n), labels, rotation=60, ha="right", fontsize=7)
+    ax.set_yticks(range(n), labels, fontsize=7)
+    for i in range(n):
+        for j in range(n):
+            txt = "n.i." if not np.isfinite(c[i, j]) else f"{c[i, j]:.2f}"
+            ax.text(j, i, txt, ha="center", va="center", fontsize=6)
+    fig.colorbar(im, ax=ax, fraction=0.046)
+    ax.set_title("correlations of ln p at the optimum", fontsize=9)
+    fig.tight_layout()
+    p = os.path.join(out_dir, "correlations.png")
+    fig.savefig(p, dpi=110)
+    plt.close(fig)
+    paths.append(p)
+    return paths
