@@ -450,6 +450,13 @@ class ViewState:
                                     True, late=True))
             out.append(self._boundary(b, p))
             self._last_boundary = out[-1]
+        last_b = self._last_boundary
+        if (self.detector is not None and self.detector.period_s is not None and last_b is not None
+                and not last_b.periodic):
+            # confirmed since the last start (by a downward crossing): that start was periodic too
+            self._last_boundary = Boundary(last_b.t_s, last_b.index, last_b.point, last_b.previous,
+                                           True, late=True)
+            out.append(self._last_boundary)
         self._trim(float(t_new[-1]))
         return out
 
