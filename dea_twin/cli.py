@@ -101,9 +101,11 @@ def _add_simulate(sub) -> None:
 
 # --- params / presets --------------------------------------------------------------
 def _cmd_params(args) -> int:
+    from .config import resolve_bank
     from .integrate import default_dt
     try:
         rp = resolve_args(args)
+        bank = resolve_bank(args.preset, args.params_file)
     except ValueError as exc:
         return fail("dea-twin params", str(exc))
     info = rp.as_dict()
@@ -113,8 +115,18 @@ def _cmd_params(args) -> int:
                          "limiting_eigenvalue_per_s": [b.eigenvalue.real, b.eigenvalue.imag],
                          "recommended_dt_stable": choice.note is None,
                          "default_dt_s": choice.dt_s}
+    if bank.names:
+        info["actuators"] = {}
+        for name, a in zip(bank.names, bank.actuators):
+            d = a.as_dict()
+            ab = default_dt(a.params, a.recommended_dt_s, args.u_max).bound
+            d["stability"] = {"u_max_V": args.u_max, "dt_max_s": ab.dt_max_s}
+            info["actuators"][name] = d
     if args.json:
         print(json.dumps(info, indent=2))
+        return 0
+    if bank.names:
+        _print_bank(bank, info, args.u_max)
         return 0
     print(f"preset: {info['preset'] or '(none)'}   sources: {', '.join(info['sources'])}")
     print(f"recommended dt: {rp.recommended_dt_s:g} s   stability bound (0-{args.u_max:g} V): "
@@ -132,6 +144,34 @@ def _cmd_params(args) -> int:
             v = f"{v:.6g}"
         print(f"  {k:24s} {v}")
     return 0
+
+
+def _fmt_value(v) -> str:
+    if isinstance(v, list):
+        return "/".join(f"{x:.6g}" for x in v)
+    if isinstance(v, float):
+        return f"{v:.6g}"
+    return str(v)
+
+
+def _print_bank(bank, info: dict, u_max: float) -> None:
+    """One table: a row per parameter, a column for the base set and for each actuator."""
+    names = list(bank.names)
+    cols = [("base", info)] + [(n, info["actuators"][n]) for n in names]
+    print(f"preset: {info['preset'] or '(none)'}   sources: {', '.join(info['sources'])}")
+    print(f"{len(names)} actuators: {', '.join(names)} (each: the base set plus its "
+          "[actuators.<name>] table; * marks a value that differs from the base)")
+    rows = [(k, [_fmt_value(c["params"].get(k)) for _, c in cols]) for k in info["params"]]
+    rows += [(k, [_fmt_value(c["derived"].get(k)) for _, c in cols]) for k in info["derived"]]
+    rows.append((f"dt bound 0-{u_max:g} V (s)",
+                 [f"{c['stability']['dt_max_s']:.4g}" for _, c in cols]))
+    width = [max(len(h), *(len(r[1][j]) + 1 for r in rows)) for j, (h, _) in enumerate(cols)]
+    print(f"  {'parameter':28s}" + "".join(f"{h:>{w + 2}s}" for (h, _), w in zip(cols, width)))
+    for key, vals in rows:
+        cells = [vals[0]] + [v + ("*" if v != vals[0] else "") for v in vals[1:]]
+        print(f"  {key:28s}" + "".join(f"{c:>{w + 2}s}" for c, w in zip(cells, width)))
+    print(f"recommended dt: {bank.base.recommended_dt_s:g} s (one step for the whole bank: "
+          "the smallest bound above limits it)")
 
 
 def _cmd_presets(args) -> int:

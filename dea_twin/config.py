@@ -23,23 +23,27 @@ Without a base, the file must give every required field.
 """
 from __future__ import annotations
 
+import difflib
 import math
+import re
 import tomllib
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Mapping, Sequence
 
 import yaml
 
 from .model import Params, ParameterError
 
-__all__ = ["ResolvedParams", "preset_names", "load_preset", "load_params_file", "resolve",
-           "DEFAULT_PRESET"]
+__all__ = ["ResolvedParams", "BankParams", "preset_names", "load_preset", "load_params_file",
+           "resolve", "resolve_bank", "actuator_tables", "DEFAULT_PRESET"]
 
 DEFAULT_PRESET = "vhb4910"
 
-_TOP_KEYS = ("base", "preset", "params", "recommended_dt_s", "name", "description")
+_TOP_KEYS = ("base", "preset", "params", "recommended_dt_s", "name", "description", "actuators")
+#: An actuator's name: what prefixes its joints and topics (`<name>/stretch`, `<name>/voltage_cmd`).
+_ACTUATOR_NAME = re.compile(r"^[A-Za-z][A-Za-z0-9_]*$")
 
 
 @dataclass(frozen=True)
@@ -169,3 +173,97 @@ def resolve(preset: str | None = None, params_file: str | Path | None = None) ->
     if params_file is not None:
         return load_params_file(params_file, base=preset)
     return load_preset(preset or DEFAULT_PRESET)
+
+
+# --- a bank of actuators ------------------------------------------------------------------
+@dataclass(frozen=True)
+class BankParams:
+    """The parameters of a bank of named actuators: each one the base set plus its own table.
+
+    ``names`` is empty for the single, unnamed actuator of a file without ``[actuators.*]``
+    tables (then ``actuators`` holds just the base set).
+    """
+
+    base: ResolvedParams
+    names: tuple[str, ...]
+    actuators: tuple[ResolvedParams, ...]
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"base": self.base.as_dict(), "names": list(self.names),
+                "actuators": {n: a.as_dict() for n, a in zip(self.names, self.actuators)}}
+
+
+def actuator_tables(path: str | Path) -> dict[str, dict]:
+    """The ``[actuators.<name>]`` tables of a parameter file, in file order (names checked)."""
+    path = Path(path)
+    fmt = "toml" if path.suffix.lower() == ".toml" else "yaml"
+    try:
+        text = path.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError, ValueError):
+        return {}   # load_params_file, called first, reports the problem
+    tables = _read_mapping(text, str(path), fmt).get("actuators", {})
+    if not isinstance(tables, Mapping):
+        raise ParameterError(f"`actuators` in {path} must be a table of tables "
+                             "(`[actuators.left]`, `[actuators.right]`, ...)")
+    out: dict[str, dict] = {}
+    for name, table in tables.items():
+        if not isinstance(name, str) or not _ACTUATOR_NAME.match(name):
+            raise ParameterError(f"actuator name {name!r} in {path} must start with a letter and "
+                                 "hold only letters, digits and '_' (it prefixes topics)")
+        if not isinstance(table, Mapping):
+            raise ParameterError(f"`actuators.{name}` in {path} must be a table of parameter values")
+        out[name] = dict(table)
+    return out
+
+
+def resolve_bank(preset: str | None = None, params_file: str | Path | None = None,
+                 names: Sequence[str] | None = None) -> BankParams:
+    """Each actuator's parameters: the base set (:func:`resolve`) plus its ``[actuators.<name>]`` table.
+
+    Parameters
+    ----------
+    names : sequence of str, optional
+        The actuators, in order (the node's `actuators` parameter). Each takes its own
+        table if the file has one, else the base set. ``None`` (or empty): the file's
+        tables in file order, or the single unnamed actuator when it has none.
+
+    Raises
+    ------
+    ParameterError
+        Naming the actuator and the field, e.g. "actuator `left`: `mu_alpha_Pa` must be
+        positive"; a table for a name that is not in `names`; a repeated name.
+    """
+    base = resolve(preset, params_file)
+    tables = actuator_tables(params_file) if params_file is not None else {}
+    if names:
+        names = tuple(str(n) for n in names)
+        for n in names:
+            if not _ACTUATOR_NAME.match(n):
+                raise ParameterError(f"actuator name {n!r} must start with a letter and hold only "
+                                     "letters, digits and '_' (it prefixes topics)")
+        dup = sorted({n for n in names if names.count(n) > 1})
+        if dup:
+            raise ParameterError(f"actuator name(s) {', '.join(dup)} given more than once")
+        extra = [n for n in tables if n not in names]
+        if extra:
+            hint = difflib.get_close_matches(extra[0], names, n=1)
+            raise ParameterError(
+                f"`actuators.{extra[0]}` in {params_file} is not one of the actuators "
+                f"[{', '.join(names)}]" + (f"; did you mean `{hint[0]}`?" if hint else ""))
+    else:
+        names = tuple(tables)
+    if not names:
+        return BankParams(base, (), (base,))
+    out = []
+    for n in names:
+        table = tables.get(n, {})
+        try:
+            params = base.params.replace(**table) if table else base.params
+        except ParameterError as exc:
+            raise ParameterError(f"actuator `{n}` in {params_file}: {exc}") from None
+        except TypeError as exc:
+            raise ParameterError(f"actuator `{n}` in {params_file}: {exc}") from None
+        src = base.sources + ((f"{params_file} [actuators.{n}]",) if table else ())
+        out.append(ResolvedParams(params, base.preset, base.recommended_dt_s, src,
+                                  base.description))
+    return BankParams(base, names, tuple(out))
