@@ -76,8 +76,12 @@ def preset_names() -> list[str]:
 def _read_mapping(text: str, source: str, fmt: str) -> dict[str, Any]:
     try:
         data = tomllib.loads(text) if fmt == "toml" else yaml.safe_load(text)
-    except (tomllib.TOMLDecodeError, yaml.YAMLError) as exc:
+    except tomllib.TOMLDecodeError as exc:
         raise ParameterError(f"cannot parse parameter file {source}: {exc}") from None
+    except yaml.YAMLError as exc:   # PyYAML's own text spans several lines: keep one
+        raise ParameterError(f"cannot parse parameter file {source}: {_yaml_problem(exc)}") from None
+    except RecursionError:
+        raise ParameterError(f"cannot parse parameter file {source}: nested too deeply") from None
     if data is None:
         data = {}
     if not isinstance(data, dict):
@@ -86,9 +90,22 @@ def _read_mapping(text: str, source: str, fmt: str) -> dict[str, Any]:
     return data
 
 
+def _yaml_problem(exc: Exception) -> str:
+    """One line for a PyYAML error: the problem, its context and where it was found."""
+    problem = getattr(exc, "problem", None)
+    if not problem:
+        return " ".join(str(exc).split())
+    context = getattr(exc, "context", None)
+    mark = getattr(exc, "problem_mark", None)
+    where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
+    return f"{problem}{where}" + (f" ({context})" if context else "")
+
+
 def _split(data: Mapping[str, Any], source: str) -> tuple[str | None, dict, float | None, str]:
     """(base preset, params mapping, recommended dt, description) of a file's content."""
     for key in data:
+        if not isinstance(key, str):
+            raise ParameterError(f"key {key!r} in {source} is not a name (keys must be strings)")
         if key not in _TOP_KEYS:
             raise ParameterError(
                 f"unknown top-level key `{key}` in {source}; parameters go in a `params` table "
@@ -113,6 +130,9 @@ def _split(data: Mapping[str, Any], source: str) -> tuple[str | None, dict, floa
     params = data.get("params", {})
     if not isinstance(params, Mapping):
         raise ParameterError(f"`params` in {source} must be a table of parameter values")
+    for key in (*params, *(meta if isinstance(meta, Mapping) else ())):
+        if not isinstance(key, str):
+            raise ParameterError(f"key {key!r} in {source} is not a name (keys must be strings)")
     if dt is not None:
         if isinstance(dt, bool) or not isinstance(dt, (int, float)) or not math.isfinite(dt) or dt <= 0:
             raise ParameterError(f"`recommended_dt_s` in {source} must be a positive number, got {dt!r}")
@@ -143,9 +163,14 @@ def load_params_file(path: str | Path, *, base: str | None = None) -> ResolvedPa
     if fmt is None:
         raise ParameterError(f"parameter file {str(path)!r} must end in .toml, .yaml or .yml")
     try:
-        text = path.read_text()
+        text = path.read_text(encoding="utf-8")
     except OSError as exc:
         raise ParameterError(f"cannot read parameter file {str(path)!r}: {exc.strerror}") from None
+    except UnicodeDecodeError as exc:
+        raise ParameterError(f"parameter file {str(path)!r} is not UTF-8 text (byte {exc.start}: "
+                             f"{exc.object[exc.start:exc.start + 1]!r})") from None
+    except ValueError as exc:   # e.g. a NUL byte in the path
+        raise ParameterError(f"cannot read parameter file {str(path)!r}: {exc}") from None
     file_base, values, dt, description = _split(_read_mapping(text, str(path), fmt), str(path))
     if base is not None and file_base is not None and base != file_base:
         raise ParameterError(f"{path} builds on preset {file_base!r} but --preset {base!r} was given")

@@ -202,7 +202,21 @@ class Params:
         sigma = self.mu_alpha_Pa * (self.lambda0 - self.lambda0 ** -5) / d_a
         object.__setattr__(self, "sigma_Pa", sigma)
         object.__setattr__(self, "mass_factor_kg_m",
-                           2.0 * self.density_kg_m3 * self.side_length_m ** 2 / 3.0)
+                           2.0 * self.density_kg_m3 * self.side_length_m * self.side_length_m / 3.0)
+        # finite inputs can still overflow the derived coefficients (e.g. mu_alpha_Pa = 1e308
+        # gives sigma = inf), which would poison every later computation: refuse them here
+        for name, value, source in (
+                ("sigma_Pa", sigma, "`mu_alpha_Pa`, `lambda0` or `J_alpha`"),
+                ("mass_factor_kg_m", self.mass_factor_kg_m, "`density_kg_m3` or `side_length_m`"),
+                ("eta_alpha_Ns_m / thickness_m", eta_a / H + 1.0,  # may be 0: test only finiteness
+                 "`eta_alpha_Ns_m` or `thickness_m`"),
+                *((f"eta_beta_Ns_m[{i}]", v, "`mu_beta_Pa`, `tau_beta_s` or `thickness_m`")
+                  for i, v in enumerate(eta)),
+                *((f"tau_beta_s[{i}]", v, "`mu_beta_Pa`, `eta_beta_Ns_m` or `thickness_m`")
+                  for i, v in enumerate(tau))):
+            if not (math.isfinite(value) and value > 0.0):
+                raise ParameterError(f"the derived `{name}` is {value!r}, not a positive finite "
+                                     f"number: {source} out of range")
 
     # -- construction ------------------------------------------------------------
     @classmethod
@@ -265,7 +279,14 @@ class Params:
 
 def _as_float(name: str, value: Any) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float, np.floating, np.integer)):
-        raise ParameterError(f"`{name}` must be a number, got {value!r}")
+        hint = ""
+        if isinstance(value, str):
+            try:
+                float(value)
+                hint = " (text, not a number; YAML reads 1e-3 as text: write 1.0e-3)"
+            except ValueError:
+                pass
+        raise ParameterError(f"`{name}` must be a number, got {value!r}{hint}")
     return float(value)
 
 

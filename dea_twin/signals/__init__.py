@@ -173,9 +173,14 @@ def _number(kind: str, key: str, text: str) -> float:
 def _read_table(path_text: str) -> tuple[np.ndarray, np.ndarray]:
     path = Path(path_text).expanduser()
     try:
-        text = path.read_text()
+        text = path.read_text(encoding="utf-8")
     except OSError as exc:
         raise WaveformError(f"cannot read `path` of csv waveform {str(path)!r}: {exc.strerror}") from None
+    except UnicodeDecodeError as exc:
+        raise WaveformError(f"`path` of csv waveform {str(path)!r} is not UTF-8 text "
+                            f"(byte {exc.start})") from None
+    except ValueError as exc:   # e.g. a NUL byte in the path
+        raise WaveformError(f"cannot read `path` of csv waveform {str(path)!r}: {exc}") from None
     ts: list[float] = []
     us: list[float] = []
     for lineno, row in enumerate(csv.reader(text.splitlines()), start=1):
@@ -216,6 +221,10 @@ def _validate(kind: str, v: dict) -> None:
             raise WaveformError(f"`{key}` of {kind} waveform must be positive (Hz), got {v[key]}")
     if "t1" in v and v["t1"] <= 0.0:
         raise WaveformError(f"`t1` of chirp waveform must be positive (s), got {v['t1']}")
+    if "amplitude" in v and not (math.isfinite(v["offset"] + abs(v["amplitude"]))
+                                 and math.isfinite(v["offset"] - abs(v["amplitude"]))):
+        raise WaveformError(f"`offset` ± `amplitude` of {kind} waveform overflows "
+                            f"({v['offset']!r} ± {v['amplitude']!r})")
     if kind == "square" and not (0.0 < v["duty"] < 1.0):
         raise WaveformError(f"`duty` of square waveform must lie in (0, 1), got {v['duty']}")
 
