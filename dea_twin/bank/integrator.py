@@ -312,6 +312,14 @@ class BankIntegrator:
         self._FK[a] = 0
         self.failures[a] = None
 
+    def freeze(self, i: int) -> None:
+        """Freeze actuator `i` at its current state (a fault found outside the kernel, e.g. a
+        Gent margin): it takes no further steps until :meth:`reset` or :meth:`set_full_state`."""
+        a = self._index(i)
+        if self._ST[a] == _compiled.OK:
+            self._ST[a] = _compiled.GENT_LOCK
+            self._FK[a] = self.k
+
     def single(self, i: int, *, backend: str | None = None) -> FixedStepDP5:
         """A FixedStepDP5 for actuator `i`, continuing from its current full state."""
         ig = FixedStepDP5(self.params[self._index(i)], self.dt_s, tableau=self.tableau,

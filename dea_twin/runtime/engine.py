@@ -1,7 +1,9 @@
 """The twin's integration thread: fixed steps paced by wall time, commands applied at step boundaries.
 
-:class:`Engine` owns a :class:`~dea_twin.integrate.FixedStepDP5` and runs it on
-a thread of its own. Time is always t = k·dt from the integer step counter k;
+:class:`Engine` owns a :class:`~dea_twin.integrate.FixedStepDP5` (the single
+twin) or a :class:`~dea_twin.bank.integrator.BankIntegrator` (N actuators stepped
+together, each with its own parameters and held voltage) and runs it on a thread
+of its own. Time is always t = k·dt from the integer step counter k;
 the wall clock decides only *how many* steps are due (catch-up), never dt. The
 numba kernel releases the GIL, so the ROS executor keeps running while a batch
 is computed.
@@ -13,7 +15,8 @@ the step due at that moment, handing the state at each boundary it crosses to
 ``on_publish`` (so a late wake-up delays one state but leaves sim time no more
 behind wall time than the batch takes). In lockstep mode the thread advances by
 whole publish periods with time scaled by the real-time factor, or, with factor
-0, as fast as it can, one publish period per iteration. Pause and fault freeze k; on
+0, as fast as it can, one publish period per iteration. Pause and a fault of the
+single twin freeze k (a fault of one actuator of a bank freezes only that actuator); on
 resume or reset the pacing origin moves to the current wall time (time keeps
 moving forward: k continues, it is never set back).
 
@@ -23,7 +26,7 @@ boundary at or after it, ``ceil((r − origin_mono)/dt_ns) + origin_k`` (or the
 current step, if the integration has already passed that point); in lockstep
 mode it is applied at the current step of the thread when it picks it up.
 Two commands that map to the same step: the later one wins. Every change of the
-held voltage is reported as an :class:`~dea_twin.node.sinks.AppliedInput`.
+held voltage is reported as an :class:`~dea_twin.runtime.sinks.AppliedInput`.
 
 This module does not import rclpy.
 """
@@ -55,7 +58,13 @@ _MAX_BATCH_S = 0.05
 
 @dataclass(frozen=True)
 class StateOut:
-    """What the engine hands to the publisher for one state message (see :mod:`.layout`)."""
+    """What the engine hands to the publisher for one state message (see :mod:`.layout`).
+
+    ``position``, ``velocity`` and ``effort`` are the message arrays of all actuators, in
+    :func:`~dea_twin.runtime.layout.joint_names` order (4 entries per actuator);
+    ``y``, ``dydt``, ``u_V`` and ``stresses_Pa`` are those of the first actuator (the
+    single twin's, for viewers).
+    """
 
     step: int
     stamp_ns: int
@@ -64,8 +73,25 @@ class StateOut:
     u_V: float
     stresses_Pa: tuple
     fresh: bool        # False when a frozen state is republished (paused or faulted)
-    position: tuple = ()   # the JointState arrays, in JOINT_NAMES order
+    position: tuple = ()
     velocity: tuple = ()
+    ys: tuple = ()     # per actuator: (y, dydt, u_V, stresses_Pa)
+
+
+@dataclass(frozen=True)
+class ActuatorStats:
+    """One actuator's figures in :class:`EngineStats` (names as in its diagnostics)."""
+
+    u_held_V: float
+    u_since_step: int
+    fault: str | None
+    fault_step: int | None
+    gent_min_denominator: float
+    gent_min_denominator_run: float
+    integrator_error_estimate: float
+    command_age_s: float
+    command_timed_out: bool
+    timeouts: int
 
 
 @dataclass(frozen=True)
@@ -74,7 +100,8 @@ class EngineStats:
 
     ``*_run`` figures cover the run since its start (or the last reset); the others
     the period since the previous snapshot. Field names are the keys the node
-    publishes in ``/diagnostics``.
+    publishes in ``/diagnostics``. The per-actuator fields at the top level are those
+    of the first actuator (the single twin); :attr:`actuators` has them all.
     """
 
     step: int                       # current step k
@@ -107,6 +134,7 @@ class EngineStats:
     dropped_overflow: int           # commands refused because the queue was full
     pending_commands: int
     stamp_offset_s: float           # wall time − stamp of the current step (real time only)
+    actuators: tuple = ()           # ActuatorStats per actuator
 
 
 class _Request:
@@ -127,13 +155,91 @@ def _percentile_ns(hist: np.ndarray, q: float) -> float:
     return float((idx + 1) * LAG_BIN_NS)   # upper edge of the bin: a conservative figure
 
 
+class _SinglePlant:
+    """A :class:`FixedStepDP5` behind the bank interface: one actuator, the single twin.
+
+    A failure of its step freezes the whole engine (k stands still), as the single
+    twin always did.
+    """
+
+    freezes_all = True
+
+    def __init__(self, integ: FixedStepDP5) -> None:
+        self.integ = integ
+        self.params = (integ.params,)
+        self.n = 1
+
+    @property
+    def k(self) -> int:
+        return self.integ.k
+
+    def advance(self, u: np.ndarray, n: int) -> dict:
+        res = self.integ.advance_held(float(u[0]), n)
+        return {} if res.failure is None else {0: res.failure}
+
+    def reset(self, i: int | None = None, *, k0: int) -> None:
+        self.integ.reset(k0=k0)
+        self.integ.monitor_reset()
+
+    def rows(self) -> tuple[list, list]:
+        return [self.integ.y.tolist()], [self.integ.f.tolist()]
+
+    def monitors(self) -> tuple[np.ndarray, np.ndarray]:
+        """(min Gent denominator, max error estimate) per actuator since the last call."""
+        out = (np.array([self.integ.min_gent_denominator]),
+               np.array([self.integ.max_error_estimate]))
+        self.integ.monitor_reset()
+        return out
+
+    def freeze(self, i: int) -> None:   # the engine freezes itself
+        pass
+
+
+class _BankPlant:
+    """A :class:`~dea_twin.bank.integrator.BankIntegrator`: a failure freezes one actuator."""
+
+    freezes_all = False
+
+    def __init__(self, bank) -> None:
+        self.bank = bank
+        self.params = tuple(bank.params)
+        self.n = bank.n_actuators
+
+    @property
+    def k(self) -> int:
+        return self.bank.k
+
+    def advance(self, u: np.ndarray, n: int) -> dict:
+        return self.bank.advance_held(u, n).failures
+
+    def reset(self, i: int | None = None, *, k0: int) -> None:
+        if i is None:
+            self.bank.reset(k0=k0)
+        else:
+            self.bank.reset(i)
+
+    def rows(self) -> tuple[list, list]:
+        return self.bank.y.tolist(), self.bank.f.tolist()
+
+    def monitors(self) -> tuple[np.ndarray, np.ndarray]:
+        out = (self.bank.min_gent_denominator, self.bank.max_error_estimate)
+        self.bank.monitor_reset()
+        return out
+
+    def freeze(self, i: int) -> None:
+        self.bank.freeze(i)
+
+
 class Engine:
-    """Real-time (or lockstep) integration thread of the twin.
+    """Real-time (or lockstep) integration thread of the twin: one actuator or a bank of N.
 
     Parameters
     ----------
-    integrator : FixedStepDP5
-        Its current step k is step 0 of the pacing; its state the initial state.
+    integrator : FixedStepDP5 or BankIntegrator
+        Its current step k is step 0 of the pacing; its state the initial state. A
+        :class:`~dea_twin.integrate.FixedStepDP5` is the single twin: a fault freezes
+        it and k. A :class:`~dea_twin.bank.integrator.BankIntegrator` is a bank: a
+        fault freezes only that actuator, k and the others go on.
     dt_ns : int
         The step in integer nanoseconds (``integrator.dt_s == dt_ns * 1e-9``).
     publish_stride : int
@@ -158,15 +264,19 @@ class Engine:
         Change of the integration thread's nice value where permitted (0: leave it).
     """
 
-    def __init__(self, integrator: FixedStepDP5, *, dt_ns: int, publish_stride: int, epoch_ns: int,
+    def __init__(self, integrator, *, dt_ns: int, publish_stride: int, epoch_ns: int,
                  on_publish: Callable[[StateOut], None], dispatcher: SinkDispatcher | None = None,
                  lockstep: bool = False, real_time_factor: float = 1.0,
                  command_timeout_s: float = 0.0, gent_margin: float = 0.02,
                  initial_voltage_V: float = 0.0, max_pending: int = 100_000,
                  nice_increment: int = -10, log: Callable[[str], None] | None = None) -> None:
         self.integ = integrator
-        self.params: Params = integrator.params
-        self._P = pack(self.params)
+        self._plant = (_SinglePlant(integrator) if isinstance(integrator, FixedStepDP5)
+                       else _BankPlant(integrator))
+        self.n = self._plant.n
+        self.params: Params = self._plant.params[0]
+        self._Ps = [pack(p) for p in self._plant.params]
+        self._P = self._Ps[0]
         self.dt_ns = int(dt_ns)
         self.epoch_ns = int(epoch_ns)
         self.on_publish = on_publish
@@ -188,20 +298,34 @@ class Engine:
         self._thread: threading.Thread | None = None
         self._lock = threading.Lock()   # guards the statistics read by stats()
         # run state
-        self.u_held = self.u0
-        self.u_since_step = integrator.k
+        n = self.n
+        self.u = np.full(n, self.u0)                 # held voltage per actuator
+        self.u_since = [integrator.k] * n
         self.paused = False
-        self.fault: str | None = None
+        self.fault: str | None = None                # freezes the whole engine
         self.fault_step: int | None = None
-        self._last_cmd_mono: int | None = None
-        self._timed_out = False
+        self.faults: list[str | None] = [None] * n   # freezes one actuator (bank)
+        self.fault_steps: list[int | None] = [None] * n
+        self._last_cmd_mono: list[int | None] = [None] * n
+        self._timed_out = [False] * n
         self.dropped_overflow = 0
-        self.timeouts = 0
+        self.timeouts = [0] * n
         self.first_step = integrator.k
         self._reset_stats()
 
+    # -- the single twin's names ---------------------------------------------------
+    @property
+    def u_held(self) -> float:
+        """The voltage held now (V) by the first actuator."""
+        return float(self.u[0])
+
+    @property
+    def u_since_step(self) -> int:
+        return self.u_since[0]
+
     # -- statistics ------------------------------------------------------------
     def _reset_stats(self) -> None:
+        n = self.n
         self.hist_run = np.zeros(_LAG_BINS, dtype=np.int64)
         self.hist_period = np.zeros(_LAG_BINS, dtype=np.int64)
         self.lag_max_run_ns = 0
@@ -209,33 +333,45 @@ class Engine:
         self.overruns = 0
         self.iterations = 0
         self.published = 0
-        self.min_gent_period = math.inf
-        self.max_err_period = 0.0
-        self.min_gent_run = math.inf
-        self.max_err_run = 0.0
+        self.min_gent_period = np.full(n, math.inf)
+        self.max_err_period = np.zeros(n)
+        self.min_gent_run = np.full(n, math.inf)
+        self.max_err_run = np.zeros(n)
         self.paused_total_ns = 0
         self._pause_start_mono: int | None = None
         now = time.monotonic_ns()
         self._period_mono = now
-        self._period_k = self.integ.k
+        self._period_k = self._plant.k
         self._run_mono = now
-        self._run_k = self.integ.k
+        self._run_k = self._plant.k
 
-    def stats(self, *, new_period: bool = True) -> "EngineStats":
+    def stats(self, *, new_period: bool = True) -> EngineStats:
         """Counters and figures since the run start and over the period since the last call."""
         with self._lock:
             now = time.monotonic_ns()
-            k = self.integ.k
+            k = self._plant.k
             paused_ns = self.paused_total_ns + (now - self._pause_start_mono
                                                 if self._pause_start_mono is not None else 0)
             wall_period = (now - self._period_mono) * 1e-9
             wall_run = (now - self._run_mono - paused_ns) * 1e-9
+            acts = tuple(ActuatorStats(
+                u_held_V=float(self.u[i]), u_since_step=self.u_since[i],
+                fault=self.fault or self.faults[i],
+                fault_step=self.fault_step if self.fault else self.fault_steps[i],
+                gent_min_denominator=float(self.min_gent_period[i]),
+                gent_min_denominator_run=float(self.min_gent_run[i]),
+                integrator_error_estimate=float(self.max_err_period[i]),
+                command_age_s=((now - self._last_cmd_mono[i]) * 1e-9
+                               if self._last_cmd_mono[i] is not None else math.inf),
+                command_timed_out=self._timed_out[i], timeouts=self.timeouts[i])
+                for i in range(self.n))
+            a0 = acts[0]
             out = EngineStats(
                 step=k,
                 t_s=k * self.dt_ns * 1e-9,
                 stamp_ns=self.epoch_ns + k * self.dt_ns,
-                u_held_V=self.u_held,
-                u_since_step=self.u_since_step,
+                u_held_V=a0.u_held_V,
+                u_since_step=a0.u_since_step,
                 paused=self.paused,
                 fault=self.fault,
                 fault_step=self.fault_step,
@@ -252,25 +388,25 @@ class Engine:
                 step_overruns=self.overruns,
                 iterations=self.iterations,
                 published=self.published,
-                gent_min_denominator=self.min_gent_period,
-                gent_min_denominator_run=self.min_gent_run,
-                integrator_error_estimate=self.max_err_period,
-                integrator_error_estimate_run=self.max_err_run,
+                gent_min_denominator=float(self.min_gent_period.min()),
+                gent_min_denominator_run=float(self.min_gent_run.min()),
+                integrator_error_estimate=float(self.max_err_period.max()),
+                integrator_error_estimate_run=float(self.max_err_run.max()),
                 paused_total_s=paused_ns * 1e-9,
-                command_age_s=((now - self._last_cmd_mono) * 1e-9
-                               if self._last_cmd_mono is not None else math.inf),
-                command_timed_out=self._timed_out,
-                timeouts=self.timeouts,
+                command_age_s=a0.command_age_s,
+                command_timed_out=a0.command_timed_out,
+                timeouts=sum(self.timeouts),
                 dropped_overflow=self.dropped_overflow,
                 pending_commands=len(self._pending),
                 stamp_offset_s=((time.time_ns() - (self.epoch_ns + k * self.dt_ns)) * 1e-9
                                 if not self.lockstep and self.epoch_ns else math.nan),
+                actuators=acts,
             )
             if new_period:
                 self.hist_period = np.zeros(_LAG_BINS, dtype=np.int64)
                 self.lag_max_period_ns = 0
-                self.min_gent_period = math.inf
-                self.max_err_period = 0.0
+                self.min_gent_period = np.full(self.n, math.inf)
+                self.max_err_period = np.zeros(self.n)
                 self._period_mono = now
                 self._period_k = k
             return out
@@ -289,16 +425,18 @@ class Engine:
         self._stop = False
         now = time.monotonic_ns()
         wall = time.time_ns()
+        k = self._plant.k
         if wall_epoch:
-            self.epoch_ns = wall - self.integ.k * self.dt_ns
+            self.epoch_ns = wall - k * self.dt_ns
         self._origin_mono = now
-        self._origin_k = self.integ.k
+        self._origin_k = k
         with self._lock:
             self._run_mono = self._period_mono = now
-            self._run_k = self._period_k = self.integ.k
+            self._run_k = self._period_k = k
         if on_started is not None:
             on_started()
-        self.dispatcher.emit(AppliedInput(self.integ.k, self.u_held, "start"))
+        for i in range(self.n):
+            self.dispatcher.emit(AppliedInput(k, float(self.u[i]), "start", i))
         self._thread = threading.Thread(target=self._run_guarded, name="dea_twin-engine", daemon=True)
         self._thread.start()
 
@@ -313,12 +451,12 @@ class Engine:
     def running(self) -> bool:
         return self._thread is not None and self._thread.is_alive()
 
-    def submit(self, value_V: float, recv_mono_ns: int) -> bool:
-        """Queue an already validated command; False (counted) when the queue is full."""
+    def submit(self, value_V: float, recv_mono_ns: int, actuator: int = 0) -> bool:
+        """Queue an already validated command for `actuator`; False (counted) when the queue is full."""
         if len(self._pending) >= self._max_pending:
             self.dropped_overflow += 1
             return False
-        self._pending.append((recv_mono_ns, float(value_V)))
+        self._pending.append((recv_mono_ns, int(actuator), float(value_V)))
         if self.lockstep:
             self._wake.set()
         return True
@@ -326,9 +464,10 @@ class Engine:
     def request(self, kind: str, arg=None, timeout_s: float = 2.0):
         """Run a control action on the engine thread and wait for its result.
 
-        Kinds: ``reset`` → step of the reset; ``pause`` (arg bool) → step at which
-        the state is frozen or resumes; ``set`` (arg dict of settings) → None.
-        Returns None if the engine did not answer within `timeout_s`.
+        Kinds: ``reset`` (arg None: all actuators, or an actuator index) → step of the
+        reset; ``pause`` (arg bool) → step at which the state is frozen or resumes;
+        ``set`` (arg dict of settings) → None. Returns None if the engine did not
+        answer within `timeout_s`.
         """
         req = _Request(kind, arg)
         if not self.running:
@@ -341,25 +480,45 @@ class Engine:
         return req.result
 
     # -- engine thread ---------------------------------------------------------------
+    def _reset_one(self, i: int, k: int) -> None:
+        self._plant.reset(i, k0=k)
+        self.faults[i] = None
+        self.fault_steps[i] = None
+        self._pending = collections.deque(c for c in self._pending if c[1] != i)
+        self._last_cmd_mono[i] = None
+        self._timed_out[i] = False
+        self.timeouts[i] = 0
+        self.u[i] = self.u0
+        self.u_since[i] = k
+        with self._lock:
+            self.min_gent_run[i] = math.inf
+            self.max_err_run[i] = 0.0
+        self.dispatcher.emit(AppliedInput(k, self.u0, "reset", i))
+        self.dispatcher.emit(RunEvent("reset", k, time.time_ns(), f"actuator {i}"))
+
     def _apply_request(self, req: _Request, now: int) -> None:
-        k = self.integ.k
-        if req.kind == "reset":
+        k = self._plant.k
+        if req.kind == "reset" and req.arg is not None:
+            self._reset_one(int(req.arg), k)
+            req.result = k
+        elif req.kind == "reset":
             was_frozen = self.fault is not None
-            self.integ.reset(k0=k)
-            self.integ.monitor_reset()
+            self._plant.reset(k0=k)
             self.fault = None
             self.fault_step = None
+            self.faults = [None] * self.n
+            self.fault_steps = [None] * self.n
             self._pending.clear()
-            self._last_cmd_mono = None
-            self._timed_out = False
-            self.timeouts = 0
+            self._last_cmd_mono = [None] * self.n
+            self._timed_out = [False] * self.n
+            self.timeouts = [0] * self.n
             self.dropped_overflow = 0
             with self._lock:
                 self._reset_stats()
             if self.paused:
                 self._pause_start_mono = now
-            self.u_held = self.u0
-            self.u_since_step = k
+            self.u[:] = self.u0
+            self.u_since = [k] * self.n
             if was_frozen:
                 # k stood still during the fault: pace on from now (stamps then lag wall time
                 # by the time spent faulted, reported as stamp_offset_s)
@@ -368,7 +527,8 @@ class Engine:
                 # sim/wall since the reset counts from the time step k was due, not from now
                 with self._lock:
                     self._run_mono = self._period_mono = int(self._mono_of_step(k))
-            self.dispatcher.emit(AppliedInput(k, self.u_held, "reset"))
+            for i in range(self.n):
+                self.dispatcher.emit(AppliedInput(k, self.u0, "reset", i))
             self.dispatcher.emit(RunEvent("reset", k, time.time_ns()))
             req.result = k
         elif req.kind == "pause":
@@ -431,13 +591,14 @@ class Engine:
             self._run()
         except Exception as exc:  # keep the node alive and say why the twin stopped
             self.fault = f"internal error in the integration thread: {exc!r}"
-            self.fault_step = self.integ.k
+            self.fault_step = self._plant.k
             self._log(self.fault)
 
     def _due(self, now: int) -> int:
+        k = self._plant.k
         if self.lockstep:
             if self.rtf <= 0:
-                return self.integ.k + self.stride - (self.integ.k % self.stride)
+                return k + self.stride - (k % self.stride)
             return self._origin_k + int((now - self._origin_mono) * self.rtf // self.dt_ns)
         return self._origin_k + (now - self._origin_mono) // self.dt_ns
 
@@ -451,33 +612,54 @@ class Engine:
     def _step_of_mono(self, t_mono: int) -> int:
         # first step boundary at or after t_mono
         if self.lockstep:
-            return self.integ.k
+            return self._plant.k
         return self._origin_k + -((self._origin_mono - t_mono) // self.dt_ns)
 
     def _snapshot(self) -> tuple:
-        """(k, y, f, u) of the current step: what a state message is made of."""
-        return (self.integ.k, self.integ.y.tolist(), self.integ.f.tolist(), self.u_held)
+        """(k, ys, fs, us) of the current step: what a state message is made of."""
+        ys, fs = self._plant.rows()
+        return (self._plant.k, ys, fs, self.u.tolist())
 
     def _publish(self, fresh: bool, snap: tuple | None = None) -> None:
-        k, y, f, u = self._snapshot() if snap is None else snap
-        pos, vel, eff = state_arrays(y, f, u, self._P)
-        out = StateOut(k, self.epoch_ns + k * self.dt_ns, tuple(y), tuple(finite_derivative(y, f)),
-                       u, tuple(eff), fresh, tuple(pos), tuple(vel))
+        k, ys, fs, us = self._snapshot() if snap is None else snap
+        pos: list = []
+        vel: list = []
+        eff: list = []
+        per = []
+        for i in range(self.n):
+            p, v, e = state_arrays(ys[i], fs[i], us[i], self._Ps[i])
+            pos += p
+            vel += v
+            eff += e
+            per.append((tuple(ys[i]), tuple(finite_derivative(ys[i], fs[i])), us[i], tuple(e)))
+        y0, d0, u0, e0 = per[0]
+        out = StateOut(k, self.epoch_ns + k * self.dt_ns, y0, d0, u0, e0, fresh, tuple(pos),
+                       tuple(vel), tuple(per))
         try:
             self.on_publish(out)
         except Exception as exc:   # publishing after shutdown started, etc.
             self._log(f"state publish failed: {exc!r}")
         self.published += 1
         if self.dispatcher.wants_samples:
-            self.dispatcher.emit(Sample(k, k * self.dt_ns * 1e-9, u, out.y, out.dydt,
-                                        out.stresses_Pa, out.stamp_ns))
+            for i, (y, d, u, e) in enumerate(per):
+                self.dispatcher.emit(Sample(k, k * self.dt_ns * 1e-9, u, y, d, e, out.stamp_ns, i))
 
     def _set_fault(self, reason: str) -> None:
+        """Freeze the whole engine (the single twin, or an internal error)."""
+        k = self._plant.k
         self.fault = reason
-        self.fault_step = self.integ.k
+        self.fault_step = k
         self._pause_start_mono = None
-        self.dispatcher.emit(RunEvent("fault", self.integ.k, time.time_ns(), reason))
-        self._log(f"fault at step {self.integ.k}: {reason}")
+        self.dispatcher.emit(RunEvent("fault", k, time.time_ns(), reason))
+        self._log(f"fault at step {k}: {reason}")
+
+    def _set_actuator_fault(self, i: int, step: int, reason: str) -> None:
+        """Freeze actuator `i` of a bank at its last valid state; the others go on."""
+        self._plant.freeze(i)
+        self.faults[i] = reason
+        self.fault_steps[i] = step
+        self.dispatcher.emit(RunEvent("fault", step, time.time_ns(), f"actuator {i}: {reason}"))
+        self._log(f"fault of actuator {i} at step {step}: {reason}")
 
     def _frozen_wait(self) -> None:
         # republish the frozen state at the publish rate (wall time), stay responsive
@@ -486,33 +668,48 @@ class Engine:
         self._wake.wait(max(period_s, 1e-3))
         self._wake.clear()
 
-    def _take_commands(self, target: int) -> list[tuple[int, float, str]]:
-        changes: list[tuple[int, float, str]] = []
-        k = self.integ.k
+    def _take_commands(self, target: int) -> list[tuple[int, int, float, str]]:
+        changes: list[tuple[int, int, float, str]] = []
+        k = self._plant.k
         keep = []
         while self._pending:
-            recv, v = self._pending.popleft()
+            recv, i, v = self._pending.popleft()
             ks = max(self._step_of_mono(recv), k)
             if ks > target:
-                keep.append((recv, v))   # for the next iteration
+                keep.append((recv, i, v))   # for the next iteration
                 continue
-            changes.append((ks, v, "command"))
-            self._last_cmd_mono = max(self._last_cmd_mono or recv, recv)
+            changes.append((ks, i, v, "command"))
+            last = self._last_cmd_mono[i]
+            self._last_cmd_mono[i] = recv if last is None else max(last, recv)
+            self._timed_out[i] = False
         self._pending.extendleft(reversed(keep))
-        if changes:
-            self._timed_out = False
-        if self.command_timeout_ns > 0 and self._last_cmd_mono is not None and not self._timed_out:
-            kt = max(self._step_of_mono(self._last_cmd_mono + self.command_timeout_ns), k)
-            last_cmd_step = max((c[0] for c in changes), default=-1)
-            if kt <= target and kt > last_cmd_step:
-                changes.append((kt, 0.0, "timeout"))
-                self._timed_out = True
-                self.timeouts += 1
+        if self.command_timeout_ns > 0:
+            for i in range(self.n):
+                last = self._last_cmd_mono[i]
+                if last is None or self._timed_out[i]:
+                    continue
+                kt = max(self._step_of_mono(last + self.command_timeout_ns), k)
+                last_cmd_step = max((c[0] for c in changes if c[1] == i), default=-1)
+                if kt <= target and kt > last_cmd_step:
+                    changes.append((kt, i, 0.0, "timeout"))
+                    self._timed_out[i] = True
+                    self.timeouts[i] += 1
         changes.sort(key=lambda c: c[0])   # stable: arrival order within a step
         return changes
 
+    def _apply_changes(self, changes: list, ci: int, k: int) -> int:
+        """Apply every change due at step `k` (the last one of a step wins); next index."""
+        while ci < len(changes) and changes[ci][0] <= k:
+            _, i, v, cause = changes[ci]
+            ci += 1
+            if (v != self.u[i] or cause == "timeout") and self.faults[i] is None:
+                self.u[i] = v
+                self.u_since[i] = k
+                self.dispatcher.emit(AppliedInput(k, v, cause, i))
+        return ci
+
     def _run(self) -> None:
-        integ = self.integ
+        plant = self._plant
         while not self._stop:
             now = time.monotonic_ns()
             while self._requests:
@@ -525,7 +722,7 @@ class Engine:
                 target -= target % self.stride   # lockstep advances by whole publish periods
             # in real time, catch up to the step due now (publishing at each boundary on the
             # way), so a late wake-up delays one state but never leaves sim time behind
-            k = integ.k
+            k = plant.k
             if target < (k // self.stride + 1) * self.stride:
                 # the next boundary is not due yet: never chase single steps between them
                 self._sleep_until_boundary()
@@ -536,32 +733,22 @@ class Engine:
             changes = self._take_commands(target)
             ci = 0
             to_publish = []
-            while integ.k < target:
-                k = integ.k
-                # apply every change due at this boundary (the last one of a step wins)
-                while ci < len(changes) and changes[ci][0] <= k:
-                    _, v, cause = changes[ci]
-                    ci += 1
-                    if v != self.u_held or cause == "timeout":
-                        self.u_held = v
-                        self.u_since_step = k
-                        self.dispatcher.emit(AppliedInput(k, v, cause))
+            while plant.k < target:
+                k = plant.k
+                ci = self._apply_changes(changes, ci, k)
                 b = min(target, (k // self.stride + 1) * self.stride)
                 if ci < len(changes):
                     b = min(b, changes[ci][0])
-                res = integ.advance_held(self.u_held, b - k)
-                if res.failure is not None:
-                    self._set_fault(str(res.failure))
-                    break
-                if integ.k % self.stride == 0:
+                failures = plant.advance(self.u, b - k)
+                if failures:
+                    if plant.freezes_all:
+                        self._set_fault(str(failures[0]))
+                        break
+                    for i, f in sorted(failures.items()):
+                        self._set_actuator_fault(i, f.step, str(f))
+                if plant.k % self.stride == 0:
                     # the voltage from this step on belongs with the published state
-                    while ci < len(changes) and changes[ci][0] <= integ.k:
-                        _, v, cause = changes[ci]
-                        ci += 1
-                        if v != self.u_held or cause == "timeout":
-                            self.u_held = v
-                            self.u_since_step = integ.k
-                            self.dispatcher.emit(AppliedInput(integ.k, v, cause))
+                    ci = self._apply_changes(changes, ci, plant.k)
                     to_publish.append(self._snapshot())
             # sim time has caught up: the lag is measured here, and the states of the
             # boundaries crossed go out right after (their stamps are those of their steps)
@@ -569,16 +756,15 @@ class Engine:
             for snap in to_publish:
                 self._publish(fresh=True, snap=snap)
             # changes mapped beyond a fault are dropped with the run; monitors per iteration
-            mg, me = integ.min_gent_denominator, integ.max_error_estimate
-            integ.monitor_reset()
+            mg, me = plant.monitors()
             with self._lock:
                 self.iterations += 1
-                self.min_gent_period = min(self.min_gent_period, mg)
-                self.min_gent_run = min(self.min_gent_run, mg)
-                self.max_err_period = max(self.max_err_period, me)
-                self.max_err_run = max(self.max_err_run, me)
+                np.minimum(self.min_gent_period, mg, out=self.min_gent_period)
+                np.minimum(self.min_gent_run, mg, out=self.min_gent_run)
+                np.maximum(self.max_err_period, me, out=self.max_err_period)
+                np.maximum(self.max_err_run, me, out=self.max_err_run)
                 if not self.lockstep or self.rtf > 0:
-                    lag = int(after - self._mono_of_step(integ.k))
+                    lag = int(after - self._mono_of_step(plant.k))
                     lag = max(lag, 0)
                     b = min(lag // LAG_BIN_NS, _LAG_BINS - 1)
                     self.hist_run[b] += 1
@@ -587,15 +773,27 @@ class Engine:
                     self.lag_max_period_ns = max(self.lag_max_period_ns, lag)
                     if capped or lag > self.stride * self.dt_ns:
                         self.overruns += 1
-            if self.fault is None and mg < self.gent_margin:
-                self._set_fault(f"approaching the Gent lock: a Gent denominator reached {mg:.4g}, "
-                                f"below `gent_margin` = {self.gent_margin:g}")
+            self._check_margin(mg)
             if self.lockstep and self.rtf <= 0:
                 time.sleep(0)   # let the executor thread take the GIL
-        self.dispatcher.emit(RunEvent("stop", integ.k, time.time_ns()))
+        self.dispatcher.emit(RunEvent("stop", plant.k, time.time_ns()))
+
+    def _check_margin(self, mg: np.ndarray) -> None:
+        """Fault when a Gent denominator fell below `gent_margin` (the engine, or one actuator)."""
+        if self.fault is not None:
+            return
+        for i in np.flatnonzero(mg < self.gent_margin):
+            i = int(i)
+            reason = (f"approaching the Gent lock: a Gent denominator reached {mg[i]:.4g}, "
+                      f"below `gent_margin` = {self.gent_margin:g}")
+            if self._plant.freezes_all:
+                self._set_fault(reason)
+                return
+            if self.faults[i] is None:
+                self._set_actuator_fault(i, self._plant.k, reason)
 
     def _sleep_until_boundary(self) -> None:
-        k = self.integ.k
+        k = self._plant.k
         nb = (k // self.stride + 1) * self.stride
         t_wake = self._mono_of_step(nb)
         # time.sleep costs less CPU per wake-up than Event.wait here; sleep in slices

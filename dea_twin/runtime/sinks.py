@@ -90,6 +90,7 @@ class AppliedInput:
     step: int
     voltage_V: float
     cause: str = "command"    # start | command | timeout | reset
+    actuator: int = 0         # index in the bank (0 for the single twin)
 
 
 @dataclass(frozen=True)
@@ -124,6 +125,7 @@ class Sample:
     dydt: tuple               # d/dt of y
     stresses_Pa: tuple        # [electrostatic, branch 1, branch 2, branch 3]
     stamp_ns: int
+    actuator: int = 0         # index in the bank (0 for the single twin)
 
 
 @dataclass(frozen=True)
@@ -214,7 +216,7 @@ class SinkDispatcher:
         self._wake = threading.Event()
         self._stopping = False
         self._log = log or (lambda text: None)
-        self._last_sample_t: dict[int, float] = {}
+        self._last_sample_t: dict[tuple[int, int], float] = {}
         self._failed: set[int] = set()
         self.dropped = 0
         self.errors = 0
@@ -313,10 +315,11 @@ class SinkDispatcher:
                     if period is None:
                         continue
                     # throttled on sim time, so lockstep runs are thinned the same way
-                    last = self._last_sample_t.get(id(s))
+                    key = (id(s), rec.actuator)
+                    last = self._last_sample_t.get(key)
                     if last is not None and rec.t_s - last < period * (1 - 1e-9):
                         continue
-                    self._last_sample_t[id(s)] = rec.t_s
+                    self._last_sample_t[key] = rec.t_s
                 self._call(s, hook, rec)
         for s in self._sinks:
             self._call(s, "close")

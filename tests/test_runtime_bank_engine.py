@@ -1,0 +1,122 @@
+"""The engine running a bank of N actuators (no ROS): each one a single twin, faults kept apart."""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+
+from dea_twin.bank.integrator import BankIntegrator
+from dea_twin.config import resolve
+from dea_twin.integrate import FixedStepDP5
+from dea_twin.runtime.engine import Engine
+from dea_twin.runtime.sinks import AppliedInput, CallbackSink, RunEvent, SinkDispatcher
+
+DT = 1e-4
+
+
+def _wait(pred, what: str, disp: SinkDispatcher, timeout_s: float = 30.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while True:
+        disp.flush()
+        if pred():
+            return
+        assert time.monotonic() < deadline, f"timed out waiting for {what}"
+        time.sleep(0.001)
+
+
+@pytest.fixture
+def params_list():
+    p = resolve("vhb4910").params
+    return [p, p.replace(mu_alpha_Pa=16000.0), p.replace(tau_beta_s=[0.5, 5.0, 50.0])]
+
+
+def _engine(params_list, records, states, **kw):
+    bank = BankIntegrator(params_list, DT)
+    disp = SinkDispatcher([CallbackSink(on_applied=records.append, on_event=records.append)])
+    disp.start()
+    eng = Engine(bank, dt_ns=100_000, publish_stride=10, epoch_ns=0, on_publish=states.append,
+                 dispatcher=disp, lockstep=True, real_time_factor=0.0, **kw)
+    return eng, disp
+
+
+def _applied(records, i):
+    return [r for r in records if isinstance(r, AppliedInput) and r.actuator == i]
+
+
+def _single_states(params, applied, last_step, stride=10):
+    """The single twin under the same applied inputs: its state at every multiple of `stride`."""
+    u = np.zeros(last_step)
+    for a in applied:
+        u[a.step:] = a.voltage_V
+    ref = FixedStepDP5(params, DT)
+    res = ref.advance_held(u, stride=stride)
+    return dict(zip(res.sample_steps.tolist(), res.samples_y))
+
+
+def test_each_actuator_of_a_bank_is_bit_for_bit_a_single_twin(params_list):
+    records, states = [], []
+    eng, disp = _engine(params_list, records, states)
+    eng.start()
+    for i, v in ((0, 1000.0), (2, 3500.0), (1, 2500.0), (0, 4000.0), (2, 0.0)):
+        eng.submit(v, 0, actuator=i)
+        _wait(lambda: any(r.voltage_V == v and r.cause == "command" and r.actuator == i
+                          for r in _applied(records, i)), f"{v} V applied to {i}", disp)
+        k = eng.stats(new_period=False).step
+        _wait(lambda: states and states[-1].step > k + 2000, "2000 steps more", disp)
+    eng.stop()
+    disp.stop()
+    last = states[-1].step
+    for i, p in enumerate(params_list):
+        applied = _applied(records, i)
+        assert applied[0] == AppliedInput(0, 0.0, "start", i)
+        ref = _single_states(p, applied, last)
+        got = {s.step: np.array(s.ys[i][0]) for s in states}
+        common = sorted(set(ref) & set(got))
+        assert len(common) > 100
+        for k in common:
+            assert (got[k].view(np.uint64) == ref[k].view(np.uint64)).all(), (i, k)
+    # the message arrays hold every actuator, 4 joints each
+    assert len(states[-1].position) == len(states[-1].velocity) == 12
+
+
+def test_a_fault_freezes_one_actuator_and_the_others_go_on(params_list):
+    records, states = [], []
+    # D_alpha is about 0.857 at rest and 0.79 relaxed at 4 kV: only actuator 1 reaches 0.83
+    eng, disp = _engine(params_list, records, states, gent_margin=0.83)
+    eng.start()
+    eng.submit(4000.0, 0, actuator=1)
+    eng.submit(1000.0, 0, actuator=0)
+    _wait(lambda: eng.stats(new_period=False).actuators[1].fault is not None,
+          "the fault of actuator 1", disp)
+    st = eng.stats(new_period=False)
+    kf = st.actuators[1].fault_step
+    assert "Gent" in st.actuators[1].fault and st.fault is None
+    assert st.actuators[0].fault is None and st.actuators[2].fault is None
+    n0 = len(states)
+    _wait(lambda: len(states) > n0 + 50, "states after the fault", disp)
+    after = [s for s in states[n0:] if s.step > kf + 20]
+    frozen = {s.ys[1][0] for s in after}
+    assert len(frozen) == 1                          # actuator 1 stands still
+    assert len({s.ys[0][0] for s in after}) > 1      # actuator 0 moves on
+    assert after[-1].step > kf                       # and so does time
+    # a command to the frozen actuator is not applied; a reset of it alone revives it
+    k = eng.request("reset", 1)
+    assert AppliedInput(k, 0.0, "reset", 1) in records or _wait(
+        lambda: AppliedInput(k, 0.0, "reset", 1) in records, "the reset record", disp) is None
+    assert eng.stats(new_period=False).actuators[1].fault is None
+    eng.stop()
+    disp.stop()
+    assert any(isinstance(r, RunEvent) and r.kind == "fault" and "actuator 1" in r.detail
+               for r in records)
+    assert not any(isinstance(r, RunEvent) and r.kind == "fault" and "actuator 0" in r.detail
+                   for r in records)
+
+
+def test_single_twin_engine_keeps_its_statistics_shape():
+    p = resolve("vhb4910").params
+    eng = Engine(FixedStepDP5(p, DT), dt_ns=100_000, publish_stride=10, epoch_ns=0,
+                 on_publish=lambda s: None, lockstep=True, real_time_factor=0.0)
+    st = eng.stats()
+    assert eng.n == 1 and len(st.actuators) == 1
+    assert st.u_held_V == 0.0 and st.fault is None and st.timeouts == 0
