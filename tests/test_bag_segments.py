@@ -76,7 +76,7 @@ class Watch:
 
 
 @contextlib.contextmanager
-def inproc_twin(tmp_path, **params):
+def inproc_twin(tmp_path, extra_sinks=(), **params):
     """A DeaTwinNode in this process (not started: drive its transitions), and a Watch."""
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.parameter import Parameter
@@ -97,7 +97,7 @@ def inproc_twin(tmp_path, **params):
     defaults = {"lockstep": True, "real_time_factor": 4.0, "autostart": False,
                 "diagnostics_period": 0.2}
     defaults.update(params)
-    node = DeaTwinNode("seg", sinks=[watch.sink()], context=ctx,
+    node = DeaTwinNode("seg", sinks=[watch.sink(), *extra_sinks], context=ctx,
                        parameter_overrides=[Parameter(k, value=v) for k, v in defaults.items()])
     ex = SingleThreadedExecutor(context=ctx)
     ex.add_node(node)

@@ -17,6 +17,7 @@ import json
 import math
 import shutil
 import subprocess
+import time
 from pathlib import Path
 
 import pytest
@@ -157,3 +158,171 @@ def test_node_recording_decodes_in_foxglove(foxglove_js, tmp_path):
         assert set(counts) == {"/voltage_cmd", "/state", "/diagnostics",
                                "/seg/applied_input", "/clock"}, counts
         assert all(n > 0 for n in counts.values()), counts
+
+
+# --- live: the Foxglove WebSocket sink ------------------------------------------------------------
+LIVE_TOPICS = {"state": "/t/state", "voltage_cmd": "/t/voltage_cmd",
+               "applied_input": "/t/dea_twin/applied_input", "diagnostics": "/diagnostics"}
+
+
+def run_info(topics):
+    from dea_twin.node.sinks import RunInfo
+    return RunInfo(params={}, dt_ns=100_000, preset="vhb4910", version="0", epoch_ns=0,
+                   start_wall_ns=0, node_name="dea_twin", namespace="/t", mode="lockstep",
+                   publish_clock="clock" in topics, first_step=0, topics=dict(topics))
+
+
+def start_client(js, url, count, topics, timeout_ms=20_000):
+    return subprocess.Popen([js["node"], str(js["dir"] / "live_client.mjs"), url, str(count),
+                             str(timeout_ms), *topics],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def client_result(p, timeout_s=30.0) -> dict:
+    out, err = p.communicate(timeout=timeout_s)
+    try:
+        res = json.loads(out)
+    except json.JSONDecodeError:
+        raise AssertionError(f"live_client.mjs printed no JSON (rc {p.returncode}):\n{err}") \
+            from None
+    assert "error" not in res and p.returncode == 0, (res.get("error"), err[-2000:])
+    return res
+
+
+def test_live_sink_offers_the_bag_schemas_and_cdr(foxglove_js):
+    import base64
+
+    from dea_twin.bag import cdr, contract as C, msgdefs
+    from dea_twin.config import resolve
+    from dea_twin.foxglove import FoxgloveSink
+    from dea_twin.model import pack
+    from dea_twin.node.sinks import (AppliedInput, CommandRecord, PublishedMessage,
+                                     SinkDispatcher)
+
+    sink = FoxgloveSink(port=0, max_rate_hz=20.0)
+    assert sink.error is None and sink.url.startswith("ws://127.0.0.1:")
+    disp = SinkDispatcher([sink])
+    disp.start()
+    P = pack(resolve("vhb4910").params)
+    fed: dict[tuple[str, int], bytes] = {}
+    try:
+        disp.emit(run_info(LIVE_TOPICS))
+        p = start_client(foxglove_js, sink.url, 4, list(LIVE_TOPICS.values()))
+        deadline = time.monotonic() + 30.0
+        i = 0
+        while p.poll() is None and time.monotonic() < deadline:
+            t = 1_000_000_000 + i * 1_000_000          # 1 kHz of records, on their own clock
+            y = [3.0 + 1e-6 * i, 0.5, 3.0, 3.0, 3.0]
+            st = C.encode_state(t, y, [0.1] * 5, 1000.0 + i, P)
+            cmd = cdr.encode_float64(1000.0 + i)
+            fed[(LIVE_TOPICS["state"], t)] = st
+            fed[(LIVE_TOPICS["voltage_cmd"], t)] = cmd
+            disp.emit(PublishedMessage(LIVE_TOPICS["state"], C.STATE_TYPE, None, t, st))
+            disp.emit(CommandRecord(t, cmd, 1000.0 + i, "accepted", 1000.0 + i,
+                                    LIVE_TOPICS["voltage_cmd"]))
+            if i % 10 == 0:                               # 100 Hz: above max_rate_hz, not thinned
+                diag = cdr.encode_diagnostic_array(t, [(0, "dea_twin", "ok", "hw", [("i", str(i))])])
+                fed[("/diagnostics", t)] = diag
+                disp.emit(PublishedMessage("/diagnostics", C.DIAGNOSTICS_TYPE, None, t, diag))
+                disp.emit(AppliedInput(i, 1000.0 + i, "command"))
+            i += 1
+            time.sleep(0.0002)
+        res = client_result(p)
+    finally:
+        disp.stop()
+    assert res["subprotocol"] == "foxglove.sdk.v1"
+    types = {v: C.__dict__[k] for k, v in (("STATE_TYPE", LIVE_TOPICS["state"]),
+                                            ("COMMAND_TYPE", LIVE_TOPICS["voltage_cmd"]),
+                                            ("APPLIED_TYPE", LIVE_TOPICS["applied_input"]),
+                                            ("DIAGNOSTICS_TYPE", "/diagnostics"))}
+    adv = {c["topic"]: c for c in res["channels"]}
+    for topic, type_name in types.items():
+        c = adv[topic]
+        assert (c["encoding"], c["schemaName"], c["schemaEncoding"]) == \
+            ("cdr", type_name, "ros2msg"), c
+        assert c["schema"] == msgdefs.schema_text(type_name)   # the bag's (rosbag2's) text
+    from rclpy.serialization import deserialize_message
+    for topic, msgs in res["messages"].items():
+        assert len(msgs) == 4, topic
+        for m in msgs:
+            data = base64.b64decode(m["data"])
+            if topic != LIVE_TOPICS["applied_input"]:
+                assert data == fed[(topic, int(m["timestamp"]))]      # the very CDR bytes
+            ref = ros_plain(deserialize_message(data, _message_class(types[topic])))
+            assert same(m["value"], ref), (topic, m["value"], ref)
+    gaps = lambda topic: {int(b["timestamp"]) - int(a["timestamp"])  # noqa: E731
+                          for a, b in zip(res["messages"][topic], res["messages"][topic][1:])}
+    assert min(gaps(LIVE_TOPICS["state"])) >= 50_000_000               # 20 Hz at most
+    assert min(gaps(LIVE_TOPICS["voltage_cmd"])) >= 50_000_000
+    assert gaps("/diagnostics") == {10_000_000}                         # never thinned
+    assert sink.thinned > 0 and sink.logged > 0
+    assert sink.server is None                                          # closed by stop()
+
+
+def test_port_in_use_is_reported_once_and_the_sink_stays_quiet():
+    import socket
+
+    from dea_twin.bag import cdr, contract as C
+    from dea_twin.foxglove import FoxgloveSink
+    from dea_twin.node.sinks import CommandRecord, PublishedMessage, SinkDispatcher
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        port = s.getsockname()[1]
+        reports = []
+        sink = FoxgloveSink(port=port, report=reports.append)
+    assert sink.server is None and sink.url is None
+    assert len(reports) == 1 and str(port) in reports[0] and "foxglove_port" in reports[0]
+    assert sink.status.level == 1 and "in use" in sink.status.message.lower()
+    disp = SinkDispatcher([sink])
+    disp.start()
+    disp.emit(run_info(LIVE_TOPICS))
+    for i in range(50):
+        disp.emit(PublishedMessage(LIVE_TOPICS["state"], C.STATE_TYPE, None, i, b"\0\1\0\0"))
+        disp.emit(CommandRecord(i, cdr.encode_float64(1.0), 1.0, "accepted", 1.0,
+                                LIVE_TOPICS["voltage_cmd"]))
+    assert disp.flush(5.0)
+    disp.stop()
+    assert disp.errors == 0 and len(reports) == 1 and sink.logged == 0
+
+
+@pytest.mark.parametrize("bad", [{"port": -1}, {"port": 70000}, {"max_rate_hz": -1.0},
+                                 {"max_rate_hz": float("nan")}])
+def test_bad_arguments_name_the_argument(bad):
+    from dea_twin.foxglove import FoxgloveSink
+    with pytest.raises(ValueError, match=f"`{next(iter(bad))}`"):
+        FoxgloveSink(**({"port": 0} | bad))
+
+
+def test_live_twin_from_an_in_process_node(foxglove_js, tmp_path):
+    """A DeaTwinNode with the sink: Foxglove's client decodes its states, clock, diagnostics."""
+    import test_bag_segments as seg
+
+    from dea_twin.bag import contract as C
+    from dea_twin.foxglove import FoxgloveSink
+    from rclpy.serialization import deserialize_message
+
+    import base64
+    sink = FoxgloveSink(port=0, max_rate_hz=50.0)
+    with seg.inproc_twin(tmp_path, publish_clock=True, extra_sinks=[sink]) as (node, w):
+        seg.transition(node, "configure", "inactive")
+        seg.transition(node, "activate", "active")
+        topics = ["/state", "/clock", "/diagnostics", "/seg/applied_input", "/voltage_cmd"]
+        p = start_client(foxglove_js, sink.url, 2, topics)
+        deadline = time.monotonic() + 30.0
+        v = 100.0
+        while p.poll() is None and time.monotonic() < deadline:
+            seg.command(node, w, v)          # commands (and applied inputs) keep coming
+            v += 100.0
+            w.more_states(5)
+        res = client_result(p)
+    for topic in topics:
+        msgs = res["messages"][topic]
+        assert len(msgs) == 2, topic
+        for m in msgs:
+            type_name = next(c["schemaName"] for c in res["channels"] if c["topic"] == topic)
+            ref = ros_plain(deserialize_message(base64.b64decode(m["data"]),
+                                                _message_class(type_name)))
+            assert same(m["value"], ref), topic
+    assert res["messages"]["/state"][0]["value"]["name"] == list(C.STATE_NAMES)

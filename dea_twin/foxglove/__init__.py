@@ -1,0 +1,4 @@
+"""Live Foxglove connection for the twin node (ROS-free): see :class:`FoxgloveSink`."""
+from .sink import FoxgloveSink, FoxgloveStatus
+
+__all__ = ["FoxgloveSink", "FoxgloveStatus"]
