@@ -141,25 +141,53 @@ def test_view_of_the_1hz_sample_shows_one_stroboscopic_point_per_completed_perio
     assert len(ts_u) == data.t_s.size
 
 
-def test_the_2d_views_have_axes_labels_and_one_transform_that_keeps_the_data_in_view(sample_rrd):
-    xr, yr = visual_bounds()
+def transforms(path, entity):
+    """(times_ns or None for static, scale (n, 2), translation (n, 2)) of an entity's Transform3D."""
+    ts, sc, tr = [], [], []
+    for c in RrdReader(str(path)).stream().to_chunks():
+        if c.entity_path != entity:
+            continue
+        rb = c.to_record_batch()
+        if "Transform3D:scale" not in rb.schema.names:
+            continue
+        times = (rb.column("sim_time").cast("int64").to_pylist() if "sim_time" in rb.schema.names
+                 else [None] * rb.num_rows)
+        for t, s, x in zip(times, rb.column("Transform3D:scale").to_pylist(),
+                           rb.column("Transform3D:translation").to_pylist()):
+            ts.append(-1 if t is None else t)
+            sc.append(s[0][:2])
+            tr.append(x[0][:2])
+    o = np.argsort(ts, kind="stable")
+    return np.array(ts)[o], np.array(sc)[o], np.array(tr)[o]
+
+
+def test_the_2d_views_have_axes_labels_and_transforms_that_keep_the_data_in_view(sample_rrd):
     for view, data_entity, comp in (("phase", "trail", "LineStrips2D:strips"),
                                     ("hysteresis", "previous", "LineStrips2D:strips"),
                                     ("poincare", "points", "Points2D:positions")):
         root = f"/dea_demo/{view}"
-        labels = static(sample_rrd, f"{root}/axes/labels", "Points2D:labels")[0]
-        assert labels and any("[" in x for x in labels), view  # titles with units
-        scale = static(sample_rrd, f"{root}/{data_entity}", "Transform3D:scale")[0][0]
-        trans = static(sample_rrd, f"{root}/{data_entity}", "Transform3D:translation")[0][0]
-        assert scale == static(sample_rrd, f"{root}/axes", "Transform3D:scale")[0][0]
-        assert scale[1] < 0 < scale[0]
-        _, rows = positions(sample_rrd, f"{root}/{data_entity}", comp)
-        flat = np.array([p for row in rows for item in row for p in (item if comp.startswith("Line")
-                                                                     else [item])], dtype=float)
-        disp = flat * np.array(scale[:2]) + np.array(trans[:2])
-        eps = 1e-3  # float32 transforms
-        assert (disp[:, 0] >= -eps).all() and (disp[:, 0] <= DISPLAY_W + eps).all(), view
-        assert (disp[:, 1] >= -DISPLAY_H - eps).all() and (disp[:, 1] <= eps).all(), view
+        ts, sc, tr = transforms(sample_rrd, f"{root}/{data_entity}")
+        at, asc, _ = transforms(sample_rrd, f"{root}/axes")
+        assert ts.size >= 1 and np.array_equal(ts, at) and np.array_equal(sc, asc), view
+        assert (sc[:, 1] < 0).all() and (sc[:, 0] > 0).all()  # y up
+        if view != "phase":  # one box for the whole recording, logged once as static data
+            assert ts.tolist() == [-1]
+        labels = static(sample_rrd, f"{root}/axes/labels", "Points2D:labels")
+        if labels is None:  # logged with the box, on the timeline
+            _, rows = positions(sample_rrd, f"{root}/axes/labels", "Points2D:labels")
+            labels = rows
+        assert any("[" in x for x in labels[0]), view  # the axis titles, with units
+        times, rows = positions(sample_rrd, f"{root}/{data_entity}", comp)
+        assert len(rows) > 0
+        for t, row in zip(times, rows):
+            k = int(np.searchsorted(ts, t, side="right")) - 1  # the transform in force at t
+            assert k >= 0, (view, t)
+            pts = np.array([p for item in row for p in (item if comp.startswith("Line") else [item])],
+                           dtype=float)
+            disp = pts * sc[k] + tr[k]
+            eps = 1e-3  # float32 transforms
+            assert (disp[:, 0] >= -eps).all() and (disp[:, 0] <= DISPLAY_W + eps).all(), (view, t)
+            assert (disp[:, 1] >= -DISPLAY_H - eps).all() and (disp[:, 1] <= eps).all(), (view, t)
 
 
 # --- view on cut-short and empty bags --------------------------------------------------------

@@ -550,7 +550,7 @@ def _extent(*arrays) -> tuple | None:
 
 
 def log_bag(writer, data: BagData, *, period: PeriodEstimate | None | str = "auto",
-            trail_s: float = 2.0, max_points: int = 500, frame_rate_hz: float = 30.0,
+            trail_s: float | None = None, max_points: int = 500, frame_rate_hz: float = 30.0,
             max_frames: int = 20_000) -> dict:
     """Log a bag's arrays through a :class:`~dea_twin.viz.writer.ViewWriter`, in columns.
 
@@ -561,7 +561,10 @@ def log_bag(writer, data: BagData, *, period: PeriodEstimate | None | str = "aut
     period : PeriodEstimate, None or "auto"
         The excitation period; ``"auto"`` takes it from the drive (:func:`drive_period`),
         ``None`` finds cycle starts online as the live sink does.
-    trail_s, max_points : as for :class:`~dea_twin.viz.cycles.ViewState`
+    trail_s : float, optional
+        Length of the phase-portrait trail (s); default one period of the drive (so the
+        trail is a closed orbit), at least 2 s, and 2 s without a period.
+    max_points : as for :class:`~dea_twin.viz.cycles.ViewState`
     frame_rate_hz : float
         2-D frames per simulated second (time series keep every row).
     max_frames : int
@@ -572,11 +575,15 @@ def log_bag(writer, data: BagData, *, period: PeriodEstimate | None | str = "aut
     dict
         ``rows``, ``frames``, ``cycles``, ``strobe_points``, ``period_s``, ``diagnostics``.
 
-    The 2-D views get one data box each for the whole recording (all the states, all
-    the stroboscopic points), with axes and tick labels.
+    The hysteresis and stroboscopic views get one data box each for the whole
+    recording (all the states, all the stroboscopic points); the phase portrait's box
+    follows its trail (it changes only when the trail leaves it or fills under a
+    quarter of it). All have axes and tick labels.
     """
     if period == "auto":
         period = drive_period(data)
+    if trail_s is None:
+        trail_s = max(2.0, period.period_s) if period is not None else 2.0
     writer.log_styles()
     writer.log_series(data.t_s, data.u_V, data.y, data.stresses)
     views = ViewState(period, trail_s=trail_s, max_points=max_points,
@@ -589,8 +596,7 @@ def log_bag(writer, data: BagData, *, period: PeriodEstimate | None | str = "aut
         bounds += views.push(t[lo:hi], u[lo:hi], lam[lo:hi], dlam[lo:hi])
         frames.append(views.frame())
         lo = hi
-    extents = {"phase": _extent(np.column_stack([lam, dlam])),
-               "hysteresis": _extent(np.column_stack([u, lam]))}
+    extents = {"hysteresis": _extent(np.column_stack([u, lam]))}
     strobe = [b.point[2:4] for b in bounds if b.periodic]
     if strobe:
         extents["poincare"] = _extent(np.array(strobe))

@@ -206,8 +206,9 @@ def add_commands(sub) -> None:
                    help="a cycle start in s, with --period (default 0)")
     v.add_argument("--no-period", action="store_true",
                    help="do not assume a period; find cycle starts online as the live sink does")
-    v.add_argument("--trail", type=_positive("--trail"), default=2.0, metavar="S",
-                   help="phase-portrait trail length in simulated s")
+    v.add_argument("--trail", type=_positive("--trail"), default=None, metavar="S",
+                   help="phase-portrait trail length in simulated s (default: one period of the "
+                        "drive, at least 2 s; 2 s without a period)")
     v.add_argument("--frame-rate", type=_positive("--frame-rate"), default=30.0, metavar="HZ",
                    help="2-D frames per simulated second (time series keep every row)")
     v.add_argument("--max-points", type=_at_least_2, default=500, metavar="N",

@@ -6,6 +6,7 @@ rendering through SwiftShader, so no GPU and no display are needed), drives
 Chromium through the DevTools protocol and writes a PNG once the views have drawn:
 after `min_wait_s`, when two screenshots taken `poll_s` apart are the same (the
 wasm viewer has started and finished drawing), or at `max_wait_s` at the latest.
+The viewer opens a recording at its last time, so the PNG shows the views there.
 
 Only the standard library is used for the DevTools protocol (a minimal websocket
 client below); the programs needed are ``rerun`` (from rerun-sdk, on PATH or beside

@@ -233,8 +233,7 @@ class ViewWriter:
     def _boxes_over(self, key: str, frames, pick) -> None:
         if key in self._fixed:
             return
-        step = max(1, len(frames) // 1000)  # a long batch: look at most ~1000 frames
-        for f in frames[::step]:
+        for f in frames:
             box = self._update_box(key, pick(f))
             if box is not None:
                 self._log_box(key, box, f.t_s)
