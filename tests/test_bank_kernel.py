@@ -313,3 +313,65 @@ def test_bad_arguments(vhb):
     with pytest.raises(ValueError, match="at step 5"):
         bank.set_full_state(0, np.r_[np.ones(11), 5.0])
     assert bank.advance_held(np.ones(2), 0).n_steps == 0 and bank.k == 0
+
+
+# --- the kernel itself ------------------------------------------------------------------
+@pytest.mark.parametrize("backend", ["numba", "python"])
+def test_fused_seven_stage_attempt_equals_the_tableau_loops(vhb, backend):
+    """attempt7 (written-out stages) and attempt (loops over A) agree bit for bit, garbage too."""
+    if backend == "numba" and not numba_available():
+        pytest.skip("numba not installed")
+    from dea_twin.bank import kernel as compiled
+    from dea_twin.bank import pure_bank_kernel
+    from dea_twin.model import pack
+    from dea_twin.tableau import DORMAND_PRINCE
+    mod = compiled if backend == "numba" else pure_bank_kernel()
+    A, B, _, E = DORMAND_PRINCE.arrays()
+    r = np.random.default_rng(23)
+    M = 37
+    params = bank_params(vhb, M, seed=23)
+    PT = np.stack([pack(p) for p in params], axis=1)
+    Y0 = np.array([3.0, 0.0, 3.0, 3.0, 3.0])[:, None] * r.uniform(0.85, 1.3, (5, M))
+    Y0[1] = r.uniform(-200.0, 200.0, M)
+    K1 = r.normal(0.0, 5.0, (5, M))
+    Y0[0, 3] = 7.2       # past the Gent lock: a stage fails
+    K1[4, 5] = np.nan    # a NaN stage derivative
+    PT[[4, 8], 6] = 1e12  # no lock, and a stretch rate that overshoots zero
+    Y0[:, 6] = [1.0, -1e5, 3.0, 3.0, 3.0]
+    U = r.uniform(0.0, 6000.0, M)
+    codes = set()
+    for nsub in (1, 8):
+        out = []
+        for fused in (True, False):
+            K = np.full((35, M), 7.0)
+            K[:5] = K1
+            S = np.zeros((5, M))
+            EST = np.zeros(M)
+            BAD = np.zeros(M, dtype=np.int64)
+            BAD[7] = -1  # a lane left alone
+            MON1 = np.full(M, np.inf)
+            Z, SE = np.zeros((5, M)), np.zeros((5, M))
+            args = [Y0, K, U, PT, S, EST, BAD, MON1, Z, SE, A, B, E]
+            if backend == "python":
+                args = [x.tolist() for x in args]
+            Y0_, K_, U_, PT_, S_, EST_, BAD_, MON1_, Z_, SE_, A_, B_, E_ = args
+            if fused:
+                mod.attempt7(M, nsub, 1e-4 / nsub, Y0_, K_, U_, PT_, S_, EST_, BAD_, MON1_,
+                             A_, B_, E_)
+            else:
+                mod.attempt(M, nsub, 1e-4 / nsub, Y0_, K_, U_, PT_, Z_, S_, SE_, EST_, BAD_,
+                            MON1_, A_, B_, E_, 7)
+            args = args[:8]
+            out.append([np.array(x) for x in args[1:]])
+        bad = out[0][5]  # K, U, PT, S, EST, BAD, MON1
+        codes |= set(bad.tolist())
+        good = bad == 0
+        for x, y in zip(out[0], out[1]):
+            if x.ndim == 2:
+                x, y = x[:, good], y[:, good]
+            else:
+                x, y = x[good], y[good]
+            assert same(x, y)
+        assert np.array_equal(out[0][5], out[1][5])   # the failure codes
+        assert same(out[0][6], out[1][6])             # the monitors, failed lanes too
+    assert codes >= {0, -1, kernel.GENT_LOCK, kernel.NON_PHYSICAL}

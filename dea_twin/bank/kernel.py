@@ -15,7 +15,10 @@ vectorises them. Per step:
 
 1. lanes whose held voltage differs from the one their FSAL derivative was
    taken with re-evaluate stage 1 (a scalar pass over those lanes);
-2. the full step for all lanes (:func:`attempt`, stage by stage over all lanes);
+2. the full step for all lanes, stage by stage over all lanes (:func:`attempt7`, the
+   7-stage form with each stage's sums, rates and checks fused into one pass over the
+   lanes; :func:`attempt`, the same operations with loops over the tableau, for
+   other stage counts);
 3. lanes whose estimate exceeds ``refine_tol`` (or that failed the full step) are
    gathered into compact rows and stepped again by :func:`attempt` with
    ``refine_factor`` sub-steps, then scattered back;
@@ -49,6 +52,20 @@ else:
     _numba = None
 
 NUMBA = _numba is not None
+
+if NUMBA:
+    # The stage loop reads ~26 rows and writes 7: LLVM's loop vectoriser gives up past
+    # 8 run-time alias checks by default ("too many memory checks needed") and leaves
+    # it scalar. Raise the limits (process-wide LLVM options: they change which loops
+    # are vectorised, never the arithmetic - no fast-math flags, so no reassociation).
+    try:
+        import llvmlite.binding as _llvm
+
+        _llvm.set_option("dea_twin", "-runtime-memory-check-threshold=1024")
+        _llvm.set_option("dea_twin", "-vectorize-memory-check-threshold=1024")
+    except Exception:  # pragma: no cover - an llvmlite without these options: slower, same bits
+        pass
+
 # a plain-Python run skips lanes that already failed (their garbage could raise)
 _SKIP_BAD = _numba is None
 
@@ -294,6 +311,338 @@ def attempt(M, nsub, h, Y0, K, U, PT, Z, S, SE, EST, BAD, MON1, A, B, E, NS):
 
 
 @_jit
+def attempt7(M, nsub, h, Y0, K, U, PT, S, EST, BAD, MON1, A, B, E):
+    """:func:`attempt` for a 7-stage tableau (Dormand–Prince), each stage one pass over the lanes.
+
+    The stage sums, the rates, the solution and the estimate of a lane are formed in
+    registers in the same order as :func:`attempt` (and the scalar kernel): every term
+    ``a_sr k_r`` of a row, zero coefficients included, added to ``0.0`` left to right.
+    Same arguments as :func:`attempt` without the scratch rows Z and SE and NS.
+    """
+    a10 = A[7]
+    a20 = A[14]
+    a21 = A[15]
+    a30 = A[21]
+    a31 = A[22]
+    a32 = A[23]
+    a40 = A[28]
+    a41 = A[29]
+    a42 = A[30]
+    a43 = A[31]
+    a50 = A[35]
+    a51 = A[36]
+    a52 = A[37]
+    a53 = A[38]
+    a54 = A[39]
+    a60 = A[42]
+    a61 = A[43]
+    a62 = A[44]
+    a63 = A[45]
+    a64 = A[46]
+    a65 = A[47]
+    b0 = B[0]
+    b1 = B[1]
+    b2 = B[2]
+    b3 = B[3]
+    b4 = B[4]
+    b5 = B[5]
+    b6 = B[6]
+    e0 = E[0]
+    e1 = E[1]
+    e2 = E[2]
+    e3 = E[3]
+    e4 = E[4]
+    e5 = E[5]
+    e6 = E[6]
+    k00 = K[0]
+    k01 = K[1]
+    k02 = K[2]
+    k03 = K[3]
+    k04 = K[4]
+    k10 = K[5]
+    k11 = K[6]
+    k12 = K[7]
+    k13 = K[8]
+    k14 = K[9]
+    k20 = K[10]
+    k21 = K[11]
+    k22 = K[12]
+    k23 = K[13]
+    k24 = K[14]
+    k30 = K[15]
+    k31 = K[16]
+    k32 = K[17]
+    k33 = K[18]
+    k34 = K[19]
+    k40 = K[20]
+    k41 = K[21]
+    k42 = K[22]
+    k43 = K[23]
+    k44 = K[24]
+    k50 = K[25]
+    k51 = K[26]
+    k52 = K[27]
+    k53 = K[28]
+    k54 = K[29]
+    k60 = K[30]
+    k61 = K[31]
+    k62 = K[32]
+    k63 = K[33]
+    k64 = K[34]
+    p_mass = PT[0]
+    p_eta_a = PT[1]
+    p_elec = PT[2]
+    p_two_mu_a = PT[3]
+    p_j_a = PT[4]
+    p_mu_b1 = PT[5]
+    p_mu_b2 = PT[6]
+    p_mu_b3 = PT[7]
+    p_j_b = PT[8]
+    p_two_sigma = PT[9]
+    p_rate_b1 = PT[10]
+    p_rate_b2 = PT[11]
+    p_rate_b3 = PT[12]
+    s0 = S[0]
+    s1 = S[1]
+    s2 = S[2]
+    s3 = S[3]
+    s4 = S[4]
+    y0 = Y0[0]
+    y1 = Y0[1]
+    y2 = Y0[2]
+    y3 = Y0[3]
+    y4 = Y0[4]
+    for j in range(M):
+        s0[j] = y0[j]
+        s1[j] = y1[j]
+        s2[j] = y2[j]
+        s3[j] = y3[j]
+        s4[j] = y4[j]
+        EST[j] = 0.0
+    for jsub in range(nsub):
+        # stage 2
+        for j in range(M):
+            b = BAD[j]
+            if _SKIP_BAD and b != 0:
+                continue
+            q0 = 0.0 + a10 * k00[j]
+            q1 = 0.0 + a10 * k01[j]
+            q2 = 0.0 + a10 * k02[j]
+            q3 = 0.0 + a10 * k03[j]
+            q4 = 0.0 + a10 * k04[j]
+            g0, g1, g2, g3, g4, dmin = rhs1(
+                s0[j] + h * q0, s1[j] + h * q1, s2[j] + h * q2, s3[j] + h * q3, s4[j] + h * q4,
+                U[j], p_mass[j], p_eta_a[j], p_elec[j], p_two_mu_a[j], p_j_a[j], p_mu_b1[j],
+                p_mu_b2[j], p_mu_b3[j], p_j_b[j], p_two_sigma[j], p_rate_b1[j], p_rate_b2[j],
+                p_rate_b3[j])
+            k10[j] = g0
+            k11[j] = g1
+            k12[j] = g2
+            k13[j] = g3
+            k14[j] = g4
+            ok = dmin > 0.0
+            m = MON1[j]
+            MON1[j] = dmin if ((b == 0) & ok & (dmin < m)) else m
+            BAD[j] = b if ((b != 0) | ok) else GENT_LOCK
+        # stage 3
+        for j in range(M):
+            b = BAD[j]
+            if _SKIP_BAD and b != 0:
+                continue
+            q0 = 0.0 + a20 * k00[j] + a21 * k10[j]
+            q1 = 0.0 + a20 * k01[j] + a21 * k11[j]
+            q2 = 0.0 + a20 * k02[j] + a21 * k12[j]
+            q3 = 0.0 + a20 * k03[j] + a21 * k13[j]
+            q4 = 0.0 + a20 * k04[j] + a21 * k14[j]
+            g0, g1, g2, g3, g4, dmin = rhs1(
+                s0[j] + h * q0, s1[j] + h * q1, s2[j] + h * q2, s3[j] + h * q3, s4[j] + h * q4,
+                U[j], p_mass[j], p_eta_a[j], p_elec[j], p_two_mu_a[j], p_j_a[j], p_mu_b1[j],
+                p_mu_b2[j], p_mu_b3[j], p_j_b[j], p_two_sigma[j], p_rate_b1[j], p_rate_b2[j],
+                p_rate_b3[j])
+            k20[j] = g0
+            k21[j] = g1
+            k22[j] = g2
+            k23[j] = g3
+            k24[j] = g4
+            ok = dmin > 0.0
+            m = MON1[j]
+            MON1[j] = dmin if ((b == 0) & ok & (dmin < m)) else m
+            BAD[j] = b if ((b != 0) | ok) else GENT_LOCK
+        # stage 4
+        for j in range(M):
+            b = BAD[j]
+            if _SKIP_BAD and b != 0:
+                continue
+            q0 = 0.0 + a30 * k00[j] + a31 * k10[j] + a32 * k20[j]
+            q1 = 0.0 + a30 * k01[j] + a31 * k11[j] + a32 * k21[j]
+            q2 = 0.0 + a30 * k02[j] + a31 * k12[j] + a32 * k22[j]
+            q3 = 0.0 + a30 * k03[j] + a31 * k13[j] + a32 * k23[j]
+            q4 = 0.0 + a30 * k04[j] + a31 * k14[j] + a32 * k24[j]
+            g0, g1, g2, g3, g4, dmin = rhs1(
+                s0[j] + h * q0, s1[j] + h * q1, s2[j] + h * q2, s3[j] + h * q3, s4[j] + h * q4,
+                U[j], p_mass[j], p_eta_a[j], p_elec[j], p_two_mu_a[j], p_j_a[j], p_mu_b1[j],
+                p_mu_b2[j], p_mu_b3[j], p_j_b[j], p_two_sigma[j], p_rate_b1[j], p_rate_b2[j],
+                p_rate_b3[j])
+            k30[j] = g0
+            k31[j] = g1
+            k32[j] = g2
+            k33[j] = g3
+            k34[j] = g4
+            ok = dmin > 0.0
+            m = MON1[j]
+            MON1[j] = dmin if ((b == 0) & ok & (dmin < m)) else m
+            BAD[j] = b if ((b != 0) | ok) else GENT_LOCK
+        # stage 5
+        for j in range(M):
+            b = BAD[j]
+            if _SKIP_BAD and b != 0:
+                continue
+            q0 = 0.0 + a40 * k00[j] + a41 * k10[j] + a42 * k20[j] + a43 * k30[j]
+            q1 = 0.0 + a40 * k01[j] + a41 * k11[j] + a42 * k21[j] + a43 * k31[j]
+            q2 = 0.0 + a40 * k02[j] + a41 * k12[j] + a42 * k22[j] + a43 * k32[j]
+            q3 = 0.0 + a40 * k03[j] + a41 * k13[j] + a42 * k23[j] + a43 * k33[j]
+            q4 = 0.0 + a40 * k04[j] + a41 * k14[j] + a42 * k24[j] + a43 * k34[j]
+            g0, g1, g2, g3, g4, dmin = rhs1(
+                s0[j] + h * q0, s1[j] + h * q1, s2[j] + h * q2, s3[j] + h * q3, s4[j] + h * q4,
+                U[j], p_mass[j], p_eta_a[j], p_elec[j], p_two_mu_a[j], p_j_a[j], p_mu_b1[j],
+                p_mu_b2[j], p_mu_b3[j], p_j_b[j], p_two_sigma[j], p_rate_b1[j], p_rate_b2[j],
+                p_rate_b3[j])
+            k40[j] = g0
+            k41[j] = g1
+            k42[j] = g2
+            k43[j] = g3
+            k44[j] = g4
+            ok = dmin > 0.0
+            m = MON1[j]
+            MON1[j] = dmin if ((b == 0) & ok & (dmin < m)) else m
+            BAD[j] = b if ((b != 0) | ok) else GENT_LOCK
+        # stage 6
+        for j in range(M):
+            b = BAD[j]
+            if _SKIP_BAD and b != 0:
+                continue
+            q0 = 0.0 + a50 * k00[j] + a51 * k10[j] + a52 * k20[j] + a53 * k30[j] + a54 * k40[j]
+            q1 = 0.0 + a50 * k01[j] + a51 * k11[j] + a52 * k21[j] + a53 * k31[j] + a54 * k41[j]
+            q2 = 0.0 + a50 * k02[j] + a51 * k12[j] + a52 * k22[j] + a53 * k32[j] + a54 * k42[j]
+            q3 = 0.0 + a50 * k03[j] + a51 * k13[j] + a52 * k23[j] + a53 * k33[j] + a54 * k43[j]
+            q4 = 0.0 + a50 * k04[j] + a51 * k14[j] + a52 * k24[j] + a53 * k34[j] + a54 * k44[j]
+            g0, g1, g2, g3, g4, dmin = rhs1(
+                s0[j] + h * q0, s1[j] + h * q1, s2[j] + h * q2, s3[j] + h * q3, s4[j] + h * q4,
+                U[j], p_mass[j], p_eta_a[j], p_elec[j], p_two_mu_a[j], p_j_a[j], p_mu_b1[j],
+                p_mu_b2[j], p_mu_b3[j], p_j_b[j], p_two_sigma[j], p_rate_b1[j], p_rate_b2[j],
+                p_rate_b3[j])
+            k50[j] = g0
+            k51[j] = g1
+            k52[j] = g2
+            k53[j] = g3
+            k54[j] = g4
+            ok = dmin > 0.0
+            m = MON1[j]
+            MON1[j] = dmin if ((b == 0) & ok & (dmin < m)) else m
+            BAD[j] = b if ((b != 0) | ok) else GENT_LOCK
+        # stage 7
+        for j in range(M):
+            b = BAD[j]
+            if _SKIP_BAD and b != 0:
+                continue
+            q0 = (0.0 + a60 * k00[j] + a61 * k10[j] + a62 * k20[j] + a63 * k30[j]
+                  + a64 * k40[j] + a65 * k50[j])
+            q1 = (0.0 + a60 * k01[j] + a61 * k11[j] + a62 * k21[j] + a63 * k31[j]
+                  + a64 * k41[j] + a65 * k51[j])
+            q2 = (0.0 + a60 * k02[j] + a61 * k12[j] + a62 * k22[j] + a63 * k32[j]
+                  + a64 * k42[j] + a65 * k52[j])
+            q3 = (0.0 + a60 * k03[j] + a61 * k13[j] + a62 * k23[j] + a63 * k33[j]
+                  + a64 * k43[j] + a65 * k53[j])
+            q4 = (0.0 + a60 * k04[j] + a61 * k14[j] + a62 * k24[j] + a63 * k34[j]
+                  + a64 * k44[j] + a65 * k54[j])
+            g0, g1, g2, g3, g4, dmin = rhs1(
+                s0[j] + h * q0, s1[j] + h * q1, s2[j] + h * q2, s3[j] + h * q3, s4[j] + h * q4,
+                U[j], p_mass[j], p_eta_a[j], p_elec[j], p_two_mu_a[j], p_j_a[j], p_mu_b1[j],
+                p_mu_b2[j], p_mu_b3[j], p_j_b[j], p_two_sigma[j], p_rate_b1[j], p_rate_b2[j],
+                p_rate_b3[j])
+            k60[j] = g0
+            k61[j] = g1
+            k62[j] = g2
+            k63[j] = g3
+            k64[j] = g4
+            ok = dmin > 0.0
+            m = MON1[j]
+            MON1[j] = dmin if ((b == 0) & ok & (dmin < m)) else m
+            BAD[j] = b if ((b != 0) | ok) else GENT_LOCK
+        # 5th-order solution and embedded error estimate
+        for j in range(M):
+            b = BAD[j]
+            if _SKIP_BAD and b != 0:
+                continue
+            q0 = (0.0 + b0 * k00[j] + b1 * k10[j] + b2 * k20[j] + b3 * k30[j]
+                  + b4 * k40[j] + b5 * k50[j] + b6 * k60[j])
+            r0 = (0.0 + e0 * k00[j] + e1 * k10[j] + e2 * k20[j] + e3 * k30[j]
+                  + e4 * k40[j] + e5 * k50[j] + e6 * k60[j])
+            q1 = (0.0 + b0 * k01[j] + b1 * k11[j] + b2 * k21[j] + b3 * k31[j]
+                  + b4 * k41[j] + b5 * k51[j] + b6 * k61[j])
+            r1 = (0.0 + e0 * k01[j] + e1 * k11[j] + e2 * k21[j] + e3 * k31[j]
+                  + e4 * k41[j] + e5 * k51[j] + e6 * k61[j])
+            q2 = (0.0 + b0 * k02[j] + b1 * k12[j] + b2 * k22[j] + b3 * k32[j]
+                  + b4 * k42[j] + b5 * k52[j] + b6 * k62[j])
+            r2 = (0.0 + e0 * k02[j] + e1 * k12[j] + e2 * k22[j] + e3 * k32[j]
+                  + e4 * k42[j] + e5 * k52[j] + e6 * k62[j])
+            q3 = (0.0 + b0 * k03[j] + b1 * k13[j] + b2 * k23[j] + b3 * k33[j]
+                  + b4 * k43[j] + b5 * k53[j] + b6 * k63[j])
+            r3 = (0.0 + e0 * k03[j] + e1 * k13[j] + e2 * k23[j] + e3 * k33[j]
+                  + e4 * k43[j] + e5 * k53[j] + e6 * k63[j])
+            q4 = (0.0 + b0 * k04[j] + b1 * k14[j] + b2 * k24[j] + b3 * k34[j]
+                  + b4 * k44[j] + b5 * k54[j] + b6 * k64[j])
+            r4 = (0.0 + e0 * k04[j] + e1 * k14[j] + e2 * k24[j] + e3 * k34[j]
+                  + e4 * k44[j] + e5 * k54[j] + e6 * k64[j])
+            n0 = s0[j] + h * q0
+            n1 = s1[j] + h * q1
+            n2 = s2[j] + h * q2
+            n3 = s3[j] + h * q3
+            n4 = s4[j] + h * q4
+            d0 = h * r0
+            d1 = h * r1
+            d2 = h * r2
+            d3 = h * r3
+            d4 = h * r4
+            total = n0 + n1 + n2 + n3 + n4 + d0 + d1 + d2 + d3 + d4
+            finite = total - total == 0.0
+            physical = (n0 > 0.0) & (n2 > 0.0) & (n3 > 0.0) & (n4 > 0.0)
+            code = OK if physical else NON_PHYSICAL
+            code = code if finite else NON_FINITE
+            BAD[j] = b if b != 0 else code
+            est = EST[j]
+            a0 = abs(n0)
+            v = abs(d0) / (a0 if a0 > 1.0 else 1.0)
+            est = v if v > est else est
+            a0 = abs(n1)
+            v = abs(d1) / (a0 if a0 > 1.0 else 1.0)
+            est = v if v > est else est
+            a0 = abs(n2)
+            v = abs(d2) / (a0 if a0 > 1.0 else 1.0)
+            est = v if v > est else est
+            a0 = abs(n3)
+            v = abs(d3) / (a0 if a0 > 1.0 else 1.0)
+            est = v if v > est else est
+            a0 = abs(n4)
+            v = abs(d4) / (a0 if a0 > 1.0 else 1.0)
+            est = v if v > est else est
+            EST[j] = est
+            s0[j] = n0
+            s1[j] = n1
+            s2[j] = n2
+            s3[j] = n3
+            s4[j] = n4
+        if jsub < nsub - 1:
+            # the last stage was evaluated at the new state (FSAL): the next stage 1
+            for j in range(M):
+                k00[j] = k60[j]
+                k01[j] = k61[j]
+                k02[j] = k62[j]
+                k03[j] = k63[j]
+                k04[j] = k64[j]
+
+
+@_jit
 def run_bank(N, k0, n, dt, Y, F, UF, ST, FK, ND, MON0, MON1, PT, U, per_step, A, B, E, NS,
              stride, out_y, out_u, refine_factor, refine_tol,
              K, Z, S, SE, EST, BAD, Yc, Uc, PTc, MON1c, BADc, R):
@@ -370,7 +719,10 @@ def run_bank(N, k0, n, dt, Y, F, UF, ST, FK, ND, MON0, MON1, PT, U, per_step, A,
                 dst[a] = src[a]
         for a in range(N):
             BAD[a] = OK if ST[a] == OK else INACTIVE
-        attempt(N, 1, dt, Y, K, ur, PT, Z, S, SE, EST, BAD, MON1, A, B, E, NS)
+        if NS == 7:
+            attempt7(N, 1, dt, Y, K, ur, PT, S, EST, BAD, MON1, A, B, E)
+        else:
+            attempt(N, 1, dt, Y, K, ur, PT, Z, S, SE, EST, BAD, MON1, A, B, E, NS)
         # 3. commit, fail, or queue for sub-steps
         M = 0
         for a in range(N):
@@ -402,8 +754,12 @@ def run_bank(N, k0, n, dt, Y, F, UF, ST, FK, ND, MON0, MON1, PT, U, per_step, A,
                 Uc[j] = ur[a]
                 MON1c[j] = MON1[a]
                 BADc[j] = OK
-            attempt(M, refine_factor, dt / refine_factor, Yc, K, Uc, PTc, Z, S, SE, EST, BADc,
-                    MON1c, A, B, E, NS)
+            if NS == 7:
+                attempt7(M, refine_factor, dt / refine_factor, Yc, K, Uc, PTc, S, EST, BADc,
+                         MON1c, A, B, E)
+            else:
+                attempt(M, refine_factor, dt / refine_factor, Yc, K, Uc, PTc, Z, S, SE, EST,
+                        BADc, MON1c, A, B, E, NS)
             for j in range(M):
                 a = R[j]
                 MON1[a] = MON1c[j]
