@@ -95,10 +95,21 @@ def assert_matches(bank, res, refs, n):
             assert same(res.samples_y[m:, a], np.broadcast_to(f.state, res.samples_y[m:, a].shape))
 
 
+def assert_same_banks(x, y):
+    """Two (bank, result, result) triples agree bit for bit."""
+    assert same(x[0].y, y[0].y) and same(x[0].f, y[0].f) and same(x[0].u_f, y[0].u_f)
+    assert same(x[0].max_error_estimate, y[0].max_error_estimate)
+    assert same(x[0].min_gent_denominator, y[0].min_gent_denominator)
+    for rx, ry in ((x[1], y[1]), (x[2], y[2])):
+        assert same(rx.samples_y, ry.samples_y) and same(rx.samples_u, ry.samples_u)
+        assert np.array_equal(rx.n_done, ry.n_done) and rx.failures == ry.failures
+
+
 # --- determinism against single-actuator runs -------------------------------------
 @needs_numba
+@pytest.mark.parametrize("route", ["soa", "scalar"])
 @pytest.mark.parametrize("N", [1, 2, 7, 64])
-def test_each_actuator_is_a_single_twin(vhb, N):
+def test_each_actuator_is_a_single_twin(vhb, N, route):
     n = 1500
     params = bank_params(vhb, N, seed=N)
     u = schedule(n, N, seed=N)
@@ -111,6 +122,8 @@ def test_each_actuator_is_a_single_twin(vhb, N):
         y0[6] = y6                         # ... but the unphysical one's
     refs = reference(params, u, stride=7, y0=y0)
     bank = BankIntegrator(params, DT, y0=y0)
+    assert bank.route == ("scalar" if N <= 2 else "soa")
+    bank.route = route
     res = bank.advance_held(u, stride=7)
     assert res.n_steps == n and bank.k == n
     assert_matches(bank, res, refs, n)
@@ -184,19 +197,17 @@ def test_python_backend_is_bit_identical(vhb):
     y0 = BankIntegrator(params, DT).y
     y0[4] = y4
     out = {}
-    for backend in ("numba", "python"):
+    for backend, route in (("numba", "soa"), ("python", "soa"), ("python", "scalar")):
         bank = BankIntegrator(params, DT, y0=y0, backend=backend)
         assert bank.backend == backend
+        bank.route = route
         res = bank.advance_held(u[:100], stride=3)
         res2 = bank.advance_held(u[100:], stride=3)
-        out[backend] = (bank, res, res2)
-    nb, py = out["numba"], out["python"]
-    assert same(nb[0].y, py[0].y) and same(nb[0].f, py[0].f) and same(nb[0].u_f, py[0].u_f)
-    assert same(nb[0].max_error_estimate, py[0].max_error_estimate)
-    assert same(nb[0].min_gent_denominator, py[0].min_gent_denominator)
-    for r_nb, r_py in ((nb[1], py[1]), (nb[2], py[2])):
-        assert same(r_nb.samples_y, r_py.samples_y) and same(r_nb.samples_u, r_py.samples_u)
-        assert np.array_equal(r_nb.n_done, r_py.n_done) and r_nb.failures == r_py.failures
+        out[backend, route] = (bank, res, res2)
+    nb = out["numba", "soa"]
+    for py in (out["python", "soa"], out["python", "scalar"]):
+        assert_same_banks(nb, py)
+    py = out["python", "soa"]
     assert set(nb[0].failures[a] is not None for a in (1, 4)) == {True}
     # and both are the single twins (pure-Python scalar kernel too)
     refs = reference(params, u, stride=3, y0=y0, backend="python")

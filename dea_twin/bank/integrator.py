@@ -20,12 +20,19 @@ from typing import Sequence
 
 import numpy as np
 
-from ..integrate import (REFINE_FACTOR, REFINE_TOL, STATUS_MESSAGES, FixedStepDP5, StepFailure)
+from .. import kernel as _scalar_compiled
+from ..integrate import (REFINE_FACTOR, REFINE_TOL, STATUS_MESSAGES, FixedStepDP5, StepFailure,
+                         pure_kernel)
 from ..model import N_STATES, Params, initial_state, pack
 from ..tableau import DORMAND_PRINCE, ButcherTableau
 from . import kernel as _compiled
 
 __all__ = ["BankIntegrator", "BankResult", "pure_bank_kernel", "FULL_STATE_SIZE"]
+
+#: Banks of up to this many actuators are stepped one actuator after the other by the
+#: scalar kernel (:func:`dea_twin.kernel.run`, the very code of FixedStepDP5): below a few
+#: lanes the vectorised kernel's per-step overhead costs more than it saves. Same bits.
+SCALAR_MAX_N = 2
 
 #: Length of :meth:`BankIntegrator.get_full_state`: [y (5), f (5), u_f, k], as FixedStepDP5's.
 FULL_STATE_SIZE = 12
@@ -145,9 +152,13 @@ class BankIntegrator:
         self.refine_tol = float(refine_tol)
         self.backend = "numba" if (backend != "python" and _compiled.NUMBA) else "python"
         self._mod = _compiled if self.backend == "numba" else pure_bank_kernel()
+        self._smod = _scalar_compiled if self.backend == "numba" else pure_kernel()
+        #: "soa" (vectorised over the actuators) or "scalar" (one after the other, the
+        #: default up to SCALAR_MAX_N actuators); may be set, both give the same bits.
+        self.route = "scalar" if N <= SCALAR_MAX_N else "soa"
         A, B, C, E = tableau.arrays()
         self._NS = NS = tableau.n_stages
-        self._A, self._B, self._E = A, B, E
+        self._A, self._B, self._C, self._E = A, B, C, E
         self._PT = np.ascontiguousarray(np.stack([pack(p) for p in params_list], axis=1))
         if y0 is None:
             self._y_init = np.stack([initial_state(p) for p in params_list], axis=0)
@@ -379,7 +390,10 @@ class BankIntegrator:
         nd = np.zeros(N, dtype=np.int64)
         st_before = self._ST.copy()
         if n > 0:
-            self._run(k0, n, u, per_step, stride, out_y, out_u, nd)
+            if self.route == "scalar":
+                self._run_scalar(k0, n, u, per_step, stride, m, out_y, out_u, nd)
+            else:
+                self._run(k0, n, u, per_step, stride, out_y, out_u, nd)
         self.k = k0 + n
         failures = {}
         for a in np.flatnonzero(self._ST != st_before):
@@ -420,3 +434,49 @@ class BankIntegrator:
             dst[...] = src
         out_y[...] = lo_y
         out_u[...] = lo_u
+
+    def _run_scalar(self, k0, n, u, per_step, stride, m, out_y, out_u, nd) -> None:
+        """The scalar kernel, actuator by actuator; samples after a failure repeat its state."""
+        N, NS = self.n_actuators, self._NS
+        py = self.backend == "python"
+        W_HELD = _scalar_compiled.W_HELD
+        first = ((k0 // stride) + 1) * stride if m else 0
+        oy = np.zeros(max(m, 1) * 5)
+        ou = np.zeros(max(m, 1))
+        for a in range(N):
+            n_out = 0
+            if self._ST[a] == _compiled.OK:
+                state = np.concatenate([self._Y[:, a], self._F[:, a], [self._UF[a]]])
+                mon = np.array([self._MON0[a], self._MON1[a]])
+                ucol = np.ascontiguousarray(u[:, a]) if per_step else np.full(n, u[0, a])
+                P = self._PT[:, a].copy()
+                A, B, C, E = self._A, self._B, self._C, self._E
+                if py:
+                    sl, ml, yl, ul = state.tolist(), mon.tolist(), oy.tolist(), ou.tolist()
+                    done, status, n_out = self._smod.run(
+                        sl, k0, n, self.dt_s, P.tolist(), A.tolist(), B.tolist(), C.tolist(),
+                        E.tolist(), NS, W_HELD, [0.0], [0.0], [0.0], 1, ucol.tolist(), stride,
+                        yl, ul, ml, [], self.refine_factor, self.refine_tol, [0.0] * (NS * 5),
+                        [0.0] * 15)
+                    state[:], mon[:], oy[:], ou[:] = sl, ml, yl, ul
+                else:
+                    dummy = np.zeros(1)
+                    done, status, n_out = self._smod.run(
+                        state, k0, n, self.dt_s, P, A, B, C, E, NS, W_HELD, dummy, dummy,
+                        dummy, 1, ucol, stride, oy, ou, mon, np.zeros(0),
+                        self.refine_factor, self.refine_tol, np.zeros(NS * 5), np.zeros(15))
+                self._Y[:, a] = state[:5]
+                self._F[:, a] = state[5:10]
+                self._UF[a] = state[10]
+                self._MON0[a], self._MON1[a] = mon
+                nd[a] = done
+                if status != _compiled.OK:
+                    self._ST[a] = status
+                    self._FK[a] = k0 + done
+                out_y[: n_out * 5, a] = oy[: n_out * 5]
+                out_u[:n_out, a] = ou[:n_out]
+            for j in range(n_out, m):  # frozen: the last valid state, the commanded voltage
+                out_y[j * 5: j * 5 + 5, a] = self._Y[:, a]
+                i = first + j * stride - 1 - k0
+                out_u[j, a] = u[i, a] if per_step else u[0, a]
+
