@@ -17,11 +17,12 @@ import threading
 import time
 from typing import Sequence
 
+import numpy as np
 import rclpy
 import rclpy.signals
 from builtin_interfaces.msg import Time as TimeMsg
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-from rcl_interfaces.msg import (FloatingPointRange, ParameterDescriptor,
+from rcl_interfaces.msg import (FloatingPointRange, ParameterDescriptor, ParameterType,
                                 SetParametersResult)
 from rclpy.clock import Clock, ClockType
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
@@ -35,12 +36,13 @@ from std_msgs.msg import Float64, Float64MultiArray, MultiArrayDimension
 from std_srvs.srv import SetBool, Trigger
 
 from .. import __version__
-from ..config import resolve
 from ..integrate import FixedStepDP5, StepSizeError, check_dt, default_dt
 from ..model import ParameterError
 from ..runtime import diagnostics as diag
 from ..runtime import parameters as node_params
-from ..runtime.layout import CAUSES, JOINT_NAMES, applied_dims
+from ..bank.integrator import BankIntegrator
+from ..config import resolve_bank
+from ..runtime.layout import JOINT_NAMES, CAUSES, applied_dims, bank_applied_dims, joint_names
 from ..runtime.parameters import PARAMETERS
 from ..runtime.engine import Engine, StateOut
 from ..runtime.sinks import (AppliedInput, CommandRecord, DiagnosticsRecord, PublishedMessage, RunEvent,
@@ -83,8 +85,12 @@ class _AppliedInputTopic(Sink):
     def on_applied(self, rec: AppliedInput) -> None:
         if not self.buf:
             self.first_ns = time.monotonic_ns()
-        self.buf += [float(rec.step), rec.voltage_V, float(CAUSES.get(rec.cause, -1))]
-        if len(self.buf) >= 3 * 256 or rec.cause != "command":
+        cause = float(CAUSES.get(rec.cause, -1))
+        if self.node.names:
+            self.buf += [float(rec.step), float(rec.actuator), rec.voltage_V, cause]
+        else:
+            self.buf += [float(rec.step), rec.voltage_V, cause]
+        if len(self.buf) >= 4 * 256 or rec.cause != "command":
             self.flush()
 
     def on_published(self, rec: PublishedMessage) -> None:
@@ -100,10 +106,11 @@ class _AppliedInputTopic(Sink):
         if pub is None or not self.buf:
             self.buf = []
             return
-        n = len(self.buf) // 3
+        width = 4 if self.node.names else 3
+        dims = (bank_applied_dims if self.node.names else applied_dims)(len(self.buf) // width)
         msg = Float64MultiArray()
         msg.layout.dim = [MultiArrayDimension(label=label, size=size, stride=stride)
-                          for label, size, stride in applied_dims(n)]
+                          for label, size, stride in dims]
         msg.data = self.buf
         self.buf = []
         pub.publish(msg)
@@ -141,6 +148,9 @@ class DeaTwinNode(LifecycleNode):
         self.config_error: str | None = None
         self.lifecycle_label = "unconfigured"
         self._state_pub = self._clock_pub = self._applied_pub = self._cmd_sub = None
+        self._joint_pub = None
+        self._bank_entities: list = []          # commands + <name>/voltage_cmd subs, reset services
+        self.names: tuple[str, ...] = ()          # the bank's actuators; () = the single twin
         self._counts_lock = threading.Lock()
         self._reset_counts()
         self.fqn = self.get_fully_qualified_name()
@@ -174,7 +184,11 @@ class DeaTwinNode(LifecycleNode):
             if spec.kind == "double" and spec.low is not None:
                 kw["floating_point_range"] = [FloatingPointRange(
                     from_value=spec.low, to_value=spec.high, step=0.0)]
-            self.declare_parameter(spec.name, spec.default, ParameterDescriptor(**kw))
+            default = spec.default
+            if spec.kind == "string_array":   # an empty array has no type of its own in rclpy
+                kw["type"] = ParameterType.PARAMETER_STRING_ARRAY
+                default = Parameter.Type.STRING_ARRAY if not default else list(default)
+            self.declare_parameter(spec.name, default, ParameterDescriptor(**kw))
         self.add_pre_set_parameters_callback(self._coerce_parameters)
 
     @staticmethod
@@ -206,6 +220,14 @@ class DeaTwinNode(LifecycleNode):
             except Exception as exc:  # a missing/broken rerun must not stop the twin
                 self.get_logger().warning(f"Rerun views unavailable: {exc}")
         return bags, viewers
+
+    def _with_stretch(self, rp):
+        """`rp` with the `initial_stretch` parameter applied (0: as it is)."""
+        lam0 = float(self._p("initial_stretch"))
+        if lam0 <= 0:
+            return rp
+        return type(rp)(rp.params.replace(lambda0=lam0), rp.preset, rp.recommended_dt_s,
+                        rp.sources + (f"initial_stretch={lam0:g}",), rp.description)
 
     def _dt_from(self, dt_param: float, rp) -> tuple[float, int]:
         if dt_param > 0:
@@ -269,14 +291,18 @@ class DeaTwinNode(LifecycleNode):
         try:
             preset = self._p("preset") or None
             pfile = self._p("params_file") or None
-            rp = resolve(preset, pfile)
-            lam0 = float(self._p("initial_stretch"))
-            if lam0 > 0:
-                params = rp.params.replace(lambda0=lam0)
-                rp = type(rp)(params, rp.preset, rp.recommended_dt_s,
-                              rp.sources + (f"initial_stretch={lam0:g}",), rp.description)
-            dt_s, dt_ns = self._dt_from(self._p("dt"), rp)
-            check_dt(rp.params, dt_s, self._p("voltage_limit"))
+            bank = resolve_bank(preset, pfile, tuple(self._p("actuators") or ()))
+            rps = [self._with_stretch(a) for a in bank.actuators]
+            rp = self._with_stretch(bank.base)
+            if bank.names and self._bag_sinks:
+                raise ValueError("recording a bank (`record_path` with `actuators`) is not "
+                                 "supported yet; record its topics with `dea-twin record`")
+            dt_s, dt_ns = min((self._dt_from(self._p("dt"), a) for a in rps), key=lambda d: d[1])
+            for name, a in zip(bank.names or ("",), rps):
+                try:
+                    check_dt(a.params, dt_s, self._p("voltage_limit"))
+                except StepSizeError as exc:
+                    raise StepSizeError(f"actuator `{name}`: {exc}" if name else str(exc)) from None
             if self._p("publish_rate") * dt_s > 1.0 + 1e-12:
                 raise ValueError(f"`publish_rate` = {self._p('publish_rate'):g} Hz is faster than one "
                                  f"state per step (dt = {dt_s:g} s)")
@@ -292,12 +318,21 @@ class DeaTwinNode(LifecycleNode):
             return TransitionCallbackReturn.FAILURE
         self.config_error = None
         self.resolved = rp
+        self.bank = bank
+        self.names = bank.names
+        with self._counts_lock:
+            self._reset_counts()
         self.lockstep = bool(self._p("lockstep"))
         self.publish_clock = bool(self._p("publish_clock"))
-        integ = FixedStepDP5(rp.params, dt_s)
-        # warm the kernel (numba compile or cache load) before the clock starts
-        integ.advance_held(0.0, 1)
-        integ.reset(k0=0)
+        if self.names:
+            integ = BankIntegrator([a.params for a in rps], dt_s)
+            integ.advance_held(np.zeros(len(self.names)), 1)
+            integ.reset(k0=0)
+        else:
+            integ = FixedStepDP5(rp.params, dt_s)
+            # warm the kernel (numba compile or cache load) before the clock starts
+            integ.advance_held(0.0, 1)
+            integ.reset(k0=0)
         self.frame_id = self._p("frame_id")
         self._state_pub = self.create_publisher(
             JointState, "state", QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
@@ -310,11 +345,16 @@ class DeaTwinNode(LifecycleNode):
                        durability=DurabilityPolicy.TRANSIENT_LOCAL))
         if self.publish_clock:
             self._clock_pub = self.create_publisher(ClockMsg, "/clock", 10)
-        self._cmd_sub = self.create_subscription(
-            Float64, "voltage_cmd", self._on_cmd,
-            QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=cmd_rel), raw=True)
-        self._topics = {"state": self._state_pub.topic_name, "voltage_cmd": self._cmd_sub.topic_name,
+        cmd_qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=cmd_rel)
+        if self.names:
+            self._create_bank_entities(cmd_qos, state_rel)
+        else:
+            self._cmd_sub = self.create_subscription(Float64, "voltage_cmd", self._on_cmd, cmd_qos,
+                                                     raw=True)
+        self._topics = {"state": self._state_pub.topic_name,
                         "applied_input": self._applied_pub.topic_name, "diagnostics": "/diagnostics"}
+        if self._cmd_sub is not None:
+            self._topics["voltage_cmd"] = self._cmd_sub.topic_name
         if self._clock_pub:
             self._topics["clock"] = "/clock"
         sim_time = self.lockstep or self.publish_clock
@@ -327,7 +367,9 @@ class DeaTwinNode(LifecycleNode):
         self.engine.stride = self._stride(self._p("publish_rate"))
         self._sim_time = sim_time
         self.get_logger().info(
-            f"configured: preset {rp.preset or 'custom'}, dt = {dt_s:g} s, publish every "
+            (f"configured a bank of {len(self.names)} actuators ({', '.join(self.names)}): "
+             if self.names else "configured: ") +
+            f"preset {rp.preset or 'custom'}, dt = {dt_s:g} s, publish every "
             f"{self.engine.stride} steps, {'lockstep' if self.lockstep else 'real time'}"
             f"{', publishing /clock' if self.publish_clock else ''}, backend {integ.backend}")
         self.lifecycle_label = "inactive"
@@ -365,7 +407,13 @@ class DeaTwinNode(LifecycleNode):
                 self.destroy_publisher(ent)
         if self._cmd_sub is not None:
             self.destroy_subscription(self._cmd_sub)
+        if self._joint_pub is not None:
+            self.destroy_publisher(self._joint_pub)
+        for kind, ent in self._bank_entities:
+            (self.destroy_subscription if kind == "sub" else self.destroy_service)(ent)
+        self._bank_entities = []
         self._state_pub = self._applied_pub = self._clock_pub = self._cmd_sub = None
+        self._joint_pub = None
         self.engine = None
 
     def on_cleanup(self, state: LifecycleState) -> TransitionCallbackReturn:
@@ -390,25 +438,23 @@ class DeaTwinNode(LifecycleNode):
         self.dispatcher.stop(timeout_s=10.0)
 
     # -- command input -----------------------------------------------------------
-    def _reset_counts(self) -> None:
-        self.counts = dict.fromkeys(diag.COUNTERS, 0)
-        self.counts_period = dict(self.counts)
-
-    def _count(self, key: str) -> None:
-        with self._counts_lock:
-            self.counts[key] += 1
-            self.counts_period[key] += 1
-
-    def _on_cmd(self, raw: bytes) -> None:
-        recv_mono = time.monotonic_ns()
-        recv_ns = time.time_ns()
-        self._count("received")
-        try:
-            v = float(deserialize_message(raw, Float64).data)
-        except Exception:
-            self._count("undecodable")
+    def _reset_counts(self, i: int | None = None) -> None:
+        keys = diag.BANK_COUNTERS if self.names else diag.COUNTERS
+        if i is not None:
+            self.counts[i] = dict.fromkeys(keys, 0)
+            self.counts_period[i] = dict.fromkeys(keys, 0)
             return
-        eng = self.engine
+        n = max(1, len(self.names))
+        self.counts = [dict.fromkeys(keys, 0) for _ in range(n)]
+        self.counts_period = [dict.fromkeys(keys, 0) for _ in range(n)]
+
+    def _count(self, key: str, i: int = 0) -> None:
+        with self._counts_lock:
+            self.counts[i][key] += 1
+            self.counts_period[i][key] += 1
+
+    def _verdict(self, v: float, i: int, recv_mono: int) -> tuple[str, float | None]:
+        """What the node does with voltage `v` for actuator `i` (and submits it)."""
         limit = self._p_cached("voltage_limit")
         passed: float | None
         if not math.isfinite(v):
@@ -420,13 +466,63 @@ class DeaTwinNode(LifecycleNode):
         else:
             verdict, passed = "accepted", v
         if passed is not None:
+            eng = self.engine
             if eng is None or not eng.running:
                 verdict, passed = "ignored_inactive", None
-            elif not eng.submit(passed, recv_mono):
+            elif not eng.submit(passed, recv_mono, i):
                 verdict, passed = "dropped_overflow", None
-        self._count(verdict)
-        self.dispatcher.emit(CommandRecord(recv_ns, bytes(raw), v, verdict, passed,
-                                           self._topics.get("voltage_cmd", "")))
+        return verdict, passed
+
+    def _on_cmd(self, raw: bytes, i: int = 0) -> None:
+        recv_mono = time.monotonic_ns()
+        recv_ns = time.time_ns()
+        self._count("received", i)
+        try:
+            v = float(deserialize_message(raw, Float64).data)
+        except Exception:
+            self._count("undecodable", i)
+            return
+        verdict, passed = self._verdict(v, i, recv_mono)
+        self._count(verdict, i)
+        if not self.names:
+            self.dispatcher.emit(CommandRecord(recv_ns, bytes(raw), v, verdict, passed,
+                                               self._topics.get("voltage_cmd", "")))
+
+    def _on_commands(self, raw: bytes) -> None:
+        """``commands``: N voltages in `actuators` order, each judged as on its own topic."""
+        recv_mono = time.monotonic_ns()
+        n = len(self.names)
+        for i in range(n):
+            self._count("received", i)
+        try:
+            values = list(deserialize_message(raw, Float64MultiArray).data)
+        except Exception:
+            for i in range(n):
+                self._count("undecodable", i)
+            return
+        if len(values) != n:   # which entry is whose is unknown: refuse the whole message
+            for i in range(n):
+                self._count("rejected_length", i)
+            return
+        for i, v in enumerate(values):
+            verdict, _ = self._verdict(float(v), i, recv_mono)
+            self._count(verdict, i)
+
+    def _create_bank_entities(self, cmd_qos: QoSProfile, state_rel) -> None:
+        """A bank's topics and services: commands, <name>/voltage_cmd, joint_states, <name>/reset."""
+        ents = [("sub", self.create_subscription(Float64MultiArray, "commands", self._on_commands,
+                                                 cmd_qos, raw=True))]
+        for i, name in enumerate(self.names):
+            ents.append(("sub", self.create_subscription(
+                Float64, f"{name}/voltage_cmd", lambda raw, i=i: self._on_cmd(raw, i), cmd_qos,
+                raw=True)))
+            ents.append(("srv", self.create_service(
+                Trigger, f"{name}/reset", lambda req, res, i=i: self._srv_reset(req, res, i))))
+        self._bank_entities = ents
+        self._joint_pub = self.create_publisher(
+            JointState, "joint_states", QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
+                                                   reliability=state_rel,
+                                                   durability=DurabilityPolicy.VOLATILE))
 
     def _p_cached(self, name):
         # get_parameter takes a lock and builds an object; fine at 10 kHz, but keep it cheap
@@ -440,12 +536,20 @@ class DeaTwinNode(LifecycleNode):
         msg = JointState()
         msg.header.stamp = _stamp(s.stamp_ns)
         msg.header.frame_id = self.frame_id
-        msg.name = list(JOINT_NAMES)
+        msg.name = list(joint_names(self.names))
         msg.position = list(s.position)
         msg.velocity = list(s.velocity)
-        msg.effort = list(s.stresses_Pa)
+        msg.effort = [e for per in s.ys for e in per[3]]
         now = time.time_ns()
         pub.publish(msg)
+        if self._joint_pub is not None:   # a bank: the stretches alone, one joint per actuator
+            js = JointState()
+            js.header = msg.header
+            js.name = list(self.names)
+            js.position = [per[0][0] for per in s.ys]
+            js.velocity = [per[0][1] for per in s.ys]
+            js.effort = [per[3][0] for per in s.ys]
+            self._joint_pub.publish(js)
         if self.dispatcher.active:
             self.dispatcher.emit(PublishedMessage(self._topics["state"], "sensor_msgs/msg/JointState",
                                                   msg, now))
@@ -455,19 +559,20 @@ class DeaTwinNode(LifecycleNode):
             self.dispatcher.emit(PublishedMessage("/clock", "rosgraph_msgs/msg/Clock", cm, now))
 
     # -- services ------------------------------------------------------------------
-    def _srv_reset(self, request, response):
+    def _srv_reset(self, request, response, i: int | None = None):
         if self.engine is None:
             response.success = False
             response.message = f"not configured ({self.lifecycle_label}); nothing to reset"
             return response
-        step = self.engine.request("reset")
+        step = self.engine.request("reset", i)
         if step is None:
             response.success, response.message = False, "the integration thread did not answer"
             return response
         with self._counts_lock:
-            self._reset_counts()
+            self._reset_counts(i)
         response.success = True
-        response.message = (f"reset at step {step}: initial state restored, held command "
+        who = f"actuator `{self.names[i]}`: " if i is not None else ""
+        response.message = (f"reset at step {step}: {who}initial state restored, held command "
                             f"{self.engine.u0:g} V, counters cleared")
         return response
 
@@ -491,9 +596,9 @@ class DeaTwinNode(LifecycleNode):
         period_s = (now_mono - self._last_diag_mono) * 1e-9
         self._last_diag_mono = now_mono
         with self._counts_lock:
-            cp = self.counts_period
-            self.counts_period = {k: 0 for k in self.counts}
-            totals = dict(self.counts)
+            cps = self.counts_period
+            self.counts_period = [dict.fromkeys(c, 0) for c in self.counts]
+            all_totals = [dict(c) for c in self.counts]
         eng = self.engine
         st = info = None
         rate = math.nan
@@ -507,20 +612,30 @@ class DeaTwinNode(LifecycleNode):
                 publish_stride=eng.stride, gent_margin=eng.gent_margin,
                 command_timeout_s=eng.command_timeout_ns * 1e-9,
                 preset=self.resolved.preset or "custom")
+        bank = bool(self.names) and st is not None
         integ = diag.integrator_status(
-            f"{self.fqn}: integrator", hw, lifecycle=self.lifecycle_label,
+            f"{self.fqn}: {'engine' if bank else 'integrator'}", hw, lifecycle=self.lifecycle_label,
             config_error=self.config_error, stats=st, info=info, publish_rate_hz=rate,
             sink_dropped=self.dispatcher.dropped, sink_errors=self.dispatcher.errors)
-        cmd = diag.command_status(
-            f"{self.fqn}: command input", hw, stats=st, info=info, totals=totals, period=cp,
-            voltage_limit_V=self._p("voltage_limit"), allow_negative=self._p("allow_negative"))
+        if bank:
+            per = [diag.actuator_status(f"{self.fqn}: {name}", f"{hw}/{name}", st.actuators[i],
+                                        info=info, totals=all_totals[i], period=cps[i],
+                                        voltage_limit_V=self._p("voltage_limit"))
+                   for i, name in enumerate(self.names)]
+            cmd = max(per, key=lambda x: x.level)
+        else:
+            cmd = diag.command_status(
+                f"{self.fqn}: command input", hw, stats=st, info=info, totals=all_totals[0],
+                period=cps[0], voltage_limit_V=self._p("voltage_limit"),
+                allow_negative=self._p("allow_negative"))
+            per = [cmd]
         recorders = [diag.recorder_status(f"{self.fqn}: recorder" + (f" {i}" if i else ""), hw,
                                           getattr(sink, "status", None), sink.diagnostic_values())
                      for i, sink in enumerate(self._bag_sinks)]
         stamp_ns = st.stamp_ns if st is not None else 0
         arr = DiagnosticArray()
         arr.header.stamp = _stamp(stamp_ns) if stamp_ns else self.get_clock().now().to_msg()
-        arr.status = [_to_msg(s) for s in [integ, cmd, *recorders]]
+        arr.status = [_to_msg(s) for s in [integ, *per, *recorders]]
         self._diag_pub.publish(arr)
         if self.dispatcher.active:
             now = time.time_ns()

@@ -14,13 +14,15 @@ from typing import Any, Mapping
 from .engine import EngineStats
 
 __all__ = ["OK", "WARN", "ERROR", "STALE", "Status", "EngineInfo", "fmt", "integrator_status",
-           "command_status", "recorder_status", "COUNTERS"]
+           "command_status", "actuator_status", "recorder_status", "COUNTERS", "BANK_COUNTERS"]
 
 OK, WARN, ERROR, STALE = 0, 1, 2, 3
 
 #: The command-input counters of the node, in the order they are published.
 COUNTERS = ("received", "accepted", "clamped", "rejected_nonfinite", "rejected_negative",
             "ignored_inactive", "undecodable", "dropped_overflow")
+#: A bank actuator's counters: also `commands` messages of the wrong length.
+BANK_COUNTERS = COUNTERS + ("rejected_length",)
 
 
 @dataclass(frozen=True)
@@ -121,7 +123,8 @@ def integrator_status(name: str, hardware_id: str, *, lifecycle: str,
 
 def command_level(period: Mapping[str, int], timed_out: bool) -> tuple[int, str]:
     """The command input's level and message from the counters of the last period."""
-    rejected = period["rejected_nonfinite"] + period["rejected_negative"] + period["undecodable"]
+    rejected = (period["rejected_nonfinite"] + period["rejected_negative"] + period["undecodable"]
+                + period.get("rejected_length", 0))
     if rejected or period["dropped_overflow"]:
         return WARN, f"rejected {rejected} command(s) in the last period"
     if period["clamped"]:
@@ -151,6 +154,40 @@ def command_status(name: str, hardware_id: str, *, stats: EngineStats | None = N
         values[key] = totals[key]
         values[key + "_period"] = period[key]
     level, message = command_level(period, stats.command_timed_out)
+    return Status(level, name, message, hardware_id, _values(values))
+
+
+def actuator_status(name: str, hardware_id: str, act, *, info: EngineInfo,
+                    totals: Mapping[str, int], period: Mapping[str, int],
+                    voltage_limit_V: float = math.nan) -> Status:
+    """One bank actuator's status: its fault, Gent margin, command age and rejected inputs.
+
+    `act` is its :class:`~dea_twin.runtime.engine.ActuatorStats`. ERROR while it is frozen
+    by a fault (``<name>/reset`` revives it); WARN close to the Gent lock or when commands
+    were refused, clamped or timed out in the period; OK otherwise.
+    """
+    values: dict[str, Any] = {
+        "applied_voltage_V": act.u_held_V, "applied_since_step": act.u_since_step,
+        "fault": act.fault or "", "fault_step": act.fault_step if act.fault else "",
+        "gent_min_denominator": act.gent_min_denominator,
+        "gent_min_denominator_run": act.gent_min_denominator_run,
+        "gent_margin": info.gent_margin,
+        "integrator_error_estimate": act.integrator_error_estimate,
+        "command_age_s": act.command_age_s, "command_timed_out": act.command_timed_out,
+        "timeouts": act.timeouts, "voltage_limit_V": voltage_limit_V,
+    }
+    for key in BANK_COUNTERS:
+        values[key] = totals.get(key, 0)
+        values[key + "_period"] = period.get(key, 0)
+    if act.fault is not None:
+        level, message = ERROR, f"fault: {act.fault} (call its reset service)"
+    elif act.gent_min_denominator < 5 * info.gent_margin:
+        level, message = WARN, "close to the Gent lock"
+    else:
+        level, message = command_level({k: period.get(k, 0) for k in BANK_COUNTERS},
+                                       act.command_timed_out)
+        if level == OK:
+            message = "running"
     return Status(level, name, message, hardware_id, _values(values))
 
 

@@ -15,7 +15,10 @@ xi_1..3    ξ_i                   dξ_i/dt (1/s)           stress of Maxwell bra
 
 Applied input (``std_msgs/msg/Float64MultiArray``): n rows ``[step, voltage_V, cause]``,
 ``layout.dim = [("change", n, 3n), ("step,voltage_V,cause", 3, 3)]``; the voltage
-holds from step k on; :data:`CAUSES` says why it changed.
+holds from step k on; :data:`CAUSES` says why it changed. A bank of named actuators
+(``actuators = [left, right, ...]``) prefixes each joint with the actuator's name
+(``left/stretch``, ``left/xi_1``, ...), actuator after actuator, and its applied-input
+rows are ``[step, actuator, voltage_V, cause]`` (label :data:`BANK_APPLIED_LABEL`).
 """
 from __future__ import annotations
 
@@ -25,7 +28,7 @@ from typing import Sequence
 import numpy as np
 
 __all__ = ["JOINT_NAMES", "CAUSES", "CAUSE_NAMES", "APPLIED_ROWS_LABEL", "APPLIED_LABEL",
-           "applied_dims", "finite_derivative", "state_arrays", "y_from_arrays"]
+           "BANK_APPLIED_LABEL", "joint_names", "bank_applied_dims", "applied_dims", "finite_derivative", "state_arrays", "y_from_arrays"]
 
 #: Joint names of the ``state`` message, in the order of its arrays.
 JOINT_NAMES = ("stretch", "xi_1", "xi_2", "xi_3")
@@ -36,6 +39,21 @@ CAUSE_NAMES = {v: k for k, v in CAUSES.items()}
 
 APPLIED_ROWS_LABEL = "change"
 APPLIED_LABEL = "step,voltage_V,cause"
+#: A bank's applied-input rows carry the actuator's index (its place in `actuators`).
+BANK_APPLIED_LABEL = "step,actuator,voltage_V,cause"
+
+
+def joint_names(actuators: Sequence[str] = ()) -> tuple[str, ...]:
+    """Joint names of the ``state`` message: :data:`JOINT_NAMES`, or ``<name>/stretch``,
+    ``<name>/xi_1`` … for each actuator of a bank, actuator after actuator."""
+    if not actuators:
+        return JOINT_NAMES
+    return tuple(f"{a}/{j}" for a in actuators for j in JOINT_NAMES)
+
+
+def bank_applied_dims(n: int) -> tuple[tuple[str, int, int], tuple[str, int, int]]:
+    """``layout.dim`` of a bank's applied-input message with `n` rows of 4."""
+    return ((APPLIED_ROWS_LABEL, n, 4 * n), (BANK_APPLIED_LABEL, 4, 4))
 
 
 def applied_dims(n: int) -> tuple[tuple[str, int, int], tuple[str, int, int]]:

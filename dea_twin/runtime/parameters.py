@@ -80,6 +80,11 @@ _CFG, _LIVE = "configure", "live"
 
 #: Every parameter of the twin node, in declaration order.
 PARAMETERS: tuple[ParamSpec, ...] = (
+    ParamSpec("actuators", (), "Names of a bank's actuators, in order (e.g. [left, right]): each "
+              "has its own parameters (the [actuators.<name>] tables of params_file on top of "
+              "the base set), <name>/voltage_cmd topic and <name>/reset service, and all take "
+              "the commands topic; empty (default): the single twin with today's topics and "
+              "layout, unless params_file has [actuators.*] tables (then those, in file order)."),
     ParamSpec("preset", "vhb4910", "Parameter preset (see `dea-twin presets`).", _CFG),
     ParamSpec("params_file", "", "TOML/YAML parameter file on top of `preset` ('' = none).", _CFG),
     ParamSpec("dt", 0.0, "Fixed step (s), a whole number of nanoseconds; 0 = the preset's "

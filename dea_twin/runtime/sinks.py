@@ -153,6 +153,7 @@ class Sink:
 
     wants_cdr: bool = False
     sample_period_s: float | None = None
+    all_actuators: bool = False      # samples of every actuator of a bank, not just the first
 
     def on_start(self, info: RunInfo) -> None: ...
     def on_command(self, rec: CommandRecord) -> None: ...
@@ -312,8 +313,8 @@ class SinkDispatcher:
             for s in sinks:
                 if hook == "on_sample":
                     period = s.sample_period_s
-                    if period is None:
-                        continue
+                    if period is None or (rec.actuator and not getattr(s, "all_actuators", False)):
+                        continue   # a sink sees the first actuator unless it asks for all
                     # throttled on sim time, so lockstep runs are thinned the same way
                     key = (id(s), rec.actuator)
                     last = self._last_sample_t.get(key)

@@ -1,0 +1,196 @@
+"""A bank of actuators in one node, over ROS: topics, layout, commands, faults kept apart.
+
+One twin process in an isolated domain runs ``actuators:=[left, mid, right]`` with a
+parameter file that gives each its own set; a client here drives it through
+``commands`` and ``left/voltage_cmd`` and checks each actuator against a single
+twin integrated offline from the published applied inputs, bit for bit.
+"""
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+import pytest
+
+rclpy = pytest.importorskip("rclpy", reason="rclpy (ROS 2 Jazzy wheels) is not importable")
+
+from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
+from rcl_interfaces.srv import SetParameters  # noqa: E402
+from rclpy.parameter import Parameter  # noqa: E402
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy  # noqa: E402
+from sensor_msgs.msg import JointState  # noqa: E402
+from std_msgs.msg import Float64, Float64MultiArray  # noqa: E402
+from std_srvs.srv import Trigger  # noqa: E402
+
+from dea_twin.config import resolve_bank  # noqa: E402
+from dea_twin.integrate import FixedStepDP5  # noqa: E402
+from test_node import DT_NS, TIMEOUT, twin_graph  # noqa: E402
+
+NAMES = ("left", "mid", "right")
+NS = "/b1"
+BANK = """base = "vhb4910"
+[actuators.left]
+mu_alpha_Pa = 16000.0
+[actuators.right]
+tau_beta_s = [0.5, 5.0, 50.0]
+"""
+
+
+class BankClient:
+    def __init__(self, node) -> None:
+        self.node = node
+        self.cond = threading.Condition()
+        self.states: list[JointState] = []
+        self.joints: list[JointState] = []
+        self.applied: list[tuple[int, int, float, int]] = []
+        self.layouts: list[str] = []
+        self.diag: list[dict] = []
+        be = QoSProfile(depth=100, reliability=ReliabilityPolicy.BEST_EFFORT)
+        node.create_subscription(JointState, f"{NS}/state", self._cb(self.states), be)
+        node.create_subscription(JointState, f"{NS}/joint_states", self._cb(self.joints), be)
+        node.create_subscription(Float64MultiArray, f"{NS}/dea_twin/applied_input", self._on_applied,
+                                 QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE,
+                                            durability=DurabilityPolicy.TRANSIENT_LOCAL))
+        node.create_subscription(DiagnosticArray, "/diagnostics", self._on_diag, 50)
+        self.commands = node.create_publisher(Float64MultiArray, f"{NS}/commands", 10)
+        self.left = node.create_publisher(Float64, f"{NS}/left/voltage_cmd", 10)
+        self.reset_mid = node.create_client(Trigger, f"{NS}/mid/reset")
+        self.set_params = node.create_client(SetParameters, f"{NS}/dea_twin/set_parameters")
+
+    def _cb(self, lst):
+        def cb(m):
+            with self.cond:
+                lst.append(m)
+                self.cond.notify_all()
+        return cb
+
+    def _on_applied(self, m):
+        d = list(m.data)
+        with self.cond:
+            self.layouts.append(m.layout.dim[1].label)
+            for i in range(0, len(d) - 3, 4):
+                self.applied.append((int(d[i]), int(d[i + 1]), d[i + 2], int(d[i + 3])))
+            self.cond.notify_all()
+
+    def _on_diag(self, m):
+        out = {s.name.split(": ", 1)[1]: (s.level[0] if isinstance(s.level, bytes) else int(s.level),
+                                          s.message, {kv.key: kv.value for kv in s.values})
+               for s in m.status if s.name.startswith(f"{NS}/dea_twin:")}
+        if out:
+            with self.cond:
+                self.diag.append(out)
+                self.cond.notify_all()
+
+    def wait(self, pred, what, timeout=TIMEOUT):
+        with self.cond:
+            ok = self.cond.wait_for(pred, timeout)
+        assert ok, (f"timed out waiting for {what} ({len(self.states)} states, {len(self.joints)} "
+                    f"joint_states, {len(self.applied)} applied, {len(self.diag)} diagnostics)")
+
+    def next_diag(self, pred, what):
+        with self.cond:
+            n0 = len(self.diag)
+        self.wait(lambda: any(pred(d) for d in self.diag[n0:]), what)
+        with self.cond:
+            return next(d for d in self.diag[n0:] if pred(d))
+
+    def until_applied(self, publish, want: set, what: str) -> None:
+        """Publish (best effort on the twin's side) until every (actuator, volts) in `want` is applied."""
+        t_end = time.monotonic() + TIMEOUT
+        while True:
+            with self.cond:
+                n0 = len(self.applied)
+            publish()
+            with self.cond:
+                self.cond.wait_for(lambda: want <= {(a[1], a[2]) for a in self.applied[n0:]
+                                                     if a[3] == 1}, 0.2)
+                if want <= {(a[1], a[2]) for a in self.applied[n0:] if a[3] == 1}:
+                    return
+            assert time.monotonic() < t_end, f"{what} was never applied"
+
+    def call(self, cli, req):
+        assert cli.wait_for_service(timeout_sec=TIMEOUT)
+        fut = cli.call_async(req)
+        done = threading.Event()
+        fut.add_done_callback(lambda f: done.set())
+        assert done.wait(TIMEOUT)
+        return fut.result()
+
+
+@pytest.fixture(scope="module")
+def bank(tmp_path_factory):
+    f = tmp_path_factory.mktemp("bank") / "bank.toml"
+    f.write_text(BANK)
+    with twin_graph({NS: ("actuators:=[left, mid, right]", f"params_file:={f}")}) as (procs, clients):
+        node = clients[NS].node
+        yield {"proc": procs[NS], "c": BankClient(node), "file": f}
+
+
+def _step(m: JointState, epoch_ns: int) -> int:
+    return (m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec - epoch_ns) // DT_NS
+
+
+def test_bank_layout_commands_and_bit_identity(bank):
+    c = bank["c"]
+    # the first configure may compile the bank kernel (numba caches it afterwards)
+    c.wait(lambda: c.states and c.joints, "state and joint_states from the bank", timeout=120)
+    m = c.states[-1]
+    assert list(m.name) == [f"{n}/{j}" for n in NAMES for j in ("stretch", "xi_1", "xi_2", "xi_3")]
+    assert len(m.position) == len(m.velocity) == len(m.effort) == 12
+    assert list(c.joints[-1].name) == list(NAMES)
+    d = c.next_diag(lambda d: "engine" in d and all(n in d for n in NAMES), "bank diagnostics")
+    epoch = int(d["engine"][2]["epoch_ns"])
+    c.until_applied(lambda: c.commands.publish(Float64MultiArray(data=[1000.0, 2000.0, 3000.0])),
+                    {(0, 1000.0), (1, 2000.0), (2, 3000.0)}, "commands [1000, 2000, 3000]")
+    c.until_applied(lambda: c.left.publish(Float64(data=500.0)), {(0, 500.0)}, "left 500 V")
+    assert c.layouts[-1] == "step,actuator,voltage_V,cause"
+    with c.cond:
+        k_last = max(a[0] for a in c.applied)
+    c.wait(lambda: c.states and _step(c.states[-1], epoch) > k_last + 1000, "states after them")
+    with c.cond:
+        m = c.states[-1]
+        applied = sorted(c.applied)
+    k = _step(m, epoch)
+    params = [a.params for a in resolve_bank(None, bank["file"], NAMES).actuators]
+    for i, p in enumerate(params):
+        u = np.zeros(k)
+        for step, a, v, _ in applied:
+            if a == i and step < k:
+                u[step:] = v
+        ref = FixedStepDP5(p, DT_NS * 1e-9)
+        ref.advance_held(u)
+        got = np.array(m.position[4 * i:4 * i + 4])
+        want = ref.y[[0, 2, 3, 4]]
+        assert (got.view(np.uint64) == want.view(np.uint64)).all(), (NAMES[i], got, want)
+        assert c.joints and list(c.joints[-1].name) == list(NAMES)
+    # a commands message of the wrong length is refused whole and counted for every actuator
+    c.commands.publish(Float64MultiArray(data=[1.0, 2.0]))
+    d = c.next_diag(lambda d: all(int(d[n][2].get("rejected_length", 0)) >= 1 for n in NAMES),
+                    "the wrong-length message counted")
+    assert all(d[n][0] == 1 for n in NAMES)   # WARN for each actuator
+
+
+def test_a_fault_freezes_one_actuator_and_its_reset_revives_it(bank):
+    c = bank["c"]
+    req = SetParameters.Request()
+    req.parameters = [Parameter("gent_margin", value=0.83).to_parameter_msg()]
+    assert c.call(c.set_params, req).results[0].successful
+    c.until_applied(lambda: c.commands.publish(Float64MultiArray(data=[1000.0, 4000.0, 1000.0])),
+                    {(1, 4000.0)}, "mid 4000 V")
+    d = c.next_diag(lambda d: d.get("mid", (0,))[0] == 2, "an ERROR for mid")
+    assert "Gent" in d["mid"][1]
+    assert d["left"][0] != 2 and d["right"][0] != 2 and d["engine"][0] != 2
+    with c.cond:
+        n0 = len(c.states)
+    c.wait(lambda: len(c.states) > n0 + 20, "states while mid is frozen")
+    with c.cond:
+        later = c.states[n0 + 5:]
+    assert len({s.position[4] for s in later}) == 1          # mid's stretch stands still
+    assert len({s.header.stamp.nanosec for s in later}) > 1   # time goes on
+    req.parameters = [Parameter("gent_margin", value=0.02).to_parameter_msg()]
+    assert c.call(c.set_params, req).results[0].successful
+    r = c.call(c.reset_mid, Trigger.Request())
+    assert r.success and "actuator `mid`" in r.message
+    c.next_diag(lambda d: d.get("mid", (2,))[0] != 2, "mid without fault after its reset")
+    assert bank["proc"].poll() is None
