@@ -383,7 +383,12 @@ class FitResult:
 
     @property
     def values(self) -> np.ndarray:
-        return np.exp(self.z)
+        """Fitted values, as stored in :attr:`params` (exactly what fitted.toml holds)."""
+        out = []
+        for f in self.problem.free:
+            v = getattr(self.params, f.field)
+            out.append(v if f.index is None else v[f.index])
+        return np.array(out)
 
     @property
     def stderr(self) -> np.ndarray:
