@@ -122,7 +122,7 @@ def test_each_actuator_is_a_single_twin(vhb, N, route):
         y0[6] = y6                         # ... but the unphysical one's
     refs = reference(params, u, stride=7, y0=y0)
     bank = BankIntegrator(params, DT, y0=y0)
-    assert bank.route == ("scalar" if N <= 2 else "soa")
+    assert bank.route == ("scalar" if N == 1 else "soa")
     bank.route = route
     res = bank.advance_held(u, stride=7)
     assert res.n_steps == n and bank.k == n
@@ -270,6 +270,12 @@ def test_reset_one_actuator_and_continue_as_a_single_twin(vhb):
     # set_full_state takes a single twin's state back into the bank
     bank.set_full_state(3, twin.get_full_state())
     assert same(bank.get_full_state(3), twin.get_full_state())
+    # freeze() (a fault found outside the kernel) stops an actuator without a step failure
+    held = bank.y[1]
+    bank.freeze(1)
+    r = bank.advance_held(np.full(N, 1000.0), 30)
+    assert r.failures == {} and r.n_done[1] == 0 and r.n_done[0] == 30
+    assert same(bank.y[1], held)
     bank.reset(k0=0)
     assert bank.k == 0 and same(bank.y, BankIntegrator(params, DT).y)
     assert all(f is None for f in bank.failures) and np.all(np.isnan(bank.u_f))

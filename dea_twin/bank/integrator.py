@@ -31,8 +31,8 @@ __all__ = ["BankIntegrator", "BankResult", "pure_bank_kernel", "FULL_STATE_SIZE"
 
 #: Banks of up to this many actuators are stepped one actuator after the other by the
 #: scalar kernel (:func:`dea_twin.kernel.run`, the very code of FixedStepDP5): below a few
-#: lanes the vectorised kernel's per-step overhead costs more than it saves. Same bits.
-SCALAR_MAX_N = 2
+#: lanes the vectorised kernel's per-step overhead costs about what it saves. Same bits.
+SCALAR_MAX_N = 1
 
 #: Length of :meth:`BankIntegrator.get_full_state`: [y (5), f (5), u_f, k], as FixedStepDP5's.
 FULL_STATE_SIZE = 12
@@ -140,7 +140,8 @@ class BankIntegrator:
         if not (isinstance(refine_factor, (int, np.integer)) and not isinstance(refine_factor, bool)
                 and refine_factor >= 1):
             raise ValueError(f"`refine_factor` must be an integer >= 1, got {refine_factor!r}")
-        if not (isinstance(refine_tol, (int, float)) and math.isfinite(refine_tol) and refine_tol > 0):
+        if not (isinstance(refine_tol, (int, float)) and math.isfinite(refine_tol)
+                and refine_tol > 0):
             raise ValueError(f"`refine_tol` must be positive and finite, got {refine_tol!r}")
         if not isinstance(k0, (int, np.integer)) or isinstance(k0, bool):
             raise ValueError(f"`k0` must be an integer, got {k0!r}")
@@ -184,6 +185,9 @@ class BankIntegrator:
         self._FK = np.zeros(N, dtype=np.int64)
         self._MON0 = np.zeros(N)
         self._MON1 = np.full(N, math.inf)
+        self._no_y = np.zeros((5, N))  # out rows of a call that records nothing
+        self._no_u = np.zeros((1, N))
+        self._scalar_scratch = None
         self.failures: list[StepFailure | None] = [None] * N
         self.k = int(k0)
         self.reset(k0=k0)
@@ -378,105 +382,120 @@ class BankIntegrator:
         if not isinstance(n, (int, np.integer)) or isinstance(n, bool) or n < 0:
             raise ValueError(f"`n` must be an integer >= 0, got {n!r}")
         n = int(n)
-        if not np.all(np.isfinite(u)):
+        if not np.isfinite(u).all():
             raise ValueError("held voltages `u_V` must be finite")
         if not isinstance(stride, (int, np.integer)) or stride < 0:
             raise ValueError(f"`stride` must be an integer >= 0, got {stride!r}")
         stride = int(stride)
         k0 = self.k
         m = (k0 + n) // stride - k0 // stride if stride > 0 else 0
-        out_y = np.zeros((max(m, 1) * 5, N))
-        out_u = np.zeros((max(m, 1), N))
+        if m:
+            out_y = np.zeros((m * 5, N))
+            out_u = np.zeros((m, N))
+        else:  # nothing is recorded
+            out_y, out_u = self._no_y, self._no_u
         nd = np.zeros(N, dtype=np.int64)
         st_before = self._ST.copy()
+        n_fail = 0
         if n > 0:
             if self.route == "scalar":
-                self._run_scalar(k0, n, u, per_step, stride, m, out_y, out_u, nd)
+                n_fail = self._run_scalar(k0, n, u, per_step, stride, m, out_y, out_u, nd)
             else:
-                self._run(k0, n, u, per_step, stride, out_y, out_u, nd)
+                n_fail = self._run(k0, n, u, per_step, stride, out_y, out_u, nd)
         self.k = k0 + n
         failures = {}
-        for a in np.flatnonzero(self._ST != st_before):
-            a = int(a)
-            kf = int(self._FK[a])
-            code = int(self._ST[a])
-            uf = float(u[kf - k0, a] if per_step else u[0, a])
-            failures[a] = StepFailure(step=kf, t_s=kf * self.dt_s,
-                                      state=tuple(self._Y[:, a].tolist()), voltage_V=uf,
-                                      code=code, reason=STATUS_MESSAGES[code])
-            self.failures[a] = failures[a]
-        samples = out_y[: m * 5].reshape(m, 5, N).transpose(0, 2, 1).copy()
-        steps = np.empty(m, dtype=np.int64)
+        if n_fail:
+            for a in np.flatnonzero(self._ST != st_before):
+                a = int(a)
+                kf = int(self._FK[a])
+                code = int(self._ST[a])
+                uf = float(u[kf - k0, a] if per_step else u[0, a])
+                failures[a] = StepFailure(step=kf, t_s=kf * self.dt_s,
+                                          state=tuple(self._Y[:, a].tolist()), voltage_V=uf,
+                                          code=code, reason=STATUS_MESSAGES[code])
+                self.failures[a] = failures[a]
         if m:
+            samples = out_y.reshape(m, 5, N).transpose(0, 2, 1).copy()
             first = ((k0 // stride) + 1) * stride
-            steps[:] = first + stride * np.arange(m)
-        return BankResult(n, nd, failures, samples, out_u[:m].copy(), steps)
+            steps = first + stride * np.arange(m, dtype=np.int64)
+            return BankResult(n, nd, failures, samples, out_u, steps)
+        return BankResult(n, nd, failures, np.empty((0, N, 5)), np.empty((0, N)),
+                          np.empty(0, dtype=np.int64))
 
-    def _run(self, k0, n, u, per_step, stride, out_y, out_u, nd) -> None:
+    def _run(self, k0, n, u, per_step, stride, out_y, out_u, nd) -> int:
         N = self.n_actuators
         args = (self._Y, self._F, self._UF, self._ST, self._FK, nd, self._MON0, self._MON1,
                 self._PT, u)
         scratch = (self._K, self._Z, self._S, self._SE, self._EST, self._BAD, self._Yc,
                    self._Uc, self._PTc, self._MON1c, self._BADc, self._R)
         if self.backend == "numba":
-            self._mod.run_bank(N, k0, n, self.dt_s, *args, per_step, self._A, self._B, self._E,
-                               self._NS, stride, out_y, out_u, self.refine_factor,
-                               self.refine_tol, *scratch)
-            return
+            _, n_fail = self._mod.run_bank(N, k0, n, self.dt_s, *args, per_step, self._A,
+                                           self._B, self._E, self._NS, stride, out_y, out_u,
+                                           self.refine_factor, self.refine_tol, *scratch)
+            return n_fail
         # plain Python: rows as lists (numpy scalars are slow), copied back afterwards
         la = [x.tolist() for x in args]
         ls = [x.tolist() for x in scratch]
         lo_y, lo_u = out_y.tolist(), out_u.tolist()
-        self._mod.run_bank(N, k0, n, self.dt_s, *la, per_step, self._A.tolist(),
-                           self._B.tolist(), self._E.tolist(), self._NS, stride, lo_y, lo_u,
-                           self.refine_factor, self.refine_tol, *ls)
+        _, n_fail = self._mod.run_bank(N, k0, n, self.dt_s, *la, per_step, self._A.tolist(),
+                                       self._B.tolist(), self._E.tolist(), self._NS, stride,
+                                       lo_y, lo_u, self.refine_factor, self.refine_tol, *ls)
         for dst, src in zip(args[:8], la[:8]):
             dst[...] = src
         out_y[...] = lo_y
         out_u[...] = lo_u
+        return n_fail
 
-    def _run_scalar(self, k0, n, u, per_step, stride, m, out_y, out_u, nd) -> None:
+    def _run_scalar(self, k0, n, u, per_step, stride, m, out_y, out_u, nd) -> int:
         """The scalar kernel, actuator by actuator; samples after a failure repeat its state."""
         N, NS = self.n_actuators, self._NS
         py = self.backend == "python"
-        W_HELD = _scalar_compiled.W_HELD
-        first = ((k0 // stride) + 1) * stride if m else 0
+        if self._scalar_scratch is None:
+            self._scalar_scratch = (np.ascontiguousarray(self._PT.T), np.empty(11), np.empty(2),
+                                    np.zeros(NS * 5), np.zeros(15), np.zeros(1), np.zeros(0))
+        PA, state, mon, Ks, Ys, dummy, no_err = self._scalar_scratch
         oy = np.zeros(max(m, 1) * 5)
         ou = np.zeros(max(m, 1))
+        first = ((k0 // stride) + 1) * stride if m else 0
+        A, B, C, E = self._A, self._B, self._C, self._E
+        n_fail = 0
         for a in range(N):
             n_out = 0
             if self._ST[a] == _compiled.OK:
-                state = np.concatenate([self._Y[:, a], self._F[:, a], [self._UF[a]]])
-                mon = np.array([self._MON0[a], self._MON1[a]])
+                state[:5] = self._Y[:, a]
+                state[5:10] = self._F[:, a]
+                state[10] = self._UF[a]
+                mon[0] = self._MON0[a]
+                mon[1] = self._MON1[a]
                 ucol = np.ascontiguousarray(u[:, a]) if per_step else np.full(n, u[0, a])
-                P = self._PT[:, a].copy()
-                A, B, C, E = self._A, self._B, self._C, self._E
                 if py:
                     sl, ml, yl, ul = state.tolist(), mon.tolist(), oy.tolist(), ou.tolist()
                     done, status, n_out = self._smod.run(
-                        sl, k0, n, self.dt_s, P.tolist(), A.tolist(), B.tolist(), C.tolist(),
-                        E.tolist(), NS, W_HELD, [0.0], [0.0], [0.0], 1, ucol.tolist(), stride,
-                        yl, ul, ml, [], self.refine_factor, self.refine_tol, [0.0] * (NS * 5),
-                        [0.0] * 15)
+                        sl, k0, n, self.dt_s, PA[a].tolist(), A.tolist(), B.tolist(),
+                        C.tolist(), E.tolist(), NS, _scalar_compiled.W_HELD, [0.0], [0.0], [0.0],
+                        1, ucol.tolist(), stride, yl, ul, ml, [], self.refine_factor,
+                        self.refine_tol, [0.0] * (NS * 5), [0.0] * 15)
                     state[:], mon[:], oy[:], ou[:] = sl, ml, yl, ul
                 else:
-                    dummy = np.zeros(1)
                     done, status, n_out = self._smod.run(
-                        state, k0, n, self.dt_s, P, A, B, C, E, NS, W_HELD, dummy, dummy,
-                        dummy, 1, ucol, stride, oy, ou, mon, np.zeros(0),
-                        self.refine_factor, self.refine_tol, np.zeros(NS * 5), np.zeros(15))
+                        state, k0, n, self.dt_s, PA[a], A, B, C, E, NS, _scalar_compiled.W_HELD,
+                        dummy, dummy, dummy, 1, ucol, stride, oy, ou, mon, no_err,
+                        self.refine_factor, self.refine_tol, Ks, Ys)
                 self._Y[:, a] = state[:5]
                 self._F[:, a] = state[5:10]
                 self._UF[a] = state[10]
-                self._MON0[a], self._MON1[a] = mon
+                self._MON0[a] = mon[0]
+                self._MON1[a] = mon[1]
                 nd[a] = done
                 if status != _compiled.OK:
                     self._ST[a] = status
                     self._FK[a] = k0 + done
-                out_y[: n_out * 5, a] = oy[: n_out * 5]
-                out_u[:n_out, a] = ou[:n_out]
+                    n_fail += 1
+                if n_out:
+                    out_y[: n_out * 5, a] = oy[: n_out * 5]
+                    out_u[:n_out, a] = ou[:n_out]
             for j in range(n_out, m):  # frozen: the last valid state, the commanded voltage
                 out_y[j * 5: j * 5 + 5, a] = self._Y[:, a]
                 i = first + j * stride - 1 - k0
                 out_u[j, a] = u[i, a] if per_step else u[0, a]
-
+        return n_fail

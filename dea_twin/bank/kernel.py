@@ -684,10 +684,12 @@ def run_bank(N, k0, n, dt, Y, F, UF, ST, FK, ND, MON0, MON1, PT, U, per_step, A,
 
     Returns
     -------
-    n_samples : int
+    n_samples, n_failed : int
+        Samples recorded; lanes that failed in this call.
     """
     last = NS - 1
     n_out = 0
+    n_failed = 0
     for i in range(n):
         k = k0 + i
         ur = U[i] if per_step else U[0]
@@ -704,6 +706,7 @@ def run_bank(N, k0, n, dt, Y, F, UF, ST, FK, ND, MON0, MON1, PT, U, per_step, A,
                 if not (dmin > 0.0):
                     ST[a] = GENT_LOCK
                     FK[a] = k
+                    n_failed += 1
                 else:
                     F[0][a] = f0
                     F[1][a] = f1
@@ -735,6 +738,7 @@ def run_bank(N, k0, n, dt, Y, F, UF, ST, FK, ND, MON0, MON1, PT, U, per_step, A,
             elif b != OK:
                 ST[a] = b
                 FK[a] = k
+                n_failed += 1
             else:
                 for c in range(5):
                     Y[c][a] = S[c][a]
@@ -767,6 +771,7 @@ def run_bank(N, k0, n, dt, Y, F, UF, ST, FK, ND, MON0, MON1, PT, U, per_step, A,
                 if b != OK:
                     ST[a] = b
                     FK[a] = k
+                    n_failed += 1
                 else:
                     for c in range(5):
                         Y[c][a] = S[c][j]
@@ -784,4 +789,4 @@ def run_bank(N, k0, n, dt, Y, F, UF, ST, FK, ND, MON0, MON1, PT, U, per_step, A,
             for a in range(N):
                 dst[a] = ur[a]
             n_out += 1
-    return n_out
+    return n_out, n_failed
