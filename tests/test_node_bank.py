@@ -194,3 +194,32 @@ def test_a_fault_freezes_one_actuator_and_its_reset_revives_it(bank):
     assert r.success and "actuator `mid`" in r.message
     c.next_diag(lambda d: d.get("mid", (2,))[0] != 2, "mid without fault after its reset")
     assert bank["proc"].poll() is None
+
+
+def test_bank_demo_and_drive_arguments(tmp_path):
+    import json
+    import os
+    import subprocess
+    import sys
+    env = dict(os.environ, ROS_DOMAIN_ID=str(150 + os.getpid() % 50),
+               ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
+    out = tmp_path / "bank"
+    r = subprocess.run([sys.executable, "-m", "dea_twin", "demo", "--actuators", "3", "--duration",
+                        "2.2", "--waveform", "sine:offset=2000,amplitude=2000,freq=1", "--out",
+                        str(out)], env=env, capture_output=True, text=True, timeout=180)
+    assert r.returncode == 0, r.stderr[-3000:]
+    s = json.loads((out / "summary.json").read_text())
+    assert s["actuators"] == ["a0", "a1", "a2"] and s["phase_step_deg"] == 120.0
+    assert all(s["analysis"][n]["periods"] >= 1 for n in s["actuators"])
+    header = (out / "states.csv").read_text().splitlines()[0].split(",")
+    assert header[3:] == [f"a{i}/{c}" for i in range(3) for c in ("U_V", "lambda")]
+    # a travelling wave needs a periodic waveform; one waveform per actuator must match N
+    for args, text in ((["demo", "--actuators", "2", "--waveform", "step:level=1000"],
+                        "needs a periodic waveform"),
+                       (["drive", "--actuators", "a,b,c", "--waveform", "constant:value=1",
+                         "--waveform", "constant:value=2"], "one per actuator, got 2"),
+                       (["drive", "--waveform", "constant:value=1", "--phase-step", "10"],
+                        "needs `--actuators")):
+        r = subprocess.run([sys.executable, "-m", "dea_twin", *args], env=env,
+                           capture_output=True, text=True, timeout=60)
+        assert r.returncode == 2 and text in r.stderr and "Traceback" not in r.stderr, r.stderr

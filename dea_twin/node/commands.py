@@ -10,7 +10,8 @@ import sys
 __all__ = ["add_commands"]
 
 
-from ..cli_support import fail as _fail, positive_float, ros_args_option, ros_argv  # noqa: E402
+from ..cli_support import (fail as _fail, finite_float, positive_float, positive_int,  # noqa: E402
+                           ros_args_option, ros_argv)
 
 
 def _cmd_node(args) -> int:
@@ -24,22 +25,34 @@ def _cmd_node(args) -> int:
 def _cmd_drive(args) -> int:
     prog = "dea-twin drive"
     from ..signals import parse_waveform
+    specs = args.waveform
+    names = [n.strip() for n in args.actuators.split(",")] if args.actuators else []
     try:
-        wave = parse_waveform(args.waveform)
+        if not names and len(specs) > 1:
+            raise ValueError("several `--waveform`s need `--actuators NAME,NAME,...`")
+        if not names and args.phase_step:
+            raise ValueError("`--phase-step` needs `--actuators NAME,NAME,...`")
+        if any(not n for n in names):
+            raise ValueError(f"`--actuators` {args.actuators!r} has an empty name")
+        waves = [parse_waveform(sp) for sp in specs]
+        from .driver import bank_waveforms
+        bank = bank_waveforms(waves, len(names), args.phase_step) if names else None
     except ValueError as exc:
         return _fail(prog, str(exc))
+    wave = waves[0]
     from .driver import WaveformDriver
     from .session import start_ros
     stop, finish = start_ros(["dea-twin-drive", *ros_argv(args)])
     node = None
     try:
-        node = WaveformDriver(wave, rate_hz=args.rate, reliability=args.reliability)
+        node = WaveformDriver(wave, rate_hz=args.rate, reliability=args.reliability, bank=bank)
         print(f"{prog}: waiting for a subscriber on {node.pub.topic_name}", file=sys.stderr, flush=True)
-        node.on_matched = lambda: print(f"{prog}: subscriber matched, sending {wave.spec} at "
+        what = (f"{len(names)} waveforms ({', '.join(names)})" if names else wave.spec)
+        node.on_matched = lambda: print(f"{prog}: subscriber matched, sending {what} at "
                                         f"{args.rate:g} Hz", file=sys.stderr, flush=True)
         res = node.run(args.duration, stop)
         if res.matched:
-            print(f"{prog}: sent {res.samples} samples of {wave.spec} at {args.rate:g} Hz over "
+            print(f"{prog}: sent {res.samples} samples of {what} at {args.rate:g} Hz over "
                   f"{res.duration_s:.3f} s (latest sample {1e3 * res.late_max_s:.2f} ms late)",
                   file=sys.stderr)
         return 0
@@ -53,6 +66,11 @@ def _cmd_demo(args) -> int:
     prog = "dea-twin demo"
     from .demo import run_demo
     try:
+        if args.actuators:
+            from .bank_demo import run_bank_demo
+            return run_bank_demo(n_actuators=args.actuators, duration_s=args.duration,
+                                 waveform_spec=args.waveform, out_dir=args.out, preset=args.preset,
+                                 params_file=args.params_file, drive_rate_hz=args.rate)
         return run_demo(duration_s=args.duration, waveform_spec=args.waveform, out_dir=args.out,
                         preset=args.preset, params_file=args.params_file, drive_rate_hz=args.rate)
     except ValueError as exc:
@@ -76,8 +94,15 @@ def add_commands(sub) -> None:
     d = sub.add_parser("drive", help="publish a voltage waveform on voltage_cmd",
                        description="Publish U(t) of a waveform spec on voltage_cmd as its own node. "
                                    "t = 0 is the first sample, sent once a subscriber is matched.")
-    d.add_argument("--waveform", required=True, metavar="SPEC",
-                   help=f"KIND:key=value,... as for simulate (e.g. {DEFAULT_WAVEFORM})")
+    d.add_argument("--waveform", required=True, metavar="SPEC", action="append",
+                   help=f"KIND:key=value,... as for simulate (e.g. {DEFAULT_WAVEFORM}); with "
+                        "--actuators one for all or one per actuator (repeat the option)")
+    d.add_argument("--actuators", default=None, metavar="A,B,...",
+                   help="drive a bank: publish the voltages of these actuators, in the bank's "
+                        "order, together on `commands` (std_msgs/Float64MultiArray)")
+    d.add_argument("--phase-step", type=finite_float, default=0.0, metavar="DEG",
+                   help="with one periodic waveform for all actuators: actuator i runs it "
+                        "i·DEG of a period later (a travelling wave across the bank)")
     d.add_argument("--rate", type=positive_float, default=500.0, metavar="HZ",
                    help="samples per second (default 500)")
     d.add_argument("--duration", type=positive_float, default=None, metavar="S",
@@ -102,4 +127,7 @@ def add_commands(sub) -> None:
                    help="TOML/YAML parameter file")
     m.add_argument("--rate", type=positive_float, default=500.0, metavar="HZ",
                    help="driver rate (default 500)")
+    m.add_argument("--actuators", type=positive_int, default=0, metavar="N",
+                   help="run a bank of N actuators (a0..aN-1) with the waveform travelling "
+                        "across them on `commands` (actuator i 360/N·i degrees later)")
     m.set_defaults(func=_cmd_demo)

@@ -13,9 +13,9 @@ from dataclasses import dataclass
 
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
-from std_msgs.msg import Float64
+from std_msgs.msg import Float64, Float64MultiArray
 
-__all__ = ["WaveformDriver", "DriveResult"]
+__all__ = ["WaveformDriver", "DriveResult", "bank_waveforms"]
 
 
 @dataclass
@@ -30,18 +30,49 @@ class DriveResult:
     matched: bool
 
 
+def bank_waveforms(waveforms, n: int, phase_step_deg: float = 0.0) -> list:
+    """One waveform per actuator of a bank: as given (one each), or one for all.
+
+    With one waveform and `phase_step_deg`, actuator i runs it delayed by i·phase_step
+    of its period (a travelling wave across the bank); that needs a periodic waveform.
+    Returns callables t_s -> volts.
+    """
+    waveforms = list(waveforms)
+    if len(waveforms) == n:
+        if phase_step_deg:
+            raise ValueError("`--phase-step` applies to one waveform for all actuators")
+        return waveforms
+    if len(waveforms) != 1:
+        raise ValueError(f"give one `--waveform` for all {n} actuators or one per actuator, "
+                         f"got {len(waveforms)}")
+    w = waveforms[0]
+    if not phase_step_deg:
+        return [w] * n
+    period = w.period_s
+    if not period:
+        raise ValueError(f"`--phase-step` needs a periodic waveform; {w.spec} has no period")
+    return [(lambda t, d=i * phase_step_deg / 360.0 * period: w(t - d)) for i in range(n)]
+
+
 class WaveformDriver(Node):
-    """A node that publishes ``waveform(t)`` on ``voltage_cmd`` at `rate_hz`."""
+    """A node that publishes ``waveform(t)`` on ``voltage_cmd`` at `rate_hz`.
+
+    With `bank` (a list of waveforms, one per actuator in the bank's order) it
+    publishes them together on ``commands`` (``std_msgs/msg/Float64MultiArray``).
+    """
 
     def __init__(self, waveform, *, rate_hz: float = 500.0, node_name: str = "dea_drive",
-                 reliability: str = "reliable", **kwargs) -> None:
+                 reliability: str = "reliable", bank=None, **kwargs) -> None:
         super().__init__(node_name, **kwargs)
         if not (rate_hz > 0):
             raise ValueError(f"`rate_hz` must be positive, got {rate_hz!r}")
         self.waveform = waveform
+        self.bank = list(bank) if bank else None
         self.rate_hz = float(rate_hz)
         rel = ReliabilityPolicy.RELIABLE if reliability == "reliable" else ReliabilityPolicy.BEST_EFFORT
-        self.pub = self.create_publisher(Float64, "voltage_cmd", QoSProfile(depth=10, reliability=rel))
+        qos = QoSProfile(depth=10, reliability=rel)
+        self.pub = (self.create_publisher(Float64MultiArray, "commands", qos) if self.bank
+                    else self.create_publisher(Float64, "voltage_cmd", qos))
         #: Called once a subscriber is matched, right before the first sample.
         self.on_matched = None
 
@@ -69,7 +100,7 @@ class WaveformDriver(Node):
         start_wall = time.time_ns()
         i = 0
         late_max = 0
-        msg = Float64()
+        msg = Float64MultiArray() if self.bank else Float64()
         while not stop.is_set() and (n_total is None or i < n_total):
             due = start + i * period_ns
             now = time.monotonic_ns()
@@ -79,7 +110,11 @@ class WaveformDriver(Node):
                     break
             else:
                 late_max = max(late_max, now - due)
-            msg.data = float(self.waveform(i / self.rate_hz))
+            t = i / self.rate_hz
+            if self.bank:
+                msg.data = [float(w(t)) for w in self.bank]
+            else:
+                msg.data = float(self.waveform(t))
             self.pub.publish(msg)
             i += 1
         return DriveResult(i, start, start_wall, (i - 1) / self.rate_hz if i else 0.0,

@@ -1,0 +1,187 @@
+"""``dea-twin demo --actuators N``: a bank of N actuators driven by a travelling wave.
+
+The twin runs ``actuators = [a0, …, a(N−1)]`` in one node; the driver publishes one
+periodic waveform on ``commands`` with actuator i delayed by i/N of a period (a
+wave travelling across the bank); a collecting client receives ``state`` and
+``~/applied_input`` over ROS. The output folder gets ``states.csv`` (one row per
+state: stamp, step, t, then U and λ of every actuator), ``applied_inputs.csv``
+(step, actuator, voltage, cause) and ``summary.json`` (per actuator: amplitude and
+phase lag of λ over whole periods; the real-time figures).
+"""
+from __future__ import annotations
+
+import csv
+import json
+import resource
+import signal
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .demo import _clean, default_out_dir, phase_and_amplitude
+
+__all__ = ["run_bank_demo"]
+
+
+class _BankCollector:
+    def __init__(self, node, ns: str, n: int) -> None:
+        from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+        from sensor_msgs.msg import JointState
+        from std_msgs.msg import Float64MultiArray
+        self.n = n
+        self.stamps: list[int] = []
+        self.lam: list[list[float]] = []
+        self.applied: list[tuple[int, int, float, int]] = []
+        node.create_subscription(JointState, f"{ns}/state", self._on_state,
+                                 QoSProfile(depth=200, reliability=ReliabilityPolicy.BEST_EFFORT))
+        node.create_subscription(Float64MultiArray, f"{ns}/dea_twin/applied_input", self._on_applied,
+                                 QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE,
+                                            durability=DurabilityPolicy.TRANSIENT_LOCAL))
+
+    def _on_state(self, m) -> None:
+        st = m.header.stamp
+        self.stamps.append(st.sec * 1_000_000_000 + st.nanosec)
+        self.lam.append(list(m.position[0::4]))
+
+    def _on_applied(self, m) -> None:
+        d = list(m.data)
+        for i in range(0, len(d) - 3, 4):
+            self.applied.append((int(d[i]), int(d[i + 1]), d[i + 2], int(d[i + 3])))
+
+
+def run_bank_demo(*, n_actuators: int, duration_s: float = 60.0, waveform_spec: str | None = None,
+                  out_dir: Path | None = None, preset: str | None = None,
+                  params_file: str | None = None, drive_rate_hz: float = 500.0,
+                  namespace: str = "/dea_bank", print_fn=print) -> int:
+    """Run the bank demo; returns 0, or 130 when interrupted (files are still written)."""
+    import rclpy
+    import rclpy.signals
+    from rclpy.node import Node
+    from rclpy.parameter import Parameter
+
+    from ..config import resolve_bank
+    from ..runtime.layout import CAUSE_NAMES
+    from ..signals import DEFAULT_WAVEFORM, parse_waveform
+    from .driver import WaveformDriver, bank_waveforms
+    from .twin_node import DeaTwinNode, _make_executor
+
+    if not (isinstance(n_actuators, int) and 1 <= n_actuators <= 10_000):
+        raise ValueError(f"`--actuators` must be a whole number in 1..10000, got {n_actuators!r}")
+    names = [f"a{i}" for i in range(n_actuators)]
+    spec = waveform_spec or DEFAULT_WAVEFORM
+    wave = parse_waveform(spec)
+    waves = bank_waveforms([wave], n_actuators, 360.0 / n_actuators)   # needs a periodic wave
+    resolve_bank(preset, params_file, names)   # a bad preset or file: refused before any folder
+    out = default_out_dir() if out_dir is None else Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    overrides = [Parameter("actuators", value=names),
+                 Parameter("voltage_limit", value=max(5000.0, float(wave.max_abs_V)))]
+    if preset:
+        overrides.append(Parameter("preset", value=preset))
+    if params_file:
+        overrides.append(Parameter("params_file", value=str(params_file)))
+    stop = threading.Event()
+    old = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
+    rclpy.init(signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
+    cpu0 = resource.getrusage(resource.RUSAGE_SELF)
+    wall0 = time.monotonic()
+    twin = driver = client = executor = spin = None
+    try:
+        twin = DeaTwinNode(namespace=namespace, parameter_overrides=overrides)
+        twin.trigger_configure()
+        if twin.engine is None:
+            raise ValueError(f"the twin could not be configured: {twin.config_error}")
+        client = Node("dea_bank_demo_client", namespace=namespace)
+        col = _BankCollector(client, namespace, n_actuators)
+        driver = WaveformDriver(wave, rate_hz=drive_rate_hz, namespace=namespace, bank=waves)
+        executor = _make_executor()
+        for n in (twin, client):
+            executor.add_node(n)
+
+        def _spin():
+            while not stop.is_set() and rclpy.ok():
+                executor.spin_once(timeout_sec=0.05)
+        spin = threading.Thread(target=_spin, name="dea_bank_demo-spin")
+        spin.start()
+        twin.trigger_activate()
+        dt_ns = twin.engine.dt_ns
+        print_fn(f"dea-twin demo: a bank of {n_actuators} actuators, {spec} travelling across "
+                 f"them (actuator i {360.0 / n_actuators:g}·i degrees later) on `commands` for "
+                 f"{duration_s:g} s (dt = {dt_ns * 1e-9:g} s), writing to {out}", flush=True)
+        res = driver.run(duration_s, stop, match_timeout_s=10.0)
+        interrupted = stop.is_set()
+        if not res.matched and not interrupted:
+            raise RuntimeError("the twin's commands subscription was not matched within 10 s")
+        stop.wait(0.3)   # the last states in flight
+        st = twin.engine.stats(new_period=False)
+        epoch_ns = twin.engine.epoch_ns
+    finally:
+        stop.set()
+        if twin is not None:
+            twin.shutdown()
+        if executor is not None:
+            executor.shutdown(timeout_sec=1.0)
+        if spin is not None:
+            spin.join(2.0)
+        for n in (driver, client, twin):
+            if n is not None:
+                n.destroy_node()
+        rclpy.try_shutdown()
+        for s, h in old.items():
+            signal.signal(s, h)
+    wall = time.monotonic() - wall0
+    cpu1 = resource.getrusage(resource.RUSAGE_SELF)
+    cpu_pct = 100.0 * ((cpu1.ru_utime - cpu0.ru_utime) + (cpu1.ru_stime - cpu0.ru_stime)) / wall
+
+    stamps = np.array(col.stamps, dtype=np.int64)
+    steps = (stamps - epoch_ns) // dt_ns
+    lam = np.array(col.lam, dtype=np.float64).reshape(-1, n_actuators)
+    applied = sorted(set(col.applied))
+    u_at = np.zeros((steps.size, n_actuators))
+    for i in range(n_actuators):
+        rows = [(k, v) for k, a, v, _ in applied if a == i]
+        if rows and steps.size:
+            ks = np.array([r[0] for r in rows])
+            idx = np.searchsorted(ks, steps, side="right") - 1
+            u_at[:, i] = np.where(idx >= 0, np.array([r[1] for r in rows])[np.clip(idx, 0, None)], 0.0)
+    with open(out / "states.csv", "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["stamp_ns", "step", "t_s", *(f"{n}/{c}" for n in names for c in ("U_V", "lambda"))])
+        for j in range(steps.size):
+            w.writerow([int(stamps[j]), int(steps[j]), repr(float(steps[j] * dt_ns * 1e-9)),
+                        *(repr(float(x)) for i in range(n_actuators) for x in (u_at[j, i], lam[j, i]))])
+    with open(out / "applied_inputs.csv", "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["step", "actuator", "t_s", "voltage_V", "cause"])
+        for k, a, v, c in applied:
+            w.writerow([k, names[a], repr(k * dt_ns * 1e-9), repr(v), CAUSE_NAMES.get(c, str(c))])
+    freq = wave.values.get("freq")
+    first = min((k for k, _, _, c in applied if c == 1), default=None)
+    per = {}
+    if freq and first is not None and steps.size > 8:
+        end = first + int(round(res.duration_s / (dt_ns * 1e-9)))
+        for i, n in enumerate(names):
+            per[n] = phase_and_amplitude(steps, u_at[:, i], lam[:, i], dt_ns * 1e-9, float(freq),
+                                         first, end)
+    rt = {"sim_over_wall": st.sim_over_wall_run, "lag_p50_ms": st.lag_p50_run_ms,
+          "lag_p99_ms": st.lag_p99_run_ms, "lag_max_ms": st.lag_max_run_ms,
+          "step_overruns": st.step_overruns, "states_received": int(steps.size),
+          "cpu_percent_process": cpu_pct, "wall_s": wall}
+    summary = {"actuators": names, "waveform": spec, "duration_s": duration_s,
+               "phase_step_deg": 360.0 / n_actuators, "dt_s": dt_ns * 1e-9,
+               "epoch_ns": int(epoch_ns), "namespace": namespace, "analysis": per,
+               "real_time": rt, "faults": {n: a.fault for n, a in zip(names, st.actuators) if a.fault}}
+    with open(out / "summary.json", "w") as fh:
+        json.dump(_clean(summary), fh, indent=2)
+    print_fn(f"received {steps.size} states of {n_actuators} actuators, {len(applied)} input changes")
+    for n, a in per.items():
+        if a.get("periods"):
+            print_fn(f"  {n}: lambda p-p {a['lambda_pp']:.5f}, phase lag behind its U "
+                     f"{a['phase_lag_deg']:.2f} deg over {a['periods']} period(s)")
+    print_fn(f"real time: sim/wall {rt['sim_over_wall']:.5f}, lag p50 {rt['lag_p50_ms']:.3f} ms, "
+             f"p99 {rt['lag_p99_ms']:.3f} ms, CPU {cpu_pct:.0f} % (whole demo process)")
+    print_fn("recording: not made for a bank yet (record its topics with `dea-twin record`)")
+    print_fn(f"output: {out}")
+    return 130 if interrupted else 0
