@@ -117,6 +117,13 @@ class BankIntegrator:
     Publishing states at given steps: pass ``stride`` to :meth:`advance_held`
     (samples at every global step index multiple of `stride`, as FixedStepDP5
     does), or split the batches at the publish boundaries and read :attr:`y`.
+
+    Two routes give the same bits (:attr:`route`): ``"soa"``, the kernel vectorised
+    over the actuators (:mod:`dea_twin.bank.kernel`), and ``"scalar"``, the scalar
+    kernel of FixedStepDP5 run actuator by actuator (the default for N = 1). One
+    difference, outside any trajectory: where a stage meets an exactly zero
+    divisor (a zero or underflowing stretch), the scalar kernel raises
+    ZeroDivisionError and the vectorised one reports a failure for that actuator.
     """
 
     def __init__(self, params_list: Sequence[Params], dt_s: float, *, y0=None, k0: int = 0,
