@@ -215,6 +215,20 @@ def test_python_backend_is_bit_identical(vhb):
         assert same(py[0].get_full_state(a)[:11], ig.get_full_state()[:11]), a
 
 
+@pytest.mark.parametrize("route", ["soa", "scalar"])
+def test_pure_python_bank_is_the_pure_python_single_twins(vhb, route):
+    """The no-numba fallback on its own: bank and single twins both in plain Python."""
+    N, n = 3, 150
+    params = bank_params(vhb, N, seed=29)
+    u = schedule(n, N, seed=29, mean_hold=20)
+    lock_lane(u, 2, 60)
+    bank = BankIntegrator(params, DT, backend="python")
+    bank.route = route
+    res = bank.advance_held(u, stride=4)
+    assert_matches(bank, res, reference(params, u, stride=4, backend="python"), n)
+    assert res.failures[2].code == kernel.GENT_LOCK
+
+
 # --- per-actuator state handling ------------------------------------------------------
 @needs_numba
 def test_held_vector_equals_repeated_rows_and_fsal_is_per_actuator(vhb):
