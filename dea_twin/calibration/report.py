@@ -13,20 +13,26 @@ from . import tensile as T
 from .data import ACTUATOR, TENSILE, Dataset
 
 __all__ = ["report_dict", "format_summary", "write_fitted_toml", "write_plots", "file_rows",
-           "format_value"]
+           "format_value", "plot_overview"]
 
 
 def format_value(x: float, se: float) -> str:
-    """`x` with as many significant digits as its standard error `se` supports."""
+    """`x` with as many significant digits as its standard error `se` supports (one or two
+    beyond the first digit of `se`), or 2 when `se` is not finite."""
     if not math.isfinite(x):
         return str(x)
     if x == 0:
         return "0"
     if not (math.isfinite(se) and se > 0):
         return f"{x:.2g}"
-    digits = int(math.floor(math.log10(abs(x) / se))) + 2
-    digits = min(max(digits, 2), 8)
-    return f"{x:.{digits}g}"
+    digits = min(max(int(math.floor(math.log10(abs(x) / se))) + 2, 2), 8)
+    exp = int(math.floor(math.log10(abs(x))))
+    if -3 <= exp < 7:
+        dec = digits - 1 - exp
+        if dec >= 0:
+            return f"{x:.{dec}f}"
+        return f"{round(x, dec):.0f}"
+    return f"{x:.{digits - 1}e}"
 
 
 def _rms(a: np.ndarray) -> float:
@@ -112,7 +118,7 @@ def format_summary(rep: dict) -> str:
     fit_files = [f for f in files if f["role"] == "fit"]
     kinds = sorted({f["kind"] for f in fit_files})
     lines.append(f"fit: {len(fit_files)} file(s) ({', '.join(kinds)}; {rep['n_points']} points), "
-                 f"{rep['n_free']} free parameters, {len(rep['starts'])} run(s), "
+                 f"{rep['n_free']} free parameters, {len(rep['starts'])} least-squares run(s), "
                  f"{rep['wall_s']:.1f} s; residual scale {rep['residual_scale']:.3g} "
                  "(1 = fits to the noise)")
     boot = rep.get("bootstrap") or {}
@@ -209,7 +215,8 @@ def _grid(n: int):
 
 def write_plots(out_dir: str, result, validation: Sequence[Dataset] = (),
                 val_preds: Sequence = (), *, title: str = "") -> list[str]:
-    """``fit_files.png`` (measured vs model per file), ``residuals.png``, ``correlations.png``."""
+    """``fit_files.png`` (measured vs model per file), ``residuals.png``, ``correlations.png``,
+    and ``overview.png`` when there are tensile files (:func:`plot_overview`)."""
     plt = _plt()
     prob = result.problem
     items = ([(d, m, "fit") for d, m in zip(prob.datasets, result.predictions)]
@@ -282,4 +289,52 @@ def write_plots(out_dir: str, result, validation: Sequence[Dataset] = (),
     fig.savefig(p, dpi=110)
     plt.close(fig)
     paths.append(p)
+    if any(d.kind == TENSILE for d, _, _ in items):
+        paths.append(plot_overview(os.path.join(out_dir, "overview.png"), result, validation,
+                                   val_preds, title=title))
     return paths
+
+
+def plot_overview(path: str, result, validation: Sequence[Dataset] = (),
+                  val_preds: Sequence = (), *, title: str = "") -> str:
+    """One figure of every tensile file: stress–stretch loops (left), stress over time (right).
+
+    Measured points grey, fitted files blue, held-out files orange.
+    """
+    plt = _plt()
+    prob = result.problem
+    items = ([(d, m, "fit") for d, m in zip(prob.datasets, result.predictions)
+              if d.kind == TENSILE]
+             + [(d, m, "validation") for d, m in zip(validation, val_preds) if d.kind == TENSILE])
+    fig, (a1, a2) = plt.subplots(1, 2, figsize=(11, 4.2))
+    blues = plt.cm.Blues(np.linspace(0.5, 0.95, max(1, sum(r == "fit" for _, _, r in items))))
+    ib = 0
+    for d, m, role in items:
+        if role == "fit":
+            color = blues[ib]
+            ib += 1
+        else:
+            color = "tab:orange"
+        rms = _rms(((m - d.measured) / d.unit_scale)[d.used])
+        label = f"{d.name} ({role}, RMS {rms:.2g} {d.unit})"
+        a1.plot(d.drive, d.measured / d.unit_scale, ".", ms=1.8, color="0.6")
+        a1.plot(d.drive, m / d.unit_scale, "-", lw=1.3, color=color)
+        a2.plot(d.t_s, d.measured / d.unit_scale, ".", ms=1.8, color="0.6")
+        a2.plot(d.t_s, m / d.unit_scale, "-", lw=1.3, color=color, label=label)
+    unit = items[0][0].unit if items else "kPa"
+    a1.set_xlabel("stretch λ")
+    a1.set_ylabel(f"nominal stress ({unit})")
+    a2.legend(fontsize=7, loc="upper right")
+    a2.set_xlabel("t (s)")
+    a2.set_ylabel(f"nominal stress ({unit})")
+    a2.set_xscale("symlog", linthresh=10.0)
+    for a in (a1, a2):
+        a.grid(alpha=0.3)
+    a1.set_title("measured (grey) and model: loading–unloading loops", fontsize=9)
+    a2.set_title("the same files over time", fontsize=9)
+    if title:
+        fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

@@ -1,0 +1,140 @@
+"""Benchmark: `dea-twin fit` on 8 tensile files of ~400 samples with 9 free parameters.
+
+Fit side: :func:`dea_twin.calibration.fit.fit` with the compiled uniaxial forward
+model (fixed-step Dormand–Prince in numba, sub-steps from the local stiffness),
+from ``--starts`` starts, on synthetic data of a known material plus noise.
+
+Baseline: the same least-squares problem with a plain scipy forward model: one
+``solve_ivp`` call per file (LSODA, rtol 1e-8, atol 1e-10, λ(t) interpolated
+linearly, outputs at the samples). Per forward evaluation (all 8 files) both are
+timed in the same process, round-robin; the baseline's fit time is the numba
+fit's evaluation count times its per-evaluation time (``extrapolated``), or a
+real fit with ``--scipy-fit`` (one start; slow).
+
+    .venv/bin/python bench/bench_fit.py [--starts 4] [--repeats 3] [--scipy-fit]
+"""
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import time
+
+import numpy as np
+
+from dea_twin.calibration import fit as F
+from dea_twin.calibration import tensile as T
+from dea_twin.calibration.data import Dataset
+from dea_twin.config import load_preset
+
+SPECS = [
+    "cycle:max=2,rate=0.01,dt=0.5", "cycle:max=3,rate=0.01,dt=1", "cycle:max=3,rate=0.03,dt=0.33",
+    "cycle:max=3,rate=0.05,dt=0.2", "cycle:max=4,rate=0.05,dt=0.3", "cycle:max=2.5,rate=0.02,dt=0.4",
+    "relax:to=2,rate=0.5,hold=200,dt=0.5", "relax:to=3,rate=0.5,hold=200,dt=0.5",
+]
+NOISE_PA = 200.0
+
+
+def make_data(truth, seed=0):
+    rng = np.random.default_rng(seed)
+    sets = []
+    for spec in SPECS:
+        t, lam = T.parse_history(spec)
+        s = T.simulate_tensile(truth, t, lam).stress_Pa + rng.normal(0, NOISE_PA, t.size)
+        sets.append(Dataset(spec, "tensile", t, lam, s, "kPa", 1e3))
+    return sets
+
+
+def plain_forward(params, d, law):
+    """One solve_ivp call over the whole file: the forward model a first attempt would use."""
+    from scipy.integrate import solve_ivp
+    k = T.LAWS[law]
+    H = params.thickness_m
+    mu_b = np.array(params.mu_beta_Pa)
+    c = 4.0 * H * mu_b / np.array(params.eta_beta_Ns_m)
+    Jb = params.J_beta
+    t, lam_d = d.t_s, d.drive
+
+    def f(tt, x):
+        lt = np.interp(tt, t, lam_d)
+        r = lt / x
+        dd = 1.0 - (r ** 2 + 2.0 / r - 3.0) / Jb
+        return c * (lt ** 2 / x - x ** 2 / lt) / (x ** k * dd)
+
+    sol = solve_ivp(f, (t[0], t[-1]), np.full(3, lam_d[0]), method="LSODA", t_eval=t,
+                    rtol=1e-8, atol=1e-10)
+    if not sol.success:
+        raise ValueError(sol.message)
+    xs = sol.y.T
+    L = lam_d[:, None]
+    r = L / xs
+    d_b = 1.0 - (r ** 2 + 2.0 / r - 3.0) / Jb
+    ldot = T._rates_at_samples(t, lam_d)
+    return (T.equilibrium_stress(params, lam_d)
+            + np.sum(mu_b * (L / xs ** 2 - xs / L ** 2) / d_b, axis=1)
+            + params.eta_alpha_Ns_m / (4.0 * H) * lam_d ** k / lam_d ** 2 * ldot)
+
+
+class ScipyProblem(F.Problem):
+    """The same problem with the plain solve_ivp forward model."""
+
+    def predict(self, p, grid=None, datasets=None):
+        sets = self.datasets if datasets is None else datasets
+        return [plain_forward(p, d, self.law) for d in sets], [None] * len(sets)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--starts", type=int, default=4)
+    ap.add_argument("--repeats", type=int, default=3, help="round-robin repeats per forward model")
+    ap.add_argument("--scipy-fit", action="store_true", help="also run the solve_ivp fit (slow)")
+    args = ap.parse_args(argv)
+
+    base = load_preset("vhb4910").params
+    truth = base.replace(tau_beta_s=list(T.twin_tau_s((0.6074, 6.56, 61.25), base.lambda0)),
+                         J_alpha=60.0, J_beta=40.0, mu_alpha_Pa=12e3)
+    sets = make_data(truth)
+    n_samples = sum(d.n for d in sets)
+    free = F.make_free(F.default_free(sets), base, sets)
+    prob = F.Problem(base, sets, free)
+    sprob = ScipyProblem(base, sets, free, sigma=list(prob.sigma))
+    z = prob.z_of(truth)
+    prob.residuals(z)                     # compile / load the kernel outside the timings
+    t_nb, t_sp = [], []
+    for _ in range(args.repeats):
+        t0 = time.perf_counter()
+        prob.residuals(z)
+        t_nb.append(time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        sprob.residuals(z)
+        t_sp.append(time.perf_counter() - t0)
+    e_nb, e_sp = statistics.median(t_nb), statistics.median(t_sp)
+    r_nb, r_sp = prob.residuals(z), sprob.residuals(z)
+    print(f"{len(sets)} tensile files, {n_samples} samples, {len(free)} free parameters")
+    print(f"forward model, all files: numba {e_nb * 1e3:8.2f} ms   solve_ivp {e_sp * 1e3:8.1f} ms   "
+          f"ratio {e_sp / e_nb:6.0f}x   (max |Δresidual| {np.max(np.abs(r_nb - r_sp)):.2e} σ)")
+
+    t0 = time.perf_counter()
+    res = F.fit(prob, n_starts=args.starts)
+    wall = time.perf_counter() - t0
+    evals = res.nfev + res.njev * (len(free) + 1)
+    print(f"fit (numba, {args.starts} starts): {wall:6.1f} s, {res.nfev} function + {res.njev} "
+          f"Jacobian evaluations = {evals} forward runs, residual scale {res.residual_scale:.3f}; "
+          f"{'under' if wall < 60 else 'OVER'} the 60 s goal")
+    dev = (res.z - prob.z_of(truth)) / res.stderr_log
+    print("  |fit − truth| / σ: " + ", ".join(f"{l} {abs(d):.1f}" for l, d in zip(res.labels, dev)))
+    if args.scipy_fit:
+        t0 = time.perf_counter()
+        sres = F.fit(sprob, n_starts=1, outlier_sigma=0)
+        swall = time.perf_counter() - t0
+        print(f"fit (solve_ivp, 1 start): {swall:6.1f} s measured; ratio to the numba fit "
+              f"{swall / wall * args.starts:.0f}x per start")
+        del sres
+    else:
+        print(f"fit (solve_ivp, same evaluations): {evals * e_sp:8.0f} s extrapolated; ratio "
+              f"{evals * e_sp / wall:.0f}x")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
