@@ -12,8 +12,8 @@ Run: ``.venv/bin/python bench/bench_foxglove.py [--states N] [--repeats R] [--rt
    100 Hz): integration lag p50/p99/max and whole-process CPU time per published state,
    without any sink, with a no-op sink that wants CDR (the floor the node pays once any
    sink, e.g. the bag, wants CDR: the dispatcher queue and the serialization), and with the
-   Foxglove sink serving a subscribed client (thinning off: the heaviest case), in the same
-   repeat. CPU is this process's (the client is another process).
+   Foxglove sink serving a subscribed client at its default 30 Hz and with thinning off
+   (every state: the heaviest case), in the same repeat. CPU is this process's (the client is another process).
 
 Figures are medians over the repeats; ratios are medians of per-repeat ratios.
 """
@@ -115,8 +115,8 @@ def rt_run(rp, seconds: float, js_dir: Path | None, mode: str) -> dict:
     integ.advance_held(0.0, 1)
     integ.reset(k0=0)
     sinks, sink, client = [], None, None
-    if mode == "foxglove":
-        sink = FoxgloveSink(port=0, max_rate_hz=0.0)
+    if mode in ("foxglove", "foxglove30"):
+        sink = FoxgloveSink(port=0, max_rate_hz=0.0 if mode == "foxglove" else 30.0)
         sinks.append(sink)
     elif mode == "noop":
         sinks.append(_CdrSink())
@@ -178,7 +178,7 @@ def main() -> int:
     args = ap.parse_args()
     rp = resolve("vhb4910")
     FixedStepDP5(rp.params, 1e-4).advance_held(0.0, 10)   # numba cache load
-    hooks, rt0, rtn, rt1 = [], [], [], []
+    hooks, rt0, rtn, rt30, rt1 = [], [], [], [], []
     with tempfile.TemporaryDirectory() as d:
         js = install_js(Path(d))
         for _ in range(args.repeats):
@@ -186,6 +186,7 @@ def main() -> int:
             if args.rt_seconds > 0:
                 rt0.append(rt_run(rp, args.rt_seconds, js, "none"))
                 rtn.append(rt_run(rp, args.rt_seconds, js, "noop"))
+                rt30.append(rt_run(rp, args.rt_seconds, js, "foxglove30"))
                 rt1.append(rt_run(rp, args.rt_seconds, js, "foxglove"))
     med = lambda rows, k: statistics.median(r[k] for r in rows)  # noqa: E731
     ratio = lambda rows, a, b: statistics.median(r[a] / r[b] for r in rows)  # noqa: E731
@@ -200,15 +201,19 @@ def main() -> int:
             print(f"   {label:32s} {med(hooks, k):8.0f} ns   {ratio(hooks, k, 'noop_ns'):6.1f}x")
     if rt0:
         print(f"2) real-time loop, dt 1e-4 s, 500 Hz publishing, {args.rt_seconds:g} s per run")
-        for name, rows in (("no sink", rt0), ("no-op CDR sink", rtn), ("Foxglove + client", rt1)):
+        for name, rows in (("no sink", rt0), ("no-op CDR sink", rtn),
+                           ("Foxglove, 30 Hz", rt30), ("Foxglove, all", rt1)):
             print(f"   {name:18s} lag p50 {med(rows, 'lag_p50_ms'):6.3f} ms  p99 "
                   f"{med(rows, 'lag_p99_ms'):6.3f} ms  max {med(rows, 'lag_max_ms'):6.3f} ms  "
                   f"CPU {med(rows, 'cpu_us_per_state'):6.1f} us/state")
-        for base, label in ((rt0, "no sink"), (rtn, "no-op CDR sink")):
-            pair = lambda k: statistics.median(b[k] / a[k] for a, b in zip(base, rt1))  # noqa: E731
-            print(f"   Foxglove + client vs {label:15s}: lag p99 {pair('lag_p99_ms'):.2f}x, "
-                  f"CPU per state {pair('cpu_us_per_state'):.2f}x")
-        print(f"   states sent to the client per run: {med(rt1, 'logged'):.0f}")
+        for rows, name in ((rt30, "Foxglove, 30 Hz"), (rt1, "Foxglove, all")):
+            for base, label in ((rt0, "no sink"), (rtn, "no-op CDR sink")):
+                pair = lambda k: statistics.median(b[k] / a[k]  # noqa: E731
+                                                   for a, b in zip(base, rows))
+                print(f"   {name} vs {label:15s}: lag p99 {pair('lag_p99_ms'):.2f}x, "
+                      f"CPU per state {pair('cpu_us_per_state'):.2f}x")
+        print(f"   states sent to the client per run: {med(rt30, 'logged'):.0f} (30 Hz), "
+              f"{med(rt1, 'logged'):.0f} (all)")
     return 0
 
 

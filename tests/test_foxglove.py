@@ -166,7 +166,7 @@ LIVE_TOPICS = {"state": "/t/state", "voltage_cmd": "/t/voltage_cmd",
 
 
 def run_info(topics):
-    from dea_twin.node.sinks import RunInfo
+    from dea_twin.runtime.sinks import RunInfo
     return RunInfo(params={}, dt_ns=100_000, preset="vhb4910", version="0", epoch_ns=0,
                    start_wall_ns=0, node_name="dea_twin", namespace="/t", mode="lockstep",
                    publish_clock="clock" in topics, first_step=0, topics=dict(topics))
@@ -192,11 +192,13 @@ def client_result(p, timeout_s=30.0) -> dict:
 def test_live_sink_offers_the_bag_schemas_and_cdr(foxglove_js):
     import base64
 
+    pytest.importorskip("rclpy", reason="rclpy (ROS 2 Jazzy wheels) is not importable")
+
     from dea_twin.bag import cdr, contract as C, msgdefs
     from dea_twin.config import resolve
     from dea_twin.foxglove import FoxgloveSink
     from dea_twin.model import pack
-    from dea_twin.node.sinks import (AppliedInput, CommandRecord, PublishedMessage,
+    from dea_twin.runtime.sinks import (AppliedInput, CommandRecord, PublishedMessage,
                                      SinkDispatcher)
 
     sink = FoxgloveSink(port=0, max_rate_hz=20.0)
@@ -264,7 +266,7 @@ def test_port_in_use_is_reported_once_and_the_sink_stays_quiet():
 
     from dea_twin.bag import cdr, contract as C
     from dea_twin.foxglove import FoxgloveSink
-    from dea_twin.node.sinks import CommandRecord, PublishedMessage, SinkDispatcher
+    from dea_twin.runtime.sinks import CommandRecord, PublishedMessage, SinkDispatcher
 
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -304,6 +306,7 @@ def test_live_twin_from_an_in_process_node(foxglove_js, tmp_path):
     from rclpy.serialization import deserialize_message
 
     import base64
+
     sink = FoxgloveSink(port=0, max_rate_hz=50.0)
     with seg.inproc_twin(tmp_path, publish_clock=True, extra_sinks=[sink]) as (node, w):
         seg.transition(node, "configure", "inactive")
