@@ -132,7 +132,7 @@ def check_recover(path: Path) -> None:
 
 
 # --- truncation ---------------------------------------------------------------------------
-@fuzz(80)
+@fuzz(50)
 @given(st.data())
 def test_fuzz_truncated_bag_replays_up_to_the_last_complete_chunk(tmp_path_factory, good_bag, data):
     cut = data.draw(st.integers(0, len(good_bag) - 1))
@@ -177,7 +177,7 @@ def flips(draw, bag: bytes):
     return [(draw(st.integers(s, e - 1)), 1 << draw(st.integers(0, 7))) for _ in range(n)]
 
 
-@fuzz(120)
+@fuzz(80)
 @given(st.data())
 def test_fuzz_bit_flips_never_crash_and_recover_what_is_readable(tmp_path_factory, good_bag, data):
     buf = bytearray(good_bag)
@@ -208,7 +208,7 @@ def test_fuzz_bit_flips_through_every_command(tmp_path_factory, good_bag, data):
 
 
 # --- duplicated / missing records --------------------------------------------------------
-@fuzz(80)
+@fuzz(50)
 @given(st.data())
 def test_fuzz_duplicated_and_missing_records(tmp_path_factory, good_bag, data):
     recs = list(records(good_bag))

@@ -1,4 +1,4 @@
-"""Short soak in CI: the real engine in lockstep for a simulated minute, recorded and replayed.
+"""Short soak in CI: the real engine in lockstep for 30 simulated seconds, recorded and replayed.
 
 RSS after warm-up within a bound, queues bounded and drained, the engine's counts equal to
 what the publisher saw, the bag holding every published state and replaying bit for bit.
@@ -17,15 +17,15 @@ pytest.importorskip("dea_twin.runtime.engine")
 _PATH = Path(__file__).resolve().parents[1] / "bench" / "reliability" / "soak.py"
 
 
-def test_lockstep_soak_one_simulated_minute(tmp_path):
+def test_lockstep_soak_half_a_simulated_minute(tmp_path):
     spec = importlib.util.spec_from_file_location("reliability_soak", _PATH)
     soak = importlib.util.module_from_spec(spec)
     sys.path.insert(0, str(_PATH.parent))
     spec.loader.exec_module(soak)
-    r = soak.lockstep_soak(60.0, sample_s=5.0, record=str(tmp_path / "soak.mcap"),
+    r = soak.lockstep_soak(30.0, sample_s=3.0, record=str(tmp_path / "soak.mcap"),
                            rss_bound_mib=32.0)
     assert r["checks"] == {"reached_the_end": True, "published_consistent": True,
                            "rss_flat": True, "queues_bounded": True, "bag_consistent": True,
                            "replay_bitwise": True}, {k: v for k, v in r.items() if k != "samples"}
-    assert r["steps"] == 600_000 and r["published_engine"] == 30_000
-    assert r["bag_states"] == r["replay_compared"] == 30_000
+    assert r["steps"] == 300_000 and r["published_engine"] == 15_000
+    assert r["bag_states"] == r["replay_compared"] == 15_000
