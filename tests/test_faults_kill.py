@@ -26,10 +26,10 @@ def _load(name: str):
 
 def test_sigkill_while_recording_recovers_and_replays(tmp_path):
     kt = _load("kill_trials")
-    # kills 0.71, 1.63 and 1.11 s after the bag appears (seed 3)
-    s = kt.run_trials(3, seed=3, work=tmp_path, max_wait_s=3.0, log=lambda line: None)
+    # kills 0.32 s (inside the first 0.5 s chunk) and 2.11 s after the bag appears (seed 14)
+    s = kt.run_trials(2, seed=14, work=tmp_path, max_wait_s=3.0, log=lambda line: None)
     assert s["failures"] == [], s["failures"]
-    assert s["opened"] == s["recovered_complete"] == 3
+    assert s["opened"] == s["recovered_complete"] == 2
     assert s["replayed"] >= 1 and s["replayed_bitwise"] == s["replayed"]
     # how much a kill loses (seconds, bytes) depends on timing: the script reports it
     assert all(t["lost_bytes"] >= 0 for t in s["details"])

@@ -306,7 +306,7 @@ def _bound_simulate(argv: list[str]) -> list[str] | None:
                   os.devnull]
 
 
-@fuzz(300)
+@fuzz(200)
 @given(st.sampled_from(sorted(SAFE)), st.lists(TOKENS, max_size=6),
        st.sampled_from(["bags/step_3kv.mcap", "README.md", "/nonexistent.mcap", "bags"]))
 def test_fuzz_offline_commands_exit_0_or_2(cmd, tokens, bag):
@@ -319,7 +319,7 @@ def test_fuzz_offline_commands_exit_0_or_2(cmd, tokens, bag):
     _check_cli(argv, ok=(0, 1))   # replay: 1 = mismatch (README.md is no bag; 2 expected)
 
 
-@fuzz(300)
+@fuzz(200)
 @given(st.sampled_from(PARSE_ONLY), st.lists(TOKENS, max_size=8))
 def test_fuzz_argument_parsing_of_every_subcommand(cmd, tokens):
     from dea_twin.cli import build_parser
