@@ -256,3 +256,23 @@ def test_screenshot_renders_the_views(tmp_path, sample_rrd):
     img = np.asarray(Image.open(res.path).convert("RGB"))
     assert img.shape == (500, 800, 3) and res.stable
     assert len(np.unique(img.reshape(-1, 3), axis=0)) > 50  # drawn views, not a blank page
+
+
+def test_live_sink_fed_the_1hz_sample_shows_stroboscopic_points_and_a_one_period_trail(tmp_path):
+    from dea_twin.viz.bagview import read_bag
+    from dea_twin.viz.sink import RerunSink
+    d = read_bag(SAMPLE)
+    out = tmp_path / "live.rrd"
+    with RerunSink(save_path=out, root="/dea_demo", rate_hz=200.0) as sink:  # no period given
+        assert sink.wait_ready(10.0)
+        for a in range(0, d.t_s.size, 20):  # blocks of 20 states, as the node's sink gets them
+            sink.feed_samples(d.t_s[a:a + 20], d.u_V[a:a + 20], d.y[a:a + 20], None,
+                              d.stresses[a:a + 20])
+    assert sink.problems == [] and sink.logged == d.t_s.size
+    assert abs(sink.views.period_s - 1.0) < 0.01
+    assert sink.views.trail_window_s == 2.0  # max(2 s, one period): a 10 s period would give 10 s
+    assert ViewState(PeriodEstimate(10.0), trail_follows_period=True).trail_window_s == 10.0
+    ts, sets = positions(out, "/dea_demo/poincare/points")
+    assert len(ts) >= 2 and np.isfinite(np.array(sets[-1])).all() and len(sets[-1]) == len(ts)
+    _, trails = positions(out, "/dea_demo/phase/trail", "LineStrips2D:strips")
+    assert all(len(row[0]) >= 2 for row in trails[-3:])

@@ -349,12 +349,16 @@ class ViewState:
         Most points per drawn strip (trail, current and previous loop).
     max_rows : int
         Most samples kept; a cycle longer than that is drawn from its last `max_rows` samples.
+    trail_follows_period : bool
+        Make the trail one period long (if that is longer than `trail_s`) once the
+        period is known, so that it shows a closed orbit.
     """
 
     period: PeriodEstimate | None = None
     trail_s: float = 2.0
     max_points: int = 500
     max_rows: int = 200_000
+    trail_follows_period: bool = False
     detector: PeriodDetector | None = field(default=None, init=False)
 
     def __post_init__(self) -> None:
@@ -394,12 +398,19 @@ class ViewState:
 
     def _trim(self, t_now: float) -> None:
         # keep the trail, and the current cycle from its start (bounded by max_rows)
-        keep_from = t_now - self.trail_s
+        keep_from = t_now - self.trail_window_s
         keep_from = -math.inf if self._start is None else min(keep_from, self._start)
         r = self.rows
         i = int(np.searchsorted(r[:, 0], keep_from, side="left"))
         i = max(i - 1, 0, r.shape[0] - self.max_rows)  # one sample before, to interpolate
         self._lo += i
+
+    @property
+    def trail_window_s(self) -> float:
+        """The trail length in use: `trail_s`, or one period if longer and asked for."""
+        if self.trail_follows_period and self.period_s is not None:
+            return max(self.trail_s, self.period_s)
+        return self.trail_s
 
     @property
     def period_s(self) -> float | None:
@@ -484,7 +495,7 @@ class ViewState:
         if r.shape[0] == 0:
             return None
         t_now = float(r[-1, 0])
-        i = int(np.searchsorted(r[:, 0], t_now - self.trail_s, side="left"))
+        i = int(np.searchsorted(r[:, 0], t_now - self.trail_window_s, side="left"))
         trail = decimate(r[i:, 2:4], self.max_points)
         if self._start is None:
             cur = r[:, 1:3]

@@ -304,8 +304,9 @@ class RerunSink:
         A cycle start when `period_s` is given (default 0, the start of the drive).
     rate_hz : float
         Most worker wake-ups (Rerun batches, 2-D frames) per second of wall time.
-    trail_s : float
-        Length of the phase-portrait trail in simulated seconds.
+    trail_s : float, optional
+        Length of the phase-portrait trail in simulated seconds (default: 2 s, and one
+        period of the drive once that is known and longer, so the trail closes).
     max_points : int
         Most points per strip drawn.
     queue_size : int
@@ -322,7 +323,7 @@ class RerunSink:
 
     def __init__(self, options: SinkOptions | None = None, *, root: str = "/dea",
                  period_s: float | None = None, t_ref_s: float = 0.0, rate_hz: float = 20.0,
-                 trail_s: float = 2.0, max_points: int = 500, queue_size: int = 65536,
+                 trail_s: float | None = None, max_points: int = 500, queue_size: int = 65536,
                  app_id: str = "dea_twin", recording_id: str | None = None, blueprint: bool = True,
                  report: Callable[[str], None] | None = None, start: bool = True,
                  **sink_kwargs) -> None:
@@ -337,7 +338,8 @@ class RerunSink:
         self.options = options
         self.paths = EntityPaths(root)
         self.period = None if period_s is None else PeriodEstimate(float(period_s), float(t_ref_s))
-        self.views = ViewState(self.period, trail_s=trail_s, max_points=max_points)
+        self._follow = trail_s is None
+        self.views = self._new_views(2.0 if trail_s is None else trail_s, max_points)
         self.rate_hz = float(rate_hz)
         self.app_id, self.recording_id = app_id, recording_id or str(uuid.uuid4())
         self._blueprint = blueprint
@@ -364,6 +366,10 @@ class RerunSink:
         self._closed = False
         if start:
             self.start()
+
+    def _new_views(self, trail_s: float, max_points: int) -> ViewState:
+        return ViewState(self.period, trail_s=trail_s, max_points=max_points,
+                         trail_follows_period=self._follow)
 
     # -- producer side: cheap, never blocks on Rerun, never raises for bad values --------------
     def feed_sample(self, t_s: float, u_V: float, y, dy=None, stresses=None) -> bool:
@@ -568,8 +574,7 @@ class RerunSink:
         samples, diags, new_period = self._drain()
         if new_period is not None:
             self.period = new_period[0]
-            self.views = ViewState(self.period, trail_s=self.views.trail_s,
-                                   max_points=self.views.max_points)
+            self.views = self._new_views(self.views.trail_s, self.views.max_points)
             if self._writer is not None:
                 self._writer.reset_cycles()
         if self._writer is None:
@@ -593,8 +598,7 @@ class RerunSink:
             for a, b in zip(cuts[:-1], cuts[1:]):
                 last = self.views.rows[-1, 0] if self.views.rows.shape[0] else -math.inf
                 if t[a] < last:
-                    self.views = ViewState(self.period, trail_s=self.views.trail_s,
-                                           max_points=self.views.max_points)
+                    self.views = self._new_views(self.views.trail_s, self.views.max_points)
                     w.log_boundaries(bounds)
                     bounds = []
                     w.reset_cycles()
