@@ -273,6 +273,9 @@ def test_live_sink_fed_the_1hz_sample_shows_stroboscopic_points_and_a_one_period
     assert sink.views.trail_window_s == 2.0  # max(2 s, one period): a 10 s period would give 10 s
     assert ViewState(PeriodEstimate(10.0), trail_follows_period=True).trail_window_s == 10.0
     ts, sets = positions(out, "/dea_demo/poincare/points")
-    assert len(ts) >= 2 and np.isfinite(np.array(sets[-1])).all() and len(sets[-1]) == len(ts)
+    # online, the period is confirmed at the downward crossing near 2.5 s (the first one,
+    # near 0.4 s, came while the mid level still moved), so the start at 2 s becomes the
+    # first point; the drive stops at 3 s on its mid level, before another upward crossing
+    assert [round(t / 1e9) for t in ts] == [2] and np.isfinite(np.array(sets[-1])).all()
     _, trails = positions(out, "/dea_demo/phase/trail", "LineStrips2D:strips")
     assert all(len(row[0]) >= 2 for row in trails[-3:])
