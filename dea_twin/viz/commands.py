@@ -21,10 +21,6 @@ PROG = "dea-twin view"
 SHOT_PROG = "dea-twin screenshot"
 
 
-def _fail(message: str, code: int = 2) -> int:
-    return fail(PROG, message, code)
-
-
 def _positive(what: str):
     def conv(text: str) -> float:
         try:
@@ -69,16 +65,16 @@ def _cmd_view(args) -> int:
     if not (save or args.serve or args.web or args.spawn or args.connect):
         save = str(bag.with_suffix(".rrd"))  # no sink named: save beside the bag
     if save and Path(save).resolve() == bag.resolve():
-        return _fail(f"`--save` {save!r} would overwrite the bag")
+        return fail(PROG, f"`--save` {save!r} would overwrite the bag")
     if args.no_period and args.period is not None:
-        return _fail("`--no-period` and `--period` exclude each other")
+        return fail(PROG, "`--no-period` and `--period` exclude each other")
     if args.t_ref is not None and args.period is None:
-        return _fail("`--t-ref` needs `--period`")
+        return fail(PROG, "`--t-ref` needs `--period`")
     t0 = time.perf_counter()
     try:
         data = read_bag(bag, namespace=args.namespace)
     except BagError as exc:
-        return _fail(str(exc))
+        return fail(PROG, str(exc))
     t_read = time.perf_counter() - t0
     for note in data.notes:
         print(f"{PROG}: warning: {note}", file=sys.stderr)
@@ -98,14 +94,14 @@ def _cmd_view(args) -> int:
         blueprint=default_blueprint(paths, with_stresses=data.stresses is not None),
         report=lambda m: (problems.append(m), print(f"{PROG}: warning: {m}", file=sys.stderr)))
     if opened.rec is None:
-        return _fail("no Rerun sink could be opened (see the warnings above)")
+        return fail(PROG, "no Rerun sink could be opened (see the warnings above)")
     writer = ViewWriter(opened.rec, paths)
     try:
         info = log_bag(writer, data, period=period, trail_s=args.trail,
                        max_points=args.max_points, frame_rate_hz=args.frame_rate)
         opened.rec.flush(timeout_sec=30.0)
     except Exception as exc:  # noqa: BLE001 - a Rerun error is reported, not a traceback
-        return _fail(f"logging to Rerun failed: {exc}", 1)
+        return fail(PROG, f"logging to Rerun failed: {exc}", 1)
     wall = time.perf_counter() - t0
     per = info["period_s"]
     how = (f"period {per:.6g} s, {info['cycles']} cycle starts, {info['strobe_points']} stroboscopic points"
