@@ -191,9 +191,23 @@ def test_fuzz_bit_flips_never_crash_and_recover_what_is_readable(tmp_path_factor
     except (BagReadError, ReplayError) as exc:
         assert "\n" not in str(exc)
     else:
-        # a flip that the CRCs cannot see (e.g. in an index) must not change what is replayed
-        assert rep["bitwise_equal"], rep
+        # a flip in a chunk is caught by its CRC; one outside the chunks (the run metadata)
+        # by the data-section CRC, and a mismatch it causes must be blamed on the damage
+        assert rep["bitwise_equal"] or any("fails a CRC" in n for n in rep["notes"]), rep
     check_recover(path)
+
+
+def test_flipped_run_metadata_is_blamed_on_the_damage(tmp_path, good_bag):
+    """Regression: a flip in the `dea_twin` metadata record (found by the fuzz above, x10)
+    gave a bare MISMATCH, as if the twin were not deterministic."""
+    buf = bytearray(good_bag)
+    at = good_bag.index(b"0x1.a36e2eb1c432dp-14") + 5     # inside dt_s
+    buf[at] ^= 1
+    path = tmp_path / "meta.mcap"
+    path.write_bytes(bytes(buf))
+    rep = replay(path, "twin")
+    assert not rep["bitwise_equal"]
+    assert any("fails a CRC" in n for n in rep["notes"]), rep["notes"]
 
 
 @fuzz(12)

@@ -309,5 +309,10 @@ def replay(path, against: str = "twin", tolerance: float = 1e-6,
     rep["preset"] = run.meta.preset
     rep["dt_s"] = run.meta.dt_s
     rep["applied_inputs"] = len(run.applied)
-    rep["notes"] = run.notes
+    rep["notes"] = list(run.notes)
+    if not rep["passed"] and run.scan.error and "crc" in run.scan.error.lower():
+        # the chunks replayed passed their own CRCs; the failed one covers the records
+        # between them, the run metadata (dt, parameters, initial state) among them
+        rep["notes"].append("the bag fails a CRC check outside its chunks: the run metadata may "
+                            "be damaged, so the mismatch may come from the damage, not the twin")
     return rep
