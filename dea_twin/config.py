@@ -90,6 +90,11 @@ def _read_mapping(text: str, source: str, fmt: str) -> dict[str, Any]:
     return data
 
 
+def _shown(key: str) -> str:
+    """A key as it goes into a one-line message (escaped if it holds a newline or the like)."""
+    return key if key.isprintable() else repr(key)[1:-1]
+
+
 def _yaml_problem(exc: Exception) -> str:
     """One line for a PyYAML error: the problem, its context and where it was found."""
     problem = getattr(exc, "problem", None)
@@ -108,7 +113,7 @@ def _split(data: Mapping[str, Any], source: str) -> tuple[str | None, dict, floa
             raise ParameterError(f"key {key!r} in {source} is not a name (keys must be strings)")
         if key not in _TOP_KEYS:
             raise ParameterError(
-                f"unknown top-level key `{key}` in {source}; parameters go in a `params` table "
+                f"unknown top-level key `{_shown(key)}` in {source}; parameters go in a `params` table "
                 f"(allowed top-level keys: {', '.join(_TOP_KEYS)})")
     base = data.get("base")
     meta = data.get("preset")
@@ -121,7 +126,7 @@ def _split(data: Mapping[str, Any], source: str) -> tuple[str | None, dict, floa
     elif isinstance(meta, Mapping):
         for key in meta:
             if key not in ("name", "description", "recommended_dt_s", "base"):
-                raise ParameterError(f"unknown key `preset.{key}` in {source}")
+                raise ParameterError(f"unknown key `preset.{_shown(key)}` in {source}")
         description = str(meta.get("description", description))
         dt = meta.get("recommended_dt_s", dt)
         base = meta.get("base", base)

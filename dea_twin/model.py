@@ -232,8 +232,9 @@ class Params:
             if key not in known:
                 hint = difflib.get_close_matches(str(key), known, n=1)
                 extra = f"; did you mean `{hint[0]}`?" if hint else ""
+                shown = str(key) if str(key).isprintable() else repr(str(key))[1:-1]
                 raise ParameterError(
-                    f"unknown parameter `{key}`{extra} (known: {', '.join(known)})")
+                    f"unknown parameter `{shown}`{extra} (known: {', '.join(known)})")
         required = [f.name for f in dataclasses.fields(cls)
                     if f.init and f.default is dataclasses.MISSING]
         missing = [k for k in required if k not in values]

@@ -14,6 +14,7 @@ import contextlib
 import io
 import math
 import os
+import re
 from pathlib import Path
 
 import pytest
@@ -267,11 +268,13 @@ def test_fuzz_params_command(tmp_path_factory, f, preset, u_max, as_json):
     (b"base = 'vhb4910'\n[params]\neta_alpha_Ns_m = 1e308\nthickness_m = 1e-10\n", "derived"),
     (b"base = 'vhb4910'\n[params]\nmu_alpha_Pa = '\xff'\n", "not UTF-8"),
     (b"base: vhb4910\nparams:\n  thickness_m: 1e-3\n", "YAML reads 1e-3 as text"),
+    (b'"descripti\\n" = ""\n', "unknown top-level key `descripti\\n`"),   # found by the x10 run
+    (b'base = "vhb4910"\n[params]\n"mu\\talpha" = 1\n', "unknown parameter `mu\\talpha`"),
 ])
 def test_parameter_file_regressions(tmp_path, body, text):
     p = tmp_path / ("p.yaml" if body.startswith((b"base:", b"params:")) else "p.toml")
     p.write_bytes(body)
-    with pytest.raises(ParameterError, match=text.replace("(", r"\(")):
+    with pytest.raises(ParameterError, match=re.escape(text)):
         resolve(None, p)
     rc, err = _check_cli(["params", "--params", str(p)])
     assert rc == 2 and text.split("`")[0] in err
@@ -295,7 +298,7 @@ SAFE = {"params": [], "presets": [], "statics": [], "bag": ["info"], "replay": [
         "simulate": []}
 # subcommands that would start ROS nodes, long runs or servers: their argument parsing only
 PARSE_ONLY = ["node", "drive", "demo", "record", "play", "sweep", "map", "bench", "view",
-              "fit", "tensile", "screenshot",
+              "fit", "tensile", "screenshot", "estimate",
               "bag recover", "simulate"]
 
 
