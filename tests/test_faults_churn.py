@@ -1,0 +1,83 @@
+"""ROS graph churn around a recording twin node.
+
+Subscribers (every QoS) and publishers appear and vanish, parameter updates race with a
+command stream from another thread, and a second node with the same name and namespace comes
+and goes. The first node must keep serving (its services answer, its commands are applied),
+exit cleanly, and its recording must replay bit for bit.
+"""
+from __future__ import annotations
+
+import itertools
+import signal
+import threading
+
+import pytest
+
+pytest.importorskip("rclpy", reason="rclpy (ROS 2 Jazzy wheels) is not importable")
+
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy  # noqa: E402
+from sensor_msgs.msg import JointState  # noqa: E402
+from std_msgs.msg import Float64  # noqa: E402
+from std_srvs.srv import SetBool  # noqa: E402
+
+from test_node import _start, twin_graph  # noqa: E402
+
+NS = "/churn"
+
+
+def test_graph_churn_duplicate_node_and_parameter_races(tmp_path):
+    from dea_twin.bag.replay import replay
+    bag = tmp_path / "churn.mcap"
+    with twin_graph({NS: ("publish_rate:=500", f"record_path:={bag}")}) as (procs, clients):
+        c, p = clients[NS], procs[NS]
+        c.wait(lambda: len(c.states) > 0, "a first state")
+        c.wait_matched()
+        c.send_until_applied(1000.0)
+        qos = [QoSProfile(depth=d, reliability=r, durability=u) for d, r, u in itertools.product(
+            (1, 50), (ReliabilityPolicy.RELIABLE, ReliabilityPolicy.BEST_EFFORT),
+            (DurabilityPolicy.VOLATILE, DurabilityPolicy.TRANSIENT_LOCAL))]
+        # commands from another thread while parameters change and endpoints churn
+        stop = threading.Event()
+
+        def commands():
+            v = 0
+            while not stop.is_set():
+                c.pub.publish(Float64(data=500.0 + (v % 30) * 100.0))
+                v += 1
+                stop.wait(0.002)
+        th = threading.Thread(target=commands, daemon=True)
+        th.start()
+        try:
+            for i in range(24):
+                sub = c.node.create_subscription(JointState, f"{NS}/state", lambda m: None,
+                                                 qos[i % len(qos)])
+                pub = c.node.create_publisher(Float64, f"{NS}/voltage_cmd", qos[(i + 3) % len(qos)])
+                pub.publish(Float64(data=2000.0))
+                if i % 4 == 0:
+                    res = c.set_params(publish_rate=250.0 if i % 8 == 0 else 500.0,
+                                       command_timeout=0.5 if i % 8 == 0 else 0.0)
+                    assert all(r.successful for r in res), [r.reason for r in res]
+                c.node.destroy_publisher(pub)
+                c.node.destroy_subscription(sub)
+            # a second node with the same name in the same namespace comes and goes
+            dup = _start(NS, "publish_rate:=100")
+            try:
+                n0 = len(c.states)
+                c.wait(lambda: len(c.states) > n0 + 200, "states while the duplicate runs")
+                assert c.call("pause", SetBool.Request(data=False)).success
+            finally:
+                dup.kill()
+                dup.wait(10)
+        finally:
+            stop.set()
+            th.join(5)
+        assert c.set_params(publish_rate=500.0, command_timeout=0.0)[0].successful
+        c.send_until_applied(3300.0)
+        assert p.poll() is None, "the node died"
+        p.send_signal(signal.SIGINT)
+        assert p.wait(30) == 0
+        err = p.stderr.read()
+        assert "Traceback" not in err, err[-3000:]
+    rep = replay(bag, "twin")
+    assert rep["complete"] and rep["bitwise_equal"], rep
+    assert rep["applied_inputs"] >= 3
