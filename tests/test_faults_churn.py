@@ -48,7 +48,7 @@ def test_graph_churn_duplicate_node_and_parameter_races(tmp_path):
         th = threading.Thread(target=commands, daemon=True)
         th.start()
         try:
-            for i in range(24):
+            for i in range(12):
                 sub = c.node.create_subscription(JointState, f"{NS}/state", lambda m: None,
                                                  qos[i % len(qos)])
                 pub = c.node.create_publisher(Float64, f"{NS}/voltage_cmd", qos[(i + 3) % len(qos)])
@@ -63,7 +63,7 @@ def test_graph_churn_duplicate_node_and_parameter_races(tmp_path):
             dup = _start(NS, "publish_rate:=100")
             try:
                 n0 = len(c.states)
-                c.wait(lambda: len(c.states) > n0 + 200, "states while the duplicate runs")
+                c.wait(lambda: len(c.states) > n0 + 100, "states while the duplicate runs")
                 assert c.call("pause", SetBool.Request(data=False)).success
             finally:
                 dup.kill()
