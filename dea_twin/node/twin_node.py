@@ -9,6 +9,7 @@ executor thread serves the subscription, the services, the parameters and the
 """
 from __future__ import annotations
 
+import array
 import math
 import os
 import signal
@@ -25,6 +26,7 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import (FloatingPointRange, ParameterDescriptor, ParameterType,
                                 SetParametersResult)
 from rclpy.clock import Clock, ClockType
+from rclpy.exceptions import ParameterUninitializedException
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 from rclpy.parameter import Parameter
@@ -40,7 +42,6 @@ from ..integrate import FixedStepDP5, StepSizeError, check_dt, default_dt
 from ..model import ParameterError
 from ..runtime import diagnostics as diag
 from ..runtime import parameters as node_params
-from ..bank.integrator import BankIntegrator
 from ..config import resolve_bank
 from ..runtime.layout import JOINT_NAMES, CAUSES, applied_dims, bank_applied_dims, joint_names
 from ..runtime.parameters import PARAMETERS
@@ -201,7 +202,10 @@ class DeaTwinNode(LifecycleNode):
         return out
 
     def _p(self, name):
-        return self.get_parameter(name).value
+        try:
+            return self.get_parameter(name).value
+        except ParameterUninitializedException:   # a string array declared without a default
+            return None
 
     def _optional_sinks(self) -> tuple[list, list]:
         """The bag recorder and Rerun sinks that the parameters ask for (ROS-free modules)."""
@@ -288,6 +292,17 @@ class DeaTwinNode(LifecycleNode):
 
     # -- lifecycle ---------------------------------------------------------------
     def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
+        # rclpy swallows an exception raised by a transition callback without a word:
+        # say what went wrong and stay unconfigured
+        try:
+            return self._configure()
+        except Exception as exc:
+            self._teardown()
+            self.config_error = f"internal error while configuring: {exc!r}"
+            self.get_logger().error(f"configuration failed: {self.config_error}")
+            return TransitionCallbackReturn.FAILURE
+
+    def _configure(self) -> TransitionCallbackReturn:
         try:
             preset = self._p("preset") or None
             pfile = self._p("params_file") or None
@@ -320,11 +335,13 @@ class DeaTwinNode(LifecycleNode):
         self.resolved = rp
         self.bank = bank
         self.names = bank.names
+        self._joint_names = list(joint_names(self.names))
         with self._counts_lock:
             self._reset_counts()
         self.lockstep = bool(self._p("lockstep"))
         self.publish_clock = bool(self._p("publish_clock"))
         if self.names:
+            from ..bank.integrator import BankIntegrator   # the first use may compile it (numba)
             integ = BankIntegrator([a.params for a in rps], dt_s)
             integ.advance_held(np.zeros(len(self.names)), 1)
             integ.reset(k0=0)
@@ -536,19 +553,24 @@ class DeaTwinNode(LifecycleNode):
         msg = JointState()
         msg.header.stamp = _stamp(s.stamp_ns)
         msg.header.frame_id = self.frame_id
-        msg.name = list(joint_names(self.names))
-        msg.position = list(s.position)
-        msg.velocity = list(s.velocity)
-        msg.effort = [e for per in s.ys for e in per[3]]
+        msg.name = self._joint_names
+        if self.names:   # array-backed fields: thousands of entries cost microseconds
+            msg.position = array.array("d", s.position.tobytes())
+            msg.velocity = array.array("d", s.velocity.tobytes())
+            msg.effort = array.array("d", s.effort.tobytes())
+        else:
+            msg.position = list(s.position)
+            msg.velocity = list(s.velocity)
+            msg.effort = list(s.stresses_Pa)
         now = time.time_ns()
         pub.publish(msg)
         if self._joint_pub is not None:   # a bank: the stretches alone, one joint per actuator
             js = JointState()
             js.header = msg.header
             js.name = list(self.names)
-            js.position = [per[0][0] for per in s.ys]
-            js.velocity = [per[0][1] for per in s.ys]
-            js.effort = [per[3][0] for per in s.ys]
+            js.position = array.array("d", s.position[0::4].tobytes())
+            js.velocity = array.array("d", s.velocity[0::4].tobytes())
+            js.effort = array.array("d", s.effort[0::4].tobytes())
             self._joint_pub.publish(js)
         if self.dispatcher.active:
             self.dispatcher.emit(PublishedMessage(self._topics["state"], "sensor_msgs/msg/JointState",

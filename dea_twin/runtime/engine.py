@@ -44,7 +44,7 @@ import numpy as np
 
 from ..integrate import FixedStepDP5
 from ..model import Params, pack
-from .layout import finite_derivative, state_arrays
+from .layout import bank_state_arrays, finite_derivative, state_arrays
 from .sinks import AppliedInput, RunEvent, Sample, SinkDispatcher
 
 __all__ = ["Engine", "EngineStats", "StateOut", "LAG_BIN_NS"]
@@ -76,6 +76,7 @@ class StateOut:
     position: tuple = ()
     velocity: tuple = ()
     ys: tuple = ()     # per actuator: (y, dydt, u_V, stresses_Pa)
+    effort: tuple = ()
 
 
 @dataclass(frozen=True)
@@ -277,6 +278,7 @@ class Engine:
         self.params: Params = self._plant.params[0]
         self._Ps = [pack(p) for p in self._plant.params]
         self._P = self._Ps[0]
+        self._PT = np.stack(self._Ps, axis=1)   # (13, N), for the bank's message arrays
         self.dt_ns = int(dt_ns)
         self.epoch_ns = int(epoch_ns)
         self.on_publish = on_publish
@@ -622,19 +624,21 @@ class Engine:
 
     def _publish(self, fresh: bool, snap: tuple | None = None) -> None:
         k, ys, fs, us = self._snapshot() if snap is None else snap
-        pos: list = []
-        vel: list = []
-        eff: list = []
-        per = []
-        for i in range(self.n):
-            p, v, e = state_arrays(ys[i], fs[i], us[i], self._Ps[i])
-            pos += p
-            vel += v
-            eff += e
-            per.append((tuple(ys[i]), tuple(finite_derivative(ys[i], fs[i])), us[i], tuple(e)))
+        if self.n == 1:
+            p, v, e = state_arrays(ys[0], fs[0], us[0], self._P)
+            per = ((tuple(ys[0]), tuple(finite_derivative(ys[0], fs[0])), us[0], tuple(e)),)
+            pos, vel, eff = tuple(p), tuple(v), tuple(e)
+        else:   # every actuator at once, bit for bit the single twin's arrays
+            Y = np.asarray(ys)
+            P4, V4, E4 = bank_state_arrays(Y, fs, np.asarray(us), self._PT)
+            D = np.array(fs)
+            D[~np.isfinite(D).all(axis=1)] = np.nan
+            D[:, 0] = np.where(np.isnan(D[:, 0]), Y[:, 1], D[:, 0])
+            per = tuple(zip(map(tuple, ys), map(tuple, D.tolist()), us, map(tuple, E4.tolist())))
+            pos, vel, eff = P4.ravel(), V4.ravel(), E4.ravel()
         y0, d0, u0, e0 = per[0]
-        out = StateOut(k, self.epoch_ns + k * self.dt_ns, y0, d0, u0, e0, fresh, tuple(pos),
-                       tuple(vel), tuple(per))
+        out = StateOut(k, self.epoch_ns + k * self.dt_ns, y0, d0, u0, e0, fresh, pos, vel, per,
+                       eff)
         try:
             self.on_publish(out)
         except Exception as exc:   # publishing after shutdown started, etc.

@@ -28,7 +28,8 @@ from typing import Sequence
 import numpy as np
 
 __all__ = ["JOINT_NAMES", "CAUSES", "CAUSE_NAMES", "APPLIED_ROWS_LABEL", "APPLIED_LABEL",
-           "BANK_APPLIED_LABEL", "joint_names", "bank_applied_dims", "applied_dims", "finite_derivative", "state_arrays", "y_from_arrays"]
+           "BANK_APPLIED_LABEL", "joint_names", "bank_applied_dims", "applied_dims", "finite_derivative", "state_arrays", "bank_state_arrays",
+           "y_from_arrays"]
 
 #: Joint names of the ``state`` message, in the order of its arrays.
 JOINT_NAMES = ("stretch", "xi_1", "xi_2", "xi_3")
@@ -110,3 +111,42 @@ def y_from_arrays(position, velocity) -> np.ndarray:
     p = np.atleast_2d(np.asarray(position, dtype=np.float64))
     v = np.atleast_2d(np.asarray(velocity, dtype=np.float64))
     return np.column_stack([p[:, 0], v[:, 0], p[:, 1], p[:, 2], p[:, 3]])
+
+
+def bank_state_arrays(Y: np.ndarray, F: np.ndarray, U: np.ndarray, PT: np.ndarray
+                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`state_arrays` of every actuator of a bank at once, as (N, 4) arrays.
+
+    `Y`, `F` (N, 5), `U` (N,), `PT` the packed parameters, shape (13, N). The
+    arithmetic is that of :func:`dea_twin.model.stresses`, operation for operation,
+    so each row equals the single twin's arrays bit for bit.
+    """
+    from ..model import P_ELEC, P_J_B, P_TWO_MU_B
+    Y = np.asarray(Y, dtype=np.float64)
+    F = np.array(F, dtype=np.float64)
+    U = np.asarray(U, dtype=np.float64)
+    unknown = ~np.isfinite(F).all(axis=1)
+    if unknown.any():
+        F[unknown] = np.nan
+        F[unknown, 0] = Y[unknown, 1]
+    n = Y.shape[0]
+    position = np.empty((n, 4))
+    velocity = np.empty((n, 4))
+    effort = np.empty((n, 4))
+    lam = Y[:, 0]
+    position[:, 0] = lam
+    position[:, 1:] = Y[:, 2:]
+    velocity[:, 0] = Y[:, 1]
+    velocity[:, 1:] = F[:, 2:]
+    effort[:, 0] = PT[P_ELEC] * U * U * lam * lam * lam
+    l2 = lam * lam
+    lm4 = 1.0 / (l2 * l2)
+    lm5 = lm4 / lam
+    for i in range(3):
+        x = Y[:, 2 + i]
+        x2 = x * x
+        ix2 = 1.0 / x2
+        x4 = x2 * x2
+        d = 1.0 - (2.0 * l2 * ix2 + lm4 * x4 - 3.0) / PT[P_J_B]
+        effort[:, 1 + i] = PT[P_TWO_MU_B + i] * (lam * ix2 - lm5 * x4) / d
+    return position, velocity, effort
