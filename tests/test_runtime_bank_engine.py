@@ -120,3 +120,22 @@ def test_single_twin_engine_keeps_its_statistics_shape():
     st = eng.stats()
     assert eng.n == 1 and len(st.actuators) == 1
     assert st.u_held_V == 0.0 and st.fault is None and st.timeouts == 0
+
+
+def test_bank_message_arrays_are_the_single_twins_bit_for_bit(params_list):
+    from dea_twin.model import pack
+    from dea_twin.runtime.layout import bank_state_arrays, state_arrays
+    rng = np.random.default_rng(3)
+    ps = params_list * 20
+    n = len(ps)
+    PT = np.stack([pack(p) for p in ps], axis=1)
+    Y = np.column_stack([rng.uniform(2.9, 3.6, n), rng.normal(0, 5, n), rng.uniform(2.9, 3.6, (n, 3))])
+    F = rng.normal(0, 3, (n, 5))
+    F[4] = np.nan   # unknown derivative (right after a reset)
+    U = rng.uniform(0, 4000, n)
+    pos, vel, eff = bank_state_arrays(Y, F, U, PT)
+    for i in range(n):
+        for got, want in zip((pos[i], vel[i], eff[i]), state_arrays(Y[i], F[i], U[i], ps[i])):
+            want = np.array(want)
+            assert ((got.view(np.uint64) == want.view(np.uint64))
+                    | (np.isnan(got) & np.isnan(want))).all(), i
