@@ -302,3 +302,18 @@ def test_fit_command_outputs_round_trip_into_simulate_and_the_node_loader(tmp_pa
     assert tr.failure is None and tr.y[-1, 0] > base.lambda0
     assert main(["simulate", "--params", str(fitted), "--duration", "0.01",
                  "--waveform", "step:level=2000", "--out", str(tmp_path / "s.csv")]) == 0
+
+
+def test_any_bag_with_voltage_and_stretch_topics(base):
+    opts = DataOptions(voltage_topic="/dea_demo/voltage_cmd", stretch_topic="/dea_demo/state")
+    ds = read_dataset(str(BAGS / "step_3kv.mcap"), opts)
+    assert ds.kind == "actuator" and ds.held[0] == "zoh" and ds.n > 2000
+    assert ds.drive[0] == 0.0 and ds.drive[-1] == 3000.0
+    p0 = base.replace(electrostatic_factor=0.7)
+    free = F.make_free(["electrostatic_factor"], p0, [ds])
+    res = F.fit(F.Problem(p0, [ds], free), n_starts=1, outlier_sigma=0)
+    # commands are held from their log time, not from the step the node applied them at
+    assert abs(res.values[0] - 1.0) < 0.02
+    with pytest.raises(DataError, match="no topic '/nope'"):
+        read_dataset(str(BAGS / "step_3kv.mcap"),
+                     DataOptions(voltage_topic="/nope", stretch_topic="/dea_demo/state"))

@@ -465,7 +465,7 @@ def _read_topic_bag(path: str, name: str, first, options: DataOptions) -> Datase
 
     def series(topic):
         info = res.topic(topic)
-        tname = getattr(info, "schema_name", "") or getattr(info, "type", "")
+        tname = info.type_name
         ts, vs = [], []
         for log_ns, _, data in res.messages.get(topic, []):
             try:
@@ -473,7 +473,7 @@ def _read_topic_bag(path: str, name: str, first, options: DataOptions) -> Datase
                     js = decode_joint_state(data)
                     if not js.position:
                         continue
-                    ts.append(js.stamp_ns)
+                    ts.append(log_ns)
                     vs.append(js.position[0])
                 elif "Float64" in tname:
                     ts.append(log_ns)
