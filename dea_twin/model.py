@@ -201,8 +201,11 @@ class Params:
         d_a = 1.0 - inv_a / self.J_alpha
         sigma = self.mu_alpha_Pa * (self.lambda0 - self.lambda0 ** -5) / d_a
         object.__setattr__(self, "sigma_Pa", sigma)
-        object.__setattr__(self, "mass_factor_kg_m",
-                           2.0 * self.density_kg_m3 * self.side_length_m * self.side_length_m / 3.0)
+        try:   # L**2 as always (L*L differs in the last bit for some L: recorded runs would not replay)
+            mass = 2.0 * self.density_kg_m3 * self.side_length_m ** 2 / 3.0
+        except OverflowError:
+            mass = math.inf   # refused just below
+        object.__setattr__(self, "mass_factor_kg_m", mass)
         # finite inputs can still overflow the derived coefficients (e.g. mu_alpha_Pa = 1e308
         # gives sigma = inf), which would poison every later computation: refuse them here
         for name, value, source in (

@@ -126,3 +126,16 @@ def test_params_are_frozen(vhb):
     with pytest.raises(Exception):
         vhb.params.mu_alpha_Pa = 1.0
     assert math.isfinite(vhb.params.sigma_Pa)
+
+
+def test_mass_factor_keeps_its_operations(vhb):
+    # recorded bags check the packed parameters bit for bit: 2ρL²/3 must stay computed as
+    # 2.0 * ρ * L**2 / 3.0 (L*L differs from L**2 in the last bit for some L)
+    import random
+    rnd = random.Random(5)
+    for _ in range(300):
+        L = rnd.uniform(1e-3, 0.1)
+        p = vhb.params.replace(side_length_m=L)
+        assert p.mass_factor_kg_m == 2.0 * p.density_kg_m3 * L ** 2 / 3.0
+    with pytest.raises(Exception, match="mass_factor_kg_m"):
+        vhb.params.replace(side_length_m=1e200)
