@@ -23,6 +23,11 @@ def _cmd_estimate(args) -> int:
             overrides[key.strip()] = json.loads(val)
         except json.JSONDecodeError:
             overrides[key.strip()] = val
+    from .filter import ObserverConfig, ObserverError
+    try:
+        ObserverConfig.from_mapping({k: v for k, v in overrides.items() if v is not None})
+    except ObserverError as exc:
+        return fail(prog, str(exc))
     try:
         bag = read_bag(args.bag, topic=args.topic)
         cfg = config_for(bag, overrides)
