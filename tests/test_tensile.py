@@ -192,3 +192,13 @@ def test_tensile_command_errors_are_one_line(args, msg, capsys):
     assert main(["tensile"] + args) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("dea-twin tensile: error:") and msg in err[0]
+
+
+def test_tensile_command_replays_a_history_without_stress(tmp_path, capsys):
+    src = tmp_path / "h.csv"
+    src.write_text("t_s,stretch\n0,1\n1,1.1\n2,1.2\n3,1.1\n")
+    assert main(["tensile", "--data", str(src)]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0] == "t_s,stretch,nominal_stress_kPa" and len(lines) == 5
+    assert main(["fit", f"{src}:kind=tensile", "--out", str(tmp_path / "o")]) == 2
+    assert "no stress or force column" in capsys.readouterr().err

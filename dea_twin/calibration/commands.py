@@ -64,7 +64,7 @@ def _cmd_tensile(args) -> int:
                              "`--history SPEC` (e.g. cycle:max=3,rate=0.05)")
         measured = None
         if args.data is not None:
-            ds = read_dataset(args.data, _options(args))
+            ds = read_dataset(args.data, _options(args), kind_hint=TENSILE)
             if ds.kind != TENSILE:
                 raise ValueError(f"{args.data}: is an actuator run (t,U,lambda), not a tensile "
                                  "test; `tensile` needs t_s,stretch[,nominal_stress_kPa]")
@@ -96,7 +96,7 @@ def _cmd_tensile(args) -> int:
            f"over {res.t_s[-1] - res.t_s[0]:g} s, stretch {lam.min():.4g}–{lam.max():.4g}, peak "
            f"{res.stress_Pa.max() / 1e3:.4g} kPa, {res.n_substeps} steps in {wall * 1e3:.1f} ms "
            f"(small-strain τ_i = {tau} s) -> {dest}")
-    if measured is not None:
+    if measured is not None and np.isfinite(measured.measured).any():
         r = (res.stress_Pa - measured.measured) / measured.unit_scale
         msg += f"; RMS vs {measured.name}: {float(np.sqrt(np.mean(r * r))):.4g} {measured.unit}"
         for note in measured.notes:
@@ -107,6 +107,7 @@ def _cmd_tensile(args) -> int:
 
 # --- fit ------------------------------------------------------------------------------------
 def _cmd_fit(args) -> int:
+    import numpy as np
     from . import fit as F
     from .data import read_dataset
     from .report import format_summary, report_dict, write_fitted_toml, write_plots
@@ -122,6 +123,10 @@ def _cmd_fit(args) -> int:
         opts = _options(args)
         datasets = [read_dataset(s, opts) for s in args.data]
         validation = [read_dataset(s, opts) for s in (args.validate or [])]
+        for d in datasets + validation:
+            if not np.isfinite(d.measured).all():
+                raise ValueError(f"{d.path}: has no stress or force column to compare with; "
+                                 "add nominal_stress_kPa (or force_N with --area-mm2)")
         names = F.parse_names(args.free) or F.default_free(datasets)
         free = F.make_free(names, rp.params, datasets, F.parse_names(args.fixed))
         os.makedirs(args.out, exist_ok=True)

@@ -212,8 +212,12 @@ def parse_file_spec(spec: str) -> tuple[str, dict]:
 
 
 def read_dataset(spec: str, options: DataOptions | None = None, *, kind: str | None = None,
-                 weight: float | None = None) -> Dataset:
-    """Read one file (CSV or MCAP bag) named by `spec` (``PATH[:kind=...,weight=...]``)."""
+                 weight: float | None = None, kind_hint: str | None = None) -> Dataset:
+    """Read one file (CSV or MCAP bag) named by `spec` (``PATH[:kind=...,weight=...]``).
+
+    `kind` is required of the file; `kind_hint` is assumed when the columns do not tell
+    (a tensile file with only time and stretch, for ``dea-twin tensile --data``).
+    """
     options = options or DataOptions()
     path, opts = parse_file_spec(spec)
     kind = kind or opts.get("kind")
@@ -225,7 +229,7 @@ def read_dataset(spec: str, options: DataOptions | None = None, *, kind: str | N
     if path.lower().endswith(".mcap"):
         ds = _read_bag(path, options)
     else:
-        ds = _read_csv(path, options, kind)
+        ds = _read_csv(path, options, kind or kind_hint)
     if kind is not None and ds.kind != kind:
         raise DataError(f"{path}: given as kind={kind} but its columns make it a {ds.kind} file")
     ds.weight = float(weight)
@@ -324,6 +328,10 @@ def _read_csv(path: str, options: DataOptions, kind_hint: str | None) -> Dataset
 
     if kind == TENSILE:
         lam = _stretch_column(path, roles, data, options)
+        if not has_out:
+            # a stretch history only (``dea-twin tensile --data``): nothing measured
+            return Dataset(name, TENSILE, t, lam, np.full(t.size, np.nan), "kPa", 1e3, path=path,
+                           notes=notes)
         out, unit, scale = _stress_column(path, roles, data, options)
         return Dataset(name, TENSILE, t, lam, out, unit, scale, path=path, notes=notes)
     # actuator
