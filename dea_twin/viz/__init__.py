@@ -8,11 +8,14 @@ Nothing here imports rclpy. The submodules are
 * :mod:`dea_twin.viz.sink` – :class:`RerunSink`, the non-blocking live sink, and
   :func:`open_recording`, which attaches the chosen Rerun sinks to a stream;
 * :mod:`dea_twin.viz.writer` – the Rerun calls shared by both (one entity layout);
+* :mod:`dea_twin.viz.axes` – data boxes, ticks and labels of the 2-D views (numpy only);
 * :mod:`dea_twin.viz.node_sink` – :class:`RerunNodeSink`, the adapter to the node's
   observer interface (:mod:`dea_twin.node.sinks`);
 * :mod:`dea_twin.viz.bagview` – reading an MCAP bag and logging it in columns;
 * :mod:`dea_twin.viz.testbag` – a minimal bag writer for tests and the benchmark;
-* :mod:`dea_twin.viz.commands` – the ``dea-twin view`` subcommand.
+* :mod:`dea_twin.viz.screenshot` – a PNG of a recording's views from Rerun's web
+  viewer in headless Chromium (standard library DevTools client);
+* :mod:`dea_twin.viz.commands` – the ``dea-twin view`` and ``dea-twin screenshot`` subcommands.
 
 The names below are loaded on first use, so that ``import dea_twin.viz`` (and the
 command line) stay cheap and do not import rerun.
