@@ -1,0 +1,139 @@
+"""How many actuators one bank node keeps in real time, per publish rate (dt = 1e-4 s).
+
+For each publish rate (500, 100, 50 Hz) the node runs in this process (``DeaTwinNode``
+with ``actuators`` = N names, real time, publishing ``state`` and ``joint_states``) for
+a few seconds under a held 2 kV per actuator, and the engine's figures are read back:
+sim/wall, lag p99 and the process CPU. N grows (×2) while the run keeps real time
+(sim/wall ≥ 0.999 and lag p99 ≤ 1 ms) and is then bisected; the largest N that kept
+it is printed with its figures, and the single twin is printed first as the baseline
+of the same run.
+
+    python bench/bench_bank_node.py [--seconds S] [--rates 500,100,50] [--max-n 4096]
+
+Numbers depend on the machine and on what else runs on it (measure on a quiet one).
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import resource
+import sys
+import threading
+import time
+
+os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+os.environ.setdefault("ROS_DOMAIN_ID", str(180 + os.getpid() % 40))
+
+
+def run_once(n: int, rate_hz: float, seconds: float) -> dict:
+    import rclpy
+    from rclpy.parameter import Parameter
+
+    from dea_twin.node.twin_node import DeaTwinNode, _make_executor
+
+    names = [f"a{i}" for i in range(n)] if n > 1 else []
+    over = [Parameter("publish_rate", value=float(rate_hz))]
+    if names:
+        over.append(Parameter("actuators", value=names))
+    rclpy.init()
+    node = DeaTwinNode(parameter_overrides=over)
+    ex = _make_executor()
+    stop = threading.Event()
+    spin = None
+
+    def spin_loop() -> None:
+        while not stop.is_set():
+            ex.spin_once(timeout_sec=0.05)
+
+    try:
+        node.trigger_configure()
+        if node.engine is None:
+            raise RuntimeError(node.config_error)
+        for i in range(max(1, n)):
+            node.engine.submit(2000.0, time.monotonic_ns(), i)   # applied at the start
+        ex.add_node(node)
+        spin = threading.Thread(target=spin_loop)
+        spin.start()
+        node.trigger_activate()
+        time.sleep(1.0)                       # settle (first publishes, page faults)
+        node.engine.stats()                   # a new period from here
+        c0 = resource.getrusage(resource.RUSAGE_SELF)
+        w0 = time.monotonic()
+        time.sleep(seconds)
+        st = node.engine.stats()
+        c1 = resource.getrusage(resource.RUSAGE_SELF)
+        wall = time.monotonic() - w0
+        cpu = 100.0 * ((c1.ru_utime - c0.ru_utime) + (c1.ru_stime - c0.ru_stime)) / wall
+        return {"n": n, "rate_hz": rate_hz, "sim_over_wall": st.real_time_factor,
+                "lag_p99_ms": st.lag_p99_ms, "lag_max_ms": st.lag_max_ms, "cpu_percent": cpu}
+    finally:
+        stop.set()
+        node.shutdown()
+        if spin is not None:
+            spin.join(2.0)
+        ex.shutdown(timeout_sec=1.0)
+        node.destroy_node()
+        rclpy.try_shutdown()
+
+
+def keeps(r: dict) -> bool:
+    return r["sim_over_wall"] >= 0.999 and r["lag_p99_ms"] <= 1.0
+
+
+def largest_n(rate_hz: float, seconds: float, max_n: int) -> tuple[dict | None, list]:
+    trials = []
+    good, bad = None, None
+    n = 2
+    while n <= max_n:
+        r = run_once(n, rate_hz, seconds)
+        trials.append(r)
+        print(f"    N = {n:5d}: sim/wall {r['sim_over_wall']:.5f}, lag p99 {r['lag_p99_ms']:.3f} ms, "
+              f"CPU {r['cpu_percent']:.0f} %", flush=True)
+        if not keeps(r):
+            bad = n
+            break
+        good = r
+        n *= 2
+    lo = good["n"] if good else 1
+    hi = bad if bad else None
+    while hi is not None and hi - lo > max(1, lo // 8):
+        mid = (lo + hi) // 2
+        r = run_once(mid, rate_hz, seconds)
+        trials.append(r)
+        print(f"    N = {mid:5d}: sim/wall {r['sim_over_wall']:.5f}, lag p99 {r['lag_p99_ms']:.3f} ms, "
+              f"CPU {r['cpu_percent']:.0f} %", flush=True)
+        if keeps(r):
+            lo, good = mid, r
+        else:
+            hi = mid
+    return good, trials
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--seconds", type=float, default=4.0)
+    ap.add_argument("--rates", default="500,100,50")
+    ap.add_argument("--max-n", type=int, default=4096)
+    a = ap.parse_args(argv)
+    rates = [float(x) for x in a.rates.split(",")]
+    base = run_once(1, 500.0, a.seconds)
+    print(f"single twin, 500 Hz: sim/wall {base['sim_over_wall']:.5f}, lag p99 "
+          f"{base['lag_p99_ms']:.3f} ms, CPU {base['cpu_percent']:.0f} %")
+    rows = []
+    for rate in rates:
+        print(f"publish rate {rate:g} Hz:", flush=True)
+        good, _ = largest_n(rate, a.seconds, a.max_n)
+        rows.append((rate, good))
+    print("\nlargest N in real time (sim/wall >= 0.999, lag p99 <= 1 ms), dt = 1e-4 s:")
+    print(f"  {'rate':>8s} {'N':>6s} {'sim/wall':>9s} {'lag p99':>9s} {'CPU':>6s} {'CPU / single':>13s}")
+    for rate, g in rows:
+        if g is None:
+            print(f"  {rate:8g} {'<2':>6s}")
+            continue
+        print(f"  {rate:8g} {g['n']:6d} {g['sim_over_wall']:9.5f} {g['lag_p99_ms']:7.3f} ms "
+              f"{g['cpu_percent']:5.0f}% {g['cpu_percent'] / max(base['cpu_percent'], 1e-9):12.1f}x")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
