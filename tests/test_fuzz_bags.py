@@ -303,6 +303,21 @@ def test_fuzz_wrong_schema_and_payload_on_twin_topics(tmp_path_factory, good_bag
     check_recover(path)
 
 
+def test_damaged_epoch_is_refused_not_replayed_for_ever(tmp_path, good_bag):
+    """Regression (x10 bit-flip fuzz): a flip in `epoch_ns` of the run metadata put the
+    states 1e13 steps away; replay tried to allocate 72.8 TiB (and would have run for years)."""
+    buf = bytearray(good_bag)
+    at = good_bag.index(b"1700000000000000000")
+    buf[at + 1] ^= 1                                  # 1700... -> 1600...: 1e17 ns earlier
+    path = tmp_path / "epoch.mcap"
+    path.write_bytes(bytes(buf))
+    with deadline(30):
+        with pytest.raises(ReplayError, match="looks damaged"):
+            replay(path, "twin")
+    rc, err = _cli(["replay", str(path)])
+    assert rc == 2 and "looks damaged" in err
+
+
 def test_recover_never_overwrites_its_input(tmp_path, good_bag):
     path = tmp_path / "in.mcap"
     path.write_bytes(good_bag[: len(good_bag) // 2])

@@ -26,6 +26,10 @@ __all__ = ["ReplayError", "RunData", "load_run", "replay_twin", "replay_referenc
            "STATE_LABELS"]
 
 STATE_LABELS = ("stretch", "stretch_rate", "xi_1", "xi_2", "xi_3")
+#: Plausibility bound of a recording: simulated span <= max(1 h, 1e4 x its recorded span)
+#: (the kernel runs a few hundred times faster than real time at the usual steps).
+_MAX_REPLAY_FLOOR_S = 3600.0
+_MAX_SIM_OVER_WALL = 1e4
 _FIELDS = ("position", "velocity", "effort")
 
 
@@ -104,6 +108,16 @@ def load_run(path) -> RunData:
     if not steps:
         raise ReplayError(f"{path}: no state messages on {state_topic!r}")
     st = np.array(steps, dtype=np.int64)
+    # a damaged epoch_ns or dt (outside the CRC-checked chunks) can put the states
+    # 1e13 steps away: refuse a replay that no recording of this length can need
+    logs = [m[0] for m in res.messages.get(state_topic, [])]
+    log_span_s = (max(logs) - min(logs)) * 1e-9
+    sim_span_s = (int(st.max()) - min(applied[0].step, int(st.min()))) * meta.dt_s
+    if sim_span_s > max(_MAX_REPLAY_FLOOR_S, _MAX_SIM_OVER_WALL * log_span_s):
+        raise ReplayError(f"{path}: the states span {sim_span_s:.3g} s of simulated time but were "
+                          f"recorded over {log_span_s:.3g} s; the run metadata (epoch_ns "
+                          f"{meta.epoch_ns}, dt_ns {meta.dt_ns}) looks damaged, so nothing is "
+                          "replayed")
     fl = np.array(fields, dtype=np.float64).reshape(-1, 3, 4)
     idx = np.argsort(st, kind="stable")
     return RunData(res, meta, applied, st[idx], fl[idx], notes)
