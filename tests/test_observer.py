@@ -207,7 +207,7 @@ def test_tracks_a_twenty_percent_step_in_mu_alpha(mu_step):
     t = run.steps * DT
     before = t < 3.0
     assert np.abs(xs[before & (t > 2.0), 5] - 1.0).max() < 2 * sd[before & (t > 2.0), 5].max()
-    after = t > 4.0                    # tracked within 1 s of the step (measured: ~0.05 s)
+    after = t > 4.0                    # tracked within 1 s of the step (measured: 0.04 s)
     err = xs[after, 5] - 0.8
     assert (np.abs(err) <= 2 * sd[after, 5]).mean() >= 0.9
     assert abs(xs[-1, 5] - 0.8) <= 2 * sd[-1, 5]
@@ -224,7 +224,7 @@ def test_mismatch_turns_error_without_tracking(mu_step):
     i_err = int(np.argmax(lv == H.ERROR))
     assert lv[i_err] == H.ERROR
     delay = t[i_err] - 3.0
-    assert 0 <= delay < 0.05          # measured: 0.014 s (7 measurements at 500 Hz)
+    assert 0 <= delay < 0.05          # measured: 0.008 s (4 measurements at 500 Hz)
     assert obs.mismatch.level == H.ERROR
     since = obs.health()["mismatch_since_ns"]
     assert since is not None and (since - EPOCH) * 1e-9 >= 3.0
@@ -240,7 +240,7 @@ def test_false_alarm_rate_without_mismatch():
     obs, ups, xs, sd, lv = run_filter(run, ObserverConfig(measurement_noise=SIGMA))
     warm = run.steps * DT > 2.0
     rate = (lv[warm] > 0).mean()
-    assert rate <= 0.005, rate       # measured 0 for this seed (0 of 19 000 measurements)
+    assert rate <= 0.005, rate       # measured 4 of 19 000 (0.02 %) for this seed
     nis = np.array([u.nis for u in ups])[warm]
     lo, hi = H.nis_bounds(nis.size, 0.01)
     assert lo < nis.mean() < hi, nis.mean()
