@@ -27,7 +27,7 @@ ROOT = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
 ROS_COMMANDS = ("node", "drive", "record", "play")
 #: Subcommands that run for minutes: parsed, not run (their tests run small cases).
-SLOW_COMMANDS = ("bench", "sweep", "map", "fit", "demo", "screenshot")
+SLOW_COMMANDS = ("bench", "sweep", "map", "demo", "screenshot")
 
 
 def tour_lines() -> list[str]:
@@ -66,6 +66,7 @@ def test_readme_has_a_tour():
 def scratch(tmp_path_factory):
     d = tmp_path_factory.mktemp("readme")
     (d / "bags").symlink_to(ROOT / "bags")
+    (d / "tests").symlink_to(ROOT / "tests")
     data = (ROOT / "bags" / "paper_sine_1hz.mcap").read_bytes()
     (d / "killed.mcap").write_bytes(data[: len(data) * 2 // 3])   # as after a SIGKILL
     return d
@@ -149,6 +150,22 @@ def test_ros_commands_run_as_written(tmp_path):
         rep = replay(tmp_path / "dea1.mcap", "twin")
         assert rep["complete"] and rep["bitwise_equal"] and rep["applied_inputs"] > 100, rep
 
+        # a bank's drive line, against a bank of the names it drives
+        for line in by["drive"][1:]:
+            args = shlex.split(line)
+            names = args[args.index("--actuators") + 1]
+            ns = next(a.split(":=", 1)[1] for a in args if a.startswith("__ns:="))
+            bank = _Proc([str(BIN / "dea-twin"), "node", "--ros-args", "-r", f"__ns:={ns}", "-p",
+                          f"actuators:=[{names}]"], tmp_path, env)
+            procs.append(bank)
+            bank.wait_for("configured a bank", timeout=180)
+            drv = _Proc(_argv(line), tmp_path, env)
+            procs.append(drv)
+            drv.wait_for("subscriber matched, sending")
+            drv.stop()
+            bank.stop()
+            procs.clear()
+
         # the other node lines (e.g. lockstep with /clock), briefly
         for line in by["node"]:
             if line == rec_node:
@@ -183,6 +200,6 @@ def test_readme_lines_use_existing_files():
     """Paths in README's examples that point into the repository exist."""
     for line in LINES:
         for tok in shlex.split(line):
-            if tok.startswith(("bags/", "msgs_doc/")):
+            if tok.startswith(("bags/", "msgs_doc/", "tests/")) and "*" not in tok:
                 assert (ROOT / tok).exists(), f"{line}: {tok} does not exist"
     assert shutil.which("dea-twin", path=str(BIN)), "dea-twin is not installed in this venv"
