@@ -398,7 +398,7 @@ def test_live_sink_detects_the_period_and_restarts_cycles_on_a_reset(tmp_path):
 
 
 def test_node_sink_adapter_feeds_the_views(tmp_path):
-    ns = pytest.importorskip("dea_twin.node.sinks")
+    ns = pytest.importorskip("dea_twin.runtime.sinks")
     from dea_twin.viz.node_sink import RerunNodeSink
     out = tmp_path / "n.rrd"
     s = RerunNodeSink(save_path=out, rate_hz=100.0)

@@ -11,7 +11,7 @@ import os
 import sys
 import time
 
-from ..cli import Progress, fail
+from ..cli_support import Progress, fail
 
 __all__ = ["add_commands"]
 

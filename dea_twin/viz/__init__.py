@@ -10,7 +10,7 @@ Nothing here imports rclpy. The submodules are
 * :mod:`dea_twin.viz.writer` – the Rerun calls shared by both (one entity layout);
 * :mod:`dea_twin.viz.axes` – data boxes, ticks and labels of the 2-D views (numpy only);
 * :mod:`dea_twin.viz.node_sink` – :class:`RerunNodeSink`, the adapter to the node's
-  observer interface (:mod:`dea_twin.node.sinks`);
+  observer interface (:mod:`dea_twin.runtime.sinks`);
 * :mod:`dea_twin.viz.bagview` – reading an MCAP bag and logging it in columns;
 * :mod:`dea_twin.viz.testbag` – a minimal bag writer for tests and the benchmark;
 * :mod:`dea_twin.viz.screenshot` – a PNG of a recording's views from Rerun's web

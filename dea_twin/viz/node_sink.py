@@ -1,6 +1,6 @@
-"""Plug the live Rerun views into the node's observer interface (:mod:`dea_twin.node.sinks`).
+"""Plug the live Rerun views into the node's observer interface (:mod:`dea_twin.runtime.sinks`).
 
-:class:`RerunNodeSink` has the hooks of ``dea_twin.node.sinks.Sink`` (it is
+:class:`RerunNodeSink` has the hooks of ``dea_twin.runtime.sinks.Sink`` (it is
 duck-typed, so this module imports neither rclpy nor the node package). The
 node's dispatcher thread calls the hooks; they only queue into a
 :class:`~dea_twin.viz.sink.RerunSink`, whose own worker makes the Rerun calls.
@@ -59,7 +59,7 @@ class RerunNodeSink:
             self.sink = RerunSink(self.options, root=root, period_s=self._period_s, **self._kwargs)
         return self.sink
 
-    # hooks of dea_twin.node.sinks.Sink
+    # hooks of dea_twin.runtime.sinks.Sink
     def on_start(self, info) -> None:
         self._epoch_ns, self._dt_ns = int(info.epoch_ns), int(info.dt_ns)
         sink = self._ensure(str(getattr(info, "namespace", "") or ""))
