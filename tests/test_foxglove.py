@@ -314,10 +314,11 @@ def test_live_twin_from_an_in_process_node(foxglove_js, tmp_path):
         topics = ["/state", "/clock", "/diagnostics", "/seg/applied_input", "/voltage_cmd"]
         p = start_client(foxglove_js, sink.url, 2, topics)
         deadline = time.monotonic() + 30.0
-        v = 100.0
+        n = 0
         while p.poll() is None and time.monotonic() < deadline:
-            seg.command(node, w, v)          # commands (and applied inputs) keep coming
-            v += 100.0
+            # commands (and applied inputs) keep coming: 1000..4000 V, each unlike the last
+            seg.command(node, w, 1000.0 + 100.0 * (n % 31))
+            n += 1
             w.more_states(5)
         res = client_result(p)
     for topic in topics:
