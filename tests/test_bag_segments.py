@@ -20,7 +20,7 @@ rclpy = pytest.importorskip("rclpy", reason="rclpy (ROS 2 Jazzy wheels) is not i
 
 from dea_twin.bag.reader import scan  # noqa: E402
 from dea_twin.bag.replay import replay  # noqa: E402
-from dea_twin.node.sinks import CallbackSink  # noqa: E402
+from dea_twin.runtime.sinks import CallbackSink  # noqa: E402
 
 DOMAIN = 201 + os.getpid() % 30
 DEADLINE_S = 30.0

@@ -4,7 +4,7 @@ Attach it to the node (``DeaTwinNode(sinks=[BagSink(path)])``, or append
 :func:`demo_sink_factory` to ``dea_twin.node.demo.SINK_FACTORIES``). The file
 is created when the node activates (:class:`RunInfo` gives the resolved topic
 names); every hook only queues work for the recorder's writer thread. ROS-free:
-the sink interface module does not import rclpy.
+the sink interface module (``dea_twin.runtime.sinks``) does not import rclpy.
 
 Lifecycle. One file holds one run of one integrator: a deactivation followed
 by an activation continues the same run (same epoch and step, k goes on), so
@@ -23,7 +23,7 @@ import os
 from pathlib import Path
 from typing import Any
 
-from ..node.sinks import AppliedInput, CommandRecord, PublishedMessage, RunEvent, RunInfo, Sink
+from ..runtime.sinks import AppliedInput, CommandRecord, PublishedMessage, RunEvent, RunInfo, Sink
 from . import contract as C
 from .recorder import Recorder
 from .writer import SENSOR_DATA_QOS, QosProfile, WriterStatus

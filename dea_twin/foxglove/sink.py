@@ -1,6 +1,6 @@
 """A live Foxglove WebSocket server for the twin node, without a ROS bridge.
 
-:class:`FoxgloveSink` is a node sink (:class:`~dea_twin.node.sinks.Sink`
+:class:`FoxgloveSink` is a node sink (:class:`~dea_twin.runtime.sinks.Sink`
 interface) built on ``foxglove-sdk``. It serves the Foxglove WebSocket protocol
 on loopback and offers the node's topics, ``state``, ``voltage_cmd``,
 ``~/applied_input``, ``/diagnostics`` and ``/clock`` (when published), with the
@@ -27,6 +27,7 @@ from typing import Any, Callable
 
 from ..bag import contract as C
 from ..bag.msgdefs import schema_text, type_hash
+from ..runtime.sinks import Sink
 
 __all__ = ["FoxgloveSink", "FoxgloveStatus", "TOPIC_ROLES"]
 
@@ -47,7 +48,7 @@ class FoxgloveStatus:
     message: str
 
 
-class FoxgloveSink:
+class FoxgloveSink(Sink):
     """Serve the node's topics live to Foxglove (WebSocket, ``ros2msg`` + CDR).
 
     Parameters
@@ -188,10 +189,6 @@ class FoxgloveSink:
 
     def on_published(self, rec) -> None:
         self._send(rec.topic, rec.cdr, rec.publish_ns)
-
-    def on_event(self, rec) -> None: ...
-    def on_sample(self, rec) -> None: ...
-    def on_diagnostics(self, rec) -> None: ...
 
     def close(self) -> None:
         """Stop the server (idempotent)."""
