@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import json
 
-from ..cli import fail
+from ..cli_support import fail
 
 __all__ = ["add_commands"]
 

@@ -72,8 +72,7 @@ def simulate_plant(params: Params, dt_s: float, n_steps: int,
                    commands: Sequence[tuple[int, float]], *, measure_every: int = 10,
                    noise_std: float = 1e-3, seed: int = 0, epoch_ns: int = 0,
                    drift: Sequence[tuple[int, Mapping[str, float]]] = (),
-                   y0: Sequence[float] | None = None, dt_ns: int | None = None,
-                   nominal: Params | None = None) -> PlantRun:
+                   y0: Sequence[float] | None = None, dt_ns: int | None = None) -> PlantRun:
     """Integrate the plant under `commands` and sample its stretch with noise.
 
     Parameters
@@ -91,8 +90,8 @@ def simulate_plant(params: Params, dt_s: float, n_steps: int,
     drift : sequence of (step, {scale_name: value})
         From `step` on the plant runs with these scales of `params`
         (``scaled_packed``; the dead load is kept).
-    nominal : Params, optional
-        Unused placeholder for symmetry with the observer (kept for callers).
+    y0 : array_like, shape (5,), optional
+        The plant's initial state (its rest state by default).
     """
     rng = np.random.default_rng(seed)
     dt_ns = int(round(dt_s * 1e9)) if dt_ns is None else int(dt_ns)
