@@ -23,8 +23,8 @@ import rclpy
 import rclpy.signals
 from builtin_interfaces.msg import Time as TimeMsg
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-from rcl_interfaces.msg import (FloatingPointRange, ParameterDescriptor, ParameterType,
-                                SetParametersResult)
+from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
+                                ParameterType, SetParametersResult)
 from rclpy.clock import Clock, ClockType
 from rclpy.exceptions import ParameterUninitializedException
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
@@ -185,6 +185,9 @@ class DeaTwinNode(LifecycleNode):
             if spec.kind == "double" and spec.low is not None:
                 kw["floating_point_range"] = [FloatingPointRange(
                     from_value=spec.low, to_value=spec.high, step=0.0)]
+            if spec.kind == "integer" and spec.low is not None:
+                kw["integer_range"] = [IntegerRange(from_value=int(spec.low),
+                                                    to_value=int(spec.high), step=1)]
             default = spec.default
             if spec.kind == "string_array":   # an empty array has no type of its own in rclpy
                 kw["type"] = ParameterType.PARAMETER_STRING_ARRAY
@@ -223,6 +226,14 @@ class DeaTwinNode(LifecycleNode):
                                              report=lambda t: self.get_logger().warning(t)))
             except Exception as exc:  # a missing/broken rerun must not stop the twin
                 self.get_logger().warning(f"Rerun views unavailable: {exc}")
+        port = self._p("foxglove_port")
+        if port:
+            try:
+                from ..foxglove.sink import FoxgloveSink
+                viewers.append(FoxgloveSink(int(port), name=self.get_fully_qualified_name(),
+                                            report=lambda t: self.get_logger().warning(t)))
+            except Exception as exc:  # a missing/broken foxglove-sdk must not stop the twin
+                self.get_logger().warning(f"Foxglove server unavailable: {exc}")
         return bags, viewers
 
     def _with_stretch(self, rp):

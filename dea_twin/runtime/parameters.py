@@ -60,6 +60,8 @@ class ParamSpec:
         d = self.default
         if isinstance(d, bool):
             return "bool"
+        if isinstance(d, int):
+            return "integer"
         if isinstance(d, float):
             return "double"
         if isinstance(d, tuple):
@@ -124,6 +126,9 @@ PARAMETERS: tuple[ParamSpec, ...] = (
               "on loopback."),
     ParamSpec("rerun_spawn", False, "Spawn a local Rerun viewer (needs a display; reported once "
               "and ignored without one)."),
+    ParamSpec("foxglove_port", 0, "Serve the node's topics live to the Foxglove app over its "
+              "WebSocket protocol on ws://127.0.0.1:PORT (same ros2msg schemas and CDR as the "
+              "bag; 8765 is Foxglove's default); 0 = off.", "start", 0, 65535),
 )
 
 BY_NAME: dict[str, ParamSpec] = {p.name: p for p in PARAMETERS}
@@ -152,11 +157,15 @@ def check(name: str, value: Any) -> None:
     kind = spec.kind
     ok = {"bool": isinstance(value, bool),
           "double": isinstance(value, float),
+          "integer": isinstance(value, int) and not isinstance(value, bool),
           "string": isinstance(value, str),
           "string_array": isinstance(value, (list, tuple))
           and all(isinstance(v, str) for v in value)}[kind]
     if not ok:
         raise ParameterValueError(f"`{name}` must be a {kind.replace('_', ' ')}, got {value!r}")
+    if kind == "integer" and spec.low is not None and not spec.low <= value <= spec.high:
+        raise ParameterValueError(f"`{name}` = {value} is out of range; use a value in "
+                                  f"[{spec.low:g}, {spec.high:g}]")
     if kind == "double":
         if not math.isfinite(value):
             raise ParameterValueError(f"`{name}` must be finite, got {value!r}")
