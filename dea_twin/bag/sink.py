@@ -1,4 +1,4 @@
-"""The node's bag recorder: a :class:`~dea_twin.node.sinks.Sink` feeding a :class:`Recorder`.
+"""The node's bag recorder: a :class:`~dea_twin.runtime.sinks.Sink` feeding a :class:`Recorder`.
 
 Attach it to the node (``DeaTwinNode(sinks=[BagSink(path)])``, or append
 :func:`demo_sink_factory` to ``dea_twin.node.demo.SINK_FACTORIES``). The file
