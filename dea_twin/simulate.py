@@ -52,11 +52,19 @@ class Trajectory:
     backend: str = ""
 
 
+#: Most steps one run may take (1e10 steps: about 12 h of compute at 4 µs/step).
+MAX_STEPS = 1e10
+
+
 def steps_for(duration_s: float, dt_s: float, what: str = "duration") -> int:
     """Number of steps of length `dt_s` in `duration_s`; it must be a whole number."""
     if not (math.isfinite(duration_s) and duration_s >= 0):
         raise ValueError(f"`{what}` must be non-negative and finite, got {duration_s!r}")
-    n = round(duration_s / dt_s)
+    ratio = duration_s / dt_s
+    if not ratio <= MAX_STEPS:
+        raise ValueError(f"`{what}` = {duration_s!r} s is {ratio:.3g} steps of dt = {dt_s!r} s; "
+                         f"at most {MAX_STEPS:.0e} steps per run (shorten it or raise dt)")
+    n = round(ratio)
     if abs(n * dt_s - duration_s) > 1e-9 * max(duration_s, dt_s):
         raise ValueError(f"`{what}` = {duration_s!r} s must be a whole multiple of dt = {dt_s!r} s")
     return int(n)

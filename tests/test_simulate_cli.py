@@ -123,3 +123,30 @@ def test_simulate_warns_when_the_waveform_goes_negative(tmp_path):
     assert "warning: the waveform goes down to -1000 V" in r.stderr
     r = _run("simulate", "--duration", "0.1", "--out", str(tmp_path / "u.csv"))
     assert "warning" not in r.stderr
+
+
+@pytest.mark.parametrize("args,text", [
+    (["simulate", "--dt", "1e-300", "--duration", "0.01"], "at most 1e+10 steps per run"),
+    (["simulate", "--duration", "1e300"], "at most 1e+10 steps per run"),
+    (["map", "--workers", "-1"], "must be a positive integer"),
+    (["view", "bags/paper_sine_1hz.mcap", "--period", "1e-300", "-o", "x.rrd"], "give the drive's period"),
+])
+def test_absurd_sizes_are_one_line_errors(args, text, tmp_path):
+    import os
+    import shutil
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    shutil.copytree(os.path.join(root, "bags"), tmp_path / "bags")
+    r = subprocess.run([sys.executable, "-m", "dea_twin", *args, *(["--out", str(tmp_path / "o")]
+                        if args[0] in ("simulate", "map") else [])],
+                       capture_output=True, text=True, cwd=tmp_path, timeout=120)
+    assert r.returncode == 2 and text in r.stderr and "Traceback" not in r.stderr, r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1, r.stderr
+
+
+def test_a_fifo_is_not_a_bag_path(tmp_path):
+    import os
+    from dea_twin.bag.writer import BagWriteError, McapBagFile
+    fifo = tmp_path / "x.mcap"
+    os.mkfifo(fifo)
+    with pytest.raises(BagWriteError, match="not a regular file"):
+        McapBagFile(fifo)

@@ -17,7 +17,7 @@ EXIT_USAGE = 2
 DEFAULT_FREQS = "0.01,0.02,0.05,0.1,0.2,1,10"
 
 
-from ..cli_support import fail as _fail  # noqa: E402  (one error convention for every command)
+from ..cli_support import fail as _fail, positive_int  # noqa: E402  (one error convention for every command)
 
 
 def _floats(text: str, flag: str, positive: bool = False) -> list[float]:
@@ -222,7 +222,7 @@ def add_commands(sub) -> None:
     p.add_argument("--out", default=None, metavar="DIR",
                    help="write sweep.csv, sweep.json, PNG figures (and sweep.rrd) here")
     p.add_argument("--json", action="store_true", help="print JSON instead of the table")
-    p.add_argument("--workers", type=int, default=None, metavar="N",
+    p.add_argument("--workers", type=positive_int, default=None, metavar="N",
                    help="processes (default: number of CPUs; 1 = in this process)")
     p.add_argument("--settle-tol", type=float, default=1e-2, metavar="REL",
                    help="settle tolerance relative to amplitude_pp (default 0.01)")
@@ -248,7 +248,7 @@ def add_commands(sub) -> None:
     m.add_argument("--offset", type=float, default=2000.0, metavar="V", help="default 2000")
     m.add_argument("--scheduler", default=None, metavar="ADDR",
                    help="Dask scheduler address, e.g. tcp://host:8786 (default: local cluster)")
-    m.add_argument("--workers", type=int, default=None, metavar="N",
+    m.add_argument("--workers", type=positive_int, default=None, metavar="N",
                    help="workers of the local cluster (default: CPUs)")
     m.add_argument("--out", default=None, metavar="DIR", help="write map.csv and heat maps")
     m.add_argument("--json", action="store_true", help="print JSON of all cases")

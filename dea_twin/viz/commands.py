@@ -81,6 +81,10 @@ def _cmd_view(args) -> int:
     if args.no_period:
         period = None
     elif args.period is not None:
+        span = float(data.t_s[-1] - data.t_s[0]) if data.t_s.size > 1 else 0.0
+        if span / args.period > 1e6:
+            return fail(PROG, f"`--period` = {args.period:g} s gives {span / args.period:.3g} "
+                              f"cycles over the {span:g} s of the bag; give the drive's period")
         period = PeriodEstimate(args.period, args.t_ref or 0.0)
     else:
         period = "auto"
