@@ -88,7 +88,8 @@ def loop_lag(duration_s: float, feed_every: int, sink) -> np.ndarray:
 
 
 def make_bag(path: Path, rows: int) -> None:
-    from dea_twin.viz.testbag import write_bag
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+    from support.testbag import write_bag   # a test helper, not part of the package
 
     t = np.arange(rows) * 0.01
     u = 2000 + 2000 * np.sin(2 * np.pi * 0.1 * t)

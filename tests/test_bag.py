@@ -19,7 +19,7 @@ from dea_twin.bag import cdr, contract as C, msgdefs
 from dea_twin.bag.reader import read_rosbag2_record, recover, scan
 from dea_twin.bag.recorder import Recorder
 from dea_twin.bag.replay import load_run, replay
-from dea_twin.bag.synth import write_synthetic_run
+from support.synth import write_synthetic_run
 from dea_twin.bag.writer import McapBagFile
 from dea_twin.cli import main
 
@@ -528,7 +528,7 @@ def test_signals_while_recording(tmp_path, how):
 def test_bag_package_never_imports_rclpy():
     code = ("import sys, dea_twin.bag.msgdefs, dea_twin.bag.cdr, dea_twin.bag.contract, "
             "dea_twin.bag.writer, dea_twin.bag.recorder, dea_twin.bag.reader, "
-            "dea_twin.bag.replay, dea_twin.bag.synth, dea_twin.bag.commands, dea_twin.bag.sink, "
+            "dea_twin.bag.replay, dea_twin.bag.commands, dea_twin.bag.sink, "
             "dea_twin.cli; "
             "dea_twin.cli.build_parser(); assert 'rclpy' not in sys.modules, 'rclpy imported'")
     subprocess.run([sys.executable, "-c", code], check=True, env=ENV, timeout=120)

@@ -20,7 +20,7 @@ from rclpy.serialization import deserialize_message, serialize_message  # noqa: 
 
 from dea_twin.bag import cdr, contract as C  # noqa: E402
 from dea_twin.bag.reader import scan  # noqa: E402
-from dea_twin.bag.synth import write_synthetic_run  # noqa: E402
+from support.synth import write_synthetic_run  # noqa: E402
 
 DOMAIN = str(60 + os.getpid() % 40)
 ENV = {**os.environ, "ROS_DOMAIN_ID": DOMAIN, "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST",

@@ -136,7 +136,7 @@ def test_sample_bags_decode_in_foxglove(foxglove_js, bag):
 
 
 def test_synthetic_run_decodes_in_foxglove(foxglove_js, tmp_path):
-    from dea_twin.bag.synth import write_synthetic_run
+    from support.synth import write_synthetic_run
     path = tmp_path / "syn.mcap"
     write_synthetic_run(path, n_steps=3000, commands=((100, 2000.0), (1500, 3000.0)),
                         resets=(2000,), diagnostics_every=500, chunk_size=4096)

@@ -55,7 +55,7 @@ def deadline(seconds: float = ALARM_S):
 @pytest.fixture(scope="module")
 def good_bag(tmp_path_factory) -> bytes:
     """A small twin recording with several chunks (4 KiB chunks)."""
-    from dea_twin.bag.synth import write_synthetic_run
+    from support.synth import write_synthetic_run
     path = tmp_path_factory.mktemp("fb") / "good.mcap"
     run = write_synthetic_run(path, n_steps=3000, publish_every=20, diagnostics_every=1000,
                               commands=[(100, 2000.0), (900, 3500.0), (1700, 500.0),

@@ -411,7 +411,7 @@ def test_offline_estimate_is_the_live_computation(tmp_path, capsys):
 
 
 def test_estimate_cli_errors(tmp_path, capsys):
-    from dea_twin.bag.synth import write_synthetic_run
+    from support.synth import write_synthetic_run
     from dea_twin.cli import main
     assert main(["estimate", str(tmp_path / "none.mcap")]) == 2
     err = capsys.readouterr().err.strip().splitlines()

@@ -148,5 +148,5 @@ def test_a_fifo_is_not_a_bag_path(tmp_path):
     from dea_twin.bag.writer import BagWriteError, McapBagFile
     fifo = tmp_path / "x.mcap"
     os.mkfifo(fifo)
-    with pytest.raises(BagWriteError, match="not a regular file"):
+    with pytest.raises(BagWriteError, match="FIFO or a socket, not a file"):
         McapBagFile(fifo)

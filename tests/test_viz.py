@@ -18,7 +18,7 @@ from rerun.chunk import RrdReader  # noqa: E402
 from dea_twin.cli import main as cli_main  # noqa: E402
 from dea_twin.viz.layout import EntityPaths  # noqa: E402
 from dea_twin.viz.sink import RerunSink  # noqa: E402
-from dea_twin.viz.testbag import write_bag  # noqa: E402
+from support.testbag import write_bag  # noqa: E402
 
 SKIP = {"rerun.controls.RowId", "sim_time", "log_time"}
 
@@ -342,7 +342,7 @@ def test_view_errors_exit_2_with_a_message(tmp_path, capsys):
 
 def test_viz_does_not_import_rclpy():
     code = ("import dea_twin.viz, dea_twin.viz.sink, dea_twin.viz.bagview, dea_twin.viz.commands, "
-            "dea_twin.viz.testbag, sys; assert 'rclpy' not in sys.modules, 'rclpy imported'")
+            "sys; assert 'rclpy' not in sys.modules, 'rclpy imported'")
     subprocess.run([sys.executable, "-c", code], check=True)
 
 

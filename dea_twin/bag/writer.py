@@ -124,10 +124,10 @@ class McapBagFile:
         self._owns = not hasattr(path, "write")
         if self._owns:
             self.path = Path(path)
-            if self.path.exists() and not self.path.is_file():
-                # a FIFO or a device would block the open (and the node's configure) for good
-                raise BagWriteError(errno.EINVAL, f"cannot write {self.path}: it exists and is not "
-                                                  "a regular file; choose a file path")
+            if self.path.is_fifo() or self.path.is_socket():
+                # opening a FIFO blocks until a reader comes (the node's configure with it)
+                raise BagWriteError(errno.EINVAL, f"cannot write {self.path}: it is a FIFO or a "
+                                                  "socket, not a file; choose a file path")
             try:
                 self._fh = open(self.path, "wb")
             except OSError as exc:

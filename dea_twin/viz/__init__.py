@@ -12,7 +12,6 @@ Nothing here imports rclpy. The submodules are
 * :mod:`dea_twin.viz.node_sink` – :class:`RerunNodeSink`, the adapter to the node's
   observer interface (:mod:`dea_twin.runtime.sinks`);
 * :mod:`dea_twin.viz.bagview` – reading an MCAP bag and logging it in columns;
-* :mod:`dea_twin.viz.testbag` – a minimal bag writer for tests and the benchmark;
 * :mod:`dea_twin.viz.screenshot` – a PNG of a recording's views from Rerun's web
   viewer in headless Chromium (standard library DevTools client);
 * :mod:`dea_twin.viz.commands` – the ``dea-twin view`` and ``dea-twin screenshot`` subcommands.

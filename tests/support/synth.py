@@ -14,9 +14,9 @@ from typing import Sequence
 
 import numpy as np
 
-from . import cdr
-from . import contract as C
-from .recorder import Recorder
+from dea_twin.bag import cdr
+from dea_twin.bag import contract as C
+from dea_twin.bag.recorder import Recorder
 
 __all__ = ["SyntheticRun", "write_synthetic_run"]
 
@@ -61,9 +61,9 @@ def write_synthetic_run(path, *, preset: str = "vhb4910", dt_s: float | None = N
     resets : sequence of int
         Steps at which the state is reset.
     """
-    from ..config import resolve
-    from ..integrate import FixedStepDP5
-    from ..model import pack
+    from dea_twin.config import resolve
+    from dea_twin.integrate import FixedStepDP5
+    from dea_twin.model import pack
 
     rp = resolve(preset)
     dt = rp.recommended_dt_s if dt_s is None else float(dt_s)

@@ -1,0 +1,1 @@
+"""Helpers of the tests and benchmarks (not installed with the package)."""
