@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .demo import _clean, default_out_dir, phase_and_amplitude
+from .demo import _clean, close_demo_graph, default_out_dir, phase_and_amplitude
 
 __all__ = ["run_bank_demo"]
 
@@ -118,19 +118,7 @@ def run_bank_demo(*, n_actuators: int, duration_s: float = 60.0, waveform_spec: 
         st = twin.engine.stats(new_period=False)
         epoch_ns = twin.engine.epoch_ns
     finally:
-        stop.set()
-        if twin is not None:
-            twin.shutdown()
-        if executor is not None:
-            executor.shutdown(timeout_sec=1.0)
-        if spin is not None:
-            spin.join(2.0)
-        for n in (driver, client, twin):
-            if n is not None:
-                n.destroy_node()
-        rclpy.try_shutdown()
-        for s, h in old.items():
-            signal.signal(s, h)
+        close_demo_graph(stop, twin, executor, spin, (driver, client), old)
     wall = time.monotonic() - wall0
     cpu1 = resource.getrusage(resource.RUSAGE_SELF)
     cpu_pct = 100.0 * ((cpu1.ru_utime - cpu0.ru_utime) + (cpu1.ru_stime - cpu0.ru_stime)) / wall

@@ -173,6 +173,25 @@ def _views_from_bag(ctx: DemoContext) -> str:
     return f"Rerun views: {rrd}  (open with: rerun {rrd})"
 
 
+def close_demo_graph(stop: threading.Event, twin, executor, spin, others, old_handlers) -> None:
+    """Stop a demo's graph in order: the twin (its sinks drained), the executor, the spin
+    thread, every node, rclpy; then give the signal handlers back."""
+    import rclpy
+    stop.set()
+    if twin is not None:
+        twin.shutdown()
+    if executor is not None:
+        executor.shutdown(timeout_sec=1.0)
+    if spin is not None:
+        spin.join(2.0)
+    for n in (*others, twin):
+        if n is not None:
+            n.destroy_node()
+    rclpy.try_shutdown()
+    for s, h in old_handlers.items():
+        signal.signal(s, h)
+
+
 def run_demo(*, duration_s: float = 60.0, waveform_spec: str | None = None,
              out_dir: Path | None = None, preset: str | None = None,
              params_file: str | None = None, drive_rate_hz: float = 500.0,
@@ -254,19 +273,7 @@ def run_demo(*, duration_s: float = 60.0, waveform_spec: str | None = None,
         eng_stats = twin.engine.stats(new_period=False)
         epoch_ns, dt_ns = twin.engine.epoch_ns, twin.engine.dt_ns
     finally:
-        stop.set()
-        if twin is not None:
-            twin.shutdown()
-        if executor is not None:
-            executor.shutdown(timeout_sec=1.0)
-        if spin is not None:
-            spin.join(2.0)
-        for n in (driver, client, twin):
-            if n is not None:
-                n.destroy_node()
-        rclpy.try_shutdown()
-        for s, h in old.items():
-            signal.signal(s, h)
+        close_demo_graph(stop, twin, executor, spin, (driver, client), old)
     wall = time.monotonic() - wall0
     cpu1 = resource.getrusage(resource.RUSAGE_SELF)
     cpu_pct = 100.0 * ((cpu1.ru_utime - cpu0.ru_utime) + (cpu1.ru_stime - cpu0.ru_stime)) / wall
