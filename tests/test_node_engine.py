@@ -11,17 +11,7 @@ from dea_twin.config import resolve
 from dea_twin.integrate import FixedStepDP5
 from dea_twin.runtime.engine import Engine
 from dea_twin.runtime.sinks import AppliedInput, CallbackSink, RunEvent, Sample, SinkDispatcher
-
-
-def _wait(pred, what: str, disp: SinkDispatcher, timeout_s: float = 30.0) -> None:
-    """Wait (bounded) until `pred()` holds, the dispatcher's queue delivered first."""
-    deadline = time.monotonic() + timeout_s
-    while True:
-        disp.flush()
-        if pred():
-            return
-        assert time.monotonic() < deadline, f"timed out waiting for {what}"
-        time.sleep(0.001)
+from support.waits import wait_delivered
 
 
 def _engine(records, *, stride=10, timeout_s=0.0, sample_period_s=None):
@@ -50,7 +40,7 @@ def test_lockstep_run_is_bit_identical_to_the_recorded_inputs():
     # commands are applied at the engine's current step in lockstep mode
     for v in (1000.0, 2500.0, 0.0, 4000.0):
         eng.submit(v, 0)
-        _wait(lambda: any(isinstance(r, AppliedInput) and r.voltage_V == v and r.cause == "command"
+        wait_delivered(lambda: any(isinstance(r, AppliedInput) and r.voltage_V == v and r.cause == "command"
                           for r in records), f"{v} V applied", eng.dispatcher)
     eng.stop()
     disp.stop()
@@ -76,7 +66,7 @@ def test_reset_keeps_time_moving_and_restores_the_state():
     rp, eng, disp, states = _engine(records)
     eng.start()
     eng.submit(3000.0, 0)
-    _wait(lambda: states and states[-1].step > 2000, "2000 steps", eng.dispatcher)
+    wait_delivered(lambda: states and states[-1].step > 2000, "2000 steps", eng.dispatcher)
     k = eng.request("reset")
     assert k is not None and k >= 2000
     assert eng.request("pause", True) is not None

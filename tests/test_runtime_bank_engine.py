@@ -1,7 +1,6 @@
 """The engine running a bank of N actuators (no ROS): each one a single twin, faults kept apart."""
 from __future__ import annotations
 
-import time
 
 import numpy as np
 import pytest
@@ -11,18 +10,9 @@ from dea_twin.config import resolve
 from dea_twin.integrate import FixedStepDP5
 from dea_twin.runtime.engine import Engine
 from dea_twin.runtime.sinks import AppliedInput, CallbackSink, RunEvent, SinkDispatcher
+from support.waits import wait_delivered
 
 DT = 1e-4
-
-
-def _wait(pred, what: str, disp: SinkDispatcher, timeout_s: float = 30.0) -> None:
-    deadline = time.monotonic() + timeout_s
-    while True:
-        disp.flush()
-        if pred():
-            return
-        assert time.monotonic() < deadline, f"timed out waiting for {what}"
-        time.sleep(0.001)
 
 
 @pytest.fixture
@@ -60,10 +50,10 @@ def test_each_actuator_of_a_bank_is_bit_for_bit_a_single_twin(params_list):
     eng.start()
     for i, v in ((0, 1000.0), (2, 3500.0), (1, 2500.0), (0, 4000.0), (2, 0.0)):
         eng.submit(v, 0, actuator=i)
-        _wait(lambda: any(r.voltage_V == v and r.cause == "command" and r.actuator == i
+        wait_delivered(lambda: any(r.voltage_V == v and r.cause == "command" and r.actuator == i
                           for r in _applied(records, i)), f"{v} V applied to {i}", disp)
         k = eng.stats(new_period=False).step
-        _wait(lambda: states and states[-1].step > k + 2000, "2000 steps more", disp)
+        wait_delivered(lambda: states and states[-1].step > k + 2000, "2000 steps more", disp)
     eng.stop()
     disp.stop()
     last = states[-1].step
@@ -87,14 +77,14 @@ def test_a_fault_freezes_one_actuator_and_the_others_go_on(params_list):
     eng.start()
     eng.submit(4000.0, 0, actuator=1)
     eng.submit(1000.0, 0, actuator=0)
-    _wait(lambda: eng.stats(new_period=False).actuators[1].fault is not None,
+    wait_delivered(lambda: eng.stats(new_period=False).actuators[1].fault is not None,
           "the fault of actuator 1", disp)
     st = eng.stats(new_period=False)
     kf = st.actuators[1].fault_step
     assert "Gent" in st.actuators[1].fault and st.fault is None
     assert st.actuators[0].fault is None and st.actuators[2].fault is None
     n0 = len(states)
-    _wait(lambda: len(states) > n0 + 50, "states after the fault", disp)
+    wait_delivered(lambda: len(states) > n0 + 50, "states after the fault", disp)
     after = [s for s in states[n0:] if s.step > kf + 20]
     frozen = {s.ys[1][0] for s in after}
     assert len(frozen) == 1                          # actuator 1 stands still
@@ -102,7 +92,7 @@ def test_a_fault_freezes_one_actuator_and_the_others_go_on(params_list):
     assert after[-1].step > kf                       # and so does time
     # a command to the frozen actuator is not applied; a reset of it alone revives it
     k = eng.request("reset", 1)
-    assert AppliedInput(k, 0.0, "reset", 1) in records or _wait(
+    assert AppliedInput(k, 0.0, "reset", 1) in records or wait_delivered(
         lambda: AppliedInput(k, 0.0, "reset", 1) in records, "the reset record", disp) is None
     assert eng.stats(new_period=False).actuators[1].fault is None
     eng.stop()
