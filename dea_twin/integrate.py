@@ -42,7 +42,20 @@ STATUS_MESSAGES = {
     _compiled.NON_PHYSICAL: "the step produced a non-positive stretch",
 }
 
-_PURE_MODULE = None
+def load_pure(module, name: str):
+    """`module`'s source executed a second time as plain Python, as module `name`.
+
+    The kernels read their module name to skip numba (``*_pure``), so the same source
+    gives the bit-identical fallback. Loaded once; later calls return the same module.
+    """
+    mod = sys.modules.get(name)
+    if mod is None:
+        spec = importlib.util.spec_from_file_location(name, module.__file__)
+        mod = importlib.util.module_from_spec(spec)
+        sys.modules[name] = mod
+        spec.loader.exec_module(mod)
+    return mod
+
 
 #: Sub-steps for a step whose embedded error estimate exceeds REFINE_TOL (see FixedStepDP5).
 REFINE_FACTOR = 8
@@ -51,15 +64,7 @@ REFINE_TOL = 1e-7
 
 def pure_kernel():
     """The kernel module loaded as plain Python (same source, no numba)."""
-    global _PURE_MODULE
-    if _PURE_MODULE is None:
-        name = "dea_twin._kernel_pure"
-        spec = importlib.util.spec_from_file_location(name, _compiled.__file__)
-        mod = importlib.util.module_from_spec(spec)
-        sys.modules[name] = mod
-        spec.loader.exec_module(mod)
-        _PURE_MODULE = mod
-    return _PURE_MODULE
+    return load_pure(_compiled, "dea_twin._kernel_pure")
 
 
 def numba_available() -> bool:

@@ -12,9 +12,7 @@ the number of actuators, their order, the split into batches or the backend.
 """
 from __future__ import annotations
 
-import importlib.util
 import math
-import sys
 from dataclasses import dataclass
 from typing import Sequence
 
@@ -22,7 +20,7 @@ import numpy as np
 
 from .. import kernel as _scalar_compiled
 from ..integrate import (REFINE_FACTOR, REFINE_TOL, STATUS_MESSAGES, FixedStepDP5, StepFailure,
-                         pure_kernel)
+                         load_pure, pure_kernel)
 from ..model import N_STATES, Params, initial_state, pack
 from ..tableau import DORMAND_PRINCE, ButcherTableau
 from . import kernel as _compiled
@@ -37,20 +35,9 @@ SCALAR_MAX_N = 1
 #: Length of :meth:`BankIntegrator.get_full_state`: [y (5), f (5), u_f, k], as FixedStepDP5's.
 FULL_STATE_SIZE = 12
 
-_PURE_MODULE = None
-
-
 def pure_bank_kernel():
     """The bank kernel module loaded as plain Python (same source, no numba)."""
-    global _PURE_MODULE
-    if _PURE_MODULE is None:
-        name = "dea_twin.bank._kernel_pure"
-        spec = importlib.util.spec_from_file_location(name, _compiled.__file__)
-        mod = importlib.util.module_from_spec(spec)
-        sys.modules[name] = mod
-        spec.loader.exec_module(mod)
-        _PURE_MODULE = mod
-    return _PURE_MODULE
+    return load_pure(_compiled, "dea_twin.bank._kernel_pure")
 
 
 @dataclass
