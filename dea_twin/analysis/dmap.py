@@ -7,6 +7,7 @@ function and give the same numbers (the kernel is deterministic).
 """
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 from typing import Sequence
@@ -43,6 +44,28 @@ def run_local(params: Params, cases, *, offset_V: float, dt_max_s: float,
     return [analyse_case(params, f, a, offset_V, dt_max_s, options) for f, a in cases]
 
 
+@contextlib.contextmanager
+def dask_client(client=None, scheduler: str | None = None, n_workers: int | None = None):
+    """The Dask client to use: `client` as given, one on `scheduler`, or one on a local
+    cluster of `n_workers` single-threaded workers (default: CPUs); what it opened, it closes."""
+    from dask.distributed import Client, LocalCluster
+    own_cluster = own_client = None
+    try:
+        if client is None:
+            if scheduler:
+                own_client = client = Client(scheduler)
+            else:
+                own_cluster = LocalCluster(n_workers=n_workers or os.cpu_count() or 1,
+                                           threads_per_worker=1, dashboard_address=None)
+                own_client = client = Client(own_cluster)
+        yield client
+    finally:
+        if own_client is not None:
+            own_client.close()
+        if own_cluster is not None:
+            own_cluster.close()
+
+
 def run_dask(params: Params, cases, *, offset_V: float, dt_max_s: float,
              options: dict | None = None, scheduler: str | None = None, client=None,
              n_workers: int | None = None) -> list[dict]:
@@ -57,23 +80,9 @@ def run_dask(params: Params, cases, *, offset_V: float, dt_max_s: float,
     n_workers : int, optional
         Workers of the local cluster started when neither is given (default: CPUs).
     """
-    from dask.distributed import Client, LocalCluster
-    own_cluster = own_client = None
-    try:
-        if client is None:
-            if scheduler:
-                own_client = client = Client(scheduler)
-            else:
-                own_cluster = LocalCluster(n_workers=n_workers or os.cpu_count() or 1,
-                                           threads_per_worker=1, dashboard_address=None)
-                own_client = client = Client(own_cluster)
+    with dask_client(client, scheduler, n_workers) as c:
         # the parameters go to the workers once, not once per case
-        p_future = client.scatter(params, broadcast=True)
-        futs = [client.submit(analyse_case, p_future, f, a, offset_V, dt_max_s, options,
-                              pure=False) for f, a in cases]
-        return client.gather(futs)
-    finally:
-        if own_client is not None:
-            own_client.close()
-        if own_cluster is not None:
-            own_cluster.close()
+        p_future = c.scatter(params, broadcast=True)
+        futs = [c.submit(analyse_case, p_future, f, a, offset_V, dt_max_s, options, pure=False)
+                for f, a in cases]
+        return c.gather(futs)

@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import os
 import re
 import time
 from dataclasses import dataclass, field
@@ -621,25 +620,12 @@ def bootstrap(result: FitResult, n: int, *, scheduler: str | None = None, client
     if scheduler == "sync":
         reps = [_boot_one(prob, result.z, result.predictions, s, mode, blk) for s in seeds]
     else:
-        from dask.distributed import Client, LocalCluster
-        own_cluster = own_client = None
-        try:
-            if client is None:
-                if scheduler:
-                    own_client = client = Client(scheduler)
-                else:
-                    own_cluster = LocalCluster(n_workers=n_workers or os.cpu_count() or 1,
-                                               threads_per_worker=1, dashboard_address=None)
-                    own_client = client = Client(own_cluster)
-            pf = client.scatter(prob, broadcast=True)
-            futs = [client.submit(_boot_one, pf, result.z, result.predictions, s, mode, blk,
-                                  pure=False) for s in seeds]
-            reps = client.gather(futs)
-        finally:
-            if own_client is not None:
-                own_client.close()
-            if own_cluster is not None:
-                own_cluster.close()
+        from ..analysis.dmap import dask_client
+        with dask_client(client, scheduler, n_workers) as c:
+            pf = c.scatter(prob, broadcast=True)
+            futs = [c.submit(_boot_one, pf, result.z, result.predictions, s, mode, blk, pure=False)
+                    for s in seeds]
+            reps = c.gather(futs)
     Z = np.array(reps)
     labels = prob.labels
     sd = Z.std(axis=0, ddof=1) if n > 1 else np.full(len(labels), math.nan)
