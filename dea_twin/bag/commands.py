@@ -47,6 +47,12 @@ def _fmt_report(r: dict) -> str:
              f"{r['applied_inputs']} applied inputs)"]
     for n in r.get("notes", ()):
         lines.append(f"  note: {n}")
+    if "actuators" in r:
+        lines.append(f"  a bank of {r['n_actuators']} actuators, each replayed as a single twin "
+                     "from its own parameters and applied inputs:")
+        for name, a in r["actuators"].items():
+            lines.append(f"  {name:>14s}: " + _fmt_actuator(a))
+        lines.append(f"  worst actuator: {r['worst_actuator']}")
     if r["against"] == "twin":
         if r["bitwise_equal"]:
             lines.append("  every recorded state message is reproduced bit for bit")
@@ -58,8 +64,8 @@ def _fmt_report(r: dict) -> str:
             lines.append("  state (position, velocity[0]) bit-identical: "
                          f"{'yes' if r['state_bitwise_equal'] else 'no'}; max |diff| "
                          + ", ".join(f"{k} {v:.3e}" for k, v in r["max_abs_diff"].items()))
-        if "integrator_failure" in r:
-            lines.append(f"  integrator stopped: {r['integrator_failure']}")
+        for failure in r.get("integrator_failures", ()):
+            lines.append(f"  integrator stopped: {failure}")
     else:
         lines.append(f"  reference: {r['reference']}; tolerance {r['tolerance']:g} "
                      f"(dλ/dt: {r['rate_tolerance']:g} 1/s)")
@@ -69,6 +75,14 @@ def _fmt_report(r: dict) -> str:
                          f"{v['tolerance']:10.3g}{'' if v['passed'] else '  EXCEEDED'}")
     lines.append("  PASS" if r["passed"] else "  FAIL")
     return "\n".join(lines)
+
+
+def _fmt_actuator(a: dict) -> str:
+    if a["against"] == "twin":
+        return ("bit for bit" if a["bitwise_equal"]
+                else f"MISMATCH in {a['mismatched_messages']} messages")
+    return (f"max |error| {a['max_abs_error']:.3e} (dλ/dt {a['max_abs_error_rate']:.3e} 1/s)"
+            + ("" if a["passed"] else "  EXCEEDED"))
 
 
 def _cmd_replay(args) -> int:

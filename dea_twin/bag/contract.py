@@ -34,15 +34,16 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from ..runtime.layout import (APPLIED_LABEL, APPLIED_ROWS_LABEL, CAUSES, JOINT_NAMES,
-                              applied_dims, state_arrays)
+from ..runtime.layout import (APPLIED_LABEL, APPLIED_ROWS_LABEL, BANK_APPLIED_LABEL, CAUSES,
+                              JOINT_NAMES, applied_dims, bank_applied_dims, state_arrays)
 from . import cdr
 
 __all__ = ["STATE_NAMES", "COMMAND_TOPIC", "STATE_TOPIC", "DIAGNOSTICS_TOPIC", "APPLIED_TOPIC",
            "CLOCK_TOPIC", "COMMAND_TYPE", "STATE_TYPE", "DIAGNOSTICS_TYPE", "APPLIED_TYPE",
            "CLOCK_TYPE", "EVENT_COMMAND", "EVENT_START", "EVENT_RESET",
            "EVENT_TIMEOUT", "CAUSES", "RESTARTS", "APPLIED_LABEL", "APPLIED_ROWS_LABEL",
-           "encode_applied_rows", "METADATA_NAME",
+           "encode_applied_rows", "encode_bank_applied_rows", "BANK_APPLIED_LABEL",
+           "METADATA_NAME", "BankMember",
            "FORMAT_VERSION", "state_arrays", "encode_state", "encode_applied", "decode_applied",
            "AppliedRecord", "RunMetadata", "run_metadata_record", "parse_run_metadata",
            "float_hex", "hex_float"]
@@ -98,6 +99,7 @@ class AppliedRecord:
     step: int
     voltage_V: float
     event: int = EVENT_COMMAND
+    actuator: int = 0          # index in the bank's `actuators` (0 for the single twin)
 
 
 def encode_applied(step: int, voltage_V: float, event: int = EVENT_COMMAND) -> bytes:
@@ -112,6 +114,12 @@ def encode_applied_rows(rows: Sequence[tuple[int, float, int]]) -> bytes:
     return cdr.encode_float64_multi_array(data, applied_dims(n))
 
 
+def encode_bank_applied_rows(rows: Sequence[tuple[int, int, float, int]]) -> bytes:
+    """CDR of one bank applied-input message: rows (step, actuator, voltage_V, cause)."""
+    data = [float(v) for r in rows for v in (r[0], r[1], r[2], r[3])]
+    return cdr.encode_float64_multi_array(data, bank_applied_dims(len(rows)))
+
+
 def check_applied(step: int, voltage_V: float, event: int) -> None:
     if not (0 <= step < _MAX_EXACT_STEP):
         raise ValueError(f"`step` must be in [0, 2**53), got {step!r}")
@@ -122,18 +130,25 @@ def check_applied(step: int, voltage_V: float, event: int) -> None:
 
 
 def decode_applied(data: bytes) -> list[AppliedRecord]:
-    """Decode an applied-input message into its records (``CdrError`` on a wrong layout)."""
+    """Decode an applied-input message into its records (``CdrError`` on a wrong layout).
+
+    Rows of 3 (``step,voltage_V,cause``, the single twin) or of 4
+    (``step,actuator,voltage_V,cause``, a bank).
+    """
     dims, _, values = cdr.decode_float64_multi_array(data)
-    if len(dims) != 2 or dims[1][0] != APPLIED_LABEL or dims[1][1] != 3 \
-            or len(values) != 3 * dims[0][1]:
+    width = {APPLIED_LABEL: 3, BANK_APPLIED_LABEL: 4}.get(dims[1][0]) if len(dims) == 2 else None
+    if width is None or dims[1][1] != width or len(values) != width * dims[0][1]:
         raise cdr.CdrError(f"not an applied-input message (layout {dims}, "
                            f"{len(values)} values)")
     out = []
-    for i in range(0, len(values), 3):
-        step, u, cause = values[i:i + 3]
-        if step != math.floor(step) or step < 0 or cause not in _CAUSE_VALUES:
-            raise cdr.CdrError(f"bad applied-input row {values[i:i + 3]!r}")
-        out.append(AppliedRecord(int(step), u, int(cause)))
+    for i in range(0, len(values), width):
+        row = values[i:i + width]
+        step, cause = row[0], row[-1]
+        actuator = row[1] if width == 4 else 0.0
+        if step != math.floor(step) or step < 0 or cause not in _CAUSE_VALUES \
+                or actuator != math.floor(actuator) or actuator < 0:
+            raise cdr.CdrError(f"bad applied-input row {row!r}")
+        out.append(AppliedRecord(int(step), row[-2], int(cause), int(actuator)))
     return out
 
 
@@ -158,6 +173,22 @@ class RunMetadata:
     topics: dict
     resolved: dict              # ResolvedParams.as_dict() as recorded
     extra: dict
+    bank: tuple = ()            # BankMember per actuator of a bank, in `actuators` order; () single
+
+    @property
+    def actuators(self) -> tuple[str, ...]:
+        """The bank's actuator names (() for the single twin)."""
+        return tuple(m.name for m in self.bank)
+
+
+@dataclass(frozen=True)
+class BankMember:
+    """One actuator of a recorded bank: what replaying it as a single twin needs."""
+
+    name: str
+    params: Any                 # dea_twin.model.Params
+    y0: tuple
+    resolved: dict
 
 
 def _resolved_parts(resolved) -> tuple[Any, dict]:
@@ -175,7 +206,8 @@ def run_metadata_record(resolved, *, epoch_ns: int, start_wall_ns: int,
                         y0: Sequence[float] | None = None, first_step: int = 0,
                         start_full_state: Sequence[float] | None = None,
                         topics: Mapping[str, str] | None = None,
-                        extra: Mapping[str, Any] | None = None) -> dict[str, str]:
+                        extra: Mapping[str, Any] | None = None,
+                        actuators: Sequence[tuple[str, Any]] | None = None) -> dict[str, str]:
     """The ``dea_twin`` metadata record (string map) for one run.
 
     Parameters
@@ -200,6 +232,11 @@ def run_metadata_record(resolved, *, epoch_ns: int, start_wall_ns: int,
     start_full_state : array_like, shape (12,), optional
         ``FixedStepDP5.get_full_state()`` at `first_step` when the recording
         starts in the middle of a run (default: `y0` with no derivative).
+    actuators : sequence of (name, resolved), optional
+        A bank: each actuator's name and resolved parameters (as `resolved`), in
+        the bank's order. Stored as ``actuators`` (the names) and ``bank`` (per
+        actuator: resolved parameters, packed vector, initial state = its rest
+        state); `resolved` is then the bank's base set.
     """
     from .. import __version__
     from ..model import initial_state, pack
@@ -240,6 +277,17 @@ def run_metadata_record(resolved, *, epoch_ns: int, start_wall_ns: int,
         if len(full) != 12:
             raise ValueError(f"`start_full_state` must have 12 entries, got {len(full)}")
         rec["start_full_state"] = json.dumps([float_hex(v) for v in full])
+    if actuators:
+        if start_full_state is not None:
+            raise ValueError("`start_full_state` is not supported for a bank")
+        members = []
+        for name, res in actuators:
+            p_i, d_i = _resolved_parts(res)
+            members.append({"name": str(name), "resolved_params": d_i,
+                            "params_packed": [float_hex(v) for v in pack(p_i)],
+                            "initial_state": [float_hex(v) for v in initial_state(p_i)]})
+        rec["actuators"] = json.dumps([m["name"] for m in members])
+        rec["bank"] = json.dumps(members, sort_keys=True)
     for k, v in (extra or {}).items():
         rec[f"x_{k}"] = v if isinstance(v, str) else json.dumps(v)
     return rec
@@ -268,6 +316,9 @@ def parse_run_metadata(rec: Mapping[str, str]) -> RunMetadata:
             if len(full) != 12:
                 raise ValueError(f"`start_full_state` must have 12 entries, got {len(full)}")
         extra = {k[2:]: v for k, v in rec.items() if k.startswith("x_")}
+        bank = tuple(_bank_member(m) for m in json.loads(rec["bank"])) if "bank" in rec else ()
+        if bank and [m.name for m in bank] != json.loads(rec.get("actuators", "[]")):
+            raise ValueError("the `bank` and `actuators` entries of the dea_twin record disagree")
         return RunMetadata(params=params, dt_s=hex_float(rec["dt_s"]), dt_ns=int(rec["dt_ns"]),
                            epoch_ns=int(rec["epoch_ns"]), y0=y0,
                            first_step=int(rec.get("first_step", "0")), start_full_state=full,
@@ -275,8 +326,22 @@ def parse_run_metadata(rec: Mapping[str, str]) -> RunMetadata:
                            package_version=rec.get("package_version", ""),
                            start_wall_ns=int(rec.get("start_wall_ns", "0")),
                            topics=json.loads(rec.get("topics", "{}")), resolved=resolved,
-                           extra=extra)
+                           extra=extra, bank=bank)
     except KeyError as exc:
         raise ValueError(f"the dea_twin metadata record lacks the key {exc.args[0]!r}") from None
     except (json.JSONDecodeError, TypeError, struct.error) as exc:
         raise ValueError(f"the dea_twin metadata record is malformed: {exc}") from None
+
+
+def _bank_member(m: Mapping[str, Any]) -> BankMember:
+    from ..model import Params, pack
+    name = m["name"]
+    params = Params.from_mapping(m["resolved_params"]["params"])
+    packed = [hex_float(s) for s in m["params_packed"]]
+    if [float(v) for v in pack(params)] != packed:
+        raise ValueError(f"actuator `{name}`: the recorded parameters do not rebuild the same "
+                         "model bit for bit; replay would not be exact")
+    y0 = tuple(hex_float(s) for s in m["initial_state"])
+    if len(y0) != 5:
+        raise ValueError(f"actuator `{name}`: `initial_state` must have 5 entries, got {len(y0)}")
+    return BankMember(name=str(name), params=params, y0=y0, resolved=dict(m["resolved_params"]))

@@ -230,11 +230,19 @@ def info_dict(res: ScanResult) -> dict[str, Any]:
     run = res.metadata_record("dea_twin")
     run_info = None
     if run is not None:
-        run_info = {k: v for k, v in run.items() if k not in ("resolved_params", "params_packed")}
+        run_info = {k: v for k, v in run.items()
+                    if k not in ("resolved_params", "params_packed", "bank", "actuators")}
         try:
             run_info["resolved_params"] = json.loads(run.get("resolved_params", "null"))
         except json.JSONDecodeError:
             run_info["resolved_params"] = None
+        if "actuators" in run:   # a bank: the names, and each actuator's parameters
+            try:
+                run_info["actuators"] = list(json.loads(run["actuators"]))
+                run_info["bank"] = [{"name": m["name"], "params": m["resolved_params"]["params"]}
+                                    for m in json.loads(run.get("bank", "[]"))]
+            except (json.JSONDecodeError, KeyError, TypeError):
+                run_info["actuators"], run_info["bank"] = None, None
     return {
         "path": str(res.path),
         "size_bytes": res.size_bytes,
@@ -305,10 +313,20 @@ def format_info(d: dict[str, Any]) -> str:
             if key in run:
                 lines.append(f"  {key:18s} {run[key] or '-'}")
         params = (run.get("resolved_params") or {}).get("params") or {}
+        if "actuators" in run:
+            names = run["actuators"]
+            lines.append(f"  {'actuators':18s} " + (f"{len(names)}: {', '.join(names)}" if names
+                                                     else "(unreadable)"))
         if params:
-            lines.append("  parameters:")
+            lines.append("  parameters:" if "actuators" not in run else
+                         "  parameters (the bank's base set):")
             for k, v in params.items():
                 lines.append(f"    {k:24s} {v}")
+        for m in run.get("bank") or ():
+            own = {k: v for k, v in m["params"].items() if params.get(k) != v}
+            lines.append(f"  actuator {m['name']}: "
+                         + (", ".join(f"{k} = {v}" for k, v in own.items()) if own
+                            else "the base set"))
     return "\n".join(lines)
 
 

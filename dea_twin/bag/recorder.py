@@ -133,7 +133,9 @@ class Recorder(TopicRecorder):
         The ``.mcap`` file to create.
     command_topic, state_topic, diagnostics_topic, applied_topic, clock_topic : str
         Fully resolved topic names (use the node's namespace); `clock_topic` None
-        records no clock channel.
+        records no clock channel. A bank has no single command topic
+        (`command_topic` None): its commands are recorded with
+        :meth:`record_message` on their own topics.
     command_qos, state_qos : QosProfile
         The QoS offered on those topics (stored as ``offered_qos_profiles``).
     flush_interval_s : float
@@ -148,7 +150,7 @@ class Recorder(TopicRecorder):
         fsync the file at each chunk close (survives power loss, not only SIGKILL).
     """
 
-    def __init__(self, path: str | os.PathLike, *, command_topic: str = C.COMMAND_TOPIC,
+    def __init__(self, path: str | os.PathLike, *, command_topic: str | None = C.COMMAND_TOPIC,
                  state_topic: str = C.STATE_TOPIC,
                  diagnostics_topic: str = C.DIAGNOSTICS_TOPIC,
                  applied_topic: str = C.APPLIED_TOPIC, clock_topic: str | None = None,
@@ -157,15 +159,18 @@ class Recorder(TopicRecorder):
                  flush_interval_s: float = 0.5, metadata_yaml: bool = False,
                  max_pending: int = 2_000_000, chunk_size: int = 256 * 1024,
                  fsync: bool = True) -> None:
-        topics = {"command": command_topic, "state": state_topic,
-                  "diagnostics": diagnostics_topic, "applied_input": applied_topic}
+        topics = {"state": state_topic, "diagnostics": diagnostics_topic,
+                  "applied_input": applied_topic}
+        if command_topic:
+            topics["command"] = command_topic
         if clock_topic:
             topics["clock"] = clock_topic
         self._epoch_ns: int | None = None
         self._dt_ns: int | None = None
 
         def setup(bag) -> None:
-            bag.add_channel(command_topic, C.COMMAND_TYPE, (command_qos,))
+            if command_topic:
+                bag.add_channel(command_topic, C.COMMAND_TYPE, (command_qos,))
             bag.add_channel(state_topic, C.STATE_TYPE, (state_qos,))
             bag.add_channel(diagnostics_topic, C.DIAGNOSTICS_TYPE, (RELIABLE_QOS,))
             bag.add_channel(applied_topic, C.APPLIED_TYPE, (RELIABLE_QOS,))
@@ -182,7 +187,8 @@ class Recorder(TopicRecorder):
                         dt_ns: int | None = None, start_wall_ns: int | None = None,
                         y0: Sequence[float] | None = None, first_step: int = 0,
                         start_full_state: Sequence[float] | None = None,
-                        extra: Mapping[str, Any] | None = None) -> None:
+                        extra: Mapping[str, Any] | None = None,
+                        actuators: Sequence[tuple[str, Any]] | None = None) -> None:
         """Write the ``dea_twin`` metadata record (once, before the first applied input).
 
         `resolved` is the node's ``ResolvedParams`` or its ``as_dict()``; `dt_s`
@@ -191,13 +197,14 @@ class Recorder(TopicRecorder):
         state restored by a reset (default: the rest state); `first_step` and
         `start_full_state` for a recording that starts mid-run. See
         :func:`dea_twin.bag.contract.run_metadata_record`. Raises ``ValueError``
-        on invalid arguments (checked before anything is queued).
+        on invalid arguments (checked before anything is queued). `actuators`: a
+        bank's (name, resolved parameters) pairs.
         """
         rec = C.run_metadata_record(
             resolved, dt_s=dt_s, dt_ns=dt_ns, epoch_ns=epoch_ns,
             start_wall_ns=time.time_ns() if start_wall_ns is None else start_wall_ns,
             y0=y0, first_step=first_step, start_full_state=start_full_state,
-            topics=self.topics, extra=extra)
+            topics=self.topics, extra=extra, actuators=actuators)
         self._epoch_ns = int(rec["epoch_ns"])
         self._dt_ns = int(rec["dt_ns"])
         self._w.submit((_write_metadata, C.METADATA_NAME, rec))
@@ -207,6 +214,9 @@ class Recorder(TopicRecorder):
     def record_command(self, data: bytes, recv_time_ns: int,
                        publish_time_ns: int | None = None) -> None:
         """A ``voltage_cmd`` message as received (raw CDR) at `recv_time_ns`."""
+        if "command" not in self.topics:
+            raise ValueError("this recorder has no `command_topic` (a bank); record its commands "
+                             "with record_message(topic, type, data, time)")
         self._w.submit((_write_raw, self.topics["command"], data, recv_time_ns,
                         recv_time_ns if publish_time_ns is None else publish_time_ns))
 
@@ -233,6 +243,14 @@ class Recorder(TopicRecorder):
         """
         self._w.submit((_write_applied, self, step, voltage_V, cause))
 
+    def record_applied_rows(self, rows: Sequence[tuple[int, int, float, str | int]]) -> None:
+        """A bank's applied-input records, (step, actuator, voltage_V, cause) each, as one message.
+
+        Invalid rows are counted in :attr:`rejected` and left out.
+        """
+        if rows:
+            self._w.submit((_write_bank_applied, self, tuple(rows)))
+
 
 def _write_applied(bag, rec: Recorder, step, voltage_V, cause) -> None:
     try:
@@ -246,3 +264,22 @@ def _write_applied(bag, rec: Recorder, step, voltage_V, cause) -> None:
     dt_ns = rec._dt_ns or 0
     t = epoch + step * dt_ns
     bag.write(rec.topics["applied_input"], C.encode_applied(step, voltage_V, event), t, t)
+
+
+def _write_bank_applied(bag, rec: Recorder, rows) -> None:
+    good = []
+    for step, actuator, voltage_V, cause in rows:
+        try:
+            event = C.CAUSES[cause] if isinstance(cause, str) else int(cause)
+            step, actuator, voltage_V = int(step), int(actuator), float(voltage_V)
+            C.check_applied(step, voltage_V, event)
+            if actuator < 0:
+                raise ValueError(actuator)
+        except (KeyError, TypeError, ValueError):
+            rec.rejected += 1
+            continue
+        good.append((step, actuator, voltage_V, event))
+    if not good:
+        return
+    t = (rec._epoch_ns or 0) + good[0][0] * (rec._dt_ns or 0)
+    bag.write(rec.topics["applied_input"], C.encode_bank_applied_rows(good), t, t)

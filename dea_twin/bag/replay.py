@@ -12,7 +12,7 @@ largest absolute difference and when it occurred.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -22,7 +22,8 @@ from .cdr import CdrError, decode_joint_state
 from ..runtime.layout import y_from_arrays
 from .reader import ScanResult, scan
 
-__all__ = ["ReplayError", "RunData", "load_run", "replay_twin", "replay_reference", "replay",
+__all__ = ["ReplayError", "RunData", "load_run", "members", "replay_twin", "replay_reference",
+           "replay",
            "STATE_LABELS"]
 
 STATE_LABELS = ("stretch", "stretch_rate", "xi_1", "xi_2", "xi_3")
@@ -89,16 +90,26 @@ def load_run(path) -> RunData:
     if applied[0].event not in C.RESTARTS:
         notes.append("the first applied input is not marked as the start; "
                      "starting from the recorded start state there")
+    n_act = max(1, len(meta.bank))
+    width = 4 * n_act
+    if meta.bank:
+        bad = sorted({r.actuator for r in applied if r.actuator >= n_act})
+        if bad:
+            raise ReplayError(f"{path}: applied inputs for actuator indices {bad}, but the bank "
+                              f"has {n_act} actuators")
+    elif any(r.actuator for r in applied):
+        raise ReplayError(f"{path}: applied inputs name bank actuators, but the metadata "
+                          "describes a single twin")
     steps, fields = [], []
     for log_ns, _, data in res.messages.get(state_topic, []):
         try:
             js = decode_joint_state(data)
         except CdrError as exc:
             raise ReplayError(f"{path}: bad state message at log time {log_ns}: {exc}") from None
-        if len(js.position) != 4 or len(js.velocity) != 4 or len(js.effort) != 4:
+        if not (len(js.position) == len(js.velocity) == len(js.effort) == width):
             raise ReplayError(f"{path}: state message at stamp {js.stamp_ns} has arrays of "
                               f"lengths {len(js.position)}/{len(js.velocity)}/{len(js.effort)}, "
-                              "expected 4/4/4")
+                              f"expected {width} each")
         k, rem = divmod(js.stamp_ns - meta.epoch_ns, meta.dt_ns)
         if rem or k < 0:
             raise ReplayError(f"{path}: state stamp {js.stamp_ns} ns is not epoch_ns + k*dt_ns "
@@ -118,9 +129,31 @@ def load_run(path) -> RunData:
                           f"recorded over {log_span_s:.3g} s; the run metadata (epoch_ns "
                           f"{meta.epoch_ns}, dt_ns {meta.dt_ns}) looks damaged, so nothing is "
                           "replayed")
-    fl = np.array(fields, dtype=np.float64).reshape(-1, 3, 4)
+    fl = np.array(fields, dtype=np.float64).reshape(-1, 3, width)
     idx = np.argsort(st, kind="stable")
     return RunData(res, meta, applied, st[idx], fl[idx], notes)
+
+
+def members(run: RunData) -> list[tuple[str, RunData]]:
+    """A bank's runs, one per actuator, each as a single twin's (name, RunData).
+
+    Each holds the actuator's parameters and initial state, its own applied
+    inputs and its four columns of the state messages. The single twin's run
+    is ``[("", run)]``.
+    """
+    if not run.meta.bank:
+        return [("", run)]
+    out = []
+    for i, m in enumerate(run.meta.bank):
+        meta = replace(run.meta, params=m.params, y0=m.y0, resolved=m.resolved, bank=(),
+                       start_full_state=None)
+        applied = [r for r in run.applied if r.actuator == i]
+        if not applied:
+            raise ReplayError(f"no applied-input records for actuator `{m.name}` (index {i})")
+        out.append((m.name, RunData(run.scan, meta, applied, run.state_steps,
+                                    np.ascontiguousarray(run.state_fields[:, :, 4 * i:4 * i + 4]),
+                                    run.notes)))
+    return out
 
 
 def _only(res: ScanResult, type_name: str, what: str) -> str:
@@ -301,6 +334,37 @@ def replay_reference(run: RunData, tolerance: float, *, rate_tolerance: float | 
             "states": per_state, "passed": bool(passed)}
 
 
+def _bank_report(against: str, per: dict[str, dict]) -> dict[str, Any]:
+    """One report for a bank: each actuator's report under ``actuators``, the worst one named."""
+    reps = list(per.values())
+    rep: dict[str, Any] = {
+        "against": against, "actuators": per, "n_actuators": len(per),
+        "messages_compared": reps[0]["messages_compared"],
+        "first_step": min(r["first_step"] for r in reps),
+        "last_step": max(r["last_step"] for r in reps),
+        "passed": all(r["passed"] for r in reps),
+        "failed_actuators": [n for n, r in per.items() if not r["passed"]],
+    }
+    if against == "twin":
+        rep["bitwise_equal"] = all(r["bitwise_equal"] for r in reps)
+        rep["state_bitwise_equal"] = all(r["state_bitwise_equal"] for r in reps)
+        rep["mismatched_messages"] = sum(r["mismatched_messages"] for r in reps)
+        rep["steps_replayed"] = sum(r["steps_replayed"] for r in reps)
+        rep["max_abs_diff"] = {f: max(r["max_abs_diff"][f] for r in reps) for f in _FIELDS}
+        worst = max(per, key=lambda n: (per[n]["mismatched_messages"],
+                                        max(per[n]["max_abs_diff"].values())))
+        for key in ("first_mismatch", "integrator_failures"):
+            if key in per[worst]:
+                rep[key] = per[worst][key]
+    else:
+        worst = max(per, key=lambda n: (not per[n]["passed"], per[n]["max_abs_error"]))
+        for key in ("reference", "tolerance", "rate_tolerance", "max_abs_error",
+                    "max_abs_error_rate", "states"):
+            rep[key] = per[worst][key]
+    rep["worst_actuator"] = worst
+    return rep
+
+
 def replay(path, against: str = "twin", tolerance: float = 1e-6,
            rate_tolerance: float | None = None) -> dict[str, Any]:
     """Load and replay `path`; the report dict also carries the bag, notes and metadata.
@@ -316,8 +380,14 @@ def replay(path, against: str = "twin", tolerance: float = 1e-6,
         if not (isinstance(v, (int, float)) and v >= 0 and math.isfinite(v)):
             raise ValueError(f"`{name}` must be a finite number >= 0, got {v!r}")
     run = load_run(path)
-    rep = (replay_twin(run) if against == "twin"
-           else replay_reference(run, float(tolerance), rate_tolerance=rate_tolerance))
+
+    def one(r: RunData) -> dict[str, Any]:
+        return (replay_twin(r) if against == "twin"
+                else replay_reference(r, float(tolerance), rate_tolerance=rate_tolerance))
+    if run.meta.bank:
+        rep = _bank_report(against, {name: one(r) for name, r in members(run)})
+    else:
+        rep = one(run)
     rep["bag"] = str(path)
     rep["complete"] = run.scan.complete
     rep["preset"] = run.meta.preset

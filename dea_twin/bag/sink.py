@@ -56,6 +56,8 @@ class BagSink(Sink):
 
     wants_cdr = True
     sample_period_s = None
+    #: a bank's applied rows are written in messages of at most this many rows
+    BANK_BATCH_ROWS = 1024
 
     def __init__(self, path: str | os.PathLike, *, command_qos: QosProfile = SENSOR_DATA_QOS,
                  state_qos: QosProfile = SENSOR_DATA_QOS, **recorder_options: Any) -> None:
@@ -66,13 +68,16 @@ class BagSink(Sink):
         self.events: list[dict] = []         # events of the current file
         self._run_key: tuple | None = None
         self._last_step = 0
+        self._bank = False
+        self._bank_rows: list[tuple] = []     # a bank's applied rows not yet written
 
     # -- hooks (dispatcher thread) --------------------------------------------------------------
     @staticmethod
     def _key(info: RunInfo) -> tuple:
         return (int(info.epoch_ns), int(info.dt_ns),
                 json.dumps(info.params, sort_keys=True, default=str),
-                json.dumps(dict(info.topics or {}), sort_keys=True), bool(info.publish_clock))
+                json.dumps(dict(info.topics or {}), sort_keys=True), bool(info.publish_clock),
+                json.dumps(list(info.actuators), sort_keys=True, default=str))
 
     def on_start(self, info: RunInfo) -> None:
         key = self._key(info)
@@ -87,12 +92,17 @@ class BagSink(Sink):
         t = dict(info.topics or {})
         path = numbered_path(self.path, len(self.paths))
         self.paths.append(path)
+        bank = tuple(info.actuators or ())
         self.recorder = Recorder(
-            path, command_topic=t.get("voltage_cmd", C.COMMAND_TOPIC),
+            path, command_topic=None if bank else t.get("voltage_cmd", C.COMMAND_TOPIC),
             state_topic=t.get("state", C.STATE_TOPIC),
             diagnostics_topic=t.get("diagnostics", C.DIAGNOSTICS_TOPIC),
             applied_topic=t.get("applied_input", C.APPLIED_TOPIC),
             clock_topic=t.get("clock"), **self._opts)
+        if "commands" in t:
+            self.recorder.topics["commands"] = t["commands"]
+        self._bank = bool(bank)
+        self._bank_rows = []
         self._run_key = key
         self._last_step = first_step
         self.events = []
@@ -103,22 +113,42 @@ class BagSink(Sink):
             extra={"node_name": info.node_name, "namespace": info.namespace,
                    "mode": info.mode, "publish_clock": bool(info.publish_clock),
                    "recorded_package_version": info.version,
-                   "file_index": len(self.paths) - 1})
+                   "file_index": len(self.paths) - 1},
+            actuators=bank or None)
 
     def on_command(self, rec: CommandRecord) -> None:
-        if self.recorder is not None:
+        if self.recorder is None:
+            return
+        if self._bank:
+            self.recorder.record_message(rec.topic, rec.type_name, rec.cdr, rec.recv_ns,
+                                         qos=self._opts["command_qos"])
+        else:
             self.recorder.record_command(rec.cdr, rec.recv_ns)
 
     def on_applied(self, rec: AppliedInput) -> None:
-        if self.recorder is not None:
-            self._last_step = max(self._last_step, int(rec.step))
+        if self.recorder is None:
+            return
+        self._last_step = max(self._last_step, int(rec.step))
+        if not self._bank:
             self.recorder.record_applied(rec.step, rec.voltage_V, rec.cause)
+            return
+        # a bank changes many held values per step: one message per batch of rows, written
+        # at the next state message at the latest (what a crash may lose is bounded the same)
+        self._bank_rows.append((rec.step, rec.actuator, rec.voltage_V, rec.cause))
+        if len(self._bank_rows) >= self.BANK_BATCH_ROWS:
+            self._flush_rows()
+
+    def _flush_rows(self) -> None:
+        if self._bank_rows and self.recorder is not None:
+            self.recorder.record_applied_rows(self._bank_rows)
+        self._bank_rows = []
 
     def on_published(self, rec: PublishedMessage) -> None:
         r = self.recorder
         if r is None or rec.cdr is None:
             return
         if rec.topic == r.topics["state"]:
+            self._flush_rows()
             r.record_state(rec.cdr, rec.publish_ns)
         elif rec.topic == r.topics["diagnostics"]:
             r.record_diagnostics(rec.cdr, rec.publish_ns)
@@ -129,6 +159,7 @@ class BagSink(Sink):
 
     def on_event(self, rec: RunEvent) -> None:
         if self.recorder is not None:
+            self._flush_rows()
             self._last_step = max(self._last_step, int(rec.step))
             self._event(rec.kind, rec.step, rec.wall_ns, rec.detail)
 
@@ -137,6 +168,7 @@ class BagSink(Sink):
                             "detail": detail})
 
     def _finish_file(self) -> None:
+        self._flush_rows()
         self.recorder.add_metadata("dea_twin_events", {"events": json.dumps(self.events)})
         self.recorder.close()
 

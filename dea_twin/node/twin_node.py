@@ -151,7 +151,9 @@ class DeaTwinNode(LifecycleNode):
         self._state_pub = self._clock_pub = self._applied_pub = self._cmd_sub = None
         self._joint_pub = None
         self._bank_entities: list = []          # commands + <name>/voltage_cmd subs, reset services
+        self._bank_topics: dict[str, str] = {}   # their roles -> resolved topic names
         self.names: tuple[str, ...] = ()          # the bank's actuators; () = the single twin
+        self._bank_resolved: tuple = ()           # their ResolvedParams, in order
         self._counts_lock = threading.Lock()
         self._reset_counts()
         self.fqn = self.get_fully_qualified_name()
@@ -166,6 +168,10 @@ class DeaTwinNode(LifecycleNode):
         self.add_post_set_parameters_callback(self._apply_parameters)
         self._last_diag_mono = time.monotonic_ns()
         self._last_published = 0
+        self._estimator = None
+        if self._p("estimator"):   # the observer beside the twin (msgs_doc/observer.md)
+            from .estimator import Estimator
+            self._estimator = Estimator(self)
 
     # -- parameters --------------------------------------------------------------
     def _declare_parameters(self) -> None:
@@ -320,9 +326,6 @@ class DeaTwinNode(LifecycleNode):
             bank = resolve_bank(preset, pfile, tuple(self._p("actuators") or ()))
             rps = [self._with_stretch(a) for a in bank.actuators]
             rp = self._with_stretch(bank.base)
-            if bank.names and self._bag_sinks:
-                raise ValueError("recording a bank (`record_path` with `actuators`) is not "
-                                 "supported yet; record its topics with `dea-twin record`")
             dt_s, dt_ns = min((self._dt_from(self._p("dt"), a) for a in rps), key=lambda d: d[1])
             for name, a in zip(bank.names or ("",), rps):
                 try:
@@ -345,6 +348,7 @@ class DeaTwinNode(LifecycleNode):
         self.config_error = None
         self.resolved = rp
         self.bank = bank
+        self._bank_resolved = tuple(rps) if bank.names else ()
         self.names = bank.names
         self._joint_names = list(joint_names(self.names))
         with self._counts_lock:
@@ -383,6 +387,7 @@ class DeaTwinNode(LifecycleNode):
                         "applied_input": self._applied_pub.topic_name, "diagnostics": "/diagnostics"}
         if self._cmd_sub is not None:
             self._topics["voltage_cmd"] = self._cmd_sub.topic_name
+        self._topics.update(self._bank_topics)
         if self._clock_pub:
             self._topics["clock"] = "/clock"
         sim_time = self.lockstep or self.publish_clock
@@ -400,6 +405,8 @@ class DeaTwinNode(LifecycleNode):
             f"preset {rp.preset or 'custom'}, dt = {dt_s:g} s, publish every "
             f"{self.engine.stride} steps, {'lockstep' if self.lockstep else 'real time'}"
             f"{', publishing /clock' if self.publish_clock else ''}, backend {integ.backend}")
+        if self._estimator is not None:
+            self._estimator.configure()
         self.lifecycle_label = "inactive"
         return TransitionCallbackReturn.SUCCESS
 
@@ -407,6 +414,7 @@ class DeaTwinNode(LifecycleNode):
         eng = self.engine
         first = eng.integ.k == 0
         params = self.resolved.as_dict()
+        members = tuple((n, a.as_dict()) for n, a in zip(self.names, self._bank_resolved))
 
         def run_info():
             self.dispatcher.emit(RunInfo(
@@ -415,7 +423,7 @@ class DeaTwinNode(LifecycleNode):
                 node_name=self.get_name(), namespace=self.get_namespace(),
                 mode="lockstep" if self.lockstep else "realtime",
                 publish_clock=self.publish_clock, first_step=eng.integ.k,
-                topics=dict(self._topics)))
+                topics=dict(self._topics), actuators=members))
         # the epoch is fixed on the first activation: wall time at k = 0, or 0 for sim time
         eng.start(wall_epoch=first and not self._sim_time, on_started=run_info)
         self.lifecycle_label = "active"
@@ -440,8 +448,11 @@ class DeaTwinNode(LifecycleNode):
         for kind, ent in self._bank_entities:
             (self.destroy_subscription if kind == "sub" else self.destroy_service)(ent)
         self._bank_entities = []
+        self._bank_topics = {}
         self._state_pub = self._applied_pub = self._clock_pub = self._cmd_sub = None
         self._joint_pub = None
+        if self._estimator is not None:
+            self._estimator.teardown()
         self.engine = None
 
     def on_cleanup(self, state: LifecycleState) -> TransitionCallbackReturn:
@@ -464,6 +475,8 @@ class DeaTwinNode(LifecycleNode):
         if self.engine is not None:
             self.engine.stop()
         self.dispatcher.stop(timeout_s=10.0)
+        if self._estimator is not None:
+            self._estimator.close()
 
     # -- command input -----------------------------------------------------------
     def _reset_counts(self, i: int | None = None) -> None:
@@ -512,38 +525,52 @@ class DeaTwinNode(LifecycleNode):
             return
         verdict, passed = self._verdict(v, i, recv_mono)
         self._count(verdict, i)
-        if not self.names:
-            self.dispatcher.emit(CommandRecord(recv_ns, bytes(raw), v, verdict, passed,
-                                               self._topics.get("voltage_cmd", "")))
+        if self.dispatcher.active:
+            topic = (self._topics.get(f"{self.names[i]}/voltage_cmd", "") if self.names
+                     else self._topics.get("voltage_cmd", ""))
+            self.dispatcher.emit(CommandRecord(recv_ns, bytes(raw), v, verdict, passed, topic))
 
     def _on_commands(self, raw: bytes) -> None:
         """``commands``: N voltages in `actuators` order, each judged as on its own topic."""
         recv_mono = time.monotonic_ns()
+        recv_ns = time.time_ns()
         n = len(self.names)
         for i in range(n):
             self._count("received", i)
+        first = (math.nan, "undecodable", None)
         try:
             values = list(deserialize_message(raw, Float64MultiArray).data)
         except Exception:
+            values = None
             for i in range(n):
                 self._count("undecodable", i)
-            return
-        if len(values) != n:   # which entry is whose is unknown: refuse the whole message
+        if values is not None and len(values) != n:
+            # which entry is whose is unknown: refuse the whole message
+            first = (float(values[0]) if values else math.nan, "rejected_length", None)
             for i in range(n):
                 self._count("rejected_length", i)
-            return
-        for i, v in enumerate(values):
-            verdict, _ = self._verdict(float(v), i, recv_mono)
-            self._count(verdict, i)
+        elif values is not None:
+            for i, v in enumerate(values):
+                verdict, passed = self._verdict(float(v), i, recv_mono)
+                self._count(verdict, i)
+                if i == 0:
+                    first = (float(v), verdict, passed)
+        if self.dispatcher.active:
+            self.dispatcher.emit(CommandRecord(recv_ns, bytes(raw), *first,
+                                               self._topics.get("commands", ""),
+                                               "std_msgs/msg/Float64MultiArray"))
 
     def _create_bank_entities(self, cmd_qos: QoSProfile, state_rel) -> None:
         """A bank's topics and services: commands, <name>/voltage_cmd, joint_states, <name>/reset."""
-        ents = [("sub", self.create_subscription(Float64MultiArray, "commands", self._on_commands,
-                                                 cmd_qos, raw=True))]
+        sub = self.create_subscription(Float64MultiArray, "commands", self._on_commands, cmd_qos,
+                                       raw=True)
+        ents = [("sub", sub)]
+        self._bank_topics = {"commands": sub.topic_name}   # role -> resolved name, for the sinks
         for i, name in enumerate(self.names):
-            ents.append(("sub", self.create_subscription(
-                Float64, f"{name}/voltage_cmd", lambda raw, i=i: self._on_cmd(raw, i), cmd_qos,
-                raw=True)))
+            sub = self.create_subscription(Float64, f"{name}/voltage_cmd",
+                                           lambda raw, i=i: self._on_cmd(raw, i), cmd_qos, raw=True)
+            ents.append(("sub", sub))
+            self._bank_topics[f"{name}/voltage_cmd"] = sub.topic_name
             ents.append(("srv", self.create_service(
                 Trigger, f"{name}/reset", lambda req, res, i=i: self._srv_reset(req, res, i))))
         self._bank_entities = ents
@@ -666,9 +693,11 @@ class DeaTwinNode(LifecycleNode):
                                           getattr(sink, "status", None), sink.diagnostic_values())
                      for i, sink in enumerate(self._bag_sinks)]
         stamp_ns = st.stamp_ns if st is not None else 0
+        est = ([] if self._estimator is None else self._estimator.statuses(
+            self.fqn, hw, stamp_ns or None, eng.epoch_ns if eng is not None else 0))
         arr = DiagnosticArray()
         arr.header.stamp = _stamp(stamp_ns) if stamp_ns else self.get_clock().now().to_msg()
-        arr.status = [_to_msg(s) for s in [integ, *per, *recorders]]
+        arr.status = [_to_msg(s) for s in [integ, *per, *recorders, *est]]
         self._diag_pub.publish(arr)
         if self.dispatcher.active:
             now = time.time_ns()

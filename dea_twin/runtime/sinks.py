@@ -15,9 +15,10 @@ Records (all times are integer nanoseconds):
     ``epoch_ns`` (stamp of step 0; 0 in sim-time modes), the wall time at
     start, the node's name and namespace, and the mode.
 :class:`CommandRecord`
-    Every message received on ``voltage_cmd``: the raw CDR bytes, the receive
-    time (``time.time_ns()``), the decoded value, and what the node did with
-    it (``accepted``, ``clamped``, ``rejected_nonfinite``, ``rejected_negative``,
+    Every message received on ``voltage_cmd`` (a bank: on ``commands`` and
+    each ``<name>/voltage_cmd``, with the topic and type): the raw CDR bytes,
+    the receive time (``time.time_ns()``), the decoded value, and what the
+    node did with it (a bank's ``commands``: the first entry and its verdict) (``accepted``, ``clamped``, ``rejected_nonfinite``, ``rejected_negative``,
     ``ignored_inactive``, ``dropped_overflow``) together with the value it passed on.
 :class:`AppliedInput`
     Each time the held voltage changes, and at step 0 and after each reset:
@@ -69,6 +70,8 @@ class RunInfo:
     publish_clock: bool
     first_step: int           # step index at activation (0 on the first one)
     topics: dict = field(default_factory=dict)   # role -> resolved topic name
+    #: a bank: (name, resolved parameters as_dict()) per actuator, in order; () for the single twin
+    actuators: tuple = ()
 
 
 @dataclass(frozen=True)
@@ -81,6 +84,7 @@ class CommandRecord:
     verdict: str              # accepted | clamped | rejected_nonfinite | rejected_negative | ignored_inactive | dropped_overflow
     passed_V: float | None    # the value handed to the integrator (None when rejected)
     topic: str = ""
+    type_name: str = "std_msgs/msg/Float64"   # a bank's ``commands``: std_msgs/msg/Float64MultiArray
 
 
 @dataclass(frozen=True)
