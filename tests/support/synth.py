@@ -18,7 +18,7 @@ from dea_twin.bag import cdr
 from dea_twin.bag import contract as C
 from dea_twin.bag.recorder import Recorder
 
-__all__ = ["SyntheticRun", "write_synthetic_run"]
+__all__ = ["SyntheticRun", "write_synthetic_run", "SyntheticBank", "write_synthetic_bank"]
 
 
 @dataclass
@@ -116,4 +116,98 @@ def write_synthetic_run(path, *, preset: str = "vhb4910", dt_s: float | None = N
         out.status = rec.close()
     else:
         out.status = rec.status
+    return out
+
+
+@dataclass
+class SyntheticBank:
+    """What a synthetic bank run wrote."""
+
+    path: str
+    names: tuple
+    params: list                  # Params per actuator
+    dt_s: float
+    dt_ns: int
+    epoch_ns: int
+    state_steps: list[int] = field(default_factory=list)
+    states: list[np.ndarray] = field(default_factory=list)    # (N, 5) at each state step
+    applied: list[C.AppliedRecord] = field(default_factory=list)
+    status: object = None
+
+
+def write_synthetic_bank(path, resolved: Sequence, names: Sequence[str], *, dt_s: float = 1e-4,
+                         n_steps: int = 2000,
+                         commands: Sequence[tuple[int, int, float]] = (),
+                         resets: Sequence[tuple[int, int | None]] = (), publish_every: int = 20,
+                         epoch_ns: int = 1_700_000_000_000_000_000, base=None,
+                         **recorder_options) -> SyntheticBank:
+    """A bank run stepped by :class:`BankIntegrator` and recorded as the node records one.
+
+    `resolved`: one ``ResolvedParams`` per actuator; `commands`: (step, actuator,
+    voltage_V), applied from that step on; `resets`: (step, actuator or None for all);
+    `base`: the bank's base set for the metadata (default: the first actuator's).
+    Applied rows go out as 4-column messages at each state message, commands on
+    ``/commands`` (``Float64MultiArray``, all N values).
+    """
+    from dea_twin.bank.integrator import BankIntegrator
+    from dea_twin.model import pack
+    from dea_twin.runtime.layout import bank_state_arrays, joint_names
+
+    names = tuple(names)
+    n = len(names)
+    rec = Recorder(path, command_topic=None, **recorder_options)
+    rec.record_metadata(resolved[0] if base is None else base, dt_s=dt_s, epoch_ns=epoch_ns, start_wall_ns=time.time_ns(),
+                        actuators=list(zip(names, resolved)))
+    params = [r.params for r in resolved]
+    out = SyntheticBank(str(path), names, params, dt_s, rec._dt_ns, epoch_ns)
+    bank = BankIntegrator(params, dt_s)
+    PT = np.stack([pack(p) for p in params], axis=1)
+    u = np.zeros(n)
+    rows: list[tuple] = []
+
+    def applied(k: int, i: int, v: float, cause: str) -> None:
+        rows.append((k, i, v, cause))
+        out.applied.append(C.AppliedRecord(k, v, C.CAUSES[cause], i))
+
+    for i in range(n):
+        applied(0, i, 0.0, "start")
+    cmd_at: dict[int, list] = {}
+    for k, i, v in commands:
+        cmd_at.setdefault(int(k), []).append((int(i), float(v)))
+    reset_at: dict[int, list] = {}
+    for k, i in resets:
+        reset_at.setdefault(int(k), []).append(i)
+    stops = sorted((set(cmd_at) | set(reset_at) | set(range(0, n_steps + 1, publish_every))
+                    | {n_steps}) - {0})
+    jn = joint_names(names)
+    for k in stops:
+        if k > bank.k:
+            bank.advance_held(u, k - bank.k)
+        for i in reset_at.get(k, ()):
+            for j in (range(n) if i is None else (i,)):
+                bank.reset(j)
+                u[j] = 0.0
+                applied(k, j, 0.0, "reset")
+        if k in cmd_at:
+            for i, v in cmd_at[k]:
+                if not 0 <= i < n:        # a bad row, for the checks of readers
+                    applied(k, i, v, "command")
+                elif v != u[i]:
+                    u[i] = v
+                    applied(k, i, v, "command")
+            stamp = epoch_ns + k * out.dt_ns - 1000
+            rec.record_message("/commands", "std_msgs/msg/Float64MultiArray",
+                               cdr.encode_float64_multi_array(list(u), ()), stamp)
+        if k % publish_every == 0:
+            stamp = epoch_ns + k * out.dt_ns
+            rec.record_applied_rows(rows)
+            rows = []
+            pos, vel, eff = bank_state_arrays(bank.y, bank.f, u, PT)
+            rec.record_state(cdr.encode_joint_state(stamp, jn, pos.ravel().tolist(),
+                                                    vel.ravel().tolist(), eff.ravel().tolist()),
+                             stamp)
+            out.state_steps.append(k)
+            out.states.append(np.array(bank.y))
+    rec.record_applied_rows(rows)
+    out.status = rec.close()
     return out
