@@ -34,7 +34,14 @@ __all__ = ["FoxgloveSink", "FoxgloveStatus", "TOPIC_ROLES"]
 #: role in ``RunInfo.topics`` -> message type
 TOPIC_ROLES = {"state": C.STATE_TYPE, "voltage_cmd": C.COMMAND_TYPE,
                "applied_input": C.APPLIED_TYPE, "diagnostics": C.DIAGNOSTICS_TYPE,
-               "clock": C.CLOCK_TYPE}
+               "clock": C.CLOCK_TYPE, "commands": C.APPLIED_TYPE}   # a bank's commands
+
+
+def _role_type(role: str) -> str | None:
+    """The message type of a topic role: TOPIC_ROLES, or a bank's ``<name>/voltage_cmd``."""
+    return TOPIC_ROLES.get(role) or (C.COMMAND_TYPE if role.endswith("/voltage_cmd") else None)
+
+
 _UNTHROTTLED = frozenset({"diagnostics"})
 
 _log = logging.getLogger("dea_twin.foxglove")
@@ -91,6 +98,7 @@ class FoxgloveSink(Sink):
         self._channels: dict[str, Any] = {}      # topic -> foxglove.Channel
         self._role_of: dict[str, str] = {}       # topic -> role
         self._topic_of: dict[str, str] = {}      # role -> topic
+        self._bank = False                        # a bank: 4-column applied rows
         self._last_ns: dict[str, int] = {}       # topic -> time of the last message sent
         self.logged = 0
         self.thinned = 0
@@ -162,9 +170,10 @@ class FoxgloveSink(Sink):
         if self.server is None:
             return
         topics = dict(getattr(info, "topics", None) or {})
-        for role, type_name in TOPIC_ROLES.items():
-            topic = topics.get(role)
-            if topic and topic not in self._channels:
+        self._bank = bool(getattr(info, "actuators", ()))
+        for role, topic in topics.items():
+            type_name = _role_type(role)
+            if type_name and topic and topic not in self._channels:
                 try:
                     self._channel(topic, type_name)
                 except Exception as exc:
@@ -182,7 +191,11 @@ class FoxgloveSink(Sink):
         if topic is None:
             return
         try:
-            data = C.encode_applied(int(rec.step), float(rec.voltage_V), C.CAUSES[rec.cause])
+            if self._bank:
+                data = C.encode_bank_applied_rows([(int(rec.step), int(rec.actuator),
+                                                    float(rec.voltage_V), C.CAUSES[rec.cause])])
+            else:
+                data = C.encode_applied(int(rec.step), float(rec.voltage_V), C.CAUSES[rec.cause])
         except (KeyError, ValueError):
             return
         self._send(topic, data, time.time_ns())
