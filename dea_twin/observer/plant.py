@@ -18,7 +18,7 @@ from ..integrate import FixedStepDP5
 from ..model import Params, pack
 from .filter import scaled_packed
 
-__all__ = ["PlantRun", "simulate_plant", "sine_commands", "held_voltages", "set_packed",
+__all__ = ["PlantRun", "LivePlant", "simulate_plant", "sine_commands", "held_voltages", "set_packed",
            "write_plant_bag", "MEASUREMENT_TOPIC"]
 
 MEASUREMENT_TOPIC = "/measurement"
@@ -201,3 +201,61 @@ def write_plant_bag(path, resolved, run: PlantRun, *, order: Sequence[int] | Non
         else:
             rec.record_state(payload[1], t_log)
     return rec.close()
+
+
+class LivePlant:
+    """A plant beside a live twin: integrated under the twin's applied inputs as they come.
+
+    Feed it the twin's applied-input records (:meth:`add_input`, in step order) and
+    call :meth:`advance_to` with a step up to which the inputs are known; it returns
+    the measurements due on the way, ``(step, value, true y, scales)``: a sample every
+    `measure_every` steps with Gaussian noise of `noise_std` (seeded). `drift` as in
+    :func:`simulate_plant`: ``[(step, {scale: value})]``.
+    """
+
+    def __init__(self, params: Params, dt_s: float, *, measure_every: int = 10,
+                 noise_std: float = 1e-3, seed: int = 0,
+                 drift: Sequence[tuple[int, Mapping[str, float]]] = (), k0: int = 0) -> None:
+        self.integ = FixedStepDP5(params, dt_s, k0=int(k0))
+        self.P0 = pack(params)
+        self.every = int(measure_every)
+        self.noise_std = float(noise_std)
+        self.rng = np.random.default_rng(seed)
+        self.names = tuple(sorted({n for _, d in drift for n in d}))
+        self.scales = {n: 1.0 for n in self.names}
+        self.drift = sorted((int(k), dict(d)) for k, d in drift)
+        self.inputs: list[tuple[int, float]] = []
+        self.u = 0.0
+        self.next_meas = (int(k0) // self.every + 1) * self.every
+
+    def add_input(self, step: int, voltage_V: float) -> None:
+        self.inputs.append((int(step), float(voltage_V)))
+        self.inputs.sort(key=lambda r: r[0])
+
+    def _take(self, k: int) -> None:
+        while self.inputs and self.inputs[0][0] <= k:
+            self.u = self.inputs.pop(0)[1]
+        while self.drift and self.drift[0][0] <= k:
+            self.scales.update(self.drift.pop(0)[1])
+            set_packed(self.integ, scaled_packed(self.P0, self.names,
+                                                 [self.scales[n] for n in self.names]))
+
+    def advance_to(self, k_target: int) -> list[tuple[int, float, np.ndarray, dict]]:
+        out = []
+        integ = self.integ
+        while integ.k < k_target:
+            k = integ.k
+            self._take(k)
+            nxt = min(k_target, self.next_meas,
+                      self.inputs[0][0] if self.inputs else k_target,
+                      self.drift[0][0] if self.drift else k_target)
+            nxt = max(nxt, k + 1)
+            r = integ.advance_held(self.u, nxt - k)
+            if r.failure is not None:
+                raise RuntimeError(f"plant failed: {r.failure}")
+            if integ.k == self.next_meas:
+                y = integ.y
+                out.append((integ.k, float(y[0] + self.noise_std * self.rng.standard_normal()),
+                            y, dict(self.scales)))
+                self.next_meas += self.every
+        return out

@@ -14,7 +14,8 @@ from typing import Any, Mapping
 from .engine import EngineStats
 
 __all__ = ["OK", "WARN", "ERROR", "STALE", "Status", "EngineInfo", "fmt", "integrator_status",
-           "command_status", "actuator_status", "recorder_status", "COUNTERS", "BANK_COUNTERS"]
+           "command_status", "actuator_status", "recorder_status", "observer_status", "COUNTERS",
+           "BANK_COUNTERS"]
 
 OK, WARN, ERROR, STALE = 0, 1, 2, 3
 
@@ -200,3 +201,80 @@ def recorder_status(name: str, hardware_id: str, writer_status,
     level = min(max(int(writer_status.level), OK), ERROR)
     return Status(level, name, str(writer_status.message), hardware_id,
                   tuple((str(k), str(v)) for k, v in values))
+
+
+#: Filter statuses that took the measurement (every other one refused it).
+_TAKEN = ("accepted", "recovered", "reinitialized")
+
+
+def _refusals(health: Mapping[str, Any]) -> dict[str, int]:
+    out = {k: int(v) for k, v in health.get("counts", {}).items() if k not in _TAKEN}
+    for k, v in health.get("refused_messages", {}).items():
+        if k != "ignored_inactive":
+            out[k] = out.get(k, 0) + int(v)
+    return out
+
+
+def observer_status(name: str, hardware_id: str, health: Mapping[str, Any] | None, *,
+                    previous: Mapping[str, Any] | None = None, epoch_ns: int = 0,
+                    stale_after_s: float = 1.0) -> Status:
+    """The ``<node>: estimator`` status of one actuator's observer.
+
+    `health` is :meth:`dea_twin.observer.filter.Observer.health` (with the live
+    sink's ``refused_messages``, ``queued``, ``inputs_dropped``); `previous` the
+    health of the last period (for the ``_period`` counts). Levels: the model-mismatch
+    status (WARN/ERROR, with the sim time at which it began), else WARN when no
+    measurement was taken for `stale_after_s` or some were refused in the period,
+    else OK. STALE before the run starts.
+    """
+    if health is None:
+        return Status(STALE, name, "not running (the twin is not active)", hardware_id, ())
+    h = health
+
+    def t_of(ns):
+        return "" if ns is None else (int(ns) - int(epoch_ns)) * 1e-9
+    lo, hi = h["nis_bounds_warn"]
+    values: dict[str, Any] = {
+        "mismatch": h["mismatch"],
+        "mismatch_since_ns": "" if h["mismatch_since_ns"] is None else int(h["mismatch_since_ns"]),
+        "mismatch_since_s": t_of(h["mismatch_since_ns"]),
+        "mismatch_error_since_s": t_of(h["mismatch_error_since_ns"]),
+        "nis_window_mean": h["nis_window_mean"], "nis_window": h["nis_window"],
+        "nis_window_filled": h["nis_window_filled"], "nis_bound_warn_low": lo,
+        "nis_bound_warn_high": hi, "nis_bound_error": h["nis_bound_error"],
+        "measurement_age_s": h.get("measurement_age_s", math.nan),
+        "last_stamp_ns": "" if h["last_stamp_ns"] is None else int(h["last_stamp_ns"]),
+        "max_interval_s": h["max_interval_s"], "filter_step": h["filter_step"],
+        "queued": h.get("queued", 0), "inputs_dropped": h.get("inputs_dropped", 0),
+    }
+    for k, v in h.get("counts", {}).items():
+        values[k] = v
+    for k, v in h.get("refused_messages", {}).items():
+        values[k] = v
+    for k, v in h.get("events", {}).items():
+        values[k] = v
+    now, before = _refusals(h), _refusals(previous or {})
+    period = {k: v - before.get(k, 0) for k, v in now.items()}
+    refused = sum(period.values())
+    values["refused"] = sum(now.values())
+    values["refused_period"] = refused
+    for k, v in h.get("params", {}).items():
+        values[k] = v
+    age = values["measurement_age_s"]
+    level = h.get("mismatch_level", OK)
+    if level == ERROR:
+        message = (f"model mismatch (ERROR) since t = {values['mismatch_error_since_s']:.3f} s: "
+                   f"NIS window mean {h['nis_window_mean']:.3g} > {h['nis_bound_error']:.3g}")
+    elif level == WARN:
+        message = (f"model mismatch (WARN) since t = {values['mismatch_since_s']:.3f} s: "
+                   f"NIS window mean {h['nis_window_mean']:.3g} > {hi:.3g}")
+    elif h["last_stamp_ns"] is None:
+        level, message = WARN, "no measurement taken yet"
+    elif isinstance(age, float) and age > stale_after_s:
+        level, message = WARN, f"no measurement for {age:.3g} s"
+    elif refused:
+        worst = max(period, key=period.get)
+        level, message = WARN, f"refused {refused} measurement(s) in the last period ({worst} ...)"
+    else:
+        level, message = OK, "tracking"
+    return Status(level, name, message, hardware_id, _values(values))

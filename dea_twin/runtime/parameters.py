@@ -20,7 +20,8 @@ import math
 from dataclasses import dataclass
 from typing import Any
 
-__all__ = ["ParamSpec", "PARAMETERS", "BY_NAME", "coerce", "check", "ParameterValueError"]
+__all__ = ["ParamSpec", "PARAMETERS", "BY_NAME", "OBSERVER_SETTINGS", "observer_settings", "coerce",
+           "check", "ParameterValueError"]
 
 
 class ParameterValueError(ValueError):
@@ -129,12 +130,44 @@ PARAMETERS: tuple[ParamSpec, ...] = (
     ParamSpec("foxglove_port", 0, "Serve the node's topics live to the Foxglove app over its "
               "WebSocket protocol on ws://127.0.0.1:PORT (same ros2msg schemas and CDR as the "
               "bag; 8765 is Foxglove's default); 0 = off.", "start", 0, 65535),
+    ParamSpec("estimator", False, "Run the state and parameter observer (an EKF, "
+              "msgs_doc/observer.md) alongside the twin: measurement in; estimate, "
+              "estimate_covariance, innovation and an estimator status in /diagnostics out."),
+    ParamSpec("measurement_noise", 1e-3, "Standard deviation of the measured stretch (-), > 0.",
+              "start", 0.0, 1.0),
+    ParamSpec("process_noise_lambda", 0.0, "Process noise of λ: square root of its white-noise "
+              "spectral density (1/√s).", "start", 0.0, 100.0),
+    ParamSpec("process_noise_dlambda", 2.0, "Process noise of dλ/dt (1/s/√s).", "start",
+              0.0, 1e4),
+    ParamSpec("process_noise_xi", 2e-3, "Process noise of each ξ_i (1/√s).", "start", 0.0, 100.0),
+    ParamSpec("process_noise_param", 2e-3, "Random-walk speed of each tracked parameter scale "
+              "(1/√s: its σ grows by this × √t).", "start", 0.0, 10.0),
+    ParamSpec("estimate_params", (), "Parameter scales tracked by the observer (random walks), "
+              "any of mu_alpha_scale, eta_beta_scale, eta_alpha_scale, electrostatic_scale; "
+              "empty: the states only."),
+    ParamSpec("estimator_max_latency", 0.25, "A measurement up to this much (s) older than the "
+              "newest one taken is still put in its place; older ones are refused (too_old).",
+              "start", 0.0, 10.0),
+    ParamSpec("measurement_reliability", "best_effort", "QoS reliability of the measurement "
+              "subscription: best_effort (accepts both kinds of publishers)|reliable."),
 )
+
+#: Node parameter -> :class:`dea_twin.observer.filter.ObserverConfig` field, for the observer.
+OBSERVER_SETTINGS: dict[str, str] = {
+    "measurement_noise": "measurement_noise",
+    "process_noise_lambda": "process_noise_lambda",
+    "process_noise_dlambda": "process_noise_dlambda",
+    "process_noise_xi": "process_noise_xi",
+    "process_noise_param": "process_noise_param",
+    "estimate_params": "estimate_params",
+    "estimator_max_latency": "max_latency_s",
+}
 
 BY_NAME: dict[str, ParamSpec] = {p.name: p for p in PARAMETERS}
 
 _CHOICES = {"cmd_reliability": ("best_effort", "reliable"),
-            "state_reliability": ("best_effort", "reliable")}
+            "state_reliability": ("best_effort", "reliable"),
+            "measurement_reliability": ("best_effort", "reliable")}
 
 
 def coerce(name: str, value: Any) -> Any:
@@ -175,3 +208,13 @@ def check(name: str, value: Any) -> None:
     if name in _CHOICES and value not in _CHOICES[name]:
         raise ParameterValueError(f"`{name}` must be one of {', '.join(_CHOICES[name])}, "
                                   f"got {value!r}")
+
+
+def observer_settings(value_of) -> dict[str, Any]:
+    """The observer's settings from the node's parameters (``value_of(name)``), by
+    :data:`OBSERVER_SETTINGS`: keyword arguments of ``ObserverConfig.from_mapping``."""
+    out: dict[str, Any] = {}
+    for name, key in OBSERVER_SETTINGS.items():
+        v = value_of(name)
+        out[key] = tuple(v or ()) if BY_NAME[name].kind == "string_array" else v
+    return out

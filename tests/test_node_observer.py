@@ -1,0 +1,342 @@
+"""The observer in the live node (``estimator:=true``): measurement in over ROS, estimate out.
+
+A twin node runs in this process (lockstep at real time, so stamps are sim time and
+the run is short); a "plant" (a twin with other parameters) integrates under the
+inputs the twin applied and publishes noisy stretches on ``measurement`` over ROS,
+always a little behind the twin. Every wait is an event with a deadline; the
+measurement publisher and the node's subscription are reliable, so nothing is lost.
+"""
+from __future__ import annotations
+
+import contextlib
+import math
+import os
+import threading
+import time
+
+import numpy as np
+import pytest
+
+rclpy = pytest.importorskip("rclpy", reason="rclpy (ROS 2 Jazzy wheels) is not importable")
+
+from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
+from rclpy.qos import QoSProfile, ReliabilityPolicy  # noqa: E402
+from sensor_msgs.msg import JointState  # noqa: E402
+from std_msgs.msg import Float64MultiArray  # noqa: E402
+
+from dea_twin.config import resolve  # noqa: E402
+from dea_twin.observer.filter import Observer, ObserverConfig, published_names  # noqa: E402
+from dea_twin.observer.plant import LivePlant  # noqa: E402
+from dea_twin.runtime import parameters as P  # noqa: E402
+from dea_twin.runtime.sinks import CallbackSink  # noqa: E402
+
+DOMAIN = 1 + os.getpid() % 100 + 120
+TIMEOUT = 30.0
+RP = resolve("vhb4910")
+NOM = RP.params
+SIGMA = 1e-3
+EVERY = 50   # a measurement every 50 steps: 200 Hz (the in-process executor keeps up)
+
+
+def mismatched_plant(params=NOM):
+    return params.replace(eta_alpha_Ns_m=1.3, mu_beta_Pa=[m * 0.97 for m in params.mu_beta_Pa],
+                          tau_beta_s=[t * 1.05 for t in params.tau_beta_s])
+
+
+class Watch:
+    """What the twin's dispatcher delivers (applied inputs, newest state step) and the client gets."""
+
+    def __init__(self) -> None:
+        self.cv = threading.Condition()
+        self.applied: list = []
+        self.state_step = -1
+        self.innovations: list[Float64MultiArray] = []
+        self.estimates: list[JointState] = []
+        self.covs: list[Float64MultiArray] = []
+        self.diag: list[dict] = []
+
+    def sink(self):
+        def on_applied(rec):
+            with self.cv:
+                self.applied.append(rec)
+                self.cv.notify_all()
+
+        def on_sample(rec):
+            with self.cv:
+                self.state_step = max(self.state_step, rec.step)
+                self.cv.notify_all()
+        return CallbackSink(on_applied=on_applied, on_sample=on_sample, sample_period_s=0.0)
+
+    def cb(self, lst):
+        def f(m):
+            with self.cv:
+                lst.append(m)
+                self.cv.notify_all()
+        return f
+
+    def on_diag(self, m):
+        d = {s.name.split(": ", 1)[1]: (s.level[0] if isinstance(s.level, bytes) else int(s.level),
+                                        s.message, {kv.key: kv.value for kv in s.values})
+             for s in m.status if ": " in s.name}
+        with self.cv:
+            self.diag.append(d)
+            self.cv.notify_all()
+
+    def wait(self, pred, what, timeout=TIMEOUT):
+        with self.cv:
+            ok = self.cv.wait_for(pred, timeout)
+        assert ok, f"timed out after {timeout} s waiting for {what}"
+
+
+@contextlib.contextmanager
+def rig(**params):
+    """An in-process twin with the estimator, a client node (measurement out, outputs in)."""
+    from rclpy.parameter import Parameter
+
+    from rclpy.executors import SingleThreadedExecutor
+
+    from dea_twin.node.twin_node import DeaTwinNode
+
+    import sys
+    sys.setswitchinterval(5e-4)   # as the node's main(): punctual wake-ups of every thread
+    ctx = rclpy.Context()
+    saved = os.environ.get("ROS_AUTOMATIC_DISCOVERY_RANGE")
+    os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+    try:
+        rclpy.init(context=ctx, domain_id=DOMAIN)
+    finally:
+        if saved is None:
+            os.environ.pop("ROS_AUTOMATIC_DISCOVERY_RANGE", None)
+        else:
+            os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = saved
+    w = Watch()
+    values = {"estimator": True, "measurement_reliability": "reliable", "lockstep": True,
+              "real_time_factor": 1.0, "autostart": False, "diagnostics_period": 0.2,
+              "measurement_noise": SIGMA}
+    values.update(params)
+    ns = f"/obs{os.getpid() % 1000}"
+    node = DeaTwinNode("dea_twin", namespace=ns, sinks=[w.sink()], context=ctx,
+                       parameter_overrides=[Parameter(k, value=v) for k, v in values.items()])
+    client = rclpy.create_node("obs_client", namespace=ns, context=ctx)
+    rel = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
+    w.pub = client.create_publisher(JointState, f"{ns}/measurement", rel)
+    client.create_subscription(Float64MultiArray, f"{ns}/innovation", w.cb(w.innovations), rel)
+    client.create_subscription(JointState, f"{ns}/estimate", w.cb(w.estimates), rel)
+    client.create_subscription(Float64MultiArray, f"{ns}/estimate_covariance", w.cb(w.covs), rel)
+    client.create_subscription(DiagnosticArray, "/diagnostics", w.on_diag, 50)
+    node.trigger_configure()
+    assert node.lifecycle_label == "inactive", node.config_error
+    ex = SingleThreadedExecutor(context=ctx)
+    ex.add_node(node)
+    ex.add_node(client)
+    th = threading.Thread(target=ex.spin, daemon=True)
+    th.start()
+    try:
+        t_end = time.monotonic() + TIMEOUT
+        while w.pub.get_subscription_count() == 0:
+            assert time.monotonic() < t_end, "the node's measurement subscription never matched"
+            with w.cv:
+                w.cv.wait(0.05)
+        # both ends matched: the node counts a probe (ignored while inactive) before the run
+        sink = node._estimator.sink
+        while sink.messages == 0:
+            assert time.monotonic() < t_end, "the node never received a probe measurement"
+            w.pub.publish(measurement(1, ["stretch"], [3.0]))
+            with w.cv:
+                w.cv.wait(0.05)
+        node.trigger_activate()
+        yield node, w
+    finally:
+        node.shutdown()
+        ex.shutdown(timeout_sec=1.0)
+        th.join(2.0)
+        client.destroy_node()
+        node.destroy_node()
+        rclpy.try_shutdown(context=ctx)
+
+
+def command(node, w: Watch, volts: float, actuator: int | None = None) -> None:
+    from rclpy.serialization import serialize_message
+    from std_msgs.msg import Float64
+    with w.cv:
+        n0 = len(w.applied)
+    raw = serialize_message(Float64(data=float(volts)))
+    node._on_cmd(raw) if actuator is None else node._on_cmd(raw, actuator)
+    w.wait(lambda: any(a.voltage_V == volts and a.cause == "command" for a in w.applied[n0:]),
+           f"{volts} V applied")
+
+
+def measurement(stamp_ns: int, names, values) -> JointState:
+    m = JointState()
+    m.header.stamp.sec, m.header.stamp.nanosec = divmod(int(stamp_ns), 1_000_000_000)
+    m.name = list(names)
+    m.position = [float(v) for v in values]
+    return m
+
+
+def feed(node, w: Watch, plants, until_step: int, *, lag_steps: int = 200, schedule=(),
+         names=None):
+    """Run the plants behind the twin up to `until_step`, publishing their measurements.
+
+    `schedule`: ``[(step, volts)]`` commands sent once the twin passes `step`.
+    Returns ``[(stamp_ns, [values], [truth y])]`` in publish order.
+    """
+    eng = node.engine
+    epoch, dt_ns = eng.epoch_ns, eng.dt_ns
+    names = names or ["stretch"]
+    sent, seen, todo = [], 0, list(schedule)
+    t_end = time.monotonic() + 4 * TIMEOUT
+    k = plants[0].integ.k
+    while k < until_step:
+        w.wait(lambda: w.state_step >= k + lag_steps + 1, f"the twin past step {k + lag_steps}")
+        while todo and w.state_step >= todo[0][0]:
+            command(node, w, todo.pop(0)[1])
+        with w.cv:
+            known = w.state_step
+            new = w.applied[seen:]
+            seen = len(w.applied)
+        for a in new:
+            plants[a.actuator].add_input(a.step, a.voltage_V)
+        target = min(until_step, known - lag_steps)
+        outs = [p.advance_to(target) for p in plants]
+        for rows in zip(*outs):
+            k_m = rows[0][0]
+            stamp = epoch + k_m * dt_ns
+            vals = [r[1] for r in rows] + [0.0] * (len(names) - len(rows))   # other joints
+            w.pub.publish(measurement(stamp, names, vals))
+            sent.append((stamp, [r[1] for r in rows], [r[2] for r in rows]))
+        k = plants[0].integ.k
+        assert time.monotonic() < t_end, "the feed loop did not finish in time"
+    return sent
+
+
+def rows_of(msgs, width):
+    out = []
+    for m in msgs:
+        assert m.layout.dim[1].size == width and m.layout.dim[0].size * width == len(m.data)
+        d = np.asarray(m.data, dtype=np.float64)
+        out += [d[i:i + width] for i in range(0, len(d), width)]
+    return out
+
+
+#: A 0.5 Hz sine 2000 ± 1000 V as a command every 0.05 s (steps of at most 160 V).
+SCHEDULE = [(k, float(round(2000.0 + 1000.0 * math.sin(2 * math.pi * 0.5 * k * 1e-4))))
+            for k in range(0, 40000, 500)]
+
+
+def test_parameter_table_matches_the_observer_defaults():
+    d = ObserverConfig()
+    for name, key in P.OBSERVER_SETTINGS.items():
+        want = getattr(d, key)
+        assert tuple(P.BY_NAME[name].default) == want if isinstance(want, tuple) else \
+            P.BY_NAME[name].default == want, name
+
+
+def test_live_estimate_follows_a_mismatched_plant_and_equals_the_offline_filter():
+    dt_s = RP.recommended_dt_s
+    n_end = int(4.0 / dt_s)
+    with rig() as (node, w):
+        plant = LivePlant(mismatched_plant(), dt_s, measure_every=EVERY, noise_std=SIGMA, seed=3)
+        sent = feed(node, w, [plant], n_end, schedule=SCHEDULE)
+        w.wait(lambda: sum(len(m.data) for m in w.innovations) >= 3 * len(sent),
+               f"{len(sent)} innovation rows")
+        w.wait(lambda: w.estimates and w.estimates[-1].header.stamp.sec * 10**9
+               + w.estimates[-1].header.stamp.nanosec == sent[-1][0], "the last estimate")
+        w.wait(lambda: len(w.covs) >= len(w.estimates), "its covariance")
+        d = None
+        w.wait(lambda: any("estimator" in x and int(x["estimator"][2].get("accepted", 0)) >= len(sent) - 5
+                           for x in w.diag), "diagnostics counting the measurements")
+        with w.cv:
+            d = next(x for x in reversed(w.diag) if "estimator" in x)
+            applied = list(w.applied)
+            est, cov = w.estimates[-1], w.covs[-1]
+        epoch, dt_ns = node.engine.epoch_ns, node.engine.dt_ns
+        cfg = node._estimator.config
+    rows = rows_of(w.innovations, 3)
+    assert len(rows) == len(sent)
+    # the live rows are the offline filter's, bit for bit (same inputs, same arrival order)
+    obs = Observer(NOM, dt_s, dt_ns=dt_ns, epoch_ns=epoch, config=cfg)
+    for a in applied:
+        obs.add_input(a.step, a.voltage_V, a.cause)
+    for (stamp, vals, _), row in zip(sent, rows):
+        want = np.array(obs.process(stamp, vals[0]).innovation_row())
+        assert (want.view(np.int64) == row.view(np.int64)).all(), (stamp, row, want)
+    # λ within 3σ of the plant's, ξ1 within its 3σ; the NIS mean consistent (χ²)
+    m = len(published_names(cfg.estimate_params))
+    C = np.asarray(cov.data).reshape(m, m)
+    sd = np.sqrt(np.diag(C))
+    truth = sent[-1][2][0]
+    assert abs(est.position[0] - truth[0]) < 3 * sd[0], (est.position[0], truth[0], sd[0])
+    assert abs(est.position[1] - truth[2]) < 3 * sd[1], (est.position[1], truth[2], sd[1])
+    assert list(est.name) == ["stretch", "xi_1", "xi_2", "xi_3"]
+    nis = np.array([r[2] for r in rows[len(rows) // 4:]])
+    assert 0.8 < nis.mean() < 1.25, nis.mean()
+    st = d["estimator"]
+    assert st[0] == 0 and st[1] == "tracking" and st[2]["mismatch"] == "OK", st
+    assert int(st[2]["refused"]) == 0
+
+
+def test_bank_of_two_with_per_actuator_measurements():
+    dt_s = RP.recommended_dt_s
+    n_end = int(2.0 / dt_s)
+    with rig(actuators=["a", "b"]) as (node, w):
+        plants = [LivePlant(mismatched_plant(), dt_s, measure_every=EVERY, noise_std=SIGMA, seed=5),
+                  LivePlant(NOM, dt_s, measure_every=EVERY, noise_std=SIGMA, seed=6)]
+        command(node, w, 3000.0, 0)
+        command(node, w, 1500.0, 1)
+        sent = feed(node, w, plants, n_end, names=["a/stretch", "b/stretch", "other"])
+        w.wait(lambda: sum(len(m.data) for m in w.innovations) >= 4 * 2 * len(sent),
+               "the bank's innovation rows")
+        w.wait(lambda: w.estimates and w.estimates[-1].header.stamp.sec * 10**9
+               + w.estimates[-1].header.stamp.nanosec == sent[-1][0], "the last estimate")
+        w.wait(lambda: any("estimator a" in x and "estimator b" in x for x in w.diag),
+               "both actuators' estimator statuses")
+        with w.cv:
+            est, cov = w.estimates[-1], w.covs[-1]
+    rows = rows_of(w.innovations, 4)
+    assert [int(r[0]) for r in rows] == [0, 1] * len(sent)
+    assert w.innovations[-1].layout.dim[1].label == "actuator,innovation,variance,nis"
+    assert list(est.name) == [f"{a}/{j}" for a in "ab" for j in ("stretch", "xi_1", "xi_2", "xi_3")]
+    assert [d.label for d in cov.layout.dim] == ["actuator", "state", "state"]
+    C = np.asarray(cov.data).reshape(2, 8, 8)
+    for i in range(2):
+        truth = sent[-1][2][i]
+        sd = math.sqrt(C[i, 0, 0])
+        assert abs(est.position[4 * i] - truth[0]) < 3 * sd, (i, est.position[4 * i], truth[0], sd)
+    # the two actuators got different voltages: their stretches differ
+    assert abs(est.position[0] - est.position[4]) > 0.05
+
+
+def test_bad_measurement_streams_are_counted_and_the_node_keeps_publishing():
+    dt_s = RP.recommended_dt_s
+    with rig(estimate_params=["mu_alpha_scale"]) as (node, w):
+        plant = LivePlant(NOM, dt_s, measure_every=EVERY, noise_std=SIGMA, seed=7)
+        command(node, w, 2000.0)
+        sent = feed(node, w, [plant], int(0.5 / dt_s))
+        epoch, dt_ns = node.engine.epoch_ns, node.engine.dt_ns
+        k = plant.integ.k
+        bad = [measurement(epoch + k * dt_ns, ["position"], [3.0]),          # no stretch
+               measurement(epoch + k * dt_ns, ["stretch", "x"], [3.0]),       # lengths differ
+               measurement(0, ["stretch"], [3.0]),                             # no stamp
+               measurement(epoch + (k + 1) * dt_ns, ["stretch"], [math.nan]),  # NaN
+               measurement(epoch + (k + 2) * dt_ns, ["stretch"], [50.0]),      # wild: gated
+               measurement(epoch + (k + 10**8) * dt_ns, ["stretch"], [3.0])]   # a wrong clock
+        for m in bad:
+            w.pub.publish(m)
+        more = feed(node, w, [plant], int(1.0 / dt_s))
+
+        def counted(x):
+            v = x.get("estimator", (0, "", {}))[2]
+            return all(int(v.get(key, 0)) >= 1 for key in
+                       ("no_stretch", "bad_length", "no_stamp", "nan", "gated", "future_stamp"))
+        w.wait(lambda: any(counted(x) for x in w.diag), "every bad message counted")
+        w.wait(lambda: w.estimates and w.estimates[-1].header.stamp.sec * 10**9
+               + w.estimates[-1].header.stamp.nanosec == more[-1][0], "estimates after them")
+        with w.cv:
+            d = next(x for x in reversed(w.diag) if counted(x))
+            est = w.estimates[-1]
+    st = d["estimator"]
+    assert int(st[2]["refused"]) >= 6
+    assert list(est.name)[-1] == "mu_alpha_scale"
+    assert abs(est.position[0] - more[-1][2][0][0]) < 5 * SIGMA
+    assert len(sent) > 10 and node.lifecycle_label == "active"
