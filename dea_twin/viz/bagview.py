@@ -94,6 +94,13 @@ class BagData:
         False when the bag is cut short (the arrays hold its readable part).
     notes : list of str
         What the reader had to say (e.g. that the bag is cut short).
+    actuator : str or None
+        For a bank bag, the actuator whose arrays these are (None for a single twin).
+    actuators : tuple of str
+        For a bank bag, all the actuators' names in the bank's order (() for a single twin).
+    bank_stretch : ndarray, shape (n, N), or None
+        For a bank bag, λ of every actuator at each state time (columns in
+        `actuators` order), for the summary view.
     """
 
     namespace: str
@@ -112,10 +119,39 @@ class BagData:
     drive_spec: str | None = None
     complete: bool = True
     notes: list[str] = field(default_factory=list)
+    actuator: str | None = None
+    actuators: tuple = ()
+    bank_stretch: np.ndarray | None = None
 
 
 # --- JointState: the project's CDR codec, and numpy for a constant layout ------------------
 _SENTINEL_SEC, _SENTINEL_NSEC = 0x12345678, 0x1ABCDEF0
+
+
+def _padding(data: bytes) -> list[int]:
+    """Byte positions of the CDR alignment padding of one JointState message.
+
+    rmw leaves padding uninitialised (the node's messages carry arbitrary bytes there),
+    so it is left out of the layout checks of :func:`_bulk_joint_states`.
+    """
+    from ..bag import cdr
+
+    class _Pads(cdr._R):
+        __slots__ = ("pads",)
+
+        def _align(self, n: int) -> None:
+            p0 = self.p
+            super()._align(n)
+            self.pads.extend(range(p0, self.p))
+
+    r = _Pads(data)
+    r.pads = []
+    r.time_ns()
+    r.string()
+    r.string_seq()
+    for _ in range(3):
+        r.f64_seq()
+    return r.pads
 
 
 def _bulk_joint_states(raw: list[bytes]):
@@ -125,18 +161,26 @@ def _bulk_joint_states(raw: list[bytes]):
     message of that layout with distinct sentinel values through
     :func:`dea_twin.bag.cdr.encode_joint_state`; the first message must re-encode to its
     own bytes, every message must have its size, and the bytes outside the stamp and the
-    arrays must be the same in all.
+    arrays must be the same in all (alignment padding, which rmw leaves uninitialised,
+    excepted).
 
     Returns (stamp_ns (n,), names, position (n, p), velocity (n, v), effort (n, e)) or None.
     """
     from ..bag.cdr import CdrError, decode_joint_state, encode_joint_state
     try:
         m = decode_joint_state(raw[0])
+        pads = _padding(raw[0])
     except (CdrError, struct.error, ValueError, UnicodeDecodeError):
         return None
-    if encode_joint_state(m.stamp_ns, m.name, m.position, m.velocity, m.effort,
-                          m.frame_id) != bytes(raw[0]):
+    again = encode_joint_state(m.stamp_ns, m.name, m.position, m.velocity, m.effort, m.frame_id)
+    if len(again) != len(raw[0]):
         return None
+    if again != bytes(raw[0]):
+        a = np.frombuffer(again, dtype=np.uint8).copy()
+        b = np.frombuffer(bytes(raw[0]), dtype=np.uint8).copy()
+        a[pads] = b[pads] = 0
+        if not np.array_equal(a, b):
+            return None
     counts = (len(m.position), len(m.velocity), len(m.effort))
     probes = [1e300 * (j + 1) + np.arange(k) * 1e290 for j, k in enumerate(counts)]
     probe = encode_joint_state(_SENTINEL_SEC * 1_000_000_000 + _SENTINEL_NSEC, m.name,
@@ -155,6 +199,7 @@ def _bulk_joint_states(raw: list[bytes]):
         return None
     buf = np.frombuffer(b"".join(raw), dtype=np.uint8).reshape(len(raw), size)
     fixed = np.ones(size, dtype=bool)
+    fixed[pads] = False
     fixed[t_off:t_off + 8] = False
     for off, n in zip(offsets, counts):
         fixed[off:off + 8 * n] = False
@@ -225,6 +270,141 @@ def _applied_rows(data: bytes) -> list[tuple[int, float]]:
             if math.isfinite(vals[i]) and vals[i] >= 0 and math.isfinite(vals[i + 1])]
 
 
+# --- a bank: one state topic holding N actuators ---------------------------------------------
+_BANK_SHOWN = 20
+
+
+def _bank_names(run: dict | None, first: bytes) -> list[str] | None:
+    """The actuators of a bank bag, in order: the ``dea_twin`` record's ``actuators`` when
+    every ``<name>/stretch`` is a joint of the first state message, else the ``<name>`` of
+    its ``<name>/stretch`` joints; None for a single twin (joints ``stretch, xi_1..3``)."""
+    from ..bag.cdr import CdrError, decode_joint_state
+    try:
+        joints = list(decode_joint_state(first).name)
+    except (CdrError, struct.error, ValueError, UnicodeDecodeError):
+        joints = []
+    listed = None
+    if run and run.get("actuators"):
+        try:
+            listed = json.loads(run["actuators"])
+        except json.JSONDecodeError:
+            listed = None
+        if not (isinstance(listed, list) and listed and all(isinstance(n, str) for n in listed)):
+            listed = None
+    have = set(joints)
+    if listed and all(f"{n}/stretch" in have for n in listed):
+        return listed
+    derived = [j[:-len("/stretch")] for j in joints if j.endswith("/stretch") and len(j) > 8]
+    return derived or None
+
+
+def _select_actuator(names: list[str], actuator: str | None, topic: str) -> int:
+    """The index of `actuator` in the bank (the first when None), or a BagError naming them."""
+    if actuator is None:
+        return 0
+    if actuator in names:
+        return names.index(actuator)
+    import difflib
+    close = difflib.get_close_matches(actuator, names, n=1)
+    hint = f" (did you mean {close[0]!r}?)" if close else ""
+    shown = ", ".join(names[:_BANK_SHOWN])
+    if len(names) > _BANK_SHOWN:
+        shown += f", … ({len(names)} in all)"
+    raise BagError(f"`--actuator` {actuator!r} is not an actuator of the bank on {topic!r}{hint}; "
+                   f"its actuators: {shown}")
+
+
+def _bank_states(raw: list[bytes], names: list[str], sel: int):
+    """As :func:`_states` for actuator `sel` of a bank, plus λ of all (n, N).
+
+    With one layout throughout (the node's case) the columns are picked from the bulk
+    arrays with numpy index arrays, so the values are the recorded float64s bit for bit;
+    otherwise each message is decoded and its entries looked up by joint name (NaN where
+    a joint is missing).
+    """
+    from ..bag.cdr import CdrError, decode_joint_state
+    joints = [f"{names[sel]}/{j}" for j in STATE_NAMES]
+    stretch = [f"{n}/stretch" for n in names]
+    bulk = _bulk_joint_states(raw)
+    if bulk is not None:
+        stamp_ns, jn, pos, vel, eff = bulk
+        index = {n: i for i, n in enumerate(jn)}
+        width = len(jn)
+        if (pos.shape[1] == width and vel.shape[1] == width
+                and all(j in index for j in joints) and all(j in index for j in stretch)):
+            idx = np.array([index[j] for j in joints])
+            p4, v4 = pos[:, idx], vel[:, idx]
+            y = np.column_stack([p4[:, 0], v4[:, 0], p4[:, 1], p4[:, 2], p4[:, 3]])
+            eff4 = eff[:, idx] if eff.shape[1] == width else None
+            lam = pos[:, np.array([index[j] for j in stretch])]
+            return stamp_ns, y, eff4, np.arange(len(raw)), lam
+    stamps, ys, effs, lams, good = [], [], [], [], []
+    nan = math.nan
+    for i, data in enumerate(raw):
+        try:
+            m = decode_joint_state(data)
+        except (CdrError, struct.error, ValueError, UnicodeDecodeError):
+            continue
+        index = {n: k for k, n in enumerate(m.name)}
+
+        def get(arr, j):
+            k = index.get(j)
+            return float(arr[k]) if k is not None and k < len(arr) else nan
+        p4 = [get(m.position, j) for j in joints]
+        v4 = [get(m.velocity, j) for j in joints]
+        stamps.append(m.stamp_ns)
+        ys.append((p4[0], v4[0], p4[1], p4[2], p4[3]))
+        effs.append([get(m.effort, j) for j in joints] if len(m.effort) else None)
+        lams.append([get(m.position, j) for j in stretch])
+        good.append(i)
+    stresses = None
+    if any(e is not None for e in effs):
+        stresses = np.array([e if e is not None else [nan] * 4 for e in effs], dtype=float)
+    return (np.array(stamps, dtype=np.int64), np.array(ys, dtype=float).reshape(-1, 5), stresses,
+            np.array(good, dtype=np.int64), np.array(lams, dtype=float).reshape(-1, len(names)))
+
+
+def _bank_applied_rows(data: bytes, sel: int) -> list[tuple[int, float]]:
+    """(step, voltage) rows of actuator `sel` in one bank applied-input message."""
+    from ..bag import cdr
+    from ..bag.contract import decode_applied
+    try:
+        return [(r.step, r.voltage_V) for r in decode_applied(data) if r.actuator == sel]
+    except (cdr.CdrError, struct.error, ValueError):
+        return []
+
+
+def _bank_commands(msgs: dict, by_topic: dict, named: dict, ns: str, names: list[str], sel: int):
+    """The voltages commanded to actuator `sel`: entry `sel` of each ``commands`` message (N
+    values) and its own ``<name>/voltage_cmd``, by log time. Returns (what, log times, volts)."""
+    from ..bag import cdr
+    name, n = names[sel], len(names)
+    got: list[tuple[int, float]] = []
+    used = []
+    multi = named.get("commands") if by_topic.get(named.get("commands")) == _MULTI else None
+    multi = multi or (f"{ns}/commands" if by_topic.get(f"{ns}/commands") == _MULTI else None)
+    if multi:
+        for lt, data in msgs.get(multi, []):
+            try:
+                _, _, vals = cdr.decode_float64_multi_array(data)
+            except (cdr.CdrError, struct.error, ValueError, UnicodeDecodeError):
+                continue
+            if len(vals) == n:
+                got.append((lt, float(vals[sel])))
+        used.append(f"{multi}[{sel}]")
+    own = named.get(f"{name}/voltage_cmd")
+    own = own if by_topic.get(own) == _FLOAT64 else f"{ns}/{name}/voltage_cmd"
+    if by_topic.get(own) == _FLOAT64:
+        for lt, data in msgs.get(own, []):
+            try:
+                got.append((lt, cdr.decode_float64(data)))
+            except (cdr.CdrError, struct.error, ValueError):
+                continue
+        used.append(own)
+    got.sort(key=lambda r: r[0])
+    return (" + ".join(used) or None, [g[0] for g in got], [g[1] for g in got])
+
+
 def _drive_spec(run: dict | None, metadata) -> str | None:
     """The waveform spec of the drive, if the bag records one (``dea_twin`` ``x_waveform``, or a
     ``dea_twin_drive`` record with ``waveform``)."""
@@ -247,7 +427,7 @@ def _where(res, path: Path) -> str:
     return f"{str(path)!r} is incomplete ({res.error} at byte {res.stop_offset})"
 
 
-def read_bag(path, *, namespace: str | None = None) -> BagData:
+def read_bag(path, *, namespace: str | None = None, actuator: str | None = None) -> BagData:
     """Read the state, voltage and diagnostics of one actuator from an MCAP bag.
 
     A bag cut short is read up to its last complete chunk; ``complete`` is then
@@ -258,14 +438,21 @@ def read_bag(path, *, namespace: str | None = None) -> BagData:
     path : str or Path
     namespace : str, optional
         Which actuator, when the bag holds several ``…/state`` topics (e.g. ``/dea1``).
+    actuator : str, optional
+        Which actuator of a bank bag (one ``state`` topic with joints ``<name>/stretch``,
+        ``<name>/xi_1..3`` per actuator); default the first. Its columns of the state
+        messages, its own applied-input rows (U), its commands and its diagnostics (with
+        the engine's) make the :class:`BagData`, as for a single twin; ``bank_stretch``
+        holds every actuator's λ. An error for a single-twin bag or an unknown name.
 
     Raises
     ------
     BagError
         If the file cannot be read as MCAP, has no usable state topic (or no state
         message before it is cut short), or has several and `namespace` does not
-        choose one. The message is one line, with the ``bag recover`` hint for a bag
-        cut short.
+        choose one, or `actuator` is given for a single-twin bag or names no actuator of
+        the bank. The message is one line, with the ``bag recover`` hint for a bag cut
+        short.
     """
     from ..bag import cdr
     from ..bag.reader import BagReadError, scan
@@ -356,7 +543,17 @@ def read_bag(path, *, namespace: str | None = None) -> BagData:
     notes = []
     if cut:
         notes.append(f"{cut}; showing the {len(raw)} states read before that point ({RECOVER_HINT})")
-    stamp_ns, y, stresses, good = _states(raw)
+    bank_names = _bank_names(run if recorded_for_ns else None, raw[0])
+    sel = bank_stretch = None
+    if bank_names:
+        sel = _select_actuator(bank_names, actuator, state_topic)
+        stamp_ns, y, stresses, good, bank_stretch = _bank_states(raw, bank_names, sel)
+    elif actuator is not None:
+        raise BagError(f"`--actuator` {actuator!r}: {str(path)!r} holds a single twin on "
+                       f"{state_topic!r} (joints {', '.join(STATE_NAMES)}), not a bank; "
+                       "leave --actuator out")
+    else:
+        stamp_ns, y, stresses, good = _states(raw)
     if good.size < len(raw):
         notes.append(f"{len(raw) - good.size} of {len(raw)} state messages could not be decoded "
                      "and were left out")
@@ -367,17 +564,22 @@ def read_bag(path, *, namespace: str | None = None) -> BagData:
     stamp_ns, y = stamp_ns[order], y[order]
     log_ns = np.array(logs, dtype=np.int64)[good][order]
     stresses = None if stresses is None else stresses[order]
+    bank_stretch = None if bank_stretch is None else bank_stretch[order]
+    if bank_names:
+        cmd_what, cmd_log, cmd_u = _bank_commands(
+            msgs, by_topic, named if recorded_for_ns else {}, ns, bank_names, sel)
 
-    cmd_log, cmd_u = [], []
-    for lt, data in msgs.get(cmd_topic, []) if cmd_topic else []:
-        try:
-            cmd_u.append(cdr.decode_float64(data))
-            cmd_log.append(lt)
-        except (cdr.CdrError, struct.error, ValueError):
-            continue
+    else:
+        cmd_log, cmd_u = [], []
+        for lt, data in msgs.get(cmd_topic, []) if cmd_topic else []:
+            try:
+                cmd_u.append(cdr.decode_float64(data))
+                cmd_log.append(lt)
+            except (cdr.CdrError, struct.error, ValueError):
+                continue
     applied = []
     for _, data in msgs.get(applied_topic, []) if applied_topic else []:
-        applied += _applied_rows(data)
+        applied += _applied_rows(data) if sel is None else _bank_applied_rows(data, sel)
     if applied_topic and applied:
         origin = epoch_ns
     else:
@@ -426,16 +628,23 @@ def read_bag(path, *, namespace: str | None = None) -> BagData:
 
     diags = []
     if diag_topic and msgs.get(diag_topic):
-        diags = _diagnostics(res, diag_topic, msgs[diag_topic], to_sim)
+        others = frozenset(bank_names) - {bank_names[sel]} if bank_names else frozenset()
+        diags = _diagnostics(res, diag_topic, msgs[diag_topic], to_sim, skip=others)
     return BagData(ns, t_s, stamp_ns, u_V, y, stresses, cmd_t, cmd_v, diags, origin,
-                   {"state": state_topic, "voltage_cmd": cmd_topic, "diagnostics": diag_topic,
-                    "applied_input": applied_topic},
+                   {"state": state_topic,
+                    "voltage_cmd": cmd_what if bank_names else cmd_topic,
+                    "diagnostics": diag_topic, "applied_input": applied_topic},
                    input_t_s=np.asarray(input_t, float), input_u_V=np.asarray(input_u, float),
-                   drive_spec=_drive_spec(run, res.metadata), complete=res.complete, notes=notes)
+                   drive_spec=_drive_spec(run, res.metadata), complete=res.complete, notes=notes,
+                   actuator=bank_names[sel] if bank_names else None,
+                   actuators=tuple(bank_names or ()), bank_stretch=bank_stretch)
 
 
-def _diagnostics(res, topic: str, items, to_sim) -> list[Diagnostic]:
-    """DiagnosticArray messages, decoded by ``mcap_ros2`` from the schema in the bag."""
+def _diagnostics(res, topic: str, items, to_sim, skip=frozenset()) -> list[Diagnostic]:
+    """DiagnosticArray messages, decoded by ``mcap_ros2`` from the schema in the bag.
+
+    Statuses named ``…: <name>`` with a name in `skip` (the other actuators of a bank)
+    are left out."""
     from mcap.records import Schema
     from mcap_ros2.decoder import DecoderFactory
     ch = res.topic(topic)
@@ -457,6 +666,8 @@ def _diagnostics(res, topic: str, items, to_sim) -> list[Diagnostic]:
     dts = to_sim([lt for lt, _ in decoded])
     for t_d, (_, msg) in zip(dts, decoded):
         statuses = list(getattr(msg, "status", []) or [])
+        if skip:
+            statuses = [s for s in statuses if str(s.name).rsplit(": ", 1)[-1] not in skip]
         if not statuses:
             continue
         levels = [s.level if isinstance(s.level, int) else int.from_bytes(bytes(s.level), "little")
@@ -609,10 +820,14 @@ def log_bag(writer, data: BagData, *, period: PeriodEstimate | None | str = "aut
             "period_s": views.period_s, "diagnostics": len(data.diagnostics)}
 
 
-def bag_to_rrd(bag, out=None, *, namespace: str | None = None, period="auto", **kwargs) -> tuple[Path, dict]:
+def bag_to_rrd(bag, out=None, *, namespace: str | None = None, period="auto",
+               actuator: str | None = None, **kwargs) -> tuple[Path, dict]:
     """Save the views of a bag to an ``.rrd`` file (default: beside the bag, BAG.rrd).
 
     For callers such as ``dea-twin demo``; the keywords are those of :func:`log_bag`.
+    A bank bag gets the views of `actuator` (default the first) and the summary of all
+    stretches (:mod:`dea_twin.viz.bank`); the summary's figures are then in the returned
+    dict's ``summary``.
 
     Returns
     -------
@@ -624,7 +839,7 @@ def bag_to_rrd(bag, out=None, *, namespace: str | None = None, period="auto", **
     BagError
         If the bag cannot be read, or the file cannot be written.
     """
-    from .layout import EntityPaths, default_blueprint
+    from .bank import log_summary, view_layout
     from .sink import SinkOptions, open_recording
     from .writer import ViewWriter
 
@@ -632,15 +847,17 @@ def bag_to_rrd(bag, out=None, *, namespace: str | None = None, period="auto", **
     out = bag.with_suffix(".rrd") if out is None else Path(out)
     if out.resolve() == bag.resolve():
         raise BagError(f"the .rrd path {str(out)!r} would overwrite the bag")
-    data = read_bag(bag, namespace=namespace)
-    paths = EntityPaths(data.namespace or "/dea")
+    data = read_bag(bag, namespace=namespace, actuator=actuator)
+    paths, summary_root, blueprint = view_layout(data)
     problems: list[str] = []
     opened = open_recording(SinkOptions(save_path=out), report=problems.append,
-                            blueprint=default_blueprint(paths, with_stresses=data.stresses is not None))
+                            blueprint=blueprint)
     if opened.rec is None:
         raise BagError("; ".join(problems) or f"cannot write {str(out)!r}")
     try:
         info = log_bag(ViewWriter(opened.rec, paths), data, period=period, **kwargs)
+        if summary_root:
+            info["summary"] = log_summary(opened.rec, data, summary_root)
         opened.rec.flush(timeout_sec=30.0)
     finally:
         opened.rec.disconnect()

@@ -55,8 +55,8 @@ def _at_least_2(text: str) -> int:
 
 def _cmd_view(args) -> int:
     from .bagview import BagError, log_bag, read_bag
+    from .bank import log_summary, view_layout
     from .cycles import PeriodEstimate
-    from .layout import EntityPaths, default_blueprint
     from .sink import SinkOptions, open_recording
     from .writer import ViewWriter
 
@@ -72,12 +72,16 @@ def _cmd_view(args) -> int:
         return fail(PROG, "`--t-ref` needs `--period`")
     t0 = time.perf_counter()
     try:
-        data = read_bag(bag, namespace=args.namespace)
+        data = read_bag(bag, namespace=args.namespace, actuator=args.actuator)
     except BagError as exc:
         return fail(PROG, str(exc))
     t_read = time.perf_counter() - t0
     for note in data.notes:
         print(f"{PROG}: warning: {note}", file=sys.stderr)
+    if data.actuators and args.actuator is None:
+        names = ", ".join(data.actuators[:8]) + (", …" if len(data.actuators) > 8 else "")
+        print(f"{PROG}: a bank of {len(data.actuators)} actuators ({names}); showing the first, "
+              f"{data.actuator!r} (choose one with --actuator NAME)", file=sys.stderr)
     if args.no_period:
         period = None
     elif args.period is not None:
@@ -88,14 +92,14 @@ def _cmd_view(args) -> int:
         period = PeriodEstimate(args.period, args.t_ref or 0.0)
     else:
         period = "auto"
-    paths = EntityPaths(args.root or data.namespace or "/dea")
+    paths, summary_root, blueprint = view_layout(data, args.root)
     problems = []
     opened = open_recording(
         SinkOptions(save_path=save, spawn=args.spawn, serve=args.serve or args.web,
                     grpc_port=args.grpc_port, web=args.web, web_port=args.web_port,
                     connect_url=args.connect, open_browser=args.open_browser),
         app_id="dea_twin", recording_id=args.recording_id,
-        blueprint=default_blueprint(paths, with_stresses=data.stresses is not None),
+        blueprint=blueprint,
         report=lambda m: (problems.append(m), print(f"{PROG}: warning: {m}", file=sys.stderr)))
     if opened.rec is None:
         return fail(PROG, "no Rerun sink could be opened (see the warnings above)")
@@ -103,6 +107,7 @@ def _cmd_view(args) -> int:
     try:
         info = log_bag(writer, data, period=period, trail_s=args.trail,
                        max_points=args.max_points, frame_rate_hz=args.frame_rate)
+        summary = log_summary(opened.rec, data, summary_root) if summary_root else None
         opened.rec.flush(timeout_sec=30.0)
     except Exception as exc:  # noqa: BLE001 - a Rerun error is reported, not a traceback
         return fail(PROG, f"logging to Rerun failed: {exc}", 1)
@@ -116,6 +121,12 @@ def _cmd_view(args) -> int:
           f", {info['diagnostics']} diagnostics), {info['frames']} frames, {how}; "
           f"read {t_read:.2f} s, total {wall:.2f} s ({info['rows'] / wall:,.0f} rows/s)",
           file=sys.stderr)
+    if summary:
+        extra = (f" (of {summary['actuators']}, with their min/mean/max)"
+                 if summary["envelope"] else "")
+        print(f"{PROG}: actuator {data.actuator!r} under {paths.root}/; the stretches of "
+              f"{summary['series']} actuators{extra} under {summary_root}/stretch/",
+              file=sys.stderr)
     for name in opened.sinks:
         print(f"{PROG}: -> {name}", file=sys.stderr)
     if save and any(s.startswith("file") for s in opened.sinks):
@@ -198,8 +209,12 @@ def add_commands(sub) -> None:
     v = p.add_argument_group("views")
     v.add_argument("--namespace", metavar="NS", default=None,
                    help="which actuator when the bag has several NS/state topics")
+    v.add_argument("--actuator", metavar="NAME", default=None,
+                   help="which actuator of a bank bag gets the full views, under /NAME (default: "
+                        "the first); all the bank's stretches are summarised under /bank")
     v.add_argument("--root", metavar="ENTITY", default=None,
-                   help="entity root (default: the namespace, or /dea)")
+                   help="entity root (default: the namespace, or /dea; for a bank, ROOT/NAME and "
+                        "ROOT/bank instead of /NAME and /bank)")
     v.add_argument("--period", type=_positive("--period"), default=None, metavar="S",
                    help="excitation period in s (default: detected from the voltage)")
     v.add_argument("--t-ref", type=float, default=None, metavar="S",
