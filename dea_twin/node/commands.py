@@ -66,6 +66,19 @@ def _cmd_demo(args) -> int:
     prog = "dea-twin demo"
     from .demo import run_demo
     try:
+        if args.observe:
+            if args.actuators:
+                raise ValueError("`--observe` runs the single twin; leave out `--actuators`")
+            from .observe_demo import run_observe_demo
+            return run_observe_demo(duration_s=args.duration or 20.0, waveform_spec=args.waveform,
+                                    out_dir=args.out, preset=args.preset,
+                                    params_file=args.params_file, drive_rate_hz=args.rate,
+                                    measurement_rate_hz=args.measurement_rate,
+                                    drift_at_s=args.drift_at, estimate_params=tuple(
+                                        s for s in (args.estimate_params or "").replace(",", " ").split()
+                                        if s != "none"))
+        if args.duration is None:
+            args.duration = 60.0
         if args.actuators:
             from .bank_demo import run_bank_demo
             return run_bank_demo(n_actuators=args.actuators, duration_s=args.duration,
@@ -116,10 +129,11 @@ def add_commands(sub) -> None:
                        description="Start the twin (from rest) and a driver (the paper's 0.1 Hz sine "
                                    "by default) in one process, record the received states into a "
                                    "folder and print amplitude, phase lag and real-time figures.")
-    m.add_argument("--duration", type=positive_float, default=60.0, metavar="S",
-                   help="seconds (default 60)")
-    m.add_argument("--waveform", default=DEFAULT_WAVEFORM, metavar="SPEC",
-                   help=f"voltage waveform (default {DEFAULT_WAVEFORM})")
+    m.add_argument("--duration", type=positive_float, default=None, metavar="S",
+                   help="seconds (default 60; 20 with --observe)")
+    m.add_argument("--waveform", default=None, metavar="SPEC",
+                   help=f"voltage waveform (default {DEFAULT_WAVEFORM}; with --observe "
+                        "sine:offset=2000,amplitude=1000,freq=0.5)")
     m.add_argument("--out", default=None, metavar="DIR",
                    help="output folder (default: a new dea_demo_<time> folder here)")
     m.add_argument("--preset", default=None, help="parameter preset (default vhb4910)")
@@ -130,4 +144,16 @@ def add_commands(sub) -> None:
     m.add_argument("--actuators", type=positive_int, default=0, metavar="N",
                    help="run a bank of N actuators (a0..aN-1) with the waveform travelling "
                         "across them on `commands` (actuator i 360/N·i degrees later)")
+    m.add_argument("--observe", action="store_true",
+                   help="run the observer (estimator:=true) against a plant twin with a hidden "
+                        "drift (mu_alpha_scale 1 -> 0.8 at --drift-at) measured by a noisy sensor "
+                        "on `measurement`; prints the tracking errors and when the mismatch "
+                        "status turned on, and writes Rerun views (observe.rrd)")
+    m.add_argument("--measurement-rate", type=positive_float, default=200.0, metavar="HZ",
+                   help="with --observe: sensor rate (default 200)")
+    m.add_argument("--drift-at", type=finite_float, default=None, metavar="S",
+                   help="with --observe: when the plant's drift begins (default: half the duration)")
+    m.add_argument("--estimate-params", default="mu_alpha_scale", metavar="A,B",
+                   help="with --observe: parameter scales the observer tracks (default "
+                        "mu_alpha_scale; 'none': the states only, and the mismatch stays on)")
     m.set_defaults(func=_cmd_demo)
