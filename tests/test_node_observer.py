@@ -232,10 +232,11 @@ def test_parameter_table_matches_the_observer_defaults():
             P.BY_NAME[name].default == want, name
 
 
-def test_live_estimate_follows_a_mismatched_plant_and_equals_the_offline_filter():
+def test_live_estimate_follows_a_mismatched_plant_and_equals_the_offline_filter(tmp_path):
     dt_s = RP.recommended_dt_s
     n_end = int(4.0 / dt_s)
-    with rig() as (node, w):
+    bag = tmp_path / "run.mcap"
+    with rig(record_path=str(bag)) as (node, w):
         plant = LivePlant(mismatched_plant(), dt_s, measure_every=EVERY, noise_std=SIGMA, seed=3)
         sent = feed(node, w, [plant], n_end, schedule=SCHEDULE)
         w.wait(lambda: sum(len(m.data) for m in w.innovations) >= 3 * len(sent),
@@ -261,6 +262,12 @@ def test_live_estimate_follows_a_mismatched_plant_and_equals_the_offline_filter(
     for (stamp, vals, _), row in zip(sent, rows):
         want = np.array(obs.process(stamp, vals[0]).innovation_row())
         assert (want.view(np.int64) == row.view(np.int64)).all(), (stamp, row, want)
+    # the recording holds the measurements as received: `dea-twin estimate` gives the same rows
+    from dea_twin.observer.offline import estimate_bag
+    rec, res = estimate_bag(bag)
+    assert rec.measurements == [(stamp, vals[0]) for stamp, vals, _ in sent]
+    got = np.array([u.innovation_row() for u in res.updates])
+    assert (got.view(np.int64) == np.array(rows).view(np.int64)).all()
     # λ within 3σ of the plant's, ξ1 within its 3σ; the NIS mean consistent (χ²)
     m = len(published_names(cfg.estimate_params))
     C = np.asarray(cov.data).reshape(m, m)
@@ -340,3 +347,29 @@ def test_bad_measurement_streams_are_counted_and_the_node_keeps_publishing():
     assert list(est.name)[-1] == "mu_alpha_scale"
     assert abs(est.position[0] - more[-1][2][0][0]) < 5 * SIGMA
     assert len(sent) > 10 and node.lifecycle_label == "active"
+
+
+def test_observe_demo_shows_the_drift_detected_and_tracked(tmp_path):
+    import json
+    import subprocess
+    import sys
+    env = dict(os.environ, ROS_DOMAIN_ID=str(DOMAIN + 1), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
+    out = tmp_path / "obs"
+    r = subprocess.run([sys.executable, "-m", "dea_twin", "demo", "--observe", "--duration", "4",
+                        "--drift-at", "2", "--out", str(out)], env=env, capture_output=True,
+                       text=True, timeout=120)
+    assert r.returncode == 0, r.stderr[-3000:]
+    s = json.loads((out / "summary.json").read_text())
+    mm = s["mismatch"]
+    assert not mm["false_alarm_before_drift"]
+    assert mm["first_non_ok_since_s"] is not None and 0 <= mm["detection_delay_s"] < 0.5, mm
+    before, after = s["figures"]["before_drift"], s["figures"]["after_drift"]
+    assert before["within_2sigma"]["lambda"] > 0.9 and after["within_2sigma"]["lambda"] > 0.9
+    assert after["open_loop_lambda_rms_error"] > 20 * after["lambda_rms_error"]
+    q = after["mu_alpha_scale"]
+    assert abs(q["final"] - 0.8) < 3 * q["final_sigma"], q
+    assert (out / "observe.rrd").stat().st_size > 10_000 and "left OK at t = 2." in r.stdout
+    # a bad flag: one line, exit 2
+    r = subprocess.run([sys.executable, "-m", "dea_twin", "demo", "--observe", "--duration", "4",
+                        "--drift-at", "9"], env=env, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "`--drift-at`" in r.stderr and "Traceback" not in r.stderr
