@@ -17,7 +17,8 @@ from dea_twin.bag import cdr  # noqa: E402
 from dea_twin.bag.reader import scan  # noqa: E402
 from dea_twin.cli import main as cli_main  # noqa: E402
 from dea_twin.config import resolve_bank  # noqa: E402
-from dea_twin.viz.bagview import BagError, _bulk_joint_states, _padding, bag_to_rrd, read_bag  # noqa: E402
+from dea_twin.viz.bagview import (BagError, _bulk_joint_states, _padding, bag_to_rrd,  # noqa: E402
+                                  read_bag, read_bank)
 from dea_twin.viz.bank import MAX_SUMMARY_SERIES, summary_selection  # noqa: E402
 from support.synth import write_synthetic_bank  # noqa: E402
 
@@ -181,6 +182,25 @@ def test_view_of_a_bank_names_the_actuator_it_shows(bank, tmp_path, capsys):
     assert "showing the first" not in capsys.readouterr().err
     ents = _entities(tmp_path / "b.rrd")
     assert "/rig/mid/phase/trail" in ents and "/rig/bank/stretch/right" in ents
+
+
+def test_all_actuators_from_one_scan(bank, tmp_path, capsys):
+    every = read_bank(bank.path, actuator="mid")
+    assert [d.actuator for d in every] == list(NAMES)
+    for d in every:
+        one = read_bag(bank.path, actuator=d.actuator)
+        for a, b in ((d.y, one.y), (d.u_V, one.u_V), (d.stresses, one.stresses),
+                     (d.input_u_V, one.input_u_V), (d.cmd_u_V, one.cmd_u_V)):
+            assert (_bits(a) == _bits(b)).all()
+    assert cli_main(["view", bank.path, "--actuator", "mid", "--all-actuators", "--save",
+                     str(tmp_path / "all.rrd")]) == 0
+    assert "all 3 actuators under /NAME/ (one tab each, 'mid' open)" in capsys.readouterr().err
+    ents = _entities(tmp_path / "all.rrd")
+    for n in NAMES:
+        assert {f"/{n}/phase/trail", f"/{n}/hysteresis/previous", f"/bank/stretch/{n}"} <= ents
+    assert cli_main(["view", str(SAMPLE), "--all-actuators", "--save", str(tmp_path / "s.rrd")]) == 2
+    assert "holds a single twin" in capsys.readouterr().err
+    assert len(read_bank(SAMPLE)) == 1
 
 
 def test_a_single_twin_bag_is_shown_as_before(tmp_path):

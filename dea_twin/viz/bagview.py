@@ -40,7 +40,7 @@ import numpy as np
 from .cycles import PeriodEstimate, ViewState, detect_period
 from .writer import Diagnostic
 
-__all__ = ["BagData", "BagError", "read_bag", "log_bag", "bag_to_rrd", "STATE_NAMES",
+__all__ = ["BagData", "BagError", "read_bag", "read_bank", "log_bag", "bag_to_rrd", "STATE_NAMES",
            "drive_period"]
 
 #: JointState names of the state topic, in the order of the state vector.
@@ -364,17 +364,43 @@ def _bank_states(raw: list[bytes], names: list[str], sel: int):
             np.array(good, dtype=np.int64), np.array(lams, dtype=float).reshape(-1, len(names)))
 
 
-def _bank_applied_rows(data: bytes, sel: int) -> list[tuple[int, float]]:
-    """(step, voltage) rows of actuator `sel` in one bank applied-input message."""
+def _bank_applied_rows(cache: dict, topic: str, items, sel: int) -> list[tuple[int, float]]:
+    """(step, voltage) rows of actuator `sel` in a bank's applied-input messages (decoded
+    once per scan, kept in `cache`), in their recorded order."""
     from ..bag import cdr
     from ..bag.contract import decode_applied
-    try:
-        return [(r.step, r.voltage_V) for r in decode_applied(data) if r.actuator == sel]
-    except (cdr.CdrError, struct.error, ValueError):
-        return []
+    key = ("applied", topic)
+    if key not in cache:
+        rows = []
+        for _, data in items:
+            try:
+                rows += [(r.step, r.actuator, r.voltage_V) for r in decode_applied(data)]
+            except (cdr.CdrError, struct.error, ValueError):
+                continue
+        cache[key] = rows
+    return [(k, v) for k, i, v in cache[key] if i == sel]
 
 
-def _bank_commands(msgs: dict, by_topic: dict, named: dict, ns: str, names: list[str], sel: int):
+def _commands_matrix(cache: dict, topic: str, items, n: int):
+    """(log times, volts (m, n)) of the ``commands`` messages with n values (decoded once)."""
+    from ..bag import cdr
+    key = ("commands", topic, n)
+    if key not in cache:
+        logs, rows = [], []
+        for lt, data in items:
+            try:
+                _, _, vals = cdr.decode_float64_multi_array(data)
+            except (cdr.CdrError, struct.error, ValueError, UnicodeDecodeError):
+                continue
+            if len(vals) == n:
+                logs.append(lt)
+                rows.append(vals)
+        cache[key] = (logs, np.array(rows, dtype=float).reshape(-1, n))
+    return cache[key]
+
+
+def _bank_commands(msgs: dict, cache: dict, by_topic: dict, named: dict, ns: str,
+                   names: list[str], sel: int):
     """The voltages commanded to actuator `sel`: entry `sel` of each ``commands`` message (N
     values) and its own ``<name>/voltage_cmd``, by log time. Returns (what, log times, volts)."""
     from ..bag import cdr
@@ -384,13 +410,8 @@ def _bank_commands(msgs: dict, by_topic: dict, named: dict, ns: str, names: list
     multi = named.get("commands") if by_topic.get(named.get("commands")) == _MULTI else None
     multi = multi or (f"{ns}/commands" if by_topic.get(f"{ns}/commands") == _MULTI else None)
     if multi:
-        for lt, data in msgs.get(multi, []):
-            try:
-                _, _, vals = cdr.decode_float64_multi_array(data)
-            except (cdr.CdrError, struct.error, ValueError, UnicodeDecodeError):
-                continue
-            if len(vals) == n:
-                got.append((lt, float(vals[sel])))
+        logs, volts = _commands_matrix(cache, multi, msgs.get(multi, []), n)
+        got += list(zip(logs, volts[:, sel].tolist()))
         used.append(f"{multi}[{sel}]")
     own = named.get(f"{name}/voltage_cmd")
     own = own if by_topic.get(own) == _FLOAT64 else f"{ns}/{name}/voltage_cmd"
@@ -454,10 +475,30 @@ def read_bag(path, *, namespace: str | None = None, actuator: str | None = None)
         the bank. The message is one line, with the ``bag recover`` hint for a bag cut
         short.
     """
-    from ..bag import cdr
+    path = Path(path)
+    return _read(path, _scan_bag(path), namespace, actuator)
+
+
+def read_bank(path, *, namespace: str | None = None, actuator: str | None = None) -> list[BagData]:
+    """:func:`read_bag` for every actuator of a bank bag, in the bank's order, from one scan
+    of the file (a list of one for a single-twin bag).
+
+    `actuator`, when given, is checked as by :func:`read_bag` (a BagError for a
+    single-twin bag or a name not in the bank)."""
+    path = Path(path)
+    scanned = _scan_bag(path)
+    first = _read(path, scanned, namespace, actuator)
+    if not first.actuators:
+        return [first]
+    return [first if name == first.actuator else _read(path, scanned, namespace, name)
+            for name in first.actuators]
+
+
+def _scan_bag(path: Path):
+    """(scan result, {topic: [(log_time, data)]} of the messages of the types read here, a
+    cache of what :func:`_read` decodes for every actuator alike)."""
     from ..bag.reader import BagReadError, scan
 
-    path = Path(path)
     msgs: dict[str, list] = {}
 
     def on_record(kind, rec) -> None:
@@ -480,6 +521,14 @@ def read_bag(path, *, namespace: str | None = None, actuator: str | None = None)
         if empty:
             text = f"`BAG` {str(path)!r} is empty (0 bytes): nothing was recorded in it"
         raise BagError(text) from None
+    return res, msgs, {}
+
+
+def _read(path: Path, scanned, namespace: str | None, actuator: str | None) -> BagData:
+    """:func:`read_bag` from the messages of :func:`_scan_bag`."""
+    from ..bag import cdr
+
+    res, msgs, cache = scanned
     cut = "" if res.complete else _where(res, path)
     by_topic = {c.topic: c.type_name for c in res.channels.values()}
     states = {t: _namespace_of(t, "state") for t, ty in by_topic.items()
@@ -567,7 +616,7 @@ def read_bag(path, *, namespace: str | None = None, actuator: str | None = None)
     bank_stretch = None if bank_stretch is None else bank_stretch[order]
     if bank_names:
         cmd_what, cmd_log, cmd_u = _bank_commands(
-            msgs, by_topic, named if recorded_for_ns else {}, ns, bank_names, sel)
+            msgs, cache, by_topic, named if recorded_for_ns else {}, ns, bank_names, sel)
 
     else:
         cmd_log, cmd_u = [], []
@@ -578,8 +627,10 @@ def read_bag(path, *, namespace: str | None = None, actuator: str | None = None)
             except (cdr.CdrError, struct.error, ValueError):
                 continue
     applied = []
-    for _, data in msgs.get(applied_topic, []) if applied_topic else []:
-        applied += _applied_rows(data) if sel is None else _bank_applied_rows(data, sel)
+    if sel is not None and applied_topic:
+        applied = _bank_applied_rows(cache, applied_topic, msgs.get(applied_topic, []), sel)
+    for _, data in msgs.get(applied_topic, []) if applied_topic and sel is None else []:
+        applied += _applied_rows(data)
     if applied_topic and applied:
         origin = epoch_ns
     else:

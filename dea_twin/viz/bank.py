@@ -26,8 +26,8 @@ import numpy as np
 
 from .layout import EntityPaths, default_blueprint
 
-__all__ = ["MAX_SUMMARY_SERIES", "SUMMARY", "view_layout", "summary_selection", "log_summary",
-           "bank_blueprint"]
+__all__ = ["MAX_SUMMARY_SERIES", "LEGEND_MAX", "SUMMARY", "view_layout", "actuator_paths",
+           "summary_selection", "log_summary", "bank_blueprint"]
 
 #: Most per-actuator series in the summary view.
 MAX_SUMMARY_SERIES = 32
@@ -42,24 +42,31 @@ def _join(root: str | None, leaf: str) -> str:
     return (base.rstrip("/") + "/" + leaf) if base != "/" else "/" + leaf
 
 
-def view_layout(data, root: str | None = None):
+def actuator_paths(root: str | None, name: str) -> EntityPaths:
+    """The entity paths of actuator `name` of a bank: ``ROOT/<name>`` (``/<name>``)."""
+    return EntityPaths(_join(root, name))
+
+
+def view_layout(data, root: str | None = None, *, all_actuators: bool = False):
     """(EntityPaths, summary root or None, blueprint) for a bag read by
     :func:`~dea_twin.viz.bagview.read_bag`.
 
     A single twin: its root is `root`, else the namespace, else ``/dea`` (as always).
     A bank: the selected actuator under ``ROOT/<name>`` and the summary under ``ROOT/bank``
-    (``/<name>`` and ``/bank`` without a root).
+    (``/<name>`` and ``/bank`` without a root); with `all_actuators`, the blueprint has
+    one tab per actuator (the selected one open) below the summary.
     """
     with_stresses = data.stresses is not None
     if not data.actuators:
         paths = EntityPaths(root or data.namespace or "/dea")
         return paths, None, default_blueprint(paths, with_stresses=with_stresses)
-    paths = EntityPaths(_join(root, data.actuator))
+    paths = actuator_paths(root, data.actuator)
     summary = _join(root, SUMMARY)
     n = len(data.actuators)
     shown = summary_selection(n, data.actuators.index(data.actuator)).size
+    tabs = [actuator_paths(root, a) for a in data.actuators] if all_actuators else None
     return paths, summary, bank_blueprint(paths, summary, n_actuators=n, n_shown=shown,
-                                          with_stresses=with_stresses)
+                                          with_stresses=with_stresses, tabs=tabs)
 
 
 def summary_selection(n: int, selected: int = 0, max_series: int = MAX_SUMMARY_SERIES) -> np.ndarray:
@@ -121,22 +128,33 @@ def log_summary(rec, data, root: str, *, max_series: int = MAX_SUMMARY_SERIES) -
 
 
 def bank_blueprint(paths: EntityPaths, summary_root: str, *, n_actuators: int, n_shown: int,
-                   with_stresses: bool = True):
-    """The default blueprint of the selected actuator, below a summary view of the stretches."""
+                   with_stresses: bool = True, tabs: list[EntityPaths] | None = None):
+    """The default blueprint of the selected actuator (`paths`), below a summary view of the
+    stretches; with `tabs`, one tab per actuator's paths, the selected one open."""
     import rerun.blueprint as rrb
 
     if n_shown >= n_actuators:
         title = f"stretch λ of all {n_actuators} actuators"
     else:
         title = (f"stretch λ of {n_shown} of {n_actuators} actuators, with min/mean/max of all")
-    one = default_blueprint(paths, with_stresses=with_stresses)
     name = paths.root.rsplit("/", 1)[-1]
+    if tabs:
+        parts = []
+        for p in tabs:
+            c = default_blueprint(p, with_stresses=with_stresses).root_container
+            c.name = p.root.rsplit("/", 1)[-1]
+            parts.append(c)
+        below = rrb.Tabs(*parts, active_tab=[p.root for p in tabs].index(paths.root))
+        where = "below: one tab per actuator"
+    else:
+        below = default_blueprint(paths, with_stresses=with_stresses).root_container
+        where = f"below: {name}"
     return rrb.Blueprint(
         rrb.Vertical(
-            rrb.TimeSeriesView(origin=summary_root, name=f"{title} (below: {name})",
+            rrb.TimeSeriesView(origin=summary_root, name=f"{title} ({where})",
                                plot_legend=rrb.PlotLegend(corner=rrb.Corner2D.LeftTop,
                                                           visible=n_shown <= LEGEND_MAX)),
-            one.root_container,
+            below,
             row_shares=[1.4, 3],
         ),
         collapse_panels=True,

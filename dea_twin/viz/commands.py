@@ -54,8 +54,8 @@ def _at_least_2(text: str) -> int:
 
 
 def _cmd_view(args) -> int:
-    from .bagview import BagError, log_bag, read_bag
-    from .bank import log_summary, view_layout
+    from .bagview import BagError, log_bag, read_bag, read_bank
+    from .bank import actuator_paths, log_summary, view_layout
     from .cycles import PeriodEstimate
     from .sink import SinkOptions, open_recording
     from .writer import ViewWriter
@@ -72,9 +72,17 @@ def _cmd_view(args) -> int:
         return fail(PROG, "`--t-ref` needs `--period`")
     t0 = time.perf_counter()
     try:
-        data = read_bag(bag, namespace=args.namespace, actuator=args.actuator)
+        if args.all_actuators:
+            every = read_bank(bag, namespace=args.namespace, actuator=args.actuator)
+            data = next((d for d in every if d.actuator == args.actuator), every[0])
+        else:
+            every = None
+            data = read_bag(bag, namespace=args.namespace, actuator=args.actuator)
     except BagError as exc:
         return fail(PROG, str(exc))
+    if every is not None and not data.actuators:
+        return fail(PROG, f"`--all-actuators`: {str(bag)!r} holds a single twin, not a bank; "
+                          "leave --all-actuators out")
     t_read = time.perf_counter() - t0
     for note in data.notes:
         print(f"{PROG}: warning: {note}", file=sys.stderr)
@@ -92,7 +100,8 @@ def _cmd_view(args) -> int:
         period = PeriodEstimate(args.period, args.t_ref or 0.0)
     else:
         period = "auto"
-    paths, summary_root, blueprint = view_layout(data, args.root)
+    paths, summary_root, blueprint = view_layout(data, args.root,
+                                                 all_actuators=every is not None)
     problems = []
     opened = open_recording(
         SinkOptions(save_path=save, spawn=args.spawn, serve=args.serve or args.web,
@@ -108,6 +117,11 @@ def _cmd_view(args) -> int:
         info = log_bag(writer, data, period=period, trail_s=args.trail,
                        max_points=args.max_points, frame_rate_hz=args.frame_rate)
         summary = log_summary(opened.rec, data, summary_root) if summary_root else None
+        for other in every or ():
+            if other is not data:
+                log_bag(ViewWriter(opened.rec, actuator_paths(args.root, other.actuator)), other,
+                        period=period, trail_s=args.trail, max_points=args.max_points,
+                        frame_rate_hz=args.frame_rate)
         opened.rec.flush(timeout_sec=30.0)
     except Exception as exc:  # noqa: BLE001 - a Rerun error is reported, not a traceback
         return fail(PROG, f"logging to Rerun failed: {exc}", 1)
@@ -124,7 +138,10 @@ def _cmd_view(args) -> int:
     if summary:
         extra = (f" (of {summary['actuators']}, with their min/mean/max)"
                  if summary["envelope"] else "")
-        print(f"{PROG}: actuator {data.actuator!r} under {paths.root}/; the stretches of "
+        who = (f"all {len(data.actuators)} actuators under {actuator_paths(args.root, 'NAME').root}/ "
+               f"(one tab each, {data.actuator!r} open)" if every else
+               f"actuator {data.actuator!r} under {paths.root}/")
+        print(f"{PROG}: {who}; the stretches of "
               f"{summary['series']} actuators{extra} under {summary_root}/stretch/",
               file=sys.stderr)
     for name in opened.sinks:
@@ -212,6 +229,9 @@ def add_commands(sub) -> None:
     v.add_argument("--actuator", metavar="NAME", default=None,
                    help="which actuator of a bank bag gets the full views, under /NAME (default: "
                         "the first); all the bank's stretches are summarised under /bank")
+    v.add_argument("--all-actuators", action="store_true",
+                   help="for a bank bag, log every actuator's full views (one tab each, under "
+                        "/NAME), the --actuator one open; costs about N times the time and file size")
     v.add_argument("--root", metavar="ENTITY", default=None,
                    help="entity root (default: the namespace, or /dea; for a bank, ROOT/NAME and "
                         "ROOT/bank instead of /NAME and /bank)")
