@@ -19,6 +19,7 @@ import base64
 import json
 import os
 import shutil
+import signal
 import socket
 import struct
 import subprocess
@@ -209,15 +210,25 @@ class _DevTools:
         raise ScreenshotError(f"DevTools {method} got no answer within {self.timeout_s} s")
 
 
+def _signal_group(proc: subprocess.Popen, sig: int) -> None:
+    try:
+        os.killpg(proc.pid, sig)  # its own session: the process and what it started
+    except (ProcessLookupError, PermissionError):
+        pass
+
+
 def _stop(proc: subprocess.Popen | None) -> None:
-    if proc is None or proc.poll() is not None:
+    """Stop `proc` and its children (started in a session of their own: the ``rerun`` entry
+    point runs the viewer binary as a child, which outlived a plain terminate)."""
+    if proc is None:
         return
-    proc.terminate()
+    _signal_group(proc, signal.SIGTERM)
     try:
         proc.wait(5)
     except subprocess.TimeoutExpired:
-        proc.kill()
+        _signal_group(proc, signal.SIGKILL)
         proc.wait(5)
+    _signal_group(proc, signal.SIGKILL)  # children that ignored SIGTERM after the parent left
 
 
 def _wait_for(cond, timeout_s: float, what: str, proc: subprocess.Popen | None = None, log=None):
@@ -294,7 +305,8 @@ def screenshot(rrd, out, *, width: int = 1600, height: int = 1000, min_wait_s: f
             viewer = subprocess.Popen(
                 [rerun_exe, "--web-viewer", "--web-viewer-port", str(web_port), "--port", str(grpc_port),
                  "--bind", "127.0.0.1", "--renderer", renderer, str(rrd.resolve())],
-                stdout=fh, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env)
+                stdout=fh, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env,
+                start_new_session=True)
         _wait_for(lambda: _listening(web_port) and _listening(grpc_port), 60.0,
                   "the Rerun web viewer did not start", viewer, vlog)
         say(f"rerun web viewer on 127.0.0.1:{web_port}, gRPC 127.0.0.1:{grpc_port}")
@@ -304,7 +316,8 @@ def screenshot(rrd, out, *, width: int = 1600, height: int = 1000, min_wait_s: f
                 [chromium_exe, *CHROMIUM_FLAGS, f"--user-data-dir={tmp / 'profile'}",
                  f"--remote-debugging-port={dt_port}", "--remote-debugging-address=127.0.0.1",
                  f"--window-size={width},{height}", "about:blank"],
-                stdout=fh, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env)
+                stdout=fh, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env,
+                start_new_session=True)
 
         def page_ws():
             try:
