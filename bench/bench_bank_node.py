@@ -2,13 +2,17 @@
 
 For each publish rate (500, 100, 50 Hz) the node runs in this process (``DeaTwinNode``
 with ``actuators`` = N names, real time, publishing ``state`` and ``joint_states``) for
-a few seconds under a held 2 kV per actuator, and the engine's figures are read back:
-sim/wall, lag p99 and the process CPU. N grows (×2) while the run keeps real time
+a few seconds under a held 2 kV per actuator, recording its bag (``record_path``; off
+with ``--no-record``), and the engine's figures are read back: sim/wall, lag p99 and
+the process CPU. N grows (×2) while the run keeps real time
 (sim/wall ≥ 0.999 and lag p99 ≤ 1 ms) and is then bisected; the largest N that kept
 it is printed with its figures, and the single twin is printed first as the baseline
 of the same run.
 
-    python bench/bench_bank_node.py [--seconds S] [--rates 500,100,50] [--max-n 4096]
+    python bench/bench_bank_node.py [--seconds S] [--rates 500,100,50] [--max-n 4096] [--no-record]
+
+The issue's two targets, N = 100 at 500 Hz and N = 1000 at 50 Hz, are run and
+printed at the end as kept / not kept.
 
 Numbers depend on the machine and on what else runs on it (measure on a quiet one).
 """
@@ -25,6 +29,9 @@ os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
 os.environ.setdefault("ROS_DOMAIN_ID", str(180 + os.getpid() % 40))
 
 
+RECORD_DIR: str | None = None    # set by main(): where the bags go (None: no recording)
+
+
 def run_once(n: int, rate_hz: float, seconds: float) -> dict:
     import rclpy
     from rclpy.parameter import Parameter
@@ -35,6 +42,10 @@ def run_once(n: int, rate_hz: float, seconds: float) -> dict:
     over = [Parameter("publish_rate", value=float(rate_hz))]
     if names:
         over.append(Parameter("actuators", value=names))
+    bag = None
+    if RECORD_DIR is not None:
+        bag = os.path.join(RECORD_DIR, f"bank_{n}_{rate_hz:g}.mcap")
+        over.append(Parameter("record_path", value=bag))
     rclpy.init()
     node = DeaTwinNode(parameter_overrides=over)
     ex = _make_executor()
@@ -64,11 +75,17 @@ def run_once(n: int, rate_hz: float, seconds: float) -> dict:
         c1 = resource.getrusage(resource.RUSAGE_SELF)
         wall = time.monotonic() - w0
         cpu = 100.0 * ((c1.ru_utime - c0.ru_utime) + (c1.ru_stime - c0.ru_stime)) / wall
-        return {"n": n, "rate_hz": rate_hz, "sim_over_wall": st.real_time_factor,
-                "lag_p99_ms": st.lag_p99_ms, "lag_max_ms": st.lag_max_ms, "cpu_percent": cpu}
+        out = {"n": n, "rate_hz": rate_hz, "sim_over_wall": st.real_time_factor,
+               "lag_p99_ms": st.lag_p99_ms, "lag_max_ms": st.lag_max_ms, "cpu_percent": cpu,
+               "sink_dropped": node.dispatcher.dropped}
+        return out
     finally:
         stop.set()
         node.shutdown()
+        if bag is not None:
+            for f in (bag,):
+                if os.path.exists(f):
+                    os.remove(f)
         if spin is not None:
             spin.join(2.0)
         ex.shutdown(timeout_sec=1.0)
@@ -77,7 +94,13 @@ def run_once(n: int, rate_hz: float, seconds: float) -> dict:
 
 
 def keeps(r: dict) -> bool:
-    return r["sim_over_wall"] >= 0.999 and r["lag_p99_ms"] <= 1.0
+    """Real time, and with a recording nothing dropped on the way to the bag."""
+    return r["sim_over_wall"] >= 0.999 and r["lag_p99_ms"] <= 1.0 and r["sink_dropped"] == 0
+
+
+def _line(r: dict) -> str:
+    return (f"sim/wall {r['sim_over_wall']:.5f}, lag p99 {r['lag_p99_ms']:.3f} ms, "
+            f"CPU {r['cpu_percent']:.0f} %, sink drops {r['sink_dropped']}")
 
 
 def largest_n(rate_hz: float, seconds: float, max_n: int) -> tuple[dict | None, list]:
@@ -87,8 +110,7 @@ def largest_n(rate_hz: float, seconds: float, max_n: int) -> tuple[dict | None, 
     while n <= max_n:
         r = run_once(n, rate_hz, seconds)
         trials.append(r)
-        print(f"    N = {n:5d}: sim/wall {r['sim_over_wall']:.5f}, lag p99 {r['lag_p99_ms']:.3f} ms, "
-              f"CPU {r['cpu_percent']:.0f} %", flush=True)
+        print(f"    N = {n:5d}: {_line(r)}", flush=True)
         if not keeps(r):
             bad = n
             break
@@ -100,8 +122,7 @@ def largest_n(rate_hz: float, seconds: float, max_n: int) -> tuple[dict | None, 
         mid = (lo + hi) // 2
         r = run_once(mid, rate_hz, seconds)
         trials.append(r)
-        print(f"    N = {mid:5d}: sim/wall {r['sim_over_wall']:.5f}, lag p99 {r['lag_p99_ms']:.3f} ms, "
-              f"CPU {r['cpu_percent']:.0f} %", flush=True)
+        print(f"    N = {mid:5d}: {_line(r)}", flush=True)
         if keeps(r):
             lo, good = mid, r
         else:
@@ -114,11 +135,16 @@ def main(argv=None) -> int:
     ap.add_argument("--seconds", type=float, default=4.0)
     ap.add_argument("--rates", default="500,100,50")
     ap.add_argument("--max-n", type=int, default=4096)
+    ap.add_argument("--no-record", action="store_true", help="run without recording a bag")
     a = ap.parse_args(argv)
+    global RECORD_DIR
+    import tempfile
+    tmp = None if a.no_record else tempfile.TemporaryDirectory(prefix="dea_bench_bank_")
+    RECORD_DIR = None if tmp is None else tmp.name
+    print(f"recording: {'off' if tmp is None else 'on (record_path in ' + tmp.name + ')'}")
     rates = [float(x) for x in a.rates.split(",")]
     base = run_once(1, 500.0, a.seconds)
-    print(f"single twin, 500 Hz: sim/wall {base['sim_over_wall']:.5f}, lag p99 "
-          f"{base['lag_p99_ms']:.3f} ms, CPU {base['cpu_percent']:.0f} %")
+    print(f"single twin, 500 Hz: {_line(base)}")
     rows = []
     for rate in rates:
         print(f"publish rate {rate:g} Hz:", flush=True)
@@ -132,6 +158,11 @@ def main(argv=None) -> int:
             continue
         print(f"  {rate:8g} {g['n']:6d} {g['sim_over_wall']:9.5f} {g['lag_p99_ms']:7.3f} ms "
               f"{g['cpu_percent']:5.0f}% {g['cpu_percent'] / max(base['cpu_percent'], 1e-9):12.1f}x")
+    print("\ntargets:")
+    for n, rate in ((100, 500.0), (1000, 50.0)):
+        r = run_once(n, rate, a.seconds)
+        print(f"  N = {n:4d} at {rate:g} Hz: {'kept' if keeps(r) else 'NOT kept'} ({_line(r)})",
+              flush=True)
     return 0
 
 

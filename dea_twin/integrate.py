@@ -365,7 +365,27 @@ def stability_bound(params: Params, u_max_V: float, *, tableau: ButcherTableau =
     stability radius of the method along the ray of μ divided by |μ|.
     Eigenvalues with a positive real part (physically unstable equilibria) are
     skipped: they limit no step size.
+
+    The result is a pure function of its arguments and costs about 0.2 s (many
+    equilibrium solves), so it is memoised: a bank of 1000 actuators with a few
+    parameter sets configures in the time of those few.
     """
+    key = (params, abs(float(u_max_V)), tableau, int(n_voltages))
+    hit = _BOUND_CACHE.get(key)
+    if hit is None:
+        hit = _stability_bound(params, u_max_V, tableau, n_voltages)
+        if len(_BOUND_CACHE) >= _BOUND_CACHE_SIZE:
+            _BOUND_CACHE.pop(next(iter(_BOUND_CACHE)))
+        _BOUND_CACHE[key] = hit
+    return hit
+
+
+_BOUND_CACHE: dict = {}
+_BOUND_CACHE_SIZE = 4096
+
+
+def _stability_bound(params: Params, u_max_V: float, tableau: ButcherTableau,
+                     n_voltages: int) -> StabilityBound:
     u_max = abs(float(u_max_V))
     xi0 = params.xi0[0]
     P = pack(params)
