@@ -232,6 +232,15 @@ def test_parameter_table_matches_the_observer_defaults():
             P.BY_NAME[name].default == want, name
 
 
+def test_node_md_parameter_table_lists_every_parameter_with_its_type():
+    import re
+    from pathlib import Path
+    text = (Path(__file__).resolve().parents[1] / "msgs_doc" / "node.md").read_text()
+    rows = dict(re.findall(r"(?m)^\| `([a-z_]+)` \| (bool|double|string|integer|string array) \|",
+                           text))
+    assert rows == {p.name: p.kind.replace("_", " ") for p in P.PARAMETERS}
+
+
 def test_live_estimate_follows_a_mismatched_plant_and_equals_the_offline_filter(tmp_path):
     dt_s = RP.recommended_dt_s
     n_end = int(4.0 / dt_s)
