@@ -24,14 +24,15 @@ from __future__ import annotations
 import importlib
 
 __all__ = ["RerunSink", "RerunNodeSink", "SinkOptions", "open_recording", "EntityPaths", "default_blueprint",
-           "detect_period", "PeriodEstimate", "PeriodDetector", "read_bag", "log_bag", "bag_to_rrd"]
+           "detect_period", "PeriodEstimate", "PeriodDetector", "read_bag", "read_bank", "log_bag",
+           "bag_to_rrd"]
 
 _LAZY = {
     "RerunSink": "sink", "SinkOptions": "sink", "open_recording": "sink",
     "RerunNodeSink": "node_sink",
     "EntityPaths": "layout", "default_blueprint": "layout",
     "detect_period": "cycles", "PeriodEstimate": "cycles", "PeriodDetector": "cycles",
-    "read_bag": "bagview", "log_bag": "bagview", "bag_to_rrd": "bagview",
+    "read_bag": "bagview", "read_bank": "bagview", "log_bag": "bagview", "bag_to_rrd": "bagview",
 }
 
 
