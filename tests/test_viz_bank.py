@@ -229,3 +229,26 @@ def test_bulk_decoding_ignores_uninitialised_padding(bank):
     for a, b in zip(clean[2:], noisy[2:]):
         assert (_bits(a) == _bits(b)).all()
     assert (clean[0] == noisy[0]).all()
+
+
+def _origins(container) -> list[str]:
+    out = []
+    for c in container.contents:
+        out += _origins(c) if hasattr(c, "contents") and not hasattr(c, "origin") else [str(c.origin)]
+    return out
+
+
+def test_the_blueprint_has_the_summary_above_the_actuators_views(bank):
+    from dea_twin.viz.bank import view_layout
+    d = read_bag(bank.path, actuator="mid")
+    paths, summary, bp = view_layout(d)
+    assert paths.root == "/mid" and summary == "/bank"
+    top = bp.root_container
+    assert str(top.contents[0].origin) == "/bank" and "all 3 actuators" in str(top.contents[0].name)
+    below = _origins(top.contents[1])
+    assert "/mid/phase" in below and "/mid/hysteresis" in below and "/mid/poincare" in below
+    assert all(o.startswith("/mid/") for o in below)
+    _, _, bp = view_layout(d, "/rig", all_actuators=True)
+    tabs = bp.root_container.contents[1]
+    assert [str(t.name) for t in tabs.contents] == list(NAMES) and tabs.active_tab == 1
+    assert "/rig/right/phase" in _origins(tabs)
