@@ -5,6 +5,7 @@ recorder and player run in subprocesses like a user would run them.
 """
 from __future__ import annotations
 
+import array
 import os
 import signal
 import subprocess
@@ -12,6 +13,7 @@ import sys
 import threading
 import time
 
+import numpy as np
 import pytest
 import yaml
 
@@ -48,6 +50,11 @@ def _messages():
                                   values=[KeyValue(key="lag_p99_ms", value="0.8")]),
                  DiagnosticStatus(level=b"\x00", name="x", message="", hardware_id="",
                                   values=[])]
+    bank_js = JointState()
+    bank_js.header.stamp.sec, bank_js.header.stamp.nanosec, bank_js.header.frame_id = 5, 7, "f"
+    bank_js.name = [f"{a}/{j}" for a in ("left", "mid", "right") for j in C.STATE_NAMES]
+    bank_js.position, bank_js.velocity, bank_js.effort = (
+        (np.arange(12.0) + k).tolist() for k in (0.5, 1.25, -3.0))
     clock = Clock()
     clock.clock.sec, clock.clock.nanosec = 9, 999_999_999
     return [
@@ -60,10 +67,16 @@ def _messages():
             (1, "dea: integrator", "lag", "dea0", [("lag_p99_ms", "0.8")]),
             (0, "x", "", "", [])])),
         (clock, lambda: cdr.encode_clock(9 * 10 ** 9 + 999_999_999)),
+        # the node's encoder of fixed names: the single twin and a bank of three
+        (js, lambda: cdr.JointStateEncoder(C.STATE_NAMES, "dea0").encode(
+            17 * 10 ** 9 + 123, *(array.array("d", v) for v in (
+                [3.0, 3.1, 2.9, 3.2], [0.5, -1e-9, 2.0, 0.0], [1e3] * 4)))),
+        (bank_js, lambda: cdr.JointStateEncoder(bank_js.name, "f").encode(
+            5 * 10 ** 9 + 7, *(np.arange(12.0) + k for k in (0.5, 1.25, -3.0)))),
     ]
 
 
-@pytest.mark.parametrize("i", range(5))
+@pytest.mark.parametrize("i", range(7))
 def test_cdr_bytes_equal_rclpy_except_padding(i, monkeypatch):
     msg, ours = _messages()[i]
     theirs = serialize_message(msg)

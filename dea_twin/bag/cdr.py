@@ -16,6 +16,7 @@ from dataclasses import dataclass
 from typing import Sequence
 
 __all__ = ["CdrError", "encode_float64", "decode_float64", "encode_joint_state",
+           "JointStateEncoder",
            "decode_joint_state", "JointStateMsg", "encode_float64_multi_array",
            "decode_float64_multi_array", "encode_clock", "encode_diagnostic_array",
            "split_ns", "ENCAPSULATION"]
@@ -178,6 +179,37 @@ def encode_joint_state(stamp_ns: int, name: Sequence[str], position: Sequence[fl
     w.f64_seq(velocity)
     w.f64_seq(effort)
     return bytes(w.b)
+
+
+class JointStateEncoder:
+    """CDR of JointState messages whose names and frame_id stay the same (a node's ``state``).
+
+    The header's frame_id and the names are encoded once; each :meth:`encode`
+    then writes the stamp and the three float64 arrays (any buffer of float64,
+    e.g. numpy arrays, copied as bytes). The bytes equal :func:`encode_joint_state`
+    (and rclpy's ``serialize_message``) of the same message; a bank of 1000
+    actuators encodes in tens of microseconds instead of half a millisecond.
+    """
+
+    def __init__(self, name: Sequence[str], frame_id: str = "") -> None:
+        w = _W()
+        w.header(0, frame_id)
+        w.string_seq(name)
+        self._prefix = bytes(w.b)
+        self.n = len(name)
+
+    def encode(self, stamp_ns: int, position, velocity, effort) -> bytes:
+        w = _W.__new__(_W)
+        w.b = bytearray(self._prefix)
+        struct.pack_into("<iI", w.b, 4, *split_ns(stamp_ns))
+        for arr in (position, velocity, effort):
+            raw = memoryview(arr).cast("B")
+            n = len(raw) // 8
+            w.u32(n)
+            if n:
+                w._align(8)
+                w.b += raw
+        return bytes(w.b)
 
 
 def decode_joint_state(data: bytes) -> JointStateMsg:

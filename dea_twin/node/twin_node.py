@@ -45,6 +45,7 @@ from ..runtime import parameters as node_params
 from ..config import resolve_bank
 from ..runtime.layout import JOINT_NAMES, CAUSES, applied_dims, bank_applied_dims, joint_names
 from ..runtime.parameters import PARAMETERS
+from ..bag.cdr import JointStateEncoder
 from ..runtime.engine import Engine, StateOut
 from ..runtime.sinks import (AppliedInput, CommandRecord, DiagnosticsRecord, PublishedMessage, RunEvent,
                     RunInfo, Sink, SinkDispatcher)
@@ -117,6 +118,15 @@ class _AppliedInputTopic(Sink):
         pub.publish(msg)
 
 
+class _StateEncoders:
+    """CDR encoders of ``state`` (and a bank's ``joint_states``) for fixed names and frame_id."""
+
+    def __init__(self, joint_names: Sequence[str], actuators: Sequence[str], frame_id: str) -> None:
+        self.frame_id = frame_id
+        self.state = JointStateEncoder(joint_names, frame_id)
+        self.joints = JointStateEncoder(actuators, frame_id)
+
+
 class DeaTwinNode(LifecycleNode):
     """The DEA twin node (managed). Configure → build the model; activate → start integrating.
 
@@ -154,6 +164,7 @@ class DeaTwinNode(LifecycleNode):
         self._bank_topics: dict[str, str] = {}   # their roles -> resolved topic names
         self.names: tuple[str, ...] = ()          # the bank's actuators; () = the single twin
         self._bank_resolved: tuple = ()           # their ResolvedParams, in order
+        self._state_enc: _StateEncoders | None = None
         self._counts_lock = threading.Lock()
         self._reset_counts()
         self.fqn = self.get_fully_qualified_name()
@@ -351,6 +362,7 @@ class DeaTwinNode(LifecycleNode):
         self._bank_resolved = tuple(rps) if bank.names else ()
         self.names = bank.names
         self._joint_names = list(joint_names(self.names))
+        self._state_enc = None
         with self._counts_lock:
             self._reset_counts()
         self.lockstep = bool(self._p("lockstep"))
@@ -600,19 +612,24 @@ class DeaTwinNode(LifecycleNode):
             msg.position = list(s.position)
             msg.velocity = list(s.velocity)
             msg.effort = list(s.stresses_Pa)
+        enc = self._state_enc
+        if enc is None or enc.frame_id != self.frame_id:   # frame_id is a live parameter
+            enc = self._state_enc = _StateEncoders(self._joint_names, self.names, self.frame_id)
+        # serialised once, here: published as bytes and handed to the sinks (the recorder)
+        if self.names:
+            data = enc.state.encode(s.stamp_ns, s.position, s.velocity, s.effort)
+        else:
+            data = enc.state.encode(s.stamp_ns, *(array.array("d", v) for v in
+                                                  (s.position, s.velocity, s.stresses_Pa)))
         now = time.time_ns()
-        pub.publish(msg)
+        pub.publish(data)
         if self._joint_pub is not None:   # a bank: the stretches alone, one joint per actuator
-            js = JointState()
-            js.header = msg.header
-            js.name = list(self.names)
-            js.position = array.array("d", s.position[0::4].tobytes())
-            js.velocity = array.array("d", s.velocity[0::4].tobytes())
-            js.effort = array.array("d", s.effort[0::4].tobytes())
-            self._joint_pub.publish(js)
+            self._joint_pub.publish(enc.joints.encode(
+                s.stamp_ns, np.ascontiguousarray(s.position[0::4]),
+                np.ascontiguousarray(s.velocity[0::4]), np.ascontiguousarray(s.effort[0::4])))
         if self.dispatcher.active:
             self.dispatcher.emit(PublishedMessage(self._topics["state"], "sensor_msgs/msg/JointState",
-                                                  msg, now))
+                                                  msg, now, data))
         if self._clock_pub is not None and s.fresh:
             cm = ClockMsg(clock=_stamp(s.stamp_ns))
             self._clock_pub.publish(cm)
