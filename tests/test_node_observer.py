@@ -65,7 +65,10 @@ class Watch:
             with self.cv:
                 self.state_step = max(self.state_step, rec.step)
                 self.cv.notify_all()
-        return CallbackSink(on_applied=on_applied, on_sample=on_sample, sample_period_s=0.0)
+        def on_start(info):
+            self.info = info
+        return CallbackSink(on_applied=on_applied, on_sample=on_sample, on_start=on_start,
+                            sample_period_s=0.0)
 
     def cb(self, lst):
         def f(m):
@@ -262,6 +265,7 @@ def test_live_estimate_follows_a_mismatched_plant_and_equals_the_offline_filter(
             est, cov = w.estimates[-1], w.covs[-1]
         epoch, dt_ns = node.engine.epoch_ns, node.engine.dt_ns
         cfg = node._estimator.config
+    assert w.info.observer == cfg.as_dict()   # for the recorder's metadata extra `observer`
     rows = rows_of(w.innovations, 3)
     assert len(rows) == len(sent)
     # the live rows are the offline filter's, bit for bit (same inputs, same arrival order)

@@ -435,7 +435,8 @@ class DeaTwinNode(LifecycleNode):
                 node_name=self.get_name(), namespace=self.get_namespace(),
                 mode="lockstep" if self.lockstep else "realtime",
                 publish_clock=self.publish_clock, first_step=eng.integ.k,
-                topics=dict(self._topics), actuators=members))
+                topics=dict(self._topics), actuators=members,
+                observer=self._estimator.sink.config_dict() if self._estimator else None))
         # the epoch is fixed on the first activation: wall time at k = 0, or 0 for sim time
         eng.start(wall_epoch=first and not self._sim_time, on_started=run_info)
         self.lifecycle_label = "active"

@@ -72,6 +72,8 @@ class RunInfo:
     topics: dict = field(default_factory=dict)   # role -> resolved topic name
     #: a bank: (name, resolved parameters as_dict()) per actuator, in order; () for the single twin
     actuators: tuple = ()
+    #: ``ObserverConfig.as_dict()`` when the node runs the observer (``estimator``), else None
+    observer: dict | None = None
 
 
 @dataclass(frozen=True)
