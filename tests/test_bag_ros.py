@@ -16,6 +16,7 @@ import time
 import numpy as np
 import pytest
 import yaml
+from support.domains import free_domain
 
 rclpy = pytest.importorskip("rclpy")
 from rclpy.serialization import deserialize_message, serialize_message  # noqa: E402
@@ -24,7 +25,7 @@ from dea_twin.bag import cdr, contract as C  # noqa: E402
 from dea_twin.bag.reader import scan  # noqa: E402
 from support.synth import write_synthetic_run  # noqa: E402
 
-DOMAIN = str(60 + os.getpid() % 40)
+DOMAIN = str(free_domain())
 ENV = {**os.environ, "ROS_DOMAIN_ID": DOMAIN, "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST",
        "PYTHONUNBUFFERED": "1"}
 CLI = [sys.executable, "-m", "dea_twin"]

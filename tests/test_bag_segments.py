@@ -15,6 +15,7 @@ import threading
 import time
 
 import pytest
+from support.domains import free_domain
 
 rclpy = pytest.importorskip("rclpy", reason="rclpy (ROS 2 Jazzy wheels) is not importable")
 
@@ -22,7 +23,7 @@ from dea_twin.bag.reader import scan  # noqa: E402
 from dea_twin.bag.replay import replay  # noqa: E402
 from dea_twin.runtime.sinks import CallbackSink  # noqa: E402
 
-DOMAIN = 201 + os.getpid() % 30
+DOMAIN = free_domain()
 DEADLINE_S = 30.0
 
 

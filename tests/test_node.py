@@ -19,6 +19,7 @@ import time
 
 import numpy as np
 import pytest
+from support.domains import free_domain
 
 rclpy = pytest.importorskip("rclpy", reason="rclpy (ROS 2 Jazzy wheels) is not importable")
 
@@ -38,7 +39,7 @@ from dea_twin.model import stresses  # noqa: E402
 from dea_twin.reference import reference_held  # noqa: E402
 
 # an isolated domain per test session (valid Fast DDS domain ids are 0..232)
-DOMAIN = 101 + os.getpid() % 100
+DOMAIN = free_domain()
 TIMEOUT = 20.0
 DT_NS = 100_000
 

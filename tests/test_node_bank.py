@@ -12,6 +12,7 @@ import time
 
 import numpy as np
 import pytest
+from support.domains import free_domain
 
 rclpy = pytest.importorskip("rclpy", reason="rclpy (ROS 2 Jazzy wheels) is not importable")
 
@@ -202,7 +203,7 @@ def test_bank_demo_and_drive_arguments(tmp_path):
     import os
     import subprocess
     import sys
-    env = dict(os.environ, ROS_DOMAIN_ID=str(150 + os.getpid() % 50),
+    env = dict(os.environ, ROS_DOMAIN_ID=str(free_domain()),
                ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
     out = tmp_path / "bank"
     r = subprocess.run([sys.executable, "-m", "dea_twin", "demo", "--actuators", "3", "--duration",

@@ -9,6 +9,7 @@ import sys
 
 import numpy as np
 import pytest
+from support.domains import free_domain
 
 pytest.importorskip("rclpy", reason="rclpy (ROS 2 Jazzy wheels) is not importable")
 
@@ -22,7 +23,7 @@ SPEC = "sine:offset=2000,amplitude=2000,freq=1"
 
 def test_demo_writes_states_and_a_summary_that_match_the_offline_twin(tmp_path):
     out = tmp_path / "demo"
-    env = dict(os.environ, ROS_DOMAIN_ID=str(200 + os.getpid() % 30),
+    env = dict(os.environ, ROS_DOMAIN_ID=str(free_domain()),
                ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
     env.pop("DISPLAY", None)
     p = subprocess.run([sys.executable, "-m", "dea_twin", "demo", "--duration", "3.2",

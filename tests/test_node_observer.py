@@ -16,6 +16,7 @@ import time
 
 import numpy as np
 import pytest
+from support.domains import free_domain
 
 rclpy = pytest.importorskip("rclpy", reason="rclpy (ROS 2 Jazzy wheels) is not importable")
 
@@ -30,7 +31,7 @@ from dea_twin.observer.plant import LivePlant  # noqa: E402
 from dea_twin.runtime import parameters as P  # noqa: E402
 from dea_twin.runtime.sinks import CallbackSink  # noqa: E402
 
-DOMAIN = 1 + os.getpid() % 100 + 120
+DOMAIN = free_domain()
 TIMEOUT = 30.0
 RP = resolve("vhb4910")
 NOM = RP.params
@@ -366,7 +367,7 @@ def test_observe_demo_shows_the_drift_detected_and_tracked(tmp_path):
     import json
     import subprocess
     import sys
-    env = dict(os.environ, ROS_DOMAIN_ID=str(DOMAIN + 1), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
+    env = dict(os.environ, ROS_DOMAIN_ID=str(free_domain()), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
     out = tmp_path / "obs"
     r = subprocess.run([sys.executable, "-m", "dea_twin", "demo", "--observe", "--duration", "4",
                         "--drift-at", "2", "--out", str(out)], env=env, capture_output=True,

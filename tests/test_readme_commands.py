@@ -22,6 +22,7 @@ import time
 from pathlib import Path
 
 import pytest
+from support.domains import free_domain
 
 ROOT = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
@@ -129,7 +130,7 @@ def test_ros_commands_run_as_written(tmp_path):
     for line in ROS:
         by.setdefault(_sub(line), []).append(line)
     assert set(by) == set(ROS_COMMANDS), by
-    env = _ros_env(150 + os.getpid() % 60)
+    env = _ros_env(free_domain())
     rec_node = next(ln for ln in by["node"] if "record_path" in ln)
     node = _Proc(_argv(rec_node), tmp_path, env)
     procs = [node]
