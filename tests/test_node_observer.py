@@ -387,3 +387,21 @@ def test_observe_demo_shows_the_drift_detected_and_tracked(tmp_path):
     r = subprocess.run([sys.executable, "-m", "dea_twin", "demo", "--observe", "--duration", "4",
                         "--drift-at", "9"], env=env, capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "`--drift-at`" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_the_sink_reads_the_state_step_from_the_message_or_its_cdr():
+    from rclpy.serialization import serialize_message
+
+    from dea_twin.observer.live import ObserverSink
+    from dea_twin.runtime.sinks import PublishedMessage, RunInfo
+    s = ObserverSink(ObserverConfig())
+    s.configure([NOM], 1e-4, 100_000)
+    s.on_start(RunInfo({}, 100_000, None, "", 0, 0, "n", "/", "lockstep", False, 0,
+                       {"state": "/s"}))
+    m = measurement(12 * 10**9 + 3_400_000, [], [])
+    s.on_published(PublishedMessage("/s", "sensor_msgs/msg/JointState", None, 0,
+                                    serialize_message(m)))
+    assert s._known_step == 120_034
+    m = measurement(13 * 10**9, [], [])
+    s.on_published(PublishedMessage("/s", "sensor_msgs/msg/JointState", m, 0))
+    assert s._known_step == 130_000

@@ -28,6 +28,7 @@ Output layouts (see ``msgs_doc/observer.md``): :func:`estimate_arrays`,
 from __future__ import annotations
 
 import collections
+import struct
 import threading
 import time
 from dataclasses import dataclass, field
@@ -272,10 +273,16 @@ class ObserverSink(Sink):
         self._inputs.append((rec.actuator, rec.step, rec.voltage_V, rec.cause))
 
     def on_published(self, rec: PublishedMessage) -> None:
-        if rec.topic != self._state_topic or self.epoch_ns is None or rec.msg is None:
+        if rec.topic != self._state_topic or self.epoch_ns is None:
             return
-        st = rec.msg.header.stamp
-        k = (st.sec * 1_000_000_000 + st.nanosec - self.epoch_ns) // self.dt_ns
+        if rec.msg is not None:
+            st = rec.msg.header.stamp
+            sec, nsec = st.sec, st.nanosec
+        elif rec.cdr is not None and len(rec.cdr) >= 12 and rec.cdr[1] == 1:
+            sec, nsec = struct.unpack_from("<iI", rec.cdr, 4)   # CDR LE: header.stamp first
+        else:
+            return
+        k = (sec * 1_000_000_000 + nsec - self.epoch_ns) // self.dt_ns
         if k > self._known_step:
             self._known_step = k
             if self._meas:

@@ -1,0 +1,91 @@
+"""The live observer's ROS-free parts: parsing a measurement message, the sink's release rule,
+the output layouts and the estimator status of /diagnostics."""
+import math
+
+import numpy as np
+
+from dea_twin.config import resolve
+from dea_twin.observer.filter import Observer, ObserverConfig
+from dea_twin.observer.live import (ObserverSink, covariance_array, estimate_arrays,
+                                    innovation_array, parse_measurement)
+from dea_twin.runtime import diagnostics as D
+from dea_twin.runtime.sinks import AppliedInput, PublishedMessage, RunInfo
+
+RP = resolve("vhb4910")
+DT_NS = 100_000
+
+
+def test_parse_measurement_single_and_bank():
+    assert parse_measurement(["x", "stretch"], [1.0, 3.1], 5) == ([(0, 5, 3.1)], None)
+    assert parse_measurement(["x"], [1.0], 5) == ([], "no_stretch")
+    assert parse_measurement(["stretch", "x"], [1.0], 5) == ([], "bad_length")
+    assert parse_measurement(["stretch"], [1.0], 0) == ([], "no_stamp")
+    got, why = parse_measurement(["b/stretch", "a/stretch", "c/stretch", "b/stretch"],
+                                 [2.0, 1.0, 9.0, 7.0], 5, ("a", "b"))
+    assert why is None and sorted(got) == [(0, 5, 1.0), (1, 5, 2.0)]   # first entry of a name
+    nan = parse_measurement(["stretch"], [math.nan], 5)[0][0][2]
+    assert math.isnan(nan)   # passed on: the filter refuses and counts it
+
+
+def _state(topic, k):
+    class M:   # duck-typed JointState: only the stamp is read
+        class header:
+            class stamp:
+                sec, nanosec = divmod(k * DT_NS, 1_000_000_000)
+    return PublishedMessage(topic, "sensor_msgs/msg/JointState", M, 0)
+
+
+def test_a_measurement_waits_for_the_twin_and_then_equals_the_filter():
+    cfg = ObserverConfig()
+    s = ObserverSink(cfg, hold_s=100.0)
+    s.configure([RP.params], DT_NS * 1e-9, DT_NS)
+    s.on_start(RunInfo({}, DT_NS, None, "", 0, 0, "n", "/", "lockstep", False, 0,
+                       {"state": "/state"}))
+    s.on_applied(AppliedInput(0, 1000.0, "start"))
+    assert s.submit(["stretch"], [3.01], 50 * DT_NS) == 1
+    assert s.step() is None                      # the twin has not reached step 50
+    s.on_published(_state("/other", 100))
+    assert s.step() is None                      # another topic says nothing
+    s.on_applied(AppliedInput(30, 2500.0, "command"))   # came before the state of step 60
+    s.on_published(_state("/state", 60))
+    b = s.step()
+    ref = Observer(RP.params, DT_NS * 1e-9, dt_ns=DT_NS, config=cfg)
+    ref.add_input(0, 1000.0)
+    ref.add_input(30, 2500.0)
+    want = ref.process(50 * DT_NS, 3.01)
+    assert [r[1].innovation_row() for r in b.rows] == [want.innovation_row()]
+    (dims, data) = innovation_array(b.rows, False)
+    assert dims == (("measurement", 1, 3), ("innovation,variance,nis", 3, 3))
+    assert data == want.innovation_row()
+    stamp, names, pos, vel, eff = estimate_arrays(b.estimates)
+    assert stamp == 50 * DT_NS and names == ["stretch", "xi_1", "xi_2", "xi_3"]
+    assert pos == ref.estimate().position.tolist()
+    dims, data = covariance_array(b.estimates, False)
+    assert dims == (("state", 8, 64), ("state", 8, 8)) and len(data) == 64
+    # a stamp far ahead of the twin (a wrong clock) is refused, not integrated to
+    s.submit(["stretch"], [3.0], 10**9 * DT_NS)
+    s.hold_ns = 0
+    assert s.step() is None and s.refused[0]["future_stamp"] == 1
+
+
+def test_observer_status_levels():
+    assert D.observer_status("n: estimator", "hw", None).level == D.STALE
+    obs = Observer(RP.params, 1e-4, config=ObserverConfig())
+    h = obs.health(0)
+    h.update(refused_messages={"no_stretch": 0, "ignored_inactive": 3})
+    st = D.observer_status("n: estimator", "hw", h)
+    assert st.level == D.WARN and st.message == "no measurement taken yet"
+    obs.process(100 * 100_000, float(obs.estimate().position[0]))
+    h = obs.health(100 * 100_000)
+    h.update(refused_messages={"no_stretch": 0})
+    assert D.observer_status("n", "hw", h).message == "tracking"
+    prev = h
+    h = dict(h, refused_messages={"no_stretch": 2})
+    st = D.observer_status("n", "hw", h, previous=prev)
+    assert st.level == D.WARN and "refused 2" in st.message and st.as_dict()["no_stretch"] == "2"
+    err = dict(h, mismatch="ERROR", mismatch_level=2, mismatch_since_ns=3_000_000_000,
+               mismatch_error_since_ns=3_500_000_000, nis_window_mean=4.0)
+    st = D.observer_status("n", "hw", err, previous=h, epoch_ns=1_000_000_000)
+    assert st.level == D.ERROR and "since t = 2.500 s" in st.message
+    assert st.as_dict()["mismatch_since_s"] == "2"
+    assert np.isfinite(float(st.as_dict()["nis_bound_error"]))
