@@ -405,3 +405,16 @@ def test_the_sink_reads_the_state_step_from_the_message_or_its_cdr():
     m = measurement(13 * 10**9, [], [])
     s.on_published(PublishedMessage("/s", "sensor_msgs/msg/JointState", m, 0))
     assert s._known_step == 130_000
+
+
+def test_a_bad_observer_setting_is_one_line_and_exit_2():
+    import subprocess
+    import sys
+    env = dict(os.environ, ROS_DOMAIN_ID=str(DOMAIN + 2), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
+    for p, text in (("estimate_params:=[bogus]", "unknown parameter 'bogus'"),
+                    ("measurement_noise:=0.0", "`measurement_noise` must be finite and positive")):
+        r = subprocess.run([sys.executable, "-m", "dea_twin.node", "--ros-args", "-p",
+                            "estimator:=true", "-p", p], env=env, capture_output=True, text=True,
+                           timeout=60)
+        assert r.returncode == 2 and text in r.stderr and "Traceback" not in r.stderr, r.stderr
+        assert len(r.stderr.strip().splitlines()) == 1

@@ -204,6 +204,7 @@ class ObserverSink(Sink):
         self.processed = 0
         self.inputs_dropped = 0
         self.errors = 0
+        self._logged: set[str] = set()
 
     # -- control (node thread) -------------------------------------------------------
     def configure(self, params: Sequence, dt_s: float, dt_ns: int,
@@ -322,7 +323,10 @@ class ObserverSink(Sink):
                 self._run()
             except Exception as exc:  # keep filtering; say it once per kind
                 self.errors += 1
-                self._log(f"observer thread error: {exc!r}")
+                if type(exc).__name__ not in self._logged:
+                    self._logged.add(type(exc).__name__)
+                    self._log(f"observer thread error: {exc!r} (counted as thread_errors; "
+                              "further errors of this kind are not logged)")
 
     def _run(self) -> None:
         last = 0.0
