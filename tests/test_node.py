@@ -299,14 +299,19 @@ def test_pause_freezes_and_resume_continues(ros):
     r = c.call("pause", SetBool.Request(data=True))
     assert r.success, r.message
     kp = int(r.message.split("step ")[1])
-    n0 = len(c.states)
-    c.wait(lambda: len(c.states) >= n0 + 5, "states while paused")
-    with c.cond:
-        frozen = c.states[n0 + 1:]
-    assert {_step(s, epoch) for s in frozen} == {kp}
-    d = c.next_diag(lambda d: "integrator" in d, "diagnostics while paused")
-    assert d["integrator"][2]["paused"] == "true"
-    r = c.call("pause", SetBool.Request(data=False))
+    try:
+        n0 = len(c.states)
+        # states published before the pause may still be on their way (a loaded machine):
+        # wait for five at the paused step; none may ever be past it
+        c.wait(lambda: sum(_step(m, epoch) == kp for m in c.states[n0:]) >= 5,
+               "five states at the paused step")
+        with c.cond:
+            seen = {_step(m, epoch) for m in c.states[n0:]}
+        assert max(seen) == kp, sorted(seen)[-5:]
+        d = c.next_diag(lambda d: "integrator" in d, "diagnostics while paused")
+        assert d["integrator"][2]["paused"] == "true"
+    finally:   # a failure here must not leave /t1 paused for the tests after it
+        r = c.call("pause", SetBool.Request(data=False))
     assert r.success
     c.state_after(kp + 100, epoch)
 

@@ -92,6 +92,48 @@ def _ros_env(domain: int) -> dict:
                 PYTHONUNBUFFERED="1")
 
 
+def _count_applied(env: dict, topic: str, want: int, timeout_s: float) -> int:
+    """Listen on the twin's applied-input topic until `want` command rows arrived (or timeout)."""
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+    from std_msgs.msg import Float64MultiArray
+    ctx = rclpy.Context()
+    saved = {k: os.environ.get(k) for k in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE")}
+    os.environ.update(ROS_DOMAIN_ID=env["ROS_DOMAIN_ID"], ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
+    try:
+        rclpy.init(context=ctx, domain_id=int(env["ROS_DOMAIN_ID"]))
+    finally:   # the context has read them; the session keeps its environment
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+    done = threading.Event()
+    rows = [0]
+
+    def on_applied(m) -> None:
+        d = m.data
+        rows[0] += sum(1 for i in range(2, len(d), 3) if d[i] == 1.0)   # cause 1: a command
+        if rows[0] >= want:
+            done.set()
+    try:
+        node = rclpy.create_node("readme_listener", context=ctx)
+        node.create_subscription(Float64MultiArray, topic, on_applied, QoSProfile(
+            depth=1000, reliability=ReliabilityPolicy.RELIABLE,
+            durability=DurabilityPolicy.TRANSIENT_LOCAL))
+        ex = SingleThreadedExecutor(context=ctx)
+        ex.add_node(node)
+        th = threading.Thread(target=ex.spin, daemon=True)
+        th.start()
+        done.wait(timeout_s)
+        ex.shutdown(timeout_sec=1.0)
+        th.join(2.0)
+        return rows[0]
+    finally:
+        rclpy.try_shutdown(context=ctx)
+
+
 class _Proc:
     """A README command in the background with its stderr collected."""
 
@@ -142,7 +184,9 @@ def test_ros_commands_run_as_written(tmp_path):
         procs.append(drive)
         record.wait_for("subscribed to", count=2)
         drive.wait_for("subscriber matched, sending")
-        time.sleep(2.0)   # drive for a while (pacing of the run, not synchronisation)
+        # drive until the twin has applied 150 commands (a loaded machine sends them late)
+        n = _count_applied(env, "/dea1/dea_twin/applied_input", 150, timeout_s=90.0)
+        assert n >= 150, f"the twin applied {n} commands in 90 s"
         for p in (drive, record, node):
             p.stop()
         procs.clear()
