@@ -367,7 +367,8 @@ def test_observe_demo_shows_the_drift_detected_and_tracked(tmp_path):
     import json
     import subprocess
     import sys
-    env = dict(os.environ, ROS_DOMAIN_ID=str(free_domain()), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
+    env = dict(os.environ, ROS_DOMAIN_ID=str(free_domain()),
+               ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
     out = tmp_path / "obs"
     r = subprocess.run([sys.executable, "-m", "dea_twin", "demo", "--observe", "--duration", "4",
                         "--drift-at", "2", "--out", str(out)], env=env, capture_output=True,
@@ -410,7 +411,8 @@ def test_the_sink_reads_the_state_step_from_the_message_or_its_cdr():
 def test_a_bad_observer_setting_is_one_line_and_exit_2():
     import subprocess
     import sys
-    env = dict(os.environ, ROS_DOMAIN_ID=str(DOMAIN + 2), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
+    env = dict(os.environ, ROS_DOMAIN_ID=str(free_domain()),
+               ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
     for p, text in (("estimate_params:=[bogus]", "unknown parameter 'bogus'"),
                     ("measurement_noise:=0.0", "`measurement_noise` must be finite and positive")):
         r = subprocess.run([sys.executable, "-m", "dea_twin.node", "--ros-args", "-p",
