@@ -278,6 +278,10 @@ def test_live_estimate_follows_a_mismatched_plant_and_equals_the_offline_filter(
         assert (want.view(np.int64) == row.view(np.int64)).all(), (stamp, row, want)
     # the recording holds the measurements as received: `dea-twin estimate` gives the same rows
     from dea_twin.observer.offline import estimate_bag
+    from dea_twin.bag.replay import load_run
+    import json
+    # the recording names the live settings (metadata extra `observer`), which estimate uses
+    assert json.loads(load_run(bag).meta.extra["observer"]) == json.loads(json.dumps(cfg.as_dict()))
     rec, res = estimate_bag(bag)
     assert rec.measurements == [(stamp, vals[0]) for stamp, vals, _ in sent]
     got = np.array([u.innovation_row() for u in res.updates])

@@ -113,7 +113,9 @@ class BagSink(Sink):
             extra={"node_name": info.node_name, "namespace": info.namespace,
                    "mode": info.mode, "publish_clock": bool(info.publish_clock),
                    "recorded_package_version": info.version,
-                   "file_index": len(self.paths) - 1},
+                   "file_index": len(self.paths) - 1,
+                   # the live observer's settings: `dea-twin estimate` then runs with them
+                   **({"observer": info.observer} if getattr(info, "observer", None) else {})},
             actuators=bank or None)
 
     def on_command(self, rec: CommandRecord) -> None:
