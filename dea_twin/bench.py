@@ -36,7 +36,9 @@ from .tableau import DORMAND_PRINCE
 SPEC = "sine:offset=2000,amplitude=2000,freq=0.1"
 
 # The kernel's sine-waveform path transcribed to C, operation for operation (no FMA:
-# plain x86-64 has none, and -O3 without -ffast-math keeps IEEE order).
+# plain x86-64 has none, and -O3 without -ffast-math keeps IEEE order). It is the generic
+# loop (stages in arrays, the tableau read in the loops); the numba kernel runs the same
+# operations unrolled on scalars (kernel._run7), so "numba / C" can be below 1.
 C_SOURCE = r"""
 #include <math.h>
 static const double TWO_PI = 6.283185307179586;

@@ -12,6 +12,13 @@ Both run the same operations in the same order, with only ``+ - * /`` and
 integer everywhere, so the pure-Python path can be handed plain lists (much
 faster than numpy scalars) and the numba path numpy arrays.
 
+The loop for a 7-stage tableau (:func:`_run7`) is the generic one unrolled by hand
+on local scalars: stages in registers rather than scratch arrays, the tableau read
+once per call, :func:`rhs5` inlined, a sine evaluated from its slots read once.
+Each value is still computed by the same operations on the same operands in the
+same order (sums start from 0.0 and keep the tableau's zero entries), so it gives
+the generic loop's bits; ``tests/test_integrate.py`` checks both against each other.
+
 Nothing here knows about parameters objects or waveforms objects: the caller
 passes the packed parameter array (:func:`dea_twin.model.pack`), the tableau
 arrays and a waveform code with its parameter array.
@@ -36,6 +43,13 @@ def _jit(fn):
     if _numba is None:
         return fn
     return _numba.njit(cache=True, fastmath=False, nogil=True)(fn)
+
+
+def _jit_inline(fn):
+    """:func:`_jit`, and inlined into its callers by numba (the same operations)."""
+    if _numba is None:
+        return fn
+    return _numba.njit(cache=True, fastmath=False, nogil=True, inline="always")(fn)
 
 
 # Status codes returned by run(); messages live in dea_twin.integrate.
@@ -190,6 +204,410 @@ def wave_eval(code, WP, TT, TU, nT, piece, t):
     return 0.0
 
 
+# rhs5 inlined into the unrolled kernel (numba's IR inliner: the same operations)
+_rhs = rhs5 if _numba is None else _jit_inline(rhs5.py_func)
+
+
+@_jit_inline
+def _stage_time(c, j, nsub, tk, t1, ts0, h):
+    """Time of a stage with node `c` in sub-step `j` of `nsub` (the rule of :func:`run`)."""
+    if c == 1.0:
+        if j == nsub - 1:
+            return t1
+        return tk + (j + 1) * h
+    if c == 0.0:
+        return ts0
+    return ts0 + c * h
+
+
+@_jit
+def _run7(state, k0, n, dt, P, A, B, C, E, code, WP, TT, TU, nT, u_steps,
+          stride, out_y, out_u, mon, err_steps, refine_factor, refine_tol):
+    """:func:`run` for a 7-stage FSAL tableau, unrolled on scalars.
+
+    The same operations on the same operands in the same order as :func:`_run_generic`
+    (sums from 0.0, every coefficient of the tableau, zeros included, taken from the
+    arrays), so the same bits; the stages live in local scalars instead of the scratch
+    arrays (left untouched), the coefficients are read once per call, and the monitors
+    are kept in locals (written through to `mon` as they change, as the loop does).
+
+    A sine is evaluated here from its slots, read once (and 2π·f, a product the loop
+    takes again at every evaluation, once: the same value); other waveforms call
+    :func:`wave_eval`. Not inlining wave_eval matters: numba's inliner takes a
+    reference on each array argument, an atomic increment and decrement per stage.
+    """
+    a10 = A[7]
+    a20 = A[14]
+    a21 = A[15]
+    a30 = A[21]
+    a31 = A[22]
+    a32 = A[23]
+    a40 = A[28]
+    a41 = A[29]
+    a42 = A[30]
+    a43 = A[31]
+    a50 = A[35]
+    a51 = A[36]
+    a52 = A[37]
+    a53 = A[38]
+    a54 = A[39]
+    a60 = A[42]
+    a61 = A[43]
+    a62 = A[44]
+    a63 = A[45]
+    a64 = A[46]
+    a65 = A[47]
+    b0 = B[0]
+    b1 = B[1]
+    b2 = B[2]
+    b3 = B[3]
+    b4 = B[4]
+    b5 = B[5]
+    b6 = B[6]
+    e0 = E[0]
+    e1 = E[1]
+    e2 = E[2]
+    e3 = E[3]
+    e4 = E[4]
+    e5 = E[5]
+    e6 = E[6]
+    c1 = C[1]
+    c2 = C[2]
+    c3 = C[3]
+    c4 = C[4]
+    c5 = C[5]
+    c6 = C[6]
+    y0 = state[0]
+    y1 = state[1]
+    y2 = state[2]
+    y3 = state[3]
+    y4 = state[4]
+    # f = dy/dt at y (FSAL), stage 1 of the next step
+    f0 = state[5]
+    f1 = state[6]
+    f2 = state[7]
+    f3 = state[8]
+    f4 = state[9]
+    uf = state[10]
+    mon0 = mon[0]
+    mon1 = mon[1]
+    n_out = 0
+    status = OK
+    done = 0
+    store_err = len(err_steps) >= n
+    # the sine's slots, read once (the operands of wave_eval's sine, with its invariant
+    # product _TWO_PI * f taken once: the same value every time)
+    ws0 = 0.0
+    ws1 = 0.0
+    ws2 = 0.0
+    ws3 = 0.0
+    if code == W_SINE:
+        ws0 = WP[0]
+        ws1 = WP[1]
+        ws2 = _TWO_PI * WP[2]
+        ws3 = WP[3]
+    t_memo = math.nan
+    p_memo = -1
+    u_memo = 0.0
+    for i in range(n):
+        k = k0 + i
+        tk = k * dt
+        t1 = (k + 1) * dt
+        piece = 0
+        if code < 0:
+            u1 = u_steps[i]
+        else:
+            if code != W_SINE:  # a sine is one smooth piece: wave_piece gives 0
+                piece = wave_piece(code, WP, TT, nT, tk + 0.5 * dt)
+            if tk == t_memo and piece == p_memo:
+                u1 = u_memo
+            else:
+                if code == W_SINE:
+                    u1 = ws0 + ws1 * math.sin(ws2 * tk + ws3)
+                else:
+                    u1 = wave_eval(code, WP, TT, TU, nT, piece, tk)
+                t_memo = tk
+                p_memo = piece
+                u_memo = u1
+        if not (u1 == uf):
+            g0, g1, g2, g3, g4, dmin = _rhs(y0, y1, y2, y3, y4, u1, P)
+            if not (dmin > 0.0):
+                status = GENT_LOCK
+                break
+            f0 = g0
+            f1 = g1
+            f2 = g2
+            f3 = g3
+            f4 = g4
+            uf = u1
+        nsub = 1
+        while True:
+            h = dt / nsub
+            z0 = y0
+            z1 = y1
+            z2 = y2
+            z3 = y3
+            z4 = y4
+            k00 = f0
+            k01 = f1
+            k02 = f2
+            k03 = f3
+            k04 = f4
+            us = u1
+            est = 0.0
+            bad = False
+            for j in range(nsub):
+                ts0 = tk + j * h
+                # stage 2
+                if code >= 0:
+                    ts = _stage_time(c1, j, nsub, tk, t1, ts0, h)
+                    if ts == t_memo and piece == p_memo:
+                        us = u_memo
+                    else:
+                        if code == W_SINE:
+                            us = ws0 + ws1 * math.sin(ws2 * ts + ws3)
+                        else:
+                            us = wave_eval(code, WP, TT, TU, nT, piece, ts)
+                        t_memo = ts
+                        p_memo = piece
+                        u_memo = us
+                k10, k11, k12, k13, k14, dmin = _rhs(
+                    z0 + h * (0.0 + a10 * k00),
+                    z1 + h * (0.0 + a10 * k01),
+                    z2 + h * (0.0 + a10 * k02),
+                    z3 + h * (0.0 + a10 * k03),
+                    z4 + h * (0.0 + a10 * k04),
+                    us, P)
+                if not (dmin > 0.0):
+                    bad = True
+                    status = GENT_LOCK
+                    break
+                if dmin < mon1:
+                    mon1 = dmin
+                    mon[1] = dmin
+                # stage 3
+                if code >= 0:
+                    ts = _stage_time(c2, j, nsub, tk, t1, ts0, h)
+                    if ts == t_memo and piece == p_memo:
+                        us = u_memo
+                    else:
+                        if code == W_SINE:
+                            us = ws0 + ws1 * math.sin(ws2 * ts + ws3)
+                        else:
+                            us = wave_eval(code, WP, TT, TU, nT, piece, ts)
+                        t_memo = ts
+                        p_memo = piece
+                        u_memo = us
+                k20, k21, k22, k23, k24, dmin = _rhs(
+                    z0 + h * (0.0 + a20 * k00 + a21 * k10),
+                    z1 + h * (0.0 + a20 * k01 + a21 * k11),
+                    z2 + h * (0.0 + a20 * k02 + a21 * k12),
+                    z3 + h * (0.0 + a20 * k03 + a21 * k13),
+                    z4 + h * (0.0 + a20 * k04 + a21 * k14),
+                    us, P)
+                if not (dmin > 0.0):
+                    bad = True
+                    status = GENT_LOCK
+                    break
+                if dmin < mon1:
+                    mon1 = dmin
+                    mon[1] = dmin
+                # stage 4
+                if code >= 0:
+                    ts = _stage_time(c3, j, nsub, tk, t1, ts0, h)
+                    if ts == t_memo and piece == p_memo:
+                        us = u_memo
+                    else:
+                        if code == W_SINE:
+                            us = ws0 + ws1 * math.sin(ws2 * ts + ws3)
+                        else:
+                            us = wave_eval(code, WP, TT, TU, nT, piece, ts)
+                        t_memo = ts
+                        p_memo = piece
+                        u_memo = us
+                k30, k31, k32, k33, k34, dmin = _rhs(
+                    z0 + h * (0.0 + a30 * k00 + a31 * k10 + a32 * k20),
+                    z1 + h * (0.0 + a30 * k01 + a31 * k11 + a32 * k21),
+                    z2 + h * (0.0 + a30 * k02 + a31 * k12 + a32 * k22),
+                    z3 + h * (0.0 + a30 * k03 + a31 * k13 + a32 * k23),
+                    z4 + h * (0.0 + a30 * k04 + a31 * k14 + a32 * k24),
+                    us, P)
+                if not (dmin > 0.0):
+                    bad = True
+                    status = GENT_LOCK
+                    break
+                if dmin < mon1:
+                    mon1 = dmin
+                    mon[1] = dmin
+                # stage 5
+                if code >= 0:
+                    ts = _stage_time(c4, j, nsub, tk, t1, ts0, h)
+                    if ts == t_memo and piece == p_memo:
+                        us = u_memo
+                    else:
+                        if code == W_SINE:
+                            us = ws0 + ws1 * math.sin(ws2 * ts + ws3)
+                        else:
+                            us = wave_eval(code, WP, TT, TU, nT, piece, ts)
+                        t_memo = ts
+                        p_memo = piece
+                        u_memo = us
+                k40, k41, k42, k43, k44, dmin = _rhs(
+                    z0 + h * (0.0 + a40 * k00 + a41 * k10 + a42 * k20 + a43 * k30),
+                    z1 + h * (0.0 + a40 * k01 + a41 * k11 + a42 * k21 + a43 * k31),
+                    z2 + h * (0.0 + a40 * k02 + a41 * k12 + a42 * k22 + a43 * k32),
+                    z3 + h * (0.0 + a40 * k03 + a41 * k13 + a42 * k23 + a43 * k33),
+                    z4 + h * (0.0 + a40 * k04 + a41 * k14 + a42 * k24 + a43 * k34),
+                    us, P)
+                if not (dmin > 0.0):
+                    bad = True
+                    status = GENT_LOCK
+                    break
+                if dmin < mon1:
+                    mon1 = dmin
+                    mon[1] = dmin
+                # stage 6
+                if code >= 0:
+                    ts = _stage_time(c5, j, nsub, tk, t1, ts0, h)
+                    if ts == t_memo and piece == p_memo:
+                        us = u_memo
+                    else:
+                        if code == W_SINE:
+                            us = ws0 + ws1 * math.sin(ws2 * ts + ws3)
+                        else:
+                            us = wave_eval(code, WP, TT, TU, nT, piece, ts)
+                        t_memo = ts
+                        p_memo = piece
+                        u_memo = us
+                k50, k51, k52, k53, k54, dmin = _rhs(
+                    z0 + h * (0.0 + a50 * k00 + a51 * k10 + a52 * k20 + a53 * k30 + a54 * k40),
+                    z1 + h * (0.0 + a50 * k01 + a51 * k11 + a52 * k21 + a53 * k31 + a54 * k41),
+                    z2 + h * (0.0 + a50 * k02 + a51 * k12 + a52 * k22 + a53 * k32 + a54 * k42),
+                    z3 + h * (0.0 + a50 * k03 + a51 * k13 + a52 * k23 + a53 * k33 + a54 * k43),
+                    z4 + h * (0.0 + a50 * k04 + a51 * k14 + a52 * k24 + a53 * k34 + a54 * k44),
+                    us, P)
+                if not (dmin > 0.0):
+                    bad = True
+                    status = GENT_LOCK
+                    break
+                if dmin < mon1:
+                    mon1 = dmin
+                    mon[1] = dmin
+                # stage 7
+                if code >= 0:
+                    ts = _stage_time(c6, j, nsub, tk, t1, ts0, h)
+                    if ts == t_memo and piece == p_memo:
+                        us = u_memo
+                    else:
+                        if code == W_SINE:
+                            us = ws0 + ws1 * math.sin(ws2 * ts + ws3)
+                        else:
+                            us = wave_eval(code, WP, TT, TU, nT, piece, ts)
+                        t_memo = ts
+                        p_memo = piece
+                        u_memo = us
+                k60, k61, k62, k63, k64, dmin = _rhs(
+                    z0 + h * (0.0 + a60 * k00 + a61 * k10 + a62 * k20 + a63 * k30 + a64 * k40 + a65 * k50),
+                    z1 + h * (0.0 + a60 * k01 + a61 * k11 + a62 * k21 + a63 * k31 + a64 * k41 + a65 * k51),
+                    z2 + h * (0.0 + a60 * k02 + a61 * k12 + a62 * k22 + a63 * k32 + a64 * k42 + a65 * k52),
+                    z3 + h * (0.0 + a60 * k03 + a61 * k13 + a62 * k23 + a63 * k33 + a64 * k43 + a65 * k53),
+                    z4 + h * (0.0 + a60 * k04 + a61 * k14 + a62 * k24 + a63 * k34 + a64 * k44 + a65 * k54),
+                    us, P)
+                if not (dmin > 0.0):
+                    bad = True
+                    status = GENT_LOCK
+                    break
+                if dmin < mon1:
+                    mon1 = dmin
+                    mon[1] = dmin
+                # 5th-order solution and embedded error estimate
+                n0 = z0 + h * (0.0 + b0 * k00 + b1 * k10 + b2 * k20 + b3 * k30 + b4 * k40 + b5 * k50 + b6 * k60)
+                n1 = z1 + h * (0.0 + b0 * k01 + b1 * k11 + b2 * k21 + b3 * k31 + b4 * k41 + b5 * k51 + b6 * k61)
+                n2 = z2 + h * (0.0 + b0 * k02 + b1 * k12 + b2 * k22 + b3 * k32 + b4 * k42 + b5 * k52 + b6 * k62)
+                n3 = z3 + h * (0.0 + b0 * k03 + b1 * k13 + b2 * k23 + b3 * k33 + b4 * k43 + b5 * k53 + b6 * k63)
+                n4 = z4 + h * (0.0 + b0 * k04 + b1 * k14 + b2 * k24 + b3 * k34 + b4 * k44 + b5 * k54 + b6 * k64)
+                q0 = h * (0.0 + e0 * k00 + e1 * k10 + e2 * k20 + e3 * k30 + e4 * k40 + e5 * k50 + e6 * k60)
+                q1 = h * (0.0 + e0 * k01 + e1 * k11 + e2 * k21 + e3 * k31 + e4 * k41 + e5 * k51 + e6 * k61)
+                q2 = h * (0.0 + e0 * k02 + e1 * k12 + e2 * k22 + e3 * k32 + e4 * k42 + e5 * k52 + e6 * k62)
+                q3 = h * (0.0 + e0 * k03 + e1 * k13 + e2 * k23 + e3 * k33 + e4 * k43 + e5 * k53 + e6 * k63)
+                q4 = h * (0.0 + e0 * k04 + e1 * k14 + e2 * k24 + e3 * k34 + e4 * k44 + e5 * k54 + e6 * k64)
+                total = n0 + n1 + n2 + n3 + n4 + q0 + q1 + q2 + q3 + q4
+                if not (total - total == 0.0):
+                    bad = True
+                    status = NON_FINITE
+                    break
+                if not (n0 > 0.0 and n2 > 0.0 and n3 > 0.0 and n4 > 0.0):
+                    bad = True
+                    status = NON_PHYSICAL
+                    break
+                est = max(est, abs(q0) / max(1.0, abs(n0)))
+                est = max(est, abs(q1) / max(1.0, abs(n1)))
+                est = max(est, abs(q2) / max(1.0, abs(n2)))
+                est = max(est, abs(q3) / max(1.0, abs(n3)))
+                est = max(est, abs(q4) / max(1.0, abs(n4)))
+                z0 = n0
+                z1 = n1
+                z2 = n2
+                z3 = n3
+                z4 = n4
+                # the last stage was evaluated at the new state (FSAL): the next stage 1
+                k00 = k60
+                k01 = k61
+                k02 = k62
+                k03 = k63
+                k04 = k64
+            if nsub == 1 and refine_factor > 1 and (bad or est > refine_tol):
+                # take the step again in sub-steps, from the same start and stage 1
+                status = OK
+                nsub = refine_factor
+            else:
+                break
+        if bad:
+            # the step is not taken: keep f = dy/dt at the unchanged start
+            break
+        if est > mon0:
+            mon0 = est
+            mon[0] = est
+        if store_err:
+            err_steps[i] = est
+        y0 = z0
+        y1 = z1
+        y2 = z2
+        y3 = z3
+        y4 = z4
+        f0 = k00
+        f1 = k01
+        f2 = k02
+        f3 = k03
+        f4 = k04
+        uf = us
+        done += 1
+        if stride > 0 and (k + 1) % stride == 0:
+            o = n_out * 5
+            out_y[o] = y0
+            out_y[o + 1] = y1
+            out_y[o + 2] = y2
+            out_y[o + 3] = y3
+            out_y[o + 4] = y4
+            if code < 0:
+                out_u[n_out] = u1
+            else:
+                p2 = wave_piece(code, WP, TT, nT, t1 + 0.5 * dt)
+                out_u[n_out] = wave_eval(code, WP, TT, TU, nT, p2, t1)
+            n_out += 1
+    state[0] = y0
+    state[1] = y1
+    state[2] = y2
+    state[3] = y3
+    state[4] = y4
+    state[5] = f0
+    state[6] = f1
+    state[7] = f2
+    state[8] = f3
+    state[9] = f4
+    state[10] = uf
+    return done, status, n_out
+
 @_jit
 def run(state, k0, n, dt, P, A, B, C, E, NS, code, WP, TT, TU, nT, u_steps,
         stride, out_y, out_u, mon, err_steps, refine_factor, refine_tol, K, Y):
@@ -225,12 +643,27 @@ def run(state, k0, n, dt, P, A, B, C, E, NS, code, WP, TT, TU, nT, u_steps,
         `refine_factor` equal sub-steps (1: never). This happens right after a jump of
         the input, where the fast Kelvin–Voigt mode is excited and a full step
         resolves it poorly; the outputs stay on the grid t = k·dt.
-    K, Y : scratch of length NS*5 and 15.
+    K, Y : scratch of length NS*5 and 15 (used by the generic loop only).
+
+    A 7-stage tableau (Dormand–Prince) goes to :func:`_run7`, the same loop unrolled on
+    local scalars, with the same operations in the same order: the same bits, in about
+    half the time. Other stage counts run the generic loop below.
 
     Returns
     -------
     n_done, status, n_samples : int
     """
+    if NS == 7:
+        return _run7(state, k0, n, dt, P, A, B, C, E, code, WP, TT, TU, nT, u_steps,
+                     stride, out_y, out_u, mon, err_steps, refine_factor, refine_tol)
+    return _run_generic(state, k0, n, dt, P, A, B, C, E, NS, code, WP, TT, TU, nT, u_steps,
+                        stride, out_y, out_u, mon, err_steps, refine_factor, refine_tol, K, Y)
+
+
+@_jit
+def _run_generic(state, k0, n, dt, P, A, B, C, E, NS, code, WP, TT, TU, nT, u_steps,
+                 stride, out_y, out_u, mon, err_steps, refine_factor, refine_tol, K, Y):
+    """:func:`run` for any number of stages, on the scratch arrays `K` and `Y` (same arguments)."""
     y0 = state[0]
     y1 = state[1]
     y2 = state[2]

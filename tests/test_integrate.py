@@ -130,6 +130,58 @@ def test_numba_and_pure_python_bit_identical(vhb, paper_sine):
     assert a.max_error_estimate == b.max_error_estimate
 
 
+def _kernel_outputs(mod, fn, params, dt, n, code, wp, tt, tu, nT, u, refine_factor):
+    """Everything `fn` (a kernel entry point of `mod`) writes, from rest, in two batches."""
+    from dea_twin.model import initial_state, pack
+    from dea_twin.tableau import DORMAND_PRINCE
+    conv = (lambda a: a.tolist()) if mod is not kernel or not kernel.NUMBA else (lambda a: a)
+    A, B, C, E = (conv(x) for x in DORMAND_PRINCE.arrays())
+    state = conv(np.concatenate([initial_state(params), np.zeros(5), [np.nan]]))
+    mon, P = conv(np.array([0.0, np.inf])), conv(pack(params))
+    outs = []
+    for k0, m in ((0, n // 3), (n // 3, n - n // 3)):
+        oy, ou, err = conv(np.zeros(m * 5)), conv(np.zeros(m)), conv(np.zeros(m))
+        ret = fn(state, k0, m, dt, P, A, B, C, E, 7, code, conv(wp), conv(tt), conv(tu), nT,
+                 conv(u[k0:k0 + m]), 1, oy, ou, mon, err, refine_factor, 1e-7,
+                 conv(np.zeros(35)), conv(np.zeros(15)))
+        outs.append((ret, np.array(oy), np.array(ou), np.array(err)))
+        if ret[1] != kernel.OK:
+            break
+    return np.array(state), np.array(mon), outs
+
+
+@pytest.mark.parametrize("pure", [False, True])
+def test_unrolled_kernel_matches_generic_loop(vhb, seed, pure):
+    """`run` takes a 7-stage tableau to the unrolled `_run7`: the generic loop's bits, always."""
+    if not pure and not numba_available():
+        pytest.skip("numba not installed")
+    from dea_twin.integrate import pure_kernel
+    mod = pure_kernel() if pure else kernel
+    n = 600 if pure else 6000
+    rng = np.random.default_rng(3)
+    stair = np.repeat(rng.uniform(0.0, 4500.0, n // 20 + 1), 20)[:n]
+    lock = stair.copy()
+    lock[n // 2:] = 60_000.0
+    d = np.zeros(1)
+    cases = [(kernel.W_HELD, d, d, d, 1, u) for u in (stair, lock, np.full(n, 3000.0))]
+    for spec in (SINE_1, "sine:offset=2500,amplitude=2000,freq=40,phase=0.3", STEP_3K,
+                 "square:offset=2500,amplitude=2000,freq=40,duty=0.3",
+                 "triangle:offset=2000,amplitude=2000,freq=30",
+                 "chirp:offset=2000,amplitude=1500,f0=1,f1=80,t1=0.2"):
+        w = parse_waveform(spec)
+        cases.append((w.code, w.wp, w.table_t_s, w.table_u_V, w.n_table, np.zeros(n)))
+    for rp, dt in ((vhb, 1e-4), (seed, 1e-5)):
+        for case in cases:
+            for rf in (1, 8):
+                a = _kernel_outputs(mod, mod.run, rp.params, dt, n, *case, rf)
+                b = _kernel_outputs(mod, mod._run_generic, rp.params, dt, n, *case, rf)
+                assert a[0].tobytes() == b[0].tobytes() and a[1].tobytes() == b[1].tobytes()
+                assert len(a[2]) == len(b[2])
+                for (ra, *xa), (rb, *xb) in zip(a[2], b[2]):
+                    assert tuple(ra) == tuple(rb)
+                    assert all(x.tobytes() == y.tobytes() for x, y in zip(xa, xb))
+
+
 def test_pure_python_fallback_when_numba_disabled(vhb):
     code = ("import dea_twin.kernel as k, sys; from dea_twin.integrate import FixedStepDP5;"
             "from dea_twin.config import load_preset; p = load_preset('vhb4910').params;"
