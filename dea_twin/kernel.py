@@ -18,6 +18,8 @@ once per call, :func:`rhs5` inlined, a sine evaluated from its slots read once.
 Each value is still computed by the same operations on the same operands in the
 same order (sums start from 0.0 and keep the tableau's zero entries), so it gives
 the generic loop's bits; ``tests/test_integrate.py`` checks both against each other.
+The price is compile time: about 13 s instead of 3.5 s for a cold numba cache on the
+project's machine (once per change of this file; ``cache=True`` keeps it on disk).
 
 Nothing here knows about parameters objects or waveforms objects: the caller
 passes the packed parameter array (:func:`dea_twin.model.pack`), the tableau
