@@ -215,6 +215,12 @@ def test_bank_demo_and_drive_arguments(tmp_path):
     assert all(s["analysis"][n]["periods"] >= 1 for n in s["actuators"])
     header = (out / "states.csv").read_text().splitlines()[0].split(",")
     assert header[3:] == [f"a{i}/{c}" for i in range(3) for c in ("U_V", "lambda")]
+    # the demo records the bank: each actuator replays bit for bit; the views are written
+    from dea_twin.bag.replay import replay
+    rep = replay(out / "run.mcap")
+    assert rep["passed"] and rep["n_actuators"] == 3 and rep["bitwise_equal"], rep
+    assert (out / "run.rrd").stat().st_size > 0 and s["outputs"]["rerun"].endswith("run.rrd")
+    assert "dea-twin replay" in r.stdout and "--actuator a2" in r.stdout, r.stdout
     # a travelling wave needs a periodic waveform; one waveform per actuator must match N
     for args, text in ((["demo", "--actuators", "2", "--waveform", "step:level=1000"],
                         "needs a periodic waveform"),

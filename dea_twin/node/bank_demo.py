@@ -5,8 +5,11 @@ periodic waveform on ``commands`` with actuator i delayed by i/N of a period (a
 wave travelling across the bank); a collecting client receives ``state`` and
 ``~/applied_input`` over ROS. The output folder gets ``states.csv`` (one row per
 state: stamp, step, t, then U and λ of every actuator), ``applied_inputs.csv``
-(step, actuator, voltage, cause) and ``summary.json`` (per actuator: amplitude and
-phase lag of λ over whole periods; the real-time figures).
+(step, actuator, voltage, cause), ``summary.json`` (per actuator: amplitude and
+phase lag of λ over whole periods; the real-time figures), ``run.mcap`` (the node's
+recording of the bank: ``dea-twin replay`` re-runs each actuator bit for bit) and
+``run.rrd`` (its Rerun views: all stretches, and the first actuator's portraits;
+``dea-twin view run.mcap --actuator NAME`` for another).
 """
 from __future__ import annotations
 
@@ -76,7 +79,8 @@ def run_bank_demo(*, n_actuators: int, duration_s: float = 60.0, waveform_spec: 
     resolve_bank(preset, params_file, names)   # a bad preset or file: refused before any folder
     out = default_out_dir() if out_dir is None else Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    overrides = [Parameter("actuators", value=names),
+    bag = out / "run.mcap"
+    overrides = [Parameter("actuators", value=names), Parameter("record_path", value=str(bag)),
                  Parameter("voltage_limit", value=max(5000.0, float(wave.max_abs_V)))]
     if preset:
         overrides.append(Parameter("preset", value=preset))
@@ -160,7 +164,20 @@ def run_bank_demo(*, n_actuators: int, duration_s: float = 60.0, waveform_spec: 
     summary = {"actuators": names, "waveform": spec, "duration_s": duration_s,
                "phase_step_deg": 360.0 / n_actuators, "dt_s": dt_ns * 1e-9,
                "epoch_ns": int(epoch_ns), "namespace": namespace, "analysis": per,
-               "real_time": rt, "faults": {n: a.fault for n, a in zip(names, st.actuators) if a.fault}}
+               "real_time": rt, "faults": {n: a.fault for n, a in zip(names, st.actuators) if a.fault},
+               "outputs": {"states": "states.csv", "applied_inputs": "applied_inputs.csv",
+                           "summary": "summary.json"}}
+    rrd_note = "Rerun views: no recording to show"
+    if bag.exists():
+        summary["outputs"]["bag"] = str(bag)
+        try:
+            from ..viz.bagview import bag_to_rrd
+            rrd, _ = bag_to_rrd(bag, actuator=names[0])
+            summary["outputs"]["rerun"] = str(rrd)
+            rrd_note = (f"Rerun views: {rrd}  (open with: rerun {rrd}; another actuator: "
+                        f"dea-twin view {bag} --actuator {names[-1]})")
+        except Exception as exc:  # the views are a convenience: never lose the run over them
+            rrd_note = f"Rerun views not written: {exc}"
     with open(out / "summary.json", "w") as fh:
         json.dump(_clean(summary), fh, indent=2)
     print_fn(f"received {steps.size} states of {n_actuators} actuators, {len(applied)} input changes")
@@ -170,6 +187,8 @@ def run_bank_demo(*, n_actuators: int, duration_s: float = 60.0, waveform_spec: 
                      f"{a['phase_lag_deg']:.2f} deg over {a['periods']} period(s)")
     print_fn(f"real time: sim/wall {rt['sim_over_wall']:.5f}, lag p50 {rt['lag_p50_ms']:.3f} ms, "
              f"p99 {rt['lag_p99_ms']:.3f} ms, CPU {cpu_pct:.0f} % (whole demo process)")
-    print_fn("recording: not made for a bank yet (record its topics with `dea-twin record`)")
+    if bag.exists():
+        print_fn(f"recording: {bag}  (dea-twin replay {bag}: each actuator bit for bit)")
+    print_fn(rrd_note)
     print_fn(f"output: {out}")
     return 130 if interrupted else 0
