@@ -52,7 +52,8 @@ def _fmt_report(r: dict) -> str:
                      "from its own parameters and applied inputs:")
         for name, a in r["actuators"].items():
             lines.append(f"  {name:>14s}: " + _fmt_actuator(a))
-        lines.append(f"  worst actuator: {r['worst_actuator']}")
+        if r["against"] == "reference" or not r["passed"]:
+            lines.append(f"  worst actuator: {r['worst_actuator']}")
     if r["against"] == "twin":
         if r["bitwise_equal"]:
             lines.append("  every recorded state message is reproduced bit for bit")
