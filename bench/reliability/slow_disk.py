@@ -82,8 +82,8 @@ def slow_disk_run(path: str, seconds: float = 10.0, stall_s: float = 0.5) -> dic
             if rec is not None:
                 max_queued = max(max_queued, rec.status.queued)
             time.sleep(0.01)
+        eng.stop()   # then its figures: a state published after them would be one too many
         st = eng.stats(new_period=False)
-        eng.stop()
         t_drain = time.monotonic()
         disp.stop(timeout_s=120)
         drain_s = time.monotonic() - t_drain
