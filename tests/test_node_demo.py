@@ -14,6 +14,7 @@ from support.domains import free_domain
 pytest.importorskip("rclpy", reason="rclpy (ROS 2 Jazzy wheels) is not importable")
 
 from dea_twin.config import resolve  # noqa: E402
+from dea_twin.integrate import FixedStepDP5  # noqa: E402
 from dea_twin.node.demo import phase_and_amplitude  # noqa: E402
 from dea_twin.signals import parse_waveform  # noqa: E402
 from dea_twin.simulate import simulate  # noqa: E402
@@ -42,10 +43,29 @@ def test_demo_writes_states_and_a_summary_that_match_the_offline_twin(tmp_path):
     assert all(int(r["stamp_ns"]) == summary["epoch_ns"] + int(r["step"]) * 100_000 for r in rows)
     a = summary["analysis"]
     assert a["periods"] == 2
-    # the same waveform offline, sampled at the same rate, analysed the same way
+    # the offline twin on the inputs the demo applied (applied_inputs.csv), at the states'
+    # steps, analysed the same way: the same figures (the trajectories are bit-identical)
+    with open(out / "applied_inputs.csv") as fh:
+        applied = [(int(r["step"]), float(r["voltage_V"]), r["cause"]) for r in csv.DictReader(fh)]
+    assert applied[0] == (0, 0.0, "start")
+    u = np.zeros(int(steps.max()) + 1)     # u[k]: the voltage held from step k on
+    for k, v, _ in applied:
+        u[k:] = v
+    twin = FixedStepDP5(resolve("vhb4910").params, 1e-4)
+    res = twin.advance_held(u[:-1], stride=20)
+    lam = dict(zip(res.sample_steps.tolist(), res.samples_y[:, 0]))
+    lam_rows = np.array([float(r["lambda"]) for r in rows])
+    assert (np.array([lam[k] for k in steps]).view(np.uint64) == lam_rows.view(np.uint64)).all()
+    first = next(k for k, _, c in applied if c == "command")
+    end = first + int(round(3.2 / 1e-4))
+    own = phase_and_amplitude(steps, u[steps], lam_rows, 1e-4, 1.0, first, end)
+    assert own["periods"] == a["periods"]
+    assert abs(a["phase_lag_deg"] - own["phase_lag_deg"]) < 1e-6
+    assert abs(a["lambda_pp"] - own["lambda_pp"]) < 1e-12
+    # and against the ideal waveform offline: the demo's U is the driver's 500 Hz hold, sent
+    # on a shared machine (its samples late by up to milliseconds under load), so only close
     tr = simulate(resolve("vhb4910").params, parse_waveform(SPEC), 3.0, 1e-4, 0.002)
     ref = phase_and_amplitude(np.round(tr.t_s / 1e-4).astype(int), tr.u_V, tr.y[:, 0], 1e-4, 1.0, 0)
-    # the demo's U is the driver's 500 Hz zero-order hold plus the transport delay (~1 ms = 0.4°)
-    assert abs(a["phase_lag_deg"] - ref["phase_lag_deg"]) < 1.5
-    assert abs(a["lambda_pp"] - ref["lambda_pp"]) < 0.02 * ref["lambda_pp"]
+    assert abs(a["phase_lag_deg"] - ref["phase_lag_deg"]) < 10.0
+    assert abs(a["lambda_pp"] - ref["lambda_pp"]) < 0.1 * ref["lambda_pp"]
     assert summary["real_time"]["states_received"] == len(rows)

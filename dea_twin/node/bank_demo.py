@@ -130,7 +130,8 @@ def run_bank_demo(*, n_actuators: int, duration_s: float = 60.0, waveform_spec: 
     stamps = np.array(col.stamps, dtype=np.int64)
     steps = (stamps - epoch_ns) // dt_ns
     lam = np.array(col.lam, dtype=np.float64).reshape(-1, n_actuators)
-    applied = sorted(set(col.applied))
+    # by step, in arrival order within a step: of several rows at one step the last one holds
+    applied = sorted(col.applied, key=lambda a: a[0])
     u_at = np.zeros((steps.size, n_actuators))
     for i in range(n_actuators):
         rows = [(k, v) for k, a, v, _ in applied if a == i]

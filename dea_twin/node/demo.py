@@ -282,7 +282,8 @@ def run_demo(*, duration_s: float = 60.0, waveform_spec: str | None = None,
     rows = np.array(col.rows, dtype=np.float64).reshape(-1, 13) if col.rows else np.zeros((0, 13))
     stamps = np.array([r[0] for r in col.rows], dtype=np.int64)
     steps = (stamps - epoch_ns) // dt_ns
-    applied = sorted(set(col.applied))
+    # by step, in arrival order within a step: of several rows at one step the last one holds
+    applied = sorted(col.applied, key=lambda a: a[0])
     a_steps = np.array([a[0] for a in applied], dtype=np.int64)
     a_u = np.array([a[1] for a in applied])
     idx = np.searchsorted(a_steps, steps, side="right") - 1 if a_steps.size else np.zeros(0, int)
