@@ -124,3 +124,31 @@ def test_dispatcher_survives_a_broken_sink_and_throttles_samples():
     samples = [r.step for r in seen if isinstance(r, Sample)]
     assert samples == list(range(0, 100, 10))
     assert disp.errors == 5 and len(logs) == 1
+
+
+def test_no_command_is_lost_in_real_time():
+    """A command due at the last step of a batch that ends between publish boundaries (a late
+    wake-up) was taken from the queue and never applied: about 7 in 1500 here before the fix."""
+    import random
+    records = []
+    disp = SinkDispatcher([CallbackSink(on_applied=records.append)])
+    disp.start()
+    eng = Engine(FixedStepDP5(resolve("vhb4910").params, 1e-4), dt_ns=100_000, publish_stride=20,
+                 epoch_ns=0, on_publish=lambda s: None, dispatcher=disp, lockstep=False)
+    eng.start(wall_epoch=True)
+    rng = random.Random(1)
+    values = [1000.0 + i for i in range(1500)]   # each differs from the one before: each applied
+    try:
+        for v in values:
+            eng.submit(v, time.monotonic_ns())
+            t = time.perf_counter() + rng.uniform(0.0, 0.002)
+            while time.perf_counter() < t:   # busy, holding the GIL: the engine wakes late
+                pass
+        wait_delivered(lambda: any(r.voltage_V == values[-1] for r in records), "the last value",
+                       disp)
+    finally:
+        eng.stop()
+        disp.stop()
+    applied = [r.voltage_V for r in records if r.cause == "command"]
+    assert sorted(set(values) - set(applied)) == []
+    assert applied == values      # in order, each once
