@@ -32,11 +32,24 @@ os.environ.setdefault("ROS_DOMAIN_ID", str(180 + os.getpid() % 40))
 RECORD_DIR: str | None = None    # set by main(): where the bags go (None: no recording)
 
 
+def _after_batch(eng) -> tuple[int, int]:
+    """(step, monotonic ns) just after the engine finished a batch (its step changed)."""
+    k = eng.stats(new_period=False).step
+    end = time.monotonic() + 2.0
+    while time.monotonic() < end:
+        k2 = eng.stats(new_period=False).step
+        if k2 != k:
+            return k2, time.monotonic_ns()
+        time.sleep(2e-4)
+    return k, time.monotonic_ns()     # no batch in 2 s: the engine stalled (sim/wall shows it)
+
+
 def run_once(n: int, rate_hz: float, seconds: float) -> dict:
     import rclpy
     from rclpy.parameter import Parameter
 
     from dea_twin.node.twin_node import DeaTwinNode, _make_executor
+    from dea_twin.runtime.engine import _percentile_ns
 
     names = [f"a{i}" for i in range(n)] if n > 1 else []
     over = [Parameter("publish_rate", value=float(rate_hz))]
@@ -67,16 +80,23 @@ def run_once(n: int, rate_hz: float, seconds: float) -> dict:
         spin.start()
         node.trigger_activate()
         time.sleep(1.0)                       # settle (first publishes, page faults)
-        node.engine.stats()                   # a new period from here
+        eng = node.engine
+        # sim/wall from two snapshots taken right after a batch (a step change), timed here:
+        # the engine's own period figure restarts at every /diagnostics of the node
+        k0, w0 = _after_batch(eng)
+        h0 = eng.hist_run.copy()
         c0 = resource.getrusage(resource.RUSAGE_SELF)
-        w0 = time.monotonic()
         time.sleep(seconds)
-        st = node.engine.stats()
+        k1, w1 = _after_batch(eng)
+        h1 = eng.hist_run.copy()
+        st = eng.stats(new_period=False)
         c1 = resource.getrusage(resource.RUSAGE_SELF)
-        wall = time.monotonic() - w0
+        wall = (w1 - w0) * 1e-9
         cpu = 100.0 * ((c1.ru_utime - c0.ru_utime) + (c1.ru_stime - c0.ru_stime)) / wall
-        out = {"n": n, "rate_hz": rate_hz, "sim_over_wall": st.real_time_factor,
-               "lag_p99_ms": st.lag_p99_ms, "lag_max_ms": st.lag_max_ms, "cpu_percent": cpu,
+        out = {"n": n, "rate_hz": rate_hz,
+               "sim_over_wall": (k1 - k0) * eng.dt_ns / (w1 - w0),
+               "lag_p99_ms": _percentile_ns(h1 - h0, 0.99) * 1e-6,
+               "lag_max_ms": st.lag_max_run_ms, "cpu_percent": cpu,
                "sink_dropped": node.dispatcher.dropped}
         return out
     finally:
