@@ -158,7 +158,16 @@ class _Proc:
     def stop(self, timeout: float = 30.0) -> str:
         if self.p.poll() is None:
             self.p.send_signal(signal.SIGINT)
-        rc = self.p.wait(timeout)
+        try:
+            rc = self.p.wait(timeout)
+        except subprocess.TimeoutExpired:   # stuck: its threads' stacks (SIGUSR1), then kill
+            self.p.send_signal(signal.SIGUSR1)
+            time.sleep(1.0)
+            self.p.kill()
+            self.p.wait(5)
+            time.sleep(0.05)
+            raise AssertionError(f"{self.p.args} did not stop within {timeout} s of SIGINT:\n"
+                                 + "".join(self.err)[-6000:]) from None
         time.sleep(0.05)   # let the reader thread take the last lines
         err = "".join(self.err)
         assert rc == 0, f"{self.p.args} exited {rc}:\n{err[-3000:]}"
