@@ -291,8 +291,10 @@ def test_live_estimate_follows_a_mismatched_plant_and_equals_the_offline_filter(
     C = np.asarray(cov.data).reshape(m, m)
     sd = np.sqrt(np.diag(C))
     truth = sent[-1][2][0]
-    assert abs(est.position[0] - truth[0]) < 3 * sd[0], (est.position[0], truth[0], sd[0])
-    assert abs(est.position[1] - truth[2]) < 3 * sd[1], (est.position[1], truth[2], sd[1])
+    # one sample each, and the live run's timing is not fixed: an honest σ puts a sample
+    # beyond 3σ in 0.27 % of runs (seen once in the 20-run loop: 3.03σ), beyond 4σ in 0.006 %
+    assert abs(est.position[0] - truth[0]) < 4 * sd[0], (est.position[0], truth[0], sd[0])
+    assert abs(est.position[1] - truth[2]) < 4 * sd[1], (est.position[1], truth[2], sd[1])
     assert list(est.name) == ["stretch", "xi_1", "xi_2", "xi_3"]
     nis = np.array([r[2] for r in rows[len(rows) // 4:]])
     assert 0.8 < nis.mean() < 1.25, nis.mean()
