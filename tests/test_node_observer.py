@@ -385,8 +385,8 @@ def test_observe_demo_shows_the_drift_detected_and_tracked(tmp_path):
     assert not mm["false_alarm_before_drift"]
     assert mm["first_non_ok_since_s"] is not None and 0 <= mm["detection_delay_s"] < 0.5, mm
     before, after = s["figures"]["before_drift"], s["figures"]["after_drift"]
-    # few samples in each window (nine here): an honest 2σ band holds 95 % of them, so 8 of 9
-    # (0.89) is common; fewer than 2/3 happens in under 0.1 % of honest runs
+    # a handful of samples per window (8 of 9 = 0.89 was seen): an honest 2σ band holds 95 %, so 8 of 9
+    # is common; with nine, fewer than 2/3 happens in 0.05 % of honest runs (fewer with more)
     assert before["within_2sigma"]["lambda"] >= 2 / 3 and after["within_2sigma"]["lambda"] >= 2 / 3
     assert after["open_loop_lambda_rms_error"] > 20 * after["lambda_rms_error"]
     q = after["mu_alpha_scale"]
