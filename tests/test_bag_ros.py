@@ -16,7 +16,7 @@ import time
 import numpy as np
 import pytest
 import yaml
-from support.domains import free_domain
+from support.domains import free_domain, isolated_context
 
 rclpy = pytest.importorskip("rclpy")
 from rclpy.serialization import deserialize_message, serialize_message  # noqa: E402
@@ -110,18 +110,7 @@ def test_rclpy_deserializes_every_recorded_message(tmp_path):
 # --- the ROS graph ------------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def ros_node():
-    ctx = rclpy.context.Context()
-    saved = {k: os.environ.get(k) for k in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE")}
-    os.environ["ROS_DOMAIN_ID"] = DOMAIN
-    os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
-    try:
-        rclpy.init(context=ctx)
-    finally:  # the context has read them; leave the process environment as it was
-        for k, v in saved.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v
+    ctx = isolated_context(int(DOMAIN))
     node = rclpy.create_node("bag_test_client", context=ctx)
     from rclpy.executors import SingleThreadedExecutor
     ex = SingleThreadedExecutor(context=ctx)

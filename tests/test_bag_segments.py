@@ -10,12 +10,11 @@ from __future__ import annotations
 
 import contextlib
 import json
-import os
 import threading
 import time
 
 import pytest
-from support.domains import free_domain
+from support.domains import free_domain, isolated_context
 
 rclpy = pytest.importorskip("rclpy", reason="rclpy (ROS 2 Jazzy wheels) is not importable")
 
@@ -84,16 +83,7 @@ def inproc_twin(tmp_path, extra_sinks=(), **params):
 
     from dea_twin.node.twin_node import DeaTwinNode
 
-    ctx = rclpy.Context()
-    saved = os.environ.get("ROS_AUTOMATIC_DISCOVERY_RANGE")
-    os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
-    try:
-        rclpy.init(context=ctx, domain_id=DOMAIN)
-    finally:
-        if saved is None:
-            os.environ.pop("ROS_AUTOMATIC_DISCOVERY_RANGE", None)
-        else:
-            os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = saved
+    ctx = isolated_context(DOMAIN)
     watch = Watch()
     defaults = {"lockstep": True, "real_time_factor": 4.0, "autostart": False,
                 "diagnostics_period": 0.2}

@@ -19,7 +19,7 @@ import time
 
 import numpy as np
 import pytest
-from support.domains import free_domain
+from support.domains import free_domain, isolated_context
 
 rclpy = pytest.importorskip("rclpy", reason="rclpy (ROS 2 Jazzy wheels) is not importable")
 
@@ -212,17 +212,7 @@ def twin_graph(instances: dict):
     client context down on exit.
     """
     procs = {ns: _start(ns, *params) for ns, params in instances.items()}
-    ctx = rclpy.Context()
-    saved = {k: os.environ.get(k) for k in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE")}
-    os.environ.update(ROS_DOMAIN_ID=str(DOMAIN), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
-    try:
-        rclpy.init(context=ctx, domain_id=DOMAIN)
-    finally:  # the context has read them; the rest of the session keeps its environment
-        for k, v in saved.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v
+    ctx = isolated_context(DOMAIN)
     ex = SingleThreadedExecutor(context=ctx)
     clients = {ns: Client(ns, ctx) for ns in instances}
     for c in clients.values():

@@ -16,7 +16,7 @@ import time
 
 import numpy as np
 import pytest
-from support.domains import free_domain
+from support.domains import free_domain, isolated_context
 
 rclpy = pytest.importorskip("rclpy", reason="rclpy (ROS 2 Jazzy wheels) is not importable")
 
@@ -103,16 +103,7 @@ def rig(**params):
 
     import sys
     sys.setswitchinterval(5e-4)   # as the node's main(): punctual wake-ups of every thread
-    ctx = rclpy.Context()
-    saved = os.environ.get("ROS_AUTOMATIC_DISCOVERY_RANGE")
-    os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
-    try:
-        rclpy.init(context=ctx, domain_id=DOMAIN)
-    finally:
-        if saved is None:
-            os.environ.pop("ROS_AUTOMATIC_DISCOVERY_RANGE", None)
-        else:
-            os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = saved
+    ctx = isolated_context(DOMAIN)
     w = Watch()
     values = {"estimator": True, "measurement_reliability": "reliable", "lockstep": True,
               "real_time_factor": 1.0, "autostart": False, "diagnostics_period": 0.2,

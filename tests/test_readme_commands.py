@@ -22,7 +22,7 @@ import time
 from pathlib import Path
 
 import pytest
-from support.domains import free_domain
+from support.domains import free_domain, isolated_context
 
 ROOT = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
@@ -98,17 +98,7 @@ def _count_applied(env: dict, topic: str, want: int, timeout_s: float) -> int:
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
     from std_msgs.msg import Float64MultiArray
-    ctx = rclpy.Context()
-    saved = {k: os.environ.get(k) for k in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE")}
-    os.environ.update(ROS_DOMAIN_ID=env["ROS_DOMAIN_ID"], ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
-    try:
-        rclpy.init(context=ctx, domain_id=int(env["ROS_DOMAIN_ID"]))
-    finally:   # the context has read them; the session keeps its environment
-        for k, v in saved.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v
+    ctx = isolated_context(int(env["ROS_DOMAIN_ID"]))
     done = threading.Event()
     rows = [0]
 

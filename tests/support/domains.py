@@ -12,7 +12,7 @@ import fcntl
 import os
 import tempfile
 
-__all__ = ["free_domain"]
+__all__ = ["free_domain", "isolated_context"]
 
 #: Fast DDS derives ports from the domain id; 232 is the largest valid one.
 _LAST = 232
@@ -34,3 +34,25 @@ def free_domain() -> int:
         _held.append(fd)
         return d
     raise RuntimeError("every ROS domain id 1..232 is held by other test sessions on this machine")
+
+
+def isolated_context(domain: int):
+    """An initialised ``rclpy.Context`` on `domain` with localhost-only discovery.
+
+    rclpy reads the discovery range from the environment at init; it is set for the
+    call and restored after it, so the rest of the session keeps its environment.
+    """
+    import rclpy
+    ctx = rclpy.Context()
+    keys = ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE")
+    saved = {k: os.environ.get(k) for k in keys}
+    os.environ.update(ROS_DOMAIN_ID=str(domain), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
+    try:
+        rclpy.init(context=ctx, domain_id=int(domain))
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+    return ctx
