@@ -23,7 +23,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .demo import _clean, close_demo_graph, default_out_dir, phase_and_amplitude
+from .demo import (_clean, close_demo_graph, default_out_dir, phase_and_amplitude,
+                   spin_demo_graph)
 
 __all__ = ["run_bank_demo"]
 
@@ -68,7 +69,7 @@ def run_bank_demo(*, n_actuators: int, duration_s: float = 60.0, waveform_spec: 
     from ..runtime.layout import CAUSE_NAMES
     from ..signals import DEFAULT_WAVEFORM, parse_waveform
     from .driver import WaveformDriver, bank_waveforms
-    from .twin_node import DeaTwinNode, _make_executor
+    from .twin_node import DeaTwinNode
 
     if not (isinstance(n_actuators, int) and 1 <= n_actuators <= 10_000):
         raise ValueError(f"`--actuators` must be a whole number in 1..10000, got {n_actuators!r}")
@@ -100,15 +101,7 @@ def run_bank_demo(*, n_actuators: int, duration_s: float = 60.0, waveform_spec: 
         client = Node("dea_bank_demo_client", namespace=namespace)
         col = _BankCollector(client, namespace, n_actuators)
         driver = WaveformDriver(wave, rate_hz=drive_rate_hz, namespace=namespace, bank=waves)
-        executor = _make_executor()
-        for n in (twin, client):
-            executor.add_node(n)
-
-        def _spin():
-            while not stop.is_set() and rclpy.ok():
-                executor.spin_once(timeout_sec=0.05)
-        spin = threading.Thread(target=_spin, name="dea_bank_demo-spin")
-        spin.start()
+        executor, spin = spin_demo_graph(stop, (twin, client), "dea_bank_demo-spin")
         twin.trigger_activate()
         dt_ns = twin.engine.dt_ns
         print_fn(f"dea-twin demo: a bank of {n_actuators} actuators, {spec} travelling across "

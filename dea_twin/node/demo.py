@@ -173,6 +173,22 @@ def _views_from_bag(ctx: DemoContext) -> str:
     return f"Rerun views: {rrd}  (open with: rerun {rrd})"
 
 
+def spin_demo_graph(stop: threading.Event, nodes, name: str):
+    """The executor of a demo's nodes and the thread that spins it until `stop` (started)."""
+    import rclpy
+    from .twin_node import _make_executor
+    executor = _make_executor()
+    for n in nodes:
+        executor.add_node(n)
+
+    def _spin():
+        while not stop.is_set() and rclpy.ok():
+            executor.spin_once(timeout_sec=0.05)
+    spin = threading.Thread(target=_spin, name=name)
+    spin.start()
+    return executor, spin
+
+
 def close_demo_graph(stop: threading.Event, twin, executor, spin, others, old_handlers) -> None:
     """Stop a demo's graph in order: the twin (its sinks drained), the executor, the spin
     thread, every node, rclpy; then give the signal handlers back."""
@@ -205,7 +221,7 @@ def run_demo(*, duration_s: float = 60.0, waveform_spec: str | None = None,
     from ..signals import DEFAULT_WAVEFORM, parse_waveform
     from .driver import WaveformDriver
     from ..runtime.layout import CAUSES
-    from .twin_node import DeaTwinNode, _make_executor
+    from .twin_node import DeaTwinNode
 
     spec = waveform_spec or DEFAULT_WAVEFORM
     wave = parse_waveform(spec)          # WaveformError (a ValueError) for a bad spec
@@ -246,15 +262,7 @@ def run_demo(*, duration_s: float = 60.0, waveform_spec: str | None = None,
         client = Node("dea_demo_client", namespace=namespace)
         col = _Collector(client, namespace)
         driver = WaveformDriver(wave, rate_hz=drive_rate_hz, namespace=namespace)
-        executor = _make_executor()
-        for n in (twin, client):
-            executor.add_node(n)
-
-        def _spin():
-            while not stop.is_set() and rclpy.ok():
-                executor.spin_once(timeout_sec=0.05)
-        spin = threading.Thread(target=_spin, name="dea_demo-spin")
-        spin.start()
+        executor, spin = spin_demo_graph(stop, (twin, client), "dea_demo-spin")
         twin.trigger_activate()
         print_fn(f"dea-twin demo: {spec} for {duration_s:g} s on preset "
                  f"{twin.resolved.preset or 'custom'} (dt = {twin.engine.dt_ns * 1e-9:g} s), "

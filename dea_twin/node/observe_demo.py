@@ -28,7 +28,7 @@ from typing import Sequence
 
 import numpy as np
 
-from .demo import _clean, close_demo_graph, default_out_dir
+from .demo import _clean, close_demo_graph, default_out_dir, spin_demo_graph
 
 __all__ = ["run_observe_demo", "analyse", "DEFAULT_OBSERVE_WAVEFORM"]
 
@@ -280,7 +280,7 @@ def run_observe_demo(*, duration_s: float = 20.0, waveform_spec: str | None = No
     from ..observer.plant import LivePlant
     from ..signals import parse_waveform
     from .driver import WaveformDriver
-    from .twin_node import DeaTwinNode, _make_executor
+    from .twin_node import DeaTwinNode
 
     spec = waveform_spec or DEFAULT_OBSERVE_WAVEFORM
     wave = parse_waveform(spec)
@@ -330,15 +330,7 @@ def run_observe_demo(*, duration_s: float = 20.0, waveform_spec: str | None = No
         client = Node("dea_observe_client", namespace=namespace)
         col = _Client(client, namespace)
         driver = WaveformDriver(wave, rate_hz=drive_rate_hz, namespace=namespace)
-        executor = _make_executor()
-        for n in (twin, client):
-            executor.add_node(n)
-
-        def _spin():
-            while not stop.is_set() and rclpy.ok():
-                executor.spin_once(timeout_sec=0.05)
-        spin = threading.Thread(target=_spin, name="dea_observe-spin")
-        spin.start()
+        executor, spin = spin_demo_graph(stop, (twin, client), "dea_observe-spin")
         twin.trigger_activate()
         epoch_ns = twin.engine.epoch_ns
         drift_step = int(round(drift_at_s / (dt_ns * 1e-9)))
