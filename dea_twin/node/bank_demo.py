@@ -16,12 +16,12 @@ from __future__ import annotations
 import csv
 import json
 import resource
-import signal
-import threading
 import time
 from pathlib import Path
 
 import numpy as np
+
+from ..runtime.stop import SignalStop
 
 from .demo import (_clean, close_demo_graph, default_out_dir, phase_and_amplitude,
                    spin_demo_graph)
@@ -87,8 +87,8 @@ def run_bank_demo(*, n_actuators: int, duration_s: float = 60.0, waveform_spec: 
         overrides.append(Parameter("preset", value=preset))
     if params_file:
         overrides.append(Parameter("params_file", value=str(params_file)))
-    stop = threading.Event()
-    old = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
+    signals = SignalStop()
+    stop = signals.event
     rclpy.init(signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
     cpu0 = resource.getrusage(resource.RUSAGE_SELF)
     wall0 = time.monotonic()
@@ -115,7 +115,7 @@ def run_bank_demo(*, n_actuators: int, duration_s: float = 60.0, waveform_spec: 
         st = twin.engine.stats(new_period=False)
         epoch_ns = twin.engine.epoch_ns
     finally:
-        close_demo_graph(stop, twin, executor, spin, (driver, client), old)
+        close_demo_graph(stop, twin, executor, spin, (driver, client), signals)
     wall = time.monotonic() - wall0
     cpu1 = resource.getrusage(resource.RUSAGE_SELF)
     cpu_pct = 100.0 * ((cpu1.ru_utime - cpu0.ru_utime) + (cpu1.ru_stime - cpu0.ru_stime)) / wall

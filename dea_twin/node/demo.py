@@ -24,7 +24,6 @@ import csv
 import json
 import math
 import resource
-import signal
 import threading
 import time
 from dataclasses import dataclass, field
@@ -32,6 +31,8 @@ from pathlib import Path
 from typing import Callable
 
 import numpy as np
+
+from ..runtime.stop import SignalStop
 
 __all__ = ["run_demo", "DemoContext", "SINK_FACTORIES", "phase_and_amplitude", "default_out_dir"]
 
@@ -189,9 +190,10 @@ def spin_demo_graph(stop: threading.Event, nodes, name: str):
     return executor, spin
 
 
-def close_demo_graph(stop: threading.Event, twin, executor, spin, others, old_handlers) -> None:
+def close_demo_graph(stop: threading.Event, twin, executor, spin, others, signals) -> None:
     """Stop a demo's graph in order: the twin (its sinks drained), the executor, the spin
-    thread, every node, rclpy; then give the signal handlers back."""
+    thread, every node, rclpy; then give the signal handlers back (`signals`, a
+    :class:`~dea_twin.runtime.stop.SignalStop`)."""
     import rclpy
     stop.set()
     if twin is not None:
@@ -204,8 +206,7 @@ def close_demo_graph(stop: threading.Event, twin, executor, spin, others, old_ha
         if n is not None:
             n.destroy_node()
     rclpy.try_shutdown()
-    for s, h in old_handlers.items():
-        signal.signal(s, h)
+    signals.restore()
 
 
 def run_demo(*, duration_s: float = 60.0, waveform_spec: str | None = None,
@@ -247,8 +248,8 @@ def run_demo(*, duration_s: float = 60.0, waveform_spec: str | None = None,
     # a short GIL switch interval keeps the integration thread's wake-ups punctual
     import sys
     sys.setswitchinterval(2e-4)
-    stop = threading.Event()
-    old = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
+    signals = SignalStop()
+    stop = signals.event
     rclpy.init(signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
     cpu0 = resource.getrusage(resource.RUSAGE_SELF)
     wall0 = time.monotonic()
@@ -281,7 +282,7 @@ def run_demo(*, duration_s: float = 60.0, waveform_spec: str | None = None,
         eng_stats = twin.engine.stats(new_period=False)
         epoch_ns, dt_ns = twin.engine.epoch_ns, twin.engine.dt_ns
     finally:
-        close_demo_graph(stop, twin, executor, spin, (driver, client), old)
+        close_demo_graph(stop, twin, executor, spin, (driver, client), signals)
     wall = time.monotonic() - wall0
     cpu1 = resource.getrusage(resource.RUSAGE_SELF)
     cpu_pct = 100.0 * ((cpu1.ru_utime - cpu0.ru_utime) + (cpu1.ru_stime - cpu0.ru_stime)) / wall

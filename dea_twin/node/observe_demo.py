@@ -20,13 +20,14 @@ from __future__ import annotations
 import csv
 import json
 import math
-import signal
 import threading
 import time
 from pathlib import Path
 from typing import Sequence
 
 import numpy as np
+
+from ..runtime.stop import SignalStop
 
 from .demo import _clean, close_demo_graph, default_out_dir, spin_demo_graph
 
@@ -314,9 +315,9 @@ def run_observe_demo(*, duration_s: float = 20.0, waveform_spec: str | None = No
         overrides.append(Parameter("params_file", value=str(params_file)))
     import sys
     sys.setswitchinterval(2e-4)
-    stop = threading.Event()
+    signals = SignalStop()
+    stop = signals.event
     feed_stop = threading.Event()
-    old = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
     rclpy.init(signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
     tap = _Tap()
     twin = driver = client = executor = spin = feeder = None
@@ -359,7 +360,7 @@ def run_observe_demo(*, duration_s: float = 20.0, waveform_spec: str | None = No
         feed_stop.set()
         if feeder is not None:
             feeder.join(2.0)
-        close_demo_graph(stop, twin, executor, spin, (driver, client), old)
+        close_demo_graph(stop, twin, executor, spin, (driver, client), signals)
 
     # --- figures ---------------------------------------------------------------------
     drift_stamp = epoch_ns + drift_step * dt_ns

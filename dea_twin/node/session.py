@@ -1,9 +1,10 @@
 """rclpy set up for a command-line tool that stops on Ctrl-C / SIGTERM without tracebacks."""
 from __future__ import annotations
 
-import signal
 import threading
 from typing import Callable, Sequence
+
+from ..runtime.stop import SignalStop
 
 
 def start_ros(argv: Sequence[str]) -> tuple[threading.Event, Callable[[], None]]:
@@ -15,18 +16,15 @@ def start_ros(argv: Sequence[str]) -> tuple[threading.Event, Callable[[], None]]
     import rclpy
     import rclpy.signals
 
-    stop = threading.Event()
-    old = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
+    signals = SignalStop()
     try:
         rclpy.init(args=list(argv), signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
     except BaseException:
-        for s, h in old.items():
-            signal.signal(s, h)
+        signals.restore()
         raise
 
     def finish() -> None:
         rclpy.try_shutdown()
-        for s, h in old.items():
-            signal.signal(s, h)
+        signals.restore()
 
-    return stop, finish
+    return signals.event, finish

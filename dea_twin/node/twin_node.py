@@ -12,7 +12,6 @@ from __future__ import annotations
 import array
 import math
 import os
-import signal
 import sys
 import threading
 import time
@@ -47,6 +46,7 @@ from ..runtime.layout import JOINT_NAMES, CAUSES, applied_dims, bank_applied_dim
 from ..runtime.parameters import PARAMETERS
 from ..bag.cdr import JointStateEncoder
 from ..runtime.engine import Engine, StateOut
+from ..runtime.stop import SignalStop
 from ..runtime.sinks import (AppliedInput, CommandRecord, DiagnosticsRecord, PublishedMessage, RunEvent,
                     RunInfo, Sink, SinkDispatcher)
 
@@ -742,15 +742,11 @@ def run_node(argv: Sequence[str] | None = None, *, sinks: Sequence[Sink] = ()) -
         print(f"dea-twin node: error: cannot start ROS with these arguments: "
               f"{str(exc).splitlines()[0] if str(exc) else type(exc).__name__}", file=sys.stderr)
         return 2
-    stop = threading.Event()
+    signals = SignalStop()
+    stop = signals.event
     node = None
     executor = None
     spin_thread = None
-
-    def _on_signal(signum, frame):
-        stop.set()
-
-    old = {s: signal.signal(s, _on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
         try:
             node = DeaTwinNode(sinks=sinks)
@@ -779,8 +775,7 @@ def run_node(argv: Sequence[str] | None = None, *, sinks: Sequence[Sink] = ()) -
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()
-        for s, h in old.items():
-            signal.signal(s, h)
+        signals.restore()
 
 
 def _make_executor():
