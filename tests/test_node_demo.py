@@ -69,3 +69,24 @@ def test_demo_writes_states_and_a_summary_that_match_the_offline_twin(tmp_path):
     assert abs(a["phase_lag_deg"] - ref["phase_lag_deg"]) < 10.0
     assert abs(a["lambda_pp"] - ref["lambda_pp"]) < 0.1 * ref["lambda_pp"]
     assert summary["real_time"]["states_received"] == len(rows)
+
+
+def test_phase_and_amplitude_is_exact_on_whole_periods_and_unmoved_by_lost_samples():
+    """A best-effort state topic loses samples in bursts on a loaded machine; the fit must
+    not pick up the mean through the gaps (a plain Fourier sum gave −134° for 7°)."""
+    k = np.arange(0, 40_000, 20)
+    t = k * 1e-4
+    u = 2000 + 2000 * np.sin(2 * np.pi * t)
+    lam = 3.1 + 0.08 * np.sin(2 * np.pi * t - 0.3)
+    full = phase_and_amplitude(k, u, lam, 1e-4, 1.0, 0)
+    assert full["periods"] == 2 and full["window_s"] == [1.0, 3.0]
+    assert abs(full["phase_lag_deg"] - np.degrees(0.3)) < 1e-9
+    assert abs(full["u_fundamental_V"] - 2000) < 1e-9 and abs(full["lambda_fundamental"] - 0.08) < 1e-12
+    rng = np.random.default_rng(3)
+    keep = np.ones(k.size, bool)
+    for start in rng.integers(0, k.size - 30, 60):   # 60 bursts of up to 29 lost states
+        keep[start:start + rng.integers(1, 30)] = False
+    gappy = phase_and_amplitude(k[keep], u[keep], lam[keep], 1e-4, 1.0, 0, 40_000)
+    assert keep.sum() < 0.8 * k.size
+    assert abs(gappy["phase_lag_deg"] - np.degrees(0.3)) < 1e-9
+    assert abs(gappy["lambda_fundamental"] - 0.08) < 1e-12

@@ -24,7 +24,7 @@ import numpy as np
 from ..runtime.stop import SignalStop
 
 from .demo import (_clean, close_demo_graph, default_out_dir, phase_and_amplitude,
-                   spin_demo_graph)
+                   spin_demo_graph, wait_client_caught_up)
 
 __all__ = ["run_bank_demo"]
 
@@ -111,7 +111,11 @@ def run_bank_demo(*, n_actuators: int, duration_s: float = 60.0, waveform_spec: 
         interrupted = stop.is_set()
         if not res.matched and not interrupted:
             raise RuntimeError("the twin's commands subscription was not matched within 10 s")
-        stop.wait(0.3)   # the last states in flight
+        if not wait_client_caught_up(twin, stop, lambda: len(col.applied),
+                                     lambda: col.stamps[-1] if col.stamps else None):
+            if not stop.is_set():
+                print_fn("dea-twin demo: warning: the client had not received every state and "
+                         "applied input within 30 s; the files cover what arrived", flush=True)
         st = twin.engine.stats(new_period=False)
         epoch_ns = twin.engine.epoch_ns
     finally:

@@ -68,11 +68,15 @@ def default_out_dir(base: Path | None = None) -> Path:
 
 def phase_and_amplitude(step: np.ndarray, u: np.ndarray, lam: np.ndarray, dt_s: float,
                         freq_hz: float, start_step: int, end_step: int | None = None) -> dict:
-    """Fundamental Fourier components of U and λ over whole periods in [`start_step`, `end_step`].
+    """Fundamental components of U and λ over whole periods in [`start_step`, `end_step`].
 
-    Skips the first period when at least two whole periods are available (the
-    start transient). Phase lag = arg Û − arg λ̂ in degrees, in (−180, 180],
-    positive when λ lags U.
+    Each is a least-squares fit of mean + cos + sin at `freq_hz` to the samples. On
+    uniform samples over whole periods that is the Fourier component; unlike the
+    plain Fourier sum it stays right when states were lost on the way (a best-effort
+    topic on a loaded machine), where the sum picks up the mean through the gaps.
+    Skips the first period when at least two whole periods are available (the start
+    transient). Phase lag = arg Û − arg λ̂ in degrees, in (−180, 180], positive when
+    λ lags U.
     """
     period_steps = 1.0 / (freq_hz * dt_s)
     last = step[-1] if step.size else start_step
@@ -88,10 +92,11 @@ def phase_and_amplitude(step: np.ndarray, u: np.ndarray, lam: np.ndarray, dt_s: 
     m = (step >= a) & (step < b)
     if m.sum() < 8:
         return {"periods": 0}
-    t = step[m] * dt_s
-    w = np.exp(-2j * math.pi * freq_hz * t)
-    U = np.sum(u[m] * w) * 2 / m.sum()
-    L = np.sum(lam[m] * w) * 2 / m.sum()
+    wt = 2 * math.pi * freq_hz * (step[m] * dt_s)
+    basis = np.column_stack([np.ones(wt.size), np.cos(wt), np.sin(wt)])
+    (_, uc, us), (_, lc, ls) = np.linalg.lstsq(basis, np.column_stack([u[m], lam[m]]),
+                                               rcond=None)[0].T
+    U, L = complex(uc, -us), complex(lc, -ls)   # x ≈ mean + Re(X·exp(iωt))
     lag = math.degrees(np.angle(U) - np.angle(L))
     lag = (lag + 180.0) % 360.0 - 180.0
     if lag == -180.0:
@@ -190,6 +195,31 @@ def spin_demo_graph(stop: threading.Event, nodes, name: str):
     return executor, spin
 
 
+def wait_client_caught_up(twin, stop: threading.Event, applied_rows: Callable[[], int],
+                          newest_stamp_ns: Callable[[], int | None],
+                          timeout_s: float = 30.0) -> bool:
+    """Wait until a demo's in-process client holds what the twin has sent by now.
+
+    That is every row published on ``~/applied_input`` and a state at or past the
+    twin's current step. On a loaded machine the client's callbacks run seconds
+    behind the twin, and a fixed pause would leave the files and figures without
+    the end of the run (or without any applied input). False after `timeout_s` or
+    on `stop`.
+    """
+    stamp_end = twin.engine.stats(new_period=False).stamp_ns
+    t_end = time.monotonic() + timeout_s
+    twin.dispatcher.flush(timeout_s)   # the records up to now have reached the sinks
+    topic = twin.applied_topic
+    while not stop.is_set():
+        if (not topic.buf and applied_rows() >= topic.rows_published
+                and (newest_stamp_ns() or 0) >= stamp_end):
+            return True
+        if time.monotonic() > t_end:
+            return False
+        stop.wait(0.02)
+    return False
+
+
 def close_demo_graph(stop: threading.Event, twin, executor, spin, others, signals) -> None:
     """Stop a demo's graph in order: the twin (its sinks drained), the executor, the spin
     thread, every node, rclpy; then give the signal handlers back (`signals`, a
@@ -273,7 +303,12 @@ def run_demo(*, duration_s: float = 60.0, waveform_spec: str | None = None,
         drive_s = res.duration_s
         if not res.matched and not interrupted:
             raise RuntimeError("the twin's voltage_cmd subscription was not matched within 10 s")
-        # let the last states and a diagnostics message arrive
+        if not wait_client_caught_up(twin, stop, lambda: len(col.applied),
+                                     lambda: col.rows[-1][0] if col.rows else None):
+            if not stop.is_set():
+                print_fn("dea-twin demo: warning: the client had not received every state and "
+                         "applied input within 30 s; the files cover what arrived", flush=True)
+        # let a diagnostics message arrive
         t_end = time.monotonic() + 1.2 * twin.get_parameter("diagnostics_period").value
         n_diag = len(col.diag)
         while time.monotonic() < t_end and not stop.is_set():

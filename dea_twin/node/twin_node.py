@@ -83,6 +83,8 @@ class _AppliedInputTopic(Sink):
         self.node = node
         self.buf: list[float] = []
         self.first_ns = 0
+        #: Rows handed to the publisher so far (an in-process client can wait for them).
+        self.rows_published = 0
 
     def on_applied(self, rec: AppliedInput) -> None:
         if not self.buf:
@@ -114,8 +116,10 @@ class _AppliedInputTopic(Sink):
         msg.layout.dim = [MultiArrayDimension(label=label, size=size, stride=stride)
                           for label, size, stride in dims]
         msg.data = self.buf
+        n_rows = len(self.buf) // width
         self.buf = []
         pub.publish(msg)
+        self.rows_published += n_rows
 
 
 class _StateEncoders:
@@ -146,7 +150,8 @@ class DeaTwinNode(LifecycleNode):
         self._declare_parameters()
         self.dispatcher = SinkDispatcher(serialize=serialize_message,
                                          log=lambda t: self.get_logger().error(t))
-        self.dispatcher.add(_AppliedInputTopic(self))
+        self.applied_topic = _AppliedInputTopic(self)
+        self.dispatcher.add(self.applied_topic)
         for s in sinks:
             self.dispatcher.add(s)
         self._bag_sinks, self._viewer_sinks = self._optional_sinks()
