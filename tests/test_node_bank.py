@@ -212,7 +212,8 @@ def test_bank_demo_and_drive_arguments(tmp_path):
     assert r.returncode == 0, r.stderr[-3000:]
     s = json.loads((out / "summary.json").read_text())
     assert s["actuators"] == ["a0", "a1", "a2"] and s["phase_step_deg"] == 120.0
-    assert all(s["analysis"][n]["periods"] >= 1 for n in s["actuators"])
+    assert all(s["analysis"].get(n, {}).get("periods", 0) >= 1 for n in s["actuators"]), \
+        (s["analysis"], s["real_time"], r.stdout[-3000:])
     header = (out / "states.csv").read_text().splitlines()[0].split(",")
     assert header[3:] == [f"a{i}/{c}" for i in range(3) for c in ("U_V", "lambda")]
     # the demo records the bank: each actuator replays bit for bit; the views are written

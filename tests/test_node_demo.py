@@ -66,8 +66,9 @@ def test_demo_writes_states_and_a_summary_that_match_the_offline_twin(tmp_path):
     # on a shared machine (its samples late by up to milliseconds under load), so only close
     tr = simulate(resolve("vhb4910").params, parse_waveform(SPEC), 3.0, 1e-4, 0.002)
     ref = phase_and_amplitude(np.round(tr.t_s / 1e-4).astype(int), tr.u_V, tr.y[:, 0], 1e-4, 1.0, 0)
-    assert abs(a["phase_lag_deg"] - ref["phase_lag_deg"]) < 10.0
-    assert abs(a["lambda_pp"] - ref["lambda_pp"]) < 0.1 * ref["lambda_pp"]
+    why = (a, ref, p.stdout[-2000:])
+    assert abs(a["phase_lag_deg"] - ref["phase_lag_deg"]) < 10.0, why
+    assert abs(a["lambda_pp"] - ref["lambda_pp"]) < 0.1 * ref["lambda_pp"], why
     assert summary["real_time"]["states_received"] == len(rows)
 
 

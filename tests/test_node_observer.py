@@ -248,11 +248,11 @@ def test_live_estimate_follows_a_mismatched_plant_and_equals_the_offline_filter(
         w.wait(lambda: w.estimates and w.estimates[-1].header.stamp.sec * 10**9
                + w.estimates[-1].header.stamp.nanosec == sent[-1][0], "the last estimate")
         w.wait(lambda: len(w.covs) >= len(w.estimates), "its covariance")
-        d = None
-        w.wait(lambda: any("estimator" in x and int(x["estimator"][2].get("accepted", 0)) >= len(sent) - 5
-                           for x in w.diag), "diagnostics counting the measurements")
+        def counted(x):
+            return "estimator" in x and int(x["estimator"][2].get("accepted", 0)) >= len(sent) - 5
+        w.wait(lambda: any(counted(x) for x in w.diag), "diagnostics counting the measurements")
         with w.cv:
-            d = next(x for x in reversed(w.diag) if "estimator" in x)
+            d = next(x for x in w.diag if counted(x))   # the first: the nearest the feed's end
             applied = list(w.applied)
             est, cov = w.estimates[-1], w.covs[-1]
         epoch, dt_ns = node.engine.epoch_ns, node.engine.dt_ns
@@ -290,8 +290,11 @@ def test_live_estimate_follows_a_mismatched_plant_and_equals_the_offline_filter(
     nis = np.array([r[2] for r in rows[len(rows) // 4:]])
     assert 0.8 < nis.mean() < 1.25, nis.mean()
     st = d["estimator"]
-    assert st[0] == 0 and st[1] == "tracking" and st[2]["mismatch"] == "OK", st
-    assert int(st[2]["refused"]) == 0
+    # the feed has ended by then: on a loaded machine that diagnostic can come after the
+    # staleness bound, and "no measurement for X s" is then the right WARN
+    stale = st[0] == 1 and st[1].startswith("no measurement for ")
+    assert (st[0] == 0 and st[1] == "tracking") or stale, st
+    assert st[2]["mismatch"] == "OK" and int(st[2]["refused"]) == 0, st
 
 
 def test_bank_of_two_with_per_actuator_measurements():

@@ -71,7 +71,9 @@ class Estimator:
         self._sub = node.create_subscription(
             JointState, "measurement", self._on_measurement,
             QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000, reliability=rel), raw=True)
-        out = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100,
+        # reliable KEEP_LAST overwrites what a slow reader has not acknowledged: 1000 is 10 s
+        # of estimates at 100 Hz for a client that falls behind on a loaded machine
+        out = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000,
                          reliability=ReliabilityPolicy.RELIABLE,
                          durability=DurabilityPolicy.VOLATILE)
         self._est_pub = node.create_publisher(JointState, "estimate", out)

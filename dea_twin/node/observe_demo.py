@@ -98,6 +98,29 @@ class _Client:
                                   else int(s.level), s.message, {kv.key: kv.value for kv in s.values}))
 
 
+def _wait_estimator_done(twin, col: "_Client", n_sent: int, stop: threading.Event,
+                         timeout_s: float = 30.0) -> bool:
+    """Wait until the estimator has taken all `n_sent` measurements, the client has its
+    last estimate, and a diagnostics message has arrived after that (bounded).
+
+    On a loaded machine the estimator and the client's callbacks run seconds behind the
+    plant; a fixed pause left the mismatch status after the drift unseen.
+    """
+    t_end = time.monotonic() + timeout_s
+    done_at = None
+    while not stop.is_set() and time.monotonic() < t_end:
+        if done_at is None:
+            h = twin._estimator.sink.health(None)
+            taken = sum(h[0]["counts"].values()) if h else 0
+            newest = h[0]["last_stamp_ns"] if h else None
+            if taken >= n_sent and (newest is None or (col.est and col.est[-1][0] >= newest)):
+                done_at = time.monotonic()
+        elif any(d[0] > done_at for d in col.diag):
+            return True
+        time.sleep(0.02)
+    return False
+
+
 def _feed(plant, tap: _Tap, pub, epoch_ns: int, dt_ns: int, end_step: int, stop: threading.Event,
           truth: dict, lag_steps: int) -> None:
     """Run the plant behind the twin, publishing a measurement per sample (a thread)."""
@@ -352,9 +375,10 @@ def run_observe_demo(*, duration_s: float = 20.0, waveform_spec: str | None = No
         if not res.matched and not interrupted:
             raise RuntimeError("the twin's voltage_cmd subscription was not matched within 10 s")
         feeder.join(5.0)
-        t_end = time.monotonic() + 0.6   # the last estimates and a diagnostics message
-        while time.monotonic() < t_end and not stop.is_set():
-            time.sleep(0.05)
+        if not _wait_estimator_done(twin, col, len(truth), stop):
+            if not stop.is_set():
+                print_fn("dea-twin demo --observe: warning: the estimator or the client had not "
+                         "caught up within 30 s; the figures cover what arrived", flush=True)
         health = twin._estimator.sink.health(None)
     finally:
         feed_stop.set()
@@ -406,8 +430,20 @@ def run_observe_demo(*, duration_s: float = 20.0, waveform_spec: str | None = No
         inn = inn[:inn_t.size]
         means, levels = means[:inn_t.size], levels[:inn_t.size]
     bounds = (*nis_bounds(W, cfg.warn_alpha), nis_bounds(W, cfg.error_alpha)[1])
-    # back to OK (the window mean under the WARN bound again): from the innovation rows
+    # /diagnostics samples the status once a period: it misses a short episode, and on a
+    # slow machine the estimator can take a backlog in one batch between two samples. The
+    # innovation rows hold every NIS, so the live rule over them gives what was missed.
     on = np.flatnonzero(levels > 0)
+    err = np.flatnonzero(levels == 2)
+    mismatch["seen_in_diagnostics"] = mismatch["first_non_ok_since_s"] is not None
+    if mismatch["first_non_ok_since_s"] is None and on.size:
+        on_s = float(inn_t[on[0]])
+        mismatch.update(first_non_ok_since_s=on_s, detection_delay_s=on_s - drift_at_s,
+                        false_alarm_before_drift=bool(on_s < drift_at_s))
+    if mismatch["first_error_since_s"] is None and err.size:
+        err_s = float(inn_t[err[0]])
+        mismatch.update(first_error_since_s=err_s, error_delay_s=err_s - drift_at_s)
+    # back to OK (the window mean under the WARN bound again): from the innovation rows
     back = np.flatnonzero((levels == 0) & (np.arange(levels.size) > on[0])) if on.size else on
     mismatch["ok_again_s"] = float(inn_t[back[0]]) if back.size else None
     rrd = out / "observe.rrd"
