@@ -111,11 +111,8 @@ def run_bank_demo(*, n_actuators: int, duration_s: float = 60.0, waveform_spec: 
         interrupted = stop.is_set()
         if not res.matched and not interrupted:
             raise RuntimeError("the twin's commands subscription was not matched within 10 s")
-        if not wait_client_caught_up(twin, stop, lambda: len(col.applied),
-                                     lambda: col.stamps[-1] if col.stamps else None):
-            if not stop.is_set():
-                print_fn("dea-twin demo: warning: the client had not received every state and "
-                         "applied input within 30 s; the files cover what arrived", flush=True)
+        wait_client_caught_up(twin, stop, lambda: len(col.applied),
+                              lambda: col.stamps[-1] if col.stamps else None, print_fn)
         st = twin.engine.stats(new_period=False)
         epoch_ns = twin.engine.epoch_ns
     finally:

@@ -196,15 +196,15 @@ def spin_demo_graph(stop: threading.Event, nodes, name: str):
 
 
 def wait_client_caught_up(twin, stop: threading.Event, applied_rows: Callable[[], int],
-                          newest_stamp_ns: Callable[[], int | None],
+                          newest_stamp_ns: Callable[[], int | None], print_fn=print,
                           timeout_s: float = 30.0) -> bool:
     """Wait until a demo's in-process client holds what the twin has sent by now.
 
     That is every row published on ``~/applied_input`` and a state at or past the
     twin's current step. On a loaded machine the client's callbacks run seconds
     behind the twin, and a fixed pause would leave the files and figures without
-    the end of the run (or without any applied input). False after `timeout_s` or
-    on `stop`.
+    the end of the run (or without any applied input). False after `timeout_s` (said
+    with `print_fn`) or on `stop`.
     """
     stamp_end = twin.engine.stats(new_period=False).stamp_ns
     t_end = time.monotonic() + timeout_s
@@ -215,6 +215,9 @@ def wait_client_caught_up(twin, stop: threading.Event, applied_rows: Callable[[]
                 and (newest_stamp_ns() or 0) >= stamp_end):
             return True
         if time.monotonic() > t_end:
+            print_fn(f"dea-twin demo: warning: the client had not received every state and "
+                     f"applied input within {timeout_s:g} s; the files cover what arrived",
+                     flush=True)
             return False
         stop.wait(0.02)
     return False
@@ -303,11 +306,8 @@ def run_demo(*, duration_s: float = 60.0, waveform_spec: str | None = None,
         drive_s = res.duration_s
         if not res.matched and not interrupted:
             raise RuntimeError("the twin's voltage_cmd subscription was not matched within 10 s")
-        if not wait_client_caught_up(twin, stop, lambda: len(col.applied),
-                                     lambda: col.rows[-1][0] if col.rows else None):
-            if not stop.is_set():
-                print_fn("dea-twin demo: warning: the client had not received every state and "
-                         "applied input within 30 s; the files cover what arrived", flush=True)
+        wait_client_caught_up(twin, stop, lambda: len(col.applied),
+                              lambda: col.rows[-1][0] if col.rows else None, print_fn)
         # let a diagnostics message arrive
         t_end = time.monotonic() + 1.2 * twin.get_parameter("diagnostics_period").value
         n_diag = len(col.diag)
