@@ -34,7 +34,6 @@ from __future__ import annotations
 
 import collections
 import math
-import os
 import threading
 import time
 from dataclasses import dataclass
@@ -45,6 +44,7 @@ import numpy as np
 from ..integrate import FixedStepDP5
 from ..model import Params, pack
 from .layout import bank_state_arrays, finite_derivative, state_arrays
+from .priority import ThreadPriority, rt_priority_from_env
 from .sinks import AppliedInput, RunEvent, Sample, SinkDispatcher
 
 __all__ = ["Engine", "EngineStats", "StateOut", "LAG_BIN_NS"]
@@ -262,7 +262,8 @@ class Engine:
     initial_voltage_V : float
         Held voltage at start and after a reset.
     nice_increment : int
-        Change of the integration thread's nice value where permitted (0: leave it).
+        Change of the integration thread's nice value where permitted and SCHED_FIFO is not
+        (0: leave it); see runtime/priority.py.
     """
 
     def __init__(self, integrator, *, dt_ns: int, publish_stride: int, epoch_ns: int,
@@ -289,8 +290,11 @@ class Engine:
         self.command_timeout_ns = int(round(command_timeout_s * 1e9))
         self.gent_margin = float(gent_margin)
         self.u0 = float(initial_voltage_V)
-        self.nice_increment = int(nice_increment)
-        self.priority = "normal"
+        # SCHED_FIFO while the thread sleeps most of the time, normal while it needs more
+        # than half a core (runtime/priority.py), else nice `nice_increment`
+        self._priority = ThreadPriority(realtime=not self.lockstep,
+                                        rt_priority=rt_priority_from_env(),
+                                        nice_increment=nice_increment)
         self._log = log or (lambda text: None)
         self._pending: collections.deque = collections.deque()
         self._max_pending = int(max_pending)
@@ -564,31 +568,13 @@ class Engine:
             req.result = None
         req.done.set()
 
-    def _raise_priority(self) -> None:
-        # A higher scheduling priority for this thread only when the process may do so
-        # (CAP_SYS_NICE): SCHED_FIFO in real-time mode (the thread sleeps between publish
-        # boundaries, so it cannot starve the machine; DEA_TWIN_RT_PRIORITY=0 turns it
-        # off), else nice -10; a busy machine then delays the wake-ups less.
-        self.priority = "normal"
-        rt_prio = int(os.environ.get("DEA_TWIN_RT_PRIORITY", "10"))
-        if not self.lockstep and rt_prio > 0 and hasattr(os, "sched_setscheduler"):
-            try:
-                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(rt_prio))
-                self.priority = f"SCHED_FIFO {rt_prio}"
-                return
-            except (OSError, AttributeError):
-                pass
-        if self.nice_increment:
-            try:
-                tid = threading.get_native_id()
-                os.setpriority(os.PRIO_PROCESS, tid, os.getpriority(os.PRIO_PROCESS, tid)
-                               + self.nice_increment)
-                self.priority = f"nice {os.getpriority(os.PRIO_PROCESS, tid)}"
-            except (OSError, AttributeError):
-                pass
+    @property
+    def priority(self) -> str:
+        """The integration thread's scheduling, as diagnostics report it (`thread_priority`)."""
+        return self._priority.label
 
     def _run_guarded(self) -> None:
-        self._raise_priority()
+        self._priority.enter()
         try:
             self._run()
         except Exception as exc:  # keep the node alive and say why the twin stopped
@@ -716,6 +702,7 @@ class Engine:
         plant = self._plant
         while not self._stop:
             now = time.monotonic_ns()
+            self._priority.update(now)
             while self._requests:
                 self._apply_request(self._requests.popleft(), now)
             if self.paused or self.fault is not None:

@@ -1,0 +1,129 @@
+"""The integration thread's scheduling priority, and the rule that keeps it from starving a machine.
+
+Where the process may (CAP_SYS_NICE), a real-time twin's integration thread runs under
+``SCHED_FIFO``: it sleeps between publish boundaries, and a busy machine then delays its
+wake-ups less. That is harmless only while the thread does sleep. A twin that cannot keep up
+(a large bank, a slow or overloaded machine) catches up without sleeping, and a few such
+threads leave every ordinary process on the machine the kernel's 5 % real-time remainder.
+
+So the priority governs itself: over each window of wall time the thread's own CPU time is
+compared with the window. Above ``release_share`` of a core the thread goes back to the normal
+scheduler (SCHED_OTHER, nice 0) and competes like any process; once it needs less than
+``regain_share`` for a whole window it takes SCHED_FIFO again. Without the permission the
+thread lowers its nice value instead (no release needed: the fair scheduler still shares).
+``DEA_TWIN_RT_PRIORITY=0`` turns SCHED_FIFO off.
+
+Pure policy with the system calls passed in, so tests drive it with fake clocks.
+"""
+from __future__ import annotations
+
+import os
+import threading
+import time
+from typing import Callable
+
+__all__ = ["ThreadPriority", "rt_priority_from_env"]
+
+RELEASE_SHARE = 0.5     # of one core, over a window: above it SCHED_FIFO is given up
+REGAIN_SHARE = 0.25     # below it for a whole window, SCHED_FIFO is taken again
+WINDOW_NS = 500_000_000
+
+
+def rt_priority_from_env(environ=os.environ) -> int:
+    """``DEA_TWIN_RT_PRIORITY`` (default 10); 0 or a value that is no integer turns SCHED_FIFO off."""
+    try:
+        return max(0, int(environ.get("DEA_TWIN_RT_PRIORITY", "10")))
+    except ValueError:
+        return 0
+
+
+def _set_fifo(prio: int) -> None:
+    os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
+
+
+def _set_normal() -> None:
+    os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+
+
+def _add_nice(increment: int) -> int:
+    tid = threading.get_native_id()
+    os.setpriority(os.PRIO_PROCESS, tid, os.getpriority(os.PRIO_PROCESS, tid) + increment)
+    return os.getpriority(os.PRIO_PROCESS, tid)
+
+
+class ThreadPriority:
+    """Scheduling of the calling thread: :meth:`enter` once on the thread, :meth:`update` each
+    iteration (cheap between windows). :attr:`label` is what diagnostics report."""
+
+    def __init__(self, *, realtime: bool, rt_priority: int, nice_increment: int,
+                 release_share: float = RELEASE_SHARE, regain_share: float = REGAIN_SHARE,
+                 window_ns: int = WINDOW_NS,
+                 wall_ns: Callable[[], int] = time.monotonic_ns,
+                 cpu_ns: Callable[[], int] = time.thread_time_ns,
+                 set_fifo: Callable[[int], None] = _set_fifo,
+                 set_normal: Callable[[], None] = _set_normal,
+                 add_nice: Callable[[int], int] = _add_nice) -> None:
+        if not 0 < regain_share < release_share:
+            raise ValueError(f"`regain_share` = {regain_share} must lie in (0, `release_share` = "
+                             f"{release_share}): the two thresholds make the hysteresis")
+        self.realtime = bool(realtime)
+        self.rt_priority = int(rt_priority)
+        self.nice_increment = int(nice_increment)
+        self.release_share = float(release_share)
+        self.regain_share = float(regain_share)
+        self.window_ns = int(window_ns)
+        self._wall, self._cpu = wall_ns, cpu_ns
+        self._set_fifo, self._set_normal, self._add_nice = set_fifo, set_normal, add_nice
+        self.fifo_allowed = False   # SCHED_FIFO was granted once: the governor may switch
+        self.fifo = False           # under SCHED_FIFO now
+        self.releases = 0           # times SCHED_FIFO was given up
+        self.last_share = 0.0       # CPU share (of one core) over the last whole window
+        self.label = "normal"
+        self._w0 = self._c0 = 0
+
+    def enter(self) -> None:
+        """Take the priority on the calling thread: SCHED_FIFO if real-time and allowed, else nice."""
+        if self.realtime and self.rt_priority > 0 and hasattr(os, "sched_setscheduler"):
+            try:
+                self._set_fifo(self.rt_priority)
+                self.fifo_allowed = self.fifo = True
+            except (OSError, AttributeError):
+                pass
+        if not self.fifo and self.nice_increment:
+            try:
+                self.label = f"nice {self._add_nice(self.nice_increment)}"
+            except (OSError, AttributeError):
+                pass
+        self._w0, self._c0 = self._wall(), self._cpu()
+        self._relabel()
+
+    def update(self, now_ns: int | None = None) -> None:
+        """Compare the thread's CPU time with the window that just ended; switch if the rule says so."""
+        if not self.fifo_allowed:
+            return
+        now = self._wall() if now_ns is None else now_ns
+        if now - self._w0 < self.window_ns:
+            return
+        cpu = self._cpu()
+        self.last_share = (cpu - self._c0) / (now - self._w0)
+        self._w0, self._c0 = now, cpu
+        try:
+            if self.fifo and self.last_share > self.release_share:
+                self._set_normal()
+                self.fifo = False
+                self.releases += 1
+            elif not self.fifo and self.last_share < self.regain_share:
+                self._set_fifo(self.rt_priority)
+                self.fifo = True
+        except (OSError, AttributeError):   # permission withdrawn: stay where we are
+            self.fifo_allowed = False
+        self._relabel()
+
+    def _relabel(self) -> None:
+        if not self.fifo_allowed:
+            return
+        if self.fifo:
+            self.label = f"SCHED_FIFO {self.rt_priority}"
+        else:
+            self.label = (f"normal (SCHED_FIFO {self.rt_priority} released: the thread used "
+                          f"{self.last_share:.0%} of a core)")

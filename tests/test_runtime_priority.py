@@ -1,0 +1,165 @@
+"""The integration thread's priority gives up SCHED_FIFO while the thread needs more than half a
+core, and takes it back once it sleeps again (runtime/priority.py), driven by fake clocks."""
+from __future__ import annotations
+
+import os
+import threading
+import time
+
+import pytest
+
+from dea_twin.runtime.priority import ThreadPriority, rt_priority_from_env
+
+MS = 1_000_000
+
+
+class FakeThread:
+    """Clocks and scheduler calls of one thread, advanced by the test."""
+
+    def __init__(self, *, fifo_permitted: bool = True) -> None:
+        self.wall = 0
+        self.cpu = 0
+        self.permitted = fifo_permitted
+        self.calls: list[str] = []
+        self.nice = 0
+
+    def run(self, wall_ms: float, share: float) -> None:
+        self.wall += int(wall_ms * MS)
+        self.cpu += int(wall_ms * MS * share)
+
+    def set_fifo(self, prio: int) -> None:
+        if not self.permitted:
+            raise PermissionError("Operation not permitted")
+        self.calls.append(f"fifo {prio}")
+
+    def set_normal(self) -> None:
+        self.calls.append("normal")
+
+    def add_nice(self, inc: int) -> int:
+        self.nice += inc
+        return self.nice
+
+    def governor(self, *, realtime: bool = True, rt_priority: int = 10,
+                 nice_increment: int = -10) -> ThreadPriority:
+        return ThreadPriority(realtime=realtime, rt_priority=rt_priority,
+                              nice_increment=nice_increment, window_ns=500 * MS,
+                              wall_ns=lambda: self.wall, cpu_ns=lambda: self.cpu,
+                              set_fifo=self.set_fifo, set_normal=self.set_normal,
+                              add_nice=self.add_nice)
+
+
+def drive(th: FakeThread, g: ThreadPriority, wall_ms: float, share: float, step_ms: float = 2.0):
+    """Run the thread for `wall_ms` at `share` of a core, updating every `step_ms` (one iteration)."""
+    for _ in range(int(round(wall_ms / step_ms))):
+        th.run(step_ms, share)
+        g.update()
+
+
+def test_a_thread_that_sleeps_keeps_sched_fifo():
+    th = FakeThread()
+    g = th.governor()
+    g.enter()
+    assert th.calls == ["fifo 10"] and g.label == "SCHED_FIFO 10"
+    drive(th, g, 5000, 0.10)
+    assert th.calls == ["fifo 10"] and g.fifo and g.releases == 0
+    assert g.last_share == pytest.approx(0.10, abs=0.01)
+
+
+def test_a_thread_that_cannot_keep_up_releases_sched_fifo_and_takes_it_back_when_it_sleeps():
+    th = FakeThread()
+    g = th.governor()
+    g.enter()
+    drive(th, g, 400, 1.0)          # under one window: no decision yet
+    assert g.fifo
+    drive(th, g, 200, 1.0)          # the first window ends above half a core
+    assert not g.fifo and th.calls == ["fifo 10", "normal"] and g.releases == 1
+    assert g.label == "normal (SCHED_FIFO 10 released: the thread used 100% of a core)"
+    drive(th, g, 2000, 0.4)         # between the thresholds: stays normal (hysteresis)
+    assert not g.fifo and th.calls == ["fifo 10", "normal"]
+    drive(th, g, 1000, 0.1)         # a whole quiet window: SCHED_FIFO again
+    assert g.fifo and th.calls == ["fifo 10", "normal", "fifo 10"]
+    assert g.label == "SCHED_FIFO 10" and g.releases == 1
+    drive(th, g, 2000, 0.4)         # between the thresholds under FIFO: stays FIFO
+    assert g.fifo and g.releases == 1
+
+
+def test_without_the_permission_the_thread_lowers_its_nice_value_and_never_switches():
+    th = FakeThread(fifo_permitted=False)
+    g = th.governor()
+    g.enter()
+    assert g.label == "nice -10" and not g.fifo_allowed
+    drive(th, g, 3000, 1.0)
+    assert th.calls == [] and g.label == "nice -10" and th.nice == -10
+
+
+@pytest.mark.parametrize("kw", [dict(realtime=False), dict(rt_priority=0)])
+def test_lockstep_or_rt_priority_0_never_asks_for_sched_fifo(kw):
+    th = FakeThread()
+    g = th.governor(**kw)
+    g.enter()
+    drive(th, g, 2000, 0.05)
+    assert th.calls == [] and g.label == "nice -10"
+
+
+def test_no_nice_increment_and_no_fifo_is_normal():
+    th = FakeThread(fifo_permitted=False)
+    g = th.governor(nice_increment=0)
+    g.enter()
+    assert g.label == "normal" and th.nice == 0
+
+
+def test_a_withdrawn_permission_leaves_the_thread_where_it_is():
+    th = FakeThread()
+    g = th.governor()
+    g.enter()
+    drive(th, g, 600, 1.0)
+    assert not g.fifo
+    th.permitted = False
+    drive(th, g, 2000, 0.0)          # wants FIFO back, may not: no exception, no more tries
+    assert not g.fifo and not g.fifo_allowed and th.calls == ["fifo 10", "normal"]
+
+
+def test_thresholds_must_make_a_hysteresis():
+    with pytest.raises(ValueError, match="regain_share"):
+        ThreadPriority(realtime=True, rt_priority=10, nice_increment=0,
+                       release_share=0.3, regain_share=0.3)
+
+
+@pytest.mark.parametrize("env,want", [({}, 10), ({"DEA_TWIN_RT_PRIORITY": "0"}, 0),
+                                      ({"DEA_TWIN_RT_PRIORITY": "20"}, 20),
+                                      ({"DEA_TWIN_RT_PRIORITY": "high"}, 0),
+                                      ({"DEA_TWIN_RT_PRIORITY": "-3"}, 0)])
+def test_rt_priority_from_env(env, want):
+    assert rt_priority_from_env(env) == want
+
+
+@pytest.mark.skipif(not hasattr(os, "sched_setscheduler"), reason="no sched_setscheduler")
+def test_on_a_real_thread_a_busy_loop_gives_sched_fifo_up():
+    """The real system calls: a thread spinning under SCHED_FIFO (where permitted) is back under
+    SCHED_OTHER within two windows; the process's other threads are never touched."""
+    seen = {}
+
+    def body():
+        g = ThreadPriority(realtime=True, rt_priority=1, nice_increment=0, window_ns=50 * MS)
+        g.enter()
+        seen["allowed"] = g.fifo_allowed
+        seen["before"] = os.sched_getscheduler(0)
+        t_end = time.monotonic() + 0.5
+        while time.monotonic() < t_end and (g.fifo or not g.fifo_allowed):
+            g.update()
+            if not g.fifo_allowed:
+                break
+        seen["after"] = os.sched_getscheduler(0)
+        seen["label"] = g.label
+
+    main_policy = os.sched_getscheduler(0)
+    t = threading.Thread(target=body)
+    t.start()
+    t.join(5.0)
+    assert not t.is_alive()
+    assert os.sched_getscheduler(0) == main_policy
+    if not seen["allowed"]:
+        pytest.skip("this process may not use SCHED_FIFO (no CAP_SYS_NICE)")
+    assert seen["before"] == os.SCHED_FIFO
+    assert seen["after"] == os.SCHED_OTHER
+    assert seen["label"].startswith("normal (SCHED_FIFO 1 released: the thread used")
