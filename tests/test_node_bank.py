@@ -182,11 +182,15 @@ def test_a_fault_freezes_one_actuator_and_its_reset_revives_it(bank):
     d = c.next_diag(lambda d: d.get("mid", (0,))[0] == 2, "an ERROR for mid")
     assert "Gent" in d["mid"][1]
     assert d["left"][0] != 2 and d["right"][0] != 2 and d["engine"][0] != 2
+    # states stamped after the fault step (a lagging client may still take older ones after
+    # the diagnostics message: the two topics are not ordered with each other)
+    epoch, k_fault = int(d["engine"][2]["epoch_ns"]), int(d["mid"][2]["fault_step"])
+
+    def frozen_states():
+        return [s for s in c.states if _step(s, epoch) > k_fault]
+    c.wait(lambda: len(frozen_states()) > 20, "states while mid is frozen")
     with c.cond:
-        n0 = len(c.states)
-    c.wait(lambda: len(c.states) > n0 + 20, "states while mid is frozen")
-    with c.cond:
-        later = c.states[n0 + 5:]
+        later = frozen_states()
     assert len({s.position[4] for s in later}) == 1          # mid's stretch stands still
     assert len({s.header.stamp.nanosec for s in later}) > 1   # time goes on
     req.parameters = [Parameter("gent_margin", value=0.02).to_parameter_msg()]

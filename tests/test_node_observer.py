@@ -26,7 +26,8 @@ from sensor_msgs.msg import JointState  # noqa: E402
 from std_msgs.msg import Float64MultiArray  # noqa: E402
 
 from dea_twin.config import resolve  # noqa: E402
-from dea_twin.observer.filter import Observer, ObserverConfig, published_names  # noqa: E402
+from dea_twin.observer.filter import STATUSES, Observer, ObserverConfig, published_names  # noqa: E402
+from dea_twin.observer.live import MESSAGE_REFUSALS  # noqa: E402
 from dea_twin.observer.plant import LivePlant  # noqa: E402
 from dea_twin.runtime import parameters as P  # noqa: E402
 from dea_twin.runtime.sinks import CallbackSink  # noqa: E402
@@ -257,6 +258,7 @@ def test_live_estimate_follows_a_mismatched_plant_and_equals_the_offline_filter(
             est, cov = w.estimates[-1], w.covs[-1]
         epoch, dt_ns = node.engine.epoch_ns, node.engine.dt_ns
         cfg = node._estimator.config
+        live_counts = node._estimator.sink.health(None)[0]["counts"]
     assert w.info.observer == cfg.as_dict()   # for the recorder's metadata extra `observer`
     rows = rows_of(w.innovations, 3)
     assert len(rows) == len(sent)
@@ -294,7 +296,16 @@ def test_live_estimate_follows_a_mismatched_plant_and_equals_the_offline_filter(
     # staleness bound, and "no measurement for X s" is then the right WARN
     stale = st[0] == 1 and st[1].startswith("no measurement for ")
     assert (st[0] == 0 and st[1] == "tracking") or stale, st
-    assert st[2]["mismatch"] == "OK" and int(st[2]["refused"]) == 0, st
+    assert st[2]["mismatch"] == "OK", st
+    # no message was refused; what the filter itself refused (its gate: the first 2000 V step
+    # against this mismatched plant reaches NIS 15-25, and the gate is 25, depending on the step
+    # the command lands on) is exactly what the offline filter refused over the same messages
+    assert {k: int(st[2][k]) for k in MESSAGE_REFUSALS if k != "ignored_inactive"} == \
+        dict.fromkeys((k for k in MESSAGE_REFUSALS if k != "ignored_inactive"), 0), st
+    assert int(st[2]["refused"]) == sum(int(st[2][k]) for k in STATUSES
+                                        if k not in ("accepted", "recovered", "reinitialized"))
+    assert live_counts == obs.counts and sum(obs.counts.values()) == len(sent), \
+        (live_counts, obs.counts)
 
 
 def test_bank_of_two_with_per_actuator_measurements():

@@ -3,6 +3,7 @@ the output layouts and the estimator status of /diagnostics."""
 import math
 
 import numpy as np
+import pytest
 
 from dea_twin.config import resolve
 from dea_twin.observer.filter import Observer, ObserverConfig
@@ -89,3 +90,69 @@ def test_observer_status_levels():
     assert st.level == D.ERROR and "since t = 2.500 s" in st.message
     assert st.as_dict()["mismatch_since_s"] == "2"
     assert np.isfinite(float(st.as_dict()["nis_bound_error"]))
+
+
+def _released_sink(max_pass_s: float, n: int) -> ObserverSink:
+    """A sink holding `n` measurements the twin has already passed (all releasable now)."""
+    s = ObserverSink(ObserverConfig(), hold_s=100.0, max_pass_s=max_pass_s)
+    s.configure([RP.params], DT_NS * 1e-9, DT_NS)
+    s.on_start(RunInfo({}, DT_NS, None, "", 0, 0, "n", "/", "lockstep", False, 0,
+                       {"state": "/state"}))
+    s.on_applied(AppliedInput(0, 1000.0, "start"))
+    s.on_applied(AppliedInput(120, 3000.0, "command"))
+    for j in range(n):
+        assert s.submit(["stretch"], [3.0 + 1e-3 * j], (10 + 10 * j) * DT_NS) == 1
+    s.on_published(_state("/state", 10 + 10 * n))
+    return s
+
+
+def test_a_pass_is_bounded_so_that_a_lagging_estimator_still_publishes_as_it_goes():
+    """One pass takes at most `max_pass_s` of filtering (here 0: one measurement a pass); the
+    rows and the estimates are those of a single pass over all of them, bit for bit."""
+    one = _released_sink(100.0, 12).step()
+    s = _released_sink(0.0, 12)
+    passes = []
+    while (b := s.step()) is not None:
+        passes.append(b)
+    assert [len(b.rows) for b in passes] == [1] * 12
+    assert [r[1].innovation_row() for b in passes for r in b.rows] == \
+        [r[1].innovation_row() for r in one.rows]
+    assert estimate_arrays(passes[-1].estimates) == estimate_arrays(one.estimates)
+    assert [estimate_arrays(b.estimates)[0] for b in passes] == [(10 + 10 * j) * DT_NS
+                                                                 for j in range(12)]
+
+
+def test_a_pass_never_takes_what_arrives_while_it_runs():
+    """Measurements that keep arriving faster than the filter takes them (a slow machine) used to
+    keep one pass going for the whole run: it ends with those queued when it began."""
+    s = _released_sink(100.0, 3)
+    obs = s.observers[0]
+    real = obs.process
+    arrived = []
+
+    def process_and_one_more_arrives(t, v):
+        arrived.append(s.submit(["stretch"], [3.0], t + 10 * DT_NS))
+        return real(t, v)
+    obs.process = process_and_one_more_arrives
+    b = s.step()
+    assert len(b.rows) == 3 and arrived == [1, 1, 1] and len(s._meas) == 3
+
+
+def test_the_demo_figures_compare_the_open_loop_twin_at_every_shared_plant_sample():
+    """The open-loop figure takes every plant sample of the window that a received state shares,
+    not only the estimates' stamps (an estimator behind the plant publishes one estimate per pass;
+    here no estimate stamp has a state, which used to leave the figure out)."""
+    from dea_twin.node.observe_demo import analyse
+    ms = 1_000_000
+    truth = {t * ms: ([3.0 + 1e-3 * t, 0.0, 0.0, 0.0, 0.0], {}) for t in range(0, 4000, 5)}
+    state = [(t * ms, 3.0 + 1e-3 * t + 0.01) for t in range(0, 4000, 10) if t % 30]   # some lost
+    est = [(t * ms, [], np.array([3.0 + 1e-3 * t, 0, 0, 0])) for t in range(5, 4000, 30)]
+    cov = [np.eye(8).ravel() * 1e-6 for _ in est]
+    fig = analyse(est, cov, truth, state, estimate_params=(), drift_stamp_ns=2000 * ms, epoch_ns=0)
+    assert not {t for t, *_ in est} & {t for t, _ in state}
+    for label, lo, hi in (("before_drift", 0, 2000), ("after_drift", 2500, 4000)):
+        d = fig[label]
+        want = [t for t in range(lo, hi, 10) if t % 30]
+        assert d["open_loop_n"] == len(want)
+        assert d["open_loop_lambda_rms_error"] == pytest.approx(0.01, rel=1e-9)
+        assert d["lambda_rms_error"] == 0.0

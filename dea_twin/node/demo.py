@@ -117,7 +117,8 @@ class _Collector:
         from std_msgs.msg import Float64MultiArray
         self.rows: list[tuple] = []
         self.applied: list[tuple[int, float, int]] = []
-        self.diag: dict = {}
+        self.diag: dict = {}            # the newest status per name
+        self.diag_msgs = 0               # /diagnostics messages of this twin received
         self.recv_ns: list[int] = []
         self.lock = threading.Lock()
         node.create_subscription(JointState, f"{ns}/state", self._on_state,
@@ -140,9 +141,10 @@ class _Collector:
             self.applied.append((int(d[i]), d[i + 1], int(d[i + 2])))
 
     def _on_diag(self, m) -> None:
-        for s in m.status:
-            if s.name.startswith(self.twin_fqn + ":"):
-                self.diag[s.name.split(": ", 1)[1]] = {kv.key: kv.value for kv in s.values}
+        mine = [s for s in m.status if s.name.startswith(self.twin_fqn + ":")]
+        for s in mine:
+            self.diag[s.name.split(": ", 1)[1]] = {kv.key: kv.value for kv in s.values}
+        self.diag_msgs += bool(mine)
 
 
 def _clean(obj):
@@ -308,12 +310,11 @@ def run_demo(*, duration_s: float = 60.0, waveform_spec: str | None = None,
             raise RuntimeError("the twin's voltage_cmd subscription was not matched within 10 s")
         wait_client_caught_up(twin, stop, lambda: len(col.applied),
                               lambda: col.rows[-1][0] if col.rows else None, print_fn)
-        # let a diagnostics message arrive
+        # let a diagnostics message arrive (one period and a fifth at most)
         t_end = time.monotonic() + 1.2 * twin.get_parameter("diagnostics_period").value
-        n_diag = len(col.diag)
-        while time.monotonic() < t_end and not stop.is_set():
+        n_diag = col.diag_msgs
+        while col.diag_msgs == n_diag and time.monotonic() < t_end and not stop.is_set():
             time.sleep(0.05)
-        del n_diag
         eng_stats = twin.engine.stats(new_period=False)
         epoch_ns, dt_ns = twin.engine.epoch_ns, twin.engine.dt_ns
     finally:

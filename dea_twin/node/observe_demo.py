@@ -181,10 +181,14 @@ def analyse(est, cov, truth: dict, state: Sequence, *, estimate_params: Sequence
              "within_2sigma": {k: float(v) for k, v in zip(("lambda", "xi_1", "xi_2", "xi_3"),
                                                            within)},
              "xi_rms_error": [float(np.sqrt(np.mean(err[:, i] ** 2))) for i in (1, 2, 3)]}
-        common = [(ol[r[0]], r[1][0]) for r in part if r[0] in ol]
+        # the open-loop twin against the plant at every plant sample of the window that a
+        # received state shares (not only at the estimates' stamps: an estimator behind the
+        # plant publishes one estimate per pass, and the best-effort states lose some)
+        common = [(lam, truth[t][0][0]) for t, lam in ol.items() if t in truth and sel(t)]
         if common:
             c = np.array(common)
             d["open_loop_lambda_rms_error"] = float(np.sqrt(np.mean((c[:, 0] - c[:, 1]) ** 2)))
+            d["open_loop_n"] = len(common)
         for j, name in enumerate(estimate_params):
             vals = np.array([r[2][4 + j] for r in part])
             truth_j = np.array([r[4].get(name, 1.0) for r in part])

@@ -170,19 +170,26 @@ class ObserverSink(Sink):
         seconds and push every later measurement out of the history.
     period_s : float
         The thread processes at most this often (batches of measurements).
+    max_pass_s : float
+        A pass ends after this much wall time of filtering, and never takes more than the
+        measurements queued when it began, so that an estimator that has fallen behind still
+        publishes its estimates (and answers ``health``, which waits for the pass's lock) every
+        ``max_pass_s`` instead of once, at the end of its backlog.
     """
 
     all_actuators = True
 
     def __init__(self, config: ObserverConfig, *, publish: Callable[[Batch], None] | None = None,
                  max_queue: int = 10_000, hold_s: float = 0.25, future_s: float = 1.0,
-                 period_s: float = 0.002, log: Callable[[str], None] | None = None) -> None:
+                 period_s: float = 0.002, max_pass_s: float = 0.02,
+                 log: Callable[[str], None] | None = None) -> None:
         self.config = config
         self.publish = publish
         self.max_queue = int(max_queue)
         self.hold_ns = int(hold_s * 1e9)
         self.future_s = float(future_s)
         self.period_s = float(period_s)
+        self.max_pass_ns = int(max_pass_s * 1e9)
         self._log = log or (lambda t: None)
         self.lock = threading.Lock()        # guards the observers
         self._wake = threading.Event()
@@ -356,7 +363,10 @@ class ObserverSink(Sink):
             now = time.monotonic_ns() if now_mono_ns is None else now_mono_ns
             known = self._known_step
             future = int(self.future_s * 1e9 / self.dt_ns)
-            while self._meas:
+            t_pass = time.monotonic_ns()
+            for _ in range(len(self._meas)):   # those queued now; later ones next pass
+                if rows and time.monotonic_ns() - t_pass >= self.max_pass_ns:
+                    break
                 i, t, v, recv = self._meas[0]
                 k = obs[i].step_of(t)
                 if k > known and now - recv < self.hold_ns:
