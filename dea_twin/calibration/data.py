@@ -440,7 +440,6 @@ def _read_twin_bag(path: str, name: str) -> Dataset:
         raise DataError(f"{path}: state messages repeat a step")
     n = int(steps[-1])
     u = np.empty(n)
-    ai = 0
     hold = applied[0].voltage_V
     # per-step held voltages, from the applied records (the last record of a step holds)
     marks = sorted((max(r.step - k0, 0), i, r.voltage_V) for i, r in enumerate(applied))

@@ -10,7 +10,7 @@ import numpy as np
 
 from ..integrate import default_dt
 from . import tensile as T
-from .data import ACTUATOR, TENSILE, Dataset
+from .data import TENSILE, Dataset
 
 __all__ = ["report_dict", "format_summary", "write_fitted_toml", "write_plots", "file_rows",
            "format_value", "plot_overview"]

@@ -45,13 +45,13 @@ from __future__ import annotations
 
 import bisect
 import math
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, fields
 from typing import Any, Mapping, Sequence
 
 import numpy as np
 
 from ..integrate import FixedStepDP5
-from ..model import (P_ELEC, P_ETA_A, P_RATE_B, P_TWO_MU_A, Params, initial_state, pack,
+from ..model import (P_ELEC, P_ETA_A, P_RATE_B, P_TWO_MU_A, Params, pack,
                      stresses)
 from . import _kernels as K
 from . import health as H
