@@ -38,13 +38,16 @@ _LAG_S = 0.01
 
 
 class _Tap:
-    """A sink of the twin: its applied inputs and the newest state step (dispatcher thread)."""
+    """A sink of the twin (dispatcher thread): its applied inputs, the newest state step, and
+    ``(stamp_ns, λ)`` of every state it published: the open-loop twin, lossless (the best-effort
+    ``state`` topic drops states when the in-process client falls behind)."""
 
     def __init__(self) -> None:
         from ..runtime.sinks import CallbackSink
         self.cv = threading.Condition()
         self.applied: list = []
         self.state_step = -1
+        self.states: list[tuple[int, float]] = []
 
         def on_applied(rec):
             with self.cv:
@@ -53,6 +56,7 @@ class _Tap:
         def on_sample(rec):
             with self.cv:
                 self.state_step = max(self.state_step, rec.step)
+                self.states.append((rec.stamp_ns, rec.y[0]))
                 self.cv.notify_all()
         self.sink = CallbackSink(on_applied=on_applied, on_sample=on_sample, sample_period_s=0.0)
 
@@ -67,7 +71,6 @@ class _Client:
         self.est: list = []
         self.cov: list = []
         self.inn: list = []
-        self.state: list = []
         self.diag: list = []
         self.twin = f"{ns}/dea_twin: estimator"
         node.create_subscription(JointState, f"{ns}/estimate", self._on_est, rel)
@@ -75,8 +78,6 @@ class _Client:
                                  lambda m: self.cov.append(np.asarray(m.data)), rel)
         node.create_subscription(Float64MultiArray, f"{ns}/innovation",
                                  lambda m: self.inn.extend(np.asarray(m.data).reshape(-1, 3)), rel)
-        node.create_subscription(JointState, f"{ns}/state", self._on_state,
-                                 QoSProfile(depth=200, reliability=ReliabilityPolicy.BEST_EFFORT))
         node.create_subscription(DiagnosticArray, "/diagnostics", self._on_diag, 50)
         self.pub = node.create_publisher(JointState, f"{ns}/measurement",
                                          QoSProfile(depth=100, reliability=ReliabilityPolicy.BEST_EFFORT))
@@ -87,9 +88,6 @@ class _Client:
 
     def _on_est(self, m) -> None:
         self.est.append((self._ns(m), list(m.name), np.asarray(m.position)))
-
-    def _on_state(self, m) -> None:
-        self.state.append((self._ns(m), m.position[0]))
 
     def _on_diag(self, m) -> None:
         for s in m.status:
@@ -394,7 +392,7 @@ def run_observe_demo(*, duration_s: float = 20.0, waveform_spec: str | None = No
     drift_stamp = epoch_ns + drift_step * dt_ns
     n = min(len(col.est), len(col.cov))
     est, cov = col.est[:n], col.cov[:n]
-    fig = analyse(est, cov, truth, col.state, estimate_params=cfg.estimate_params,
+    fig = analyse(est, cov, truth, tap.states, estimate_params=cfg.estimate_params,
                   drift_stamp_ns=drift_stamp, epoch_ns=epoch_ns)
     h = health[0] if health else {}
     since = h.get("mismatch_since_ns")
@@ -452,7 +450,7 @@ def run_observe_demo(*, duration_s: float = 20.0, waveform_spec: str | None = No
     mismatch["ok_again_s"] = float(inn_t[back[0]]) if back.size else None
     rrd = out / "observe.rrd"
     try:
-        _write_rrd(rrd, est=est, cov=cov, truth=truth, state=col.state, inn_t=inn_t,
+        _write_rrd(rrd, est=est, cov=cov, truth=truth, state=tap.states, inn_t=inn_t,
                    nis_mean=means, levels=levels, bounds=bounds,
                    estimate_params=cfg.estimate_params, epoch_ns=epoch_ns, drift_s=drift_at_s,
                    drift_label=drift_label)
