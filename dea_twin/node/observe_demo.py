@@ -180,8 +180,8 @@ def analyse(est, cov, truth: dict, state: Sequence, *, estimate_params: Sequence
                                                            within)},
              "xi_rms_error": [float(np.sqrt(np.mean(err[:, i] ** 2))) for i in (1, 2, 3)]}
         # the open-loop twin against the plant at every plant sample of the window that a
-        # received state shares (not only at the estimates' stamps: an estimator behind the
-        # plant publishes one estimate per pass, and the best-effort states lose some)
+        # published state shares (not only at the estimates' stamps: an estimator behind the
+        # plant publishes one estimate per pass)
         common = [(lam, truth[t][0][0]) for t, lam in ol.items() if t in truth and sel(t)]
         if common:
             c = np.array(common)
@@ -433,7 +433,7 @@ def run_observe_demo(*, duration_s: float = 20.0, waveform_spec: str | None = No
         means, levels = means[:inn_t.size], levels[:inn_t.size]
     bounds = (*nis_bounds(W, cfg.warn_alpha), nis_bounds(W, cfg.error_alpha)[1])
     # /diagnostics samples the status once a period: it misses a short episode, and on a
-    # slow machine the estimator can take a backlog in one batch between two samples. The
+    # slow machine the estimator can catch up on an episode within one pass (20 ms) between two samples. The
     # innovation rows hold every NIS, so the live rule over them gives what was missed.
     on = np.flatnonzero(levels > 0)
     err = np.flatnonzero(levels == 2)
