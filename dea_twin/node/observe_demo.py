@@ -433,8 +433,9 @@ def run_observe_demo(*, duration_s: float = 20.0, waveform_spec: str | None = No
         means, levels = means[:inn_t.size], levels[:inn_t.size]
     bounds = (*nis_bounds(W, cfg.warn_alpha), nis_bounds(W, cfg.error_alpha)[1])
     # /diagnostics samples the status once a period: it misses a short episode, and on a
-    # slow machine the estimator can catch up on an episode within one pass (20 ms) between two samples. The
-    # innovation rows hold every NIS, so the live rule over them gives what was missed.
+    # slow machine the estimator can catch up on one within a pass (20 ms) between two
+    # samples. The innovation rows hold every NIS, so the live rule over them gives what
+    # was missed.
     on = np.flatnonzero(levels > 0)
     err = np.flatnonzero(levels == 2)
     mismatch["seen_in_diagnostics"] = mismatch["first_non_ok_since_s"] is not None
