@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 import yaml
 from support.domains import free_domain, isolated_context
+from support.spin import spinning
 
 rclpy = pytest.importorskip("rclpy")
 from rclpy.serialization import deserialize_message, serialize_message  # noqa: E402
@@ -112,14 +113,8 @@ def test_rclpy_deserializes_every_recorded_message(tmp_path):
 def ros_node():
     ctx = isolated_context(int(DOMAIN))
     node = rclpy.create_node("bag_test_client", context=ctx)
-    from rclpy.executors import SingleThreadedExecutor
-    ex = SingleThreadedExecutor(context=ctx)
-    ex.add_node(node)
-    t = threading.Thread(target=ex.spin, daemon=True)
-    t.start()
-    yield node
-    ex.shutdown()
-    t.join(5)
+    with spinning(ctx, node):
+        yield node
     node.destroy_node()
     rclpy.try_shutdown(context=ctx)
 

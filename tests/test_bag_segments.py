@@ -15,6 +15,7 @@ import time
 
 import pytest
 from support.domains import free_domain, isolated_context
+from support.spin import spinning
 
 rclpy = pytest.importorskip("rclpy", reason="rclpy (ROS 2 Jazzy wheels) is not importable")
 
@@ -78,7 +79,6 @@ class Watch:
 @contextlib.contextmanager
 def inproc_twin(tmp_path, extra_sinks=(), **params):
     """A DeaTwinNode in this process (not started: drive its transitions), and a Watch."""
-    from rclpy.executors import SingleThreadedExecutor
     from rclpy.parameter import Parameter
 
     from dea_twin.node.twin_node import DeaTwinNode
@@ -90,16 +90,13 @@ def inproc_twin(tmp_path, extra_sinks=(), **params):
     defaults.update(params)
     node = DeaTwinNode("seg", sinks=[watch.sink(), *extra_sinks], context=ctx,
                        parameter_overrides=[Parameter(k, value=v) for k, v in defaults.items()])
-    ex = SingleThreadedExecutor(context=ctx)
-    ex.add_node(node)
-    th = threading.Thread(target=ex.spin, daemon=True)
-    th.start()
     try:
-        yield node, watch
+        with spinning(ctx, node):
+            try:
+                yield node, watch
+            finally:
+                node.shutdown()
     finally:
-        node.shutdown()
-        ex.shutdown(timeout_sec=1.0)
-        th.join(2.0)
         node.destroy_node()
         rclpy.try_shutdown(context=ctx)
 

@@ -20,6 +20,7 @@ import time
 import numpy as np
 import pytest
 from support.domains import free_domain, isolated_context
+from support.spin import spinning
 
 rclpy = pytest.importorskip("rclpy", reason="rclpy (ROS 2 Jazzy wheels) is not importable")
 
@@ -27,7 +28,6 @@ from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
 from lifecycle_msgs.msg import Transition  # noqa: E402
 from lifecycle_msgs.srv import ChangeState, GetState  # noqa: E402
 from rcl_interfaces.srv import SetParameters  # noqa: E402
-from rclpy.executors import SingleThreadedExecutor  # noqa: E402
 from rclpy.parameter import Parameter  # noqa: E402
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy  # noqa: E402
 from sensor_msgs.msg import JointState  # noqa: E402
@@ -213,21 +213,15 @@ def twin_graph(instances: dict):
     """
     procs = {ns: _start(ns, *params) for ns, params in instances.items()}
     ctx = isolated_context(DOMAIN)
-    ex = SingleThreadedExecutor(context=ctx)
     clients = {ns: Client(ns, ctx) for ns in instances}
-    for c in clients.values():
-        ex.add_node(c.node)
-    th = threading.Thread(target=ex.spin, daemon=True)
-    th.start()
     try:
-        yield procs, clients
+        with spinning(ctx, *(c.node for c in clients.values())):
+            yield procs, clients
     finally:
         for p in procs.values():
             if p.poll() is None:
                 p.kill()
                 p.wait(5)
-        ex.shutdown(timeout_sec=1.0)
-        th.join(2.0)
         rclpy.try_shutdown(context=ctx)
 
 

@@ -17,6 +17,7 @@ import time
 import numpy as np
 import pytest
 from support.domains import free_domain, isolated_context
+from support.spin import spinning
 
 rclpy = pytest.importorskip("rclpy", reason="rclpy (ROS 2 Jazzy wheels) is not importable")
 
@@ -98,8 +99,6 @@ def rig(**params):
     """An in-process twin with the estimator, a client node (measurement out, outputs in)."""
     from rclpy.parameter import Parameter
 
-    from rclpy.executors import SingleThreadedExecutor
-
     from dea_twin.node.twin_node import DeaTwinNode
 
     import sys
@@ -122,30 +121,27 @@ def rig(**params):
     client.create_subscription(DiagnosticArray, "/diagnostics", w.on_diag, 50)
     node.trigger_configure()
     assert node.lifecycle_label == "inactive", node.config_error
-    ex = SingleThreadedExecutor(context=ctx)
-    ex.add_node(node)
-    ex.add_node(client)
-    th = threading.Thread(target=ex.spin, daemon=True)
-    th.start()
     try:
-        t_end = time.monotonic() + TIMEOUT
-        while w.pub.get_subscription_count() == 0:
-            assert time.monotonic() < t_end, "the node's measurement subscription never matched"
-            with w.cv:
-                w.cv.wait(0.05)
-        # both ends matched: the node counts a probe (ignored while inactive) before the run
-        sink = node._estimator.sink
-        while sink.messages == 0:
-            assert time.monotonic() < t_end, "the node never received a probe measurement"
-            w.pub.publish(measurement(1, ["stretch"], [3.0]))
-            with w.cv:
-                w.cv.wait(0.05)
-        node.trigger_activate()
-        yield node, w
+        with spinning(ctx, node, client):
+            try:
+                t_end = time.monotonic() + TIMEOUT
+                while w.pub.get_subscription_count() == 0:
+                    assert time.monotonic() < t_end, \
+                        "the node's measurement subscription never matched"
+                    with w.cv:
+                        w.cv.wait(0.05)
+                # both ends matched: the node counts a probe (ignored while inactive) before the run
+                sink = node._estimator.sink
+                while sink.messages == 0:
+                    assert time.monotonic() < t_end, "the node never received a probe measurement"
+                    w.pub.publish(measurement(1, ["stretch"], [3.0]))
+                    with w.cv:
+                        w.cv.wait(0.05)
+                node.trigger_activate()
+                yield node, w
+            finally:
+                node.shutdown()
     finally:
-        node.shutdown()
-        ex.shutdown(timeout_sec=1.0)
-        th.join(2.0)
         client.destroy_node()
         node.destroy_node()
         rclpy.try_shutdown(context=ctx)

@@ -23,6 +23,7 @@ from pathlib import Path
 
 import pytest
 from support.domains import free_domain, isolated_context
+from support.spin import spinning
 
 ROOT = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
@@ -95,7 +96,6 @@ def _ros_env(domain: int) -> dict:
 def _count_applied(env: dict, topic: str, want: int, timeout_s: float) -> int:
     """Listen on the twin's applied-input topic until `want` command rows arrived (or timeout)."""
     import rclpy
-    from rclpy.executors import SingleThreadedExecutor
     from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
     from std_msgs.msg import Float64MultiArray
     ctx = isolated_context(int(env["ROS_DOMAIN_ID"]))
@@ -112,13 +112,8 @@ def _count_applied(env: dict, topic: str, want: int, timeout_s: float) -> int:
         node.create_subscription(Float64MultiArray, topic, on_applied, QoSProfile(
             depth=1000, reliability=ReliabilityPolicy.RELIABLE,
             durability=DurabilityPolicy.TRANSIENT_LOCAL))
-        ex = SingleThreadedExecutor(context=ctx)
-        ex.add_node(node)
-        th = threading.Thread(target=ex.spin, daemon=True)
-        th.start()
-        done.wait(timeout_s)
-        ex.shutdown(timeout_sec=1.0)
-        th.join(2.0)
+        with spinning(ctx, node):
+            done.wait(timeout_s)
         return rows[0]
     finally:
         rclpy.try_shutdown(context=ctx)
