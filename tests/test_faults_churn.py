@@ -13,7 +13,7 @@ import threading
 
 import pytest
 
-pytest.importorskip("rclpy", reason="rclpy (ROS 2 Jazzy wheels) is not importable")
+rclpy = pytest.importorskip("rclpy", reason="rclpy (ROS 2 Jazzy wheels) is not importable")
 
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy  # noqa: E402
 from sensor_msgs.msg import JointState  # noqa: E402
@@ -47,18 +47,22 @@ def test_graph_churn_duplicate_node_and_parameter_races(tmp_path):
                 stop.wait(0.002)
         th = threading.Thread(target=commands, daemon=True)
         th.start()
+        # the endpoints that come and go live on a node that no executor spins: destroying
+        # a spun node's subscription from this thread can kill the executor's thread
+        # (ros2/rclpy#1284), and with it every service reply of the client
+        churn = rclpy.create_node("churn_endpoints", context=c.node.context)
         try:
             for i in range(12):
-                sub = c.node.create_subscription(JointState, f"{NS}/state", lambda m: None,
-                                                 qos[i % len(qos)])
-                pub = c.node.create_publisher(Float64, f"{NS}/voltage_cmd", qos[(i + 3) % len(qos)])
+                sub = churn.create_subscription(JointState, f"{NS}/state", lambda m: None,
+                                                qos[i % len(qos)])
+                pub = churn.create_publisher(Float64, f"{NS}/voltage_cmd", qos[(i + 3) % len(qos)])
                 pub.publish(Float64(data=2000.0))
                 if i % 4 == 0:
                     res = c.set_params(publish_rate=250.0 if i % 8 == 0 else 500.0,
                                        command_timeout=0.5 if i % 8 == 0 else 0.0)
                     assert all(r.successful for r in res), [r.reason for r in res]
-                c.node.destroy_publisher(pub)
-                c.node.destroy_subscription(sub)
+                churn.destroy_publisher(pub)
+                churn.destroy_subscription(sub)
             # a second node with the same name in the same namespace comes and goes
             dup = _start(NS, "publish_rate:=100")
             try:
@@ -71,6 +75,7 @@ def test_graph_churn_duplicate_node_and_parameter_races(tmp_path):
         finally:
             stop.set()
             th.join(5)
+            churn.destroy_node()
         assert c.set_params(publish_rate=500.0, command_timeout=0.0)[0].successful
         c.send_until_applied(3300.0)
         assert p.poll() is None, "the node died"
