@@ -478,9 +478,10 @@ def relaxed_equilibrium(u: float, params: Params | np.ndarray, *, frozen_xi: flo
 
     With ``frozen_xi=None`` the Maxwell branches are relaxed (ξ = λ, no branch
     stress); with ``frozen_xi=x`` they are held at ξ_i = x (the instantaneous,
-    glassy response). The root is continued from U = 0 in small voltage steps,
-    so it stays on the physical branch. Returns ``nan`` when the branch ends
-    (a pull-in limit point or the Gent lock) below `u`.
+    glassy response). The root is continued from U = 0 in voltage steps that
+    adapt to how far it moves (50 V where it moves fast), so it stays on the
+    physical branch, and any `u` costs O(log u) steps. Returns ``nan`` when the
+    branch ends (a pull-in limit point or the Gent lock) below `u`.
     """
     from scipy.optimize import brentq
     P = _packed(params)
@@ -511,10 +512,33 @@ def relaxed_equilibrium(u: float, params: Params | np.ndarray, *, frozen_xi: flo
 
     hi_cap = lam_lock * (1.0 - 1e-12)
     lam = first_root_above(1.0 + 1e-12, 0.0)
-    # Continue in voltage so the root stays on the branch through the U = 0 rest state.
-    n = max(1, int(math.ceil(abs(u) / 50.0)))
-    for j in range(1, n + 1):
-        if not math.isfinite(lam):
+    target = abs(float(u))          # the residual depends on U² only
+    if not math.isfinite(float(P[P_ELEC]) * target * target):
+        return float("nan")         # no finite stretch balances an infinite pressure
+    # Continue in voltage so the root stays on the branch through the U = 0 rest state: each
+    # scan starts at the last root, so it cannot jump past the branch's end to another one.
+    # The residual grows with U² at every stretch, so the root only moves right. Where it
+    # moves little per step (toward the lock) the step doubles, and where it moves far (near
+    # a limit point) it halves back to the finest step: thousands of volts cost tens of
+    # steps, and any voltage costs O(log U) of them, not U / 50 V.
+    v, h = 0.0, _CONTINUATION_STEP_V
+    while v < target:
+        w = min(target, v + h)
+        nxt = first_root_above(lam * (1.0 - 1e-9), w)
+        moved = (nxt - lam) / lam if math.isfinite(nxt) else math.inf
+        if moved > _CONTINUATION_MAX_MOVE and h > _CONTINUATION_STEP_V:
+            h = max(_CONTINUATION_STEP_V, 0.5 * h)   # retry closer, from the same root
+            continue
+        if not math.isfinite(nxt):
             return float("nan")
-        lam = first_root_above(lam * (1.0 - 1e-9), u * j / n)
+        lam, v = nxt, w
+        if moved < _CONTINUATION_GROW_BELOW:
+            h *= 2.0
     return float(lam)
+
+
+# voltage continuation of `relaxed_equilibrium`: finest step (V); relative moves of the root
+# above which a coarser step is retried finer, and below which the step doubles
+_CONTINUATION_STEP_V = 50.0
+_CONTINUATION_MAX_MOVE = 0.02
+_CONTINUATION_GROW_BELOW = 0.0025

@@ -72,6 +72,57 @@ def test_relaxed_equilibria(vhb):
     assert relaxed_equilibrium(0.0, vhb.params) == pytest.approx(3.0, abs=1e-12)
 
 
+def test_relaxed_equilibrium_continuation_costs_log_u(vhb, monkeypatch):
+    # the root is continued from 0 V; a fixed 50 V step cost u / 50 solves (1e7 V ran for
+    # minutes), the adaptive one a few hundred residuals at any voltage, on the same branch
+    import warnings
+
+    import dea_twin.model as M
+    calls = [0]
+    real = M.static_residual
+
+    def counted(lam, u, params):
+        calls[0] += 1
+        return real(lam, u, params)
+
+    monkeypatch.setattr(M, "static_residual", counted)
+    p = vhb.params
+    for u in (1e5, 1e7, 1e9):
+        calls[0] = 0
+        lam = relaxed_equilibrium(u, p)
+        assert calls[0] < 5000, (u, calls[0])
+        assert lam == pytest.approx(_first_root_right_of(3.0, u, p), rel=1e-12)
+        assert 7.33 < lam < lock_stretch(p.J_alpha)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")   # no overflow on the way: U² itself overflows here
+        for u in (1e12, 1e200, -1e300):
+            calls[0] = 0
+            assert math.isnan(relaxed_equilibrium(u, p))   # pressed against the lock
+            assert calls[0] < 5000, (u, calls[0])
+    # past a snap-through (a limit point) a coarse step is retried finer: same roots as the
+    # direct scan. The residual grows with U² at every stretch, so the branch through the
+    # rest state is, at any U, the first root right of it.
+    q = p.replace(J_alpha=400.0)
+    lam0 = relaxed_equilibrium(0.0, q)
+    for u in (1000.0, 3000.0, 3600.0, 4500.0, 9000.0, 2e4):
+        assert relaxed_equilibrium(u, q) == pytest.approx(_first_root_right_of(lam0, u, q),
+                                                          rel=1e-12), u
+
+
+def _first_root_right_of(lam, u, p):
+    """Independent of the continuation: the first sign change of the static residual right
+    of `lam` on a grid whose distances to the lock shrink by 1e-5 a point (down to 1e-12 of
+    it), then bisection."""
+    from scipy.optimize import brentq
+    lock = lock_stretch(p.J_alpha)
+    n = int(math.log(1e-12 * lock / (lock - lam)) / math.log1p(-1e-5))
+    grid = lock - (lock - lam) * (1.0 - 1e-5) ** np.arange(n)
+    r = static_residual(grid, u, p)
+    k = int(np.argmax(r <= 0.0))
+    assert r[k] <= 0.0 < r[k - 1]
+    return brentq(static_residual, grid[k - 1], grid[k], args=(u, p), xtol=1e-14, rtol=1e-15)
+
+
 def test_stresses(vhb):
     p = vhb.params
     y = initial_state(p)
