@@ -109,10 +109,17 @@ def _cmd_params(args) -> int:
     try:
         rp = resolve_args(args)
         bank = resolve_bank(args.preset, args.params_file)
-    except ValueError as exc:
-        return fail("dea-twin params", str(exc))
+        choice = default_dt(rp.params, rp.recommended_dt_s, args.u_max)
+        bounds = {}
+        for name, a in zip(bank.names, bank.actuators):
+            try:
+                bounds[name] = default_dt(a.params, a.recommended_dt_s, args.u_max).bound
+            except ValueError as exc:
+                raise ValueError(f"actuator `{name}`: {exc}") from None
+    except ValueError as exc:   # StepSizeError too: name `--u-max`, the range it judged
+        msg = str(exc).replace("the voltage range", "`--u-max`")
+        return fail("dea-twin params", msg)
     info = rp.as_dict()
-    choice = default_dt(rp.params, rp.recommended_dt_s, args.u_max)
     b = choice.bound
     info["stability"] = {"u_max_V": args.u_max, "dt_max_s": b.dt_max_s,
                          "limiting_eigenvalue_per_s": [b.eigenvalue.real, b.eigenvalue.imag],
@@ -122,8 +129,7 @@ def _cmd_params(args) -> int:
         info["actuators"] = {}
         for name, a in zip(bank.names, bank.actuators):
             d = a.as_dict()
-            ab = default_dt(a.params, a.recommended_dt_s, args.u_max).bound
-            d["stability"] = {"u_max_V": args.u_max, "dt_max_s": ab.dt_max_s}
+            d["stability"] = {"u_max_V": args.u_max, "dt_max_s": bounds[name].dt_max_s}
             info["actuators"][name] = d
     if args.json:
         print(json.dumps(info, indent=2))

@@ -29,7 +29,8 @@ from typing import Sequence
 import numpy as np
 
 from . import kernel as _compiled
-from .model import N_STATES, Params, initial_state, jacobian, pack, relaxed_equilibrium
+from .model import (N_STATES, Params, initial_state, jacobian, lock_stretch, pack,
+                    relaxed_equilibrium)
 from .tableau import DORMAND_PRINCE, ButcherTableau
 
 __all__ = ["FixedStepDP5", "StepFailure", "StepSizeError", "StabilityBound", "stability_bound",
@@ -366,6 +367,9 @@ def stability_bound(params: Params, u_max_V: float, *, tableau: ButcherTableau =
     Eigenvalues with a positive real part (physically unstable equilibria) are
     skipped: they limit no step size.
 
+    Raises :class:`StepSizeError` when a voltage of the range has no
+    equilibrium (the stretch runs into the Gent lock): no step is stable there.
+
     The result is a pure function of its arguments and costs about 0.2 s (many
     equilibrium solves), so it is memoised: a bank of 1000 actuators with a few
     parameter sets configures in the time of those few.
@@ -395,8 +399,13 @@ def _stability_bound(params: Params, u_max_V: float, tableau: ButcherTableau,
     for u in voltages:
         states = []
         lam_r = relaxed_equilibrium(u, P)
-        if math.isfinite(lam_r):
-            states.append(np.array([lam_r, 0.0, lam_r, lam_r, lam_r]))
+        if not math.isfinite(lam_r):
+            # pressed against the lock the Gent stiffness grows without bound: no step is stable
+            raise StepSizeError(
+                f"no equilibrium at U = {u:g} V for these parameters: the stretch runs into the "
+                f"Gent lock λ = {lock_stretch(params.J_alpha):.4g}, where no explicit step is "
+                f"stable; lower the voltage range")
+        states.append(np.array([lam_r, 0.0, lam_r, lam_r, lam_r]))
         lam_f = relaxed_equilibrium(u, P, frozen_xi=xi0)
         if math.isfinite(lam_f):
             states.append(np.array([lam_f, 0.0, *params.xi0]))
@@ -448,14 +457,17 @@ class DtChoice:
     note: str | None      # set when the recommended step was replaced
 
 
+_FINEST_DT_S = 1e-9
+
+
 def _round_down_nice(x: float) -> float:
     """Largest m·10^e ≤ `x` with m in {1, 2, 2.5, 5}, at least 1 ns."""
     e = math.floor(math.log10(x))
     for m in (5.0, 2.5, 2.0, 1.0):
         v = float(f"{m}e{e}")
         if v <= x:
-            return max(v, 1e-9)
-    return max(float(f"1e{e - 1}"), 1e-9)
+            return max(v, _FINEST_DT_S)
+    return max(float(f"1e{e - 1}"), _FINEST_DT_S)
 
 
 def default_dt(params: Params, recommended_dt_s: float, u_max_V: float) -> DtChoice:
@@ -464,11 +476,17 @@ def default_dt(params: Params, recommended_dt_s: float, u_max_V: float) -> DtCho
     A parameter file on top of a preset can make the preset's recommended step
     unstable (a stiffer Kelvin–Voigt dashpot, say). Then the step becomes the
     largest "round" value (1, 2, 2.5 or 5 × 10^e s) at or below 0.9 × the bound,
-    and `note` says so.
+    and `note` says so. Raises :class:`StepSizeError` when no such step of at
+    least 1 ns exists, or (from :func:`stability_bound`) no equilibrium does.
     """
     b = stability_bound(params, u_max_V)
     if recommended_dt_s <= b.dt_max_s:
         return DtChoice(float(recommended_dt_s), b, None)
+    if 0.9 * b.dt_max_s < _FINEST_DT_S:
+        raise StepSizeError(
+            f"the stability bound {b.dt_max_s:.4g} s of these parameters over 0–{b.u_max_V:g} V "
+            f"is below the finest step the twin takes ({_FINEST_DT_S:g} s: stamps are whole "
+            f"nanoseconds); lower the voltage range")
     dt = _round_down_nice(0.9 * b.dt_max_s)
     return DtChoice(dt, b, f"the recommended dt {recommended_dt_s:g} s is beyond the stability "
                            f"bound {b.dt_max_s:.4g} s of these parameters (0–{b.u_max_V:g} V); "

@@ -210,6 +210,22 @@ def test_stability_bound_values(vhb, seed):
     assert 2.095e-5 < bs.dt_max_s < 2.12e-5
 
 
+def test_no_bound_where_no_equilibrium_or_below_a_nanosecond(vhb):
+    from dea_twin.integrate import default_dt
+    # pressed against the Gent lock (no equilibrium, ~1e10 V here) no step is stable
+    with pytest.raises(StepSizeError, match=r"no equilibrium at U = 1\.25e\+11 V .* Gent lock "
+                                            r"λ = 7\.336.*lower the voltage range"):
+        stability_bound(vhb.params, 1e12)
+    # a bound exists at 10 MV, but below the 1 ns that whole-nanosecond stamps allow
+    b = stability_bound(vhb.params, 1e7)
+    assert 0.0 < b.dt_max_s < 1e-9
+    with pytest.raises(StepSizeError, match=r"below the finest step the twin takes \(1e-09 s"):
+        default_dt(vhb.params, 1e-4, 1e7)
+    c = default_dt(vhb.params, 1e-4, 1e5)   # 100 kV: stiffer, and still a whole-ns step
+    assert c.note and 1e-9 <= c.dt_s <= 0.9 * c.bound.dt_max_s
+    assert round(c.dt_s * 1e9) == c.dt_s * 1e9
+
+
 def test_dt_beyond_bound_refused(vhb, seed, paper_sine):
     with pytest.raises(StepSizeError, match=r"stability bound 0\.0002129.* use dt <= 0\.000213"):
         check_dt(vhb.params, 2.2e-4, 4000.0)

@@ -105,6 +105,20 @@ def test_params_flags_an_unstable_recommended_dt_and_simulate_follows_the_bound(
     assert "WARNING" not in r.stdout
 
 
+@pytest.mark.parametrize("u_max,text", [
+    ("1e7", "the stability bound 1.397e-10 s of these parameters over 0–1e+07 V is below the "
+            "finest step the twin takes (1e-09 s: stamps are whole nanoseconds); lower `--u-max`"),
+    ("1e300", "no equilibrium at U = 1.25e+299 V for these parameters: the stretch runs into "
+              "the Gent lock λ = 7.336, where no explicit step is stable; lower `--u-max`"),
+])
+def test_params_refuses_a_u_max_without_a_step_in_one_line(u_max, text):
+    # these ran for minutes (1e7) or forever (1e300): the root continuation took 50 V steps
+    for extra in ([], ["--json"]):
+        r = _run("params", "--u-max", u_max, *extra)
+        assert r.returncode == 2 and r.stdout == ""
+        assert r.stderr == f"dea-twin params: error: {text}\n"
+
+
 def test_default_dt_rounds_below_the_bound(vhb):
     from dea_twin.integrate import default_dt, stability_bound
     c = default_dt(vhb.params, 1e-4, 4000.0)
