@@ -480,8 +480,9 @@ def relaxed_equilibrium(u: float, params: Params | np.ndarray, *, frozen_xi: flo
     stress); with ``frozen_xi=x`` they are held at ξ_i = x (the instantaneous,
     glassy response). The root is continued from U = 0 in voltage steps that
     adapt to how far it moves (50 V where it moves fast), so it stays on the
-    physical branch, and any `u` costs O(log u) steps. Returns ``nan`` when the
-    branch ends (a pull-in limit point or the Gent lock) below `u`.
+    physical branch, and any `u` costs O(log u) steps. Past a pull-in limit point
+    it is the snapped-through root. Returns ``nan`` when no root is left below
+    the Gent lock at `u`.
     """
     from scipy.optimize import brentq
     P = _packed(params)
@@ -513,14 +514,15 @@ def relaxed_equilibrium(u: float, params: Params | np.ndarray, *, frozen_xi: flo
     hi_cap = lam_lock * (1.0 - 1e-12)
     lam = first_root_above(1.0 + 1e-12, 0.0)
     target = abs(float(u))          # the residual depends on U² only
-    if not math.isfinite(float(P[P_ELEC]) * target * target):
-        return float("nan")         # no finite stretch balances an infinite pressure
-    # Continue in voltage so the root stays on the branch through the U = 0 rest state: each
-    # scan starts at the last root, so it cannot jump past the branch's end to another one.
-    # The residual grows with U² at every stretch, so the root only moves right. Where it
-    # moves little per step (toward the lock) the step doubles, and where it moves far (near
-    # a limit point) it halves back to the finest step: thousands of volts cost tens of
-    # steps, and any voltage costs O(log U) of them, not U / 50 V.
+    if not (math.isfinite(lam) and math.isfinite(float(P[P_ELEC]) * target * target)):
+        return float("nan")         # no rest state, or an infinite pressure
+    # Continue in voltage so the root stays on the branch through the U = 0 rest state. The
+    # residual grows with U² at every stretch, so the root only moves right, and each scan
+    # takes the first root right of the last one (past a limit point, the snapped-through
+    # root). The scan is fine near its start and coarser far from it, so the step is kept
+    # where the root moves little: where it moves little (toward the lock) the step doubles,
+    # where it moves far (near a limit point) it halves back to the finest step. Thousands
+    # of volts cost tens of steps, and any voltage O(log U) of them, not U / 50 V.
     v, h = 0.0, _CONTINUATION_STEP_V
     while v < target:
         w = min(target, v + h)
