@@ -249,15 +249,10 @@ def test_sweep_cli_json_csv_schema(tmp_path, capsys):
     assert json.loads((out / "sweep.json").read_text())["results"] == doc["results"]
     assert (out / "sweep_summary.png").stat().st_size > 1000
     assert (out / "response_10Hz.png").stat().st_size > 1000
-    try:
-        import rerun  # noqa: F401
-    except ImportError:
-        pass
-    else:
-        from rerun.chunk import RrdReader
-        ents = {c.entity_path for c in RrdReader(str(out / "sweep.rrd")).stream().to_chunks()}
-        assert {"/sweep/10Hz/from_rest/stretch", "/sweep/10Hz/phase_portrait",
-                "/sweep/10Hz/hysteresis", "/sweep/summary/amplitude_pp"} <= ents
+    from rerun.chunk import RrdReader
+    ents = {c.entity_path for c in RrdReader(str(out / "sweep.rrd")).stream().to_chunks()}
+    assert {"/sweep/10Hz/from_rest/stretch", "/sweep/10Hz/phase_portrait",
+            "/sweep/10Hz/hysteresis", "/sweep/summary/amplitude_pp"} <= ents
 
 
 @pytest.mark.parametrize("argv, needle", [

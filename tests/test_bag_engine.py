@@ -9,15 +9,11 @@ from __future__ import annotations
 import threading
 import time
 
-import pytest
-
 from dea_twin.bag import cdr, contract as C
 from dea_twin.bag.reader import scan
 from dea_twin.bag.replay import replay
-
-engine_mod = pytest.importorskip("dea_twin.runtime.engine")
-sinks_mod = pytest.importorskip("dea_twin.runtime.sinks")
-from dea_twin.bag.sink import BagSink  # noqa: E402
+from dea_twin.bag.sink import BagSink
+from dea_twin.runtime import sinks as sinks_mod
 
 
 def _run_engine(path, steps_between: int = 400):

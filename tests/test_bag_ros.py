@@ -19,12 +19,14 @@ import yaml
 from support.domains import free_domain, isolated_context
 from support.spin import spinning
 
-rclpy = pytest.importorskip("rclpy")
-from rclpy.serialization import deserialize_message, serialize_message  # noqa: E402
+import rclpy
+from rclpy.serialization import deserialize_message, serialize_message
 
-from dea_twin.bag import cdr, contract as C  # noqa: E402
-from dea_twin.bag.reader import scan  # noqa: E402
-from support.synth import write_synthetic_run  # noqa: E402
+from dea_twin.bag import cdr, contract as C
+from dea_twin.bag.reader import scan
+from support.synth import write_synthetic_run
+
+pytestmark = pytest.mark.ros
 
 DOMAIN = str(free_domain())
 ENV = {**os.environ, "ROS_DOMAIN_ID": DOMAIN, "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST",
@@ -242,7 +244,6 @@ def test_play_errors_are_clear(tmp_path):
 
 def test_node_demo_bag_replays_bit_for_bit(tmp_path):
     """The real node via `dea-twin demo`'s runner, which always records run.mcap."""
-    pytest.importorskip("dea_twin.node.demo")
     from rosbags.highlevel import AnyReader
     from rosbags.typesys import Stores, get_typestore
 

@@ -24,14 +24,16 @@ def _tolerance(name: str) -> float:
     return 1e-6
 
 
-@pytest.mark.skipif(not SAMPLES, reason="no sample bags in bags/ yet")
+def test_the_sample_bags_are_there():
+    assert len(SAMPLES) >= 2, f"sample bags missing from {BAGS}"
+
+
 @pytest.mark.parametrize("path", SAMPLES, ids=[p.name for p in SAMPLES])
 def test_sample_bag_replays_bit_for_bit(path):
     rep = replay(path, "twin")
     assert rep["complete"] and rep["bitwise_equal"], rep.get("first_mismatch")
 
 
-@pytest.mark.skipif(not SAMPLES, reason="no sample bags in bags/ yet")
 @pytest.mark.parametrize("path", SAMPLES, ids=[p.name for p in SAMPLES])
 def test_sample_bag_matches_the_reference(path):
     rep = replay(path, "reference", tolerance=_tolerance(path.name))

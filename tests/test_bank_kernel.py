@@ -7,10 +7,10 @@ import pytest
 
 from dea_twin import kernel
 from dea_twin.bank import BankIntegrator
-from dea_twin.integrate import FixedStepDP5, numba_available
+from dea_twin.integrate import FixedStepDP5
+from support.compiled import NUMBA_OFF, needs_numba
 
 DT = 1e-4
-needs_numba = pytest.mark.skipif(not numba_available(), reason="numba not installed")
 
 
 def bits(a):
@@ -350,8 +350,8 @@ def test_bad_arguments(vhb):
 @pytest.mark.parametrize("backend", ["numba", "python"])
 def test_fused_seven_stage_attempt_equals_the_tableau_loops(vhb, backend):
     """attempt7 (written-out stages) and attempt (loops over A) agree bit for bit, garbage too."""
-    if backend == "numba" and not numba_available():
-        pytest.skip("numba not installed")
+    if backend == "numba" and NUMBA_OFF:
+        pytest.skip("DEA_TWIN_DISABLE_NUMBA=1 turns the compiled kernels off for this run")
     from dea_twin.bank import kernel as compiled
     from dea_twin.bank import pure_bank_kernel
     from dea_twin.model import pack

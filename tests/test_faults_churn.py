@@ -12,15 +12,14 @@ import signal
 import threading
 
 import pytest
+import rclpy
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64
+from std_srvs.srv import SetBool
+from support.twin_graph import start_node, twin_graph
 
-rclpy = pytest.importorskip("rclpy", reason="rclpy (ROS 2 Jazzy wheels) is not importable")
-
-from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy  # noqa: E402
-from sensor_msgs.msg import JointState  # noqa: E402
-from std_msgs.msg import Float64  # noqa: E402
-from std_srvs.srv import SetBool  # noqa: E402
-
-from test_node import _start, twin_graph  # noqa: E402
+pytestmark = pytest.mark.ros
 
 NS = "/churn"
 
@@ -64,7 +63,7 @@ def test_graph_churn_duplicate_node_and_parameter_races(tmp_path):
                 churn.destroy_publisher(pub)
                 churn.destroy_subscription(sub)
             # a second node with the same name in the same namespace comes and goes
-            dup = _start(NS, "publish_rate:=100")
+            dup = start_node(NS, "publish_rate:=100")
             try:
                 n0 = len(c.states)
                 c.wait(lambda: len(c.states) > n0 + 100, "states while the duplicate runs")

@@ -1,7 +1,7 @@
 """Disk full while recording (a small tmpfs made by the test; needs root to mount).
 
 The node reports ERROR on its recorder status naming the full disk, keeps publishing and
-serving commands, exits cleanly, and the part of the bag written before replays bit for bit.
+serving commands, counts every later record as dropped, exits cleanly, and the part of the bag written before replays bit for bit.
 bench/reliability/disk_full.py repeats this for several sizes.
 """
 from __future__ import annotations
@@ -10,10 +10,9 @@ import os
 import subprocess
 
 import pytest
+from support.reliability import load_script
 
-pytest.importorskip("rclpy", reason="rclpy (ROS 2 Jazzy wheels) is not importable")
-
-from test_faults_kill import _load  # noqa: E402
+pytestmark = pytest.mark.ros
 
 
 def _can_mount(tmp_path) -> str | None:
@@ -33,8 +32,8 @@ def test_disk_full_is_reported_the_node_keeps_serving_and_the_bag_replays(tmp_pa
     why = _can_mount(tmp_path)
     if why:
         pytest.skip(why)
-    df = _load("disk_full")
+    df = load_script("disk_full")
     r = df.one_run(tmp_path, 160)
     assert r["exit_status"] == 0 and r["replay_bitwise"]
-    assert int(r["recorder_values"]["bag_dropped"]) >= 0
+    assert r["dropped_later"] >= 100      # the records after the failure, counted
     assert r["states_replayed"] > 0 and r["messages_readable"] > 0

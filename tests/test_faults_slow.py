@@ -6,22 +6,11 @@ integrator's real-time figures for longer runs.
 """
 from __future__ import annotations
 
-import importlib.util
-import sys
-from pathlib import Path
-
-import pytest
-
-pytest.importorskip("dea_twin.runtime.engine")
-
-_PATH = Path(__file__).resolve().parents[1] / "bench" / "reliability" / "slow_disk.py"
+from support.reliability import load_script
 
 
 def test_stalling_fsync_loses_nothing_and_the_bag_replays(tmp_path):
-    spec = importlib.util.spec_from_file_location("reliability_slow_disk", _PATH)
-    mod = importlib.util.module_from_spec(spec)
-    sys.path.insert(0, str(_PATH.parent))
-    spec.loader.exec_module(mod)
+    mod = load_script("slow_disk")
     r = mod.slow_disk_run(str(tmp_path / "slow.mcap"), seconds=2.0, stall_s=0.3)
     assert r["fsync_stalls"] >= 1
     assert r["writer_dropped"] == 0 and r["dispatcher_dropped"] == 0

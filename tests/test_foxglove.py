@@ -13,50 +13,15 @@ quick); the tests skip, saying why, where ``node``/``npm`` are missing.
 """
 from __future__ import annotations
 
-import json
 import math
-import shutil
-import subprocess
 import time
 from pathlib import Path
 
 import pytest
+from support.foxglove_js import client_result, foxglove_decode, start_client
 
 HERE = Path(__file__).parent
-JS_SRC = HERE / "foxglove"
 BAGS = sorted((HERE.parent / "bags").glob("*.mcap"))
-
-
-# --- the Node.js side ------------------------------------------------------------------------
-@pytest.fixture(scope="session")
-def foxglove_js(tmp_path_factory):
-    node, npm = shutil.which("node"), shutil.which("npm")
-    if not node or not npm:
-        pytest.skip("Node.js (`node` and `npm`) is not installed: Foxglove's TypeScript "
-                    "readers cannot run here")
-    d = tmp_path_factory.mktemp("foxglove_js")
-    for f in JS_SRC.iterdir():
-        if f.is_file():
-            shutil.copy(f, d / f.name)
-    r = subprocess.run([npm, "ci", "--no-audit", "--no-fund", "--prefer-offline"], cwd=d,
-                       capture_output=True, text=True, timeout=300)
-    if r.returncode != 0:
-        raise AssertionError(f"npm ci failed in {d}:\n{r.stdout}\n{r.stderr}")
-    return {"dir": d, "node": node}
-
-
-def foxglove_decode(js, paths) -> list[dict]:
-    r = subprocess.run([js["node"], str(js["dir"] / "decode_mcap.mjs"), *map(str, paths)],
-                       capture_output=True, text=True, timeout=120)
-    try:
-        out = json.loads(r.stdout)
-    except json.JSONDecodeError:
-        raise AssertionError(f"decode_mcap.mjs printed no JSON (rc {r.returncode}):\n"
-                             f"{r.stdout[-2000:]}\n{r.stderr[-4000:]}") from None
-    errors = [f"{x['file']}: {x['error']}" for x in out if "error" in x]
-    assert not errors, "\n".join(errors)
-    assert r.returncode == 0, r.stderr
-    return out
 
 
 # --- the ROS side: the same bytes through rclpy's typesupport --------------------------------
@@ -80,7 +45,6 @@ def _message_class(type_name: str):
 
 
 def ros_decode(path) -> list:
-    pytest.importorskip("rclpy", reason="rclpy (ROS 2 Jazzy wheels) is not importable")
     from mcap.reader import make_reader
     from rclpy.serialization import deserialize_message
     out = []
@@ -146,10 +110,10 @@ def test_synthetic_run_decodes_in_foxglove(foxglove_js, tmp_path):
                       "/applied_input": 4}, counts
 
 
-def test_node_recording_decodes_in_foxglove(foxglove_js, tmp_path):
+@pytest.mark.ros
+def test_node_recording_decodes_in_foxglove(foxglove_js, lifecycle_recording):
     """Every channel the node records (incl. /clock), across its lifecycle files."""
-    import test_bag_segments as seg
-    bag, _ = seg.run_lifecycle_session(tmp_path, publish_clock=True)
+    bag, _ = lifecycle_recording
     files = sorted(bag.parent.glob("*.mcap"))
     assert len(files) == 2
     results = foxglove_decode(foxglove_js, files)
@@ -172,27 +136,8 @@ def run_info(topics):
                    publish_clock="clock" in topics, first_step=0, topics=dict(topics))
 
 
-def start_client(js, url, count, topics, timeout_ms=20_000):
-    return subprocess.Popen([js["node"], str(js["dir"] / "live_client.mjs"), url, str(count),
-                             str(timeout_ms), *topics],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-
-
-def client_result(p, timeout_s=30.0) -> dict:
-    out, err = p.communicate(timeout=timeout_s)
-    try:
-        res = json.loads(out)
-    except json.JSONDecodeError:
-        raise AssertionError(f"live_client.mjs printed no JSON (rc {p.returncode}):\n{err}") \
-            from None
-    assert "error" not in res and p.returncode == 0, (res.get("error"), err[-2000:])
-    return res
-
-
 def test_live_sink_offers_the_bag_schemas_and_cdr(foxglove_js):
     import base64
-
-    pytest.importorskip("rclpy", reason="rclpy (ROS 2 Jazzy wheels) is not importable")
 
     from dea_twin.bag import cdr, contract as C, msgdefs
     from dea_twin.config import resolve
@@ -297,9 +242,10 @@ def test_bad_arguments_name_the_argument(bad):
         FoxgloveSink(**({"port": 0} | bad))
 
 
+@pytest.mark.ros
 def test_live_twin_from_an_in_process_node(foxglove_js, tmp_path):
     """A DeaTwinNode with the sink: Foxglove's client decodes its states, clock, diagnostics."""
-    import test_bag_segments as seg
+    from support import inproc as seg
 
     from dea_twin.bag import contract as C
     from dea_twin.foxglove import FoxgloveSink

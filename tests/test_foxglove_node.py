@@ -5,15 +5,12 @@ import base64
 import socket
 
 import pytest
+from rclpy.serialization import deserialize_message
+from sensor_msgs.msg import JointState
+from support.foxglove_js import client_result, start_client
+from support.twin_graph import twin_graph
 
-pytest.importorskip("rclpy", reason="rclpy (ROS 2 Jazzy wheels) is not importable")
-pytest.importorskip("foxglove", reason="foxglove-sdk is not installed")
-
-from rclpy.serialization import deserialize_message  # noqa: E402
-from sensor_msgs.msg import JointState  # noqa: E402
-
-from test_foxglove import client_result, foxglove_js, start_client  # noqa: E402,F401
-from test_node import twin_graph  # noqa: E402
+pytestmark = pytest.mark.ros
 
 
 def _free_port() -> int:
@@ -22,7 +19,7 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def test_node_parameter_serves_its_topics_to_a_foxglove_client(foxglove_js):  # noqa: F811
+def test_node_parameter_serves_its_topics_to_a_foxglove_client(foxglove_js):
     port = _free_port()
     with twin_graph({"/fx": (f"foxglove_port:={port}",)}) as (procs, clients):
         c = clients["/fx"]

@@ -20,14 +20,13 @@ from pathlib import Path
 
 import pytest
 
-pytest.importorskip("hypothesis", reason="hypothesis is not installed (pip install '.[test]')")
-from hypothesis import given  # noqa: E402
-from hypothesis import strategies as st  # noqa: E402
+from hypothesis import given
+from hypothesis import strategies as st
 
-from test_fuzz_inputs import fuzz  # noqa: E402
+from test_fuzz_inputs import fuzz
 
-from dea_twin.bag.reader import BagReadError, recover, scan  # noqa: E402
-from dea_twin.bag.replay import ReplayError, replay  # noqa: E402
+from dea_twin.bag.reader import BagReadError, recover, scan
+from dea_twin.bag.replay import ReplayError, replay
 
 MAGIC = b"\x89MCAP0\r\n"
 OP_CHUNK, OP_DATA_END, OP_FOOTER, OP_SCHEMA, OP_CHANNEL = 0x06, 0x0F, 0x02, 0x03, 0x04

@@ -19,13 +19,12 @@ from pathlib import Path
 
 import pytest
 
-hypothesis = pytest.importorskip("hypothesis", reason="hypothesis is not installed (pip install '.[test]')")
-from hypothesis import HealthCheck, given, settings  # noqa: E402
-from hypothesis import strategies as st  # noqa: E402
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
-from dea_twin.config import resolve  # noqa: E402
-from dea_twin.model import ParameterError  # noqa: E402
-from dea_twin.signals import KINDS, Waveform, WaveformError, parse_waveform  # noqa: E402
+from dea_twin.config import resolve
+from dea_twin.model import ParameterError
+from dea_twin.signals import KINDS, Waveform, WaveformError, parse_waveform
 
 
 def fuzz_scale() -> int:

@@ -18,17 +18,17 @@ import time
 
 import pytest
 
-rclpy = pytest.importorskip("rclpy", reason="rclpy (ROS 2 Jazzy wheels) is not importable")
-pytest.importorskip("hypothesis", reason="hypothesis is not installed (pip install '.[test]')")
+import rclpy
+from hypothesis import given
+from hypothesis import strategies as st
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from std_msgs.msg import Float64, String
+from support.domains import isolated_context
+from support.twin_graph import DOMAIN, DT_NS, state_step, twin_graph
 
-from hypothesis import given  # noqa: E402
-from hypothesis import strategies as st  # noqa: E402
-from rclpy.qos import (DurabilityPolicy, HistoryPolicy, QoSProfile,  # noqa: E402
-                       ReliabilityPolicy)
-from std_msgs.msg import Float64, String  # noqa: E402
+from test_fuzz_inputs import fuzz
 
-from test_fuzz_inputs import fuzz  # noqa: E402
-from test_node import DOMAIN, DT_NS, _step, twin_graph  # noqa: E402
+pytestmark = pytest.mark.ros
 
 NS = "/fz"
 QOS = [QoSProfile(reliability=r, durability=d, history=h, depth=depth)
@@ -48,8 +48,7 @@ def live(tmp_path_factory):
         c = clients[NS]
         pubs = [c.node.create_publisher(Float64, f"{NS}/voltage_cmd", q) for q in QOS]
         # another participant (DDS refuses two types for one topic in one participant)
-        ctx2 = rclpy.Context()
-        rclpy.init(context=ctx2, domain_id=DOMAIN)
+        ctx2 = isolated_context(DOMAIN)
         other = rclpy.create_node("fuzz_wrong_type", context=ctx2)
         wrong = other.create_publisher(String, f"{NS}/voltage_cmd", 10)
         c.wait(lambda: len(c.states) > 0, "a first state")
@@ -117,7 +116,7 @@ def test_fuzz_command_stream_node_keeps_publishing(live, ops):
     for op in ops:
         _publish(live, op)
     with c.cond:
-        k = _step(c.states[-1], live["epoch"])
+        k = state_step(c.states[-1], live["epoch"])
     c.state_after(k + 50, live["epoch"])          # still publishing, still stepping
     assert live["p"].poll() is None, "the node died"
 

@@ -13,6 +13,7 @@ from dea_twin.model import gent_denominators
 from dea_twin.reference import reference_held, reference_waveform
 from dea_twin.signals import parse_waveform
 from dea_twin.simulate import simulate
+from support.compiled import NUMBA_OFF, needs_numba
 
 SINE_01 = "sine:offset=2000,amplitude=2000,freq=0.1"
 SINE_1 = "sine:offset=2000,amplitude=2000,freq=1"
@@ -114,7 +115,17 @@ def test_bit_identical_across_runs_and_chunkings(vhb, paper_sine):
         assert np.array_equal(s_c, s_one)
 
 
-@pytest.mark.skipif(not numba_available(), reason="numba not installed")
+@needs_numba
+def test_the_compiled_kernels_are_in_use():
+    """A broken numba install fails here (the package would fall back to plain Python)."""
+    import numba  # noqa: F401  (its own ImportError, if any)
+
+    from dea_twin.bank import kernel as bank_kernel
+    from dea_twin.observer import _kernels as observer_kernels
+    assert numba_available() and kernel.NUMBA and bank_kernel.NUMBA and observer_kernels.NUMBA
+
+
+@needs_numba
 def test_numba_and_pure_python_bit_identical(vhb, paper_sine):
     n = 6_000
     y_nb, s_nb = _chunked(vhb.params, paper_sine, [n], backend="numba")
@@ -153,8 +164,8 @@ def _kernel_outputs(mod, fn, params, dt, n, code, wp, tt, tu, nT, u, refine_fact
 @pytest.mark.parametrize("pure", [False, True])
 def test_unrolled_kernel_matches_generic_loop(vhb, seed, pure):
     """`run` takes a 7-stage tableau to the unrolled `_run7`: the generic loop's bits, always."""
-    if not pure and not numba_available():
-        pytest.skip("numba not installed")
+    if not pure and NUMBA_OFF:
+        pytest.skip("DEA_TWIN_DISABLE_NUMBA=1 turns the compiled kernels off for this run")
     from dea_twin.integrate import pure_kernel
     mod = pure_kernel() if pure else kernel
     n = 600 if pure else 6000

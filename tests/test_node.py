@@ -8,221 +8,25 @@ reply) with a timeout, never a fixed sleep.
 """
 from __future__ import annotations
 
-import contextlib
 import math
-import os
 import signal
 import subprocess
 import sys
-import threading
 import time
 
 import numpy as np
 import pytest
-from support.domains import free_domain, isolated_context
-from support.spin import spinning
+from lifecycle_msgs.msg import Transition
+from lifecycle_msgs.srv import ChangeState, GetState
+from std_msgs.msg import Float64
+from std_srvs.srv import SetBool, Trigger
+from support.twin_graph import DT_NS, Client, node_env, state_step, twin_graph
 
-rclpy = pytest.importorskip("rclpy", reason="rclpy (ROS 2 Jazzy wheels) is not importable")
+from dea_twin.config import resolve
+from dea_twin.model import stresses
+from dea_twin.reference import reference_held
 
-from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
-from lifecycle_msgs.msg import Transition  # noqa: E402
-from lifecycle_msgs.srv import ChangeState, GetState  # noqa: E402
-from rcl_interfaces.srv import SetParameters  # noqa: E402
-from rclpy.parameter import Parameter  # noqa: E402
-from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy  # noqa: E402
-from sensor_msgs.msg import JointState  # noqa: E402
-from std_msgs.msg import Float64, Float64MultiArray  # noqa: E402
-from std_srvs.srv import SetBool, Trigger  # noqa: E402
-
-from dea_twin.config import resolve  # noqa: E402
-from dea_twin.model import stresses  # noqa: E402
-from dea_twin.reference import reference_held  # noqa: E402
-
-# an isolated domain per test session (valid Fast DDS domain ids are 0..232)
-DOMAIN = free_domain()
-TIMEOUT = 20.0
-DT_NS = 100_000
-
-
-def _env():
-    env = dict(os.environ, ROS_DOMAIN_ID=str(DOMAIN), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST",
-               PYTHONUNBUFFERED="1")
-    return env
-
-
-def _start(ns: str, *params: str) -> subprocess.Popen:
-    args = [sys.executable, "-m", "dea_twin.node", "--ros-args", "-r", f"__ns:={ns}"]
-    for p in params:
-        args += ["-p", p]
-    return subprocess.Popen(args, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True)
-
-
-class Client:
-    """A client node in this process: subscriptions, a command publisher and service calls."""
-
-    def __init__(self, ns: str, context) -> None:
-        self.ns = ns
-        self.node = rclpy.create_node(f"client_{ns.strip('/')}", context=context)
-        self.cond = threading.Condition()
-        self.states: list[JointState] = []
-        self.applied: list[tuple[int, float, int]] = []
-        self.diag: list[dict] = []
-        n = self.node
-        n.create_subscription(JointState, f"{ns}/state", self._on_state,
-                              QoSProfile(depth=100, reliability=ReliabilityPolicy.BEST_EFFORT))
-        n.create_subscription(Float64MultiArray, f"{ns}/dea_twin/applied_input", self._on_applied,
-                              QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE,
-                                         durability=DurabilityPolicy.TRANSIENT_LOCAL))
-        n.create_subscription(DiagnosticArray, "/diagnostics", self._on_diag, 50)
-        self.pub = n.create_publisher(Float64, f"{ns}/voltage_cmd", 10)
-        self.pub_be = n.create_publisher(Float64, f"{ns}/voltage_cmd",
-                                         QoSProfile(depth=10, reliability=ReliabilityPolicy.BEST_EFFORT))
-        self.srv = {name: n.create_client(t, f"{ns}/dea_twin/{name}") for name, t in
-                    (("reset", Trigger), ("pause", SetBool), ("set_parameters", SetParameters),
-                     ("change_state", ChangeState), ("get_state", GetState))}
-
-    # -- callbacks
-    def _on_state(self, m):
-        with self.cond:
-            self.states.append(m)
-            self.cond.notify_all()
-
-    def _on_applied(self, m):
-        d = list(m.data)
-        with self.cond:
-            for i in range(0, len(d) - 2, 3):
-                self.applied.append((int(d[i]), d[i + 1], int(d[i + 2])))
-            self.cond.notify_all()
-
-    def _on_diag(self, m):
-        out = {}
-        for s in m.status:
-            if s.name.startswith(f"{self.ns}/dea_twin:"):
-                out[s.name.split(": ", 1)[1]] = (int.from_bytes(s.level, "little") if isinstance(
-                    s.level, bytes) else int(s.level), s.message, {kv.key: kv.value for kv in s.values})
-        if out:
-            with self.cond:
-                self.diag.append(out)
-                self.cond.notify_all()
-
-    # -- waiting
-    def wait(self, pred, what: str, timeout: float = TIMEOUT):
-        with self.cond:
-            ok = self.cond.wait_for(pred, timeout)
-        assert ok, f"timed out waiting for {what}"
-        return ok
-
-    def next_diag(self, pred=lambda d: True, what="a diagnostics message"):
-        with self.cond:
-            n0 = len(self.diag)
-        self.wait(lambda: any(pred(d) for d in self.diag[n0:]), what)
-        with self.cond:
-            return next(d for d in self.diag[n0:] if pred(d))
-
-    def state_after(self, step: int, epoch_ns: int):
-        def find():
-            return next((s for s in reversed(self.states) if _step(s, epoch_ns) > step), None)
-        self.wait(lambda: find() is not None, f"a state after step {step}")
-        with self.cond:
-            return find()
-
-    def call(self, name: str, request):
-        cli = self.srv[name]
-        assert cli.wait_for_service(timeout_sec=TIMEOUT), f"service {name} not available"
-        fut = cli.call_async(request)
-        done = threading.Event()
-        fut.add_done_callback(lambda f: done.set())
-        assert done.wait(TIMEOUT), f"no reply from {name}"
-        return fut.result()
-
-    def set_params(self, **values):
-        req = SetParameters.Request()
-        req.parameters = [Parameter(k, value=v).to_parameter_msg() for k, v in values.items()]
-        return self.call("set_parameters", req).results
-
-    def send_until_applied(self, value: float) -> tuple[int, float, int]:
-        """Publish `value` (reliable) until the node reports it applied; the record."""
-        with self.cond:
-            n0 = len(self.applied)
-        t_end = time.monotonic() + TIMEOUT
-
-        def found():
-            return next((a for a in self.applied[n0:] if a[1] == value and a[2] == 1), None)
-        self.sends = 0
-        while True:
-            self.pub.publish(Float64(data=value))
-            self.sends += 1
-            with self.cond:
-                if self.cond.wait_for(lambda: found() is not None, 0.2):
-                    return found()
-            assert time.monotonic() < t_end, f"{value} V was never applied"
-
-    def counters(self) -> dict:
-        """The command-input counters of a diagnostics message made after this call."""
-        # the first message may have been built before the call: take the second one
-        self.next_diag(lambda d: "command input" in d, "a command-input diagnostic")
-        d = self.next_diag(lambda d: "command input" in d, "a later command-input diagnostic")
-        return {k: int(v) for k, v in d["command input"][2].items()
-                if k in ("received", "accepted", "clamped", "rejected_nonfinite",
-                         "rejected_negative", "undecodable", "ignored_inactive",
-                         "dropped_overflow")}
-
-    def send_until_counted(self, want: dict) -> dict:
-        """Publish the values of each counter in `want` until the node has counted them all.
-
-        `want` maps a command-input counter to the values that must each raise it by one;
-        a value lost on the way (best effort) is sent again, one that arrived is not.
-        Returns the counters named in `want`.
-        """
-        base = self.counters()
-        t_end = time.monotonic() + 3 * TIMEOUT
-        missing = {k: len(v) for k, v in want.items()}
-        while True:
-            for key, n in missing.items():
-                for v in want[key][len(want[key]) - n:]:
-                    self.pub.publish(Float64(data=v))
-            now = self.counters()
-            got = {k: now[k] - base[k] for k in want}
-            missing = {k: len(want[k]) - got[k] for k in want if got[k] < len(want[k])}
-            if not missing:
-                return got
-            assert time.monotonic() < t_end, f"the node never counted {missing}"
-
-    def wait_matched(self):
-        t_end = time.monotonic() + TIMEOUT
-        while self.pub.get_subscription_count() == 0:
-            assert time.monotonic() < t_end, "the node's voltage_cmd subscription never matched"
-            self.cond.acquire()
-            self.cond.wait(0.05)
-            self.cond.release()
-
-
-def _step(m: JointState, epoch_ns: int) -> int:
-    ns = m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec
-    assert (ns - epoch_ns) % DT_NS == 0, "stamp is not on the step grid"
-    return (ns - epoch_ns) // DT_NS
-
-
-@contextlib.contextmanager
-def twin_graph(instances: dict):
-    """One twin process per namespace (``{ns: (param, ...)}``) and a client for each, here.
-
-    Yields ``(processes, clients)`` keyed by namespace; kills what is left and shuts the
-    client context down on exit.
-    """
-    procs = {ns: _start(ns, *params) for ns, params in instances.items()}
-    ctx = isolated_context(DOMAIN)
-    clients = {ns: Client(ns, ctx) for ns in instances}
-    try:
-        with spinning(ctx, *(c.node for c in clients.values())):
-            yield procs, clients
-    finally:
-        for p in procs.values():
-            if p.poll() is None:
-                p.kill()
-                p.wait(5)
-        rclpy.try_shutdown(context=ctx)
+pytestmark = pytest.mark.ros
 
 
 @pytest.fixture(scope="module")
@@ -257,7 +61,7 @@ def test_voltage_step_matches_the_reference(ros):
     ks = c.send_until_applied(3000.0)[0]
     assert ks >= k0
     m = c.state_after(ks + 2000, epoch)
-    k = _step(m, epoch)
+    k = state_step(m, epoch)
     u = np.zeros(k - k0)
     for step, v, cause in sorted(a for a in c.applied if a[0] >= k0):
         u[step - k0:] = v
@@ -287,10 +91,10 @@ def test_pause_freezes_and_resume_continues(ros):
         n0 = len(c.states)
         # states published before the pause may still be on their way (a loaded machine):
         # wait for five at the paused step; none may ever be past it
-        c.wait(lambda: sum(_step(m, epoch) == kp for m in c.states[n0:]) >= 5,
+        c.wait(lambda: sum(state_step(m, epoch) == kp for m in c.states[n0:]) >= 5,
                "five states at the paused step")
         with c.cond:
-            seen = {_step(m, epoch) for m in c.states[n0:]}
+            seen = {state_step(m, epoch) for m in c.states[n0:]}
         assert max(seen) == kp, sorted(seen)[-5:]
         d = c.next_diag(lambda d: "integrator" in d, "diagnostics while paused")
         assert d["integrator"][2]["paused"] == "true"
@@ -369,7 +173,7 @@ def test_bad_inputs_are_rejected_counted_and_the_node_keeps_publishing(ros):
     assert (int(v["accepted"]) + 5 + int(v["undecodable"]) + int(v["ignored_inactive"])
             + int(v["dropped_overflow"])) == int(v["received"])
     # still alive: states keep coming, services answer
-    k = _step(c.states[-1], epoch)
+    k = state_step(c.states[-1], epoch)
     c.state_after(k + 50, epoch)
     assert c.call("pause", SetBool.Request(data=False)).success
 
@@ -387,7 +191,7 @@ def test_gent_lock_margin_faults_until_reset(ros):
     n0 = len(c.states)
     c.wait(lambda: len(c.states) >= n0 + 5, "states while faulted")
     with c.cond:
-        assert {_step(s, epoch) for s in c.states[n0 + 1:]} == {kf}
+        assert {state_step(s, epoch) for s in c.states[n0 + 1:]} == {kf}
     assert c.set_params(gent_margin=0.02)[0].successful
     assert c.call("reset", Trigger.Request()).success
     # fault cleared (the level may still be WARN if the loaded machine made the node lag)
@@ -432,7 +236,7 @@ def test_clean_shutdown(ros, which, sig):
                                       ("lockstep:=3", "`lockstep` must be a bool")])
 def test_bad_parameter_at_start_is_one_line_and_exit_2(arg, text):
     p = subprocess.run([sys.executable, "-m", "dea_twin.node", "--ros-args", "-p", arg],
-                       env=_env(), capture_output=True, text=True, timeout=60)
+                       env=node_env(), capture_output=True, text=True, timeout=60)
     assert p.returncode == 2, p.stderr
     assert text in p.stderr and "Traceback" not in p.stderr
     assert len(p.stderr.strip().splitlines()) == 1, p.stderr

@@ -12,20 +12,21 @@ import time
 
 import numpy as np
 import pytest
+from diagnostic_msgs.msg import DiagnosticArray
+from rcl_interfaces.srv import SetParameters
+from rclpy.parameter import Parameter
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64, Float64MultiArray
+from std_srvs.srv import Trigger
+from support.diagnostics import statuses
+from support.events import Events
+from support.twin_graph import DT_NS, TIMEOUT, state_step, twin_graph
 
-rclpy = pytest.importorskip("rclpy", reason="rclpy (ROS 2 Jazzy wheels) is not importable")
+from dea_twin.config import resolve_bank
+from dea_twin.integrate import FixedStepDP5
 
-from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
-from rcl_interfaces.srv import SetParameters  # noqa: E402
-from rclpy.parameter import Parameter  # noqa: E402
-from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy  # noqa: E402
-from sensor_msgs.msg import JointState  # noqa: E402
-from std_msgs.msg import Float64, Float64MultiArray  # noqa: E402
-from std_srvs.srv import Trigger  # noqa: E402
-
-from dea_twin.config import resolve_bank  # noqa: E402
-from dea_twin.integrate import FixedStepDP5  # noqa: E402
-from test_node import DT_NS, TIMEOUT, twin_graph  # noqa: E402
+pytestmark = pytest.mark.ros
 
 NAMES = ("left", "mid", "right")
 NS = "/b1"
@@ -37,19 +38,21 @@ tau_beta_s = [0.5, 5.0, 50.0]
 """
 
 
-class BankClient:
+class BankClient(Events):
+    timeout_s = TIMEOUT
+
     def __init__(self, node, ns: str = NS) -> None:
+        super().__init__()
         self.node = node
         self.ns = ns
-        self.cond = threading.Condition()
         self.states: list[JointState] = []
         self.joints: list[JointState] = []
         self.applied: list[tuple[int, int, float, int]] = []
         self.layouts: list[str] = []
         self.diag: list[dict] = []
         be = QoSProfile(depth=100, reliability=ReliabilityPolicy.BEST_EFFORT)
-        node.create_subscription(JointState, f"{ns}/state", self._cb(self.states), be)
-        node.create_subscription(JointState, f"{ns}/joint_states", self._cb(self.joints), be)
+        node.create_subscription(JointState, f"{ns}/state", self.collector(self.states), be)
+        node.create_subscription(JointState, f"{ns}/joint_states", self.collector(self.joints), be)
         node.create_subscription(Float64MultiArray, f"{ns}/dea_twin/applied_input", self._on_applied,
                                  QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE,
                                             durability=DurabilityPolicy.TRANSIENT_LOCAL))
@@ -59,12 +62,9 @@ class BankClient:
         self.reset_mid = node.create_client(Trigger, f"{ns}/mid/reset")
         self.set_params = node.create_client(SetParameters, f"{ns}/dea_twin/set_parameters")
 
-    def _cb(self, lst):
-        def cb(m):
-            with self.cond:
-                lst.append(m)
-                self.cond.notify_all()
-        return cb
+    def describe(self) -> str:
+        return (f"{len(self.states)} states, {len(self.joints)} joint_states, "
+                f"{len(self.applied)} applied, {len(self.diag)} diagnostics")
 
     def _on_applied(self, m):
         d = list(m.data)
@@ -75,26 +75,14 @@ class BankClient:
             self.cond.notify_all()
 
     def _on_diag(self, m):
-        out = {s.name.split(": ", 1)[1]: (s.level[0] if isinstance(s.level, bytes) else int(s.level),
-                                          s.message, {kv.key: kv.value for kv in s.values})
-               for s in m.status if s.name.startswith(f"{self.ns}/dea_twin:")}
+        out = statuses(m, f"{self.ns}/dea_twin")
         if out:
             with self.cond:
                 self.diag.append(out)
                 self.cond.notify_all()
 
-    def wait(self, pred, what, timeout=TIMEOUT):
-        with self.cond:
-            ok = self.cond.wait_for(pred, timeout)
-        assert ok, (f"timed out waiting for {what} ({len(self.states)} states, {len(self.joints)} "
-                    f"joint_states, {len(self.applied)} applied, {len(self.diag)} diagnostics)")
-
     def next_diag(self, pred, what):
-        with self.cond:
-            n0 = len(self.diag)
-        self.wait(lambda: any(pred(d) for d in self.diag[n0:]), what)
-        with self.cond:
-            return next(d for d in self.diag[n0:] if pred(d))
+        return self.next_in(self.diag, pred, what)
 
     def until_applied(self, publish, want: set, what: str) -> None:
         """Publish (best effort on the twin's side) until every (actuator, volts) in `want` is applied."""
@@ -128,10 +116,6 @@ def bank(tmp_path_factory):
         yield {"proc": procs[NS], "c": BankClient(node), "file": f}
 
 
-def _step(m: JointState, epoch_ns: int) -> int:
-    return (m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec - epoch_ns) // DT_NS
-
-
 def test_bank_layout_commands_and_bit_identity(bank):
     c = bank["c"]
     # the first configure may compile the bank kernel (numba caches it afterwards)
@@ -148,11 +132,11 @@ def test_bank_layout_commands_and_bit_identity(bank):
     assert c.layouts[-1] == "step,actuator,voltage_V,cause"
     with c.cond:
         k_last = max(a[0] for a in c.applied)
-    c.wait(lambda: c.states and _step(c.states[-1], epoch) > k_last + 1000, "states after them")
+    c.wait(lambda: c.states and state_step(c.states[-1], epoch) > k_last + 1000, "states after them")
     with c.cond:
         m = c.states[-1]
         applied = sorted(c.applied)
-    k = _step(m, epoch)
+    k = state_step(m, epoch)
     params = [a.params for a in resolve_bank(None, bank["file"], NAMES).actuators]
     for i, p in enumerate(params):
         u = np.zeros(k)
@@ -187,7 +171,7 @@ def test_a_fault_freezes_one_actuator_and_its_reset_revives_it(bank):
     epoch, k_fault = int(d["engine"][2]["epoch_ns"]), int(d["mid"][2]["fault_step"])
 
     def frozen_states():
-        return [s for s in c.states if _step(s, epoch) > k_fault]
+        return [s for s in c.states if state_step(s, epoch) > k_fault]
     c.wait(lambda: len(frozen_states()) > 20, "states while mid is frozen")
     with c.cond:
         later = frozen_states()

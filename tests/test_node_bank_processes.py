@@ -8,11 +8,11 @@ from __future__ import annotations
 
 import pytest
 from support.domains import free_domain
+from support.twin_graph import node_env, twin_graph
 
-pytest.importorskip("rclpy", reason="rclpy (ROS 2 Jazzy wheels) is not importable")
+from test_node_bank import BANK, BankClient
 
-from test_node import twin_graph  # noqa: E402
-from test_node_bank import BANK, BankClient  # noqa: E402
+pytestmark = pytest.mark.ros
 
 
 def test_bank_demo_and_drive_arguments(tmp_path):
@@ -78,7 +78,6 @@ def test_two_bank_nodes_side_by_side_a_travelling_wave_recorded_and_replayed(tmp
     import sys
 
     from dea_twin.bag.replay import load_run, members, replay
-    from test_node import _env
     f8 = tmp_path / "bank8.toml"
     f8.write_text(BANK8)
     f3 = tmp_path / "bank3.toml"
@@ -95,7 +94,7 @@ def test_two_bank_nodes_side_by_side_a_travelling_wave_recorded_and_replayed(tmp
         drives = [subprocess.Popen(
             [sys.executable, "-m", "dea_twin", "drive", "--actuators", ",".join(names),
              "--waveform", wave, "--phase-step", str(step), "--duration", "1.5",
-             "--ros-args", "-r", f"__ns:={ns}"], env=_env(), stdout=subprocess.PIPE,
+             "--ros-args", "-r", f"__ns:={ns}"], env=node_env(), stdout=subprocess.PIPE,
             stderr=subprocess.PIPE, text=True)
             for ns, names, step in (("/k1", NAMES8, 45), ("/k2", ("left", "mid", "right"), 120))]
         for d in drives:

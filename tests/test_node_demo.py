@@ -11,13 +11,13 @@ import numpy as np
 import pytest
 from support.domains import free_domain
 
-pytest.importorskip("rclpy", reason="rclpy (ROS 2 Jazzy wheels) is not importable")
+from dea_twin.config import resolve
+from dea_twin.integrate import FixedStepDP5
+from dea_twin.node.demo import phase_and_amplitude
+from dea_twin.signals import parse_waveform
+from dea_twin.simulate import simulate
 
-from dea_twin.config import resolve  # noqa: E402
-from dea_twin.integrate import FixedStepDP5  # noqa: E402
-from dea_twin.node.demo import phase_and_amplitude  # noqa: E402
-from dea_twin.signals import parse_waveform  # noqa: E402
-from dea_twin.simulate import simulate  # noqa: E402
+pytestmark = pytest.mark.ros
 
 SPEC = "sine:offset=2000,amplitude=2000,freq=1"
 

@@ -11,27 +11,28 @@ from __future__ import annotations
 import contextlib
 import math
 import os
-import threading
 import time
 
 import numpy as np
 import pytest
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray
+from support.diagnostics import statuses
 from support.domains import free_domain, isolated_context
+from support.events import Events
 from support.spin import spinning
 
-rclpy = pytest.importorskip("rclpy", reason="rclpy (ROS 2 Jazzy wheels) is not importable")
+from dea_twin.config import resolve
+from dea_twin.observer.filter import STATUSES, Observer, ObserverConfig, published_names
+from dea_twin.observer.live import MESSAGE_REFUSALS
+from dea_twin.observer.plant import LivePlant
+from dea_twin.runtime import parameters as P
+from dea_twin.runtime.sinks import CallbackSink
 
-from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
-from rclpy.qos import QoSProfile, ReliabilityPolicy  # noqa: E402
-from sensor_msgs.msg import JointState  # noqa: E402
-from std_msgs.msg import Float64MultiArray  # noqa: E402
-
-from dea_twin.config import resolve  # noqa: E402
-from dea_twin.observer.filter import STATUSES, Observer, ObserverConfig, published_names  # noqa: E402
-from dea_twin.observer.live import MESSAGE_REFUSALS  # noqa: E402
-from dea_twin.observer.plant import LivePlant  # noqa: E402
-from dea_twin.runtime import parameters as P  # noqa: E402
-from dea_twin.runtime.sinks import CallbackSink  # noqa: E402
+pytestmark = pytest.mark.ros
 
 DOMAIN = free_domain()
 TIMEOUT = 30.0
@@ -46,11 +47,13 @@ def mismatched_plant(params=NOM):
                           tau_beta_s=[t * 1.05 for t in params.tau_beta_s])
 
 
-class Watch:
+class Watch(Events):
     """What the twin's dispatcher delivers (applied inputs, newest state step) and the client gets."""
 
+    timeout_s = TIMEOUT
+
     def __init__(self) -> None:
-        self.cv = threading.Condition()
+        super().__init__()
         self.applied: list = []
         self.state_step = -1
         self.innovations: list[Float64MultiArray] = []
@@ -59,39 +62,20 @@ class Watch:
         self.diag: list[dict] = []
 
     def sink(self):
-        def on_applied(rec):
-            with self.cv:
-                self.applied.append(rec)
-                self.cv.notify_all()
-
         def on_sample(rec):
-            with self.cv:
+            with self.cond:
                 self.state_step = max(self.state_step, rec.step)
-                self.cv.notify_all()
+                self.cond.notify_all()
+
         def on_start(info):
             self.info = info
-        return CallbackSink(on_applied=on_applied, on_sample=on_sample, on_start=on_start,
-                            sample_period_s=0.0)
-
-    def cb(self, lst):
-        def f(m):
-            with self.cv:
-                lst.append(m)
-                self.cv.notify_all()
-        return f
+        return CallbackSink(on_applied=self.collector(self.applied), on_sample=on_sample,
+                            on_start=on_start, sample_period_s=0.0)
 
     def on_diag(self, m):
-        d = {s.name.split(": ", 1)[1]: (s.level[0] if isinstance(s.level, bytes) else int(s.level),
-                                        s.message, {kv.key: kv.value for kv in s.values})
-             for s in m.status if ": " in s.name}
-        with self.cv:
-            self.diag.append(d)
-            self.cv.notify_all()
-
-    def wait(self, pred, what, timeout=TIMEOUT):
-        with self.cv:
-            ok = self.cv.wait_for(pred, timeout)
-        assert ok, f"timed out after {timeout} s waiting for {what}"
+        with self.cond:
+            self.diag.append(statuses(m))
+            self.cond.notify_all()
 
 
 @contextlib.contextmanager
@@ -115,9 +99,9 @@ def rig(**params):
     client = rclpy.create_node("obs_client", namespace=ns, context=ctx)
     rel = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
     w.pub = client.create_publisher(JointState, f"{ns}/measurement", rel)
-    client.create_subscription(Float64MultiArray, f"{ns}/innovation", w.cb(w.innovations), rel)
-    client.create_subscription(JointState, f"{ns}/estimate", w.cb(w.estimates), rel)
-    client.create_subscription(Float64MultiArray, f"{ns}/estimate_covariance", w.cb(w.covs), rel)
+    client.create_subscription(Float64MultiArray, f"{ns}/innovation", w.collector(w.innovations), rel)
+    client.create_subscription(JointState, f"{ns}/estimate", w.collector(w.estimates), rel)
+    client.create_subscription(Float64MultiArray, f"{ns}/estimate_covariance", w.collector(w.covs), rel)
     client.create_subscription(DiagnosticArray, "/diagnostics", w.on_diag, 50)
     node.trigger_configure()
     assert node.lifecycle_label == "inactive", node.config_error
@@ -128,15 +112,13 @@ def rig(**params):
                 while w.pub.get_subscription_count() == 0:
                     assert time.monotonic() < t_end, \
                         "the node's measurement subscription never matched"
-                    with w.cv:
-                        w.cv.wait(0.05)
+                    w.pause(0.05)
                 # both ends matched: the node counts a probe (ignored while inactive) before the run
                 sink = node._estimator.sink
                 while sink.messages == 0:
                     assert time.monotonic() < t_end, "the node never received a probe measurement"
                     w.pub.publish(measurement(1, ["stretch"], [3.0]))
-                    with w.cv:
-                        w.cv.wait(0.05)
+                    w.pause(0.05)
                 node.trigger_activate()
                 yield node, w
             finally:
@@ -150,7 +132,7 @@ def rig(**params):
 def command(node, w: Watch, volts: float, actuator: int | None = None) -> None:
     from rclpy.serialization import serialize_message
     from std_msgs.msg import Float64
-    with w.cv:
+    with w.cond:
         n0 = len(w.applied)
     raw = serialize_message(Float64(data=float(volts)))
     node._on_cmd(raw) if actuator is None else node._on_cmd(raw, actuator)
@@ -183,7 +165,7 @@ def feed(node, w: Watch, plants, until_step: int, *, lag_steps: int = 200, sched
         w.wait(lambda: w.state_step >= k + lag_steps + 1, f"the twin past step {k + lag_steps}")
         while todo and w.state_step >= todo[0][0]:
             command(node, w, todo.pop(0)[1])
-        with w.cv:
+        with w.cond:
             known = w.state_step
             new = w.applied[seen:]
             seen = len(w.applied)
@@ -248,7 +230,7 @@ def test_live_estimate_follows_a_mismatched_plant_and_equals_the_offline_filter(
         def counted(x):
             return "estimator" in x and int(x["estimator"][2].get("accepted", 0)) >= len(sent) - 5
         w.wait(lambda: any(counted(x) for x in w.diag), "diagnostics counting the measurements")
-        with w.cv:
+        with w.cond:
             d = next(x for x in w.diag if counted(x))   # the first: the nearest the feed's end
             applied = list(w.applied)
             est, cov = w.estimates[-1], w.covs[-1]
@@ -319,7 +301,7 @@ def test_bank_of_two_with_per_actuator_measurements():
                + w.estimates[-1].header.stamp.nanosec == sent[-1][0], "the last estimate")
         w.wait(lambda: any("estimator a" in x and "estimator b" in x for x in w.diag),
                "both actuators' estimator statuses")
-        with w.cv:
+        with w.cond:
             est, cov = w.estimates[-1], w.covs[-1]
     rows = rows_of(w.innovations, 4)
     assert [int(r[0]) for r in rows] == [0, 1] * len(sent)
@@ -360,7 +342,7 @@ def test_bad_measurement_streams_are_counted_and_the_node_keeps_publishing():
         w.wait(lambda: any(counted(x) for x in w.diag), "every bad message counted")
         w.wait(lambda: w.estimates and w.estimates[-1].header.stamp.sec * 10**9
                + w.estimates[-1].header.stamp.nanosec == more[-1][0], "estimates after them")
-        with w.cv:
+        with w.cond:
             d = next(x for x in reversed(w.diag) if counted(x))
             est = w.estimates[-1]
     st = d["estimator"]

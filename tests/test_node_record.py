@@ -10,10 +10,9 @@ import os
 import signal
 
 import pytest
+from support.twin_graph import twin_graph
 
-pytest.importorskip("rclpy", reason="rclpy (ROS 2 Jazzy wheels) is not importable")
-
-from test_node import twin_graph  # noqa: E402
+pytestmark = pytest.mark.ros
 
 
 @pytest.fixture(scope="module")

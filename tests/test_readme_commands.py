@@ -160,6 +160,7 @@ class _Proc:
         return err
 
 
+@pytest.mark.ros
 def test_ros_commands_run_as_written(tmp_path):
     """node (records dea1.mcap) + drive + record, then play into a second twin."""
     by = {}

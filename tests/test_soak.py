@@ -6,22 +6,11 @@ what the publisher saw, the bag holding every published state and replaying bit 
 """
 from __future__ import annotations
 
-import importlib.util
-import sys
-from pathlib import Path
-
-import pytest
-
-pytest.importorskip("dea_twin.runtime.engine")
-
-_PATH = Path(__file__).resolve().parents[1] / "bench" / "reliability" / "soak.py"
+from support.reliability import load_script
 
 
 def test_lockstep_soak_half_a_simulated_minute(tmp_path):
-    spec = importlib.util.spec_from_file_location("reliability_soak", _PATH)
-    soak = importlib.util.module_from_spec(spec)
-    sys.path.insert(0, str(_PATH.parent))
-    spec.loader.exec_module(soak)
+    soak = load_script("soak")
     r = soak.lockstep_soak(30.0, sample_s=3.0, record=str(tmp_path / "soak.mcap"),
                            rss_bound_mib=32.0)
     assert r["checks"] == {"reached_the_end": True, "published_consistent": True,

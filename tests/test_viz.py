@@ -9,16 +9,13 @@ import sys
 import numpy as np
 import pyarrow as pa
 import pytest
+from rerun.chunk import RrdReader
 
+from dea_twin.cli import main as cli_main
 from dea_twin.viz.cycles import PeriodDetector, PeriodEstimate, ViewState, decimate, detect_period
-
-rr = pytest.importorskip("rerun")
-from rerun.chunk import RrdReader  # noqa: E402
-
-from dea_twin.cli import main as cli_main  # noqa: E402
-from dea_twin.viz.layout import EntityPaths  # noqa: E402
-from dea_twin.viz.sink import RerunSink  # noqa: E402
-from support.testbag import write_bag  # noqa: E402
+from dea_twin.viz.layout import EntityPaths
+from dea_twin.viz.sink import RerunSink
+from support.testbag import write_bag
 
 SKIP = {"rerun.controls.RowId", "sim_time", "log_time"}
 
@@ -398,7 +395,7 @@ def test_live_sink_detects_the_period_and_restarts_cycles_on_a_reset(tmp_path):
 
 
 def test_node_sink_adapter_feeds_the_views(tmp_path):
-    ns = pytest.importorskip("dea_twin.runtime.sinks")
+    from dea_twin.runtime import sinks as ns
     from dea_twin.viz.node_sink import RerunNodeSink
     out = tmp_path / "n.rrd"
     s = RerunNodeSink(save_path=out, rate_hz=100.0)

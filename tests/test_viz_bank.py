@@ -9,18 +9,16 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from rerun.chunk import RrdReader
 
-rr = pytest.importorskip("rerun")
-from rerun.chunk import RrdReader  # noqa: E402
-
-from dea_twin.bag import cdr  # noqa: E402
-from dea_twin.bag.reader import scan  # noqa: E402
-from dea_twin.cli import main as cli_main  # noqa: E402
-from dea_twin.config import resolve_bank  # noqa: E402
-from dea_twin.viz.bagview import (BagError, _bulk_joint_states, _padding, bag_to_rrd,  # noqa: E402
+from dea_twin.bag import cdr
+from dea_twin.bag.reader import scan
+from dea_twin.cli import main as cli_main
+from dea_twin.config import resolve_bank
+from dea_twin.viz.bagview import (BagError, _bulk_joint_states, _padding, bag_to_rrd,
                                   read_bag, read_bank)
-from dea_twin.viz.bank import MAX_SUMMARY_SERIES, summary_selection  # noqa: E402
-from support.synth import write_synthetic_bank  # noqa: E402
+from dea_twin.viz.bank import MAX_SUMMARY_SERIES, summary_selection
+from support.synth import write_synthetic_bank
 
 SAMPLE = Path(__file__).resolve().parent.parent / "bags" / "paper_sine_1hz.mcap"
 BIN = Path(sys.executable).parent

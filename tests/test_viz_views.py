@@ -7,14 +7,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from rerun.chunk import RrdReader
 
+from dea_twin.cli import main as cli_main
 from dea_twin.viz.axes import DISPLAY_H, DISPLAY_W, fit_box, format_tick, nice_ticks, visual_bounds
 from dea_twin.viz.cycles import PeriodDetector, PeriodEstimate, ViewState, detect_period
-
-rr = pytest.importorskip("rerun")
-from rerun.chunk import RrdReader  # noqa: E402
-
-from dea_twin.cli import main as cli_main  # noqa: E402
 
 SAMPLE = Path(__file__).resolve().parent.parent / "bags" / "paper_sine_1hz.mcap"
 

@@ -8,6 +8,7 @@ process that sends a few commands and watches ``/diagnostics``. Checked per run:
 
 * the node reports ERROR on its ``<node>: recorder`` status, naming the full disk;
 * it keeps publishing ``state`` after that and still applies a new command;
+* the records after the failure are counted as dropped (``bag_dropped`` reaches 100);
 * it exits cleanly on SIGINT;
 * the part of the bag written before the disk filled opens, ``bag recover`` makes it complete,
   and it replays bit for bit against the twin.
@@ -50,7 +51,7 @@ def umount(where: Path) -> None:
 
 def one_run(work: Path, size_kib: int, ns: str = "/df") -> dict:
     """One disk-full run; the figures, and AssertionError on a broken guarantee."""
-    from test_node import twin_graph
+    from support.twin_graph import twin_graph
 
     from dea_twin.bag.reader import recover, scan
     from dea_twin.bag.replay import replay
@@ -81,6 +82,12 @@ def one_run(work: Path, size_kib: int, ns: str = "/df") -> dict:
             assert d["integrator"][0] in (0, 1), d["integrator"]     # still integrating
             n0 = len(c.states)
             c.wait(lambda: len(c.states) > n0 + 100, "states after the disk filled")
+            # every record after the failure is counted as dropped, and the status stays ERROR
+            later = c.next_in(c.diag, lambda d: "recorder" in d
+                              and int(d["recorder"][2]["bag_dropped"]) >= 100,
+                              "a recorder status counting 100 dropped records", WAIT_S)
+            out["dropped_later"] = int(later["recorder"][2]["bag_dropped"])
+            assert later["recorder"][0] == 2, later["recorder"]
             out["applied_after_full"] = c.send_until_applied(1500.0)[0]
             p.send_signal(signal.SIGINT)
             rc = p.wait(30)

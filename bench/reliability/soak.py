@@ -161,7 +161,7 @@ def realtime_soak(duration_s: float, sample_s: float = 10.0, rss_bound_mib: floa
     """The node as a process in real time with a driver; RSS and the sim/wall it reports."""
     sys.path.insert(0, str(ROOT / "tests"))
     from common import rss_kib, start_driver, stop
-    from test_node import DOMAIN, twin_graph
+    from support.twin_graph import DOMAIN, twin_graph
     ns = "/soakrt"
     with twin_graph({ns: ("publish_rate:=500",)}) as (procs, clients):
         c, p = clients[ns], procs[ns]
