@@ -1,0 +1,52 @@
+"""Compile the numba kernels into numba's on-disk cache before parallel test workers start.
+
+On a fresh clone nothing is cached: without this, both workers (and the node processes
+they start) would each compile the same kernels at once, for tens of CPU-seconds each.
+``tests/conftest.py`` runs ``python -m support.warm_kernels single`` and ``... bank`` side
+by side once per parallel session; a kernel whose cache is already newer than its source is
+left alone. The calls are those of the tests and the node (held and waveform inputs,
+sampled or not, with and without the error record); any other signature still compiles on
+first use.
+"""
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+PACKAGE = Path(__file__).resolve().parents[2] / "dea_twin"
+#: kernel source → what warms it
+SOURCES = {"single": PACKAGE / "kernel.py", "bank": PACKAGE / "bank" / "kernel.py"}
+
+
+def is_cached(which: str) -> bool:
+    """True when numba's cache index of the `which` kernel is newer than its source."""
+    src = SOURCES[which]
+    idx = list((src.parent / "__pycache__").glob(f"{src.stem}.*.nbi"))
+    return bool(idx) and min(p.stat().st_mtime for p in idx) >= src.stat().st_mtime
+
+
+def warm(which: str) -> None:
+    import numpy as np
+
+    from dea_twin.config import resolve
+    from dea_twin.integrate import FixedStepDP5
+    from dea_twin.signals import parse_waveform
+    from dea_twin.simulate import simulate
+
+    p = resolve("vhb4910").params
+    if which == "single":
+        ig = FixedStepDP5(p, 1e-4)
+        ig.advance_held(3000.0, 50)
+        ig.advance_held(np.full(50, 2000.0), stride=7, store_err=True)
+        ig.advance_waveform(parse_waveform("sine:offset=2000,amplitude=2000,freq=1"), 50,
+                            stride=10, store_err=True)
+        simulate(p, parse_waveform("step:level=3000,at=0"), 0.01, 1e-4, 0.005)
+    else:
+        from dea_twin.bank import BankIntegrator
+        bank = BankIntegrator([p, p.replace(mu_alpha_Pa=16000.0)], 1e-4)
+        bank.advance_held(np.array([1000.0, 2000.0]), 50)
+        bank.advance_held(np.array([3000.0, 0.0]), 50, stride=10)
+
+
+if __name__ == "__main__":
+    warm(sys.argv[1])
