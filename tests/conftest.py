@@ -71,6 +71,50 @@ LONG_MODULES = ("test_readme_commands", "test_integrate", "test_node_bank_proces
                 "test_fuzz_inputs", "test_node")
 
 
+#: Tests that take more than a few seconds without a ROS graph (scipy reference runs, long
+#: simulations, README's commands as processes, the larger fuzz and fit runs): marked
+#: ``slow`` here, in one place, for the inner loop ``-m "not ros and not slow"``.
+SLOW = ("test_readme_commands.py::test_offline_command_runs_as_written",
+        "test_integrate.py::test_fixed_step_matches_reference",
+        "test_integrate.py::test_convergence_order_is_five",
+        "test_integrate.py::test_held_square_wave_against_reference_split_at_edges",
+        "test_integrate.py::test_unrolled_kernel_matches_generic_loop",
+        "test_analysis.py::test_shooting_equals_long_brute_force_run_at_0p1_hz",
+        "test_analysis.py::test_sweep_metrics_agree_with_scipy_reference",
+        "test_analysis.py::test_extrapolated_settle_time_is_close_to_measured",
+        "test_analysis.py::test_dask_local_cluster_equals_local_path",
+        "test_analysis.py::test_sweep_cli_json_csv_schema",
+        "test_bag_samples.py::test_sample_bag_matches_the_reference",
+        "test_simulate_cli.py::test_params_flags_an_unstable_recommended_dt_and_simulate_follows_the_bound",
+        "test_simulate_cli.py::test_simulate_csv_format",
+        "test_simulate_cli.py::test_params_refuses_a_u_max_without_a_step_in_one_line",
+        "test_fit.py::test_synthetic_tensile_truth_is_recovered_within_the_reported_errors",
+        "test_fit.py::test_fit_command_outputs_round_trip_into_simulate_and_the_node_loader",
+        "test_observer.py::test_converges_on_a_mismatched_plant",
+        "test_observer.py::test_false_alarm_rate_without_mismatch",
+        "test_observer.py::test_offline_estimate_is_the_live_computation",
+        "test_observer.py::test_tracks_a_twenty_percent_step_in_mu_alpha",
+        "test_observer.py::test_mismatch_turns_error_without_tracking",
+        "test_fuzz_inputs.py::test_parameter_file_regressions",
+        "test_fuzz_inputs.py::test_fuzz_params_command",
+        "test_fuzz_inputs.py::test_fuzz_offline_commands_exit_0_or_2",
+        "test_fuzz_bags.py::test_fuzz_duplicated_and_missing_records",
+        "test_fuzz_bags.py::test_fuzz_wrong_schema_and_payload_on_twin_topics",
+        "test_config_bank.py::test_params_prints_the_table_of_all_actuators",
+        "test_bag.py::test_flood_of_applied_inputs_loses_none",
+        "test_bag.py::test_signals_while_recording",
+        "test_model.py::test_relaxed_equilibrium_continuation_costs_log_u",
+        "test_viz_bank.py::test_view_errors_for_a_bad_actuator",
+        # whole modules: command-line processes, Node.js, fits, filters over long runs
+        "test_simulate_cli.py", "test_foxglove.py", "test_fuzz_inputs.py", "test_fuzz_bags.py",
+        "test_fit.py", "test_tensile.py", "test_observer.py", "test_layering.py",
+        "test_soak.py", "test_faults_slow.py")
+
+
 def pytest_collection_modifyitems(session, config, items):
     rank = {name: i for i, name in enumerate(LONG_MODULES)}
     items.sort(key=lambda it: rank.get(it.module.__name__.rpartition(".")[2], len(rank)))
+    for it in items:
+        rel = it.nodeid.split("tests/", 1)[-1]
+        if rel.startswith(SLOW):
+            it.add_marker(pytest.mark.slow)
