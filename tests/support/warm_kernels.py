@@ -2,8 +2,8 @@
 
 On a fresh clone nothing is cached: without this, both workers (and the node processes
 they start) would each compile the same kernels at once, for tens of CPU-seconds each.
-``tests/conftest.py`` runs ``python -m support.warm_kernels single`` and ``... bank`` side
-by side once per parallel session; a kernel whose cache is already newer than its source is
+``tests/conftest.py`` runs ``python -m support.warm_kernels single``, ``... bank`` and
+``... observer`` side by side once per parallel session; a kernel whose cache is already newer than its source is
 left alone. The calls are those of the tests and the node (held and waveform inputs,
 sampled or not, with and without the error record); any other signature still compiles on
 first use.
@@ -15,7 +15,8 @@ from pathlib import Path
 
 PACKAGE = Path(__file__).resolve().parents[2] / "dea_twin"
 #: kernel source → what warms it
-SOURCES = {"single": PACKAGE / "kernel.py", "bank": PACKAGE / "bank" / "kernel.py"}
+SOURCES = {"single": PACKAGE / "kernel.py", "bank": PACKAGE / "bank" / "kernel.py",
+           "observer": PACKAGE / "observer" / "_kernels.py"}
 
 
 def is_cached(which: str) -> bool:
@@ -41,6 +42,16 @@ def warm(which: str) -> None:
         ig.advance_waveform(parse_waveform("sine:offset=2000,amplitude=2000,freq=1"), 50,
                             stride=10, store_err=True)
         simulate(p, parse_waveform("step:level=3000,at=0"), 0.01, 1e-4, 0.005)
+    elif which == "observer":
+        from dea_twin.model import pack
+        from dea_twin.observer import _kernels as K
+        y = np.array([3.05, 0.0, 3.0, 3.0, 3.0])
+        A = np.zeros((7, 7))
+        K.aug_jacobian(y, 2000.0, pack(p), np.array([0, 1], dtype=np.int64), np.ones(2), A)
+        C = np.eye(7)
+        K.propagate_cov(A, np.full(7, 1e-6), 1e-4, 20, C)
+        K.joseph_update(np.zeros(7), C, 0.1, 1e-6)
+        K.is_spd(C)
     else:
         from dea_twin.bank import BankIntegrator
         bank = BankIntegrator([p, p.replace(mu_alpha_Pa=16000.0)], 1e-4)
