@@ -18,9 +18,7 @@ from typing import Callable
 
 __all__ = ["main", "build_parser"]
 
-# fail and Progress stay importable from here for older command modules; new ones use
-# dea_twin.cli_support directly
-from .cli_support import (EXIT_MODEL_FAILURE, Progress, add_param_args, fail,  # noqa: F401
+from .cli_support import (EXIT_MODEL_FAILURE, Progress, add_param_args, fail,
                           nonnegative_float, positive_float, positive_int, resolve_args)
 
 
@@ -57,11 +55,11 @@ def _cmd_simulate(args) -> int:
         return fail(prog, str(exc))
     try:
         if args.out in (None, "-"):
-            write_csv(traj, sys.stdout)
+            write_csv(traj, sys.stdout, rp.params)
             sys.stdout.flush()
             dest = "stdout"
         else:
-            write_csv(traj, args.out)
+            write_csv(traj, args.out, rp.params)
             dest = args.out
     except OSError as exc:
         return fail(prog, f"cannot write `--out` {args.out!r}: {exc.strerror}")

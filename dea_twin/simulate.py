@@ -10,12 +10,18 @@ from typing import Callable, TextIO
 import numpy as np
 
 from .integrate import FixedStepDP5, StepFailure, check_dt
-from .model import Params, initial_state
+from .model import Params, initial_state, pack
 from .reference import reference_waveform
+from .runtime import layout
 
-__all__ = ["Trajectory", "simulate", "steps_for", "write_csv", "CSV_HEADER"]
+__all__ = ["Trajectory", "simulate", "steps_for", "write_csv", "csv_header"]
 
-CSV_HEADER = ("t", "U", "lambda", "dlambda", "xi1", "xi2", "xi3")
+
+def csv_header() -> tuple[str, ...]:
+    """Columns of ``simulate``'s CSV: ``t,U,lambda,dlambda,xi1,xi2,xi3`` and every output
+    channel of :data:`dea_twin.runtime.layout.CHANNELS` that a state alone gives."""
+    return layout.csv_columns(with_rates=False)
+
 #: Steps per kernel call in long runs (keeps the progress bar alive; results do not depend on it).
 CHUNK_STEPS = 200_000
 
@@ -50,6 +56,9 @@ class Trajectory:
     max_error_estimate: float = float("nan")
     solver: str = "fixed"
     backend: str = ""
+    #: sample times as whole steps of `time_step_s` (t_s = steps · time_step_s), for exact text
+    steps: np.ndarray | None = None
+    time_step_s: float = float("nan")
 
 
 #: Most steps one run may take (1e10 steps: about 12 h of compute at 4 µs/step).
@@ -103,13 +112,14 @@ def simulate(params: Params, waveform, duration_s: float, dt_s: float, sample_pe
         y = reference_waveform(params, waveform, t, y0=y_start, progress=progress)
         wall = time.perf_counter() - t0
         return Trajectory(t, np.asarray(waveform(t)), y, None, wall, 0, solver="reference",
-                          backend="scipy-dop853")
+                          backend="scipy-dop853", steps=np.arange(m + 1),
+                          time_step_s=sample_period_s)
     n = steps_for(duration_s, dt_s)
     stride = steps_for(sample_period_s, dt_s, "sample_period")
     if stride == 0:
         raise ValueError(f"`sample_period` must be at least dt = {dt_s!r} s")
     integ = FixedStepDP5(params, dt_s, y0=y_start, backend=backend)
-    ts = [np.zeros(1)]
+    ks = [np.zeros(1, dtype=np.int64)]
     us = [np.array([waveform.value_on_piece(waveform.piece(0.5 * dt_s), 0.0)])]
     ys = [y_start.reshape(1, 5).copy()]
     done = 0
@@ -119,7 +129,7 @@ def simulate(params: Params, waveform, duration_s: float, dt_s: float, sample_pe
         batch = min(CHUNK_STEPS, n - done)
         res = integ.advance_waveform(waveform, batch, stride=stride)
         done += res.n_done
-        ts.append(res.sample_steps * dt_s)
+        ks.append(np.asarray(res.sample_steps, dtype=np.int64))
         us.append(res.samples_u)
         ys.append(res.samples_y)
         if progress is not None:
@@ -127,22 +137,41 @@ def simulate(params: Params, waveform, duration_s: float, dt_s: float, sample_pe
         if res.failure is not None:
             break
     wall = time.perf_counter() - t0
-    return Trajectory(np.concatenate(ts), np.concatenate(us), np.concatenate(ys), integ.failure,
-                      wall, done, integ.max_error_estimate, backend=integ.backend)
+    steps = np.concatenate(ks)
+    return Trajectory(steps * dt_s, np.concatenate(us), np.concatenate(ys), integ.failure,
+                      wall, done, integ.max_error_estimate, backend=integ.backend, steps=steps,
+                      time_step_s=dt_s)
 
 
-def write_csv(traj: Trajectory, out: TextIO | str) -> None:
-    """Write ``t,U,lambda,dlambda,xi1,xi2,xi3`` rows (SI units, shortest exact floats)."""
+def write_csv(traj: Trajectory, out: TextIO | str, params: Params | None = None) -> None:
+    """Write the :func:`csv_header` rows (SI units, shortest exact floats).
+
+    ``t`` is printed from the step count as an exact decimal (``0.015``, not
+    ``0.015000000000000001``). `params` is needed when the output contract has channels
+    beyond the state (:func:`dea_twin.runtime.layout.output_topics`).
+    """
     close = False
     if isinstance(out, str):
         out = open(out, "w", newline="")
         close = True
     try:
         buf = io.StringIO()
-        buf.write(",".join(CSV_HEADER) + "\n")
-        rows = np.column_stack([traj.t_s, traj.u_V, traj.y]).tolist()
-        for row in rows:
-            buf.write(",".join(map(repr, row)) + "\n")
+        buf.write(",".join(csv_header()) + "\n")
+        cols = [traj.u_V.reshape(-1, 1), traj.y]
+        topics = layout.output_topics()
+        if topics:
+            if params is None:
+                raise ValueError("`params` is needed to write the output channels "
+                                 f"{', '.join(c.name for t in topics.values() for c in t)}")
+            P = pack(params)
+            cols += [layout.output_values(topic, traj.y, traj.u_V, P) for topic in topics]
+        rows = np.column_stack(cols).tolist()
+        if traj.steps is not None and math.isfinite(traj.time_step_s):
+            times = [layout.step_time_text_s(k, traj.time_step_s) for k in traj.steps.tolist()]
+        else:
+            times = [repr(float(t)) for t in traj.t_s]
+        for t, row in zip(times, rows):
+            buf.write(t + "," + ",".join(map(repr, row)) + "\n")
         out.write(buf.getvalue())
     finally:
         if close:

@@ -38,9 +38,7 @@ def _run_engine(path, steps_between: int = 400):
     lock = threading.Condition()
 
     def on_publish(s):
-        data = cdr.encode_joint_state(s.stamp_ns, C.STATE_NAMES, [s.y[0], s.y[2], s.y[3], s.y[4]],
-                                      [s.y[1], s.dydt[2], s.dydt[3], s.dydt[4]],
-                                      list(s.stresses_Pa))
+        data = cdr.encode_joint_state(s.stamp_ns, C.STATE_NAMES, s.position, s.velocity, s.effort)
         disp.emit(PublishedMessage(topics["state"], C.STATE_TYPE, None, time.time_ns(), data))
         with lock:
             reached["k"] = s.step

@@ -32,7 +32,7 @@ def test_bank_demo_and_drive_arguments(tmp_path):
     assert all(s["analysis"].get(n, {}).get("periods", 0) >= 1 for n in s["actuators"]), \
         (s["analysis"], s["real_time"], r.stdout[-3000:])
     header = (out / "states.csv").read_text().splitlines()[0].split(",")
-    assert header[3:] == [f"a{i}/{c}" for i in range(3) for c in ("U_V", "lambda")]
+    assert header[3:] == [f"a{i}/{c}" for i in range(3) for c in ("U", "lambda")]
     # the demo records the bank: each actuator replays bit for bit; the views are written
     from dea_twin.bag.replay import replay
     rep = replay(out / "run.mcap")

@@ -46,7 +46,7 @@ def test_demo_writes_states_and_a_summary_that_match_the_offline_twin(tmp_path):
     # the offline twin on the inputs the demo applied (applied_inputs.csv), at the states'
     # steps, analysed the same way: the same figures (the trajectories are bit-identical)
     with open(out / "applied_inputs.csv") as fh:
-        applied = [(int(r["step"]), float(r["voltage_V"]), r["cause"]) for r in csv.DictReader(fh)]
+        applied = [(int(r["step"]), float(r["U"]), r["cause"]) for r in csv.DictReader(fh)]
     assert applied[0] == (0, 0.0, "start")
     u = np.zeros(int(steps.max()) + 1)     # u[k]: the voltage held from step k on
     for k, v, _ in applied:

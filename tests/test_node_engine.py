@@ -56,7 +56,7 @@ def test_lockstep_run_is_bit_identical_to_the_recorded_inputs():
         u[a.step:] = a.voltage_V
     ref = FixedStepDP5(rp.params, 1e-4)
     ref.advance_held(u)
-    assert tuple(ref.y.tolist()) == last.y
+    assert tuple(ref.y.tolist()) == last.actuators[0].y
     assert all(s.step % 10 == 0 for s in states)
     assert all(s.stamp_ns == s.step * 100_000 for s in states)
 
@@ -77,8 +77,8 @@ def test_reset_keeps_time_moving_and_restores_the_state():
     assert after, "no state after the reset"
     # integrated from the initial (rest) state under 0 V: it stays at rest
     y0 = [rp.params.lambda0, 0.0, *rp.params.xi0]
-    assert all(np.max(np.abs(np.array(s.y) - y0)) < 1e-12 for s in after)
-    assert all(s.u_V == 0.0 for s in after)
+    assert all(np.max(np.abs(np.array(s.actuators[0].y) - y0)) < 1e-12 for s in after)
+    assert all(s.actuators[0].u_V == 0.0 for s in after)
 
 
 def test_command_timeout_falls_back_to_zero():

@@ -61,7 +61,7 @@ def test_each_actuator_of_a_bank_is_bit_for_bit_a_single_twin(params_list):
         applied = _applied(records, i)
         assert applied[0] == AppliedInput(0, 0.0, "start", i)
         ref = _single_states(p, applied, last)
-        got = {s.step: np.array(s.ys[i][0]) for s in states}
+        got = {s.step: np.array(s.actuators[i].y) for s in states}
         common = sorted(set(ref) & set(got))
         assert len(common) > 100
         for k in common:
@@ -86,9 +86,9 @@ def test_a_fault_freezes_one_actuator_and_the_others_go_on(params_list):
     n0 = len(states)
     wait_delivered(lambda: len(states) > n0 + 50, "states after the fault", disp)
     after = [s for s in states[n0:] if s.step > kf + 20]
-    frozen = {s.ys[1][0] for s in after}
+    frozen = {s.actuators[1].y for s in after}
     assert len(frozen) == 1                          # actuator 1 stands still
-    assert len({s.ys[0][0] for s in after}) > 1      # actuator 0 moves on
+    assert len({s.actuators[0].y for s in after}) > 1      # actuator 0 moves on
     assert after[-1].step > kf                       # and so does time
     # a command to the frozen actuator is not applied; a reset of it alone revives it
     k = eng.request("reset", 1)

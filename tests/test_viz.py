@@ -368,7 +368,7 @@ def test_bulk_and_per_message_state_decoding_agree(tmp_path, run, monkeypatch):
     bag = tmp_path / "c.mcap"
     write_bag(bag, t[:50], u[:50], y[:50], stresses=S[:50])
     bulk = bv.read_bag(bag)
-    monkeypatch.setattr(bv, "_bulk_joint_states", lambda raw: None)
+    monkeypatch.setattr(bv, "decode_joint_states_bulk", lambda raw: None)
     single = bv.read_bag(bag)
     assert np.array_equal(bulk.y, y[:50]) and np.array_equal(bulk.stresses, S[:50])
     assert np.array_equal(single.y, bulk.y) and np.array_equal(single.stresses, bulk.stresses)

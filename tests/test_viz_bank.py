@@ -17,7 +17,8 @@ from dea_twin.bag import cdr  # noqa: E402
 from dea_twin.bag.reader import scan  # noqa: E402
 from dea_twin.cli import main as cli_main  # noqa: E402
 from dea_twin.config import resolve_bank  # noqa: E402
-from dea_twin.viz.bagview import (BagError, _bulk_joint_states, _padding, bag_to_rrd,  # noqa: E402
+from dea_twin.bag.cdr import decode_joint_states_bulk, joint_state_padding  # noqa: E402
+from dea_twin.viz.bagview import (BagError, bag_to_rrd,  # noqa: E402
                                   read_bag, read_bank)
 from dea_twin.viz.bank import MAX_SUMMARY_SERIES, summary_selection  # noqa: E402
 from support.synth import write_synthetic_bank  # noqa: E402
@@ -215,7 +216,7 @@ def test_a_single_twin_bag_is_shown_as_before(tmp_path):
 def test_bulk_decoding_ignores_uninitialised_padding(bank):
     """rmw leaves CDR padding as it finds it; the node's messages carry arbitrary bytes there."""
     raw = [bytes(m[2]) for m in scan(bank.path, keep_topics=("/state",)).messages["/state"]]
-    pads = _padding(raw[0])
+    pads = joint_state_padding(raw[0])
     assert pads, "a JointState with an empty frame_id has padding after it"
     rng = np.random.default_rng(1)
     dirty = []
@@ -224,7 +225,7 @@ def test_bulk_decoding_ignores_uninitialised_padding(bank):
         for p in pads:
             b[p] = int(rng.integers(1, 256))
         dirty.append(bytes(b))
-    clean, noisy = _bulk_joint_states(raw), _bulk_joint_states(dirty)
+    clean, noisy = decode_joint_states_bulk(raw), decode_joint_states_bulk(dirty)
     assert clean is not None and noisy is not None
     for a, b in zip(clean[2:], noisy[2:]):
         assert (_bits(a) == _bits(b)).all()

@@ -15,8 +15,10 @@ import struct
 from dataclasses import dataclass
 from typing import Sequence
 
+import numpy as np
+
 __all__ = ["CdrError", "encode_float64", "decode_float64", "encode_joint_state",
-           "JointStateEncoder",
+           "JointStateEncoder", "decode_joint_states_bulk", "joint_state_padding",
            "decode_joint_state", "JointStateMsg", "encode_float64_multi_array",
            "decode_float64_multi_array", "encode_clock", "encode_diagnostic_array",
            "split_ns", "ENCAPSULATION"]
@@ -218,6 +220,97 @@ def decode_joint_state(data: bytes) -> JointStateMsg:
     frame = r.string()
     return JointStateMsg(stamp, frame, tuple(r.string_seq()), r.f64_seq(), r.f64_seq(),
                          r.f64_seq())
+
+
+_SENTINEL_SEC, _SENTINEL_NSEC = 0x12345678, 0x1ABCDEF0   # stamp of the layout probe
+
+
+def joint_state_padding(data: bytes) -> list[int]:
+    """Byte positions of the CDR alignment padding of one JointState message.
+
+    rmw leaves padding uninitialised (the node's messages carry arbitrary bytes there),
+    so it is left out of the layout checks of :func:`decode_joint_states_bulk`.
+    """
+    class _Pads(_R):
+        __slots__ = ("pads",)
+
+        def _align(self, n: int) -> None:
+            p0 = self.p
+            super()._align(n)
+            self.pads.extend(range(p0, self.p))
+
+    r = _Pads(data)
+    r.pads = []
+    r.time_ns()
+    r.string()
+    r.string_seq()
+    for _ in range(3):
+        r.f64_seq()
+    return r.pads
+
+
+def decode_joint_states_bulk(raw: Sequence[bytes]):
+    """Decode many JointState messages at once when all have the first one's layout.
+
+    Same names, frame_id and array lengths: then the stamps and the three float64
+    arrays are read with numpy at fixed byte offsets, bit for bit the values
+    :func:`decode_joint_state` gives, in a fraction of its time.
+
+    The byte offsets of the stamp and of the three float64 arrays are found by encoding a
+    message of that layout with distinct sentinel values through
+    :func:`encode_joint_state`; the first message must re-encode to its
+    own bytes, every message must have its size, and the bytes outside the stamp and the
+    arrays must be the same in all (alignment padding, which rmw leaves uninitialised,
+    excepted).
+
+    Returns (stamp_ns (n,), names, position (n, p), velocity (n, v), effort (n, e)), or
+    None when the messages do not share one layout (decode them one by one then).
+    """
+    if not raw:
+        return None
+    try:
+        m = decode_joint_state(raw[0])
+        pads = joint_state_padding(raw[0])
+    except (CdrError, struct.error, ValueError, UnicodeDecodeError):
+        return None
+    again = encode_joint_state(m.stamp_ns, m.name, m.position, m.velocity, m.effort, m.frame_id)
+    if len(again) != len(raw[0]):
+        return None
+    if again != bytes(raw[0]):
+        a = np.frombuffer(again, dtype=np.uint8).copy()
+        b = np.frombuffer(bytes(raw[0]), dtype=np.uint8).copy()
+        a[pads] = b[pads] = 0
+        if not np.array_equal(a, b):
+            return None
+    counts = (len(m.position), len(m.velocity), len(m.effort))
+    probes = [1e300 * (j + 1) + np.arange(k) * 1e290 for j, k in enumerate(counts)]
+    probe = encode_joint_state(_SENTINEL_SEC * 1_000_000_000 + _SENTINEL_NSEC, m.name,
+                               *[p.tolist() for p in probes], m.frame_id)
+    size = len(raw[0])
+    if len(probe) != size:
+        return None
+    t_off = probe.find(struct.pack("<iI", _SENTINEL_SEC, _SENTINEL_NSEC))
+    offsets = []
+    for p in probes:
+        packed = np.asarray(p, "<f8").tobytes()
+        offsets.append(probe.find(packed) if p.size else 0)
+    if t_off < 0 or any(o < 0 for o in offsets):
+        return None
+    if any(len(d) != size for d in raw):
+        return None
+    buf = np.frombuffer(b"".join(raw), dtype=np.uint8).reshape(len(raw), size)
+    fixed = np.ones(size, dtype=bool)
+    fixed[pads] = False
+    fixed[t_off:t_off + 8] = False
+    for off, n in zip(offsets, counts):
+        fixed[off:off + 8 * n] = False
+    if not (buf[:, fixed] == buf[0, fixed]).all():
+        return None
+    sec = np.ascontiguousarray(buf[:, t_off:t_off + 4]).view("<i4")[:, 0].astype(np.int64)
+    nsec = np.ascontiguousarray(buf[:, t_off + 4:t_off + 8]).view("<u4")[:, 0].astype(np.int64)
+    cols = [np.ascontiguousarray(buf[:, off:off + 8 * n]).view("<f8").astype(float).reshape(len(raw), n)
+            for off, n in zip(offsets, counts)]
+    return sec * 1_000_000_000 + nsec, list(m.name), cols[0], cols[1], cols[2]
 
 
 # --- std_msgs/msg/Float64MultiArray ---------------------------------------------------

@@ -27,6 +27,7 @@ from typing import Any, Callable
 
 from ..bag import contract as C
 from ..bag.msgdefs import schema_text, type_hash
+from ..runtime.layout import output_topics
 from ..runtime.sinks import Sink
 
 __all__ = ["FoxgloveSink", "FoxgloveStatus", "TOPIC_ROLES"]
@@ -38,7 +39,11 @@ TOPIC_ROLES = {"state": C.STATE_TYPE, "voltage_cmd": C.COMMAND_TYPE,
 
 
 def _role_type(role: str) -> str | None:
-    """The message type of a topic role: TOPIC_ROLES, or a bank's ``<name>/voltage_cmd``."""
+    """The message type of a topic role: TOPIC_ROLES, an output topic of the contract
+    (:func:`dea_twin.runtime.layout.output_topics`, JointState), or a bank's
+    ``<name>/voltage_cmd``."""
+    if role in output_topics():
+        return C.STATE_TYPE
     return TOPIC_ROLES.get(role) or (C.COMMAND_TYPE if role.endswith("/voltage_cmd") else None)
 
 

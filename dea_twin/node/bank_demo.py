@@ -66,7 +66,8 @@ def run_bank_demo(*, n_actuators: int, duration_s: float = 60.0, waveform_spec: 
     from rclpy.parameter import Parameter
 
     from ..config import resolve_bank
-    from ..runtime.layout import CAUSE_NAMES
+    from ..runtime.layout import (INPUT_COLUMN, TIME_COLUMN, channel, held_voltages, step_time_text,
+                                  write_applied_csv)
     from ..signals import DEFAULT_WAVEFORM, parse_waveform
     from .driver import WaveformDriver, bank_waveforms
     from .twin_node import DeaTwinNode
@@ -128,22 +129,16 @@ def run_bank_demo(*, n_actuators: int, duration_s: float = 60.0, waveform_spec: 
     applied = sorted(col.applied, key=lambda a: a[0])
     u_at = np.zeros((steps.size, n_actuators))
     for i in range(n_actuators):
-        rows = [(k, v) for k, a, v, _ in applied if a == i]
-        if rows and steps.size:
-            ks = np.array([r[0] for r in rows])
-            idx = np.searchsorted(ks, steps, side="right") - 1
-            u_at[:, i] = np.where(idx >= 0, np.array([r[1] for r in rows])[np.clip(idx, 0, None)], 0.0)
+        mine = [(k, v) for k, a, v, _ in applied if a == i]
+        u_at[:, i] = held_voltages([r[0] for r in mine], [r[1] for r in mine], steps)
+    cols = (INPUT_COLUMN, channel("lambda").name)
     with open(out / "states.csv", "w", newline="") as fh:
         w = csv.writer(fh)
-        w.writerow(["stamp_ns", "step", "t_s", *(f"{n}/{c}" for n in names for c in ("U_V", "lambda"))])
+        w.writerow(["stamp_ns", "step", TIME_COLUMN, *(f"{n}/{c}" for n in names for c in cols)])
         for j in range(steps.size):
-            w.writerow([int(stamps[j]), int(steps[j]), repr(float(steps[j] * dt_ns * 1e-9)),
+            w.writerow([int(stamps[j]), int(steps[j]), step_time_text(int(steps[j]), dt_ns),
                         *(repr(float(x)) for i in range(n_actuators) for x in (u_at[j, i], lam[j, i]))])
-    with open(out / "applied_inputs.csv", "w", newline="") as fh:
-        w = csv.writer(fh)
-        w.writerow(["step", "actuator", "t_s", "voltage_V", "cause"])
-        for k, a, v, c in applied:
-            w.writerow([k, names[a], repr(k * dt_ns * 1e-9), repr(v), CAUSE_NAMES.get(c, str(c))])
+    write_applied_csv(out / "applied_inputs.csv", applied, dt_ns, names)
     freq = wave.values.get("freq")
     first = min((k for k, _, _, c in applied if c == 1), default=None)
     per = {}

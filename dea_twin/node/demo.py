@@ -6,8 +6,9 @@ twin's subscription is matched; a collector node receives ``state``,
 ``~/applied_input`` and ``/diagnostics`` over ROS like any client. At the end
 the demo writes into the output folder
 
-* ``states.csv`` — every received state, with its step index and the applied voltage,
-* ``applied_inputs.csv`` — every change of the held voltage (step, voltage, cause),
+* ``states.csv`` — every received state: ``stamp_ns,step,t,U`` and every output channel
+  of :data:`dea_twin.runtime.layout.CHANNELS` by its name (``lambda,dlambda,xi1,...``),
+* ``applied_inputs.csv`` — every change of the held voltage (``step,t,U,cause``),
 * ``summary.json`` — the run configuration and the figures printed at the end,
 * ``run.mcap`` — the rosbag2-compatible recording of the run (always made; replay it
   with ``dea-twin replay``),
@@ -20,7 +21,6 @@ or None, and may register files in ``ctx.outputs``).
 """
 from __future__ import annotations
 
-import csv
 import json
 import math
 import resource
@@ -32,6 +32,7 @@ from typing import Callable
 
 import numpy as np
 
+from ..runtime.layout import output_topics
 from ..runtime.stop import SignalStop
 
 __all__ = ["run_demo", "DemoContext", "SINK_FACTORIES", "phase_and_amplitude", "default_out_dir"]
@@ -127,6 +128,13 @@ class _Collector:
                                  QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE,
                                             durability=DurabilityPolicy.TRANSIENT_LOCAL))
         node.create_subscription(DiagnosticArray, "/diagnostics", self._on_diag, 10)
+        # every output topic of the contract (runtime.layout.output_topics), by stamp
+        self.outputs: dict[str, dict[int, list]] = {}
+        for topic in output_topics():
+            self.outputs[topic] = {}
+            node.create_subscription(JointState, f"{ns}/{topic}",
+                                     lambda m, t=topic: self._on_output(t, m),
+                                     QoSProfile(depth=200, reliability=ReliabilityPolicy.BEST_EFFORT))
         self.twin_fqn = f"{ns}/dea_twin"
         del qos_profile_sensor_data
 
@@ -134,6 +142,20 @@ class _Collector:
         st = m.header.stamp
         self.rows.append((st.sec * 1_000_000_000 + st.nanosec, *m.position, *m.velocity, *m.effort))
         self.recv_ns.append(time.time_ns())
+
+    def _on_output(self, topic: str, m) -> None:
+        st = m.header.stamp
+        self.outputs[topic][st.sec * 1_000_000_000 + st.nanosec] = list(m.position)
+
+    def outputs_by_stamp(self) -> dict:
+        """Topic -> (m, n_channels) values at the stamps of the received states (NaN if none)."""
+        stamps = [r[0] for r in self.rows]
+        out = {}
+        for topic, chans in output_topics().items():
+            got = self.outputs.get(topic, {})
+            nan = [math.nan] * len(chans)
+            out[topic] = np.array([got.get(s, nan) for s in stamps], dtype=float).reshape(-1, len(chans))
+        return out
 
     def _on_applied(self, m) -> None:
         d = list(m.data)
@@ -256,7 +278,8 @@ def run_demo(*, duration_s: float = 60.0, waveform_spec: str | None = None,
 
     from ..signals import DEFAULT_WAVEFORM, parse_waveform
     from .driver import WaveformDriver
-    from ..runtime.layout import CAUSES
+    from ..runtime.layout import (CAUSES, JOINT_NAMES, held_voltages, write_applied_csv,
+                                  write_states_csv)
     from .twin_node import DeaTwinNode
 
     spec = waveform_spec or DEFAULT_WAVEFORM
@@ -324,30 +347,17 @@ def run_demo(*, duration_s: float = 60.0, waveform_spec: str | None = None,
     cpu_pct = 100.0 * ((cpu1.ru_utime - cpu0.ru_utime) + (cpu1.ru_stime - cpu0.ru_stime)) / wall
 
     # --- write what was received ---------------------------------------------------
-    rows = np.array(col.rows, dtype=np.float64).reshape(-1, 13) if col.rows else np.zeros((0, 13))
+    nj = len(JOINT_NAMES)
+    rows = (np.array(col.rows, dtype=np.float64).reshape(-1, 1 + 3 * nj) if col.rows
+            else np.zeros((0, 1 + 3 * nj)))
     stamps = np.array([r[0] for r in col.rows], dtype=np.int64)
     steps = (stamps - epoch_ns) // dt_ns
     # by step, in arrival order within a step: of several rows at one step the last one holds
     applied = sorted(col.applied, key=lambda a: a[0])
-    a_steps = np.array([a[0] for a in applied], dtype=np.int64)
-    a_u = np.array([a[1] for a in applied])
-    idx = np.searchsorted(a_steps, steps, side="right") - 1 if a_steps.size else np.zeros(0, int)
-    u_at = np.where(idx >= 0, a_u[np.clip(idx, 0, None)], 0.0) if a_steps.size else np.zeros(len(steps))
-    names = {v: k for k, v in CAUSES.items()}
-    with open(out / "states.csv", "w", newline="") as fh:
-        w = csv.writer(fh)
-        w.writerow(["stamp_ns", "step", "t_s", "U_V", "lambda", "xi1", "xi2", "xi3", "dlambda_dt",
-                    "dxi1_dt", "dxi2_dt", "dxi3_dt", "stress_elec_Pa", "stress_b1_Pa",
-                    "stress_b2_Pa", "stress_b3_Pa"])
-        for i in range(len(steps)):
-            r = rows[i]
-            w.writerow([int(stamps[i]), int(steps[i]), repr(float(steps[i] * dt_ns * 1e-9)), repr(float(u_at[i])),
-                        *(repr(float(x)) for x in r[1:])])
-    with open(out / "applied_inputs.csv", "w", newline="") as fh:
-        w = csv.writer(fh)
-        w.writerow(["step", "t_s", "voltage_V", "cause"])
-        for k, u, c in applied:
-            w.writerow([k, repr(k * dt_ns * 1e-9), repr(u), names.get(c, str(c))])
+    u_at = held_voltages([a[0] for a in applied], [a[1] for a in applied], steps)
+    write_states_csv(out / "states.csv", stamps, steps, dt_ns, u_at, rows[:, 1:],
+                     col.outputs_by_stamp())
+    write_applied_csv(out / "applied_inputs.csv", applied, dt_ns)
 
     # --- figures ---------------------------------------------------------------------------
     cmd_steps = [a[0] for a in applied if a[2] == CAUSES["command"]]

@@ -42,18 +42,16 @@ from ..model import ParameterError
 from ..runtime import diagnostics as diag
 from ..runtime import parameters as node_params
 from ..config import resolve_bank
-from ..runtime.layout import JOINT_NAMES, CAUSES, applied_dims, bank_applied_dims, joint_names
+from ..runtime.layout import (CAUSES, applied_dims, bank_applied_dims, joint_names, output_names,
+                              output_topics)
 from ..runtime.parameters import PARAMETERS
-from ..bag.cdr import JointStateEncoder
+from ..bag.cdr import JointStateEncoder, encode_joint_state
 from ..runtime.engine import Engine, StateOut
 from ..runtime.stop import SignalStop
 from ..runtime.sinks import (AppliedInput, CommandRecord, DiagnosticsRecord, PublishedMessage, RunEvent,
                     RunInfo, Sink, SinkDispatcher)
 
-__all__ = ["DeaTwinNode", "JOINT_NAMES", "CAUSE_CODES", "main", "run_node"]
-
-#: Codes of the third column of ``~/applied_input`` (kept for old imports).
-CAUSE_CODES = CAUSES
+__all__ = ["DeaTwinNode", "main", "run_node"]
 
 
 # Parameters that define the model: changeable only while the node is unconfigured.
@@ -165,6 +163,7 @@ class DeaTwinNode(LifecycleNode):
         self.lifecycle_label = "unconfigured"
         self._state_pub = self._clock_pub = self._applied_pub = self._cmd_sub = None
         self._joint_pub = None
+        self._output_pubs: dict = {}            # output topic role -> (publisher, JointState names)
         self._bank_entities: list = []          # commands + <name>/voltage_cmd subs, reset services
         self._bank_topics: dict[str, str] = {}   # their roles -> resolved topic names
         self.names: tuple[str, ...] = ()          # the bank's actuators; () = the single twin
@@ -387,6 +386,12 @@ class DeaTwinNode(LifecycleNode):
             JointState, "state", QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
                                             reliability=state_rel,
                                             durability=DurabilityPolicy.VOLATILE))
+        # every other output topic of the contract: one JointState each, values in position
+        self._output_pubs = {
+            topic: (self.create_publisher(JointState, topic, QoSProfile(
+                history=HistoryPolicy.KEEP_LAST, depth=10, reliability=state_rel,
+                durability=DurabilityPolicy.VOLATILE)), output_names(topic, self.names))
+            for topic in output_topics()}
         self._applied_pub = self.create_publisher(
             Float64MultiArray, "~/applied_input",
             QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000,
@@ -402,6 +407,7 @@ class DeaTwinNode(LifecycleNode):
                                                      raw=True)
         self._topics = {"state": self._state_pub.topic_name,
                         "applied_input": self._applied_pub.topic_name, "diagnostics": "/diagnostics"}
+        self._topics.update({t: pub.topic_name for t, (pub, _) in self._output_pubs.items()})
         if self._cmd_sub is not None:
             self._topics["voltage_cmd"] = self._cmd_sub.topic_name
         self._topics.update(self._bank_topics)
@@ -463,6 +469,9 @@ class DeaTwinNode(LifecycleNode):
             self.destroy_subscription(self._cmd_sub)
         if self._joint_pub is not None:
             self.destroy_publisher(self._joint_pub)
+        for pub, _ in self._output_pubs.values():
+            self.destroy_publisher(pub)
+        self._output_pubs = {}
         for kind, ent in self._bank_entities:
             (self.destroy_subscription if kind == "sub" else self.destroy_service)(ent)
         self._bank_entities = []
@@ -617,7 +626,7 @@ class DeaTwinNode(LifecycleNode):
         else:
             msg.position = list(s.position)
             msg.velocity = list(s.velocity)
-            msg.effort = list(s.stresses_Pa)
+            msg.effort = list(s.effort)
         enc = self._state_enc
         if enc is None or enc.frame_id != self.frame_id:   # frame_id is a live parameter
             enc = self._state_enc = _StateEncoders(self._joint_names, self.names, self.frame_id)
@@ -626,7 +635,7 @@ class DeaTwinNode(LifecycleNode):
             data = enc.state.encode(s.stamp_ns, s.position, s.velocity, s.effort)
         else:
             data = enc.state.encode(s.stamp_ns, *(array.array("d", v) for v in
-                                                  (s.position, s.velocity, s.stresses_Pa)))
+                                                  (s.position, s.velocity, s.effort)))
         now = time.time_ns()
         pub.publish(data)
         if self._joint_pub is not None:   # a bank: the stretches alone, one joint per actuator
@@ -636,6 +645,13 @@ class DeaTwinNode(LifecycleNode):
         if self.dispatcher.active:
             self.dispatcher.emit(PublishedMessage(self._topics["state"], "sensor_msgs/msg/JointState",
                                                   msg, now, data))
+        for topic, values in s.outputs.items():
+            opub, names = self._output_pubs[topic]
+            data = encode_joint_state(s.stamp_ns, names, values, (), (), self.frame_id)
+            opub.publish(data)
+            if self.dispatcher.active:
+                self.dispatcher.emit(PublishedMessage(opub.topic_name, "sensor_msgs/msg/JointState",
+                                                      None, now, data))
         if self._clock_pub is not None and s.fresh:
             cm = ClockMsg(clock=_stamp(s.stamp_ns))
             self._clock_pub.publish(cm)

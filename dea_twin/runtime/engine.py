@@ -36,18 +36,19 @@ import collections
 import math
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Callable
 
 import numpy as np
 
 from ..integrate import FixedStepDP5
 from ..model import Params, pack
-from .layout import bank_state_arrays, finite_derivative, state_arrays
+from .layout import (bank_state_arrays, finite_derivative, output_topics, output_values,
+                     state_arrays)
 from .priority import ThreadPriority, rt_priority_from_env
 from .sinks import AppliedInput, RunEvent, Sample, SinkDispatcher
 
-__all__ = ["Engine", "EngineStats", "StateOut", "LAG_BIN_NS"]
+__all__ = ["Engine", "EngineStats", "StateOut", "ActuatorOut", "LAG_BIN_NS"]
 
 #: Lag histogram resolution (ns) and range (bins); beyond the range the last bin counts.
 LAG_BIN_NS = 5_000
@@ -57,26 +58,34 @@ _MAX_BATCH_S = 0.05
 
 
 @dataclass(frozen=True)
+class ActuatorOut:
+    """One actuator's part of a state message, for viewers (see :mod:`.layout`)."""
+
+    y: tuple           # [λ, dλ/dt, ξ1, ξ2, ξ3]
+    dydt: tuple        # f of the integrator, or [dλ/dt, nan, ...] when unknown
+    u_V: float         # the voltage in force from this step on
+    stresses_Pa: tuple # the effort entries of its joints
+    outputs: tuple = ()   # values of the output-topic channels, in ``output_topics`` order
+
+
+@dataclass(frozen=True)
 class StateOut:
     """What the engine hands to the publisher for one state message (see :mod:`.layout`).
 
     ``position``, ``velocity`` and ``effort`` are the message arrays of all actuators, in
-    :func:`~dea_twin.runtime.layout.joint_names` order (4 entries per actuator);
-    ``y``, ``dydt``, ``u_V`` and ``stresses_Pa`` are those of the first actuator (the
-    single twin's, for viewers).
+    :func:`~dea_twin.runtime.layout.joint_names` order; ``outputs`` the ``position``
+    arrays of every output topic (topic role -> values, actuator after actuator);
+    ``actuators`` the same state per actuator, for viewers.
     """
 
     step: int
     stamp_ns: int
-    y: tuple
-    dydt: tuple        # f of the integrator, or [dλ/dt, nan, ...] when unknown
-    u_V: float
-    stresses_Pa: tuple
     fresh: bool        # False when a frozen state is republished (paused or faulted)
-    position: tuple = ()
-    velocity: tuple = ()
-    ys: tuple = ()     # per actuator: (y, dydt, u_V, stresses_Pa)
-    effort: tuple = ()
+    position: tuple
+    velocity: tuple
+    effort: tuple
+    actuators: tuple   # ActuatorOut per actuator
+    outputs: dict = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
@@ -279,7 +288,8 @@ class Engine:
         self.params: Params = self._plant.params[0]
         self._Ps = [pack(p) for p in self._plant.params]
         self._P = self._Ps[0]
-        self._PT = np.stack(self._Ps, axis=1)   # (13, N), for the bank's message arrays
+        self._PT = np.stack(self._Ps, axis=1)   # (P_SIZE, N), for the bank's message arrays
+        self._output_topics = tuple(output_topics())
         self.dt_ns = int(dt_ns)
         self.epoch_ns = int(epoch_ns)
         self.on_publish = on_publish
@@ -612,27 +622,36 @@ class Engine:
         k, ys, fs, us = self._snapshot() if snap is None else snap
         if self.n == 1:
             p, v, e = state_arrays(ys[0], fs[0], us[0], self._P)
-            per = ((tuple(ys[0]), tuple(finite_derivative(ys[0], fs[0])), us[0], tuple(e)),)
+            d = [tuple(finite_derivative(ys[0], fs[0]))]
             pos, vel, eff = tuple(p), tuple(v), tuple(e)
+            per_e = [tuple(e)]
         else:   # every actuator at once, bit for bit the single twin's arrays
             Y = np.asarray(ys)
             P4, V4, E4 = bank_state_arrays(Y, fs, np.asarray(us), self._PT)
             D = np.array(fs)
             D[~np.isfinite(D).all(axis=1)] = np.nan
             D[:, 0] = np.where(np.isnan(D[:, 0]), Y[:, 1], D[:, 0])
-            per = tuple(zip(map(tuple, ys), map(tuple, D.tolist()), us, map(tuple, E4.tolist())))
+            d = list(map(tuple, D.tolist()))
+            per_e = list(map(tuple, E4.tolist()))
             pos, vel, eff = P4.ravel(), V4.ravel(), E4.ravel()
-        y0, d0, u0, e0 = per[0]
-        out = StateOut(k, self.epoch_ns + k * self.dt_ns, y0, d0, u0, e0, fresh, pos, vel, per,
-                       eff)
+        outputs: dict = {}
+        per_o: list = [()] * self.n
+        if self._output_topics:
+            values = [output_values(t, ys, us, self._PT, fs) for t in self._output_topics]
+            outputs = {t: v.ravel() for t, v in zip(self._output_topics, values)}
+            per_o = [tuple(x for v in values for x in v[i].tolist()) for i in range(self.n)]
+        per = tuple(ActuatorOut(tuple(ys[i]), d[i], us[i], per_e[i], per_o[i])
+                    for i in range(self.n))
+        out = StateOut(k, self.epoch_ns + k * self.dt_ns, fresh, pos, vel, eff, per, outputs)
         try:
             self.on_publish(out)
         except Exception as exc:   # publishing after shutdown started, etc.
             self._log(f"state publish failed: {exc!r}")
         self.published += 1
         if self.dispatcher.wants_samples:
-            for i, (y, d, u, e) in enumerate(per):
-                self.dispatcher.emit(Sample(k, k * self.dt_ns * 1e-9, u, y, d, e, out.stamp_ns, i))
+            for i, a in enumerate(per):
+                self.dispatcher.emit(Sample(k, k * self.dt_ns * 1e-9, a.u_V, a.y, a.dydt,
+                                            a.stresses_Pa, out.stamp_ns, i, a.outputs))
 
     def _set_fault(self, reason: str) -> None:
         """Freeze the whole engine (the single twin, or an internal error)."""

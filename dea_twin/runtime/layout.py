@@ -1,38 +1,303 @@
-"""The one definition of what the twin's messages hold: joint names, arrays, cause codes.
+"""The twin's output contract: every channel it outputs, and the conversions to messages.
 
-ROS-free. The node publishes with it, the recorder and replay encode and decode
-with it (:mod:`dea_twin.bag.contract` re-exports these names), and the viewers
-read with it.
+ROS-free. One table, :data:`CHANNELS`, names every quantity the twin outputs once:
+its name (the column of every CSV the project writes and the key of its Rerun
+series), its unit, the message that carries it (topic, joint, field) and how it is
+computed from the state y = [λ, dλ/dt, ξ1, ξ2, ξ3], its derivative f, the voltage in
+force U and the packed parameters. The node publishes with it, the recorder and
+replay encode and decode with it (:mod:`dea_twin.bag.contract` re-exports these
+names), the CSV writers take their headers from it, and the viewers read with it.
 
-State (``sensor_msgs/msg/JointState``), one joint per state of the membrane:
+State (``sensor_msgs/msg/JointState`` on ``state``), one joint per state of the membrane:
 
 =========  ====================  ======================  =============================
 joint      position              velocity                effort (Pa)
 =========  ====================  ======================  =============================
-stretch    λ                     dλ/dt (1/s)             electrostatic e·ε(U/H)²λ³
-xi_1..3    ξ_i                   dξ_i/dt (1/s)           stress of Maxwell branch i
+stretch    λ (``lambda``)        dλ/dt (``dlambda``)     e·ε(U/H)²λ³ (``stress_elec``)
+xi_1..3    ξ_i (``xi1``..)       dξ_i/dt (``dxi1``..)    branch i (``stress_b1``..)
 =========  ====================  ======================  =============================
+
+A channel on another topic (:func:`output_topics`) is published as a
+``sensor_msgs/msg/JointState`` of its own, one name per channel (``<actuator>/<name>``
+in a bank), the values in ``position``, with the stamp of the state message.
+
+Adding an output is one row of :data:`CHANNELS` (with ``topic`` other than
+``state`` and a vectorised ``compute``): the node publishes it, bags record it,
+``simulate`` and the demo write its column, the Rerun views plot it as
+``ROOT/series/<name>``.
 
 Applied input (``std_msgs/msg/Float64MultiArray``): n rows ``[step, voltage_V, cause]``,
 ``layout.dim = [("change", n, 3n), ("step,voltage_V,cause", 3, 3)]``; the voltage
-holds from step k on; :data:`CAUSES` says why it changed. A bank of named actuators
-(``actuators = [left, right, ...]``) prefixes each joint with the actuator's name
-(``left/stretch``, ``left/xi_1``, ...), actuator after actuator, and its applied-input
-rows are ``[step, actuator, voltage_V, cause]`` (label :data:`BANK_APPLIED_LABEL`).
+holds from step k on (:func:`held_voltages`); :data:`CAUSES` says why it changed. A
+bank of named actuators (``actuators = [left, right, ...]``) prefixes each joint with
+the actuator's name (``left/stretch``, ``left/xi_1``, ...), actuator after actuator,
+and its applied-input rows are ``[step, actuator, voltage_V, cause]`` (label
+:data:`BANK_APPLIED_LABEL`).
+
+CSV vocabulary: ``t`` (s, printed from the step count as an exact decimal by
+:func:`step_time_text`), ``U`` (V, the voltage in force), then the channel names
+(:func:`csv_columns`); ``stamp_ns``, ``step``, ``cause`` and ``actuator`` where a file
+has them.
 """
 from __future__ import annotations
 
+import decimal
 import math
-from typing import Sequence
+from dataclasses import dataclass
+from typing import Callable, Sequence
 
 import numpy as np
 
-__all__ = ["JOINT_NAMES", "CAUSES", "CAUSE_NAMES", "APPLIED_ROWS_LABEL", "APPLIED_LABEL",
-           "BANK_APPLIED_LABEL", "joint_names", "bank_applied_dims", "applied_dims", "finite_derivative", "state_arrays", "bank_state_arrays",
-           "y_from_arrays"]
+from ..model import N_BRANCHES, P_ELEC, P_J_B, P_SIZE, P_TWO_MU_B
+
+__all__ = ["Channel", "CHANNELS", "STATE_TOPIC_ROLE", "TIME_COLUMN", "INPUT_COLUMN", "INPUT_UNIT",
+           "JOINT_NAMES", "CAUSES", "CAUSE_NAMES", "APPLIED_ROWS_LABEL", "APPLIED_LABEL",
+           "BANK_APPLIED_LABEL", "joint_names", "bank_applied_dims", "applied_dims",
+           "finite_derivative", "state_arrays", "bank_state_arrays", "y_from_arrays",
+           "channel", "state_channels", "output_topics", "output_names", "output_values",
+           "csv_columns", "channel_table", "held_voltages", "step_time_text", "step_time_text_s",
+           "states_csv_header", "write_states_csv", "write_applied_csv"]
+
+#: Topic role of the state message (``<node>/state``).
+STATE_TOPIC_ROLE = "state"
+#: CSV column of the time (s) and of the voltage in force (V).
+TIME_COLUMN = "t"
+INPUT_COLUMN = "U"
+INPUT_UNIT = "V"
+
+
+@dataclass(frozen=True)
+class Channel:
+    """One output of the twin.
+
+    Attributes
+    ----------
+    name : str
+        The one name of the quantity: CSV column, Rerun series key, and the JointState
+        entry on a topic other than ``state``.
+    unit : str
+        SI unit (``-`` for none).
+    doc : str
+        What it is, in a few words (msgs_doc and the Rerun series label use it).
+    topic : str
+        Topic role of the message that carries it (``state`` or a relative topic name).
+    joint, field : str
+        On ``state``: the joint and the JointState array (position, velocity, effort).
+        Elsewhere: joint = name, field = position.
+    compute : callable
+        ``compute(Y, F, U, PT) -> (m,)``, vectorised over rows: Y, F (m, 5) states and
+        their derivatives, U (m,) the voltage in force, PT (P_SIZE, m) the packed
+        parameters of each row (:func:`dea_twin.model.pack`). F may be None for a
+        channel that does not use it (``uses_f`` False).
+    uses_f : bool
+        Whether `compute` reads F (such channels are not in ``simulate``'s CSV).
+    state_index : int or None
+        Index in y when the channel is a component of the state vector.
+    rerun : str or None
+        Entity path below the view's root; None: not plotted. Default
+        ``series/<name>``.
+    color : (int, int, int)
+        Series colour in the Rerun views.
+    """
+
+    name: str
+    unit: str
+    doc: str
+    topic: str
+    joint: str
+    field: str
+    compute: Callable
+    uses_f: bool = False
+    state_index: int | None = None
+    rerun: str | None = ""
+    color: tuple = (120, 120, 120)
+
+    @property
+    def rerun_path(self) -> str | None:
+        """Entity path below the root (``series/<name>`` unless the row says otherwise)."""
+        if self.rerun is None:
+            return None
+        return self.rerun or f"series/{self.name}"
+
+    @property
+    def label(self) -> str:
+        """Series label with the unit, e.g. ``stress_b1 [Pa]``."""
+        return self.name if self.unit == "-" else f"{self.name} [{self.unit}]"
+
+
+def _y(i: int) -> Callable:
+    return lambda Y, F, U, PT: Y[:, i]
+
+
+def _f(i: int) -> Callable:
+    def rate(Y, F, U, PT):
+        ok = np.isfinite(F).all(axis=1)   # the derivative is unknown (NaN) unless all of f is
+        return np.where(ok, F[:, i], np.nan)
+    return rate
+
+
+def _electrostatic_stress(Y, F, U, PT):
+    lam = Y[:, 0]
+    return PT[P_ELEC] * U * U * lam * lam * lam
+
+
+def _branch_stress(i: int) -> Callable:
+    def stress(Y, F, U, PT):   # the operations of dea_twin.model.stresses, in its order
+        lam = Y[:, 0]
+        l2 = lam * lam
+        lm4 = 1.0 / (l2 * l2)
+        lm5 = lm4 / lam
+        x = Y[:, 2 + i]
+        x2 = x * x
+        ix2 = 1.0 / x2
+        x4 = x2 * x2
+        d = 1.0 - (2.0 * l2 * ix2 + lm4 * x4 - 3.0) / PT[P_J_B]
+        return PT[P_TWO_MU_B + i] * (lam * ix2 - lm5 * x4) / d
+    return stress
+
+
+_XI_COLORS = ((200, 60, 60), (150, 80, 200), (90, 90, 90))
+
+#: Every output of the twin, in publishing order. The ``state`` rows fix the joints and
+#: arrays of the state message (:func:`state_arrays` builds them; a test holds it to
+#: these rows bit for bit).
+CHANNELS: tuple[Channel, ...] = (
+    Channel("lambda", "-", "in-plane stretch λ", STATE_TOPIC_ROLE, "stretch", "position", _y(0),
+            state_index=0, rerun="series/stretch", color=(40, 120, 220)),
+    Channel("dlambda", "1/s", "stretch rate dλ/dt", STATE_TOPIC_ROLE, "stretch", "velocity", _y(1),
+            state_index=1, rerun="series/stretch_rate", color=(40, 170, 90)),
+    *(Channel(f"xi{i + 1}", "-", f"viscous stretch ξ{i + 1} of Maxwell branch {i + 1}",
+              STATE_TOPIC_ROLE, f"xi_{i + 1}", "position", _y(2 + i), state_index=2 + i,
+              rerun=f"series/xi/{i + 1}", color=_XI_COLORS[i]) for i in range(N_BRANCHES)),
+    *(Channel(f"dxi{i + 1}", "1/s", f"flow rate dξ{i + 1}/dt of Maxwell branch {i + 1}",
+              STATE_TOPIC_ROLE, f"xi_{i + 1}", "velocity", _f(2 + i), uses_f=True, rerun=None)
+      for i in range(N_BRANCHES)),
+    Channel("stress_elec", "Pa", "electrostatic stress e·ε(U/H)²λ³", STATE_TOPIC_ROLE, "stretch",
+            "effort", _electrostatic_stress, rerun="stress/electrostatic", color=(230, 120, 30)),
+    *(Channel(f"stress_b{i + 1}", "Pa", f"stress of Maxwell branch {i + 1}", STATE_TOPIC_ROLE,
+              f"xi_{i + 1}", "effort", _branch_stress(i), rerun=f"stress/branch_{i + 1}",
+              color=_XI_COLORS[i]) for i in range(N_BRANCHES)),
+)
+
+_FIELDS = ("position", "velocity", "effort")
+
+
+def channel(name: str) -> Channel:
+    """The channel called `name` (KeyError naming the known ones otherwise)."""
+    for c in CHANNELS:
+        if c.name == name:
+            return c
+    raise KeyError(f"no output channel {name!r} (known: {', '.join(c.name for c in CHANNELS)})")
+
+
+def state_channels() -> tuple[Channel, ...]:
+    """The rows of :data:`CHANNELS` carried by the state message."""
+    return tuple(c for c in CHANNELS if c.topic == STATE_TOPIC_ROLE)
+
+
+def _joint_names() -> tuple[str, ...]:
+    out: list[str] = []
+    for c in state_channels():
+        if c.joint not in out:
+            out.append(c.joint)
+    return tuple(out)
+
+
+def output_topics() -> dict[str, tuple[Channel, ...]]:
+    """Topic role -> its channels, for every topic other than ``state``, in table order."""
+    out: dict[str, list[Channel]] = {}
+    for c in CHANNELS:
+        if c.topic != STATE_TOPIC_ROLE:
+            out.setdefault(c.topic, []).append(c)
+    return {k: tuple(v) for k, v in out.items()}
+
+
+def output_names(topic: str, actuators: Sequence[str] = ()) -> tuple[str, ...]:
+    """JointState names of an output topic: its channel names, ``<actuator>/<name>`` in a bank."""
+    names = tuple(c.name for c in output_topics()[topic])
+    if not actuators:
+        return names
+    return tuple(f"{a}/{n}" for a in actuators for n in names)
+
+
+def _rows(Y, U, PT) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    Y = np.atleast_2d(np.asarray(Y, dtype=np.float64))
+    U = np.broadcast_to(np.asarray(U, dtype=np.float64), (Y.shape[0],))
+    PT = np.asarray(PT, dtype=np.float64)
+    if PT.ndim == 1:
+        PT = PT.reshape(P_SIZE, 1)
+    return Y, U, PT
+
+
+def output_values(topic: str, Y, U, PT, F=None) -> np.ndarray:
+    """Values of the channels of `topic` for each row, shape (m, n_channels).
+
+    `Y` (m, 5) states, `U` (m,) voltages in force, `PT` packed parameters, shape
+    (P_SIZE,) (shared) or (P_SIZE, m); `F` (m, 5) derivatives where a channel uses them.
+    """
+    Y, U, PT = _rows(Y, U, PT)
+    chans = output_topics()[topic] if topic != STATE_TOPIC_ROLE else state_channels()
+    out = np.empty((Y.shape[0], len(chans)))
+    Fa = None if F is None else np.atleast_2d(np.asarray(F, dtype=np.float64))
+    for j, c in enumerate(chans):
+        if c.uses_f and Fa is None:
+            raise ValueError(f"channel {c.name!r} needs the derivatives `F`")
+        out[:, j] = c.compute(Y, Fa, U, PT)
+    return out
+
+
+def csv_columns(*, with_rates: bool = True) -> tuple[str, ...]:
+    """``t, U`` and the channel names: the columns of a CSV of outputs, in table order.
+
+    ``with_rates=False`` leaves out the channels that need dy/dt (``simulate``, which
+    samples states only: ``t,U,lambda,dlambda,xi1,xi2,xi3`` plus every channel of an
+    output topic).
+    """
+    return (TIME_COLUMN, INPUT_COLUMN, *(c.name for c in CHANNELS
+                                         if with_rates or not (c.uses_f or (
+                                             c.topic == STATE_TOPIC_ROLE and c.state_index is None))))
+
+
+def channel_table() -> str:
+    """The table as Markdown (name, unit, topic, joint/field, meaning), for msgs_doc."""
+    lines = ["| column | unit | topic | joint / field | meaning |", "|---|---|---|---|---|",
+             f"| `{TIME_COLUMN}` | s | (stamp) | header.stamp | time of the step, k·dt |",
+             f"| `{INPUT_COLUMN}` | {INPUT_UNIT} | applied_input | voltage_V | voltage in force |"]
+    for c in CHANNELS:
+        lines.append(f"| `{c.name}` | {c.unit} | {c.topic} | {c.joint} / {c.field} | {c.doc} |")
+    return "\n".join(lines)
+
+
+def step_time_text(step: int, dt_ns: int) -> str:
+    """The time k·dt (s) of step `step` as an exact decimal, e.g. ``0.015``, ``2.0``.
+
+    Printed from the integers, so a CSV never shows the float noise of k·dt
+    (``0.015000000000000001``); ``float()`` of the text is the nearest double, and
+    whole seconds read as Python prints floats (``2.0``).
+    """
+    ns = int(step) * int(dt_ns)
+    sign = "-" if ns < 0 else ""
+    whole, frac = divmod(abs(ns), 1_000_000_000)
+    if not frac:
+        return f"{sign}{whole}.0"
+    return f"{sign}{whole}.{frac:09d}".rstrip("0")
+
+
+def step_time_text_s(step: int, dt_s: float) -> str:
+    """:func:`step_time_text` for a step length given in seconds (its shortest decimal)."""
+    with decimal.localcontext() as ctx:
+        ctx.prec = 60   # exact: 17 digits of dt times at most 20 of the step count
+        d = decimal.Decimal(repr(float(dt_s))) * int(step)
+    text = format(d, "f")
+    if len(text) > 32:   # an extreme step: the shortest repr of the product
+        return repr(float(d))
+    if "." in text:
+        text = text.rstrip("0")
+    return text + "0" if text.endswith(".") else (text if "." in text else text + ".0")
+
 
 #: Joint names of the ``state`` message, in the order of its arrays.
-JOINT_NAMES = ("stretch", "xi_1", "xi_2", "xi_3")
+JOINT_NAMES = _joint_names()
 
 #: Cause codes of the applied-input rows (live topic and bag channel alike).
 CAUSES = {"start": 0, "command": 1, "timeout": 2, "reset": 3}
@@ -62,6 +327,34 @@ def applied_dims(n: int) -> tuple[tuple[str, int, int], tuple[str, int, int]]:
     return ((APPLIED_ROWS_LABEL, n, 3 * n), (APPLIED_LABEL, 3, 3))
 
 
+def held_voltages(steps, voltages, at, u0: float = 0.0) -> np.ndarray:
+    """The voltage in force at each step of `at`, from applied-input rows.
+
+    Parameters
+    ----------
+    steps, voltages : array_like, shape (n,)
+        Applied-input rows in recording order: `voltages[j]` holds from step `steps[j]`
+        on, until the next row's step; of several rows at one step the last one holds.
+    at : array_like of int
+        Step indices to evaluate at.
+    u0 : float
+        The voltage before the first row (0 V: the rest state).
+
+    Returns
+    -------
+    ndarray, shape of `at`
+    """
+    s = np.asarray(steps, dtype=np.int64).reshape(-1)
+    v = np.asarray(voltages, dtype=np.float64).reshape(-1)
+    k = np.asarray(at, dtype=np.int64)
+    if s.size == 0:
+        return np.full(k.shape, float(u0))
+    o = np.argsort(s, kind="stable")
+    s, v = s[o], v[o]
+    i = np.searchsorted(s, k, side="right") - 1
+    return np.where(i >= 0, v[np.clip(i, 0, None)], float(u0))
+
+
 def finite_derivative(y: Sequence[float], f: Sequence[float]) -> list[float]:
     """`f` as floats, or ``[y[1], nan, nan, nan, nan]`` when it is not finite (unknown)."""
     ff = [float(v) for v in f]
@@ -73,6 +366,9 @@ def finite_derivative(y: Sequence[float], f: Sequence[float]) -> list[float]:
 def state_arrays(y: Sequence[float], f: Sequence[float], voltage_V: float,
                  params) -> tuple[list, list, list]:
     """Position, velocity and effort arrays of the ``state`` message at step k.
+
+    The scalar fast path of the single twin: the ``state`` rows of :data:`CHANNELS`
+    evaluated on one state (a test holds the two to each other bit for bit).
 
     Parameters
     ----------
@@ -106,47 +402,91 @@ def state_arrays(y: Sequence[float], f: Sequence[float], voltage_V: float,
 def y_from_arrays(position, velocity) -> np.ndarray:
     """The states y = [λ, dλ/dt, ξ1, ξ2, ξ3] of state messages, shape (m, 5).
 
-    `position` and `velocity` are arrays of shape (m, 4) (or (4,) for one message).
+    `position` and `velocity` are arrays of shape (m, n_joints) (or (n_joints,) for one
+    message), in :data:`JOINT_NAMES` order; the ``state_index`` rows of
+    :data:`CHANNELS` say where each entry of y is.
     """
-    p = np.atleast_2d(np.asarray(position, dtype=np.float64))
-    v = np.atleast_2d(np.asarray(velocity, dtype=np.float64))
-    return np.column_stack([p[:, 0], v[:, 0], p[:, 1], p[:, 2], p[:, 3]])
+    arrays = {"position": np.atleast_2d(np.asarray(position, dtype=np.float64)),
+              "velocity": np.atleast_2d(np.asarray(velocity, dtype=np.float64))}
+    m = arrays["position"].shape[0]
+    y = np.empty((m, 5))
+    for c in state_channels():
+        if c.state_index is not None:
+            y[:, c.state_index] = arrays[c.field][:, JOINT_NAMES.index(c.joint)]
+    return y
 
 
 def bank_state_arrays(Y: np.ndarray, F: np.ndarray, U: np.ndarray, PT: np.ndarray
                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """:func:`state_arrays` of every actuator of a bank at once, as (N, 4) arrays.
+    """The ``state`` arrays of every actuator of a bank at once, each (N, n_joints).
 
-    `Y`, `F` (N, 5), `U` (N,), `PT` the packed parameters, shape (13, N). The
-    arithmetic is that of :func:`dea_twin.model.stresses`, operation for operation,
-    so each row equals the single twin's arrays bit for bit.
+    `Y`, `F` (N, 5), `U` (N,), `PT` the packed parameters, shape (P_SIZE, N): the
+    ``state`` rows of :data:`CHANNELS`, whose arithmetic is that of
+    :func:`dea_twin.model.stresses`, operation for operation, so each row equals the
+    single twin's arrays (:func:`state_arrays`) bit for bit.
     """
-    from ..model import P_ELEC, P_J_B, P_TWO_MU_B
-    Y = np.asarray(Y, dtype=np.float64)
-    F = np.array(F, dtype=np.float64)
-    U = np.asarray(U, dtype=np.float64)
-    unknown = ~np.isfinite(F).all(axis=1)
-    if unknown.any():
-        F[unknown] = np.nan
-        F[unknown, 0] = Y[unknown, 1]
+    Y, U, PT = _rows(Y, U, PT)
+    values = output_values(STATE_TOPIC_ROLE, Y, U, PT, F)
     n = Y.shape[0]
-    position = np.empty((n, 4))
-    velocity = np.empty((n, 4))
-    effort = np.empty((n, 4))
-    lam = Y[:, 0]
-    position[:, 0] = lam
-    position[:, 1:] = Y[:, 2:]
-    velocity[:, 0] = Y[:, 1]
-    velocity[:, 1:] = F[:, 2:]
-    effort[:, 0] = PT[P_ELEC] * U * U * lam * lam * lam
-    l2 = lam * lam
-    lm4 = 1.0 / (l2 * l2)
-    lm5 = lm4 / lam
-    for i in range(3):
-        x = Y[:, 2 + i]
-        x2 = x * x
-        ix2 = 1.0 / x2
-        x4 = x2 * x2
-        d = 1.0 - (2.0 * l2 * ix2 + lm4 * x4 - 3.0) / PT[P_J_B]
-        effort[:, 1 + i] = PT[P_TWO_MU_B + i] * (lam * ix2 - lm5 * x4) / d
-    return position, velocity, effort
+    out = {f: np.full((n, len(JOINT_NAMES)), np.nan) for f in _FIELDS}
+    for j, c in enumerate(state_channels()):
+        out[c.field][:, JOINT_NAMES.index(c.joint)] = values[:, j]
+    return out["position"], out["velocity"], out["effort"]
+
+
+# --- CSV files of received states and applied inputs ---------------------------------------
+def states_csv_header() -> tuple[str, ...]:
+    """``stamp_ns, step, t, U`` and every channel name: the demo's ``states.csv``."""
+    return ("stamp_ns", "step", *csv_columns())
+
+
+def write_states_csv(path, stamps_ns, steps, dt_ns: int, u_V, arrays, outputs=None) -> None:
+    """Write a ``states.csv`` of received state messages (:func:`states_csv_header`).
+
+    Parameters
+    ----------
+    stamps_ns, steps : array_like of int, shape (m,)
+    dt_ns : int
+        Step length; ``t`` is printed from ``step · dt_ns`` exactly.
+    u_V : array_like, shape (m,)
+        The voltage in force at each state (:func:`held_voltages`).
+    arrays : array_like, shape (m, 3 · n_joints)
+        Each message's position, velocity and effort, in :data:`JOINT_NAMES` order.
+    outputs : dict, optional
+        Topic role -> (m, n_channels) values of the output topics (NaN where a state
+        had no message on that topic); missing topics are written as NaN.
+    """
+    import csv
+    arrays = np.asarray(arrays, dtype=np.float64).reshape(len(steps), 3 * len(JOINT_NAMES))
+    nj = len(JOINT_NAMES)
+    cols = []
+    for c in state_channels():
+        cols.append(arrays[:, _FIELDS.index(c.field) * nj + JOINT_NAMES.index(c.joint)])
+    for topic, chans in output_topics().items():
+        vals = (outputs or {}).get(topic)
+        vals = np.full((len(steps), len(chans)), np.nan) if vals is None else np.asarray(vals)
+        cols.extend(vals.T)
+    with open(path, "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(states_csv_header())
+        for i, k in enumerate(np.asarray(steps).tolist()):
+            w.writerow([int(stamps_ns[i]), int(k), step_time_text(k, dt_ns), repr(float(u_V[i])),
+                        *(repr(float(c[i])) for c in cols)])
+
+
+def write_applied_csv(path, rows, dt_ns: int, actuators: Sequence[str] = ()) -> None:
+    """Write an ``applied_inputs.csv``: ``step, t, U, cause`` (a bank: ``step, actuator, t, U,
+    cause``), one row per applied-input row (step, voltage, cause) or (step, actuator,
+    voltage, cause), in the given order."""
+    import csv
+    with open(path, "w", newline="") as fh:
+        w = csv.writer(fh)
+        if actuators:
+            w.writerow(["step", "actuator", TIME_COLUMN, INPUT_COLUMN, "cause"])
+            for k, a, v, c in rows:
+                w.writerow([k, actuators[a], step_time_text(k, dt_ns), repr(float(v)),
+                            CAUSE_NAMES.get(c, str(c))])
+        else:
+            w.writerow(["step", TIME_COLUMN, INPUT_COLUMN, "cause"])
+            for k, v, c in rows:
+                w.writerow([k, step_time_text(k, dt_ns), repr(float(v)), CAUSE_NAMES.get(c, str(c))])

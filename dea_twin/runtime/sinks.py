@@ -33,7 +33,8 @@ Records (all times are integer nanoseconds):
     and the publish time; ``cdr`` holds the serialized bytes when any sink has
     ``wants_cdr = True`` (serialization happens on the dispatcher thread).
 :class:`Sample`
-    One per published state, for viewers: t_s, step, U, y, dy/dt, stresses.
+    One per published state, for viewers: t_s, step, U, y, dy/dt, stresses and the
+    values of the other output channels (:mod:`dea_twin.runtime.layout`).
     The dispatcher throttles these per sink to ``sample_period_s`` of sim time.
 :class:`DiagnosticsRecord`
     Once per diagnostics period: worst level (0 OK, 1 WARN, 2 ERROR, 3 STALE),
@@ -132,6 +133,8 @@ class Sample:
     stresses_Pa: tuple        # [electrostatic, branch 1, branch 2, branch 3]
     stamp_ns: int
     actuator: int = 0         # index in the bank (0 for the single twin)
+    #: values of the output-topic channels (``runtime.layout.output_topics`` order)
+    outputs: tuple = ()
 
 
 @dataclass(frozen=True)

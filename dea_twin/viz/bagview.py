@@ -23,9 +23,11 @@ look like wall-clock time (more than 10⁶ s) are taken relative to the first st
 Reading goes through the project's tolerant reader :func:`dea_twin.bag.reader.scan`,
 so a bag cut short (a kill, a full disk) shows what was written up to its last
 complete chunk, with a note, as ``replay`` does; messages are decoded by
-:mod:`dea_twin.bag.cdr` and :mod:`dea_twin.bag.contract`. JointState messages with
-one layout are read all at once with numpy at the byte offsets that the project's
-encoder gives for that layout (checked against the first message).
+:mod:`dea_twin.bag.cdr` and :mod:`dea_twin.bag.contract` (JointState messages with one
+layout all at once, :func:`dea_twin.bag.cdr.decode_joint_states_bulk`). Names and the
+state ↔ array mapping come from the output contract, :mod:`dea_twin.runtime.layout`;
+every output topic of that contract found as ``NS/<topic>`` is read too
+(:attr:`BagData.outputs`) and drawn as ``ROOT/series/<name>``.
 """
 from __future__ import annotations
 
@@ -38,13 +40,15 @@ from pathlib import Path
 import numpy as np
 
 from .cycles import PeriodEstimate, ViewState, detect_period
+from ..bag.cdr import decode_joint_states_bulk
+from ..runtime.layout import JOINT_NAMES, held_voltages, output_topics, y_from_arrays
 from .writer import Diagnostic
 
 __all__ = ["BagData", "BagError", "read_bag", "read_bank", "log_bag", "bag_to_rrd", "STATE_NAMES",
            "drive_period"]
 
-#: JointState names of the state topic, in the order of the state vector.
-STATE_NAMES = ("stretch", "xi_1", "xi_2", "xi_3")
+#: JointState names of the state topic, in the order of its arrays (the output contract's).
+STATE_NAMES = JOINT_NAMES
 #: Stamps above this many seconds are read as wall-clock time.
 WALL_CLOCK_S = 1e6
 _RTF_KEYS = {"real_time_factor", "realtimefactor", "rtf", "real-time factor", "real_time"}
@@ -101,6 +105,10 @@ class BagData:
     bank_stretch : ndarray, shape (n, N), or None
         For a bank bag, λ of every actuator at each state time (columns in
         `actuators` order), for the summary view.
+    outputs : ndarray, shape (n, k), or None
+        The channels of the output topics of :mod:`dea_twin.runtime.layout` (in
+        ``output_topics`` order) at each state time, NaN where the bag has no value;
+        None when the bag has none of those topics.
     """
 
     namespace: str
@@ -122,96 +130,10 @@ class BagData:
     actuator: str | None = None
     actuators: tuple = ()
     bank_stretch: np.ndarray | None = None
+    outputs: np.ndarray | None = None
 
 
-# --- JointState: the project's CDR codec, and numpy for a constant layout ------------------
-_SENTINEL_SEC, _SENTINEL_NSEC = 0x12345678, 0x1ABCDEF0
-
-
-def _padding(data: bytes) -> list[int]:
-    """Byte positions of the CDR alignment padding of one JointState message.
-
-    rmw leaves padding uninitialised (the node's messages carry arbitrary bytes there),
-    so it is left out of the layout checks of :func:`_bulk_joint_states`.
-    """
-    from ..bag import cdr
-
-    class _Pads(cdr._R):
-        __slots__ = ("pads",)
-
-        def _align(self, n: int) -> None:
-            p0 = self.p
-            super()._align(n)
-            self.pads.extend(range(p0, self.p))
-
-    r = _Pads(data)
-    r.pads = []
-    r.time_ns()
-    r.string()
-    r.string_seq()
-    for _ in range(3):
-        r.f64_seq()
-    return r.pads
-
-
-def _bulk_joint_states(raw: list[bytes]):
-    """All states at once when every message has the first one's layout (same names, frame).
-
-    The byte offsets of the stamp and of the three float64 arrays are found by encoding a
-    message of that layout with distinct sentinel values through
-    :func:`dea_twin.bag.cdr.encode_joint_state`; the first message must re-encode to its
-    own bytes, every message must have its size, and the bytes outside the stamp and the
-    arrays must be the same in all (alignment padding, which rmw leaves uninitialised,
-    excepted).
-
-    Returns (stamp_ns (n,), names, position (n, p), velocity (n, v), effort (n, e)) or None.
-    """
-    from ..bag.cdr import CdrError, decode_joint_state, encode_joint_state
-    try:
-        m = decode_joint_state(raw[0])
-        pads = _padding(raw[0])
-    except (CdrError, struct.error, ValueError, UnicodeDecodeError):
-        return None
-    again = encode_joint_state(m.stamp_ns, m.name, m.position, m.velocity, m.effort, m.frame_id)
-    if len(again) != len(raw[0]):
-        return None
-    if again != bytes(raw[0]):
-        a = np.frombuffer(again, dtype=np.uint8).copy()
-        b = np.frombuffer(bytes(raw[0]), dtype=np.uint8).copy()
-        a[pads] = b[pads] = 0
-        if not np.array_equal(a, b):
-            return None
-    counts = (len(m.position), len(m.velocity), len(m.effort))
-    probes = [1e300 * (j + 1) + np.arange(k) * 1e290 for j, k in enumerate(counts)]
-    probe = encode_joint_state(_SENTINEL_SEC * 1_000_000_000 + _SENTINEL_NSEC, m.name,
-                               *[p.tolist() for p in probes], m.frame_id)
-    size = len(raw[0])
-    if len(probe) != size:
-        return None
-    t_off = probe.find(struct.pack("<iI", _SENTINEL_SEC, _SENTINEL_NSEC))
-    offsets = []
-    for p in probes:
-        packed = np.asarray(p, "<f8").tobytes()
-        offsets.append(probe.find(packed) if p.size else 0)
-    if t_off < 0 or any(o < 0 for o in offsets):
-        return None
-    if any(len(d) != size for d in raw):
-        return None
-    buf = np.frombuffer(b"".join(raw), dtype=np.uint8).reshape(len(raw), size)
-    fixed = np.ones(size, dtype=bool)
-    fixed[pads] = False
-    fixed[t_off:t_off + 8] = False
-    for off, n in zip(offsets, counts):
-        fixed[off:off + 8 * n] = False
-    if not (buf[:, fixed] == buf[0, fixed]).all():
-        return None
-    sec = np.ascontiguousarray(buf[:, t_off:t_off + 4]).view("<i4")[:, 0].astype(np.int64)
-    nsec = np.ascontiguousarray(buf[:, t_off + 4:t_off + 8]).view("<u4")[:, 0].astype(np.int64)
-    cols = [np.ascontiguousarray(buf[:, off:off + 8 * n]).view("<f8").astype(float).reshape(len(raw), n)
-            for off, n in zip(offsets, counts)]
-    return sec * 1_000_000_000 + nsec, list(m.name), cols[0], cols[1], cols[2]
-
-
+# --- JointState: decoded by the project's CDR codec (bulk for a constant layout) ------------
 _ORDER_CACHE: dict[tuple, list[int] | None] = {}
 
 
@@ -325,7 +247,7 @@ def _bank_states(raw: list[bytes], names: list[str], sel: int):
     from ..bag.cdr import CdrError, decode_joint_state
     joints = [f"{names[sel]}/{j}" for j in STATE_NAMES]
     stretch = [f"{n}/stretch" for n in names]
-    bulk = _bulk_joint_states(raw)
+    bulk = decode_joint_states_bulk(raw)
     if bulk is not None:
         stamp_ns, jn, pos, vel, eff = bulk
         index = {n: i for i, n in enumerate(jn)}
@@ -334,7 +256,7 @@ def _bank_states(raw: list[bytes], names: list[str], sel: int):
                 and all(j in index for j in joints) and all(j in index for j in stretch)):
             idx = np.array([index[j] for j in joints])
             p4, v4 = pos[:, idx], vel[:, idx]
-            y = np.column_stack([p4[:, 0], v4[:, 0], p4[:, 1], p4[:, 2], p4[:, 3]])
+            y = y_from_arrays(p4, v4)
             eff4 = eff[:, idx] if eff.shape[1] == width else None
             lam = pos[:, np.array([index[j] for j in stretch])]
             return stamp_ns, y, eff4, np.arange(len(raw)), lam
@@ -353,7 +275,7 @@ def _bank_states(raw: list[bytes], names: list[str], sel: int):
         p4 = [get(m.position, j) for j in joints]
         v4 = [get(m.velocity, j) for j in joints]
         stamps.append(m.stamp_ns)
-        ys.append((p4[0], v4[0], p4[1], p4[2], p4[3]))
+        ys.append(y_from_arrays(p4, v4)[0])
         effs.append([get(m.effort, j) for j in joints] if len(m.effort) else None)
         lams.append([get(m.position, j) for j in stretch])
         good.append(i)
@@ -666,8 +588,7 @@ def _read(path: Path, scanned, namespace: str | None, actuator: str | None) -> B
         o = np.argsort(steps, kind="stable")
         steps, volts = steps[o], volts[o]
         k = (stamp_ns - epoch_ns + dt_ns // 2) // dt_ns  # step index of each state
-        i = np.searchsorted(steps, k, side="right") - 1
-        u_V = np.where(i >= 0, volts[np.clip(i, 0, None)], 0.0)
+        u_V = held_voltages(steps, volts, k)
         input_t, input_u = steps * dt_ns / 1e9, volts
     elif cmd_t.size:
         i = np.searchsorted(cmd_t, t_s, side="right") - 1
@@ -677,6 +598,8 @@ def _read(path: Path, scanned, namespace: str | None, actuator: str | None) -> B
         u_V = np.zeros(t_s.size)
         input_t, input_u = np.empty(0), np.empty(0)
 
+    outputs, out_topics = _outputs(msgs, by_topic, named if recorded_for_ns else {}, ns, stamp_ns,
+                                   bank_names[sel] if bank_names else None)
     diags = []
     if diag_topic and msgs.get(diag_topic):
         others = frozenset(bank_names) - {bank_names[sel]} if bank_names else frozenset()
@@ -684,11 +607,47 @@ def _read(path: Path, scanned, namespace: str | None, actuator: str | None) -> B
     return BagData(ns, t_s, stamp_ns, u_V, y, stresses, cmd_t, cmd_v, diags, origin,
                    {"state": state_topic,
                     "voltage_cmd": cmd_what if bank_names else cmd_topic,
-                    "diagnostics": diag_topic, "applied_input": applied_topic},
+                    "diagnostics": diag_topic, "applied_input": applied_topic, **out_topics},
                    input_t_s=np.asarray(input_t, float), input_u_V=np.asarray(input_u, float),
                    drive_spec=_drive_spec(run, res.metadata), complete=res.complete, notes=notes,
                    actuator=bank_names[sel] if bank_names else None,
-                   actuators=tuple(bank_names or ()), bank_stretch=bank_stretch)
+                   actuators=tuple(bank_names or ()), bank_stretch=bank_stretch, outputs=outputs)
+
+
+def _outputs(msgs: dict, by_topic: dict, named: dict, ns: str, stamp_ns: np.ndarray,
+             actuator: str | None):
+    """The output-topic channels at the state stamps: (n, k) values or None, and the topics."""
+    from ..bag.cdr import CdrError, decode_joint_state
+    topics = output_topics()
+    if not topics:
+        return None, {}
+    at = {int(s): i for i, s in enumerate(stamp_ns.tolist())}
+    cols = [c for cs in topics.values() for c in cs]
+    out = np.full((stamp_ns.size, len(cols)), np.nan)
+    used = {}
+    j0 = 0
+    for role, chans in topics.items():
+        topic = named.get(role)
+        if by_topic.get(topic) != _STATE_TYPE:
+            topic = f"{ns}/{role}"
+        if by_topic.get(topic) == _STATE_TYPE and msgs.get(topic):
+            used[role] = topic
+            want = [c.name if actuator is None else f"{actuator}/{c.name}" for c in chans]
+            for _, data in msgs[topic]:
+                try:
+                    m = decode_joint_state(data)
+                except (CdrError, struct.error, ValueError, UnicodeDecodeError):
+                    continue
+                i = at.get(int(m.stamp_ns))
+                if i is None:
+                    continue
+                index = {n: k for k, n in enumerate(m.name)}
+                for j, w in enumerate(want):
+                    k = index.get(w)
+                    if k is not None and k < len(m.position):
+                        out[i, j0 + j] = m.position[k]
+        j0 += len(chans)
+    return (out if used else None), used
 
 
 def _diagnostics(res, topic: str, items, to_sim, skip=frozenset()) -> list[Diagnostic]:
@@ -735,13 +694,13 @@ def _diagnostics(res, topic: str, items, to_sim, skip=frozenset()) -> list[Diagn
 def _states(raw: list[bytes]):
     """stamp_ns (n,), y (n, 5), effort (n, 4) or None, and the indices of the messages decoded."""
     from ..bag.cdr import CdrError, decode_joint_state
-    bulk = _bulk_joint_states(raw)
+    bulk = decode_joint_states_bulk(raw)
     if bulk is not None:
         stamp_ns, names, pos, vel, eff = bulk
         idx = _order(names, pos.shape[1])
         if idx is not None and vel.shape[1] == pos.shape[1]:
             p4, v4 = pos[:, idx], vel[:, idx]
-            y = np.column_stack([p4[:, 0], v4[:, 0], p4[:, 1], p4[:, 2], p4[:, 3]])
+            y = y_from_arrays(p4, v4)
             eff4 = eff[:, _order(names, eff.shape[1])] if eff.shape[1] == pos.shape[1] else None
             return stamp_ns, y, eff4, np.arange(len(raw))
     stamps, ys, effs, good = [], [], [], []
@@ -753,7 +712,7 @@ def _states(raw: list[bytes]):
         names = list(m.name)
         p4, v4 = _pick(names, m.position, 4), _pick(names, m.velocity, 4)
         stamps.append(m.stamp_ns)
-        ys.append((p4[0], v4[0], p4[1], p4[2], p4[3]))
+        ys.append(y_from_arrays(p4, v4)[0])
         effs.append(_pick(names, m.effort, 4) if m.effort else None)
         good.append(i)
     stresses = None
@@ -847,7 +806,7 @@ def log_bag(writer, data: BagData, *, period: PeriodEstimate | None | str = "aut
     if trail_s is None:
         trail_s = max(2.0, period.period_s) if period is not None else 2.0
     writer.log_styles()
-    writer.log_series(data.t_s, data.u_V, data.y, data.stresses)
+    writer.log_series(data.t_s, data.u_V, data.y, data.stresses, data.outputs)
     views = ViewState(period, trail_s=trail_s, max_points=max_points,
                       max_rows=max(200_000, 2 * max_points))
     frames, bounds = [], []

@@ -11,6 +11,9 @@ entity                                  content
 ``ROOT/series/stretch_rate``            dλ/dt (1/s), Scalars
 ``ROOT/series/xi/1`` … ``/3``           ξ1..ξ3 (-), Scalars
 ``ROOT/stress/electrostatic`` …         stresses (Pa), Scalars (when given)
+``ROOT/series/<name>``                  each channel of an output topic of
+                                        :data:`dea_twin.runtime.layout.CHANNELS`
+                                        (one panel per topic), Scalars
 ``ROOT/phase/trail``                    LineStrips2D, the last `trail_s` of (λ, dλ/dt)
 ``ROOT/phase/state``                    Points2D, the current (λ, dλ/dt)
 ``ROOT/phase/axes``                     LineStrips2D: frame and ticks (``/grid``,
@@ -213,6 +216,11 @@ def default_blueprint(paths: EntityPaths | None = None, *, with_stresses: bool =
     ]
     if with_stresses:
         series.append(rrb.TimeSeriesView(origin=p.stress, name="stresses [Pa]"))
+    from ..runtime.layout import output_topics
+    for topic, chans in output_topics().items():   # one panel per output topic of the contract
+        paths_ = [f"{p.root}/{c.rerun_path}" for c in chans if c.rerun_path is not None]
+        if paths_:
+            series.append(rrb.TimeSeriesView(origin=p.root, contents=paths_, name=topic))
     return rrb.Blueprint(
         rrb.Horizontal(
             rrb.Vertical(*series),

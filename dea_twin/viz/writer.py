@@ -17,6 +17,7 @@ import rerun as rr
 
 from .axes import AxisBox, fit_box
 from .cycles import Boundary, Frame
+from ..runtime.layout import output_topics
 from .layout import LEVEL_NAMES, SERIES_STYLE, STRESS_NAMES, TIMELINE, VIEW_AXES, EntityPaths
 
 __all__ = ["ViewWriter", "Diagnostic", "TEXT_LEVEL"]
@@ -87,6 +88,7 @@ class ViewWriter:
         self._boxes: dict[str, AxisBox] = {}
         self._fixed: set[str] = set()
         self._stress_styled = False
+        self._styled: set[str] = set()   # output-channel entities given their style
 
     def _send(self, path: str, *, indexes, columns) -> None:
         self.rec.send_columns(path, indexes=indexes, columns=columns)
@@ -127,8 +129,10 @@ class ViewWriter:
             self._stress_styled = True
 
     # -- time series ----------------------------------------------------------------------
-    def log_series(self, t_s, u_V, y, stresses=None) -> None:
-        """Log U, λ, dλ/dt, ξ1..ξ3 (and the stresses) at `t_s`, one column per entity.
+    def log_series(self, t_s, u_V, y, stresses=None, outputs=None) -> None:
+        """Log U, λ, dλ/dt, ξ1..ξ3 (and the stresses, and the output channels) at `t_s`.
+
+        One column per entity.
 
         Parameters
         ----------
@@ -137,6 +141,10 @@ class ViewWriter:
             States [λ, dλ/dt, ξ1, ξ2, ξ3].
         stresses : array_like, shape (n, 4), optional
             [electrostatic, branch 1, branch 2, branch 3] (Pa); rows with NaN are left out.
+        outputs : array_like, shape (n, k), optional
+            Values of the channels of the output topics
+            (:func:`dea_twin.runtime.layout.output_topics`, in order), each logged as
+            ``ROOT/<channel.rerun_path>`` (``ROOT/series/<name>``); NaN entries are left out.
         """
         t = np.asarray(t_s, dtype=float)
         if t.size == 0:
@@ -156,6 +164,18 @@ class ViewWriter:
                 idx_s = _time(t[keep])
                 for j, name in enumerate(STRESS_NAMES):
                     send(p.stress_of(name), indexes=idx_s, columns=rr.Scalars.columns(scalars=s[keep, j]))
+        if outputs is not None:
+            chans = [c for cs in output_topics().values() for c in cs]
+            o = np.asarray(outputs, dtype=float).reshape(t.size, len(chans))
+            for j, c in enumerate(chans):
+                keep = np.isfinite(o[:, j])
+                if c.rerun_path is None or not keep.any():
+                    continue
+                path = f"{p.root}/{c.rerun_path}"
+                if path not in self._styled:
+                    self.rec.log(path, rr.SeriesLines(names=c.label, colors=[c.color]), static=True)
+                    self._styled.add(path)
+                send(path, indexes=_time(t[keep]), columns=rr.Scalars.columns(scalars=o[keep, j]))
 
     # -- 2-D views: boxes, axes and their transforms ----------------------------------------
     def _view_entities(self, key: str) -> tuple[str, ...]:
