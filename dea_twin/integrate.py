@@ -33,7 +33,7 @@ from .model import (N_STATES, Params, initial_state, jacobian, lock_stretch, pac
                     relaxed_equilibrium)
 from .tableau import DORMAND_PRINCE, ButcherTableau
 
-__all__ = ["FixedStepDP5", "StepFailure", "StepSizeError", "StabilityBound", "stability_bound",
+__all__ = ["check_integrator_args", "is_integer", "is_real", "FixedStepDP5", "StepFailure", "StepSizeError", "StabilityBound", "stability_bound",
            "check_dt", "default_dt", "DtChoice", "pure_kernel", "numba_available",
            "STATUS_MESSAGES"]
 
@@ -106,6 +106,43 @@ class RunResult:
     err_steps: np.ndarray | None
 
 
+def is_integer(value) -> bool:
+    """True for a Python or numpy integer, not a bool (``True`` is no step count)."""
+    return isinstance(value, (int, np.integer)) and not isinstance(value, (bool, np.bool_))
+
+
+def is_real(value) -> bool:
+    """True for a Python or numpy real number, not a bool."""
+    return (isinstance(value, (int, float, np.integer, np.floating))
+            and not isinstance(value, (bool, np.bool_)))
+
+
+def check_integrator_args(dt_s, tableau: ButcherTableau, backend: str, refine_factor,
+                          refine_tol, k0=0) -> None:
+    """The argument checks of every fixed-step integrator (single twin and bank alike).
+
+    Raises
+    ------
+    ValueError
+        Naming the argument and what it must be.
+    """
+    if not (is_real(dt_s) and math.isfinite(dt_s) and dt_s > 0):
+        raise ValueError(f"`dt_s` must be positive and finite, got {dt_s!r}")
+    if not tableau.fsal:
+        raise ValueError(f"tableau {tableau.name!r} is not FSAL; this integrator needs FSAL")
+    if backend not in ("auto", "numba", "python"):
+        raise ValueError(f"`backend` must be 'auto', 'numba' or 'python', got {backend!r}")
+    if backend == "numba" and not _compiled.NUMBA:
+        raise ValueError("`backend='numba'` requested but numba is not available; "
+                         "install numba or use backend='python'")
+    if not (is_integer(refine_factor) and refine_factor >= 1):
+        raise ValueError(f"`refine_factor` must be an integer >= 1, got {refine_factor!r}")
+    if not (is_real(refine_tol) and math.isfinite(refine_tol) and refine_tol > 0):
+        raise ValueError(f"`refine_tol` must be positive and finite, got {refine_tol!r}")
+    if not is_integer(k0):
+        raise ValueError(f"`k0` must be an integer, got {k0!r}")
+
+
 class FixedStepDP5:
     """Fixed-step explicit Runge–Kutta integrator for the KV-GM model.
 
@@ -145,19 +182,7 @@ class FixedStepDP5:
                  k0: int = 0, tableau: ButcherTableau = DORMAND_PRINCE,
                  backend: str = "auto", refine_factor: int = REFINE_FACTOR,
                  refine_tol: float = REFINE_TOL) -> None:
-        if not (isinstance(dt_s, (int, float)) and math.isfinite(dt_s) and dt_s > 0):
-            raise ValueError(f"`dt_s` must be positive and finite, got {dt_s!r}")
-        if not tableau.fsal:
-            raise ValueError(f"tableau {tableau.name!r} is not FSAL; this integrator needs FSAL")
-        if backend not in ("auto", "numba", "python"):
-            raise ValueError(f"`backend` must be 'auto', 'numba' or 'python', got {backend!r}")
-        if backend == "numba" and not _compiled.NUMBA:
-            raise ValueError("`backend='numba'` requested but numba is not available; "
-                             "install numba or use backend='python'")
-        if not (isinstance(refine_factor, int) and refine_factor >= 1):
-            raise ValueError(f"`refine_factor` must be an integer >= 1, got {refine_factor!r}")
-        if not (math.isfinite(refine_tol) and refine_tol > 0):
-            raise ValueError(f"`refine_tol` must be positive and finite, got {refine_tol!r}")
+        check_integrator_args(dt_s, tableau, backend, refine_factor, refine_tol, k0)
         self.refine_factor = int(refine_factor)
         self.refine_tol = float(refine_tol)
         self.params = params

@@ -70,7 +70,8 @@ W_TRIANGLE = 4
 W_CHIRP = 5
 W_PWL = 6
 
-# Packed parameter slots, mirrored from dea_twin.model (kept literal for numba).
+# Packed parameter slots of dea_twin.model, literal for numba's cached compilation;
+# tests/test_physics_copies.py holds them to dea_twin.model.
 _P_MASS = 0
 _P_ETA_A = 1
 _P_ELEC = 2

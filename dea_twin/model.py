@@ -388,7 +388,10 @@ def rhs(t: float, y: np.ndarray, u: float, params: Params | np.ndarray) -> np.nd
 
 
 def gent_denominators(y: np.ndarray, params: Params | np.ndarray) -> np.ndarray:
-    """The four Gent denominators [D_α, D_β1, D_β2, D_β3]; the model holds while all > 0."""
+    """The four Gent denominators [D_α, D_β1, D_β2, D_β3]; the model holds while all > 0.
+
+    The kernel's operations in its order, so the smallest is its monitor bit for bit.
+    """
     P = _packed(params)
     lam = float(y[0])
     l2 = lam * lam
@@ -396,8 +399,10 @@ def gent_denominators(y: np.ndarray, params: Params | np.ndarray) -> np.ndarray:
     out = [1.0 - (2.0 * l2 + lm4 - 3.0) / P[P_J_A]]
     for i in range(N_BRANCHES):
         x = float(y[2 + i])
-        ix2 = 1.0 / (x * x)
-        out.append(1.0 - (2.0 * l2 * ix2 + lm4 * (x * x) * (x * x) - 3.0) / P[P_J_B])
+        x2 = x * x
+        ix2 = 1.0 / x2
+        x4 = x2 * x2
+        out.append(1.0 - (2.0 * l2 * ix2 + lm4 * x4 - 3.0) / P[P_J_B])
     return np.array(out)
 
 

@@ -1,4 +1,5 @@
 """Fixed-step Dormand–Prince: accuracy against scipy, order, determinism, guards, failures."""
+import math
 import subprocess
 import sys
 
@@ -313,3 +314,26 @@ def test_refinement_arguments_checked(vhb):
         FixedStepDP5(vhb.params, 1e-4, refine_factor=0)
     with pytest.raises(ValueError, match="`refine_tol` must be positive"):
         FixedStepDP5(vhb.params, 1e-4, refine_tol=float("nan"))
+
+
+@pytest.mark.parametrize("kind", ["single", "bank"])
+def test_single_and_bank_integrators_check_arguments_alike(vhb, kind):
+    from dea_twin.bank.integrator import BankIntegrator
+
+    def make(**kw):
+        if kind == "single":
+            return FixedStepDP5(vhb.params, kw.pop("dt_s", 1e-4), **kw)
+        return BankIntegrator([vhb.params], kw.pop("dt_s", 1e-4), **kw)
+
+    assert make(refine_factor=np.int64(4)).refine_factor == 4
+    assert make(dt_s=np.float64(1e-4), refine_tol=np.float32(1e-7), k0=np.int64(3)).k == 3
+    for kw, msg in (({"refine_factor": True}, "`refine_factor` must be an integer >= 1"),
+                    ({"refine_factor": 2.0}, "`refine_factor` must be an integer >= 1"),
+                    ({"refine_factor": 0}, "`refine_factor` must be an integer >= 1"),
+                    ({"refine_tol": "1e-7"}, "`refine_tol` must be positive and finite"),
+                    ({"refine_tol": math.nan}, "`refine_tol` must be positive and finite"),
+                    ({"dt_s": True}, "`dt_s` must be positive and finite"),
+                    ({"k0": 1.0}, "`k0` must be an integer"),
+                    ({"backend": "gpu"}, "`backend` must be 'auto', 'numba' or 'python'")):
+        with pytest.raises(ValueError, match=msg):
+            make(**kw)

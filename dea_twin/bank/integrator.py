@@ -20,7 +20,7 @@ import numpy as np
 
 from .. import kernel as _scalar_compiled
 from ..integrate import (REFINE_FACTOR, REFINE_TOL, STATUS_MESSAGES, FixedStepDP5, StepFailure,
-                         load_pure, pure_kernel)
+                         check_integrator_args, is_integer, load_pure, pure_kernel)
 from ..model import N_STATES, Params, initial_state, pack
 from ..tableau import DORMAND_PRINCE, ButcherTableau
 from . import kernel as _compiled
@@ -122,23 +122,7 @@ class BankIntegrator:
         for i, p in enumerate(params_list):
             if not isinstance(p, Params):
                 raise TypeError(f"`params_list[{i}]` must be a Params, got {type(p).__name__}")
-        if not (isinstance(dt_s, (int, float)) and math.isfinite(dt_s) and dt_s > 0):
-            raise ValueError(f"`dt_s` must be positive and finite, got {dt_s!r}")
-        if not tableau.fsal:
-            raise ValueError(f"tableau {tableau.name!r} is not FSAL; this integrator needs FSAL")
-        if backend not in ("auto", "numba", "python"):
-            raise ValueError(f"`backend` must be 'auto', 'numba' or 'python', got {backend!r}")
-        if backend == "numba" and not _compiled.NUMBA:
-            raise ValueError("`backend='numba'` requested but numba is not available; "
-                             "install numba or use backend='python'")
-        if not (isinstance(refine_factor, (int, np.integer)) and not isinstance(refine_factor, bool)
-                and refine_factor >= 1):
-            raise ValueError(f"`refine_factor` must be an integer >= 1, got {refine_factor!r}")
-        if not (isinstance(refine_tol, (int, float)) and math.isfinite(refine_tol)
-                and refine_tol > 0):
-            raise ValueError(f"`refine_tol` must be positive and finite, got {refine_tol!r}")
-        if not isinstance(k0, (int, np.integer)) or isinstance(k0, bool):
-            raise ValueError(f"`k0` must be an integer, got {k0!r}")
+        check_integrator_args(dt_s, tableau, backend, refine_factor, refine_tol, k0)
         self.params = params_list
         self.n_actuators = N = len(params_list)
         self.dt_s = float(dt_s)
@@ -196,7 +180,7 @@ class BankIntegrator:
         return arr
 
     def _index(self, i) -> int:
-        if not isinstance(i, (int, np.integer)) or isinstance(i, bool):
+        if not is_integer(i):
             raise TypeError(f"actuator index `i` must be an integer, got {i!r}")
         if not -self.n_actuators <= i < self.n_actuators:
             raise IndexError(f"actuator index `i` = {i} is out of range for "
@@ -223,7 +207,7 @@ class BankIntegrator:
             if y0 is not None:
                 self._y_init = self._check_states(y0, "y0")
             if k0 is not None:
-                if not isinstance(k0, (int, np.integer)) or isinstance(k0, bool):
+                if not is_integer(k0):
                     raise ValueError(f"`k0` must be an integer, got {k0!r}")
                 self.k = int(k0)
             lanes = range(self.n_actuators)
@@ -373,12 +357,12 @@ class BankIntegrator:
             per_step = True
         else:
             raise ValueError(f"`u_V` must have shape ({N},) or (n, {N}), got {u.shape}")
-        if not isinstance(n, (int, np.integer)) or isinstance(n, bool) or n < 0:
+        if not is_integer(n) or n < 0:
             raise ValueError(f"`n` must be an integer >= 0, got {n!r}")
         n = int(n)
         if not np.isfinite(u).all():
             raise ValueError("held voltages `u_V` must be finite")
-        if not isinstance(stride, (int, np.integer)) or stride < 0:
+        if not is_integer(stride) or stride < 0:
             raise ValueError(f"`stride` must be an integer >= 0, got {stride!r}")
         stride = int(stride)
         k0 = self.k

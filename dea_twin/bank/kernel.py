@@ -84,7 +84,8 @@ NON_PHYSICAL = 3
 #: BAD value of a lane that takes no part in an attempt (frozen before it).
 INACTIVE = -1
 
-# Packed parameter rows (dea_twin.model.P_*), literal for numba.
+# Packed parameter rows (dea_twin.model.P_*), literal for numba's cached compilation;
+# tests/test_physics_copies.py holds them to dea_twin.model.
 _P_MASS = 0
 _P_ETA_A = 1
 _P_ELEC = 2
@@ -389,19 +390,19 @@ def attempt7(M, nsub, h, Y0, K, U, PT, S, EST, BAD, MON1, A, B, E):
     k62 = K[32]
     k63 = K[33]
     k64 = K[34]
-    p_mass = PT[0]
-    p_eta_a = PT[1]
-    p_elec = PT[2]
-    p_two_mu_a = PT[3]
-    p_j_a = PT[4]
-    p_mu_b1 = PT[5]
-    p_mu_b2 = PT[6]
-    p_mu_b3 = PT[7]
-    p_j_b = PT[8]
-    p_two_sigma = PT[9]
-    p_rate_b1 = PT[10]
-    p_rate_b2 = PT[11]
-    p_rate_b3 = PT[12]
+    p_mass = PT[_P_MASS]
+    p_eta_a = PT[_P_ETA_A]
+    p_elec = PT[_P_ELEC]
+    p_two_mu_a = PT[_P_TWO_MU_A]
+    p_j_a = PT[_P_J_A]
+    p_mu_b1 = PT[_P_TWO_MU_B]
+    p_mu_b2 = PT[_P_TWO_MU_B + 1]
+    p_mu_b3 = PT[_P_TWO_MU_B + 2]
+    p_j_b = PT[_P_J_B]
+    p_two_sigma = PT[_P_TWO_SIGMA]
+    p_rate_b1 = PT[_P_RATE_B]
+    p_rate_b2 = PT[_P_RATE_B + 1]
+    p_rate_b3 = PT[_P_RATE_B + 2]
     s0 = S[0]
     s1 = S[1]
     s2 = S[2]
@@ -701,8 +702,10 @@ def run_bank(N, k0, n, dt, Y, F, UF, ST, FK, ND, MON0, MON1, PT, U, per_step, A,
             if not (u == UF[a]):
                 f0, f1, f2, f3, f4, dmin = rhs1(
                     Y[0][a], Y[1][a], Y[2][a], Y[3][a], Y[4][a], u,
-                    PT[0][a], PT[1][a], PT[2][a], PT[3][a], PT[4][a], PT[5][a], PT[6][a],
-                    PT[7][a], PT[8][a], PT[9][a], PT[10][a], PT[11][a], PT[12][a])
+                    PT[_P_MASS][a], PT[_P_ETA_A][a], PT[_P_ELEC][a], PT[_P_TWO_MU_A][a],
+                    PT[_P_J_A][a], PT[_P_TWO_MU_B][a], PT[_P_TWO_MU_B + 1][a],
+                    PT[_P_TWO_MU_B + 2][a], PT[_P_J_B][a], PT[_P_TWO_SIGMA][a], PT[_P_RATE_B][a],
+                    PT[_P_RATE_B + 1][a], PT[_P_RATE_B + 2][a])
                 if not (dmin > 0.0):
                     ST[a] = GENT_LOCK
                     FK[a] = k

@@ -42,7 +42,8 @@ def _jit(fn):
     return _numba.njit(cache=True, fastmath=False, nogil=True)(fn)
 
 
-# packed parameter slots (dea_twin.model), literal for numba
+# packed parameter slots of dea_twin.model, literal for numba's cached compilation;
+# tests/test_physics_copies.py holds them to dea_twin.model
 _P_MASS = 0
 _P_ETA_A = 1
 _P_ELEC = 2
