@@ -23,6 +23,11 @@ State messages
     names :data:`STATE_NAMES`, and the arrays given by :func:`state_arrays`
     (what the node publishes: the integrator's state and FSAL derivative at k,
     the stresses at the voltage held from k on).
+
+Output topics
+    One ``sensor_msgs/msg/JointState`` per output topic of
+    :mod:`dea_twin.runtime.layout` (none today), with the stamp of the state message,
+    one name per channel, the values in ``position`` (:func:`encode_outputs`).
 """
 from __future__ import annotations
 
@@ -35,7 +40,8 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 from ..runtime.layout import (APPLIED_LABEL, APPLIED_ROWS_LABEL, BANK_APPLIED_LABEL, CAUSES,
-                              JOINT_NAMES, applied_dims, bank_applied_dims, state_arrays)
+                              JOINT_NAMES, applied_dims, bank_applied_dims, output_names,
+                              state_arrays)
 from . import cdr
 
 __all__ = ["STATE_NAMES", "COMMAND_TOPIC", "STATE_TOPIC", "DIAGNOSTICS_TOPIC", "APPLIED_TOPIC",
@@ -44,7 +50,8 @@ __all__ = ["STATE_NAMES", "COMMAND_TOPIC", "STATE_TOPIC", "DIAGNOSTICS_TOPIC", "
            "EVENT_TIMEOUT", "CAUSES", "RESTARTS", "APPLIED_LABEL", "APPLIED_ROWS_LABEL",
            "encode_applied_rows", "encode_bank_applied_rows", "BANK_APPLIED_LABEL",
            "METADATA_NAME", "BankMember",
-           "FORMAT_VERSION", "state_arrays", "encode_state", "encode_applied", "decode_applied",
+           "FORMAT_VERSION", "state_arrays", "encode_state", "encode_outputs", "encode_applied",
+           "decode_applied",
            "AppliedRecord", "RunMetadata", "run_metadata_record", "parse_run_metadata",
            "float_hex", "hex_float"]
 
@@ -89,6 +96,20 @@ def encode_state(stamp_ns: int, y: Sequence[float], f: Sequence[float], voltage_
     """CDR of the ``state`` JointState (see :func:`state_arrays`)."""
     pos, vel, eff = state_arrays(y, f, voltage_V, params)
     return cdr.encode_joint_state(stamp_ns, STATE_NAMES, pos, vel, eff, frame_id)
+
+
+def encode_outputs(stamp_ns: int, outputs: Mapping[str, Sequence[float]],
+                   actuators: Sequence[str] = (), frame_id: str = "") -> list[tuple[str, bytes]]:
+    """(topic role, CDR) of the JointState of every output topic of a state message.
+
+    `outputs` is :attr:`dea_twin.runtime.engine.StateOut.outputs` (topic role -> the
+    values of its channels, actuator after actuator); the names are
+    :func:`~dea_twin.runtime.layout.output_names`, the values go in ``position``.
+    """
+    return [(topic, cdr.encode_joint_state(stamp_ns, output_names(topic, actuators),
+                                           np.asarray(values, dtype=np.float64).tolist(), (), (),
+                                           frame_id))
+            for topic, values in outputs.items()]
 
 
 # --- applied input ----------------------------------------------------------------------

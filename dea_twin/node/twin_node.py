@@ -42,10 +42,10 @@ from ..model import ParameterError
 from ..runtime import diagnostics as diag
 from ..runtime import parameters as node_params
 from ..config import resolve_bank
-from ..runtime.layout import (CAUSES, applied_dims, bank_applied_dims, joint_names, output_names,
-                              output_topics)
+from ..runtime.layout import CAUSES, applied_dims, bank_applied_dims, joint_names, output_topics
 from ..runtime.parameters import PARAMETERS
-from ..bag.cdr import JointStateEncoder, encode_joint_state
+from ..bag.cdr import JointStateEncoder
+from ..bag.contract import encode_outputs
 from ..runtime.engine import Engine, StateOut
 from ..runtime.stop import SignalStop
 from ..runtime.sinks import (AppliedInput, CommandRecord, DiagnosticsRecord, PublishedMessage, RunEvent,
@@ -163,7 +163,7 @@ class DeaTwinNode(LifecycleNode):
         self.lifecycle_label = "unconfigured"
         self._state_pub = self._clock_pub = self._applied_pub = self._cmd_sub = None
         self._joint_pub = None
-        self._output_pubs: dict = {}            # output topic role -> (publisher, JointState names)
+        self._output_pubs: dict = {}            # output topic role -> its publisher
         self._bank_entities: list = []          # commands + <name>/voltage_cmd subs, reset services
         self._bank_topics: dict[str, str] = {}   # their roles -> resolved topic names
         self.names: tuple[str, ...] = ()          # the bank's actuators; () = the single twin
@@ -388,9 +388,9 @@ class DeaTwinNode(LifecycleNode):
                                             durability=DurabilityPolicy.VOLATILE))
         # every other output topic of the contract: one JointState each, values in position
         self._output_pubs = {
-            topic: (self.create_publisher(JointState, topic, QoSProfile(
+            topic: self.create_publisher(JointState, topic, QoSProfile(
                 history=HistoryPolicy.KEEP_LAST, depth=10, reliability=state_rel,
-                durability=DurabilityPolicy.VOLATILE)), output_names(topic, self.names))
+                durability=DurabilityPolicy.VOLATILE))
             for topic in output_topics()}
         self._applied_pub = self.create_publisher(
             Float64MultiArray, "~/applied_input",
@@ -407,7 +407,7 @@ class DeaTwinNode(LifecycleNode):
                                                      raw=True)
         self._topics = {"state": self._state_pub.topic_name,
                         "applied_input": self._applied_pub.topic_name, "diagnostics": "/diagnostics"}
-        self._topics.update({t: pub.topic_name for t, (pub, _) in self._output_pubs.items()})
+        self._topics.update({t: pub.topic_name for t, pub in self._output_pubs.items()})
         if self._cmd_sub is not None:
             self._topics["voltage_cmd"] = self._cmd_sub.topic_name
         self._topics.update(self._bank_topics)
@@ -469,7 +469,7 @@ class DeaTwinNode(LifecycleNode):
             self.destroy_subscription(self._cmd_sub)
         if self._joint_pub is not None:
             self.destroy_publisher(self._joint_pub)
-        for pub, _ in self._output_pubs.values():
+        for pub in self._output_pubs.values():
             self.destroy_publisher(pub)
         self._output_pubs = {}
         for kind, ent in self._bank_entities:
@@ -645,9 +645,8 @@ class DeaTwinNode(LifecycleNode):
         if self.dispatcher.active:
             self.dispatcher.emit(PublishedMessage(self._topics["state"], "sensor_msgs/msg/JointState",
                                                   msg, now, data))
-        for topic, values in s.outputs.items():
-            opub, names = self._output_pubs[topic]
-            data = encode_joint_state(s.stamp_ns, names, values, (), (), self.frame_id)
+        for topic, data in encode_outputs(s.stamp_ns, s.outputs, self.names, self.frame_id):
+            opub = self._output_pubs[topic]
             opub.publish(data)
             if self.dispatcher.active:
                 self.dispatcher.emit(PublishedMessage(opub.topic_name, "sensor_msgs/msg/JointState",

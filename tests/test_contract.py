@@ -1,0 +1,222 @@
+"""The output contract (`dea_twin.runtime.layout`): one table of channels, held to every writer.
+
+A channel added to the table (here a dummy one, monkeypatched in) must show up in a bag,
+in `simulate`'s CSV, in the demo's states.csv writer and in the Rerun view of the bag,
+with no other code change.
+"""
+from __future__ import annotations
+
+import csv
+import io
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from dea_twin.config import resolve
+from dea_twin.model import pack
+from dea_twin.runtime import layout as L
+
+
+def _bits(a) -> np.ndarray:
+    return np.ascontiguousarray(a, dtype=np.float64).view(np.uint64)
+
+
+def _random_rows(n: int, seed: int = 7):
+    rng = np.random.default_rng(seed)
+    Y = np.column_stack([rng.uniform(2.0, 5.0, n), rng.normal(0, 3, n),
+                         rng.uniform(2.0, 5.0, (n, 3))])
+    F = rng.normal(0, 5, (n, 5))
+    F[::7, 3] = np.nan                       # an unknown derivative now and then
+    U = rng.uniform(0, 6000, n)
+    return Y, F, U
+
+
+# --- the table ------------------------------------------------------------------------------
+def test_names_are_unique_and_the_state_rows_cover_every_joint_and_array():
+    names = [c.name for c in L.CHANNELS]
+    assert len(set(names)) == len(names)
+    cells = [(c.joint, c.field) for c in L.state_channels()]
+    assert len(set(cells)) == len(cells) == 3 * len(L.JOINT_NAMES)
+    assert L.JOINT_NAMES == ("stretch", "xi_1", "xi_2", "xi_3")
+    assert sorted(c.state_index for c in L.CHANNELS if c.state_index is not None) == [0, 1, 2, 3, 4]
+
+
+def test_simulate_header_is_kept_exactly():
+    from dea_twin.simulate import csv_header
+    assert ",".join(csv_header()) == "t,U,lambda,dlambda,xi1,xi2,xi3"
+    assert L.states_csv_header() == (
+        "stamp_ns", "step", "t", "U", "lambda", "dlambda", "xi1", "xi2", "xi3", "dxi1", "dxi2",
+        "dxi3", "stress_elec", "stress_b1", "stress_b2", "stress_b3")
+
+
+def test_the_state_message_is_the_table_bit_for_bit():
+    """`state_arrays` (the single twin's scalar path) and `bank_state_arrays` equal the
+    table's formulas on the same random states, bit for bit."""
+    p = resolve("vhb4910").params
+    P = pack(p)
+    Y, F, U = _random_rows(64)
+    table = L.output_values(L.STATE_TOPIC_ROLE, Y, U, P, F)
+    bank = L.bank_state_arrays(Y, F, U, np.repeat(P.reshape(-1, 1), len(U), axis=1))
+    for i in range(len(U)):
+        arrays = dict(zip(("position", "velocity", "effort"), L.state_arrays(Y[i], F[i], U[i], p)))
+        for j, c in enumerate(L.state_channels()):
+            want = arrays[c.field][L.JOINT_NAMES.index(c.joint)]
+            assert _bits(table[i, j]) == _bits(want), (c.name, i)
+        for got, want in zip(bank, arrays.values()):
+            assert (_bits(got[i]) == _bits(want)).all()
+
+
+def test_y_from_arrays_inverts_state_arrays():
+    p = resolve("vhb4910").params
+    Y, F, U = _random_rows(16)
+    pos, vel, _ = L.bank_state_arrays(Y, F, U, np.repeat(pack(p).reshape(-1, 1), 16, axis=1))
+    assert (_bits(L.y_from_arrays(pos, vel)) == _bits(Y)).all()
+
+
+def test_held_voltages_last_row_of_a_step_holds_and_zero_before_the_first():
+    steps = [5, 2, 5, 9]
+    volts = [100.0, 50.0, 200.0, 0.0]
+    got = L.held_voltages(steps, volts, np.arange(12))
+    assert got.tolist() == [0, 0, 50, 50, 50, 200, 200, 200, 200, 0, 0, 0]
+    assert L.held_voltages([], [], [0, 3], u0=7.0).tolist() == [7.0, 7.0]
+
+
+# --- exact times in CSVs ----------------------------------------------------------------------
+@pytest.mark.parametrize("step,dt_ns,text", [(0, 100_000, "0.0"), (150, 100_000, "0.015"),
+                                              (20_000, 100_000, "2.0"), (3, 10_000, "0.00003"),
+                                              (12_345_678_901, 100_000, "1234567.8901")])
+def test_step_time_text_is_the_exact_decimal(step, dt_ns, text):
+    assert L.step_time_text(step, dt_ns) == text
+    assert L.step_time_text_s(step, dt_ns * 1e-9) == text
+    assert float(text) == float(step * dt_ns) / 1e9 or abs(float(text) - step * dt_ns * 1e-9) \
+        <= 2e-16 * abs(float(text))
+
+
+def test_simulate_csv_times_carry_no_float_noise():
+    from dea_twin.signals import parse_waveform
+    from dea_twin.simulate import simulate, write_csv
+    p = resolve("vhb4910").params
+    tr = simulate(p, parse_waveform("step:level=3000"), 0.03, 1e-4, 0.005)
+    buf = io.StringIO()
+    write_csv(tr, buf, p)
+    rows = list(csv.reader(buf.getvalue().splitlines()))
+    assert [r[0] for r in rows[1:]] == ["0.0", "0.005", "0.01", "0.015", "0.02", "0.025", "0.03"]
+    # the other columns are the trajectory's floats, bit for bit
+    vals = np.array([[float(x) for x in r[1:]] for r in rows[1:]])
+    assert (_bits(vals[:, 1:]) == _bits(tr.y)).all() and (_bits(vals[:, 0]) == _bits(tr.u_V)).all()
+
+
+# --- a new channel is one row -----------------------------------------------------------------
+def _dummy(Y, F, U, PT):
+    return 2.0 * U + Y[:, 0]
+
+
+@pytest.fixture
+def dummy_channel(monkeypatch):
+    row = L.Channel("dummy", "V", "a test output: 2U + λ", "dummy_out", "dummy", "position", _dummy,
+                    color=(10, 200, 10))
+    monkeypatch.setattr(L, "CHANNELS", L.CHANNELS + (row,))
+    return row
+
+
+def test_a_dummy_channel_reaches_simulate_csv(dummy_channel):
+    from dea_twin.signals import parse_waveform
+    from dea_twin.simulate import csv_header, simulate, write_csv
+    p = resolve("vhb4910").params
+    assert csv_header()[-1] == "dummy"
+    tr = simulate(p, parse_waveform("step:level=3000"), 0.01, 1e-4, 0.005)
+    buf = io.StringIO()
+    write_csv(tr, buf, p)
+    rows = list(csv.DictReader(buf.getvalue().splitlines()))
+    assert [float(r["dummy"]) for r in rows] == (2.0 * tr.u_V + tr.y[:, 0]).tolist()
+    with pytest.raises(ValueError, match="`params` is needed"):
+        write_csv(tr, io.StringIO())
+
+
+def test_a_dummy_channel_reaches_states_csv(dummy_channel, tmp_path):
+    out = tmp_path / "states.csv"
+    arrays = np.arange(2 * 12, dtype=float).reshape(2, 12)
+    L.write_states_csv(out, [10, 20], [1, 2], 100_000, [0.0, 5.0], arrays,
+                       {"dummy_out": np.array([[1.5], [2.5]])})
+    rows = list(csv.DictReader(out.read_text().splitlines()))
+    assert [r["dummy"] for r in rows] == ["1.5", "2.5"]
+    assert [r["t"] for r in rows] == ["0.0001", "0.0002"]
+    assert [r["dlambda"] for r in rows] == ["4.0", "16.0"]    # stretch velocity: column 4
+
+
+def _engine_bag(path):
+    """The engine (ROS-free) records into a bag through BagSink, publishing what the node
+    publishes: the state and every output topic (`bag.contract.encode_outputs`)."""
+    from dea_twin import __version__
+    from dea_twin.bag import cdr, contract as C
+    from dea_twin.bag.sink import BagSink
+    from dea_twin.integrate import FixedStepDP5
+    from dea_twin.runtime.engine import Engine
+    from dea_twin.runtime.sinks import PublishedMessage, RunInfo, SinkDispatcher
+    rp = resolve("vhb4910")
+    sink = BagSink(path, flush_interval_s=0.05)
+    disp = SinkDispatcher([sink])
+    topics = {"state": "/dea/state", "voltage_cmd": "/dea/voltage_cmd", "dummy_out": "/dea/dummy_out",
+              "applied_input": "/dea/dea_twin/applied_input", "diagnostics": "/diagnostics"}
+    reached = {"k": 0}
+    cond = threading.Condition()
+
+    def on_publish(s):
+        data = cdr.encode_joint_state(s.stamp_ns, C.STATE_NAMES, s.position, s.velocity, s.effort)
+        disp.emit(PublishedMessage(topics["state"], C.STATE_TYPE, None, time.time_ns(), data))
+        for role, blob in C.encode_outputs(s.stamp_ns, s.outputs):
+            disp.emit(PublishedMessage(topics[role], C.STATE_TYPE, None, time.time_ns(), blob))
+        with cond:
+            reached["k"] = s.step
+            cond.notify_all()
+
+    eng = Engine(FixedStepDP5(rp.params, 1e-4), dt_ns=100_000, publish_stride=20, epoch_ns=0,
+                 on_publish=on_publish, dispatcher=disp, lockstep=True, real_time_factor=0.0)
+    disp.start()
+    disp.emit(RunInfo(params=rp.as_dict(), dt_ns=100_000, preset=rp.preset, version=__version__,
+                      epoch_ns=0, start_wall_ns=time.time_ns(), node_name="dea_twin",
+                      namespace="/dea", mode="lockstep", publish_clock=False, first_step=0,
+                      topics=topics))
+    eng.start()
+    with cond:
+        assert cond.wait_for(lambda: reached["k"] >= 400, timeout=60)
+    eng.submit(3000.0, time.monotonic_ns())
+    with cond:
+        k0 = reached["k"]
+        assert cond.wait_for(lambda: reached["k"] >= k0 + 800, timeout=60)
+    eng.stop()
+    disp.stop(timeout_s=30)
+    sink.close()
+
+
+def test_a_dummy_channel_reaches_a_bag_and_its_rerun_view(dummy_channel, tmp_path):
+    pytest.importorskip("rerun", reason="the Rerun view needs rerun-sdk ([viz] extra)")
+    from dea_twin.bag.cdr import decode_joint_state
+    from dea_twin.bag.reader import scan
+    from dea_twin.bag.replay import load_run, replay
+    from dea_twin.viz.bagview import bag_to_rrd, read_bag
+    bag = tmp_path / "run.mcap"
+    _engine_bag(bag)
+    res = scan(bag, keep_topics=("/dea/dummy_out",))
+    msgs = [decode_joint_state(m[2]) for m in res.messages["/dea/dummy_out"]]
+    assert msgs and all(m.name == ("dummy",) for m in msgs)
+    run = load_run(bag)
+    y = {int(k): row for k, row in zip(run.state_steps, run.state_y)}
+    ks = np.array([m.stamp_ns // 100_000 for m in msgs])
+    rows = ([r.step for r in run.applied], [r.voltage_V for r in run.applied])
+    u, u_before = L.held_voltages(*rows, ks), L.held_voltages(*rows, ks - 1)
+    assert any(v > 0 for v in u)
+    for m, k, uk, ub in zip(msgs, ks, u, u_before):   # the formula of the row, bit for bit
+        # (in lockstep the state at a command's step may go out before the command is taken)
+        assert _bits(m.position[0]) in (_bits(2.0 * uk + y[k][0]), _bits(2.0 * ub + y[k][0]))
+    assert replay(bag)["passed"]                      # the state still replays bit for bit
+    data = read_bag(bag)
+    assert data.topics["dummy_out"] == "/dea/dummy_out"
+    assert data.outputs.shape == (data.t_s.size, 1) and np.isfinite(data.outputs).all()
+    rrd = tmp_path / "run.rrd"
+    bag_to_rrd(bag, rrd)
+    from rerun.chunk import RrdReader
+    entities = {ch.entity_path for ch in RrdReader(str(rrd)).stream().to_chunks()}
+    assert "/dea/series/dummy" in entities, sorted(entities)
