@@ -38,3 +38,15 @@ def test_check_names_the_parameter_and_the_remedy():
         P.check("cmd_reliability", "sometimes")
     assert P.coerce("lockstep", True) is True          # bool stays bool (bool is an int)
     P.check("unknown_parameter", object())             # not ours: rclpy decides
+
+
+def test_an_undeclared_parameter_is_named_with_the_closest_declared_one():
+    declared = [p.name for p in P.PARAMETERS] + ["use_sim_time"]
+    assert P.undeclared(["publish_rate", "use_sim_time"], declared) == []
+    (w,) = P.undeclared(["publish_rte"], declared)
+    assert w == ("parameter `publish_rte` is not a parameter of this node and is ignored; "
+                 "did you mean `publish_rate`?")
+    (w,) = P.undeclared(["comand_timeout"], declared)
+    assert "did you mean `command_timeout`?" in w
+    (w,) = P.undeclared(["qqqq"], declared)
+    assert "`qqqq`" in w and "msgs_doc/node.md" in w

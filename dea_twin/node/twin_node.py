@@ -188,6 +188,8 @@ class DeaTwinNode(LifecycleNode):
         if self._p("estimator"):   # the observer beside the twin (msgs_doc/observer.md)
             from .estimator import Estimator
             self._estimator = Estimator(self)
+        for text in node_params.undeclared(list(self._parameter_overrides), list(self._parameters)):
+            self.get_logger().warning(text)
 
     # -- parameters --------------------------------------------------------------
     def _declare_parameters(self) -> None:

@@ -16,12 +16,13 @@ parameter is taken as that double, the way ROS users type ``-p rate:=500``),
 """
 from __future__ import annotations
 
+import difflib
 import math
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Sequence
 
 __all__ = ["ParamSpec", "PARAMETERS", "BY_NAME", "OBSERVER_SETTINGS", "observer_settings", "coerce",
-           "check", "ParameterValueError"]
+           "check", "ParameterValueError", "undeclared"]
 
 
 class ParameterValueError(ValueError):
@@ -217,4 +218,23 @@ def observer_settings(value_of) -> dict[str, Any]:
     for name, key in OBSERVER_SETTINGS.items():
         v = value_of(name)
         out[key] = tuple(v or ()) if BY_NAME[name].kind == "string_array" else v
+    return out
+
+
+def undeclared(given: Sequence[str], declared: Sequence[str]) -> list[str]:
+    """One warning per name in `given` (parameters passed at start, e.g. from
+    ``--params-file``) that is not in `declared`, naming the closest declared one.
+
+    ROS ignores such a parameter without a word; a typo (``publish_rte``) would
+    otherwise leave the default in force unnoticed.
+    """
+    known = set(declared)
+    out = []
+    for name in given:
+        if name in known:
+            continue
+        close = difflib.get_close_matches(name, list(declared), n=1, cutoff=0.6)
+        hint = (f"did you mean `{close[0]}`?" if close
+                else "see msgs_doc/node.md for the node's parameters")
+        out.append(f"parameter `{name}` is not a parameter of this node and is ignored; {hint}")
     return out
