@@ -172,6 +172,65 @@ def test_bank_layout_commands_and_bit_identity(bank):
     assert all(d[n][0] == 1 for n in NAMES)   # WARN for each actuator
 
 
+
+def test_one_reliable_joint_command_holds_and_joint_states_follow_the_twin(bank):
+    """As ros2_control's topic-based hardware drives it: one reliable (depth 1) JointState
+    on ``joint_commands``, then silence. Names in another order, a subset, and a joint the
+    twin does not have; the named actuators take their voltage, ``mid`` keeps its own, the
+    unknown name is counted, and ``joint_states`` (λ, dλ/dt, held V) is the single twin's,
+    bit for bit, well after the command (it holds)."""
+    c = bank["c"]
+    d = c.next_diag(lambda d: "engine" in d and "joint_commands" in d, "a joint_commands status")
+    epoch = int(d["engine"][2]["epoch_ns"])
+    assert d["joint_commands"][2]["joints"] == "left, mid, right"
+    with c.cond:
+        held_mid = max((a for a in c.applied if a[1] == 1), key=lambda a: a[0])[2]
+        n0 = len(c.applied)
+    # an endpoint of its own on a node nobody spins (endpoints must not come and go on a spun
+    # node: ros2/rclpy#1284); rclcpp::QoS(1), the interface's publisher
+    hw = rclpy.create_node("topic_based_hardware", context=c.node.context)
+    pub = hw.create_publisher(JointState, f"{NS}/joint_commands", QoSProfile(
+        depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE))
+    t_end = time.monotonic() + TIMEOUT
+    while pub.get_subscription_count() == 0:   # the interface publishes to a matched reader
+        assert time.monotonic() < t_end, "the twin's joint_commands subscription never matched"
+        time.sleep(0.01)
+    pub.publish(JointState(name=["right", "gripper", "left"], effort=[2500.0, 7.0, 1500.0]))
+    c.wait(lambda: {(0, 1500.0), (2, 2500.0)} <= {(a[1], a[2]) for a in c.applied[n0:]
+                                                   if a[3] == 1}, "the joint command applied")
+    with c.cond:
+        rows = [a for a in c.applied[n0:] if a[3] == 1]
+    assert len({a[0] for a in rows}) == 1 and {a[1] for a in rows} == {0, 2}   # one step, not mid
+    k_cmd = rows[0][0]
+    c.wait(lambda: c.joints and _step(c.joints[-1], epoch) > k_cmd + 2000, "joint_states later")
+    with c.cond:
+        m = c.joints[-1]
+        applied = sorted(c.applied)
+    k = _step(m, epoch)
+    assert all(a[0] <= k_cmd for a in applied if a[3] == 1 and a[0] < k), "a later command?"
+    assert list(m.name) == list(NAMES)
+    params = [a.params for a in resolve_bank(None, bank["file"], NAMES).actuators]
+    for i, p in enumerate(params):
+        u = np.zeros(k)
+        held = 0.0
+        for step, a, v, _ in applied:
+            if a == i and step < k:
+                u[step:] = v
+            if a == i and step <= k:
+                held = v
+        ref = FixedStepDP5(p, DT_NS * 1e-9)
+        ref.advance_held(u)
+        got = np.array([m.position[i], m.velocity[i], m.effort[i]])
+        want = np.array([ref.y[0], ref.y[1], held])
+        assert (got.view(np.uint64) == want.view(np.uint64)).all(), (NAMES[i], got, want)
+    assert [m.effort[i] for i in range(3)] == [1500.0, held_mid, 2500.0]
+    d = c.next_diag(lambda d: int(d["joint_commands"][2]["unknown_names"]) >= 1,
+                    "the unknown joint name counted")
+    jd = d["joint_commands"][2]
+    assert jd["last_unknown_names"] == "gripper" and int(jd["applied"]) >= 1, jd
+    assert d["joint_commands"][0] == 1   # WARN for the refused name
+    hw.destroy_node()
+
 def test_a_fault_freezes_one_actuator_and_its_reset_revives_it(bank):
     c = bank["c"]
     req = SetParameters.Request()

@@ -44,6 +44,7 @@ from ..runtime import parameters as node_params
 from ..config import resolve_bank
 from ..runtime.layout import JOINT_NAMES, CAUSES, applied_dims, bank_applied_dims, joint_names
 from ..runtime.parameters import PARAMETERS
+from ..runtime import joints as jc
 from ..bag.cdr import JointStateEncoder
 from ..runtime.engine import Engine, StateOut
 from ..runtime.stop import SignalStop
@@ -128,7 +129,7 @@ class _StateEncoders:
     def __init__(self, joint_names: Sequence[str], actuators: Sequence[str], frame_id: str) -> None:
         self.frame_id = frame_id
         self.state = JointStateEncoder(joint_names, frame_id)
-        self.joints = JointStateEncoder(actuators, frame_id)
+        self.joints = JointStateEncoder(actuators, frame_id)   # joint_states
 
 
 class DeaTwinNode(LifecycleNode):
@@ -188,6 +189,9 @@ class DeaTwinNode(LifecycleNode):
         if self._p("estimator"):   # the observer beside the twin (msgs_doc/observer.md)
             from .estimator import Estimator
             self._estimator = Estimator(self)
+        self._joint_sub = None
+        self._joints: tuple[str, ...] = ()
+        self._reset_joint_counts()
         for text in node_params.undeclared(list(self._parameter_overrides), list(self._parameters)):
             self.get_logger().warning(text)
 
@@ -397,6 +401,7 @@ class DeaTwinNode(LifecycleNode):
         if self.publish_clock:
             self._clock_pub = self.create_publisher(ClockMsg, "/clock", 10)
         cmd_qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=cmd_rel)
+        self._create_joint_entities(state_rel)
         if self.names:
             self._create_bank_entities(cmd_qos, state_rel)
         else:
@@ -407,6 +412,8 @@ class DeaTwinNode(LifecycleNode):
         if self._cmd_sub is not None:
             self._topics["voltage_cmd"] = self._cmd_sub.topic_name
         self._topics.update(self._bank_topics)
+        self._topics["joint_commands"] = self._joint_sub.topic_name
+        self._topics["joint_states"] = self._joint_pub.topic_name
         if self._clock_pub:
             self._topics["clock"] = "/clock"
         sim_time = self.lockstep or self.publish_clock
@@ -465,6 +472,9 @@ class DeaTwinNode(LifecycleNode):
             self.destroy_subscription(self._cmd_sub)
         if self._joint_pub is not None:
             self.destroy_publisher(self._joint_pub)
+        if self._joint_sub is not None:
+            self.destroy_subscription(self._joint_sub)
+        self._joint_sub = None
         for kind, ent in self._bank_entities:
             (self.destroy_subscription if kind == "sub" else self.destroy_service)(ent)
         self._bank_entities = []
@@ -594,10 +604,6 @@ class DeaTwinNode(LifecycleNode):
             ents.append(("srv", self.create_service(
                 Trigger, f"{name}/reset", lambda req, res, i=i: self._srv_reset(req, res, i))))
         self._bank_entities = ents
-        self._joint_pub = self.create_publisher(
-            JointState, "joint_states", QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
-                                                   reliability=state_rel,
-                                                   durability=DurabilityPolicy.VOLATILE))
 
     def _p_cached(self, name):
         # get_parameter takes a lock and builds an object; fine at 10 kHz, but keep it cheap
@@ -622,7 +628,7 @@ class DeaTwinNode(LifecycleNode):
             msg.effort = list(s.stresses_Pa)
         enc = self._state_enc
         if enc is None or enc.frame_id != self.frame_id:   # frame_id is a live parameter
-            enc = self._state_enc = _StateEncoders(self._joint_names, self.names, self.frame_id)
+            enc = self._state_enc = _StateEncoders(self._joint_names, self._joints, self.frame_id)
         # serialised once, here: published as bytes and handed to the sinks (the recorder)
         if self.names:
             data = enc.state.encode(s.stamp_ns, s.position, s.velocity, s.effort)
@@ -631,10 +637,8 @@ class DeaTwinNode(LifecycleNode):
                                                   (s.position, s.velocity, s.stresses_Pa)))
         now = time.time_ns()
         pub.publish(data)
-        if self._joint_pub is not None:   # a bank: the stretches alone, one joint per actuator
-            self._joint_pub.publish(enc.joints.encode(
-                s.stamp_ns, np.ascontiguousarray(s.position[0::4]),
-                np.ascontiguousarray(s.velocity[0::4]), np.ascontiguousarray(s.effort[0::4])))
+        if self._joint_pub is not None:
+            self._publish_joint_states(enc, s)
         if self.dispatcher.active:
             self.dispatcher.emit(PublishedMessage(self._topics["state"], "sensor_msgs/msg/JointState",
                                                   msg, now, data))
@@ -642,6 +646,80 @@ class DeaTwinNode(LifecycleNode):
             cm = ClockMsg(clock=_stamp(s.stamp_ns))
             self._clock_pub.publish(cm)
             self.dispatcher.emit(PublishedMessage("/clock", "rosgraph_msgs/msg/Clock", cm, now))
+
+    # -- ros2_control: joint_commands in, joint_states out (runtime/joints.py) -------
+    def _create_joint_entities(self, state_rel) -> None:
+        """``joint_states`` and ``joint_commands``, one joint per actuator (msgs_doc/node.md).
+
+        The command subscription is RELIABLE: ros2_control's topic-based hardware sends a
+        command once (reliable, depth 1) and then holds it, so none may be lost.
+        """
+        self._joints = jc.joint_names_for(self.names, self._p("joint_name"))
+        self._reset_joint_counts()
+        self._joint_pub = self.create_publisher(
+            JointState, "joint_states", QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
+                                                   reliability=state_rel,
+                                                   durability=DurabilityPolicy.VOLATILE))
+        self._joint_sub = self.create_subscription(
+            JointState, "joint_commands", self._on_joint_commands,
+            QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
+                       reliability=ReliabilityPolicy.RELIABLE), raw=True)
+
+    def _publish_joint_states(self, enc: "_StateEncoders", s: StateOut) -> None:
+        # position λ, velocity dλ/dt, effort the voltage held from this step on, per actuator
+        if self.names:
+            pos = np.ascontiguousarray(s.position[0::4])
+            vel = np.ascontiguousarray(s.velocity[0::4])
+            eff = np.array([a[2] for a in s.ys], dtype=np.float64)
+        else:
+            pos, vel, eff = (array.array("d", (v,)) for v in (s.position[0], s.velocity[0], s.u_V))
+        self._joint_pub.publish(enc.joints.encode(s.stamp_ns, pos, vel, eff))
+
+    def _reset_joint_counts(self) -> None:
+        self.joint_counts = dict.fromkeys(jc.JOINT_COUNTERS, 0)
+        self.joint_counts_period = dict.fromkeys(jc.JOINT_COUNTERS, 0)
+        self._joint_last_unknown: tuple[str, ...] = ()
+        self._joint_last_refusal = ""
+
+    def _count_joint(self, key: str, n: int = 1) -> None:
+        with self._counts_lock:
+            self.joint_counts[key] += n
+            self.joint_counts_period[key] += n
+
+    def _on_joint_commands(self, raw: bytes) -> None:
+        """Voltages by joint name in ``effort``; a partial message changes only the named ones."""
+        recv_mono = time.monotonic_ns()
+        self._count_joint("messages")
+        try:
+            m = deserialize_message(raw, JointState)
+            cmd = jc.match_command(m.name, m.effort, self._joints, positions=len(m.position),
+                                   velocities=len(m.velocity))
+        except Exception as exc:
+            cmd = jc.JointCommand(refused=f"undecodable message ({type(exc).__name__})")
+        if cmd.refused is not None:
+            self._joint_last_refusal = cmd.refused
+            self._count_joint("refused")
+            return
+        if cmd.unknown:
+            self._joint_last_unknown = cmd.unknown
+            self._count_joint("unknown_names", len(cmd.unknown))
+        if cmd.targets:
+            self._count_joint("applied")
+        for i, v in cmd.targets:
+            self._count("received", i)
+            verdict, _ = self._verdict(v, i, recv_mono)
+            self._count(verdict, i)
+
+    def _joint_statuses(self, hw: str) -> list:
+        if self._joint_sub is None:
+            return []
+        with self._counts_lock:
+            totals, period = dict(self.joint_counts), self.joint_counts_period
+            self.joint_counts_period = dict.fromkeys(jc.JOINT_COUNTERS, 0)
+        return [jc.joint_commands_status(f"{self.fqn}: joint_commands", hw, joints=self._joints,
+                                         totals=totals, period=period,
+                                         last_unknown=self._joint_last_unknown,
+                                         last_refusal=self._joint_last_refusal)]
 
     # -- services ------------------------------------------------------------------
     def _srv_reset(self, request, response, i: int | None = None):
@@ -655,6 +733,8 @@ class DeaTwinNode(LifecycleNode):
             return response
         with self._counts_lock:
             self._reset_counts(i)
+            if i is None:
+                self._reset_joint_counts()
         response.success = True
         who = f"actuator `{self.names[i]}`: " if i is not None else ""
         response.message = (f"reset at step {step}: {who}initial state restored, held command "
@@ -722,7 +802,7 @@ class DeaTwinNode(LifecycleNode):
             self.fqn, hw, stamp_ns or None, eng.epoch_ns if eng is not None else 0))
         arr = DiagnosticArray()
         arr.header.stamp = _stamp(stamp_ns) if stamp_ns else self.get_clock().now().to_msg()
-        arr.status = [_to_msg(s) for s in [integ, *per, *recorders, *est]]
+        arr.status = [_to_msg(s) for s in [integ, *per, *self._joint_statuses(hw), *recorders, *est]]
         self._diag_pub.publish(arr)
         if self.dispatcher.active:
             now = time.time_ns()

@@ -89,6 +89,8 @@ PARAMETERS: tuple[ParamSpec, ...] = (
               "the base set), <name>/voltage_cmd topic and <name>/reset service, and all take "
               "the commands topic; empty (default): the single twin with today's topics and "
               "layout, unless params_file has [actuators.*] tables (then those, in file order)."),
+    ParamSpec("joint_name", "dea", "The single twin's joint in joint_states and joint_commands "
+              "(the URDF joint ros2_control drives); a bank's joints are its actuators."),
     ParamSpec("preset", "vhb4910", "Parameter preset (see `dea-twin presets`).", _CFG),
     ParamSpec("params_file", "", "TOML/YAML parameter file on top of `preset` ('' = none).", _CFG),
     ParamSpec("dt", 0.0, "Fixed step (s), a whole number of nanoseconds; 0 = the preset's "
