@@ -666,14 +666,11 @@ class DeaTwinNode(LifecycleNode):
                        reliability=ReliabilityPolicy.RELIABLE), raw=True)
 
     def _publish_joint_states(self, enc: "_StateEncoders", s: StateOut) -> None:
-        # position λ, velocity dλ/dt, effort the voltage held from this step on, per actuator
-        if self.names:
-            pos = np.ascontiguousarray(s.position[0::4])
-            vel = np.ascontiguousarray(s.velocity[0::4])
-            eff = np.array([a[2] for a in s.ys], dtype=np.float64)
-        else:
-            pos, vel, eff = (array.array("d", (v,)) for v in (s.position[0], s.velocity[0], s.u_V))
-        self._joint_pub.publish(enc.joints.encode(s.stamp_ns, pos, vel, eff))
+        # per actuator: position λ, velocity dλ/dt, effort the voltage held from this step on
+        self._joint_pub.publish(enc.joints.encode(
+            s.stamp_ns, np.ascontiguousarray(s.position[0::4], dtype=np.float64),
+            np.ascontiguousarray(s.velocity[0::4], dtype=np.float64),
+            np.array([a[2] for a in s.ys], dtype=np.float64)))
 
     def _reset_joint_counts(self) -> None:
         self.joint_counts = dict.fromkeys(jc.JOINT_COUNTERS, 0)
