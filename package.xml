@@ -18,12 +18,11 @@
   <exec_depend>rcl_interfaces</exec_depend>
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-scipy</exec_depend>
-  <exec_depend>python3-numba</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
   <exec_depend>python3-matplotlib</exec_depend>
-  <!-- mcap, mcap-ros2-support, rosbags, rerun-sdk, foxglove-sdk and dask[distributed] have no
-       rosdep key: `pip install .` in this folder installs them (pyproject.toml lists every
-       Python dependency with its version). -->
+  <!-- numba (rosdep's python3-numba has no Ubuntu noble entry), mcap, mcap-ros2-support,
+       rosbags, rerun-sdk, foxglove-sdk and dask[distributed] come from pip (README: the ROS-user
+       path); pyproject.toml lists every Python dependency with its version. -->
 
   <test_depend>ament_index_python</test_depend>
   <test_depend>python3-pytest</test_depend>
