@@ -224,11 +224,15 @@ def test_one_reliable_joint_command_holds_and_joint_states_follow_the_twin(bank)
         want = np.array([ref.y[0], ref.y[1], held])
         assert (got.view(np.uint64) == want.view(np.uint64)).all(), (NAMES[i], got, want)
     assert [m.effort[i] for i in range(3)] == [1500.0, held_mid, 2500.0]
-    d = c.next_diag(lambda d: int(d["joint_commands"][2]["unknown_names"]) >= 1,
-                    "the unknown joint name counted")
-    jd = d["joint_commands"][2]
+    # the first diagnostics message counting the unknown name covers the period it came in
+    def counted():
+        return next((x["joint_commands"] for x in c.diag if "joint_commands" in x
+                     and int(x["joint_commands"][2]["unknown_names"]) >= 1), None)
+    c.wait(lambda: counted() is not None, "the unknown joint name counted")
+    with c.cond:
+        level, _, jd = counted()
     assert jd["last_unknown_names"] == "gripper" and int(jd["applied"]) >= 1, jd
-    assert d["joint_commands"][0] == 1   # WARN for the refused name
+    assert int(jd["unknown_names_period"]) == 1 and level == 1, (level, jd)   # WARN
     hw.destroy_node()
 
 def test_a_fault_freezes_one_actuator_and_its_reset_revives_it(bank):
