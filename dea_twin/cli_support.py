@@ -14,7 +14,8 @@ import time
 
 __all__ = ["EXIT_OK", "EXIT_MISMATCH", "EXIT_USAGE", "EXIT_MODEL_FAILURE", "fail", "Progress",
            "add_param_args", "resolve_args", "finite_float", "positive_float",
-           "nonnegative_float", "positive_int", "ros_args_option", "ros_argv"]
+           "nonnegative_float", "positive_int", "ros_args_option", "ros_argv", "make_parents",
+           "make_folder"]
 
 EXIT_OK = 0
 EXIT_MISMATCH = 1        # replay found a difference; a run did not reach its goal
@@ -58,6 +59,33 @@ class Progress:
         if self.shown:
             self.stream.write("\n")
             self.stream.flush()
+
+
+def make_parents(path, option: str) -> None:
+    """Create the missing parent folders of the output file `path` (``mkdir -p``).
+
+    The one rule of every command that writes a file: a missing folder on the way is
+    created; one that cannot be (a file in the way, no permission) is a ValueError that
+    names `option` and the reason.
+    """
+    import os
+    parent = os.path.dirname(os.path.abspath(os.fspath(path)))
+    try:
+        os.makedirs(parent, exist_ok=True)
+    except OSError as exc:
+        raise ValueError(f"{option} {os.fspath(path)!r}: cannot create the folder {parent}: "
+                         f"{exc.strerror or exc}") from None
+
+
+def make_folder(path, option: str) -> None:
+    """Create the output folder `path` and its missing parents (``mkdir -p``); ValueError
+    naming `option` when it cannot be (a file of that name, no permission)."""
+    import os
+    try:
+        os.makedirs(os.fspath(path), exist_ok=True)
+    except OSError as exc:
+        raise ValueError(f"{option} {os.fspath(path)!r}: cannot create the folder: "
+                         f"{exc.strerror or exc}") from None
 
 
 def add_param_args(p: argparse.ArgumentParser) -> None:

@@ -235,9 +235,25 @@ def test_play_errors_are_clear(tmp_path):
     r = subprocess.run(CLI + ["play", str(tmp_path / "ok.mcap"), "--topic", "/nope"], env=ENV,
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "is not in the bag" in r.stderr
-    r = subprocess.run(CLI + ["record", "-o", str(tmp_path / "no" / "x.mcap"), "/a"], env=ENV,
+    (tmp_path / "afile").write_text("")
+    r = subprocess.run(CLI + ["record", "-o", str(tmp_path / "afile" / "x.mcap"), "/a"], env=ENV,
                        capture_output=True, text=True, timeout=60)
-    assert r.returncode == 2 and "does not exist" in r.stderr
+    assert r.returncode == 2 and "cannot create the folder" in r.stderr, r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1 and "Traceback" not in r.stderr
+
+
+def test_record_of_a_topic_that_never_appears_fails(tmp_path):
+    """Exit 1 with one error line naming the topic; the missing folder is created and the
+    (empty) bag is still a complete file."""
+    out = tmp_path / "new" / "dir" / "x.mcap"
+    r = subprocess.run(CLI + ["record", "-o", str(out), "/bagtest/never_published",
+                              "--duration", "1"], env=ENV, capture_output=True, text=True,
+                       timeout=60)
+    assert r.returncode == 1, r.stderr
+    errors = [ln for ln in r.stderr.splitlines() if ": error:" in ln]
+    assert len(errors) == 1 and "never saw /bagtest/never_published" in errors[0], r.stderr
+    assert "wrote 0 messages" in errors[0] and "Traceback" not in r.stderr
+    assert scan(out).complete
 
 
 def test_node_demo_bag_replays_bit_for_bit(tmp_path):

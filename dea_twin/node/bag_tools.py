@@ -17,8 +17,8 @@ import time
 __all__ = ["add_commands"]
 
 
-from ..cli_support import (fail as _fail, nonnegative_float, positive_float, positive_int,  # noqa: E402
-                           ros_args_option, ros_argv)
+from ..cli_support import (fail as _fail, make_parents, nonnegative_float,  # noqa: E402
+                           positive_float, positive_int, ros_args_option, ros_argv)
 
 
 def _msg_class(type_name: str):
@@ -43,11 +43,11 @@ def _qos_of(info) -> "object":
 # --- record -----------------------------------------------------------------------------
 def _cmd_record(args) -> int:
     prog = "dea-twin record"
-    import os
     out = args.output
-    parent = os.path.dirname(os.path.abspath(out))
-    if not os.path.isdir(parent):
-        return _fail(prog, f"`-o` {out!r}: the folder {parent} does not exist")
+    try:
+        make_parents(out, "`-o`")
+    except ValueError as exc:
+        return _fail(prog, str(exc))
     import rclpy
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
@@ -58,6 +58,7 @@ def _cmd_record(args) -> int:
     stop, finish = start_ros(["dea-twin-record", *ros_argv(args)])
     node = None
     rec = None
+    missing: list[str] = []
     try:
         node = rclpy.create_node("dea_twin_recorder")
         wanted = [node.resolve_topic_name(t) for t in args.topics]
@@ -116,8 +117,6 @@ def _cmd_record(args) -> int:
             if rec.status.level == 2:
                 break
         missing = [t for t in wanted if t not in subs]
-        if missing:
-            print(f"{prog}: never saw {', '.join(missing)}", file=sys.stderr)
     finally:
         if node is not None:
             node.destroy_node()
@@ -125,7 +124,11 @@ def _cmd_record(args) -> int:
         finish()
     if status is not None and status.level == 2:
         return _fail(prog, status.message, 1)
-    print(f"{prog}: wrote {status.flushed_messages} messages to {out}", file=sys.stderr)
+    wrote = f"wrote {status.flushed_messages} messages to {out}"
+    if missing:   # a misspelt name or a publisher that never came: the bag lacks what was asked
+        return _fail(prog, f"never saw {', '.join(missing)} (no publisher appeared while "
+                           f"recording); {wrote}", 1)
+    print(f"{prog}: {wrote}", file=sys.stderr)
     return 0
 
 
@@ -234,7 +237,9 @@ def add_commands(sub) -> None:
                        description="Subscribe to TOPIC... (raw CDR) and write them into an MCAP "
                                    "bag with the rosbag2 layout, like `ros2 bag record`. Topics "
                                    "are picked up when they appear; Ctrl-C or SIGTERM ends the "
-                                   "recording and completes the file.")
+                                   "recording and completes the file. Exits with status 1 "
+                                   "when a named topic never appeared (the file is still "
+                                   "complete, with the topics that did).")
     r.add_argument("-o", "--output", required=True, metavar="FILE.mcap")
     r.add_argument("topics", nargs="+", metavar="TOPIC")
     r.add_argument("--duration", type=positive_float, default=None, metavar="S",
