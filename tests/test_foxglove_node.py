@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import base64
+import signal
 import socket
 
 import pytest
@@ -30,6 +31,10 @@ def test_node_parameter_serves_its_topics_to_a_foxglove_client(foxglove_js):  # 
         p = start_client(foxglove_js, f"ws://127.0.0.1:{port}", 3, ["/fx/state", "/diagnostics"])
         res = client_result(p, timeout_s=60)
         assert procs["/fx"].poll() is None
+        procs["/fx"].send_signal(signal.SIGINT)
+        _, err = procs["/fx"].communicate(timeout=30)
+    # the node logs the address to give the Foxglove app
+    assert f"Foxglove: serving on ws://127.0.0.1:{port}" in err, err
     states = res["messages"]["/fx/state"]
     assert len(states) == 3
     for m in states:

@@ -2,8 +2,8 @@
 
 Two instances run side by side in an isolated ROS domain with localhost-only
 discovery: ``/t1`` (the default vhb4910 preset) and ``/t2`` (started with a
-malformed parameter file, then repaired through its parameters and lifecycle
-services). Every wait is on an event (a matched endpoint, a message, a service
+malformed parameter file and autostart off, as a lifecycle manager runs it: configure
+fails, then it is repaired through its parameters and lifecycle services). Every wait is on an event (a matched endpoint, a message, a service
 reply) with a timeout, never a fixed sleep.
 """
 from __future__ import annotations
@@ -232,7 +232,7 @@ def ros(tmp_path_factory):
         fh.write("base = 'vhb4910'\n[params\nmu_alpha_Pa = = 3\n")   # not TOML
     # integers for double parameters, as ROS users type them: taken as those doubles
     with twin_graph({"/t1": ("publish_rate:=500", "real_time_factor:=1"),
-                     "/t2": (f"params_file:={bad}",)}) as (procs, clients):
+                     "/t2": (f"params_file:={bad}", "autostart:=false")}) as (procs, clients):
         yield {"p1": procs["/t1"], "p2": procs["/t2"], "c1": clients["/t1"],
                "c2": clients["/t2"], "bad": bad}
 
@@ -398,7 +398,10 @@ def test_gent_lock_margin_faults_until_reset(ros):
 
 def test_malformed_params_file_then_repair_while_another_instance_runs(ros):
     c1, c2 = ros["c1"], ros["c2"]
-    d = c2.next_diag(lambda d: "integrator" in d, "diagnostics from /t2")
+    configure = ChangeState.Request(transition=Transition(id=Transition.TRANSITION_CONFIGURE))
+    assert not c2.call("change_state", configure).success
+    d = c2.next_diag(lambda d: "integrator" in d and d["integrator"][0] == 2,
+                     "an ERROR diagnostic from /t2")
     level, msg, _ = d["integrator"]
     assert level == 2 and "configuration failed" in msg and "cannot parse" in msg
     assert c2.call("get_state", GetState.Request()).current_state.label == "unconfigured"
@@ -425,6 +428,10 @@ def test_clean_shutdown(ros, which, sig):
     out, err = p.communicate(timeout=10)
     assert p.returncode == 0, err
     assert "Traceback" not in err and "terminate called" not in err, err
+    # one line says that it stops, on which signal and where the twin stood
+    stop_lines = [ln for ln in err.splitlines() if f"stopping on {sig.name}:" in ln]
+    assert len(stop_lines) == 1, err
+    assert "simulated" in stop_lines[0], err
 
 
 @pytest.mark.parametrize("arg,text", [("publish_rate:=abc", "`publish_rate` must be a double"),
@@ -436,3 +443,17 @@ def test_bad_parameter_at_start_is_one_line_and_exit_2(arg, text):
     assert p.returncode == 2, p.stderr
     assert text in p.stderr and "Traceback" not in p.stderr
     assert len(p.stderr.strip().splitlines()) == 1, p.stderr
+
+
+@pytest.mark.parametrize("arg,text", [("preset:=vhb491", "unknown preset 'vhb491'"),
+                                      ("actuators:=[a, a]", "given more than once"),
+                                      ("dt:=0.01", "stability bound")])
+def test_failing_configuration_with_autostart_exits_2_at_once(arg, text):
+    """Started on its own (autostart), a node whose configuration fails says why in one
+    ERROR line and exits 2 instead of waiting unconfigured for a manager that is not there."""
+    p = subprocess.run([sys.executable, "-m", "dea_twin.node", "--ros-args", "-p", arg],
+                       env=_env(), capture_output=True, text=True, timeout=60)
+    assert p.returncode == 2, p.stderr
+    lines = p.stderr.strip().splitlines()
+    assert len(lines) == 1 and "[ERROR]" in lines[0] and text in lines[0], p.stderr
+    assert "configuration failed" in lines[0] and "Exiting (status 2)" in lines[0]

@@ -12,6 +12,7 @@ from __future__ import annotations
 import array
 import math
 import os
+import signal
 import sys
 import threading
 import time
@@ -162,6 +163,8 @@ class DeaTwinNode(LifecycleNode):
         self.engine: Engine | None = None
         self.resolved = None
         self.config_error: str | None = None
+        # set by run_node around its own (autostart) configure: a failure then ends the process
+        self.exit_on_config_failure = False
         self.lifecycle_label = "unconfigured"
         self._state_pub = self._clock_pub = self._applied_pub = self._cmd_sub = None
         self._joint_pub = None
@@ -252,8 +255,12 @@ class DeaTwinNode(LifecycleNode):
         if port:
             try:
                 from ..foxglove.sink import FoxgloveSink
-                viewers.append(FoxgloveSink(int(port), name=self.get_fully_qualified_name(),
-                                            report=lambda t: self.get_logger().warning(t)))
+                fox = FoxgloveSink(int(port), name=self.get_fully_qualified_name(),
+                                   report=lambda t: self.get_logger().warning(t))
+                viewers.append(fox)
+                if fox.url:
+                    self.get_logger().info(f"Foxglove: serving on {fox.url} (Foxglove app: "
+                                           "Open connection -> Foxglove WebSocket)")
             except Exception as exc:  # a missing/broken foxglove-sdk must not stop the twin
                 self.get_logger().warning(f"Foxglove server unavailable: {exc}")
         return bags, viewers
@@ -332,8 +339,19 @@ class DeaTwinNode(LifecycleNode):
         except Exception as exc:
             self._teardown()
             self.config_error = f"internal error while configuring: {exc!r}"
-            self.get_logger().error(f"configuration failed: {self.config_error}")
+            self.get_logger().error(f"configuration failed: {self.config_error}"
+                                    f"{self._config_failure_hint()}")
             return TransitionCallbackReturn.FAILURE
+
+    def _config_failure_hint(self) -> str:
+        if self.exit_on_config_failure:
+            return (". Exiting (status 2): the node configured itself (autostart); start it "
+                    "again with corrected --ros-args, or with -p autostart:=false to stay up "
+                    "unconfigured for a lifecycle manager")
+        return (". The node stays UNCONFIGURED and keeps serving its parameters, lifecycle "
+                "services and /diagnostics: fix the parameter (e.g. `ros2 param set`), then "
+                "request the lifecycle transitions configure and activate, or stop it and "
+                "start again with corrected --ros-args")
 
     def _configure(self) -> TransitionCallbackReturn:
         try:
@@ -355,11 +373,7 @@ class DeaTwinNode(LifecycleNode):
             state_rel = _reliability("state_reliability", self._p("state_reliability"))
         except (ValueError, ParameterError, StepSizeError) as exc:
             self.config_error = str(exc)
-            self.get_logger().error(
-                f"configuration failed: {exc}. The node stays UNCONFIGURED and keeps serving its "
-                "parameters, lifecycle services and /diagnostics: fix the parameter (e.g. "
-                "`ros2 param set`), then request the lifecycle transitions configure and "
-                "activate, or stop it and start again with corrected --ros-args")
+            self.get_logger().error(f"configuration failed: {exc}{self._config_failure_hint()}")
             return TransitionCallbackReturn.FAILURE
         self.config_error = None
         self.resolved = rp
@@ -487,6 +501,14 @@ class DeaTwinNode(LifecycleNode):
         self._teardown()
         self.lifecycle_label = "unconfigured"
         return TransitionCallbackReturn.SUCCESS
+
+    def run_summary(self) -> str:
+        """Where the twin stands, for the line it logs when it exits."""
+        eng = self.engine
+        if eng is None:
+            return f"{self.lifecycle_label}, nothing simulated"
+        k = eng.integ.k
+        return f"{self.lifecycle_label}, {k} steps simulated (t = {k * eng.dt_ns * 1e-9:.6g} s)"
 
     def shutdown(self) -> None:
         """Stop the engine, then deliver what the sinks have queued and close them (idempotent)."""
@@ -749,6 +771,7 @@ def run_node(argv: Sequence[str] | None = None, *, sinks: Sequence[Sink] = ()) -
         return 2
     signals = SignalStop()
     stop = signals.event
+    stopping = ""
     node = None
     executor = None
     spin_thread = None
@@ -761,17 +784,25 @@ def run_node(argv: Sequence[str] | None = None, *, sinks: Sequence[Sink] = ()) -
         executor = _make_executor()
         executor.add_node(node)
         if node.get_parameter("autostart").value:
+            node.exit_on_config_failure = True
             node.trigger_configure()
+            node.exit_on_config_failure = False
+            if node.config_error is not None:
+                return 2   # the ERROR line said why; a lifecycle manager would set autostart off
             if node.lifecycle_label == "inactive":
                 node.trigger_activate()
         spin_thread = threading.Thread(target=_spin, args=(executor, stop), name="dea_twin-spin")
         spin_thread.start()
         stop.wait()
+        stopping = (f"stopping on {signal.Signals(signals.signum).name}" if signals.signum
+                    else "stopping")
         return 0
     finally:
         stop.set()
         if node is not None:
             node.shutdown()
+            if stopping:
+                node.get_logger().info(f"{stopping}: {node.run_summary()}")
         # the spin loop sees `stop` within one spin_once timeout; then the executor is idle
         if spin_thread is not None:
             spin_thread.join(2.0)

@@ -26,6 +26,7 @@ class SignalStop:
 
     def __init__(self, signals=(signal.SIGINT, signal.SIGTERM)) -> None:
         self.event = threading.Event()
+        self.signum: int | None = None   # the signal that set the event (the last one)
         self._r, self._w = os.pipe()
         os.set_blocking(self._w, False)
         self._watcher = threading.Thread(target=self._watch, name="dea_twin-signals", daemon=True)
@@ -39,6 +40,7 @@ class SignalStop:
             raise
 
     def _on_signal(self, signum, frame) -> None:
+        self.signum = signum   # a plain attribute store: takes no lock
         try:
             os.write(self._w, b"\0")
         except OSError:   # the pipe is full (already signalled) or closed (restored)
