@@ -21,7 +21,8 @@ __all__ = ["main", "build_parser"]
 # fail and Progress stay importable from here for older command modules; new ones use
 # dea_twin.cli_support directly
 from .cli_support import (EXIT_MODEL_FAILURE, Progress, add_param_args, fail,  # noqa: F401
-                          nonnegative_float, positive_float, positive_int, resolve_args)
+                          make_parents, nonnegative_float, positive_float, positive_int,
+                          resolve_args)
 
 
 # --- simulate ----------------------------------------------------------------------
@@ -61,8 +62,11 @@ def _cmd_simulate(args) -> int:
             sys.stdout.flush()
             dest = "stdout"
         else:
+            make_parents(args.out, "`--out`")
             write_csv(traj, args.out)
             dest = args.out
+    except ValueError as exc:
+        return fail(prog, str(exc))
     except OSError as exc:
         return fail(prog, f"cannot write `--out` {args.out!r}: {exc.strerror}")
     sim_s = float(traj.t_s[-1]) if traj.t_s.size else 0.0

@@ -37,7 +37,8 @@ def test_bank_demo_and_drive_arguments(tmp_path):
     from dea_twin.bag.replay import replay
     rep = replay(out / "run.mcap")
     assert rep["passed"] and rep["n_actuators"] == 3 and rep["bitwise_equal"], rep
-    assert (out / "run.rrd").stat().st_size > 0 and s["outputs"]["rerun"].endswith("run.rrd")
+    assert (out / "run.rrd").stat().st_size > 0 and s["outputs"]["rerun"] == "run.rrd"
+    assert s["outputs"]["bag"] == "run.mcap" and s["outputs"]["states"] == "states.csv"
     assert "dea-twin replay" in r.stdout and "--actuator a2" in r.stdout, r.stdout
     # a travelling wave needs a periodic waveform; one waveform per actuator must match N
     for args, text in ((["demo", "--actuators", "2", "--waveform", "step:level=1000"],

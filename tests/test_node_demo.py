@@ -35,6 +35,11 @@ def test_demo_writes_states_and_a_summary_that_match_the_offline_twin(tmp_path):
     assert f"output: {out}" in p.stdout
     assert "phase lag" in p.stdout and "sim/wall" in p.stdout
     summary = json.loads((out / "summary.json").read_text())
+    # every output is named relative to the folder summary.json is in, and is there
+    assert summary["outputs"] == {"states": "states.csv", "applied_inputs": "applied_inputs.csv",
+                                  "summary": "summary.json", "bag": "run.mcap",
+                                  "rerun": "run.rrd"}, summary["outputs"]
+    assert all((out / f).is_file() for f in summary["outputs"].values())
     with open(out / "states.csv") as fh:
         rows = list(csv.DictReader(fh))
     steps = np.array([int(r["step"]) for r in rows])

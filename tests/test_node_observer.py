@@ -393,6 +393,8 @@ def test_observe_demo_shows_the_drift_detected_and_tracked(tmp_path):
     q = after["mu_alpha_scale"]
     assert abs(q["final"] - 0.8) < 3 * q["final_sigma"], q
     assert (out / "observe.rrd").stat().st_size > 10_000 and "left OK at t = 2." in r.stdout
+    assert s["outputs"] == {"estimate": "estimate.csv", "summary": "summary.json",
+                            "rerun": "observe.rrd"}, s["outputs"]   # relative to the folder
     # a bad flag: one line, exit 2
     r = subprocess.run([sys.executable, "-m", "dea_twin", "demo", "--observe", "--duration", "4",
                         "--drift-at", "9"], env=env, capture_output=True, text=True, timeout=60)

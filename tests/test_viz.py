@@ -333,8 +333,8 @@ def test_view_errors_exit_2_with_a_message(tmp_path, capsys):
     write_bag(bag, t, t * 0, y, namespace="/a")
     assert cli_main(["view", str(bag), "--namespace", "/b"]) == 2
     assert "matches none" in capsys.readouterr().err
-    assert cli_main(["view", str(bag), "-o", str(tmp_path / "nodir" / "o.rrd")]) == 2
-    assert "does not exist" in capsys.readouterr().err
+    assert cli_main(["view", str(bag), "-o", str(bad / "o.rrd")]) == 2   # a file as folder
+    assert "cannot create the folder" in capsys.readouterr().err
     with pytest.raises(SystemExit) as exc:
         cli_main(["view", str(bag), "--period", "-1"])
     assert exc.value.code == 2

@@ -236,8 +236,8 @@ def test_screenshot_errors_are_one_line(tmp_path, capsys, sample_rrd):
                      "-o", str(tmp_path / "s.png")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "is not an executable program" in err[0]
-    assert cli_main(["screenshot", str(sample_rrd), "-o", str(tmp_path / "no" / "s.png")]) == 2
-    assert "does not exist" in capsys.readouterr().err
+    assert cli_main(["screenshot", str(sample_rrd), "-o", str(sample_rrd / "s.png")]) == 2
+    assert "cannot create the folder" in capsys.readouterr().err   # a file in the folder's place
     assert cli_main(["screenshot", str(SAMPLE)]) == 2
     assert "not an .rrd recording" in capsys.readouterr().err
     with pytest.raises(SystemExit) as exc:

@@ -5,7 +5,7 @@ import json
 
 __all__ = ["add_commands"]
 
-from ..cli_support import EXIT_MISMATCH, fail as _fail, nonnegative_float  # noqa: E402
+from ..cli_support import EXIT_MISMATCH, fail as _fail, make_parents, nonnegative_float  # noqa: E402
 
 
 def _cmd_info(args) -> int:
@@ -28,8 +28,9 @@ def _cmd_recover(args) -> int:
     from .writer import BagWriteError
     prog = "dea-twin bag recover"
     try:
+        make_parents(args.output, "`OUT`")
         res, n = recover(args.input, args.output)
-    except BagReadError as exc:
+    except ValueError as exc:   # BagReadError, or OUT's folder cannot be made
         return _fail(prog, str(exc))
     except BagWriteError as exc:
         return _fail(prog, f"`OUT`: {exc.strerror or exc}")

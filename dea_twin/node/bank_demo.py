@@ -24,7 +24,7 @@ import numpy as np
 from ..runtime.stop import SignalStop
 
 from .demo import (_clean, close_demo_graph, default_out_dir, phase_and_amplitude,
-                   spin_demo_graph, wait_client_caught_up)
+                   relative_outputs, spin_demo_graph, wait_client_caught_up)
 
 __all__ = ["run_bank_demo"]
 
@@ -160,19 +160,21 @@ def run_bank_demo(*, n_actuators: int, duration_s: float = 60.0, waveform_spec: 
                "phase_step_deg": 360.0 / n_actuators, "dt_s": dt_ns * 1e-9,
                "epoch_ns": int(epoch_ns), "namespace": namespace, "analysis": per,
                "real_time": rt, "faults": {n: a.fault for n, a in zip(names, st.actuators) if a.fault},
-               "outputs": {"states": "states.csv", "applied_inputs": "applied_inputs.csv",
-                           "summary": "summary.json"}}
+               "outputs": {"states": out / "states.csv",
+                           "applied_inputs": out / "applied_inputs.csv",
+                           "summary": out / "summary.json"}}
     rrd_note = "Rerun views: no recording to show"
     if bag.exists():
-        summary["outputs"]["bag"] = str(bag)
+        summary["outputs"]["bag"] = bag
         try:
             from ..viz.bagview import bag_to_rrd
             rrd, _ = bag_to_rrd(bag, actuator=names[0])
-            summary["outputs"]["rerun"] = str(rrd)
+            summary["outputs"]["rerun"] = rrd
             rrd_note = (f"Rerun views: {rrd}  (open with: rerun {rrd}; another actuator: "
                         f"dea-twin view {bag} --actuator {names[-1]})")
         except Exception as exc:  # the views are a convenience: never lose the run over them
             rrd_note = f"Rerun views not written: {exc}"
+    summary["outputs"] = relative_outputs(summary["outputs"], out)
     with open(out / "summary.json", "w") as fh:
         json.dump(_clean(summary), fh, indent=2)
     print_fn(f"received {steps.size} states of {n_actuators} actuators, {len(applied)} input changes")

@@ -34,7 +34,8 @@ import numpy as np
 
 from ..runtime.stop import SignalStop
 
-__all__ = ["run_demo", "DemoContext", "SINK_FACTORIES", "phase_and_amplitude", "default_out_dir"]
+__all__ = ["run_demo", "DemoContext", "SINK_FACTORIES", "phase_and_amplitude", "default_out_dir",
+           "relative_outputs"]
 
 
 @dataclass
@@ -55,8 +56,9 @@ SINK_FACTORIES: list[Callable[[DemoContext], object]] = []
 
 
 def default_out_dir(base: Path | None = None) -> Path:
-    """A new folder ``dea_demo_YYYYmmdd-HHMMSS[-n]`` under `base` (the current directory)."""
-    base = Path.cwd() if base is None else Path(base)
+    """A new folder ``dea_demo_YYYYmmdd-HHMMSS[-n]`` under `base` (default: the current
+    directory, and then the path is relative, as the demo prints it)."""
+    base = Path() if base is None else Path(base)
     stem = time.strftime("dea_demo_%Y%m%d-%H%M%S")
     path = base / stem
     n = 1
@@ -64,6 +66,15 @@ def default_out_dir(base: Path | None = None) -> Path:
         path = base / f"{stem}-{n}"
         n += 1
     return path
+
+
+def relative_outputs(outputs: dict, folder) -> dict:
+    """`outputs` (label -> path, as given: relative to the current directory or absolute)
+    as ``summary.json`` lists them: relative to `folder`, the folder the summary is in
+    (None stays None). One rule for every demo, so a moved or copied folder still holds."""
+    import os
+    return {k: None if v is None else os.path.relpath(os.path.abspath(v), os.path.abspath(folder))
+            for k, v in outputs.items()}
 
 
 def phase_and_amplitude(step: np.ndarray, u: np.ndarray, lam: np.ndarray, dt_s: float,
@@ -380,8 +391,9 @@ def run_demo(*, duration_s: float = 60.0, waveform_spec: str | None = None,
         "fault": eng_stats.fault,
         "lambda_range": [float(lam.min()), float(lam.max())] if lam.size else None,
         "analysis": analysis, "real_time": rt,
-        "outputs": {"states": "states.csv", "applied_inputs": "applied_inputs.csv",
-                    "summary": "summary.json", **{k: str(v) for k, v in ctx.outputs.items()}},
+        "outputs": relative_outputs({"states": out / "states.csv",
+                                     "applied_inputs": out / "applied_inputs.csv",
+                                     "summary": out / "summary.json", **ctx.outputs}, out),
     }
     with open(out / "summary.json", "w") as fh:
         json.dump(_clean(summary), fh, indent=2)

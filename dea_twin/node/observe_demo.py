@@ -29,7 +29,7 @@ import numpy as np
 
 from ..runtime.stop import SignalStop
 
-from .demo import _clean, close_demo_graph, default_out_dir, spin_demo_graph
+from .demo import _clean, close_demo_graph, default_out_dir, relative_outputs, spin_demo_graph
 
 __all__ = ["run_observe_demo", "analyse", "DEFAULT_OBSERVE_WAVEFORM"]
 
@@ -481,8 +481,9 @@ def run_observe_demo(*, duration_s: float = 20.0, waveform_spec: str | None = No
                "innovation_rows": int(len(inn)), "estimates_received": len(col.est),
                "counts": counts, "events": h.get("events", {}), "figures": fig,
                "mismatch": mismatch, "interrupted": interrupted,
-               "outputs": {"estimate": "estimate.csv", "summary": "summary.json",
-                           "rerun": str(rrd) if rrd.exists() else None}}
+               "outputs": relative_outputs({"estimate": out / "estimate.csv",
+                                            "summary": out / "summary.json",
+                                            "rerun": rrd if rrd.exists() else None}, out)}
     with open(out / "summary.json", "w") as fh:
         json.dump(_clean(summary), fh, indent=2)
     p = print_fn

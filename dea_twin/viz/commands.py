@@ -13,7 +13,7 @@ import sys
 import time
 from pathlib import Path
 
-from ..cli_support import fail
+from ..cli_support import fail, make_parents
 
 __all__ = ["add_commands"]
 
@@ -70,6 +70,11 @@ def _cmd_view(args) -> int:
         return fail(PROG, "`--no-period` and `--period` exclude each other")
     if args.t_ref is not None and args.period is None:
         return fail(PROG, "`--t-ref` needs `--period`")
+    if save:
+        try:
+            make_parents(save, "`--save`")
+        except ValueError as exc:
+            return fail(PROG, str(exc))
     t0 = time.perf_counter()
     try:
         if args.all_actuators:

@@ -283,8 +283,11 @@ def screenshot(rrd, out, *, width: int = 1600, height: int = 1000, min_wait_s: f
     if not rrd.is_file():
         raise ScreenshotError(f"`FILE` {str(rrd)!r} does not exist" if not rrd.exists()
                               else f"`FILE` {str(rrd)!r} is not a file")
-    if not out.parent.is_dir():
-        raise ScreenshotError(f"cannot write {str(out)!r}: folder {str(out.parent)!r} does not exist")
+    try:   # the rule of every command that writes a file: create the missing folders
+        out.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ScreenshotError(f"cannot write {str(out)!r}: cannot create the folder "
+                              f"{str(out.parent)!r}: {exc.strerror or exc}") from None
     if not (100 <= width <= 8000 and 100 <= height <= 8000):
         raise ScreenshotError(f"the size must be within 100..8000 pixels a side, got {width}x{height}")
     if not (0 <= min_wait_s <= max_wait_s):
