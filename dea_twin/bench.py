@@ -129,15 +129,18 @@ def build_c_kernel():
     if cc is None:
         return None
     tmp = tempfile.mkdtemp(prefix="dea_twin_bench_")
-    src, lib = os.path.join(tmp, "k.c"), os.path.join(tmp, "k.so")
-    with open(src, "w") as f:
-        f.write(C_SOURCE)
-    r = subprocess.run([cc, "-O3", "-fPIC", "-shared", "-o", lib, src, "-lm"],
-                       capture_output=True, text=True)
-    if r.returncode != 0:
-        print(f"C build failed: {r.stderr.strip()}", file=sys.stderr)
-        return None
-    so = ctypes.CDLL(lib)
+    try:   # the loaded library stays mapped after its file is gone: leave nothing in /tmp
+        src, lib = os.path.join(tmp, "k.c"), os.path.join(tmp, "k.so")
+        with open(src, "w") as f:
+            f.write(C_SOURCE)
+        r = subprocess.run([cc, "-O3", "-fPIC", "-shared", "-o", lib, src, "-lm"],
+                           capture_output=True, text=True)
+        if r.returncode != 0:
+            print(f"C build failed: {r.stderr.strip()}", file=sys.stderr)
+            return None
+        so = ctypes.CDLL(lib)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
     dp = ctypes.POINTER(ctypes.c_double)
     so.run_sine.argtypes = [dp, ctypes.c_long, ctypes.c_long, ctypes.c_double] + [dp] * 7
     so.run_sine.restype = ctypes.c_long

@@ -188,10 +188,11 @@ def _print_bank(bank, info: dict, u_max: float) -> None:
 
 
 def _cmd_presets(args) -> int:
-    from .config import load_preset, preset_names
+    from .config import DEFAULT_PRESET, load_preset, preset_names
     for name in preset_names():
         rp = load_preset(name)
-        print(f"{name:20s} dt={rp.recommended_dt_s:g} s  {rp.description}")
+        label = f"{name} (default)" if name == DEFAULT_PRESET else name
+        print(f"{label:20s} {f'dt={rp.recommended_dt_s:g} s':13s} {rp.description}")
     return 0
 
 

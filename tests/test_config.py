@@ -12,6 +12,15 @@ def test_presets_shipped():
     assert resolve().preset == "vhb4910"
 
 
+def test_presets_command_marks_the_default(capsys):
+    from dea_twin.cli import main
+    assert main(["presets"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert [ln.split()[0] for ln in lines] == preset_names()
+    assert [ln for ln in lines if "(default)" in ln] == [
+        next(ln for ln in lines if ln.startswith(resolve().preset + " "))]
+
+
 def test_seed_preset_differs_only_where_documented():
     a = load_preset("vhb4910").params.to_mapping()
     b = load_preset("seed-paper-trends").params.to_mapping()
