@@ -96,3 +96,31 @@ def test_phase_and_amplitude_is_exact_on_whole_periods_and_unmoved_by_lost_sampl
     assert keep.sum() < 0.8 * k.size
     assert abs(gappy["phase_lag_deg"] - np.degrees(0.3)) < 1e-9
     assert abs(gappy["lambda_fundamental"] - 0.08) < 1e-12
+
+
+def test_an_interrupted_demo_says_so_and_still_writes_its_files(tmp_path):
+    import signal
+    out = tmp_path / "stopped"
+    env = dict(os.environ, ROS_DOMAIN_ID=str(free_domain()),
+               ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST", PYTHONUNBUFFERED="1")
+    p = subprocess.Popen([sys.executable, "-m", "dea_twin", "demo", "--duration", "60",
+                          "--waveform", SPEC, "--out", str(out)], env=env,
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        seen = []   # up to the line that says the run has started ('' if the demo ended)
+        while not (seen and ("writing to" in seen[-1] or seen[-1] == "")):
+            seen.append(p.stdout.readline())   # (a cold numba cache first says it compiles)
+        assert "writing to" in seen[-1], seen
+        p.send_signal(signal.SIGINT)
+        rest, err = p.communicate(timeout=120)
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+    assert p.returncode == 130, err[-3000:]
+    assert "Traceback" not in err
+    said = [ln for ln in rest.splitlines() if "interrupted after" in ln]
+    assert len(said) == 1 and said[0].startswith("dea-twin demo: interrupted after "), rest
+    assert "of 60 s" in said[0]
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["interrupted"] is True and (out / "states.csv").is_file()

@@ -23,8 +23,9 @@ import numpy as np
 
 from ..runtime.stop import SignalStop
 
-from .demo import (_clean, close_demo_graph, default_out_dir, phase_and_amplitude,
-                   relative_outputs, spin_demo_graph, wait_client_caught_up)
+from .demo import (LiveStatus, _clean, close_demo_graph, default_out_dir, kernel_notice,
+                   phase_and_amplitude, relative_outputs, say_interrupted, spin_demo_graph,
+                   wait_client_caught_up)
 
 __all__ = ["run_bank_demo"]
 
@@ -95,7 +96,8 @@ def run_bank_demo(*, n_actuators: int, duration_s: float = 60.0, waveform_spec: 
     twin = driver = client = executor = spin = None
     try:
         twin = DeaTwinNode(namespace=namespace, parameter_overrides=overrides)
-        twin.trigger_configure()
+        with kernel_notice(bank=True, print_fn=print_fn):
+            twin.trigger_configure()
         if twin.engine is None:
             raise ValueError(f"the twin could not be configured: {twin.config_error}")
         client = Node("dea_bank_demo_client", namespace=namespace)
@@ -107,8 +109,11 @@ def run_bank_demo(*, n_actuators: int, duration_s: float = 60.0, waveform_spec: 
         print_fn(f"dea-twin demo: a bank of {n_actuators} actuators, {spec} travelling across "
                  f"them (actuator i {360.0 / n_actuators:g}·i degrees later) on `commands` for "
                  f"{duration_s:g} s (dt = {dt_ns * 1e-9:g} s), writing to {out}", flush=True)
-        res = driver.run(duration_s, stop, match_timeout_s=10.0)
+        with LiveStatus(twin.engine, duration_s):
+            res = driver.run(duration_s, stop, match_timeout_s=10.0)
         interrupted = stop.is_set()
+        if interrupted:
+            say_interrupted(print_fn, res.duration_s, duration_s)
         if not res.matched and not interrupted:
             raise RuntimeError("the twin's commands subscription was not matched within 10 s")
         wait_client_caught_up(twin, stop, lambda: len(col.applied),

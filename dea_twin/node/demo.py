@@ -192,6 +192,68 @@ def _views_from_bag(ctx: DemoContext) -> str:
     return f"Rerun views: {rrd}  (open with: rerun {rrd})"
 
 
+def kernel_notice(bank: bool, print_fn=print):
+    """The :class:`~dea_twin.jitcache.CompileNotice` of the kernels a demo's twin compiles
+    when it is configured: the single twin's, and for a bank also the bank kernel's."""
+    from .. import kernel
+    from ..jitcache import COLD_COMPILE_S, CompileNotice
+    dispatchers, estimate = [kernel.run], COLD_COMPILE_S["twin"]
+    if bank:
+        from ..bank import kernel as bank_kernel
+        dispatchers.append(bank_kernel.run_bank)
+        estimate += COLD_COMPILE_S["bank"]
+    return CompileNotice("dea-twin demo", dispatchers, estimate, print_fn=print_fn)
+
+
+class LiveStatus:
+    """One status line on a terminal while a demo runs: simulated time, sim/wall, held U.
+
+    Rewritten in place (carriage return) every `period_s` on `stream` (stderr) when it is
+    a terminal; nothing at all otherwise, so logs and captured output stay clean.
+    """
+
+    def __init__(self, engine, duration_s: float, stream=None, period_s: float = 0.5) -> None:
+        import sys
+
+        from ..jitcache import _isatty
+        self.engine = engine
+        self.duration_s = duration_s
+        self.stream = sys.stderr if stream is None else stream
+        self.period_s = period_s
+        self.enabled = _isatty(self.stream)
+        self._done = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    def line(self) -> str:
+        st = self.engine.stats(new_period=False)   # the demo's twin starts at step 0
+        return (f"  t = {st.t_s:7.2f} s of {self.duration_s:g} s   sim/wall {st.sim_over_wall_run:.5f}"
+                f"   U = {st.u_held_V:7.1f} V" + ("   FAULT" if st.fault else ""))
+
+    def _run(self) -> None:
+        while not self._done.wait(self.period_s):
+            self.stream.write("\r" + self.line() + "\033[K")
+            self.stream.flush()
+
+    def __enter__(self) -> "LiveStatus":
+        if self.enabled:
+            self._thread = threading.Thread(target=self._run, name="dea_demo-status", daemon=True)
+            self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._done.set()
+        if self._thread is not None:
+            self._thread.join()
+            self.stream.write("\r\033[K")   # leave the terminal as it was
+            self.stream.flush()
+
+
+def say_interrupted(print_fn, ran_s: float, duration_s: float) -> None:
+    """The console line after Ctrl-C (SIGINT/SIGTERM): the files are still written."""
+    print_fn(f"dea-twin demo: interrupted after {ran_s:.1f} s of {duration_s:g} s; writing "
+             "what ran (summary.json: \"interrupted\": true)", flush=True)
+
+
 def spin_demo_graph(stop: threading.Event, nodes, name: str):
     """The executor of a demo's nodes and the thread that spins it until `stop` (started)."""
     import rclpy
@@ -303,7 +365,8 @@ def run_demo(*, duration_s: float = 60.0, waveform_spec: str | None = None,
     interrupted = False
     try:
         twin = DeaTwinNode(namespace=namespace, sinks=sinks, parameter_overrides=overrides)
-        twin.trigger_configure()
+        with kernel_notice(bank=False, print_fn=print_fn):
+            twin.trigger_configure()
         if twin.engine is None:
             raise ValueError(f"the twin could not be configured: {twin.config_error}")
         client = Node("dea_demo_client", namespace=namespace)
@@ -314,9 +377,12 @@ def run_demo(*, duration_s: float = 60.0, waveform_spec: str | None = None,
         print_fn(f"dea-twin demo: {spec} for {duration_s:g} s on preset "
                  f"{twin.resolved.preset or 'custom'} (dt = {twin.engine.dt_ns * 1e-9:g} s), "
                  f"writing to {out}", flush=True)
-        res = driver.run(duration_s, stop, match_timeout_s=10.0)
+        with LiveStatus(twin.engine, duration_s):
+            res = driver.run(duration_s, stop, match_timeout_s=10.0)
         interrupted = stop.is_set()
         drive_s = res.duration_s
+        if interrupted:
+            say_interrupted(print_fn, drive_s, duration_s)
         if not res.matched and not interrupted:
             raise RuntimeError("the twin's voltage_cmd subscription was not matched within 10 s")
         wait_client_caught_up(twin, stop, lambda: len(col.applied),

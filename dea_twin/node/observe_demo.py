@@ -29,7 +29,8 @@ import numpy as np
 
 from ..runtime.stop import SignalStop
 
-from .demo import _clean, close_demo_graph, default_out_dir, relative_outputs, spin_demo_graph
+from .demo import (LiveStatus, _clean, close_demo_graph, default_out_dir, relative_outputs,
+                   say_interrupted, spin_demo_graph)
 
 __all__ = ["run_observe_demo", "analyse", "DEFAULT_OBSERVE_WAVEFORM"]
 
@@ -372,8 +373,11 @@ def run_observe_demo(*, duration_s: float = 20.0, waveform_spec: str | None = No
             plant, tap, col.pub, epoch_ns, dt_ns, end_step, feed_stop, truth,
             int(round(_LAG_S / (dt_ns * 1e-9)))))
         feeder.start()
-        res = driver.run(duration_s + 0.2, stop, match_timeout_s=10.0)
+        with LiveStatus(twin.engine, duration_s):
+            res = driver.run(duration_s + 0.2, stop, match_timeout_s=10.0)
         interrupted = stop.is_set()
+        if interrupted:
+            say_interrupted(print_fn, res.duration_s, duration_s)
         if not res.matched and not interrupted:
             raise RuntimeError("the twin's voltage_cmd subscription was not matched within 10 s")
         feeder.join(5.0)
