@@ -25,6 +25,8 @@ import pytest
 HERE = Path(__file__).parent
 JS_SRC = HERE / "foxglove"
 BAGS = sorted((HERE.parent / "bags").glob("*.mcap"))
+#: Sample bags written offline by a script (bags/README.md), not by a live node.
+OFFLINE_BAGS = {"plant_drift_200hz.mcap"}
 
 
 # --- the Node.js side ------------------------------------------------------------------------
@@ -122,7 +124,12 @@ def check_file(result: dict, path) -> dict:
 
 
 def by_type(result: dict, counts: dict) -> dict:
-    return {c["schema"]: counts[c["topic"]] for c in result["channels"]}
+    """Messages per schema, summed over the channels of that schema (e.g. state and
+    measurement are both JointState)."""
+    out: dict = {}
+    for c in result["channels"]:
+        out[c["schema"]] = out.get(c["schema"], 0) + counts[c["topic"]]
+    return out
 
 
 # --- bags --------------------------------------------------------------------------------------
@@ -131,7 +138,8 @@ def test_sample_bags_decode_in_foxglove(foxglove_js, bag):
     (res,) = foxglove_decode(foxglove_js, [bag])
     counts = by_type(res, check_file(res, bag))
     assert counts["sensor_msgs/msg/JointState"] > 1000, counts
-    assert counts["diagnostic_msgs/msg/DiagnosticArray"] >= 3, counts
+    if bag.name not in OFFLINE_BAGS:   # recorded by a live node: its /diagnostics too
+        assert counts["diagnostic_msgs/msg/DiagnosticArray"] >= 3, counts
     assert counts["std_msgs/msg/Float64MultiArray"] >= 1, counts
 
 
