@@ -56,8 +56,9 @@ class CompileNotice:
 
     Prints ``PROG: compiling the numba kernels (NAMES), once: ~N s on a 2-core machine;
     later runs load them from the cache`` before the block and ``PROG: compiled in X s``
-    after it. On a terminal (`stream` is a TTY) the first line ends with the seconds
-    elapsed, updated in place every second. Prints nothing when nothing is compiled.
+    after it. On a terminal (`stream` is a TTY) a short line in between counts the
+    seconds, rewritten in place every second and erased at the end. Prints nothing when
+    nothing is compiled.
     """
 
     def __init__(self, prog: str, dispatchers: Iterable, estimate_s: float,
@@ -82,21 +83,18 @@ class CompileNotice:
 
     def _tick(self) -> None:
         while not self._done.wait(1.0):
-            self.stream.write(f"\r{self._head()} ... {time.monotonic() - self._t0:3.0f} s")
+            self.stream.write(f"\r  compiling ... {time.monotonic() - self._t0:3.0f} s\033[K")
             self.stream.flush()
 
     def __enter__(self) -> "CompileNotice":
         if not self.compiling:
             return self
         self._t0 = time.monotonic()
+        self.print_fn(self._head(), flush=True)
         if _isatty(self.stream):
-            self.stream.write(self._head() + " ...")
-            self.stream.flush()
             self._thread = threading.Thread(target=self._tick, name="dea_twin-compile",
                                             daemon=True)
             self._thread.start()
-        else:
-            self.print_fn(self._head(), flush=True)
         return self
 
     def __exit__(self, *exc) -> None:
@@ -105,7 +103,7 @@ class CompileNotice:
         self._done.set()
         if self._thread is not None:
             self._thread.join()
-            self.stream.write("\n")
+            self.stream.write("\r\033[K")   # erase the counter line
             self.stream.flush()
         self.print_fn(f"{self.prog}: compiled in {time.monotonic() - self._t0:.1f} s",
                       flush=True)

@@ -76,9 +76,19 @@ def test_the_notice_says_compiling_and_how_long_it_took():
     assert lines[0].startswith("dea-twin demo: compiling the numba kernels (test_the_notice")
     assert "once: ~15 s" in lines[0] and lines[1].startswith("dea-twin demo: compiled in ")
     lines.clear()
-    with CompileNotice("dea-twin demo", [], 15.0, print_fn=say, stream=io.StringIO()):
+    with CompileNotice("dea-twin demo", [], 15.0, print_fn=say, stream=_Tty()):
         pass
     assert lines == []   # nothing to compile: nothing said
+
+
+def test_on_a_terminal_the_notice_counts_the_seconds_in_place():
+    fake = SimpleNamespace(py_func=test_on_a_terminal_the_notice_counts_the_seconds_in_place)
+    tty, lines = _Tty(), []
+    with CompileNotice("dea-twin demo", [fake], 15.0,
+                       print_fn=lambda text, flush=False: lines.append(text), stream=tty):
+        _wait_for(lambda: "compiling ..." in tty.getvalue())   # after a second
+    assert len(lines) == 2 and "\n" not in tty.getvalue()
+    assert tty.getvalue().startswith("\r  compiling ... ") and tty.getvalue().endswith("\r\x1b[K")
 
 
 def _engine():
