@@ -192,9 +192,9 @@ def _views_from_bag(ctx: DemoContext) -> str:
     return f"Rerun views: {rrd}  (open with: rerun {rrd})"
 
 
-def kernel_notice(bank: bool, print_fn=print):
-    """The :class:`~dea_twin.jitcache.CompileNotice` of the kernels a demo's twin compiles
-    when it is configured: the single twin's, and for a bank also the bank kernel's."""
+def kernel_notice(bank: bool, print_fn=print, prog: str = "dea-twin demo"):
+    """The :class:`~dea_twin.jitcache.CompileNotice` of the kernels a twin compiles when it
+    is configured: the single twin's, and for a bank also the bank kernel's."""
     from .. import kernel
     from ..jitcache import COLD_COMPILE_S, CompileNotice
     dispatchers, estimate = [kernel.run], COLD_COMPILE_S["twin"]
@@ -202,7 +202,7 @@ def kernel_notice(bank: bool, print_fn=print):
         from ..bank import kernel as bank_kernel
         dispatchers.append(bank_kernel.run_bank)
         estimate += COLD_COMPILE_S["bank"]
-    return CompileNotice("dea-twin demo", dispatchers, estimate, print_fn=print_fn)
+    return CompileNotice(prog, dispatchers, estimate, print_fn=print_fn)
 
 
 class LiveStatus:

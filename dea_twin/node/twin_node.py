@@ -785,7 +785,10 @@ def run_node(argv: Sequence[str] | None = None, *, sinks: Sequence[Sink] = ()) -
         executor.add_node(node)
         if node.get_parameter("autostart").value:
             node.exit_on_config_failure = True
-            node.trigger_configure()
+            from .demo import kernel_notice   # a first run compiles for tens of seconds: say so
+            with kernel_notice(bool(node._p("actuators")), prog="dea-twin node",
+                               print_fn=lambda text, flush=False: node.get_logger().info(text)):
+                node.trigger_configure()
             node.exit_on_config_failure = False
             if node.config_error is not None:
                 return 2   # the ERROR line said why; a lifecycle manager would set autostart off
