@@ -56,15 +56,19 @@ class CompileNotice:
 
     Prints ``PROG: compiling the numba kernels (NAMES), once: ~N s on a 2-core machine;
     later runs load them from the cache`` before the block and ``PROG: compiled in X s``
-    after it. On a terminal (`stream` is a TTY) a short line in between counts the
-    seconds, rewritten in place every second and erased at the end. Prints nothing when
-    nothing is compiled.
+    after it, when a kernel was compiled (a block that fails before calling one, e.g. on a
+    bad configuration, says no more). On a terminal (`stream` is a TTY) a short line in
+    between counts the seconds, rewritten in place every second and erased at the end.
+    Prints nothing when nothing is to be compiled.
     """
 
     def __init__(self, prog: str, dispatchers: Iterable, estimate_s: float,
                  print_fn: Callable[..., None] = print, stream=None) -> None:
         self.prog = prog
+        dispatchers = list(dispatchers)
         self.names = uncached(dispatchers)
+        self._cold = [d for d in dispatchers if getattr(d, "py_func", None) is not None
+                      and d.py_func.__qualname__ in self.names]
         self.estimate_s = estimate_s
         self.print_fn = print_fn
         self.stream = sys.stderr if stream is None else stream
@@ -105,8 +109,10 @@ class CompileNotice:
             self._thread.join()
             self.stream.write("\r\033[K")   # erase the counter line
             self.stream.flush()
-        self.print_fn(f"{self.prog}: compiled in {time.monotonic() - self._t0:.1f} s",
-                      flush=True)
+        # a block that failed before the first call (a bad configuration) compiled nothing
+        if any(getattr(d, "signatures", True) for d in self._cold):
+            self.print_fn(f"{self.prog}: compiled in {time.monotonic() - self._t0:.1f} s",
+                          flush=True)
 
 
 def _isatty(stream) -> bool:

@@ -81,6 +81,18 @@ def test_the_notice_says_compiling_and_how_long_it_took():
     assert lines == []   # nothing to compile: nothing said
 
 
+def test_a_block_that_compiled_nothing_does_not_say_compiled():
+    # a dispatcher that was never called in this process: no signatures (a failed configure)
+    fake = SimpleNamespace(py_func=test_a_block_that_compiled_nothing_does_not_say_compiled,
+                           signatures=[])
+    lines: list[str] = []
+    with CompileNotice("dea-twin node", [fake], 20.0,
+                       print_fn=lambda text, flush=False: lines.append(text),
+                       stream=io.StringIO()):
+        pass
+    assert len(lines) == 1 and "compiling the numba kernels" in lines[0], lines
+
+
 def test_on_a_terminal_the_notice_counts_the_seconds_in_place():
     fake = SimpleNamespace(py_func=test_on_a_terminal_the_notice_counts_the_seconds_in_place)
     tty, lines = _Tty(), []

@@ -454,6 +454,7 @@ def test_failing_configuration_with_autostart_exits_2_at_once(arg, text):
     p = subprocess.run([sys.executable, "-m", "dea_twin.node", "--ros-args", "-p", arg],
                        env=_env(), capture_output=True, text=True, timeout=60)
     assert p.returncode == 2, p.stderr
-    lines = p.stderr.strip().splitlines()
+    # one ERROR line (and, were the numba cache cold, the notice that it compiles)
+    lines = [ln for ln in p.stderr.strip().splitlines() if "compil" not in ln]
     assert len(lines) == 1 and "[ERROR]" in lines[0] and text in lines[0], p.stderr
     assert "configuration failed" in lines[0] and "Exiting (status 2)" in lines[0]
