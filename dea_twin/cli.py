@@ -21,8 +21,7 @@ __all__ = ["main", "build_parser"]
 # fail and Progress stay importable from here for older command modules; new ones use
 # dea_twin.cli_support directly
 from .cli_support import (EXIT_MODEL_FAILURE, Progress, add_param_args, fail,  # noqa: F401
-                          make_parents, nonnegative_float, positive_float, positive_int,
-                          resolve_args)
+                          nonnegative_float, positive_float, positive_int, resolve_args)
 
 
 # --- simulate ----------------------------------------------------------------------
@@ -56,17 +55,20 @@ def _cmd_simulate(args) -> int:
             bar.close()
     except ValueError as exc:
         return fail(prog, str(exc))
+    if args.out not in (None, "-"):
+        from .cli_support import make_parents
+        try:
+            make_parents(args.out, "`--out`")
+        except ValueError as exc:
+            return fail(prog, str(exc))
     try:
         if args.out in (None, "-"):
             write_csv(traj, sys.stdout)
             sys.stdout.flush()
             dest = "stdout"
         else:
-            make_parents(args.out, "`--out`")
             write_csv(traj, args.out)
             dest = args.out
-    except ValueError as exc:
-        return fail(prog, str(exc))
     except OSError as exc:
         return fail(prog, f"cannot write `--out` {args.out!r}: {exc.strerror}")
     sim_s = float(traj.t_s[-1]) if traj.t_s.size else 0.0

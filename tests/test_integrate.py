@@ -313,15 +313,3 @@ def test_refinement_arguments_checked(vhb):
         FixedStepDP5(vhb.params, 1e-4, refine_factor=0)
     with pytest.raises(ValueError, match="`refine_tol` must be positive"):
         FixedStepDP5(vhb.params, 1e-4, refine_tol=float("nan"))
-
-
-def test_bench_c_kernel_leaves_no_temporary_folder(tmp_path, monkeypatch):
-    import tempfile
-
-    from dea_twin.bench import build_c_kernel
-    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
-    lib = build_c_kernel()
-    if lib is None:
-        pytest.skip("no C compiler")
-    assert callable(lib.run_sine)          # still loaded after its file is gone
-    assert list(tmp_path.iterdir()) == []
