@@ -53,6 +53,12 @@ def _cmd_simulate(args) -> int:
             bar.close()
     except ValueError as exc:
         return fail(prog, str(exc))
+    if args.out not in (None, "-"):
+        from .cli_support import make_parents
+        try:
+            make_parents(args.out, "`--out`")
+        except ValueError as exc:
+            return fail(prog, str(exc))
     try:
         if args.out in (None, "-"):
             write_csv(traj, sys.stdout, rp.params)
@@ -182,10 +188,11 @@ def _print_bank(bank, info: dict, u_max: float) -> None:
 
 
 def _cmd_presets(args) -> int:
-    from .config import load_preset, preset_names
+    from .config import DEFAULT_PRESET, load_preset, preset_names
     for name in preset_names():
         rp = load_preset(name)
-        print(f"{name:20s} dt={rp.recommended_dt_s:g} s  {rp.description}")
+        label = f"{name} (default)" if name == DEFAULT_PRESET else name
+        print(f"{label:20s} {f'dt={rp.recommended_dt_s:g} s':13s} {rp.description}")
     return 0
 
 

@@ -35,7 +35,8 @@ import numpy as np
 from ..runtime.layout import output_topics
 from ..runtime.stop import SignalStop
 
-__all__ = ["run_demo", "DemoContext", "SINK_FACTORIES", "phase_and_amplitude", "default_out_dir"]
+__all__ = ["run_demo", "DemoContext", "SINK_FACTORIES", "phase_and_amplitude", "default_out_dir",
+           "relative_outputs"]
 
 
 @dataclass
@@ -56,8 +57,9 @@ SINK_FACTORIES: list[Callable[[DemoContext], object]] = []
 
 
 def default_out_dir(base: Path | None = None) -> Path:
-    """A new folder ``dea_demo_YYYYmmdd-HHMMSS[-n]`` under `base` (the current directory)."""
-    base = Path.cwd() if base is None else Path(base)
+    """A new folder ``dea_demo_YYYYmmdd-HHMMSS[-n]`` under `base` (default: the current
+    directory, and then the path is relative, as the demo prints it)."""
+    base = Path() if base is None else Path(base)
     stem = time.strftime("dea_demo_%Y%m%d-%H%M%S")
     path = base / stem
     n = 1
@@ -65,6 +67,15 @@ def default_out_dir(base: Path | None = None) -> Path:
         path = base / f"{stem}-{n}"
         n += 1
     return path
+
+
+def relative_outputs(outputs: dict, folder) -> dict:
+    """`outputs` (label -> path, as given: relative to the current directory or absolute)
+    as ``summary.json`` lists them: relative to `folder`, the folder the summary is in
+    (None stays None). One rule for every demo, so a moved or copied folder still holds."""
+    import os
+    return {k: None if v is None else os.path.relpath(os.path.abspath(v), os.path.abspath(folder))
+            for k, v in outputs.items()}
 
 
 def phase_and_amplitude(step: np.ndarray, u: np.ndarray, lam: np.ndarray, dt_s: float,
@@ -203,6 +214,68 @@ def _views_from_bag(ctx: DemoContext) -> str:
     return f"Rerun views: {rrd}  (open with: rerun {rrd})"
 
 
+def kernel_notice(bank: bool, print_fn=print, prog: str = "dea-twin demo"):
+    """The :class:`~dea_twin.jitcache.CompileNotice` of the kernels a twin compiles when it
+    is configured: the single twin's, and for a bank also the bank kernel's."""
+    from .. import kernel
+    from ..jitcache import COLD_COMPILE_S, CompileNotice
+    dispatchers, estimate = [kernel.run], COLD_COMPILE_S["twin"]
+    if bank:
+        from ..bank import kernel as bank_kernel
+        dispatchers.append(bank_kernel.run_bank)
+        estimate += COLD_COMPILE_S["bank"]
+    return CompileNotice(prog, dispatchers, estimate, print_fn=print_fn)
+
+
+class LiveStatus:
+    """One status line on a terminal while a demo runs: simulated time, sim/wall, held U.
+
+    Rewritten in place (carriage return) every `period_s` on `stream` (stderr) when it is
+    a terminal; nothing at all otherwise, so logs and captured output stay clean.
+    """
+
+    def __init__(self, engine, duration_s: float, stream=None, period_s: float = 0.5) -> None:
+        import sys
+
+        from ..jitcache import _isatty
+        self.engine = engine
+        self.duration_s = duration_s
+        self.stream = sys.stderr if stream is None else stream
+        self.period_s = period_s
+        self.enabled = _isatty(self.stream)
+        self._done = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    def line(self) -> str:
+        st = self.engine.stats(new_period=False)   # the demo's twin starts at step 0
+        return (f"  t = {st.t_s:7.2f} s of {self.duration_s:g} s   sim/wall {st.sim_over_wall_run:.5f}"
+                f"   U = {st.u_held_V:7.1f} V" + ("   FAULT" if st.fault else ""))
+
+    def _run(self) -> None:
+        while not self._done.wait(self.period_s):
+            self.stream.write("\r" + self.line() + "\033[K")
+            self.stream.flush()
+
+    def __enter__(self) -> "LiveStatus":
+        if self.enabled:
+            self._thread = threading.Thread(target=self._run, name="dea_demo-status", daemon=True)
+            self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._done.set()
+        if self._thread is not None:
+            self._thread.join()
+            self.stream.write("\r\033[K")   # leave the terminal as it was
+            self.stream.flush()
+
+
+def say_interrupted(print_fn, ran_s: float, duration_s: float) -> None:
+    """The console line after Ctrl-C (SIGINT/SIGTERM): the files are still written."""
+    print_fn(f"dea-twin demo: interrupted after {ran_s:.1f} s of {duration_s:g} s; writing "
+             "what ran (summary.json: \"interrupted\": true)", flush=True)
+
+
 def spin_demo_graph(stop: threading.Event, nodes, name: str):
     """The executor of a demo's nodes and the thread that spins it until `stop` (started)."""
     import rclpy
@@ -315,7 +388,8 @@ def run_demo(*, duration_s: float = 60.0, waveform_spec: str | None = None,
     interrupted = False
     try:
         twin = DeaTwinNode(namespace=namespace, sinks=sinks, parameter_overrides=overrides)
-        twin.trigger_configure()
+        with kernel_notice(bank=False, print_fn=print_fn):
+            twin.trigger_configure()
         if twin.engine is None:
             raise ValueError(f"the twin could not be configured: {twin.config_error}")
         client = Node("dea_demo_client", namespace=namespace)
@@ -326,9 +400,12 @@ def run_demo(*, duration_s: float = 60.0, waveform_spec: str | None = None,
         print_fn(f"dea-twin demo: {spec} for {duration_s:g} s on preset "
                  f"{twin.resolved.preset or 'custom'} (dt = {twin.engine.dt_ns * 1e-9:g} s), "
                  f"writing to {out}", flush=True)
-        res = driver.run(duration_s, stop, match_timeout_s=10.0)
+        with LiveStatus(twin.engine, duration_s):
+            res = driver.run(duration_s, stop, match_timeout_s=10.0)
         interrupted = stop.is_set()
         drive_s = res.duration_s
+        if interrupted:
+            say_interrupted(print_fn, drive_s, duration_s)
         if not res.matched and not interrupted:
             raise RuntimeError("the twin's voltage_cmd subscription was not matched within 10 s")
         wait_client_caught_up(twin, stop, lambda: len(col.applied),
@@ -390,8 +467,9 @@ def run_demo(*, duration_s: float = 60.0, waveform_spec: str | None = None,
         "fault": eng_stats.fault,
         "lambda_range": [float(lam.min()), float(lam.max())] if lam.size else None,
         "analysis": analysis, "real_time": rt,
-        "outputs": {"states": "states.csv", "applied_inputs": "applied_inputs.csv",
-                    "summary": "summary.json", **{k: str(v) for k, v in ctx.outputs.items()}},
+        "outputs": relative_outputs({"states": out / "states.csv",
+                                     "applied_inputs": out / "applied_inputs.csv",
+                                     "summary": out / "summary.json", **ctx.outputs}, out),
     }
     with open(out / "summary.json", "w") as fh:
         json.dump(_clean(summary), fh, indent=2)
