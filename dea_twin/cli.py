@@ -18,9 +18,7 @@ from typing import Callable
 
 __all__ = ["main", "build_parser"]
 
-# fail and Progress stay importable from here for older command modules; new ones use
-# dea_twin.cli_support directly
-from .cli_support import (EXIT_MODEL_FAILURE, Progress, add_param_args, fail,  # noqa: F401
+from .cli_support import (EXIT_MODEL_FAILURE, Progress, add_param_args, fail,
                           nonnegative_float, positive_float, positive_int, resolve_args)
 
 
@@ -55,13 +53,19 @@ def _cmd_simulate(args) -> int:
             bar.close()
     except ValueError as exc:
         return fail(prog, str(exc))
+    if args.out not in (None, "-"):
+        from .cli_support import make_parents
+        try:
+            make_parents(args.out, "`--out`")
+        except ValueError as exc:
+            return fail(prog, str(exc))
     try:
         if args.out in (None, "-"):
-            write_csv(traj, sys.stdout)
+            write_csv(traj, sys.stdout, rp.params)
             sys.stdout.flush()
             dest = "stdout"
         else:
-            write_csv(traj, args.out)
+            write_csv(traj, args.out, rp.params)
             dest = args.out
     except OSError as exc:
         return fail(prog, f"cannot write `--out` {args.out!r}: {exc.strerror}")
@@ -184,10 +188,11 @@ def _print_bank(bank, info: dict, u_max: float) -> None:
 
 
 def _cmd_presets(args) -> int:
-    from .config import load_preset, preset_names
+    from .config import DEFAULT_PRESET, load_preset, preset_names
     for name in preset_names():
         rp = load_preset(name)
-        print(f"{name:20s} dt={rp.recommended_dt_s:g} s  {rp.description}")
+        label = f"{name} (default)" if name == DEFAULT_PRESET else name
+        print(f"{label:20s} {f'dt={rp.recommended_dt_s:g} s':13s} {rp.description}")
     return 0
 
 

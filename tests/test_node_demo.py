@@ -35,6 +35,11 @@ def test_demo_writes_states_and_a_summary_that_match_the_offline_twin(tmp_path):
     assert f"output: {out}" in p.stdout
     assert "phase lag" in p.stdout and "sim/wall" in p.stdout
     summary = json.loads((out / "summary.json").read_text())
+    # every output is named relative to the folder summary.json is in, and is there
+    assert summary["outputs"] == {"states": "states.csv", "applied_inputs": "applied_inputs.csv",
+                                  "summary": "summary.json", "bag": "run.mcap",
+                                  "rerun": "run.rrd"}, summary["outputs"]
+    assert all((out / f).is_file() for f in summary["outputs"].values())
     with open(out / "states.csv") as fh:
         rows = list(csv.DictReader(fh))
     steps = np.array([int(r["step"]) for r in rows])
@@ -46,7 +51,7 @@ def test_demo_writes_states_and_a_summary_that_match_the_offline_twin(tmp_path):
     # the offline twin on the inputs the demo applied (applied_inputs.csv), at the states'
     # steps, analysed the same way: the same figures (the trajectories are bit-identical)
     with open(out / "applied_inputs.csv") as fh:
-        applied = [(int(r["step"]), float(r["voltage_V"]), r["cause"]) for r in csv.DictReader(fh)]
+        applied = [(int(r["step"]), float(r["U"]), r["cause"]) for r in csv.DictReader(fh)]
     assert applied[0] == (0, 0.0, "start")
     u = np.zeros(int(steps.max()) + 1)     # u[k]: the voltage held from step k on
     for k, v, _ in applied:
@@ -91,3 +96,31 @@ def test_phase_and_amplitude_is_exact_on_whole_periods_and_unmoved_by_lost_sampl
     assert keep.sum() < 0.8 * k.size
     assert abs(gappy["phase_lag_deg"] - np.degrees(0.3)) < 1e-9
     assert abs(gappy["lambda_fundamental"] - 0.08) < 1e-12
+
+
+def test_an_interrupted_demo_says_so_and_still_writes_its_files(tmp_path):
+    import signal
+    out = tmp_path / "stopped"
+    env = dict(os.environ, ROS_DOMAIN_ID=str(free_domain()),
+               ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST", PYTHONUNBUFFERED="1")
+    p = subprocess.Popen([sys.executable, "-m", "dea_twin", "demo", "--duration", "60",
+                          "--waveform", SPEC, "--out", str(out)], env=env,
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        seen = []   # up to the line that says the run has started ('' if the demo ended)
+        while not (seen and ("writing to" in seen[-1] or seen[-1] == "")):
+            seen.append(p.stdout.readline())   # (a cold numba cache first says it compiles)
+        assert "writing to" in seen[-1], seen
+        p.send_signal(signal.SIGINT)
+        rest, err = p.communicate(timeout=120)
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+    assert p.returncode == 130, err[-3000:]
+    assert "Traceback" not in err
+    said = [ln for ln in rest.splitlines() if "interrupted after" in ln]
+    assert len(said) == 1 and said[0].startswith("dea-twin demo: interrupted after "), rest
+    assert "of 60 s" in said[0]
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["interrupted"] is True and (out / "states.csv").is_file()

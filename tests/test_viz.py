@@ -330,8 +330,8 @@ def test_view_errors_exit_2_with_a_message(tmp_path, capsys):
     write_bag(bag, t, t * 0, y, namespace="/a")
     assert cli_main(["view", str(bag), "--namespace", "/b"]) == 2
     assert "matches none" in capsys.readouterr().err
-    assert cli_main(["view", str(bag), "-o", str(tmp_path / "nodir" / "o.rrd")]) == 2
-    assert "does not exist" in capsys.readouterr().err
+    assert cli_main(["view", str(bag), "-o", str(bad / "o.rrd")]) == 2   # a file as folder
+    assert "cannot create the folder" in capsys.readouterr().err
     with pytest.raises(SystemExit) as exc:
         cli_main(["view", str(bag), "--period", "-1"])
     assert exc.value.code == 2
@@ -365,7 +365,7 @@ def test_bulk_and_per_message_state_decoding_agree(tmp_path, run, monkeypatch):
     bag = tmp_path / "c.mcap"
     write_bag(bag, t[:50], u[:50], y[:50], stresses=S[:50])
     bulk = bv.read_bag(bag)
-    monkeypatch.setattr(bv, "_bulk_joint_states", lambda raw: None)
+    monkeypatch.setattr(bv, "decode_joint_states_bulk", lambda raw: None)
     single = bv.read_bag(bag)
     assert np.array_equal(bulk.y, y[:50]) and np.array_equal(bulk.stresses, S[:50])
     assert np.array_equal(single.y, bulk.y) and np.array_equal(single.stresses, bulk.stresses)

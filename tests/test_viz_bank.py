@@ -12,10 +12,11 @@ import pytest
 from rerun.chunk import RrdReader
 
 from dea_twin.bag import cdr
+from dea_twin.bag.cdr import decode_joint_states_bulk, joint_state_padding
 from dea_twin.bag.reader import scan
 from dea_twin.cli import main as cli_main
 from dea_twin.config import resolve_bank
-from dea_twin.viz.bagview import (BagError, _bulk_joint_states, _padding, bag_to_rrd,
+from dea_twin.viz.bagview import (BagError, bag_to_rrd,
                                   read_bag, read_bank)
 from dea_twin.viz.bank import MAX_SUMMARY_SERIES, summary_selection
 from support.synth import write_synthetic_bank
@@ -213,7 +214,7 @@ def test_a_single_twin_bag_is_shown_as_before(tmp_path):
 def test_bulk_decoding_ignores_uninitialised_padding(bank):
     """rmw leaves CDR padding as it finds it; the node's messages carry arbitrary bytes there."""
     raw = [bytes(m[2]) for m in scan(bank.path, keep_topics=("/state",)).messages["/state"]]
-    pads = _padding(raw[0])
+    pads = joint_state_padding(raw[0])
     assert pads, "a JointState with an empty frame_id has padding after it"
     rng = np.random.default_rng(1)
     dirty = []
@@ -222,7 +223,7 @@ def test_bulk_decoding_ignores_uninitialised_padding(bank):
         for p in pads:
             b[p] = int(rng.integers(1, 256))
         dirty.append(bytes(b))
-    clean, noisy = _bulk_joint_states(raw), _bulk_joint_states(dirty)
+    clean, noisy = decode_joint_states_bulk(raw), decode_joint_states_bulk(dirty)
     assert clean is not None and noisy is not None
     for a, b in zip(clean[2:], noisy[2:]):
         assert (_bits(a) == _bits(b)).all()

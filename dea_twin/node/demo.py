@@ -6,8 +6,9 @@ twin's subscription is matched; a collector node receives ``state``,
 ``~/applied_input`` and ``/diagnostics`` over ROS like any client. At the end
 the demo writes into the output folder
 
-* ``states.csv`` — every received state, with its step index and the applied voltage,
-* ``applied_inputs.csv`` — every change of the held voltage (step, voltage, cause),
+* ``states.csv`` — every received state: ``stamp_ns,step,t,U`` and every output channel
+  of :data:`dea_twin.runtime.layout.CHANNELS` by its name (``lambda,dlambda,xi1,...``),
+* ``applied_inputs.csv`` — every change of the held voltage (``step,t,U,cause``),
 * ``summary.json`` — the run configuration and the figures printed at the end,
 * ``run.mcap`` — the rosbag2-compatible recording of the run (always made; replay it
   with ``dea-twin replay``),
@@ -20,7 +21,6 @@ or None, and may register files in ``ctx.outputs``).
 """
 from __future__ import annotations
 
-import csv
 import json
 import math
 import resource
@@ -32,9 +32,11 @@ from typing import Callable
 
 import numpy as np
 
+from ..runtime.layout import output_topics
 from ..runtime.stop import SignalStop
 
-__all__ = ["run_demo", "DemoContext", "SINK_FACTORIES", "phase_and_amplitude", "default_out_dir"]
+__all__ = ["run_demo", "DemoContext", "SINK_FACTORIES", "phase_and_amplitude", "default_out_dir",
+           "relative_outputs"]
 
 
 @dataclass
@@ -55,8 +57,9 @@ SINK_FACTORIES: list[Callable[[DemoContext], object]] = []
 
 
 def default_out_dir(base: Path | None = None) -> Path:
-    """A new folder ``dea_demo_YYYYmmdd-HHMMSS[-n]`` under `base` (the current directory)."""
-    base = Path.cwd() if base is None else Path(base)
+    """A new folder ``dea_demo_YYYYmmdd-HHMMSS[-n]`` under `base` (default: the current
+    directory, and then the path is relative, as the demo prints it)."""
+    base = Path() if base is None else Path(base)
     stem = time.strftime("dea_demo_%Y%m%d-%H%M%S")
     path = base / stem
     n = 1
@@ -64,6 +67,15 @@ def default_out_dir(base: Path | None = None) -> Path:
         path = base / f"{stem}-{n}"
         n += 1
     return path
+
+
+def relative_outputs(outputs: dict, folder) -> dict:
+    """`outputs` (label -> path, as given: relative to the current directory or absolute)
+    as ``summary.json`` lists them: relative to `folder`, the folder the summary is in
+    (None stays None). One rule for every demo, so a moved or copied folder still holds."""
+    import os
+    return {k: None if v is None else os.path.relpath(os.path.abspath(v), os.path.abspath(folder))
+            for k, v in outputs.items()}
 
 
 def phase_and_amplitude(step: np.ndarray, u: np.ndarray, lam: np.ndarray, dt_s: float,
@@ -127,6 +139,13 @@ class _Collector:
                                  QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE,
                                             durability=DurabilityPolicy.TRANSIENT_LOCAL))
         node.create_subscription(DiagnosticArray, "/diagnostics", self._on_diag, 10)
+        # every output topic of the contract (runtime.layout.output_topics), by stamp
+        self.outputs: dict[str, dict[int, list]] = {}
+        for topic in output_topics():
+            self.outputs[topic] = {}
+            node.create_subscription(JointState, f"{ns}/{topic}",
+                                     lambda m, t=topic: self._on_output(t, m),
+                                     QoSProfile(depth=200, reliability=ReliabilityPolicy.BEST_EFFORT))
         self.twin_fqn = f"{ns}/dea_twin"
         del qos_profile_sensor_data
 
@@ -134,6 +153,20 @@ class _Collector:
         st = m.header.stamp
         self.rows.append((st.sec * 1_000_000_000 + st.nanosec, *m.position, *m.velocity, *m.effort))
         self.recv_ns.append(time.time_ns())
+
+    def _on_output(self, topic: str, m) -> None:
+        st = m.header.stamp
+        self.outputs[topic][st.sec * 1_000_000_000 + st.nanosec] = list(m.position)
+
+    def outputs_by_stamp(self) -> dict:
+        """Topic -> (m, n_channels) values at the stamps of the received states (NaN if none)."""
+        stamps = [r[0] for r in self.rows]
+        out = {}
+        for topic, chans in output_topics().items():
+            got = self.outputs.get(topic, {})
+            nan = [math.nan] * len(chans)
+            out[topic] = np.array([got.get(s, nan) for s in stamps], dtype=float).reshape(-1, len(chans))
+        return out
 
     def _on_applied(self, m) -> None:
         d = list(m.data)
@@ -179,6 +212,68 @@ def _views_from_bag(ctx: DemoContext) -> str:
         return f"Rerun views not written: {exc}"
     ctx.outputs["rerun"] = str(rrd)
     return f"Rerun views: {rrd}  (open with: rerun {rrd})"
+
+
+def kernel_notice(bank: bool, print_fn=print, prog: str = "dea-twin demo"):
+    """The :class:`~dea_twin.jitcache.CompileNotice` of the kernels a twin compiles when it
+    is configured: the single twin's, and for a bank also the bank kernel's."""
+    from .. import kernel
+    from ..jitcache import COLD_COMPILE_S, CompileNotice
+    dispatchers, estimate = [kernel.run], COLD_COMPILE_S["twin"]
+    if bank:
+        from ..bank import kernel as bank_kernel
+        dispatchers.append(bank_kernel.run_bank)
+        estimate += COLD_COMPILE_S["bank"]
+    return CompileNotice(prog, dispatchers, estimate, print_fn=print_fn)
+
+
+class LiveStatus:
+    """One status line on a terminal while a demo runs: simulated time, sim/wall, held U.
+
+    Rewritten in place (carriage return) every `period_s` on `stream` (stderr) when it is
+    a terminal; nothing at all otherwise, so logs and captured output stay clean.
+    """
+
+    def __init__(self, engine, duration_s: float, stream=None, period_s: float = 0.5) -> None:
+        import sys
+
+        from ..jitcache import _isatty
+        self.engine = engine
+        self.duration_s = duration_s
+        self.stream = sys.stderr if stream is None else stream
+        self.period_s = period_s
+        self.enabled = _isatty(self.stream)
+        self._done = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    def line(self) -> str:
+        st = self.engine.stats(new_period=False)   # the demo's twin starts at step 0
+        return (f"  t = {st.t_s:7.2f} s of {self.duration_s:g} s   sim/wall {st.sim_over_wall_run:.5f}"
+                f"   U = {st.u_held_V:7.1f} V" + ("   FAULT" if st.fault else ""))
+
+    def _run(self) -> None:
+        while not self._done.wait(self.period_s):
+            self.stream.write("\r" + self.line() + "\033[K")
+            self.stream.flush()
+
+    def __enter__(self) -> "LiveStatus":
+        if self.enabled:
+            self._thread = threading.Thread(target=self._run, name="dea_demo-status", daemon=True)
+            self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._done.set()
+        if self._thread is not None:
+            self._thread.join()
+            self.stream.write("\r\033[K")   # leave the terminal as it was
+            self.stream.flush()
+
+
+def say_interrupted(print_fn, ran_s: float, duration_s: float) -> None:
+    """The console line after Ctrl-C (SIGINT/SIGTERM): the files are still written."""
+    print_fn(f"dea-twin demo: interrupted after {ran_s:.1f} s of {duration_s:g} s; writing "
+             "what ran (summary.json: \"interrupted\": true)", flush=True)
 
 
 def spin_demo_graph(stop: threading.Event, nodes, name: str):
@@ -256,7 +351,8 @@ def run_demo(*, duration_s: float = 60.0, waveform_spec: str | None = None,
 
     from ..signals import DEFAULT_WAVEFORM, parse_waveform
     from .driver import WaveformDriver
-    from ..runtime.layout import CAUSES
+    from ..runtime.layout import (CAUSES, JOINT_NAMES, held_voltages, write_applied_csv,
+                                  write_states_csv)
     from .twin_node import DeaTwinNode
 
     spec = waveform_spec or DEFAULT_WAVEFORM
@@ -292,7 +388,8 @@ def run_demo(*, duration_s: float = 60.0, waveform_spec: str | None = None,
     interrupted = False
     try:
         twin = DeaTwinNode(namespace=namespace, sinks=sinks, parameter_overrides=overrides)
-        twin.trigger_configure()
+        with kernel_notice(bank=False, print_fn=print_fn):
+            twin.trigger_configure()
         if twin.engine is None:
             raise ValueError(f"the twin could not be configured: {twin.config_error}")
         client = Node("dea_demo_client", namespace=namespace)
@@ -303,9 +400,12 @@ def run_demo(*, duration_s: float = 60.0, waveform_spec: str | None = None,
         print_fn(f"dea-twin demo: {spec} for {duration_s:g} s on preset "
                  f"{twin.resolved.preset or 'custom'} (dt = {twin.engine.dt_ns * 1e-9:g} s), "
                  f"writing to {out}", flush=True)
-        res = driver.run(duration_s, stop, match_timeout_s=10.0)
+        with LiveStatus(twin.engine, duration_s):
+            res = driver.run(duration_s, stop, match_timeout_s=10.0)
         interrupted = stop.is_set()
         drive_s = res.duration_s
+        if interrupted:
+            say_interrupted(print_fn, drive_s, duration_s)
         if not res.matched and not interrupted:
             raise RuntimeError("the twin's voltage_cmd subscription was not matched within 10 s")
         wait_client_caught_up(twin, stop, lambda: len(col.applied),
@@ -324,30 +424,17 @@ def run_demo(*, duration_s: float = 60.0, waveform_spec: str | None = None,
     cpu_pct = 100.0 * ((cpu1.ru_utime - cpu0.ru_utime) + (cpu1.ru_stime - cpu0.ru_stime)) / wall
 
     # --- write what was received ---------------------------------------------------
-    rows = np.array(col.rows, dtype=np.float64).reshape(-1, 13) if col.rows else np.zeros((0, 13))
+    nj = len(JOINT_NAMES)
+    rows = (np.array(col.rows, dtype=np.float64).reshape(-1, 1 + 3 * nj) if col.rows
+            else np.zeros((0, 1 + 3 * nj)))
     stamps = np.array([r[0] for r in col.rows], dtype=np.int64)
     steps = (stamps - epoch_ns) // dt_ns
     # by step, in arrival order within a step: of several rows at one step the last one holds
     applied = sorted(col.applied, key=lambda a: a[0])
-    a_steps = np.array([a[0] for a in applied], dtype=np.int64)
-    a_u = np.array([a[1] for a in applied])
-    idx = np.searchsorted(a_steps, steps, side="right") - 1 if a_steps.size else np.zeros(0, int)
-    u_at = np.where(idx >= 0, a_u[np.clip(idx, 0, None)], 0.0) if a_steps.size else np.zeros(len(steps))
-    names = {v: k for k, v in CAUSES.items()}
-    with open(out / "states.csv", "w", newline="") as fh:
-        w = csv.writer(fh)
-        w.writerow(["stamp_ns", "step", "t_s", "U_V", "lambda", "xi1", "xi2", "xi3", "dlambda_dt",
-                    "dxi1_dt", "dxi2_dt", "dxi3_dt", "stress_elec_Pa", "stress_b1_Pa",
-                    "stress_b2_Pa", "stress_b3_Pa"])
-        for i in range(len(steps)):
-            r = rows[i]
-            w.writerow([int(stamps[i]), int(steps[i]), repr(float(steps[i] * dt_ns * 1e-9)), repr(float(u_at[i])),
-                        *(repr(float(x)) for x in r[1:])])
-    with open(out / "applied_inputs.csv", "w", newline="") as fh:
-        w = csv.writer(fh)
-        w.writerow(["step", "t_s", "voltage_V", "cause"])
-        for k, u, c in applied:
-            w.writerow([k, repr(k * dt_ns * 1e-9), repr(u), names.get(c, str(c))])
+    u_at = held_voltages([a[0] for a in applied], [a[1] for a in applied], steps)
+    write_states_csv(out / "states.csv", stamps, steps, dt_ns, u_at, rows[:, 1:],
+                     col.outputs_by_stamp())
+    write_applied_csv(out / "applied_inputs.csv", applied, dt_ns)
 
     # --- figures ---------------------------------------------------------------------------
     cmd_steps = [a[0] for a in applied if a[2] == CAUSES["command"]]
@@ -380,8 +467,9 @@ def run_demo(*, duration_s: float = 60.0, waveform_spec: str | None = None,
         "fault": eng_stats.fault,
         "lambda_range": [float(lam.min()), float(lam.max())] if lam.size else None,
         "analysis": analysis, "real_time": rt,
-        "outputs": {"states": "states.csv", "applied_inputs": "applied_inputs.csv",
-                    "summary": "summary.json", **{k: str(v) for k, v in ctx.outputs.items()}},
+        "outputs": relative_outputs({"states": out / "states.csv",
+                                     "applied_inputs": out / "applied_inputs.csv",
+                                     "summary": out / "summary.json", **ctx.outputs}, out),
     }
     with open(out / "summary.json", "w") as fh:
         json.dump(_clean(summary), fh, indent=2)
