@@ -19,11 +19,9 @@ import struct
 from pathlib import Path
 
 import pytest
-
 from hypothesis import given
 from hypothesis import strategies as st
-
-from test_fuzz_inputs import fuzz
+from support.fuzzing import fuzz
 
 from dea_twin.bag.reader import BagReadError, recover, scan
 from dea_twin.bag.replay import ReplayError, replay

@@ -18,29 +18,13 @@ import re
 from pathlib import Path
 
 import pytest
-
-from hypothesis import HealthCheck, given, settings
+from hypothesis import given
 from hypothesis import strategies as st
+from support.fuzzing import fuzz
 
 from dea_twin.config import resolve
 from dea_twin.model import ParameterError
 from dea_twin.signals import KINDS, Waveform, WaveformError, parse_waveform
-
-
-def fuzz_scale() -> int:
-    """Multiplier of the example counts: 1 in CI, 20 with DEA_TWIN_FUZZ=nightly."""
-    if os.environ.get("DEA_TWIN_FUZZ_SCALE"):
-        return max(1, int(os.environ["DEA_TWIN_FUZZ_SCALE"]))
-    return 20 if os.environ.get("DEA_TWIN_FUZZ") == "nightly" else 1
-
-
-def fuzz(n: int, **kw):
-    """Hypothesis settings: derandomized, no database, no deadline, `n` examples (scaled)."""
-    return settings(max_examples=n * fuzz_scale(), derandomize=True, database=None,
-                    deadline=None, print_blob=True,
-                    suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much,
-                                           HealthCheck.function_scoped_fixture,
-                                           HealthCheck.data_too_large], **kw)
 
 
 def one_line(msg: str) -> None:

@@ -24,9 +24,8 @@ from hypothesis import strategies as st
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from std_msgs.msg import Float64, String
 from support.domains import isolated_context
+from support.fuzzing import fuzz
 from support.twin_graph import DOMAIN, DT_NS, state_step, twin_graph
-
-from test_fuzz_inputs import fuzz
 
 pytestmark = pytest.mark.ros
 

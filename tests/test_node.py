@@ -256,7 +256,7 @@ def test_failing_configuration_with_autostart_exits_2_at_once(arg, text):
     """Started on its own (autostart), a node whose configuration fails says why in one
     ERROR line and exits 2 instead of waiting unconfigured for a manager that is not there."""
     p = subprocess.run([sys.executable, "-m", "dea_twin.node", "--ros-args", "-p", arg],
-                       env=_env(), capture_output=True, text=True, timeout=60)
+                       env=node_env(), capture_output=True, text=True, timeout=60)
     assert p.returncode == 2, p.stderr
     # one ERROR line (and, were the numba cache cold, the notice that it compiles)
     lines = [ln for ln in p.stderr.strip().splitlines() if "compil" not in ln]

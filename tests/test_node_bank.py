@@ -7,21 +7,18 @@ twin integrated offline from the published applied inputs, bit for bit.
 """
 from __future__ import annotations
 
-import threading
 import time
 
 import numpy as np
 import pytest
-from diagnostic_msgs.msg import DiagnosticArray
+import rclpy
 from rcl_interfaces.srv import SetParameters
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64, Float64MultiArray
 from std_srvs.srv import Trigger
-from support.diagnostics import statuses
-from support.events import Events
-from support.twin_graph import DT_NS, TIMEOUT, state_step, twin_graph
+from support.twin_graph import BANK_3, DT_NS, TIMEOUT, BankClient, state_step, twin_graph
 
 from dea_twin.config import resolve_bank
 from dea_twin.integrate import FixedStepDP5
@@ -30,81 +27,7 @@ pytestmark = pytest.mark.ros
 
 NAMES = ("left", "mid", "right")
 NS = "/b1"
-BANK = """base = "vhb4910"
-[actuators.left]
-mu_alpha_Pa = 16000.0
-[actuators.right]
-tau_beta_s = [0.5, 5.0, 50.0]
-"""
-
-
-class BankClient(Events):
-    timeout_s = TIMEOUT
-
-    def __init__(self, node, ns: str = NS) -> None:
-        super().__init__()
-        self.node = node
-        self.ns = ns
-        self.states: list[JointState] = []
-        self.joints: list[JointState] = []
-        self.applied: list[tuple[int, int, float, int]] = []
-        self.layouts: list[str] = []
-        self.diag: list[dict] = []
-        be = QoSProfile(depth=100, reliability=ReliabilityPolicy.BEST_EFFORT)
-        node.create_subscription(JointState, f"{ns}/state", self.collector(self.states), be)
-        node.create_subscription(JointState, f"{ns}/joint_states", self.collector(self.joints), be)
-        node.create_subscription(Float64MultiArray, f"{ns}/dea_twin/applied_input", self._on_applied,
-                                 QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE,
-                                            durability=DurabilityPolicy.TRANSIENT_LOCAL))
-        node.create_subscription(DiagnosticArray, "/diagnostics", self._on_diag, 50)
-        self.commands = node.create_publisher(Float64MultiArray, f"{ns}/commands", 10)
-        self.left = node.create_publisher(Float64, f"{ns}/left/voltage_cmd", 10)
-        self.reset_mid = node.create_client(Trigger, f"{ns}/mid/reset")
-        self.set_params = node.create_client(SetParameters, f"{ns}/dea_twin/set_parameters")
-
-    def describe(self) -> str:
-        return (f"{len(self.states)} states, {len(self.joints)} joint_states, "
-                f"{len(self.applied)} applied, {len(self.diag)} diagnostics")
-
-    def _on_applied(self, m):
-        d = list(m.data)
-        with self.cond:
-            self.layouts.append(m.layout.dim[1].label)
-            for i in range(0, len(d) - 3, 4):
-                self.applied.append((int(d[i]), int(d[i + 1]), d[i + 2], int(d[i + 3])))
-            self.cond.notify_all()
-
-    def _on_diag(self, m):
-        out = statuses(m, f"{self.ns}/dea_twin")
-        if out:
-            with self.cond:
-                self.diag.append(out)
-                self.cond.notify_all()
-
-    def next_diag(self, pred, what):
-        return self.next_in(self.diag, pred, what)
-
-    def until_applied(self, publish, want: set, what: str) -> None:
-        """Publish (best effort on the twin's side) until every (actuator, volts) in `want` is applied."""
-        t_end = time.monotonic() + TIMEOUT
-        while True:
-            with self.cond:
-                n0 = len(self.applied)
-            publish()
-            with self.cond:
-                self.cond.wait_for(lambda: want <= {(a[1], a[2]) for a in self.applied[n0:]
-                                                     if a[3] == 1}, 0.2)
-                if want <= {(a[1], a[2]) for a in self.applied[n0:] if a[3] == 1}:
-                    return
-            assert time.monotonic() < t_end, f"{what} was never applied"
-
-    def call(self, cli, req):
-        assert cli.wait_for_service(timeout_sec=TIMEOUT)
-        fut = cli.call_async(req)
-        done = threading.Event()
-        fut.add_done_callback(lambda f: done.set())
-        assert done.wait(TIMEOUT)
-        return fut.result()
+BANK = BANK_3
 
 
 @pytest.fixture(scope="module")
@@ -113,7 +36,7 @@ def bank(tmp_path_factory):
     f.write_text(BANK)
     with twin_graph({NS: ("actuators:=[left, mid, right]", f"params_file:={f}")}) as (procs, clients):
         node = clients[NS].node
-        yield {"proc": procs[NS], "c": BankClient(node), "file": f}
+        yield {"proc": procs[NS], "c": BankClient(node, NS), "file": f}
 
 
 def test_bank_layout_commands_and_bit_identity(bank):
@@ -186,11 +109,11 @@ def test_one_reliable_joint_command_holds_and_joint_states_follow_the_twin(bank)
         rows = [a for a in c.applied[n0:] if a[3] == 1]
     assert len({a[0] for a in rows}) == 1 and {a[1] for a in rows} == {0, 2}   # one step, not mid
     k_cmd = rows[0][0]
-    c.wait(lambda: c.joints and _step(c.joints[-1], epoch) > k_cmd + 2000, "joint_states later")
+    c.wait(lambda: c.joints and state_step(c.joints[-1], epoch) > k_cmd + 2000, "joint_states later")
     with c.cond:
         m = c.joints[-1]
         applied = sorted(c.applied)
-    k = _step(m, epoch)
+    k = state_step(m, epoch)
     assert all(a[0] <= k_cmd for a in applied if a[3] == 1 and a[0] < k), "a later command?"
     assert list(m.name) == list(NAMES)
     params = [a.params for a in resolve_bank(None, bank["file"], NAMES).actuators]

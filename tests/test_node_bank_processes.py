@@ -8,9 +8,7 @@ from __future__ import annotations
 
 import pytest
 from support.domains import free_domain
-from support.twin_graph import node_env, twin_graph
-
-from test_node_bank import BANK, BankClient
+from support.twin_graph import BANK_3 as BANK, BankClient, node_env, twin_graph
 
 pytestmark = pytest.mark.ros
 

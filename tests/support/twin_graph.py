@@ -30,7 +30,7 @@ from support.events import Events
 from support.spin import spinning
 
 __all__ = ["DOMAIN", "TIMEOUT", "STARTUP_S", "DT_NS", "node_env", "start_node", "state_step", "Client",
-           "twin_graph"]
+           "BankClient", "BANK_3", "twin_graph"]
 
 #: this test process's ROS domain (held by it alone on this machine)
 DOMAIN = free_domain()
@@ -41,6 +41,13 @@ TIMEOUT = 20.0
 STARTUP_S = 120.0
 #: the default step of the vhb4910 preset, in ns
 DT_NS = 100_000
+#: a bank parameter file of three actuators, each its own set
+BANK_3 = """base = "vhb4910"
+[actuators.left]
+mu_alpha_Pa = 16000.0
+[actuators.right]
+tau_beta_s = [0.5, 5.0, 50.0]
+"""
 
 
 def node_env() -> dict:
@@ -191,6 +198,78 @@ class Client(Events):
         while pub.get_subscription_count() == 0:
             assert time.monotonic() < t_end, f"{what} never matched"
             self.pause(0.05)
+
+
+class BankClient(Events):
+    """A client of a bank node in namespace `ns`, on `node`: states, joint states, applied rows
+    (step, actuator, volts, cause), diagnostics, the commands publishers and two services."""
+
+    timeout_s = TIMEOUT
+
+    def __init__(self, node, ns: str) -> None:
+        super().__init__()
+        self.node = node
+        self.ns = ns
+        self.states: list[JointState] = []
+        self.joints: list[JointState] = []
+        self.applied: list[tuple[int, int, float, int]] = []
+        self.layouts: list[str] = []
+        self.diag: list[dict] = []
+        be = QoSProfile(depth=100, reliability=ReliabilityPolicy.BEST_EFFORT)
+        node.create_subscription(JointState, f"{ns}/state", self.collector(self.states), be)
+        node.create_subscription(JointState, f"{ns}/joint_states", self.collector(self.joints), be)
+        node.create_subscription(Float64MultiArray, f"{ns}/dea_twin/applied_input", self._on_applied,
+                                 QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE,
+                                            durability=DurabilityPolicy.TRANSIENT_LOCAL))
+        node.create_subscription(DiagnosticArray, "/diagnostics", self._on_diag, 50)
+        self.commands = node.create_publisher(Float64MultiArray, f"{ns}/commands", 10)
+        self.left = node.create_publisher(Float64, f"{ns}/left/voltage_cmd", 10)
+        self.reset_mid = node.create_client(Trigger, f"{ns}/mid/reset")
+        self.set_params = node.create_client(SetParameters, f"{ns}/dea_twin/set_parameters")
+
+    def describe(self) -> str:
+        return (f"{len(self.states)} states, {len(self.joints)} joint_states, "
+                f"{len(self.applied)} applied, {len(self.diag)} diagnostics")
+
+    def _on_applied(self, m):
+        d = list(m.data)
+        with self.cond:
+            self.layouts.append(m.layout.dim[1].label)
+            for i in range(0, len(d) - 3, 4):
+                self.applied.append((int(d[i]), int(d[i + 1]), d[i + 2], int(d[i + 3])))
+            self.cond.notify_all()
+
+    def _on_diag(self, m):
+        out = statuses(m, f"{self.ns}/dea_twin")
+        if out:
+            with self.cond:
+                self.diag.append(out)
+                self.cond.notify_all()
+
+    def next_diag(self, pred, what):
+        return self.next_in(self.diag, pred, what)
+
+    def until_applied(self, publish, want: set, what: str) -> None:
+        """Publish (best effort on the twin's side) until every (actuator, volts) in `want` is applied."""
+        t_end = time.monotonic() + TIMEOUT
+        while True:
+            with self.cond:
+                n0 = len(self.applied)
+            publish()
+            with self.cond:
+                self.cond.wait_for(lambda: want <= {(a[1], a[2]) for a in self.applied[n0:]
+                                                     if a[3] == 1}, 0.2)
+                if want <= {(a[1], a[2]) for a in self.applied[n0:] if a[3] == 1}:
+                    return
+            assert time.monotonic() < t_end, f"{what} was never applied"
+
+    def call(self, cli, req):
+        assert cli.wait_for_service(timeout_sec=TIMEOUT)
+        fut = cli.call_async(req)
+        done = threading.Event()
+        fut.add_done_callback(lambda f: done.set())
+        assert done.wait(TIMEOUT)
+        return fut.result()
 
 
 @contextlib.contextmanager
