@@ -105,9 +105,11 @@ SLOW = ("test_readme_commands.py::test_offline_command_runs_as_written",
         "test_bag.py::test_signals_while_recording",
         "test_model.py::test_relaxed_equilibrium_continuation_costs_log_u",
         "test_viz_bank.py::test_view_errors_for_a_bad_actuator",
+        "test_bag_bank.py::test_against_the_reference_names_the_worst_actuator",
         # whole modules: command-line processes, Node.js, fits, filters over long runs
         "test_simulate_cli.py", "test_foxglove.py", "test_fuzz_inputs.py", "test_fuzz_bags.py",
         "test_fit.py", "test_tensile.py", "test_observer.py", "test_layering.py",
+        "test_output_folders.py",
         "test_soak.py", "test_faults_slow.py")
 
 
