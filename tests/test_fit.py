@@ -317,3 +317,57 @@ def test_any_bag_with_voltage_and_stretch_topics(base):
     with pytest.raises(DataError, match="no topic '/nope'"):
         read_dataset(str(BAGS / "step_3kv.mcap"),
                      DataOptions(voltage_topic="/nope", stretch_topic="/dea_demo/state"))
+
+
+# --- one file at a time, and the output set -----------------------------------------------------
+SAMPLES = Path(__file__).resolve().parent / "data" / "calibration"
+REPORT_KEYS = ("values", "stderr", "stderr_log", "interval_2sigma", "status", "not_identified",
+               "near_singular_directions", "correlation", "files", "residual_scale", "cost",
+               "n_points", "n_free", "starts", "iterations", "wall_s", "outliers", "derived",
+               "params", "base", "law", "recommended_dt_s")
+ALL_OUTPUTS = {"fitted.toml", "report.json", "fit_files.png", "residuals.png", "correlations.png",
+               "overview.png"}
+
+
+@pytest.mark.parametrize("name", sorted(p.name for p in SAMPLES.glob("*.csv")))
+def test_a_one_file_fit_of_every_sample_file_finishes_with_a_complete_report(tmp_path, name,
+                                                                            capsys):
+    """One file rarely determines every parameter (a relaxation test cannot see the Gent lock,
+    one cycle cannot see J_beta): the fit must say which, and still write everything."""
+    out = tmp_path / "out"
+    assert main(["fit", str(SAMPLES / name), "--starts", "1", "--out", str(out)]) == 0
+    cap = capsys.readouterr()
+    assert "Traceback" not in cap.err and "fit: 1 file(s)" in cap.out
+    assert ALL_OUTPUTS <= {p.name for p in out.iterdir()}
+    assert not [p for p in out.iterdir() if p.name.startswith(".")]     # no temporary left
+    rep = json.loads((out / "report.json").read_text())
+    assert set(REPORT_KEYS) <= set(rep)
+    rows = {ln.split()[0]: ln for ln in cap.out.splitlines() if ln.startswith("  ")}
+    for label, status in rep["status"].items():
+        lo, hi = rep["interval_2sigma"][label]
+        assert rows[label].endswith(status)
+        if status == "identified":
+            assert 0 < lo < rep["values"][label] < hi
+        else:
+            assert label in rep["not_identified"] and "—" in rows[label]
+    assert resolve(None, out / "fitted.toml").params.to_mapping() == rep["params"]
+
+
+def test_a_fit_that_fails_while_writing_leaves_the_previous_set_untouched(tmp_path, monkeypatch,
+                                                                          capsys):
+    src = str(SAMPLES / "cycle_rate0p05.csv")
+    out = tmp_path / "out"
+    assert main(["fit", src, "--starts", "1", "--no-plots", "--out", str(out)]) == 0
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    assert set(before) == {"fitted.toml", "report.json"}
+    from dea_twin.calibration import report
+
+    def broken(out_dir, *a, **k):
+        (Path(out_dir) / "fit_files.png").write_bytes(b"half a figure")
+        raise OSError(28, "No space left on device")
+    monkeypatch.setattr(report, "write_plots", broken)
+    capsys.readouterr()
+    assert main(["fit", src, "--starts", "1", "--seed", "3", "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "No space left on device" in err[0] and "nothing was written" in err[0]
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before

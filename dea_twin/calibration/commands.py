@@ -110,7 +110,8 @@ def _cmd_fit(args) -> int:
     import numpy as np
     from . import fit as F
     from .data import read_dataset
-    from .report import format_summary, report_dict, write_fitted_toml, write_plots
+    from .report import (format_summary, publish_outputs, report_dict, write_fitted_toml,
+                         write_plots)
     prog = "dea-twin fit"
     try:
         rp = _resolve(args)
@@ -161,24 +162,36 @@ def _cmd_fit(args) -> int:
         except (OSError, ValueError, TimeoutError) as exc:
             return fail(prog, f"bootstrap on {args.scheduler or 'a local Dask cluster'}: {exc}")
     base_info = {"preset": rp.preset, "sources": list(rp.sources)}
-    try:
-        toml_path = os.path.join(args.out, "fitted.toml")
-        dt = write_fitted_toml(toml_path, result, preset=rp.preset,
+    out = {}
+
+    def produce(tmp):
+        dt = write_fitted_toml(os.path.join(tmp, "fitted.toml"), result, preset=rp.preset,
                                recommended_dt_s=rp.recommended_dt_s,
                                sources=[d.path for d in datasets])
         rep = report_dict(result, validation, val_preds, base_info=base_info,
                           extra={"fitted_toml": "fitted.toml", "recommended_dt_s": dt})
-        with open(os.path.join(args.out, "report.json"), "w") as fh:
-            json.dump(rep, fh, indent=2, allow_nan=False, default=_json_default)
-        plots = [] if args.no_plots else write_plots(args.out, result, validation, val_preds,
+        text = json.dumps(rep, indent=2, allow_nan=False, default=_json_default)
+        with open(os.path.join(tmp, "report.json"), "w") as fh:
+            fh.write(text + "\n")
+        plots = [] if args.no_plots else write_plots(tmp, result, validation, val_preds,
                                                      title=f"dea-twin fit ({args.law} law)")
+        out["report"] = rep
+        return ["fitted.toml", "report.json"] + [os.path.basename(p) for p in plots]
+
+    try:
+        wrote = publish_outputs(args.out, produce)
     except OSError as exc:
-        return fail(prog, f"cannot write into `--out` {args.out!r}: {exc.strerror}")
+        return fail(prog, f"cannot write into `--out` {args.out!r}: {exc.strerror or exc}; "
+                          "nothing was written")
+    except ValueError as exc:
+        return fail(prog, f"cannot write the results: {exc}; nothing was written into "
+                          f"{args.out!r}")
+    rep = out["report"]
     if args.json:
         print(json.dumps(rep, indent=2, default=_json_default))
     else:
         print(format_summary(rep))
-    wrote = ["fitted.toml", "report.json"] + [os.path.basename(p) for p in plots]
+    toml_path = os.path.join(args.out, "fitted.toml")
     print(f"{prog}: wrote {', '.join(wrote)} to {args.out}; use it with "
           f"--params {toml_path}", file=sys.stderr)
     return 0

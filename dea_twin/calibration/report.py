@@ -4,7 +4,9 @@ from __future__ import annotations
 import json
 import math
 import os
-from typing import Sequence
+import shutil
+import tempfile
+from typing import Callable, Sequence
 
 import numpy as np
 
@@ -13,7 +15,34 @@ from . import tensile as T
 from .data import TENSILE, Dataset
 
 __all__ = ["report_dict", "format_summary", "write_fitted_toml", "write_plots", "file_rows",
-           "format_value", "plot_overview"]
+           "format_value", "plot_overview", "OUTPUT_NAMES", "publish_outputs"]
+
+#: Every file that ``dea-twin fit`` may write into its ``--out`` folder. One run's files
+#: form a set: :func:`publish_outputs` replaces the whole set, or leaves the folder as it was.
+OUTPUT_NAMES = ("fitted.toml", "fitted_film.toml", "fitted_isotropic.toml", "report.json",
+                "fit_files.png", "residuals.png", "correlations.png", "overview.png")
+
+
+def publish_outputs(out_dir: str, produce: Callable[[str], Sequence[str]]) -> list[str]:
+    """Write one set of outputs into `out_dir` all at once.
+
+    `produce(tmp)` writes its files into a fresh folder `tmp` inside `out_dir` and returns
+    their names. Only when it has returned are they renamed into `out_dir` (a rename within
+    one file system, so no file is ever seen half written), and the files of
+    :data:`OUTPUT_NAMES` that this set does not have are removed, so the folder never mixes
+    two runs. If `produce` raises, `out_dir` is left as it was. Returns the names, in order.
+    """
+    tmp = tempfile.mkdtemp(prefix=".dea-twin-fit-", dir=out_dir)
+    try:
+        names = list(produce(tmp))
+        for n in names:
+            os.replace(os.path.join(tmp, n), os.path.join(out_dir, n))
+        for n in OUTPUT_NAMES:
+            if n not in names and os.path.lexists(os.path.join(out_dir, n)):
+                os.remove(os.path.join(out_dir, n))
+        return names
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
 
 
 def format_value(x: float, se: float) -> str:
@@ -33,6 +62,18 @@ def format_value(x: float, se: float) -> str:
             return f"{x:.{dec}f}"
         return f"{round(x, dec):.0f}"
     return f"{x:.{digits - 1}e}"
+
+
+def _exp_or_none(x: float) -> float | None:
+    """exp(x), or None where x is not finite or exp(x) is not a finite float (an interval
+    bound of a parameter the data leave open can lie hundreds of e-folds away)."""
+    x = float(x)
+    if not math.isfinite(x) or x > _LN_MAX:
+        return None
+    return math.exp(x)
+
+
+_LN_MAX = math.log(np.finfo(np.float64).max)
 
 
 def _rms(a: np.ndarray) -> float:
@@ -69,10 +110,8 @@ def report_dict(result, validation: Sequence[Dataset] = (), val_preds: Sequence 
         x = float(x)
         return x if math.isfinite(x) else None
 
-    interval = {}
-    for l, z, s in zip(labels, result.z, se_log):
-        interval[l] = [num(math.exp(z - 2 * s)) if math.isfinite(s) else None,
-                       num(math.exp(z + 2 * s)) if math.isfinite(s) else None]
+    interval = {l: [_exp_or_none(z - 2 * s), _exp_or_none(z + 2 * s)]
+                for l, z, s in zip(labels, result.z, se_log)}
     rep = {
         "base": base_info or {},
         "law": prob.law,
