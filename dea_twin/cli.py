@@ -73,7 +73,7 @@ def _cmd_simulate(args) -> int:
                f"{rtf:.0f}x real time, max local error estimate {traj.max_error_estimate:.2e}")
     else:
         how = f"scipy DOP853 reference (rtol 1e-10) in {traj.wall_s:.3f} s"
-    print(f"simulated {sim_s:g} s of {wave.spec} [{rp.preset or 'custom'}]: {how}; "
+    print(f"simulated {sim_s:g} s of {wave.spec} [{rp.label}]: {how}; "
           f"lambda in [{lam.min():.6f}, {lam.max():.6f}]; {traj.t_s.size} rows -> {dest}",
           file=sys.stderr)
     if traj.failure is not None:

@@ -30,17 +30,25 @@ def fail(prog: str, message: str, code: int = EXIT_USAGE) -> int:
 
 
 class Progress:
-    """A progress bar on stderr that appears only once a run has lasted `delay_s`."""
+    """A progress bar on stderr that appears only once a run has lasted `delay_s`.
 
-    def __init__(self, label: str, *, delay_s: float = 1.0, stream=None) -> None:
+    With `eta` (the default) it prints the time left, extrapolated from the fraction
+    done: right for work of a known size (steps of a simulation). Work whose size is not
+    known in advance (the iterations of a fit) passes ``eta=False`` and a `note` that says
+    what is being done instead of a time it cannot back.
+    """
+
+    def __init__(self, label: str, *, delay_s: float = 1.0, stream=None, eta: bool = True) -> None:
         self.label = label
         self.delay_s = delay_s
         self.stream = stream if stream is not None else sys.stderr
+        self.eta = eta
         self.t0 = time.perf_counter()
         self.shown = False
         self.last = 0.0
+        self._width = 0
 
-    def __call__(self, fraction: float) -> None:
+    def __call__(self, fraction: float, note: str | None = None) -> None:
         now = time.perf_counter()
         if now - self.t0 < self.delay_s or (now - self.last < 0.1 and fraction < 1.0):
             return
@@ -49,9 +57,14 @@ class Progress:
         width = 30
         filled = int(round(width * min(max(fraction, 0.0), 1.0)))
         elapsed = now - self.t0
-        eta = elapsed * (1 - fraction) / fraction if fraction > 0 else float("nan")
-        self.stream.write(f"\r{self.label} [{'#' * filled}{'.' * (width - filled)}] "
-                          f"{100 * fraction:5.1f}%  {elapsed:5.1f} s elapsed, ~{eta:4.1f} s left ")
+        if self.eta:
+            left = elapsed * (1 - fraction) / fraction if fraction > 0 else float("nan")
+            tail = f"{100 * fraction:5.1f}%  {elapsed:5.1f} s elapsed, ~{left:4.1f} s left"
+        else:
+            tail = f"{note or f'{100 * fraction:.0f}%'}; {elapsed:.1f} s elapsed"
+        text = f"{self.label} [{'#' * filled}{'.' * (width - filled)}] {tail} "
+        self.stream.write("\r" + text.ljust(self._width))
+        self._width = max(self._width, len(text))
         self.stream.flush()
 
     def close(self) -> None:

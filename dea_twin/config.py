@@ -41,7 +41,8 @@ __all__ = ["ResolvedParams", "BankParams", "preset_names", "load_preset", "load_
 
 DEFAULT_PRESET = "vhb4910"
 
-_TOP_KEYS = ("base", "preset", "params", "recommended_dt_s", "name", "description", "actuators")
+_TOP_KEYS = ("base", "preset", "params", "recommended_dt_s", "name", "description", "actuators",
+             "tensile_law")
 #: An actuator's name: what prefixes its joints and topics (`<name>/stretch`, `<name>/voltage_cmd`).
 _ACTUATOR_NAME = re.compile(r"^[A-Za-z][A-Za-z0-9_]*$")
 
@@ -55,6 +56,18 @@ class ResolvedParams:
     recommended_dt_s: float
     sources: tuple[str, ...] = field(default=())
     description: str = ""
+    #: The dashpot law of the uniaxial film model the set was fitted with (a file's
+    #: ``tensile_law``, written by ``dea-twin fit``); it plays no part in the membrane.
+    tensile_law: str | None = None
+
+    @property
+    def label(self) -> str:
+        """Where the set comes from, as commands print it: ``cal/fitted.toml (on vhb4910)``
+        for a parameter file, the preset's name for a preset."""
+        last = self.sources[-1] if self.sources else ""
+        if not last or last.startswith("preset "):
+            return self.preset or "custom"
+        return f"{last} (on {self.preset})" if self.preset else last
 
     def as_dict(self) -> dict[str, Any]:
         """Plain-data view: defining fields, derived values and provenance."""
@@ -176,7 +189,12 @@ def load_params_file(path: str | Path, *, base: str | None = None) -> ResolvedPa
                              f"{exc.object[exc.start:exc.start + 1]!r})") from None
     except ValueError as exc:   # e.g. a NUL byte in the path
         raise ParameterError(f"cannot read parameter file {str(path)!r}: {exc}") from None
-    file_base, values, dt, description = _split(_read_mapping(text, str(path), fmt), str(path))
+    data = _read_mapping(text, str(path), fmt)
+    file_base, values, dt, description = _split(data, str(path))
+    law = data.get("tensile_law")
+    if law is not None and not isinstance(law, str):
+        raise ParameterError(f"`tensile_law` in {path} must be a name (film or isotropic), "
+                             f"got {law!r}")
     if base is not None and file_base is not None and base != file_base:
         raise ParameterError(f"{path} builds on preset {file_base!r} but --preset {base!r} was given")
     base = base or file_base
@@ -188,14 +206,14 @@ def load_params_file(path: str | Path, *, base: str | None = None) -> ResolvedPa
         if dt is None:
             raise ParameterError(f"{path}: a complete parameter file needs `recommended_dt_s` "
                                  "(or a `base` preset to take it from)")
-        return ResolvedParams(params, None, dt, (str(path),), description)
+        return ResolvedParams(params, None, dt, (str(path),), description, law)
     start = load_preset(base)
     try:
         params = start.params.replace(**values)
     except ParameterError as exc:
         raise ParameterError(f"{path}: {exc}") from None
     return ResolvedParams(params, base, dt if dt is not None else start.recommended_dt_s,
-                          start.sources + (str(path),), description or start.description)
+                          start.sources + (str(path),), description or start.description, law)
 
 
 def resolve(preset: str | None = None, params_file: str | Path | None = None) -> ResolvedParams:

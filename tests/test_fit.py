@@ -31,9 +31,9 @@ def truth(base):
 
 
 def tensile_csv(path, params, spec, seed, noise=NOISE_PA, header="t_s,stretch,nominal_stress_kPa",
-                scale=1e3):
+                scale=1e3, law=T.DEFAULT_LAW):
     t, lam = T.parse_history(spec)
-    s = T.simulate_tensile(params, t, lam).stress_Pa
+    s = T.simulate_tensile(params, t, lam, law=law).stress_Pa
     s = s + np.random.default_rng(seed).normal(0.0, noise, s.size)
     path.write_text(header + "\n" + "".join(f"{a!r},{b!r},{c / scale!r}\n"
                                             for a, b, c in zip(t.tolist(), lam.tolist(), s.tolist())))
@@ -84,12 +84,14 @@ def test_fit_does_not_depend_on_the_start(tmp_path, base, truth):
 
 
 def test_a_test_shorter_than_the_slowest_relaxation_does_not_identify_it(tmp_path, base, truth):
-    f = tensile_csv(tmp_path / "short.csv", truth, "relax:to=2,rate=1,hold=4,dt=0.05", 5)
+    # under the film law the branches relax √2 times slower at λ = 2 than at small strain
+    f = tensile_csv(tmp_path / "short.csv", truth, "relax:to=2,rate=1,hold=4,dt=0.05", 5,
+                    law="film")
     sets = [read_dataset(f)]
-    prob = F.Problem(base, sets, F.make_free(F.default_free(sets), base, sets))
+    prob = F.Problem(base, sets, F.make_free(F.default_free(sets), base, sets), law="film")
     res = F.fit(prob, n_starts=1)
     st = dict(zip(res.labels, res.status))
-    # τ_3 = 61 s (small strain) cannot be seen in 5 s
+    # τ_3 = 61 s (small strain; 87 s at λ = 2) cannot be seen in 5 s
     assert st["tau_beta_s[2]"] != "identified"
     assert res.directions, "a near-singular direction must be reported"
     from dea_twin.calibration.report import format_summary, report_dict
@@ -359,7 +361,8 @@ def test_a_fit_that_fails_while_writing_leaves_the_previous_set_untouched(tmp_pa
     out = tmp_path / "out"
     assert main(["fit", src, "--starts", "1", "--no-plots", "--out", str(out)]) == 0
     before = {p.name: p.read_bytes() for p in out.iterdir()}
-    assert set(before) == {"fitted.toml", "report.json"}
+    assert set(before) == {"fitted.toml", "report.json", "fitted_film.toml",
+                           "fitted_isotropic.toml"}
     from dea_twin.calibration import report
 
     def broken(out_dir, *a, **k):
@@ -368,6 +371,62 @@ def test_a_fit_that_fails_while_writing_leaves_the_previous_set_untouched(tmp_pa
     monkeypatch.setattr(report, "write_plots", broken)
     capsys.readouterr()
     assert main(["fit", src, "--starts", "1", "--seed", "3", "--out", str(out)]) == 2
-    err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "No space left on device" in err[0] and "nothing was written" in err[0]
+    err = capsys.readouterr().err
+    lines = [ln for ln in err.split("\n") if "error" in ln]     # (after the \r-updated bar)
+    assert "Traceback" not in err and len(lines) == 1
+    assert lines[0].startswith("dea-twin fit: error: cannot write into `--out`")
+    assert "No space left on device" in lines[0] and "nothing was written" in lines[0]
     assert {p.name: p.read_bytes() for p in out.iterdir()} == before
+
+
+@pytest.mark.parametrize("law", sorted(T.LAWS))
+def test_law_auto_fits_both_laws_and_keeps_the_one_that_predicts_held_out_files(tmp_path, truth,
+                                                                               law, capsys):
+    """Data made with one law: `--law auto` must pick that law by the held-out RMS, write both
+    fitted sets, and record the law for `tensile` (which then reproduces the fit)."""
+    files = [tensile_csv(tmp_path / f"{i}.csv", truth, spec, 40 + i, law=law)
+             for i, spec in enumerate(("cycle:max=3,rate=0.01,dt=2", "relax:to=2.5,rate=0.5,hold=150,dt=1"))]
+    val = tensile_csv(tmp_path / "v.csv", truth, "cycle:max=3.5,rate=0.05,dt=0.5", 49, law=law)
+    out = tmp_path / "out"
+    assert main(["fit", *files, "--validate", val, "--starts", "1", "--no-plots",
+                 "--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    rep = json.loads((out / "report.json").read_text())
+    comp = rep["law_comparison"]
+    assert comp["chosen"] == law == rep["law"] and comp["chosen_by"].startswith("held-out RMS")
+    other = next(k for k in T.LAWS if k != law)
+    assert (comp["candidates"][law]["validation_score"]
+            < comp["candidates"][other]["validation_score"])
+    assert f"dashpot law: {law}, chosen by held-out RMS" in text
+    for name in (law, other):
+        rp = resolve(None, out / f"fitted_{name}.toml")
+        assert rp.tensile_law == name
+    rp = resolve(None, out / "fitted.toml")
+    assert rp.tensile_law == law and rp.params.to_mapping() == rep["params"]
+    # `tensile --params fitted.toml` runs on the fitted set with its law, and says so
+    assert main(["tensile", "--params", str(out / "fitted.toml"), "--data", val,
+                 "--out", str(tmp_path / "pred.csv")]) == 0
+    err = capsys.readouterr().err
+    assert f"[{out / 'fitted.toml'} (on vhb4910), {law} law]" in err
+    pred = np.loadtxt(tmp_path / "pred.csv", delimiter=",", skiprows=1)[:, 2]
+    meas = read_dataset(val).measured / 1e3
+    rms = float(np.sqrt(np.mean((pred - meas) ** 2)))
+    assert rms == pytest.approx(rep["files"][-1]["rms"], rel=1e-9)
+    assert f"RMS vs v.csv: {rms:.4g} kPa" in err
+    # one named law fits once and writes no per-law files
+    out2 = tmp_path / "out2"
+    assert main(["fit", *files, "--law", other, "--starts", "1", "--no-plots",
+                 "--out", str(out2)]) == 0
+    rep2 = json.loads((out2 / "report.json").read_text())
+    assert rep2["law"] == other and rep2["law_comparison"]["chosen_by"] == "given (--law)"
+    assert {p.name for p in out2.iterdir()} == {"fitted.toml", "report.json"}
+
+
+def test_simulate_names_the_parameter_file_it_runs_on(tmp_path, capsys):
+    f = tmp_path / "mine.toml"
+    f.write_text('base = "vhb4910"\n[params]\neta_alpha_Ns_m = 2.0\n')
+    assert main(["simulate", "--params", str(f), "--duration", "0.01",
+                 "--out", str(tmp_path / "s.csv")]) == 0
+    assert f"[{f} (on vhb4910)]" in capsys.readouterr().err
+    assert main(["simulate", "--duration", "0.01", "--out", str(tmp_path / "s.csv")]) == 0
+    assert "[vhb4910]" in capsys.readouterr().err

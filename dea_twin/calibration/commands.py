@@ -31,8 +31,6 @@ def _data_args(p) -> None:
                    help="undeformed cross-section, for a force column force_N")
     p.add_argument("--gauge-length-mm", type=float, default=None, metavar="MM",
                    help="gauge length, for a displacement column displacement_mm")
-    p.add_argument("--law", choices=("film", "isotropic"), default="film",
-                   help="dashpot law of the uniaxial model (default film; see msgs_doc/calibration.md)")
 
 
 def _options(args):
@@ -71,8 +69,9 @@ def _cmd_tensile(args) -> int:
             t, lam, measured = ds.t_s, ds.drive, ds
         else:
             t, lam = T.parse_history(args.history)
+        law = args.law or rp.tensile_law or T.DEFAULT_LAW
         t0 = time.perf_counter()
-        res = T.simulate_tensile(rp.params, t, lam, law=args.law)
+        res = T.simulate_tensile(rp.params, t, lam, law=law)
         wall = time.perf_counter() - t0
     except ValueError as exc:
         return fail(prog, str(exc))
@@ -92,10 +91,10 @@ def _cmd_tensile(args) -> int:
     except OSError as exc:
         return fail(prog, f"cannot write `--out` {args.out!r}: {exc.strerror}")
     tau = ", ".join(f"{x:.4g}" for x in T.small_strain_tau_s(rp.params))
-    msg = (f"virtual tensile test [{rp.preset or 'custom'}, {args.law} law]: {res.t_s.size} samples "
+    msg = (f"virtual tensile test [{rp.label}, {law} law]: {res.t_s.size} samples "
            f"over {res.t_s[-1] - res.t_s[0]:g} s, stretch {lam.min():.4g}–{lam.max():.4g}, peak "
            f"{res.stress_Pa.max() / 1e3:.4g} kPa, {res.n_substeps} steps in {wall * 1e3:.1f} ms "
-           f"(small-strain τ_i = {tau} s) -> {dest}")
+           f"(small-strain τ_i = {tau} s, = tau_beta_s/λ0²) -> {dest}")
     if measured is not None and np.isfinite(measured.measured).any():
         r = (res.stress_Pa - measured.measured) / measured.unit_scale
         msg += f"; RMS vs {measured.name}: {float(np.sqrt(np.mean(r * r))):.4g} {measured.unit}"
@@ -130,9 +129,11 @@ def _cmd_fit(args) -> int:
                                  "add nominal_stress_kPa (or force_N with --area-mm2)")
         names = F.parse_names(args.free) or F.default_free(datasets)
         free = F.make_free(names, rp.params, datasets, F.parse_names(args.fixed))
+        laws = F.laws_to_fit(args.law or F.AUTO_LAW, datasets)
         os.makedirs(args.out, exist_ok=True)
-        problem = F.Problem(rp.params, datasets, free, law=args.law,
-                            dt_s=rp.recommended_dt_s, initial=args.initial)
+        problems = {law: F.Problem(rp.params, datasets, free, law=law,
+                                   dt_s=rp.recommended_dt_s, initial=args.initial)
+                    for law in laws}
     except OSError as exc:
         return fail(prog, f"cannot create `--out` {args.out!r}: {exc.strerror}")
     except ValueError as exc:
@@ -140,21 +141,43 @@ def _cmd_fit(args) -> int:
     for d in datasets + validation:
         for note in d.notes:
             print(f"{prog}: {d.name}: {note}", file=sys.stderr)
-    bar = Progress("fit")
+    fits, errors = {}, {}
+    bar = Progress("fit", eta=False)
     try:
-        result = F.fit(problem, n_starts=args.starts, seed=args.seed,
-                       outlier_sigma=args.outlier_sigma, progress=bar)
-    except ValueError as exc:
+        for k, (law, problem) in enumerate(problems.items()):
+            def step(fraction, note, k=k, law=law):
+                head = f"{law} law ({k + 1}/{len(laws)}), " if len(laws) > 1 else ""
+                bar((k + fraction) / len(laws), head + note)
+            try:
+                res = F.fit(problem, n_starts=args.starts, seed=args.seed,
+                            outlier_sigma=args.outlier_sigma, progress=step)
+            except ValueError as exc:
+                errors[law] = str(exc)
+                continue
+            try:
+                vp = F.predict(res.problem, res.params, validation)
+            except ValueError as exc:
+                errors[law] = f"validation: {exc}"
+                vp = None
+            fits[law] = (res, vp)
+    finally:
         bar.close()
-        return fail(prog, str(exc))
-    bar.close()
+    usable = {law: fv for law, fv in fits.items() if fv[1] is not None}
+    if not usable:
+        return fail(prog, "; ".join(f"{law} law: {e}" if len(laws) > 1 else e
+                                    for law, e in errors.items()))
+    comparison = F.choose_law(usable, validation)
+    if len(laws) == 1:
+        comparison["chosen_by"] = ("given (--law)" if args.law not in (None, F.AUTO_LAW) else
+                                   "the only one needed (actuator runs do not depend on it)")
+    for law, e in errors.items():
+        comparison["candidates"].setdefault(law, {})["error"] = e
+        print(f"{prog}: the {law} law failed: {e}", file=sys.stderr)
+    law = comparison["chosen"]
+    result, val_preds = usable[law]
     for o in result.outliers:
         if o["note"]:
             print(f"{prog}: {o['file']}: {o['note']}", file=sys.stderr)
-    try:
-        val_preds = F.predict(result.problem, result.params, validation)
-    except ValueError as exc:
-        return fail(prog, f"validation: {exc}")
     if args.bootstrap:
         try:
             result.bootstrap = F.bootstrap(result, args.bootstrap, scheduler=args.scheduler,
@@ -162,21 +185,32 @@ def _cmd_fit(args) -> int:
         except (OSError, ValueError, TimeoutError) as exc:
             return fail(prog, f"bootstrap on {args.scheduler or 'a local Dask cluster'}: {exc}")
     base_info = {"preset": rp.preset, "sources": list(rp.sources)}
+    tensile = any(d.kind == "tensile" for d in datasets)
     out = {}
 
     def produce(tmp):
+        names = []
+        if len(usable) > 1:
+            for other, (res, _) in usable.items():
+                name = f"fitted_{other}.toml"
+                write_fitted_toml(os.path.join(tmp, name), res, preset=rp.preset,
+                                  recommended_dt_s=rp.recommended_dt_s,
+                                  sources=[d.path for d in datasets], law=other)
+                names.append(name)
         dt = write_fitted_toml(os.path.join(tmp, "fitted.toml"), result, preset=rp.preset,
                                recommended_dt_s=rp.recommended_dt_s,
-                               sources=[d.path for d in datasets])
+                               sources=[d.path for d in datasets],
+                               law=law if tensile else None)
         rep = report_dict(result, validation, val_preds, base_info=base_info,
-                          extra={"fitted_toml": "fitted.toml", "recommended_dt_s": dt})
+                          extra={"fitted_toml": "fitted.toml", "recommended_dt_s": dt,
+                                 "law_comparison": comparison})
         text = json.dumps(rep, indent=2, allow_nan=False, default=_json_default)
         with open(os.path.join(tmp, "report.json"), "w") as fh:
             fh.write(text + "\n")
         plots = [] if args.no_plots else write_plots(tmp, result, validation, val_preds,
-                                                     title=f"dea-twin fit ({args.law} law)")
+                                                     title=f"dea-twin fit ({law} law)")
         out["report"] = rep
-        return ["fitted.toml", "report.json"] + [os.path.basename(p) for p in plots]
+        return ["fitted.toml", "report.json"] + names + [os.path.basename(p) for p in plots]
 
     try:
         wrote = publish_outputs(args.out, produce)
@@ -207,7 +241,7 @@ def _json_default(o):
 
 
 def add_commands(sub) -> None:
-    from .tensile import HISTORY_KINDS  # noqa: F401  (light: numpy only)
+    from .tensile import DEFAULT_LAW, LAWS
     t = sub.add_parser(
         "tensile", help="virtual uniaxial tensile test of the film material",
         description="Run the KV-GM material law in quasi-static uniaxial tension over the "
@@ -221,6 +255,9 @@ def add_commands(sub) -> None:
                    help="cycle:max=3,rate=0.05[,cycles=1][,dt=0.5] or "
                         "relax:to=2,rate=1,hold=120[,dt=0.25]")
     t.add_argument("--out", default=None, metavar="PRED.csv", help="output CSV (default stdout)")
+    t.add_argument("--law", choices=tuple(LAWS), default=None,
+                   help="dashpot law of the uniaxial model (default: the `tensile_law` a fitted "
+                        f"file names, else {DEFAULT_LAW}; see msgs_doc/calibration.md)")
     _data_args(t)
     t.set_defaults(func=_cmd_tensile)
 
@@ -262,5 +299,9 @@ def add_commands(sub) -> None:
                    help="measured stretch topic (Float64 or JointState position[0]) of a non-twin bag")
     f.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     f.add_argument("--json", action="store_true", help="print report.json instead of the table")
+    f.add_argument("--law", choices=("auto",) + tuple(LAWS), default="auto",
+                   help="dashpot law of the uniaxial model for tensile files: auto (default) fits "
+                        "each law and keeps the one with the smaller held-out RMS (--validate), "
+                        "else the smaller fit cost; see msgs_doc/calibration.md")
     _data_args(f)
     f.set_defaults(func=_cmd_fit)

@@ -37,7 +37,8 @@ from . import tensile as T
 from .data import ACTUATOR, TENSILE, Dataset
 
 __all__ = ["FitError", "FreeParam", "Problem", "FitResult", "fit", "parse_names",
-           "default_free", "bootstrap", "NOT_IDENTIFIED_LOG_SE", "predict"]
+           "default_free", "bootstrap", "NOT_IDENTIFIED_LOG_SE", "predict", "AUTO_LAW",
+           "laws_to_fit", "choose_law"]
 
 #: A parameter whose 1σ error in ln p exceeds this is reported as not identified (a 2σ
 #: interval wider than a factor e² ≈ 7.4).
@@ -197,6 +198,9 @@ class Problem:
         if not self.sigma:
             self.sigma = [noise_level(d.measured) for d in self.datasets]
         self._cache: dict = {}
+        #: forward runs of the model (every file once) so far: the fit's real work
+        self.n_runs = 0
+        self._on_run = None
 
     # -- parameter vector ----------------------------------------------------------------
     @property
@@ -269,7 +273,16 @@ class Problem:
         r, g = self._residuals(z, grid, measured)
         return (r, g) if want_grid else r
 
+    def _count_run(self) -> None:
+        self.n_runs += 1
+        if self._on_run is not None:
+            self._on_run(self.n_runs)
+
     def _residuals(self, z, grid, measured):
+        self._count_run()
+        return self._evaluate(z, grid, measured)
+
+    def _evaluate(self, z, grid, measured):
         try:
             p = self.params_at(z)
             preds, used = self.predict(p, grid)
@@ -501,40 +514,64 @@ def fit(problem: Problem, *, n_starts: int = 4, seed: int = 0, outlier_sigma: fl
         After the fit, points farther than this many robust standard deviations from
         the model are dropped (if they are few: at most 2 % of a file) and the fit is
         repeated from the optimum; 0 disables.
+    progress : callable, optional
+        Called as ``progress(fraction, note)`` as the work goes on: `fraction` is the share
+        of starts finished, `note` says which start runs and how many forward runs of the
+        model (every file once) have been made. How many runs a start needs is not known
+        in advance, so no time estimate can be made from them.
     """
     if n_starts < 1:
         raise FitError(f"`--starts` must be >= 1, got {n_starts}")
     t0 = time.perf_counter()
     runs = []
     best = None
-    for i, z0 in enumerate(_starts(problem, n_starts, seed)):
-        res = _solve(problem, z0)
-        runs.append({"start": i, "cost": float(res.cost), "nfev": int(res.nfev),
-                     "njev": int(res.njev or 0), "status": int(res.status),
-                     "message": str(res.message)})
-        if best is None or res.cost < best.cost:
-            best = res
+    phase = {"text": f"start 1/{n_starts}", "fraction": 0.0}
+    counted = [problem]
+
+    def report(_n=None):
         if progress is not None:
-            progress((i + 1) / n_starts)
-    z = _sort_branches(problem, best.x)
-    nfev, njev = int(sum(r["nfev"] for r in runs)), int(sum(r["njev"] for r in runs))
-    outliers = []
-    if outlier_sigma and outlier_sigma > 0:
-        problem, dropped = _drop_outliers(problem, z, outlier_sigma)
-        outliers = dropped
-        if any(o["dropped"] for o in dropped):
-            res = _solve(problem, z)
-            z = _sort_branches(problem, res.x)
-            nfev += int(res.nfev)
-            njev += int(res.njev or 0)
-            runs.append({"start": "after dropping outliers", "cost": float(res.cost),
-                         "nfev": int(res.nfev), "njev": int(res.njev or 0),
-                         "status": int(res.status), "message": str(res.message)})
-    r = problem.residuals(z)
-    J = problem.jacobian(z)
-    cov, se, scale, status, directions = uncertainty(problem, z, J, r)
-    p = problem.params_at(z)
-    preds, _ = problem.predict(p)
+            total = sum(p.n_runs for p in counted)
+            progress(phase["fraction"], f"{phase['text']}, {total} model runs")
+
+    problem._on_run = report
+    try:
+        for i, z0 in enumerate(_starts(problem, n_starts, seed)):
+            phase.update(text=f"start {i + 1}/{n_starts}", fraction=i / n_starts)
+            report()
+            res = _solve(problem, z0)
+            runs.append({"start": i, "cost": float(res.cost), "nfev": int(res.nfev),
+                         "njev": int(res.njev or 0), "status": int(res.status),
+                         "message": str(res.message)})
+            if best is None or res.cost < best.cost:
+                best = res
+        phase.update(text=f"{n_starts} start(s) done; outliers, covariance", fraction=1.0)
+        report()
+        z = _sort_branches(problem, best.x)
+        nfev, njev = int(sum(r["nfev"] for r in runs)), int(sum(r["njev"] for r in runs))
+        outliers = []
+        if outlier_sigma and outlier_sigma > 0:
+            problem, dropped = _drop_outliers(problem, z, outlier_sigma)
+            outliers = dropped
+            if any(o["dropped"] for o in dropped):
+                counted.append(problem)
+                problem._on_run = report
+                phase["text"] = "refit without the outliers"
+                res = _solve(problem, z)
+                z = _sort_branches(problem, res.x)
+                nfev += int(res.nfev)
+                njev += int(res.njev or 0)
+                runs.append({"start": "after dropping outliers", "cost": float(res.cost),
+                             "nfev": int(res.nfev), "njev": int(res.njev or 0),
+                             "status": int(res.status), "message": str(res.message)})
+        phase["text"] = "covariance at the optimum"
+        r = problem.residuals(z)
+        J = problem.jacobian(z)
+        cov, se, scale, status, directions = uncertainty(problem, z, J, r)
+        p = problem.params_at(z)
+        preds, _ = problem.predict(p)
+    finally:
+        for prob in counted:
+            prob._on_run = None
     return FitResult(problem, p, z, r, J, 0.5 * float(r @ r), scale, cov, se, status,
                      directions, runs, time.perf_counter() - t0, nfev, njev, preds, outliers)
 
@@ -567,6 +604,75 @@ def _drop_outliers(problem: Problem, z: np.ndarray, k: float):
     prob = Problem(problem.base, new_sets, problem.free, problem.law, problem.dt_s,
                    problem.initial, sigma=list(problem.sigma), accuracy=problem.accuracy)
     return prob, report
+
+
+#: ``--law auto``: fit the tensile data with every dashpot law and keep the better one.
+AUTO_LAW = "auto"
+
+
+def laws_to_fit(law: str, datasets: Sequence[Dataset]) -> list[str]:
+    """The dashpot laws a fit runs: `law` itself, or for :data:`AUTO_LAW` every law of
+    :data:`~.tensile.LAWS` when there are tensile files (actuator runs do not depend on it:
+    both laws reduce to the membrane's equations)."""
+    if law != AUTO_LAW:
+        T._law_k(law)
+        return [law]
+    if any(d.kind == TENSILE for d in datasets):
+        return list(T.LAWS)
+    return [T.DEFAULT_LAW]
+
+
+def _rms(a: np.ndarray) -> float:
+    return float(np.sqrt(np.mean(np.square(a)))) if a.size else math.nan
+
+
+def choose_law(fits: dict, validation: Sequence[Dataset] = ()) -> dict:
+    """Compare fits of the same data with different dashpot laws and pick one.
+
+    Parameters
+    ----------
+    fits : dict
+        law -> (FitResult, validation predictions, or None where they failed).
+    validation : sequence of Dataset
+        The held-out files.
+
+    With held-out files, the law with the smaller mean held-out RMS wins, each file's RMS
+    in units of its own noise level (so files in other units count alike): what predicts
+    unseen tests best. Without them, the smaller fit cost wins (the same data and the same
+    number of parameters: the larger likelihood), a weaker test, since a law can fit the
+    fitted files and still predict others worse. Returns the ``law_comparison`` of
+    ``report.json``.
+    """
+    cand = {}
+    for law, (res, vp) in fits.items():
+        entry = {"cost": res.cost, "residual_scale": res.residual_scale, "wall_s": res.wall_s,
+                 "fit_rms": {d.name: _rms(((m - d.measured) / d.unit_scale)[d.used])
+                             for d, m in zip(res.problem.datasets, res.predictions)},
+                 "not_identified": [l for l, st in zip(res.labels, res.status)
+                                    if st != "identified"]}
+        if validation:
+            if vp is None:
+                entry.update(validation_rms=None, validation_score=None)
+            else:
+                rms = {d.name: _rms(((m - d.measured) / d.unit_scale)[d.used])
+                       for d, m in zip(validation, vp)}
+                score = float(np.mean([_rms((m - d.measured)[d.used]) / noise_level(d.measured)
+                                       for d, m in zip(validation, vp)]))
+                entry.update(validation_rms=rms, validation_score=score)
+        cand[law] = entry
+    laws = list(fits)
+    if len(laws) == 1:
+        return {"chosen": laws[0], "chosen_by": "the only law fitted", "candidates": cand}
+    if validation:
+        scored = [l for l in laws if cand[l]["validation_score"] is not None
+                  and math.isfinite(cand[l]["validation_score"])]
+        if scored:
+            best = min(scored, key=lambda l: cand[l]["validation_score"])
+            return {"chosen": best, "candidates": cand,
+                    "chosen_by": "held-out RMS (mean over the --validate files, in noise units)"}
+    best = min(laws, key=lambda l: cand[l]["cost"])
+    return {"chosen": best, "candidates": cand,
+            "chosen_by": "fit cost (no held-out files; --validate FILES decides better)"}
 
 
 def predict(problem: Problem, p: Params, datasets: Sequence[Dataset]) -> list[np.ndarray]:

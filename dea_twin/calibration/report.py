@@ -138,6 +138,7 @@ def report_dict(result, validation: Sequence[Dataset] = (), val_preds: Sequence 
         "files": (file_rows(prob.datasets, result.predictions, "fit", prob.sigma)
                   + file_rows(validation, val_preds, "validate")),
         "derived": {
+            "lambda0": p.lambda0,
             "tau_small_strain_s": list(T.small_strain_tau_s(p)),
             "tau_beta_s_at_lambda0": list(p.tau_beta_s),
             "eta_beta_Ns_m": list(p.eta_beta_Ns_m),
@@ -191,11 +192,38 @@ def format_summary(rep: dict) -> str:
         lines.append(f"  {f['file'][:30]:30s} {f['kind']:8s} {f['role']:8s} {f['n']:5d} "
                      f"{f['rms']:10.4g} {noise:>10s} {f['unit']}")
     d = rep["derived"]
-    lines.append("  small-strain relaxation times τ_i = "
+    lam0 = rep["params"]["lambda0"]
+    lines.append(f"  relaxation times: tau_beta_s (above, and in fitted.toml) are the twin's, at its "
+                 f"pre-stretch λ0 = {lam0:g}; the film relaxes λ0² = {lam0 * lam0:g}× faster at "
+                 "small strain (τ = η λ²/(12 H μ))")
+    lines.append("    film at small strain τ_i = tau_beta_s/λ0² = "
                  + ", ".join(f"{t:.4g}" for t in d["tau_small_strain_s"])
-                 + " s  ->  twin η_βi = " + ", ".join(f"{e:.4g}" for e in d["eta_beta_Ns_m"])
-                 + " N·s/m (tau_beta_s at λ0 = "
-                 + ", ".join(f"{t:.4g}" for t in d["tau_beta_s_at_lambda0"]) + " s)")
+                 + " s;  twin tau_beta_s = "
+                 + ", ".join(f"{t:.4g}" for t in d["tau_beta_s_at_lambda0"])
+                 + " s;  twin η_βi = " + ", ".join(f"{e:.4g}" for e in d["eta_beta_Ns_m"])
+                 + " N·s/m")
+    comp = rep.get("law_comparison") or {}
+    cand = comp.get("candidates") or {}
+    if len(cand) > 1:
+        lines.append(f"  dashpot law: {comp['chosen']}, chosen by {comp['chosen_by']}")
+        for law, c in cand.items():
+            if "cost" not in c:
+                lines.append(f"    {law:10s} failed: {c.get('error', '')}")
+                continue
+            fit_rms = ", ".join(f"{v:.4g}" for v in c["fit_rms"].values())
+            row = (f"    {law:10s} residual scale {c['residual_scale']:.4g}, fit RMS {fit_rms}")
+            if c.get("validation_rms"):
+                row += (", held-out RMS " + ", ".join(f"{v:.4g}" for v in
+                                                       c["validation_rms"].values())
+                        + f" (mean {c['validation_score']:.4g} × noise)")
+            elif "validation_rms" in c:
+                row += ", held-out prediction failed"
+            nid = len(c.get("not_identified") or [])
+            lines.append(row + (f"; {nid} not identified" if nid else "")
+                         + ("  <- fitted.toml" if law == comp["chosen"] else
+                            f"  -> fitted_{law}.toml"))
+    elif comp:
+        lines.append(f"  dashpot law: {comp['chosen']} ({comp['chosen_by']})")
     return "\n".join(lines)
 
 
@@ -210,12 +238,14 @@ def _toml_value(v) -> str:
 
 
 def write_fitted_toml(path: str, result, *, preset: str | None, recommended_dt_s: float,
-                      sources: Sequence[str] = ()) -> float:
+                      sources: Sequence[str] = (), law: str | None = None) -> float:
     """Write the fitted parameters as a file for ``--params`` / the node's ``params_file``.
 
     Every parameter is written (the fitted ones and the fixed ones they were fitted
-    with), on top of the base preset when there was one. Returns the recommended step,
-    reduced below the stability bound of the fitted set when the preset's is too large.
+    with), on top of the base preset when there was one, and `law` (the uniaxial dashpot
+    law of the tensile files, for ``dea-twin tensile``) as ``tensile_law``. Returns the
+    recommended step, reduced below the stability bound of the fitted set when the
+    preset's is too large.
     """
     p = result.params
     dt = default_dt(p, recommended_dt_s, 4000.0).dt_s
@@ -224,10 +254,13 @@ def write_fitted_toml(path: str, result, *, preset: str | None, recommended_dt_s
              f"# Fitted: {', '.join(result.labels)}",
              "# Small-strain relaxation times of the film: "
              + ", ".join(f"{t:.6g}" for t in T.small_strain_tau_s(p)) + " s; the twin's",
-             "# tau_beta_s below are the same branches at the pre-stretch (x lambda0^2), i.e.",
+             f"# tau_beta_s below are the same branches at the pre-stretch lambda0 = {p.lambda0:g}",
+             "# (x lambda0^2: the flow rule relaxes with tau = eta lambda^2/(12 H mu)), i.e.",
              "# eta_beta_Ns_m = " + ", ".join(f"{e:.6g}" for e in p.eta_beta_Ns_m) + "."]
     if preset:
         lines.append(f'base = "{preset}"')
+    if law:
+        lines.append(f'tensile_law = "{law}"')
     lines.append(f"recommended_dt_s = {dt!r}")
     lines.append("")
     lines.append("[params]")

@@ -49,7 +49,9 @@ __all__ = ["LAWS", "DEFAULT_LAW", "TensileResult", "TensileError", "pack_uniaxia
 #: deformation, m = H/h = 1/λ_3 (uniaxially λ^(1/2)). ``isotropic``: m = middle
 #: principal value of the dashpot's right Cauchy–Green tensor (uniaxially λ^-1).
 LAWS = {"film": 0.5, "isotropic": -1.0}
-DEFAULT_LAW = "film"
+#: The law used where none is named: ``isotropic``, which predicted held-out cycles of a real
+#: VHB 4910 data set better than ``film`` (see msgs_doc/calibration.md, "Which law").
+DEFAULT_LAW = "isotropic"
 
 # packed slots of the uniaxial parameter array
 _Q_MU_A, _Q_J_A, _Q_MU_B, _Q_J_B, _Q_RATE_B, _Q_KV, _Q_K = 0, 1, 2, 5, 6, 9, 10

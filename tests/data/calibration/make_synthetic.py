@@ -36,7 +36,7 @@ def main() -> None:
     rng = np.random.default_rng(2026)
     for name, spec in FILES.items():
         t, lam = T.parse_history(spec)
-        s = T.simulate_tensile(p, t, lam).stress_Pa / 1e3 + rng.normal(0.0, 0.2, t.size)
+        s = T.simulate_tensile(p, t, lam, law="film").stress_Pa / 1e3 + rng.normal(0.0, 0.2, t.size)
         if spec.startswith("cycle"):
             # like a real test, unloading ends where the force returns to zero (the film
             # would buckle rather than carry compression)
