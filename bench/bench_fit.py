@@ -1,4 +1,5 @@
-"""Benchmark: `dea-twin fit` on 8 tensile files of ~400 samples with 9 free parameters.
+"""Benchmark: `dea-twin fit` on 8 tensile files of ~400 samples with 9 free parameters, and on
+an actuator run (``--actuator-s``, default 120 s at 200 Hz) with five free parameters.
 
 Fit side: :func:`dea_twin.calibration.fit.fit` with the compiled uniaxial forward
 model (fixed-step Dormand–Prince in numba, sub-steps from the local stiffness),
@@ -11,11 +12,20 @@ timed in the same process, round-robin; the baseline's fit time is the numba
 fit's evaluation count times its per-evaluation time (``extrapolated``), or a
 real fit with ``--scipy-fit`` (one start; slow).
 
+Actuator side: one synthetic run of the twin (U = 2000 + 2000·sin(2π·0.2 t) V, sampled at
+200 Hz, noise 2e-4 in λ) fitted for electrostatic_factor, eta_alpha_Ns_m and tau_beta_s[0..2]
+from the preset, the old way (:class:`OldProblem`: the Jacobian's columns one after the other,
+its centre run again, the stability polynomial rebuilt for every bound) and the new way (the
+columns on one thread per CPU), in the same process; fitted values and errors must be
+identical (the same computations).
+
     .venv/bin/python bench/bench_fit.py [--starts 4] [--repeats 3] [--scipy-fit]
+                                        [--actuator-s 120] [--actuator-starts 1] [--skip-tensile]
 """
 from __future__ import annotations
 
 import argparse
+import contextlib
 import statistics
 import sys
 import time
@@ -83,12 +93,81 @@ class ScipyProblem(F.Problem):
         return [plain_forward(p, d, self.law) for d in sets], [None] * len(sets)
 
 
+class OldProblem(F.Problem):
+    """The actuator fit as it was: every Jacobian column a run of its own, the residuals at
+    the Jacobian's centre computed again, the stability polynomial rebuilt in exact
+    arithmetic for every stability bound."""
+
+    def residuals(self, z, grid=None, measured=None, want_grid=False):
+        r, g = self._residuals(z, grid, measured)
+        return (r, g) if want_grid else r
+
+
+@contextlib.contextmanager
+def uncached_stability_polynomial():
+    from dea_twin import tableau
+    cached = tableau._stability_coefficients
+    tableau._stability_coefficients = cached.__wrapped__
+    try:
+        yield
+    finally:
+        tableau._stability_coefficients = cached
+
+
+def actuator_bench(seconds: float, n_starts: int) -> None:
+    """Old vs new actuator fit on the same data, in the same process."""
+    from dea_twin.signals import parse_waveform
+    from dea_twin.simulate import simulate
+    base = load_preset("vhb4910").params
+    truth = base.replace(electrostatic_factor=1.3, eta_alpha_Ns_m=2.0,
+                         tau_beta_s=[1.2, 6.56, 61.25])
+    tr = simulate(truth, parse_waveform("sine:offset=2000,amplitude=2000,freq=0.2"), seconds,
+                  1e-4, 0.005)
+    lam = tr.y[:, 0] + np.random.default_rng(5).normal(0.0, 2e-4, tr.t_s.size)
+    ds = Dataset("actuator.csv", "actuator", tr.t_s, tr.u_V, lam, "–", 1.0)
+    names = ["electrostatic_factor", "eta_alpha_Ns_m", "tau_beta_s"]
+    free = F.make_free(names, base, [ds])
+    print(f"actuator run: {seconds:g} s at 200 Hz ({ds.n} samples, {int(round(seconds / 1e-4))} "
+          f"steps of 1e-4 s per model run), {len(free)} free parameters, {n_starts} start(s)")
+    F.Problem(base, [ds], free).jacobian(F.Problem(base, [ds], free).z_of(base))   # compile
+    out = {}
+    for label, make in (("old", lambda: OldProblem(base, [ds], free, threads=1)),
+                        ("new", lambda: F.Problem(base, [ds], free))):
+        prob = make()
+        ctx = uncached_stability_polynomial() if label == "old" else contextlib.nullcontext()
+        with ctx:
+            t0 = time.perf_counter()
+            res = F.fit(prob, n_starts=n_starts, outlier_sigma=0)
+            wall = time.perf_counter() - t0
+        out[label] = (res, wall)
+        runs = res.problem.n_runs
+        print(f"  fit ({label}): {wall:7.1f} s, {runs} model runs, {res.nfev} function + "
+              f"{res.njev} Jacobian evaluations, residual scale {res.residual_scale:.4f}")
+    (r1, w1), (r2, w2) = out["old"], out["new"]
+    same = np.array_equal(r1.z, r2.z) and np.array_equal(r1.stderr_log, r2.stderr_log)
+    print(f"  ratio old/new {w1 / w2:.2f}x; fitted values and errors "
+          f"{'identical' if same else 'DIFFER'}: " + ", ".join(
+              f"{l} {v:.5g} ± {e:.2g}" for l, v, e in zip(r2.labels, r2.values, r2.stderr)))
+    if seconds < 120:
+        scale = 120.0 / seconds
+        print(f"  a 120 s run is {scale:.0f}x longer: about {w1 * scale:.0f} s old, "
+              f"{w2 * scale:.0f} s new per {n_starts} start(s) (extrapolated)")
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--starts", type=int, default=4)
     ap.add_argument("--repeats", type=int, default=3, help="round-robin repeats per forward model")
     ap.add_argument("--scipy-fit", action="store_true", help="also run the solve_ivp fit (slow)")
+    ap.add_argument("--actuator-s", type=float, default=120.0,
+                    help="length of the actuator run (s; 0: skip the actuator benchmark)")
+    ap.add_argument("--actuator-starts", type=int, default=1)
+    ap.add_argument("--skip-tensile", action="store_true", help="only the actuator benchmark")
     args = ap.parse_args(argv)
+    if args.actuator_s > 0:
+        actuator_bench(args.actuator_s, args.actuator_starts)
+    if args.skip_tensile:
+        return 0
 
     base = load_preset("vhb4910").params
     truth = base.replace(tau_beta_s=list(T.twin_tau_s((0.6074, 6.56, 61.25), base.lambda0)),

@@ -12,6 +12,7 @@ Journal of Computational and Applied Mathematics 6(1), 19-26, 1980.
 """
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 from fractions import Fraction as Fr
 
@@ -88,20 +89,10 @@ class ButcherTableau:
         """Exact coefficients γ_j of the stability polynomial R(z) = Σ γ_j z^j.
 
         For an explicit method, R(z) = 1 + z·bᵀ(I − zA)⁻¹𝟙 = 1 + Σ_j bᵀA^{j−1}𝟙 z^j.
+        Computed once per tableau (exact rational arithmetic; every stability bound
+        needs them).
         """
-        s = self.n_stages
-        A = [[Fr(0)] * s for _ in range(s)]
-        for i, row in enumerate(self.a):
-            for j, v in enumerate(row):
-                A[i][j] = Fr(v)
-        vec = [Fr(1)] * s
-        coeffs = [Fr(1)]
-        for _ in range(s):
-            coeffs.append(sum((bi * vi for bi, vi in zip(self.b, vec)), Fr(0)))
-            vec = [sum((A[i][j] * vec[j] for j in range(s)), Fr(0)) for i in range(s)]
-        while coeffs and coeffs[-1] == 0:
-            coeffs.pop()
-        return coeffs
+        return list(_stability_coefficients(self))
 
     def stability_radius(self, direction: complex) -> float:
         """Largest r > 0 with |R(r·d)| ≤ 1 on the whole segment (0, r·d], d = direction/|direction|.
@@ -154,3 +145,20 @@ _b_hat = (Fr(5179, 57600), Fr(0), Fr(7571, 16695), Fr(393, 640), Fr(-92097, 3392
 #: Dormand–Prince 5(4), FSAL, propagating the 5th-order solution.
 DORMAND_PRINCE = ButcherTableau(name="dormand-prince-5(4)", order=5, error_order=4,
                                 c=_c, a=_a, b=_b, b_hat=_b_hat)
+
+
+@functools.lru_cache(maxsize=None)
+def _stability_coefficients(tab: ButcherTableau) -> tuple[Fr, ...]:
+    s = tab.n_stages
+    A = [[Fr(0)] * s for _ in range(s)]
+    for i, row in enumerate(tab.a):
+        for j, v in enumerate(row):
+            A[i][j] = Fr(v)
+    vec = [Fr(1)] * s
+    coeffs = [Fr(1)]
+    for _ in range(s):
+        coeffs.append(sum((bi * vi for bi, vi in zip(tab.b, vec)), Fr(0)))
+        vec = [sum((A[i][j] * vec[j] for j in range(s)), Fr(0)) for i in range(s)]
+    while coeffs and coeffs[-1] == 0:
+        coeffs.pop()
+    return tuple(coeffs)

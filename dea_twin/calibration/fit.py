@@ -24,8 +24,11 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 import re
+import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Sequence
 
@@ -147,11 +150,7 @@ def _actuator_grid(ds: Dataset, dt_s: float):
 
 def _run_actuator(p: Params, ds: Dataset, dt_s: float, initial: str) -> np.ndarray:
     dt, u, steps = _actuator_grid(ds, dt_s)
-    y0 = initial_state(p)
-    if initial == "equilibrium" and u.size:
-        lam = relaxed_equilibrium(float(u[0]), p)
-        if math.isfinite(lam):
-            y0 = np.array([lam, 0.0, lam, lam, lam])
+    y0 = _actuator_y0(p, u, initial)
     integ = FixedStepDP5(p, dt, y0=y0, refine_factor=1)
     g = int(np.gcd.reduce(np.diff(steps))) if steps.size > 1 else 1
     g = max(g, 1)
@@ -162,6 +161,15 @@ def _run_actuator(p: Params, ds: Dataset, dt_s: float, initial: str) -> np.ndarr
     lam_rec = np.concatenate([[y0[0]], res.samples_y[:, 0]])
     idx = steps // g
     return lam_rec[idx]
+
+
+def _actuator_y0(p: Params, u: np.ndarray, initial: str) -> np.ndarray:
+    y0 = initial_state(p)
+    if initial == "equilibrium" and u.size:
+        lam = relaxed_equilibrium(float(u[0]), p)
+        if math.isfinite(lam):
+            y0 = np.array([lam, 0.0, lam, lam, lam])
+    return y0
 
 
 @dataclass
@@ -183,6 +191,10 @@ class Problem:
     initial : {"rest", "equilibrium"}
         Actuator runs start at rest at λ0 (U = 0 before the first sample), or at the
         relaxed equilibrium of the first sample's voltage.
+    threads : int
+        Threads for the columns of the finite-difference Jacobian when there are actuator
+        files (the compiled kernel releases the GIL; each column is the same computation
+        as on one thread, so the result does not depend on it). 0: one per CPU, at most 8.
     """
 
     base: Params
@@ -193,6 +205,7 @@ class Problem:
     initial: str = "rest"
     sigma: list = field(default_factory=list)
     accuracy: float = 0.5
+    threads: int = 0
 
     def __post_init__(self) -> None:
         if not self.sigma:
@@ -201,6 +214,7 @@ class Problem:
         #: forward runs of the model (every file once) so far: the fit's real work
         self.n_runs = 0
         self._on_run = None
+        self._last = None
 
     # -- parameter vector ----------------------------------------------------------------
     @property
@@ -269,8 +283,22 @@ class Problem:
 
     def residuals(self, z: np.ndarray, grid: list | None = None, measured=None,
                   want_grid: bool = False):
-        """Weighted, noise-normalised residuals (model − data) of all files."""
+        """Weighted, noise-normalised residuals (model − data) of all files.
+
+        The last evaluation of the data on a grid of its own is kept: the solver asks
+        for the Jacobian at the point whose residuals it has just had, and the Jacobian
+        starts from them (the same computation, not repeated).
+        """
+        key = None
+        if grid is None and measured is None:
+            key = np.asarray(z, dtype=np.float64).tobytes()
+            hit = self._last
+            if hit is not None and hit[0] == key:
+                r, g = hit[1].copy(), hit[2]
+                return (r, g) if want_grid else r
         r, g = self._residuals(z, grid, measured)
+        if key is not None:
+            self._last = (key, r.copy(), g)
         return (r, g) if want_grid else r
 
     def _count_run(self) -> None:
@@ -290,13 +318,17 @@ class Problem:
             # a trial point outside the model's domain (Gent lock, unstable): a large,
             # bounded cost that the trust region rejects
             return np.full(self.n_points, 1e6), grid
+        return self._combine(preds, measured), used
+
+    def _combine(self, preds, measured) -> np.ndarray:
+        """Weighted, noise-normalised residuals of model outputs `preds` (one per file)."""
         meas = measured if measured is not None else [d.measured for d in self.datasets]
         parts = [(math.sqrt(d.weight) * (m - y) / s)[d.used]
                  for d, m, y, s in zip(self.datasets, preds, meas, self.sigma)]
         r = np.concatenate(parts)
         if not np.all(np.isfinite(r)):
-            return np.full(self.n_points, 1e6), grid
-        return r, used
+            return np.full(self.n_points, 1e6)
+        return r
 
     @property
     def n_points(self) -> int:
@@ -307,12 +339,45 @@ class Problem:
         r0, grid = self.residuals(z, None, measured, want_grid=True)
         J = np.empty((r0.size, z.size))
         lo, hi = self.bounds()
+        points = []
         for j in range(z.size):
             step = FD_STEP if z[j] + FD_STEP <= hi[j] else -FD_STEP
             zz = z.copy()
             zz[j] += step
-            J[:, j] = (self.residuals(zz, grid, measured) - r0) / step
+            points.append((j, step, zz))
+        pool = self._pool()
+        if pool is None:
+            for j, step, zz in points:
+                J[:, j] = (self.residuals(zz, grid, measured) - r0) / step
+            return J
+        futures = [(j, step, pool.submit(self._evaluate, zz, grid, measured))
+                   for j, step, zz in points]
+        for j, step, fut in futures:
+            r, _ = fut.result()
+            self._count_run()
+            J[:, j] = (r - r0) / step
         return J
+
+    def _pool(self):
+        """The thread pool for Jacobian columns, or None where one thread does as well
+        (tensile files only: their runs take milliseconds, mostly Python)."""
+        n = self.threads or min(os.cpu_count() or 1, 8)
+        if n <= 1 or len(self.free) < 2 or not any(d.kind == ACTUATOR for d in self.datasets):
+            return None
+        return _thread_pool(n)
+
+
+_POOLS: dict = {}
+_POOLS_LOCK = threading.Lock()
+
+
+def _thread_pool(n: int) -> ThreadPoolExecutor:
+    """A process-wide pool of `n` threads (kept here: a Problem must stay picklable for Dask)."""
+    with _POOLS_LOCK:
+        pool = _POOLS.get(n)
+        if pool is None:
+            pool = _POOLS[n] = ThreadPoolExecutor(max_workers=n, thread_name_prefix="dea-fit")
+        return pool
 
 
 def make_free(names: Sequence[str], base: Params, datasets: Sequence[Dataset],
@@ -602,7 +667,8 @@ def _drop_outliers(problem: Problem, z: np.ndarray, k: float):
     if not any(e["dropped"] for e in report):
         return problem, report
     prob = Problem(problem.base, new_sets, problem.free, problem.law, problem.dt_s,
-                   problem.initial, sigma=list(problem.sigma), accuracy=problem.accuracy)
+                   problem.initial, sigma=list(problem.sigma), accuracy=problem.accuracy,
+                   threads=problem.threads)
     return prob, report
 
 
@@ -689,7 +755,8 @@ def _boot_one(problem: Problem, z_opt: np.ndarray, preds: list, seed: int, mode:
         sets = [problem.datasets[i] for i in idx]
         sig = [problem.sigma[i] for i in idx]
         prob = Problem(problem.base, sets, problem.free, problem.law, problem.dt_s,
-                       problem.initial, sigma=sig, accuracy=problem.accuracy)
+                       problem.initial, sigma=sig, accuracy=problem.accuracy,
+                       threads=problem.threads)
         res = _solve(prob, z_opt, max_nfev=100)
     else:
         meas = []
