@@ -169,7 +169,7 @@ def _cmd_fit(args) -> int:
     comparison = F.choose_law(usable, validation)
     if len(laws) == 1:
         comparison["chosen_by"] = ("given (--law)" if args.law not in (None, F.AUTO_LAW) else
-                                   "the only one needed (actuator runs do not depend on it)")
+                                   "not used: actuator runs do not depend on it")
     for law, e in errors.items():
         comparison["candidates"].setdefault(law, {})["error"] = e
         print(f"{prog}: the {law} law failed: {e}", file=sys.stderr)

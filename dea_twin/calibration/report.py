@@ -193,7 +193,9 @@ def format_summary(rep: dict) -> str:
                      f"{f['rms']:10.4g} {noise:>10s} {f['unit']}")
     d = rep["derived"]
     lam0 = rep["params"]["lambda0"]
-    lines.append(f"  relaxation times: tau_beta_s (above, and in fitted.toml) are the twin's, at its "
+    where = ("above, and in fitted.toml" if any(l.startswith("tau_beta_s") for l in rep["free"])
+             else "in fitted.toml")
+    lines.append(f"  relaxation times: tau_beta_s ({where}) are the twin's, at its "
                  f"pre-stretch λ0 = {lam0:g}; the film relaxes λ0² = {lam0 * lam0:g}× faster at "
                  "small strain (τ = η λ²/(12 H μ))")
     lines.append("    film at small strain τ_i = tau_beta_s/λ0² = "
@@ -222,7 +224,7 @@ def format_summary(rep: dict) -> str:
             lines.append(row + (f"; {nid} not identified" if nid else "")
                          + ("  <- fitted.toml" if law == comp["chosen"] else
                             f"  -> fitted_{law}.toml"))
-    elif comp:
+    elif comp and "tensile" in kinds:
         lines.append(f"  dashpot law: {comp['chosen']} ({comp['chosen_by']})")
     return "\n".join(lines)
 
