@@ -43,6 +43,8 @@ SPECS = [
     "relax:to=2,rate=0.5,hold=200,dt=0.5", "relax:to=3,rate=0.5,hold=200,dt=0.5",
 ]
 NOISE_PA = 200.0
+#: the law of the published tensile figures (one law: `fit --law auto` fits two)
+LAW = "film"
 
 
 def make_data(truth, seed=0):
@@ -50,7 +52,7 @@ def make_data(truth, seed=0):
     sets = []
     for spec in SPECS:
         t, lam = T.parse_history(spec)
-        s = T.simulate_tensile(truth, t, lam).stress_Pa + rng.normal(0, NOISE_PA, t.size)
+        s = T.simulate_tensile(truth, t, lam, law=LAW).stress_Pa + rng.normal(0, NOISE_PA, t.size)
         sets.append(Dataset(spec, "tensile", t, lam, s, "kPa", 1e3))
     return sets
 
@@ -175,17 +177,18 @@ def main(argv=None) -> int:
     sets = make_data(truth)
     n_samples = sum(d.n for d in sets)
     free = F.make_free(F.default_free(sets), base, sets)
-    prob = F.Problem(base, sets, free)
-    sprob = ScipyProblem(base, sets, free, sigma=list(prob.sigma))
+    prob = F.Problem(base, sets, free, law=LAW)
+    sprob = ScipyProblem(base, sets, free, law=LAW, sigma=list(prob.sigma))
     z = prob.z_of(truth)
-    prob.residuals(z)                     # compile / load the kernel outside the timings
+    # Problem.residuals keeps its last result: time the evaluation itself (_residuals)
+    prob._residuals(z, None, None)        # compile / load the kernel outside the timings
     t_nb, t_sp = [], []
     for _ in range(args.repeats):
         t0 = time.perf_counter()
-        prob.residuals(z)
+        prob._residuals(z, None, None)
         t_nb.append(time.perf_counter() - t0)
         t0 = time.perf_counter()
-        sprob.residuals(z)
+        sprob._residuals(z, None, None)
         t_sp.append(time.perf_counter() - t0)
     e_nb, e_sp = statistics.median(t_nb), statistics.median(t_sp)
     r_nb, r_sp = prob.residuals(z), sprob.residuals(z)
@@ -196,7 +199,7 @@ def main(argv=None) -> int:
     t0 = time.perf_counter()
     res = F.fit(prob, n_starts=args.starts)
     wall = time.perf_counter() - t0
-    evals = res.nfev + res.njev * (len(free) + 1)
+    evals = prob.n_runs + (res.problem.n_runs if res.problem is not prob else 0)
     print(f"fit (numba, {args.starts} starts): {wall:6.1f} s, {res.nfev} function + {res.njev} "
           f"Jacobian evaluations = {evals} forward runs, residual scale {res.residual_scale:.3f}; "
           f"{'under' if wall < 60 else 'OVER'} the 60 s goal")
