@@ -21,6 +21,7 @@ CASES = {
     "simulate": (["simulate", "--duration", "0.5", "--out", "{out}"], "sim.csv"),
     "view": (["view", BAG, "-o", "{out}"], "views.rrd"),
     "bag recover": (["bag", "recover", BAG, "{out}"], "fixed.mcap"),
+    "tensile": (["tensile", "--history", "cycle:max=2,rate=0.5", "--out", "{out}"], "pred.csv"),
 }
 
 

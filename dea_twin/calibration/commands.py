@@ -11,7 +11,7 @@ import os
 import sys
 import time
 
-from ..cli_support import Progress, fail
+from ..cli_support import Progress, fail, make_parents
 
 __all__ = ["add_commands"]
 
@@ -85,9 +85,12 @@ def _cmd_tensile(args) -> int:
             sys.stdout.flush()
             dest = "stdout"
         else:
+            make_parents(args.out, "`--out`")
             with open(args.out, "w") as fh:
                 fh.write(buf.getvalue())
             dest = args.out
+    except ValueError as exc:
+        return fail(prog, str(exc))
     except OSError as exc:
         return fail(prog, f"cannot write `--out` {args.out!r}: {exc.strerror}")
     tau = ", ".join(f"{x:.4g}" for x in T.small_strain_tau_s(rp.params))
