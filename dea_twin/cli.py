@@ -233,7 +233,8 @@ _BUILDERS: list[Callable] = [_add_simulate, _add_params, _add_bench]
 _COMMAND_MODULES: list[str] = ["dea_twin.bag.commands", "dea_twin.analysis.commands",
                                "dea_twin.node.commands", "dea_twin.viz.commands",
                                "dea_twin.node.bag_tools", "dea_twin.calibration.commands",
-                               "dea_twin.observer.commands", "dea_twin.control.commands"]
+                               "dea_twin.observer.commands", "dea_twin.control.commands",
+                               "dea_twin.node.control_commands"]
 
 
 class _Parser(argparse.ArgumentParser):
