@@ -120,7 +120,8 @@ def graph(ns: str, twin_params=(), control_args=(), control_params=(), with_twin
                 for p in twin_params:
                     args += ["-p", p]
                 procs.append(_popen(*args))
-                w.wait(lambda: len(w.states) > 0, "a first state of the plant")
+                # a cold numba cache compiles the (bank) kernel first: minutes on a loaded machine
+                w.wait(lambda: len(w.states) > 0, "a first state of the plant", timeout=300.0)
             args = ["dea_twin", "control", *control_args, "--ros-args", "-r", f"__ns:={ns}"]
             for p in control_params:
                 args += ["-p", p]
@@ -279,3 +280,40 @@ def test_bad_targets_are_one_line_errors():
         lines = r.stderr.strip().splitlines()
         assert r.returncode == 2 and len(lines) == 1, r.stderr
         assert lines[0].startswith("dea-twin control: error: ") and needle in lines[0], lines
+
+
+def test_bank_actuator_and_estimate_as_the_measurement():
+    """`actuator` picks a bank actuator's joint and topic; `measurement:=estimate` the
+    observer's topic (here published by the test, in the layout of `estimate`)."""
+    with graph("/bank", twin_params=("actuators:=[a, b]",),
+               control_args=("--target", "constant:value=3.05", "--duration", "60"),
+               control_params=("actuator:=a", "start_delay:=0.2")) as (w, ctl, _):
+        pos = {}
+
+        def on_bank(m):
+            with w.cond:
+                pos.update(zip(m.name, m.position))
+                w.cond.notify_all()
+        w.node.create_subscription(JointState, "/bank/state", on_bank,
+                                   QoSProfile(depth=10, reliability=ReliabilityPolicy.BEST_EFFORT))
+        w.wait(lambda: abs(pos.get("a/stretch", 0) - 3.05) < 2e-3, "actuator a at 3.05")
+        assert abs(pos["b/stretch"] - 3.0) < 1e-9      # b is left alone
+        w.wait(lambda: any(d[2].get("joint") == "a/stretch" for d in w.diag), "the joint reported")
+    with graph("/est", control_args=("--target", "constant:value=3.05", "--duration", "60"),
+               control_params=("measurement:=estimate", "start_delay:=0.2"),
+               with_twin=False) as (w, ctl, _):
+        pub = w.node.create_publisher(JointState, "/est/estimate", 10)
+        t_end = time.monotonic() + TIMEOUT
+        while not any(d[2].get("started") == "true" for d in w.diag):
+            m = JointState()
+            ns = time.time_ns()
+            m.header.stamp.sec, m.header.stamp.nanosec = divmod(ns, 1_000_000_000)
+            m.name = ["stretch", "xi_1", "xi_2", "xi_3"]
+            m.position = [3.0, 3.0, 3.0, 3.0]
+            pub.publish(m)
+            with w.cond:
+                w.cond.wait(0.01)
+            assert time.monotonic() < t_end, "the controller never started on `estimate`"
+        d = next(d for d in w.diag if d[2].get("started") == "true")
+        assert d[2]["measurement_topic"] == "/est/estimate"
+        w.wait(lambda: len(w.errors) > 0, "a tracking error from the estimate")
