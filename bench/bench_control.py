@@ -50,9 +50,10 @@ def loop_figures(duration_s: float = 6.0):
     plant = p.replace(mu_alpha_Pa=p.mu_alpha_Pa * 1.15, mu_beta_Pa=[m * 1.15 for m in p.mu_beta_Pa])
     target = parse_target(SINE)[0]
     runs = {}
-    for name, fb in (("closed", True), ("open", False)):
-        runs[name] = simulate_loop(plant, Controller(p, target, LawConfig(feedback=fb)),
-                                   duration_s, rp.recommended_dt_s)
+    for name, cfg in (("closed", LawConfig()), ("pi", LawConfig(second_integrator=0.0)),
+                      ("open", LawConfig(feedback=False))):
+        runs[name] = simulate_loop(plant, Controller(p, target, cfg), duration_s,
+                                   rp.recommended_dt_s)
     # baseline: the twin's kernel over the 2 ms between two ticks
     integ = FixedStepDP5(p, rp.recommended_dt_s)
     integ.advance_held(np.full(20, 2000.0))
@@ -73,14 +74,17 @@ def plot(runs, path: str) -> None:
     ax[0].plot(c.t_s, c.lam_ref, "k-", lw=2.5, label="target λ* (lead-in 0.5 s)")
     ax[0].plot(o.t_s, o.lam, "C1-", lw=1.2, label=f"open loop (the plan): RMS {o.rms_error():.2e}")
     ax[0].plot(c.t_s, c.lam, "C0--", lw=1.2, label=f"closed loop: RMS {c.rms_error():.2e}")
+    pi = runs["pi"]
     ax[0].set_ylabel("stretch λ (–)")
     ax[0].legend(loc="lower right", fontsize=8)
     ax[0].set_title("vhb4910 model, plant 15 % stiffer (every modulus × 1.15): 1 Hz ±0.05 around 3.1")
     ax[1].plot(o.t_s, o.u_V, "C1-", lw=1, label="open loop")
-    ax[1].plot(c.t_s, c.u_V, "C0-", lw=1, label="closed loop (feedforward + PI, 20 Hz)")
+    ax[1].plot(c.t_s, c.u_V, "C0-", lw=1, label="closed loop (feedforward + PI + 2nd integrator, 20 Hz)")
     ax[1].set_ylabel("voltage U (V)")
     ax[1].legend(loc="lower right", fontsize=8)
     ax[2].semilogy(o.t_s, np.abs(o.lam - o.lam_ref) + 1e-9, "C1-", lw=1, label="open loop")
+    ax[2].semilogy(pi.t_s, np.abs(pi.lam - pi.lam_ref) + 1e-9, "C2-", lw=0.8,
+                   label=f"closed loop, plain PI: RMS {pi.rms_error():.2e}")
     ax[2].semilogy(c.t_s, np.abs(c.lam - c.lam_ref) + 1e-9, "C0-", lw=1, label="closed loop")
     ax[2].axhline(5e-4, color="k", ls=":", lw=1, label="5e-4")
     ax[2].set_ylabel("|λ − λ*|")
@@ -102,6 +106,7 @@ def main() -> None:
     tick = statistics.median(runs["closed"].cpu_per_tick_s.tolist())
     out = {"plans": plans,
            "loop": {"closed_rms_from_1s": runs["closed"].rms_error(),
+                    "plain_pi_rms_from_1s": runs["pi"].rms_error(),
                     "open_rms_from_1s": runs["open"].rms_error(),
                     "ratio": runs["open"].rms_error() / runs["closed"].rms_error()},
            "cpu_per_tick_us": 1e6 * tick, "twin_per_2ms_us": 1e6 * base,
@@ -116,8 +121,9 @@ def main() -> None:
         print(f"  {k:70s} {'feasible' if v['feasible'] else 'INFEASIBLE %.2f s' % v['infeasible_s']:>18s}"
               f"  {v['rms_from_1s']:.2e}")
     lp = out["loop"]
-    print(f"loop on the 15 % stiffer plant: closed {lp['closed_rms_from_1s']:.2e}, open "
-          f"{lp['open_rms_from_1s']:.2e} ({lp['ratio']:.0f}x)")
+    print(f"loop on the 15 % stiffer plant: closed {lp['closed_rms_from_1s']:.2e} (plain PI "
+          f"{lp['plain_pi_rms_from_1s']:.2e}), open {lp['open_rms_from_1s']:.2e} "
+          f"({lp['ratio']:.0f}x)")
     print(f"CPU per tick: {out['cpu_per_tick_us']:.0f} µs; the twin over the same 2 ms: "
           f"{out['twin_per_2ms_us']:.0f} µs (ratio {out['tick_over_twin']:.1f})")
 

@@ -136,13 +136,15 @@ def graph(ns: str, twin_params=(), control_args=(), control_params=(), with_twin
         rclpy.try_shutdown(context=ctx)
 
 
-#: The plant runs in lockstep at a tenth of real time: the loop's delay in the plant's
-#: (sim) time is then a tenth of its wall-clock delay, so the figures are those of the
-#: law and its ROS plumbing, not of how loaded this shared machine is at the moment (on
-#: a machine at a load of 10-20 the twin's command callbacks alone were seen 100 ms late).
-PLANT = ("lockstep:=true", "real_time_factor:=0.1")
-#: A tenth of real time: measurements come every 20 ms of wall time.
-LOOP_PARAMS = ("measurement_timeout:=1.0",)
+#: The plant runs in lockstep at a twentieth of real time: the loop's delay in the plant's
+#: (sim) time is then a twentieth of its wall-clock delay, so the figures are those of the
+#: law and its ROS plumbing, not of how loaded this shared machine is at the moment (at a
+#: load of 10-20 the twin's command callbacks alone were seen 100-160 ms late). The open
+#: loop, which no delay of the feedback touches, runs at a tenth.
+PLANT = ("lockstep:=true", "real_time_factor:=0.05")
+PLANT_OPEN = ("lockstep:=true", "real_time_factor:=0.1")
+#: Measurements come every 20-40 ms of wall time.
+LOOP_PARAMS = ("measurement_timeout:=2.0",)
 
 
 def _run_loop(tmp_path, ns, *control_params, plant=PLANT):
@@ -151,7 +153,7 @@ def _run_loop(tmp_path, ns, *control_params, plant=PLANT):
     with graph(ns, params_file=str(stiff), twin_params=plant,
                control_args=("--target", SINE, "--duration", str(DURATION)),
                control_params=LOOP_PARAMS + control_params) as (w, ctl, _):
-        out, err = ctl.communicate(timeout=TIMEOUT + 15 * DURATION)
+        out, err = ctl.communicate(timeout=TIMEOUT + 30 * DURATION)
         assert ctl.returncode == 0, err
         w.wait(lambda: any(d[2].get("start_stamp_ns", "0") != "0" for d in w.diag),
                "a diagnostic with the start stamp")
@@ -182,7 +184,7 @@ def _rms_from_plant(t0, states):
 def loops(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("control")
     closed = _run_loop(tmp, "/cl")
-    open_ = _run_loop(tmp, "/ol", "feedback:=false")
+    open_ = _run_loop(tmp, "/ol", "feedback:=false", plant=PLANT_OPEN)
     return {"closed": closed, "open": open_}
 
 
@@ -191,7 +193,7 @@ def test_closed_loop_tracks_a_stiffer_plant_twenty_times_better_than_open_loop(l
     rms_o = _rms_from_plant(loops["open"][0], loops["open"][1])
     print(f"closed-loop rms {rms_c:.3e}, open-loop rms {rms_o:.3e}, ratio {rms_o / rms_c:.1f}")
     assert 8e-3 < rms_o < 3e-2        # measured 1.57e-2 offline (the plan on the stiffer plant)
-    assert rms_c <= 5e-4              # the issue's bound; offline (no ROS) 2.5e-4
+    assert rms_c <= 5e-4              # the issue's bound; offline (no ROS) 4.9e-5
     assert rms_o / rms_c >= 20.0
     # the controller's own tracking_error agrees with the plant's stretch
     t0, _, errors, _, _ = loops["closed"]
@@ -219,8 +221,10 @@ def test_offline_loop_agrees_with_the_issue_figures(vhb):
     plant = p.replace(mu_alpha_Pa=p.mu_alpha_Pa * 1.15, mu_beta_Pa=[m * 1.15 for m in p.mu_beta_Pa])
     target = parse_target(SINE)[0]
     closed = simulate_loop(plant, Controller(p, target), 4.0, 1e-4)
+    pi = simulate_loop(plant, Controller(p, target, LawConfig(second_integrator=0.0)), 4.0, 1e-4)
     open_ = simulate_loop(plant, Controller(p, target, LawConfig(feedback=False)), 4.0, 1e-4)
-    assert closed.rms_error() < 3e-4 and open_.rms_error() > 1e-2
+    # measured: 4.9e-5 (PI + second integrator), 2.5e-4 (plain PI), 1.57e-2 (open loop)
+    assert closed.rms_error() < 1e-4 and pi.rms_error() < 3e-4 and open_.rms_error() > 1e-2
     again = simulate_loop(plant, Controller(p, target), 4.0, 1e-4)
     np.testing.assert_array_equal(again.u_V, closed.u_V)   # deterministic
 

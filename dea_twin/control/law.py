@@ -1,11 +1,11 @@
-"""The controller's law, one tick at a time: feedforward from the inversion + PI on U² (pure).
+"""The controller's law, one tick at a time: feedforward from the inversion + PI(I) on U² (pure).
 
 The plant is linear in w = U²: eq. (1) reads m λ'' + (η_α/H) λ' + g(λ, ξ) − 2σ = E(λ)·w
 with E(λ) = e·ε/H²·λ³ (Pa per V²). So the law works on the force, and only the last step
 turns it into a voltage:
 
-    w = w_ff(t + lead) + [K_p·e(t) + ∫ K_i·e dt] / E(λ*(t + lead)),   e = λ*(t) − λ_measured(t)
-    U = √clamp(w, 0, U_max²)
+    F = K_p·e + ∫ K_i·e dt,   F_fb = F + ω_z ∫ F dt,          e = λ*(t) − λ_measured(t)
+    w = w_ff(t + lead) + F_fb / E(λ*(t + lead)),   U = √clamp(w, 0, U_max²)
 
 * **Feedforward** w_ff: the inversion of :mod:`dea_twin.control.plan`, on line — the ξ_i
   of the controller's model are integrated along λ* (RK4, steps ≤ ``xi_step_s``), and
@@ -20,9 +20,12 @@ turns it into a voltage:
   90° − ω_c·τ (61° at 20 Hz with 4 ms); where the delay (taken to be the lead) would
   leave less than 45°, the gains are scaled down to ω_c = π/(4τ) (:meth:`Controller.gain_scale`).
   Integral action removes any static mismatch
-  (a stiffer plant, a shifted dead load); what is left at a frequency f is the
-  open-loop error times |S| ≈ f / bandwidth.
-* **Anti-windup**: conditional integration. The integral is not advanced in a tick
+  (a stiffer plant, a shifted dead load). The second integrator, C(s) = PI(s)·(1 + ω_z/s)
+  with ω_z = ``second_integrator``·ω_c (0.25: 14° of the margin), makes the loop type 2:
+  what is left of the open-loop error at a frequency f below the crossover is
+  |S| ≈ (f/f_c)²·f_c/f_z instead of f/f_c, five times less at 1 Hz with f_c = 20 Hz
+  (4.9e-5 instead of 2.5e-4 RMS on the 15 % stiffer plant, offline).
+* **Anti-windup**: conditional integration. Neither integral is advanced in a tick
   whose command is clipped at 0 V while the error asks for less voltage, or clipped at
   U_max while it asks for more; so it never winds up against either limit.
 """
@@ -53,13 +56,14 @@ class LawConfig:
     transition_s: float = DEFAULT_TRANSITION_S
     xi_step_s: float = 1e-3
     max_tick_gap_s: float = 0.05      # longer gaps between ticks: the integral is not advanced
+    second_integrator: float = 0.25   # ω_z/ω_c of the second integrator (0: a plain PI)
 
     def __post_init__(self) -> None:
         for name in ("bandwidth_hz", "u_max_V", "xi_step_s", "max_tick_gap_s"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0.0):
                 raise ValueError(f"`{name}` must be a positive number, got {v!r}")
-        for name in ("lead_in_s", "transition_s"):
+        for name in ("lead_in_s", "transition_s", "second_integrator"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0.0):
                 raise ValueError(f"`{name}` must be >= 0, got {v!r}")
@@ -107,6 +111,7 @@ class Controller:
         self.started = False
         self.segments: list[tuple[float, Reference]] = []
         self.integral = 0.0
+        self.integral2 = 0.0
         self.t_last: float | None = None
         self.t_xi = 0.0
         self.xi = tuple(params.xi0)
@@ -124,6 +129,7 @@ class Controller:
             self.xi = tuple(float(x) for x in xi)
         self.t_xi = 0.0
         self.integral = 0.0
+        self.integral2 = 0.0
         self.t_last = None
         self.started = True
 
@@ -205,19 +211,23 @@ class Controller:
         if not (0.0 < dt <= cfg.max_tick_gap_s):
             dt = 0.0
         r = self.gain_scale(lead_s)
+        wz = cfg.second_integrator * 2.0 * math.pi * cfg.bandwidth_hz * r
+        pi = r * self.kp * err + self.integral
         integral = self.integral + r * self.ki * err * dt if cfg.feedback else 0.0
-        fb = (r * self.kp * err + integral) / E if cfg.feedback else 0.0
+        integral2 = self.integral2 + pi * dt if cfg.feedback else 0.0
+        fb = (r * self.kp * err + integral + wz * integral2) / E if cfg.feedback else 0.0
         w = u2_ff + fb
         clipped = ""
         if w <= 0.0:
             clipped = "zero"
-            if err < 0.0:
-                integral = self.integral       # would wind further below 0 V
+            if err < 0.0:                      # would wind further below 0 V
+                integral, integral2 = self.integral, self.integral2
         elif w >= w_max:
             clipped = "limit"
-            if err > 0.0:
-                integral = self.integral       # would wind further above the limit
+            if err > 0.0:                      # would wind further above the limit
+                integral, integral2 = self.integral, self.integral2
         self.integral = integral
+        self.integral2 = integral2
         self.t_last = t_s
         u = math.sqrt(min(max(w, 0.0), w_max))
         c = self.counts

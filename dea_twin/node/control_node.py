@@ -47,6 +47,9 @@ CONTROL_PARAMETERS: tuple[ParamSpec, ...] = (
               "alone (open loop, the plan)."),
     ParamSpec("bandwidth", 20.0, "Loop crossover (Hz) of the PI: K_p = 2πf·η_α/H, K_i = 2πf·k.",
               "start", 0.1, 200.0),
+    ParamSpec("second_integrator", 0.25, "Corner of the second integrator as a fraction of "
+              "the bandwidth (0 = a plain PI): the loop becomes type 2, and the error left at "
+              "1 Hz falls 5x for 14° of phase margin.", "start", 0.0, 1.0),
     ParamSpec("voltage_limit", 5000.0, "Largest voltage commanded (V); the integral does not "
               "wind up against it.", "start", 1.0, 100000.0),
     ParamSpec("lead_in", 0.5, "Smooth start from the measured stretch into the target (s).",
@@ -112,6 +115,7 @@ class ControllerNode(Node):
             self.declare_parameter(spec.name, spec.default, ParameterDescriptor(**kw))
         p = lambda n: self.get_parameter(n).value  # noqa: E731
         self.config = LawConfig(bandwidth_hz=p("bandwidth"), feedback=p("feedback"),
+                                second_integrator=p("second_integrator"),
                                 u_max_V=p("voltage_limit"), lead_in_s=p("lead_in"),
                                 transition_s=p("transition"))
         self.law = Controller(params, target, self.config)
@@ -249,6 +253,7 @@ class ControllerNode(Node):
             if self.timed_out:
                 self.timed_out = False
                 self.law.integral = 0.0
+                self.law.integral2 = 0.0
                 self.law.t_last = None
             t = (stamp - self.t0_ns) * 1e-9
             tk = self.law.tick(t, lam, self.lead_s)
@@ -338,9 +343,10 @@ class ControllerNode(Node):
              "u_V": self.last_u, "u_ff_V": (math.sqrt(max(tk.u2_ff, 0.0)) if tk else math.nan),
              "lambda_target": tk.lam_ref if tk else math.nan,
              "error": tk.error if tk else math.nan,
-             "integral_Pa": self.law.integral, "kp_Pa": self.law.kp, "ki_Pa_s": self.law.ki,
+             "integral_Pa": self.law.integral, "integral2_Pa_s": self.law.integral2, "kp_Pa": self.law.kp, "ki_Pa_s": self.law.ki,
              "bandwidth_hz": self.config.bandwidth_hz,
-             "bandwidth_effective_hz": self.config.bandwidth_hz * self.law.gain_scale(self.lead_s), "voltage_limit_V": self.config.u_max_V,
+             "bandwidth_effective_hz": self.config.bandwidth_hz * self.law.gain_scale(self.lead_s),
+             "voltage_limit_V": self.config.u_max_V,
              "lead_s": self.lead_s, "latency_s": self.latency_s,
              "measurement_period_s": self.period_s,
              "max_tick_gap_period_s": self.max_gap_period_s, "measurement_age_s": age,
@@ -459,7 +465,8 @@ def run_controller(args) -> int:
     try:
         stop, finish = start_ros(["dea-twin-control", *ros_argv(args)])
     except Exception as exc:  # noqa: BLE001 - malformed --ros-args: rcl says why
-        return fail(prog, f"cannot start ROS with these arguments: {str(exc).splitlines()[0]}")
+        first = (str(exc).splitlines() or [type(exc).__name__])[0]
+        return fail(prog, f"cannot start ROS with these arguments: {first}")
     node = None
     try:
         try:
@@ -467,7 +474,9 @@ def run_controller(args) -> int:
         except (ParameterValueError, ValueError) as exc:
             return fail(prog, str(exc))
         print(f"{prog}: following {wave.spec} (stretch) on {node.measurement_topic} -> "
-              f"{node.pub_u.topic_name}; feedback {'PI at %g Hz' % node.config.bandwidth_hz if node.config.feedback else 'off (feedforward only)'}",
+              f"{node.pub_u.topic_name}; feedback "
+              + (f"PI at {node.config.bandwidth_hz:g} Hz" if node.config.feedback
+                 else "off (feedforward only)"),
               file=sys.stderr, flush=True)
         ex = _make_executor()
         ex.add_node(node)
@@ -488,9 +497,14 @@ def run_controller(args) -> int:
             node.thread_priority = prio.label
         f = node.figures()
         node.safe_stop()
-        print(f"{prog}: stopped after {f['ticks']} ticks; rms error after the lead-in "
-              f"{f['rms_error_after_lead_in']:.3g}; CPU per tick p50 {f['cpu_per_tick_us_p50']:.0f} "
-              f"µs, p99 {f['cpu_per_tick_us_p99']:.0f} µs; holding 0 V", file=sys.stderr)
+        if f["ticks"]:
+            print(f"{prog}: stopped after {f['ticks']} ticks; rms error after the lead-in "
+                  f"{f['rms_error_after_lead_in']:.3g}; CPU per tick p50 "
+                  f"{f['cpu_per_tick_us_p50']:.0f} µs, p99 {f['cpu_per_tick_us_p99']:.0f} µs; "
+                  "holding 0 V", file=sys.stderr)
+        else:
+            why = node.fault or f"no measurement on {node.measurement_topic}"
+            print(f"{prog}: stopped before tracking began ({why}); holding 0 V", file=sys.stderr)
         ex.shutdown(timeout_sec=0.5)
         return 0 if node.fault is None else 1
     finally:
