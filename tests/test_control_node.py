@@ -71,12 +71,11 @@ class Watcher:
         self.diag: list[tuple[int, str, dict]] = []
         n = self.node
         be = QoSProfile(depth=1000, reliability=ReliabilityPolicy.BEST_EFFORT)
-        rel = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
         n.create_subscription(JointState, f"{ns}/state", lambda m: self._add(self.states, m), be)
         n.create_subscription(JointState, f"{ns}/tracking_error",
-                              lambda m: self._add(self.errors, m), rel)
+                              lambda m: self._add(self.errors, m), be)
         n.create_subscription(JointState, f"{ns}/stretch_target",
-                              lambda m: self._add(self.targets, m), rel)
+                              lambda m: self._add(self.targets, m), be)
         n.create_subscription(Float64, f"{ns}/voltage_cmd", self._on_u, be)
         n.create_subscription(DiagnosticArray, "/diagnostics", self._on_diag, 50)
         self.cmd = n.create_publisher(Float64, f"{ns}/stretch_cmd", 10)

@@ -66,11 +66,16 @@ CONTROL_PARAMETERS: tuple[ParamSpec, ...] = (
               "reader has matched this writer are lost.", "start", 0.0, 60.0),
     ParamSpec("measurement_reliability", "best_effort", "QoS reliability of the measurement "
               "subscription: best_effort (accepts both kinds of publishers)|reliable."),
+    ParamSpec("command_reliability", "best_effort", "QoS reliability of voltage_cmd: "
+              "best_effort (a lost command is replaced by the next; never blocks the loop; "
+              "matches the twin's default subscription)|reliable (for a rig that subscribes "
+              "reliable only; a slow reliable reader can then stall the loop up to 100 ms)."),
     ParamSpec("diagnostics_period", 1.0, "Period of /diagnostics (s).", "start", 0.05, 60.0),
     ParamSpec("hardware_id", "", "DiagnosticStatus.hardware_id ('' = the node's name)."),
 )
 _BY_NAME = {p.name: p for p in CONTROL_PARAMETERS}
-_CHOICES = {"measurement_reliability": ("best_effort", "reliable")}
+_CHOICES = {"measurement_reliability": ("best_effort", "reliable"),
+            "command_reliability": ("best_effort", "reliable")}
 #: Ticks kept for the CPU-per-tick figures.
 _CPU_WINDOW = 2000
 
@@ -131,9 +136,14 @@ class ControllerNode(Node):
         rel = (ReliabilityPolicy.RELIABLE if p("measurement_reliability") == "reliable"
                else ReliabilityPolicy.BEST_EFFORT)
         self.lock = threading.Lock()
+        # best effort out: a reliable writer whose history is full of samples a slow reliable
+        # reader has not acknowledged blocks in publish() for up to max_blocking_time
+        # (100 ms), and that stalled the loop every second with a loaded subscriber
+        cmd_rel = (ReliabilityPolicy.RELIABLE if p("command_reliability") == "reliable"
+                   else ReliabilityPolicy.BEST_EFFORT)
         self.pub_u = self.create_publisher(Float64, f"{prefix}voltage_cmd",
-                                           QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE))
-        out_qos = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
+                                           QoSProfile(depth=10, reliability=cmd_rel))
+        out_qos = QoSProfile(depth=100, reliability=ReliabilityPolicy.BEST_EFFORT)
         self.pub_target = self.create_publisher(JointState, f"{prefix}stretch_target", out_qos)
         self.pub_error = self.create_publisher(JointState, f"{prefix}tracking_error", out_qos)
         self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
@@ -431,9 +441,10 @@ def control_rt_priority(environ=None) -> int:
 
 
 def _make_executor():
-    """The events executor (far less CPU per callback); DEA_TWIN_EXECUTOR=single: the classic one."""
+    """The events executor (far less CPU per callback); DEA_TWIN_CONTROL_EXECUTOR=single: the
+    classic one."""
     import os
-    if os.environ.get("DEA_TWIN_EXECUTOR", "events") == "events":
+    if os.environ.get("DEA_TWIN_CONTROL_EXECUTOR", "events") == "events":
         try:
             from rclpy.experimental import EventsExecutor
             return EventsExecutor()
