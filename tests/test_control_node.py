@@ -77,7 +77,7 @@ class Watcher:
         n.create_subscription(JointState, f"{ns}/stretch_target",
                               lambda m: self._add(self.targets, m), be)
         n.create_subscription(Float64, f"{ns}/voltage_cmd", self._on_u, be)
-        n.create_subscription(DiagnosticArray, "/diagnostics", self._on_diag, 50)
+        n.create_subscription(DiagnosticArray, "/diagnostics", self._on_diag, QoSProfile(depth=50, reliability=ReliabilityPolicy.BEST_EFFORT))
         self.cmd = n.create_publisher(Float64, f"{ns}/stretch_cmd", 10)
 
     def _add(self, dest, m):
