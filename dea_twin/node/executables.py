@@ -16,7 +16,7 @@ EXECUTABLES = {
     "driver": "drive",
     "recorder": "record",
     "player": "play",
-    # the controller node (`dea-twin control`) goes here as "controller": "control"
+    "controller": "control",
 }
 
 
