@@ -220,3 +220,11 @@ def test_a_dummy_channel_reaches_a_bag_and_its_rerun_view(dummy_channel, tmp_pat
     from rerun.chunk import RrdReader
     entities = {ch.entity_path for ch in RrdReader(str(rrd)).stream().to_chunks()}
     assert "/dea/series/dummy" in entities, sorted(entities)
+
+
+def test_msgs_doc_holds_the_channel_table():
+    from pathlib import Path
+    text = (Path(__file__).resolve().parents[1] / "msgs_doc" / "node.md").read_text()
+    start = text.index("<!-- channel table")
+    body = text[text.index("\n", start) + 1:text.index("<!-- end channel table -->")].strip()
+    assert body == L.channel_table(), "regenerate with dea_twin.runtime.layout.channel_table()"

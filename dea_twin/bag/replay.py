@@ -19,8 +19,9 @@ import numpy as np
 
 from . import contract as C
 from .cdr import CdrError, decode_joint_state
-from ..runtime.layout import y_from_arrays
-from .reader import ScanResult, scan
+from ..runtime.layout import held_voltages, y_from_arrays
+from .load import load_twin_bag
+from .reader import ScanResult
 
 __all__ = ["ReplayError", "RunData", "load_run", "members", "replay_twin", "replay_reference",
            "replay",
@@ -57,32 +58,10 @@ class RunData:
 
 def load_run(path) -> RunData:
     """Scan `path` and decode metadata, applied inputs and states."""
-    first = scan(path)
-    rec = first.metadata_record(C.METADATA_NAME)
-    if rec is None:
-        if not first.complete:
-            raise ReplayError(
-                f"{path}: {first.error} before its `dea_twin` metadata record, so there is "
-                f"nothing to replay; "
-                f"`dea-twin bag info {path}` shows what is readable")
-        raise ReplayError(f"{path}: no `dea_twin` metadata record; this bag was not written by "
-                          "the twin's recorder, so it cannot be replayed")
-    try:
-        meta = C.parse_run_metadata(rec)
-    except ValueError as exc:
-        raise ReplayError(f"{path}: {exc}") from None
-    topics = meta.topics
-    applied_topic = topics.get("applied_input") or _only(first, C.APPLIED_TYPE, "applied-input")
-    state_topic = topics.get("state") or _only(first, C.STATE_TYPE, "state")
-    res = scan(path, keep_topics=(applied_topic, state_topic))
-    notes = []
-    if not res.complete:
-        notes.append(f"bag is incomplete ({res.error}); replaying the part up to the last "
-                     "complete chunk")
-    try:
-        applied = [r for m in res.messages.get(applied_topic, []) for r in C.decode_applied(m[2])]
-    except CdrError as exc:
-        raise ReplayError(f"{path}: bad applied-input message on {applied_topic}: {exc}") from None
+    bag = load_twin_bag(path, error=ReplayError, needs="so it cannot be replayed", goal="replay",
+                        doing="replaying")
+    res, meta, applied, notes = bag.scan, bag.meta, bag.applied, bag.notes
+    applied_topic, state_topic = bag.applied_topic, bag.state_topic
     if not applied:
         raise ReplayError(f"{path}: no applied-input records on {applied_topic!r}")
     order = sorted(range(len(applied)), key=lambda i: (applied[i].step, i))
@@ -154,14 +133,6 @@ def members(run: RunData) -> list[tuple[str, RunData]]:
                                     np.ascontiguousarray(run.state_fields[:, :, 4 * i:4 * i + 4]),
                                     run.notes)))
     return out
-
-
-def _only(res: ScanResult, type_name: str, what: str) -> str:
-    topics = res.topics_of_type(type_name)
-    if len(topics) != 1:
-        raise ReplayError(f"cannot tell the {what} topic: {len(topics)} topics of type "
-                          f"{type_name} and no topic map in the dea_twin record")
-    return topics[0]
 
 
 def _bits(a: np.ndarray) -> np.ndarray:
@@ -292,7 +263,7 @@ def replay_reference(run: RunData, tolerance: float, *, rate_tolerance: float | 
     rec_steps = np.array([r.step for r in applied], dtype=np.int64)
     rec_u = np.array([r.voltage_V for r in applied])
     ks = np.arange(k0, max(k_end, k0))
-    u_all = rec_u[np.searchsorted(rec_steps, ks, side="right") - 1]
+    u_all = held_voltages(rec_steps, rec_u, ks)
     resets = sorted({k0} | {r.step for r in applied if r.event == C.EVENT_RESET})
     bounds = resets + [k_end + 1]
     got = run.state_y

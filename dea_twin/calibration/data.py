@@ -39,6 +39,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..runtime.layout import held_voltages
+
 __all__ = ["DataError", "Dataset", "DataOptions", "read_dataset", "parse_file_spec",
            "parse_columns", "TENSILE", "ACTUATOR"]
 
@@ -130,6 +132,9 @@ _DISP_UNITS = {"mm": 1e-3, "m": 1.0}
 _VOLT_UNITS = {"": 1.0, "v": 1.0, "kv": 1e3}
 _STRAIN_UNITS = {"": 1.0, "pct": 0.01, "%": 0.01, "percent": 0.01}
 
+_KNOWN_UNITS = frozenset({*_TIME_UNITS, *_STRESS_UNITS, *_FORCE_UNITS, *_DISP_UNITS,
+                           *_VOLT_UNITS, *_STRAIN_UNITS})
+
 _ROLES = {
     "time": ("t", "time"),
     "stretch": ("stretch", "lambda", "λ"),
@@ -150,8 +155,11 @@ def _split_name(name: str) -> tuple[str, str]:
         u = m.group("u1") if m.group("u1") is not None else m.group("u2")
         if u is not None:
             cand = m.group("base").strip()
-            # a suffix is a unit only if the base is a known role name
-            if any(cand.lower() in names for names in _ROLES.values()):
+            # a suffix is a unit only if the base is a known role name and, for an `_x`
+            # suffix, a known unit (the twin's `stress_elec`, `stress_b1` are not stresses
+            # of a tensile test)
+            if any(cand.lower() in names for names in _ROLES.values()) and (
+                    m.group("u1") is not None or u.strip().lower() in _KNOWN_UNITS):
                 base, unit = cand, u.strip()
     return base.lower(), unit.lower()
 
@@ -439,20 +447,12 @@ def _read_twin_bag(path: str, name: str) -> Dataset:
     if np.any(np.diff(steps) <= 0):
         raise DataError(f"{path}: state messages repeat a step")
     n = int(steps[-1])
-    u = np.empty(n)
-    hold = applied[0].voltage_V
     # per-step held voltages, from the applied records (the last record of a step holds)
-    marks = sorted((max(r.step - k0, 0), i, r.voltage_V) for i, r in enumerate(applied))
-    pos = 0
-    for step, _, v in marks:
-        if step > pos:
-            u[pos:min(step, n)] = hold
-            pos = min(step, n)
-        hold = v
-    u[pos:] = hold
+    rows = ([max(r.step - k0, 0) for r in applied], [r.voltage_V for r in applied])
+    u = held_voltages(*rows, np.arange(n), u0=applied[0].voltage_V)
     lam = run.state_y[:, 0]
     t = steps * dt
-    u_at = np.append(u, hold)[steps]
+    u_at = held_voltages(*rows, steps, u0=applied[0].voltage_V)
     ds = Dataset(name, ACTUATOR, t, u_at, lam.copy(), "-", 1.0, path=path,
                  held=("steps", dt, u, steps.astype(np.int64)))
     ds.notes += run.notes

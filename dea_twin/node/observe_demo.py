@@ -27,6 +27,7 @@ from typing import Sequence
 
 import numpy as np
 
+from ..runtime.layout import JOINT_NAMES, TIME_COLUMN, csv_name, positions_of, step_time_text
 from ..runtime.stop import SignalStop
 
 from .demo import _clean, close_demo_graph, default_out_dir, spin_demo_graph
@@ -168,7 +169,7 @@ def analyse(est, cov, truth: dict, state: Sequence, *, estimate_params: Sequence
         if not part:
             out[label] = None
             continue
-        true = np.array([[r[1][0], r[1][2], r[1][3], r[1][4]] for r in part])
+        true = positions_of([r[1] for r in part])
         got = np.array([r[2][:4] for r in part])
         sd = np.array([r[3][:4] for r in part])
         err = got - true
@@ -176,7 +177,8 @@ def analyse(est, cov, truth: dict, state: Sequence, *, estimate_params: Sequence
         d = {"n": len(part),
              "lambda_rms_error": float(np.sqrt(np.mean(err[:, 0] ** 2))),
              "lambda_mean_sigma": float(np.mean(sd[:, 0])),
-             "within_2sigma": {k: float(v) for k, v in zip(("lambda", "xi_1", "xi_2", "xi_3"),
+             "within_2sigma": {k: float(v) for k, v in zip((csv_name(j, "position")
+                                                            for j in JOINT_NAMES),
                                                            within)},
              "xi_rms_error": [float(np.sqrt(np.mean(err[:, i] ** 2))) for i in (1, 2, 3)]}
         # the open-loop twin against the plant at every plant sample of the window that a
@@ -461,8 +463,8 @@ def run_observe_demo(*, duration_s: float = 20.0, waveform_spec: str | None = No
     m = 8 + len(cfg.estimate_params)
     with open(out / "estimate.csv", "w", newline="") as fh:
         w = csv.writer(fh)
-        names = ["lambda", "xi_1", "xi_2", "xi_3", *cfg.estimate_params]
-        w.writerow(["stamp_ns", "t_s", *(f"true_{c}" for c in names[:4]),
+        names = [csv_name(j, "position") for j in JOINT_NAMES] + list(cfg.estimate_params)
+        w.writerow(["stamp_ns", TIME_COLUMN, *(f"true_{c}" for c in names[:4]),
                     *(f"est_{c}" for c in names), *(f"std_{c}" for c in names)])
         for (stamp, _, pos), c in zip(est, cov):
             y = truth.get(stamp)
@@ -470,8 +472,8 @@ def run_observe_demo(*, duration_s: float = 20.0, waveform_spec: str | None = No
             if y is None or sd is None:
                 continue
             yy = y[0]
-            w.writerow([stamp, repr((stamp - epoch_ns) * 1e-9),
-                        *(repr(float(v)) for v in (yy[0], yy[2], yy[3], yy[4])),
+            w.writerow([stamp, step_time_text(stamp - epoch_ns, 1),
+                        *(repr(float(v)) for v in positions_of(yy)),
                         *(repr(float(v)) for v in [*pos[:4], *pos[4:4 + len(cfg.estimate_params)]]),
                         *(repr(float(v)) for v in [*sd[:4], *sd[8:]])])
     summary = {"duration_s": duration_s, "waveform": spec, "dt_s": dt_ns * 1e-9,

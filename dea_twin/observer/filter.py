@@ -51,6 +51,7 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 from ..integrate import FixedStepDP5
+from ..runtime.layout import JOINT_NAMES
 from ..model import (P_ELEC, P_ETA_A, P_RATE_B, P_TWO_MU_A, Params, pack,
                      stresses)
 from . import _kernels as K
@@ -62,8 +63,7 @@ __all__ = ["PARAM_NAMES", "PUBLISHED_STATES", "STATUSES", "ObserverConfig", "Obs
 
 PARAM_NAMES = ("mu_alpha_scale", "eta_beta_scale", "eta_alpha_scale", "electrostatic_scale")
 #: Published state order (the ``estimate`` message's position then velocity entries).
-PUBLISHED_STATES = ("stretch", "xi_1", "xi_2", "xi_3",
-                    "stretch_rate", "xi_1_rate", "xi_2_rate", "xi_3_rate")
+PUBLISHED_STATES = (*JOINT_NAMES, *(f"{j}_rate" for j in JOINT_NAMES))
 
 ACCEPTED = "accepted"
 RECOVERED = "recovered"      # taken after a run of gated ones, covariance re-inflated

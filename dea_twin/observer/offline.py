@@ -24,6 +24,7 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
+from ..runtime.layout import INPUT_COLUMN, JOINT_NAMES, TIME_COLUMN, csv_name, step_time_text
 from .filter import Estimate, Observer, ObserverConfig, ObserverError, Update, published_names
 
 __all__ = ["OfflineError", "BagMeasurements", "OfflineResult", "read_bag", "run_observer",
@@ -72,32 +73,21 @@ def _find_measurement_topic(res, topic: str | None) -> str:
 
 def read_bag(path, *, topic: str | None = None, name: str = "stretch") -> BagMeasurements:
     """Scan `path` for the metadata, applied inputs, measurements (and open-loop states)."""
-    from ..bag import contract as C
     from ..bag.cdr import CdrError, decode_joint_state
-    from ..bag.reader import scan
-    first = scan(path)
-    rec = first.metadata_record(C.METADATA_NAME)
-    if rec is None:
-        raise OfflineError(f"{path}: no `dea_twin` metadata record; the estimate needs the "
-                           "twin's parameters, step and epoch (record with the twin's recorder)")
-    try:
-        meta = C.parse_run_metadata(rec)
-    except ValueError as exc:
-        raise OfflineError(f"{path}: {exc}") from None
-    applied_topic = meta.topics.get("applied_input") or C.APPLIED_TOPIC
-    state_topic = meta.topics.get("state") or C.STATE_TOPIC
-    mtopic = _find_measurement_topic(first, topic)
-    res = scan(path, keep_topics=(applied_topic, mtopic, state_topic))
-    notes = []
-    if not res.complete:
-        notes.append(f"bag is incomplete ({res.error}); using the part up to the last "
-                     "complete chunk")
-    try:
-        applied = [r for m in res.messages.get(applied_topic, []) for r in C.decode_applied(m[2])]
-    except CdrError as exc:
-        raise OfflineError(f"{path}: bad applied-input message on {applied_topic}: {exc}") from None
+    from ..bag.load import load_twin_bag
+    found: list[str] = []
+
+    def measurement_topic(first) -> tuple[str]:
+        found.append(_find_measurement_topic(first, topic))
+        return (found[0],)
+
+    bag = load_twin_bag(path, keep=measurement_topic, error=OfflineError, goal="estimate from",
+                        needs="so the estimate lacks the twin's parameters, step and epoch")
+    mtopic = found[0]
+    res, meta, applied, notes = bag.scan, bag.meta, bag.applied, bag.notes
+    state_topic = bag.state_topic
     if not applied:
-        notes.append(f"no applied-input records on {applied_topic!r}: assuming 0 V throughout")
+        notes.append(f"no applied-input records on {bag.applied_topic!r}: assuming 0 V throughout")
     meas: list[tuple[int, float]] = []
     bad = 0
     for log_ns, _, data in res.messages.get(mtopic, []):
@@ -213,27 +203,28 @@ def write_outputs(out_dir, bag: BagMeasurements, res: OfflineResult, *,
     meta = bag.meta
     names = published_names(obs.names)
     m = len(names)
+    cols = _csv_names(names)
     with open(out / "estimate.csv", "w", newline="") as fh:
         w = csv.writer(fh)
-        w.writerow(["seq", "stamp_ns", "t_s", "step", *names, *[f"std_{n}" for n in names],
-                    "voltage_V", "mismatch"])
+        w.writerow(["seq", "stamp_ns", TIME_COLUMN, "step", *cols, *[f"std_{n}" for n in cols],
+                    INPUT_COLUMN, "mismatch"])
         for up, e, (lvl, _) in zip(res.updates, res.estimates, res.mismatch):
             pub = np.concatenate([e.position, e.velocity, e.params])
-            w.writerow([up.seq, e.stamp_ns, _f((e.stamp_ns - meta.epoch_ns) * 1e-9), e.step,
+            w.writerow([up.seq, e.stamp_ns, step_time_text(e.stamp_ns - meta.epoch_ns, 1), e.step,
                         *map(_f, pub), *map(_f, e.std), _f(e.voltage_V),
                         ("OK", "WARN", "ERROR")[lvl]])
     iu = np.triu_indices(m)
     with open(out / "covariance.csv", "w", newline="") as fh:
         w = csv.writer(fh)
-        w.writerow(["seq", "step", *[f"c_{names[i]}_{names[j]}" for i, j in zip(*iu)]])
+        w.writerow(["seq", "step", *[f"c_{cols[i]}_{cols[j]}" for i, j in zip(*iu)]])
         for up, e in zip(res.updates, res.estimates):
             w.writerow([up.seq, e.step, *map(_f, e.covariance[iu])])
     with open(out / "innovation.csv", "w", newline="") as fh:
         w = csv.writer(fh)
-        w.writerow(["seq", "stamp_ns", "t_s", "step", "value", "status", "innovation",
+        w.writerow(["seq", "stamp_ns", TIME_COLUMN, "step", "value", "status", "innovation",
                     "variance", "nis", "reapplied"])
         for up in res.updates:
-            w.writerow([up.seq, up.stamp_ns, _f((up.stamp_ns - meta.epoch_ns) * 1e-9), up.step,
+            w.writerow([up.seq, up.stamp_ns, step_time_text(up.stamp_ns - meta.epoch_ns, 1), up.step,
                         _f(up.value), up.status, _f(up.innovation), _f(up.variance),
                         _f(up.nis), up.reapplied])
     health = obs.health()
@@ -259,6 +250,21 @@ def write_outputs(out_dir, bag: BagMeasurements, res: OfflineResult, *,
         summary["files"].append("estimate.png")
     (out / "summary.json").write_text(json.dumps(summary, indent=2, default=_json_default))
     return summary
+
+
+def _csv_names(published: Sequence[str]) -> list[str]:
+    """CSV columns of the published vector: the contract's channel names for the states
+    (``lambda, xi1, .., dlambda, dxi1, ..``), the parameter scales as they are."""
+    rates = {f"{j}_rate": j for j in JOINT_NAMES}
+    out = []
+    for n in published:
+        if n in JOINT_NAMES:
+            out.append(csv_name(n, "position"))
+        elif n in rates:
+            out.append(csv_name(rates[n], "velocity"))
+        else:
+            out.append(n)
+    return out
 
 
 def _json_default(o):

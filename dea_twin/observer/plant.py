@@ -41,13 +41,10 @@ def sine_commands(n_steps: int, dt_s: float, *, every: int = 100, mean_V: float 
 
 
 def held_voltages(commands: Sequence[tuple[int, float]], n_steps: int, u0: float = 0.0) -> np.ndarray:
-    """Per-step voltages, shape (n_steps,), from step-indexed commands (zero-order hold)."""
-    u = np.full(n_steps, float(u0))
-    cmds = sorted(commands, key=lambda c: c[0])
-    for i, (k, v) in enumerate(cmds):
-        end = cmds[i + 1][0] if i + 1 < len(cmds) else n_steps
-        u[k:end] = v
-    return u
+    """Per-step voltages, shape (n_steps,), from step-indexed commands (zero-order hold;
+    :func:`dea_twin.runtime.layout.held_voltages`)."""
+    from ..runtime.layout import held_voltages as held
+    return held([c[0] for c in commands], [c[1] for c in commands], np.arange(n_steps), u0)
 
 
 @dataclass

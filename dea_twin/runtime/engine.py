@@ -762,8 +762,8 @@ class Engine:
                     to_publish.append(self._snapshot())
             if plant.k == target:
                 # a command due at the batch's last step, when that step is no publish
-                # boundary (a late wake-up in real time): it holds from there, the next
-                # batch starts with it (it was lost before: taken, never applied)
+                # boundary (a late wake-up in real time): it holds from there and the next
+                # batch starts with it, so no command is taken without being applied
                 ci = self._apply_changes(changes, ci, plant.k)
             # sim time has caught up: the lag is measured here, and the states of the
             # boundaries crossed go out right after (their stamps are those of their steps)

@@ -53,8 +53,8 @@ from ..model import N_BRANCHES, P_ELEC, P_J_B, P_SIZE, P_TWO_MU_B
 __all__ = ["Channel", "CHANNELS", "STATE_TOPIC_ROLE", "TIME_COLUMN", "INPUT_COLUMN", "INPUT_UNIT",
            "JOINT_NAMES", "CAUSES", "CAUSE_NAMES", "APPLIED_ROWS_LABEL", "APPLIED_LABEL",
            "BANK_APPLIED_LABEL", "joint_names", "bank_applied_dims", "applied_dims",
-           "finite_derivative", "state_arrays", "bank_state_arrays", "y_from_arrays",
-           "channel", "state_channels", "output_topics", "output_names", "output_values",
+           "finite_derivative", "state_arrays", "bank_state_arrays", "y_from_arrays", "positions_of",
+           "channel", "csv_name", "state_channels", "output_topics", "output_names", "output_values",
            "csv_columns", "channel_table", "held_voltages", "step_time_text", "step_time_text_s",
            "states_csv_header", "write_states_csv", "write_applied_csv"]
 
@@ -188,6 +188,14 @@ def channel(name: str) -> Channel:
         if c.name == name:
             return c
     raise KeyError(f"no output channel {name!r} (known: {', '.join(c.name for c in CHANNELS)})")
+
+
+def csv_name(joint: str, field: str) -> str:
+    """The channel name (CSV column) of a state-message entry, e.g. ("xi_1", "velocity") -> dxi1."""
+    for c in state_channels():
+        if c.joint == joint and c.field == field:
+            return c.name
+    raise KeyError(f"the state message has no {field} entry for joint {joint!r}")
 
 
 def state_channels() -> tuple[Channel, ...]:
@@ -397,6 +405,12 @@ def state_arrays(y: Sequence[float], f: Sequence[float], voltage_V: float,
     P = params if isinstance(params, np.ndarray) else pack(params)
     effort = stresses(yy, float(voltage_V), P).tolist()
     return position, velocity, effort
+
+
+def positions_of(y) -> np.ndarray:
+    """The ``position`` entries of the state message from states y, shape (..., n_joints)."""
+    idx = [channel(csv_name(j, "position")).state_index for j in JOINT_NAMES]
+    return np.asarray(y, dtype=np.float64)[..., idx]
 
 
 def y_from_arrays(position, velocity) -> np.ndarray:
