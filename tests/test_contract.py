@@ -228,3 +228,19 @@ def test_msgs_doc_holds_the_channel_table():
     start = text.index("<!-- channel table")
     body = text[text.index("\n", start) + 1:text.index("<!-- end channel table -->")].strip()
     assert body == L.channel_table(), "regenerate with dea_twin.runtime.layout.channel_table()"
+
+
+def test_a_dummy_channel_reaches_the_live_rerun_view(dummy_channel, tmp_path):
+    pytest.importorskip("rerun", reason="the Rerun view needs rerun-sdk ([viz] extra)")
+    from rerun.chunk import RrdReader
+    from dea_twin.runtime.sinks import Sample
+    from dea_twin.viz.node_sink import RerunNodeSink
+    rrd = tmp_path / "live.rrd"
+    sink = RerunNodeSink(save_path=str(rrd))
+    y = (3.0, 0.0, 3.0, 3.0, 3.0)
+    for k in range(5):
+        sink.on_sample(Sample(k, k * 1e-3, 2000.0, y, (0.0,) * 5, (0.0,) * 4, k * 10 ** 6, 0,
+                              (4003.0 + k,)))
+    sink.close()
+    entities = {ch.entity_path for ch in RrdReader(str(rrd)).stream().to_chunks()}
+    assert any(e.endswith("/series/dummy") for e in entities), sorted(entities)

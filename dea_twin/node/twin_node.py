@@ -37,10 +37,11 @@ from std_msgs.msg import Float64, Float64MultiArray, MultiArrayDimension
 from std_srvs.srv import SetBool, Trigger
 
 from .. import __version__
-from ..integrate import FixedStepDP5, StepSizeError, check_dt, default_dt
+from ..integrate import FixedStepDP5, StepSizeError, check_dt
 from ..model import ParameterError
 from ..runtime import diagnostics as diag
 from ..runtime import parameters as node_params
+from ..runtime import policy
 from ..config import resolve_bank
 from ..runtime.layout import CAUSES, applied_dims, bank_applied_dims, joint_names, output_topics
 from ..runtime.parameters import PARAMETERS
@@ -49,7 +50,7 @@ from ..bag.contract import encode_outputs
 from ..runtime.engine import Engine, StateOut
 from ..runtime.stop import SignalStop
 from ..runtime.sinks import (AppliedInput, CommandRecord, DiagnosticsRecord, PublishedMessage, RunEvent,
-                    RunInfo, Sink, SinkDispatcher)
+                    RunInfo, Sink, SinkDispatcher, optional_sinks)
 
 __all__ = ["DeaTwinNode", "main", "run_node"]
 
@@ -152,7 +153,8 @@ class DeaTwinNode(LifecycleNode):
         self.dispatcher.add(self.applied_topic)
         for s in sinks:
             self.dispatcher.add(s)
-        self._bag_sinks, self._viewer_sinks = self._optional_sinks()
+        self._bag_sinks, self._viewer_sinks = optional_sinks(
+            self._p, lambda t: self.get_logger().warning(t), self.get_fully_qualified_name())
         for s in self._bag_sinks + self._viewer_sinks:
             self.dispatcher.add(s)
         self._bag_sinks += [s for s in sinks if hasattr(s, "diagnostic_values")]
@@ -231,32 +233,6 @@ class DeaTwinNode(LifecycleNode):
         except ParameterUninitializedException:   # a string array declared without a default
             return None
 
-    def _optional_sinks(self) -> tuple[list, list]:
-        """The bag recorder and Rerun sinks that the parameters ask for (ROS-free modules)."""
-        bags, viewers = [], []
-        path = self._p("record_path")
-        if path:
-            from ..bag.sink import BagSink
-            bags.append(BagSink(path))
-        save, serve, spawn = self._p("rerun_save"), self._p("rerun_serve"), self._p("rerun_spawn")
-        if save or serve or spawn:
-            try:
-                from ..viz import RerunNodeSink
-                viewers.append(RerunNodeSink(save_path=save or None, serve=bool(serve),
-                                             web=bool(serve), spawn=bool(spawn),
-                                             report=lambda t: self.get_logger().warning(t)))
-            except Exception as exc:  # a missing/broken rerun must not stop the twin
-                self.get_logger().warning(f"Rerun views unavailable: {exc}")
-        port = self._p("foxglove_port")
-        if port:
-            try:
-                from ..foxglove.sink import FoxgloveSink
-                viewers.append(FoxgloveSink(int(port), name=self.get_fully_qualified_name(),
-                                            report=lambda t: self.get_logger().warning(t)))
-            except Exception as exc:  # a missing/broken foxglove-sdk must not stop the twin
-                self.get_logger().warning(f"Foxglove server unavailable: {exc}")
-        return bags, viewers
-
     def _with_stretch(self, rp):
         """`rp` with the `initial_stretch` parameter applied (0: as it is)."""
         lam0 = float(self._p("initial_stretch"))
@@ -266,61 +242,27 @@ class DeaTwinNode(LifecycleNode):
                         rp.sources + (f"initial_stretch={lam0:g}",), rp.description)
 
     def _dt_from(self, dt_param: float, rp) -> tuple[float, int]:
-        if dt_param > 0:
-            dt_s = float(dt_param)
-        else:
-            choice = default_dt(rp.params, rp.recommended_dt_s, self._p("voltage_limit"))
-            dt_s = choice.dt_s
-            if choice.note:
-                self.get_logger().warning(f"`dt` = 0: {choice.note}")
-        dt_ns = round(dt_s * 1e9)
-        if dt_ns <= 0 or abs(dt_ns - dt_s * 1e9) > 1e-6:
-            raise ValueError(f"`dt` = {dt_s!r} s is not a whole number of nanoseconds; "
-                             "stamps are epoch + k·dt in integer ns, so use e.g. 1e-4 or 2.5e-5")
-        return dt_ns * 1e-9, dt_ns
+        dt_s, dt_ns, note = policy.choose_dt(dt_param, rp, self._p("voltage_limit"))
+        if note:
+            self.get_logger().warning(f"`dt` = 0: {note}")
+        return dt_s, dt_ns
 
     def _validate_parameters(self, params) -> SetParametersResult:
-        changes = {p.name: p.value for p in params}
-        for name in changes:
-            if name in _CONFIGURE_TIME and self.lifecycle_label != "unconfigured":
-                return SetParametersResult(successful=False, reason=(
-                    f"`{name}` can only be changed while the node is unconfigured "
-                    f"(now {self.lifecycle_label}); deactivate and clean up first"))
-        try:
-            if "dt" in changes and changes["dt"] > 0:
-                self._dt_from(changes["dt"], None)
-            if self.engine is not None and ("voltage_limit" in changes or "publish_rate" in changes):
-                limit = changes.get("voltage_limit", self._p("voltage_limit"))
-                rate = changes.get("publish_rate", self._p("publish_rate"))
-                dt_s = self.engine.dt_ns * 1e-9
-                if rate * dt_s > 1.0 + 1e-12:
-                    return SetParametersResult(successful=False, reason=(
-                        f"`publish_rate` = {rate:g} Hz is faster than one state per step "
-                        f"(dt = {dt_s:g} s); use at most {1 / dt_s:g} Hz"))
-                if "voltage_limit" in changes:
-                    check_dt(self.resolved.params, dt_s, limit)
-        except (ValueError, StepSizeError) as exc:
-            return SetParametersResult(successful=False, reason=str(exc))
+        eng = self.engine
+        reason = policy.parameter_change_problem(
+            {p.name: p.value for p in params}, self._p, lifecycle_label=self.lifecycle_label,
+            configure_time=_CONFIGURE_TIME, dt_ns=None if eng is None else eng.dt_ns,
+            params=None if self.resolved is None else self.resolved.params)
+        if reason is not None:
+            return SetParametersResult(successful=False, reason=reason)
         return SetParametersResult(successful=True)
 
     def _apply_parameters(self, params) -> None:
         if self.engine is None:
             return
-        settings = {}
-        for p in params:
-            if p.name == "publish_rate":
-                settings["publish_stride"] = self._stride(p.value)
-            elif p.name == "command_timeout":
-                settings["command_timeout_s"] = p.value
-            elif p.name == "gent_margin":
-                settings["gent_margin"] = p.value
-            elif p.name == "real_time_factor":
-                settings["real_time_factor"] = p.value
+        settings = policy.engine_settings({p.name: p.value for p in params}, self.engine.dt_ns)
         if settings:
             self.engine.request("set", settings)
-
-    def _stride(self, rate_hz: float) -> int:
-        return max(1, round(1.0 / (rate_hz * self.engine.dt_ns * 1e-9)))
 
     # -- lifecycle ---------------------------------------------------------------
     def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
@@ -420,7 +362,7 @@ class DeaTwinNode(LifecycleNode):
             real_time_factor=self._p("real_time_factor"),
             command_timeout_s=self._p("command_timeout"), gent_margin=self._p("gent_margin"),
             log=lambda t: self.get_logger().error(t))
-        self.engine.stride = self._stride(self._p("publish_rate"))
+        self.engine.stride = policy.publish_stride(self._p("publish_rate"), dt_ns)
         self._sim_time = sim_time
         self.get_logger().info(
             (f"configured a bank of {len(self.names)} actuators ({', '.join(self.names)}): "
@@ -523,16 +465,8 @@ class DeaTwinNode(LifecycleNode):
 
     def _verdict(self, v: float, i: int, recv_mono: int) -> tuple[str, float | None]:
         """What the node does with voltage `v` for actuator `i` (and submits it)."""
-        limit = self._p_cached("voltage_limit")
-        passed: float | None
-        if not math.isfinite(v):
-            verdict, passed = "rejected_nonfinite", None
-        elif v < 0 and not self._p_cached("allow_negative"):
-            verdict, passed = "rejected_negative", None
-        elif abs(v) > limit:
-            verdict, passed = "clamped", math.copysign(limit, v)
-        else:
-            verdict, passed = "accepted", v
+        verdict, passed = policy.command_verdict(v, self._p_cached("voltage_limit"),
+                                                 self._p_cached("allow_negative"))
         if passed is not None:
             eng = self.engine
             if eng is None or not eng.running:

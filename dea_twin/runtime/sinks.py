@@ -52,7 +52,8 @@ from dataclasses import dataclass, field
 from typing import Any, Callable, Sequence
 
 __all__ = ["RunInfo", "CommandRecord", "AppliedInput", "RunEvent", "PublishedMessage", "Sample",
-           "DiagnosticsRecord", "Sink", "SinkDispatcher", "CallbackSink"]
+           "DiagnosticsRecord", "Sink", "SinkDispatcher", "CallbackSink", "SinkKind",
+           "OPTIONAL_SINKS", "optional_sinks"]
 
 
 @dataclass(frozen=True)
@@ -333,3 +334,68 @@ class SinkDispatcher:
                 self._call(s, hook, rec)
         for s in self._sinks:
             self._call(s, "close")
+
+
+# --- the optional sinks a node's parameters turn on -------------------------------------------
+def _bag_sink(v: dict, report: Callable[[str], None], node_name: str):
+    if not v["record_path"]:
+        return None
+    from ..bag.sink import BagSink
+    return BagSink(v["record_path"])
+
+
+def _rerun_sink(v: dict, report: Callable[[str], None], node_name: str):
+    save, serve, spawn = v["rerun_save"], v["rerun_serve"], v["rerun_spawn"]
+    if not (save or serve or spawn):
+        return None
+    from ..viz import RerunNodeSink
+    return RerunNodeSink(save_path=save or None, serve=bool(serve), web=bool(serve),
+                         spawn=bool(spawn), report=report)
+
+
+def _foxglove_sink(v: dict, report: Callable[[str], None], node_name: str):
+    if not v["foxglove_port"]:
+        return None
+    from ..foxglove.sink import FoxgloveSink
+    return FoxgloveSink(int(v["foxglove_port"]), name=node_name, report=report)
+
+
+@dataclass(frozen=True)
+class SinkKind:
+    """A sink that node parameters turn on: which ones, and how it is built.
+
+    ``build(values, report, node_name)`` gets the values of `parameters` and returns the
+    sink, or None when they leave it off; an exception (a missing or broken optional
+    package) is reported as ``"<label> unavailable: ..."`` and the twin runs on.
+    ``recorder`` sinks are the ones whose status goes into ``/diagnostics``.
+    """
+
+    label: str
+    parameters: tuple
+    build: Callable
+    recorder: bool = False
+
+
+#: The optional sinks, in the order they are added to the dispatcher.
+OPTIONAL_SINKS: tuple[SinkKind, ...] = (
+    SinkKind("bag recorder", ("record_path",), _bag_sink, recorder=True),
+    SinkKind("Rerun views", ("rerun_save", "rerun_serve", "rerun_spawn"), _rerun_sink),
+    SinkKind("Foxglove server", ("foxglove_port",), _foxglove_sink),
+)
+
+
+def optional_sinks(value_of: Callable[[str], Any], report: Callable[[str], None],
+                   node_name: str = "") -> tuple[list, list]:
+    """(recorder sinks, viewer sinks) that the parameters (``value_of(name)``) ask for."""
+    recorders: list = []
+    viewers: list = []
+    for kind in OPTIONAL_SINKS:
+        try:
+            sink = kind.build({n: value_of(n) for n in kind.parameters}, report, node_name)
+        except Exception as exc:  # a missing/broken optional package must not stop the twin
+            report(f"{kind.label} unavailable: {exc}")
+            continue
+        if sink is not None:
+            (recorders if kind.recorder else viewers).append(sink)
+    return recorders, viewers
+

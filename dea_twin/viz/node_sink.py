@@ -69,7 +69,8 @@ class RerunNodeSink:
 
     def on_sample(self, rec) -> None:
         self._last_t_s = rec.t_s
-        self._ensure().feed_sample(rec.t_s, rec.u_V, rec.y, rec.dydt, rec.stresses_Pa)
+        self._ensure().feed_sample(rec.t_s, rec.u_V, rec.y, rec.dydt, rec.stresses_Pa,
+                                   outputs=getattr(rec, "outputs", None) or None)
 
     def on_diagnostics(self, rec) -> None:
         # shown at the sim time of the latest sample: the report is about "now"

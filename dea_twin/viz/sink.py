@@ -34,6 +34,7 @@ from urllib.parse import quote
 
 import numpy as np
 
+from ..runtime.layout import output_topics
 from .cycles import PeriodEstimate, ViewState
 from .layout import EntityPaths, default_blueprint
 from .writer import Diagnostic, ViewWriter
@@ -372,7 +373,8 @@ class RerunSink:
                          trail_follows_period=self._follow)
 
     # -- producer side: cheap, never blocks on Rerun, never raises for bad values --------------
-    def feed_sample(self, t_s: float, u_V: float, y, dy=None, stresses=None) -> bool:
+    def feed_sample(self, t_s: float, u_V: float, y, dy=None, stresses=None, *,
+                    outputs=None) -> bool:
         """Queue one sample; returns ``False`` if it was not taken (closed, or not finite time).
 
         Parameters
@@ -387,6 +389,9 @@ class RerunSink:
             dy/dt; accepted for the node's sample contract, not drawn.
         stresses : sequence of float, length 4, optional
             [electrostatic, branch 1, branch 2, branch 3] (Pa).
+        outputs : sequence of float, optional
+            Values of the output-topic channels (``Sample.outputs``), drawn as
+            ``ROOT/series/<name>``.
         """
         if self._closed:
             return False
@@ -394,7 +399,8 @@ class RerunSink:
         try:
             item = (t_s, u_V, y.tolist() if type(y) is np.ndarray else list(y),
                     None if stresses is None else
-                    (stresses.tolist() if type(stresses) is np.ndarray else list(stresses)))
+                    (stresses.tolist() if type(stresses) is np.ndarray else list(stresses)),
+                    None if outputs is None else [float(v) for v in outputs])
         except TypeError as exc:
             self._problem(f"a sample was ignored: {exc}")
             return False
@@ -590,8 +596,8 @@ class RerunSink:
         w = self._writer
         stacked = _stack(samples, self._problem) if samples else None
         if stacked is not None:
-            t, u, y, s = stacked
-            w.log_series(t, u, y, s)
+            t, u, y, s, o = stacked
+            w.log_series(t, u, y, s, o)
             # sim time going back (a reset of the twin) starts the cycle tracking afresh
             cuts = [0] + (np.flatnonzero(np.diff(t) < 0) + 1).tolist() + [t.size]
             bounds = []
@@ -620,10 +626,12 @@ def _stack(samples, problem: Callable[[str], None]):
     Single samples are checked here, off the producer's path; a bad one is left out
     and reported (once) through `problem`.
     """
-    ts, us, ys, ss = [], [], [], []
-    any_s = False
+    ts, us, ys, ss, os_ = [], [], [], [], []
+    any_s = any_o = False
     singles = []
     nan4 = [math.nan] * 4
+    n_out = sum(len(c) for c in output_topics().values())
+    nan_o = [math.nan] * n_out
 
     def flush_singles():
         if singles:
@@ -631,6 +639,8 @@ def _stack(samples, problem: Callable[[str], None]):
             us.append(np.array([it[1] for it in singles]))
             ys.append(np.array([it[2] for it in singles]))
             ss.append(np.array([it[3] if it[3] is not None else nan4 for it in singles]))
+            os_.append(np.array([it[4] if it[4] is not None else nan_o for it in singles],
+                                dtype=float).reshape(len(singles), n_out))
             singles.clear()
 
     for it in samples:
@@ -640,18 +650,22 @@ def _stack(samples, problem: Callable[[str], None]):
             us.append(it[1])
             ys.append(it[2])
             ss.append(it[3] if it[3] is not None else np.full((it[0].size, 4), math.nan))
+            os_.append(np.full((it[0].size, n_out), math.nan))
             any_s = any_s or it[3] is not None
             continue
         try:
+            outs = it[4] if len(it) > 4 else None
             checked = (float(it[0]), float(it[1]), _as_float_list(it[2], 5, "y"),
-                       _as_float_list(it[3], 4, "stresses"))
+                       _as_float_list(it[3], 4, "stresses"),
+                       None if outs is None or not n_out else _as_float_list(outs, n_out, "outputs"))
         except (TypeError, ValueError) as exc:
             problem(f"a sample was ignored: {exc}")
             continue
         singles.append(checked)
         any_s = any_s or checked[3] is not None
+        any_o = any_o or checked[4] is not None
     flush_singles()
     if not ts:
         return None
     return (np.concatenate(ts), np.concatenate(us), np.concatenate(ys),
-            np.concatenate(ss) if any_s else None)
+            np.concatenate(ss) if any_s else None, np.concatenate(os_) if any_o else None)
