@@ -211,7 +211,10 @@ def test_a_dummy_channel_reaches_a_bag_and_its_rerun_view(dummy_channel, tmp_pat
     for m, k, uk, ub in zip(msgs, ks, u, u_before):   # the formula of the row, bit for bit
         # (in lockstep the state at a command's step may go out before the command is taken)
         assert _bits(m.position[0]) in (_bits(2.0 * uk + y[k][0]), _bits(2.0 * ub + y[k][0]))
-    assert replay(bag)["passed"]                      # the state still replays bit for bit
+    rep = replay(bag)                                 # state and output replay bit for bit
+    assert rep["passed"] and rep["bitwise_equal"], rep
+    assert rep["outputs"]["dummy_out"]["bitwise_equal"]
+    assert rep["outputs"]["dummy_out"]["messages_compared"] == len(msgs)
     data = read_bag(bag)
     assert data.topics["dummy_out"] == "/dea/dummy_out"
     assert data.outputs.shape == (data.t_s.size, 1) and np.isfinite(data.outputs).all()
@@ -220,6 +223,13 @@ def test_a_dummy_channel_reaches_a_bag_and_its_rerun_view(dummy_channel, tmp_pat
     from rerun.chunk import RrdReader
     entities = {ch.entity_path for ch in RrdReader(str(rrd)).stream().to_chunks()}
     assert "/dea/series/dummy" in entities, sorted(entities)
+    # a formula that is not the one recorded fails the replay, naming the topic
+    row = L.Channel("dummy", "V", "another formula", "dummy_out", "dummy", "position",
+                    lambda Y, F, U, PT: 2.0 * U + Y[:, 0] + 1e-9)
+    L.CHANNELS = L.CHANNELS[:-1] + (row,)
+    rep = replay(bag)
+    assert not rep["passed"] and rep["bitwise_equal"]          # the state itself still agrees
+    assert not rep["outputs"]["dummy_out"]["bitwise_equal"]
 
 
 def test_msgs_doc_holds_the_channel_table():

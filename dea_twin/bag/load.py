@@ -48,7 +48,8 @@ def _topic(first: ScanResult, recorded: str | None, type_name: str, default: str
                 "topic map in the dea_twin record")
 
 
-def load_twin_bag(path, *, keep: Sequence[str] | Callable[[ScanResult], Sequence[str]] = (),
+def load_twin_bag(path, *,
+                  keep: Sequence[str] | Callable[[ScanResult, C.RunMetadata], Sequence[str]] = (),
                   error: type[Exception] = ValueError,
                   needs: str = "", goal: str = "read", doing: str = "using") -> TwinBag:
     """Scan `path` twice (the metadata first, then the messages of the topics needed).
@@ -57,7 +58,8 @@ def load_twin_bag(path, *, keep: Sequence[str] | Callable[[ScanResult], Sequence
     ----------
     keep : sequence of str, or callable
         Topics kept besides the applied-input and state topics, or a function of the
-        first scan (metadata and channels, no messages) that names them.
+        first scan (metadata and channels, no messages) and the parsed metadata that
+        names them.
     error : exception class
         Raised (with a one-line message naming the bag) for what cannot be read.
     needs : str
@@ -84,7 +86,7 @@ def load_twin_bag(path, *, keep: Sequence[str] | Callable[[ScanResult], Sequence
                            "applied-input", error)
     state_topic = _topic(first, meta.topics.get("state"), C.STATE_TYPE, C.STATE_TOPIC, "state",
                          error)
-    more = keep(first) if callable(keep) else keep
+    more = keep(first, meta) if callable(keep) else keep
     res = scan(path, keep_topics=(applied_topic, state_topic, *more))
     notes = []
     if not res.complete:

@@ -19,7 +19,7 @@ import numpy as np
 
 from . import contract as C
 from .cdr import CdrError, decode_joint_state
-from ..runtime.layout import held_voltages, y_from_arrays
+from ..runtime.layout import held_voltages, output_topics, output_values, y_from_arrays
 from .load import load_twin_bag
 from .reader import ScanResult
 
@@ -49,6 +49,8 @@ class RunData:
     state_steps: np.ndarray                  # (m,) step index of each state message
     state_fields: np.ndarray                 # (m, 3, 4): position, velocity, effort
     notes: list[str] = field(default_factory=list)
+    #: output topic role -> (steps (m_t,), values (m_t, n_channels · n_actuators)) as recorded
+    outputs: dict = field(default_factory=dict)
 
     @property
     def state_y(self) -> np.ndarray:
@@ -58,8 +60,11 @@ class RunData:
 
 def load_run(path) -> RunData:
     """Scan `path` and decode metadata, applied inputs and states."""
-    bag = load_twin_bag(path, error=ReplayError, needs="so it cannot be replayed", goal="replay",
-                        doing="replaying")
+    def output_topics_of(first, meta) -> list[str]:
+        return [t for t in (_output_topic(first, meta, r) for r in output_topics()) if t]
+
+    bag = load_twin_bag(path, keep=output_topics_of, error=ReplayError,
+                        needs="so it cannot be replayed", goal="replay", doing="replaying")
     res, meta, applied, notes = bag.scan, bag.meta, bag.applied, bag.notes
     applied_topic, state_topic = bag.applied_topic, bag.state_topic
     if not applied:
@@ -110,7 +115,38 @@ def load_run(path) -> RunData:
                           "replayed")
     fl = np.array(fields, dtype=np.float64).reshape(-1, 3, width)
     idx = np.argsort(st, kind="stable")
-    return RunData(res, meta, applied, st[idx], fl[idx], notes)
+    outputs = {}
+    for role, chans in output_topics().items():
+        topic = _output_topic(res, meta, role)
+        msgs = res.messages.get(topic, []) if topic else []
+        if not msgs:
+            continue
+        o_steps, o_vals = [], []
+        for log_ns, _, data in msgs:
+            try:
+                js = decode_joint_state(data)
+            except CdrError as exc:
+                raise ReplayError(f"{path}: bad {role} message at log time {log_ns}: {exc}") from None
+            k, rem = divmod(js.stamp_ns - meta.epoch_ns, meta.dt_ns)
+            if rem or len(js.position) != len(chans) * n_act:
+                raise ReplayError(f"{path}: {role} message at stamp {js.stamp_ns} ns does not "
+                                  f"hold {len(chans) * n_act} values at a step")
+            o_steps.append(k)
+            o_vals.append(js.position)
+        outputs[role] = (np.array(o_steps, dtype=np.int64),
+                         np.array(o_vals, dtype=np.float64).reshape(len(o_steps), -1))
+    return RunData(res, meta, applied, st[idx], fl[idx], notes, outputs)
+
+
+def _output_topic(res: ScanResult, meta: C.RunMetadata, role: str) -> str | None:
+    """The recorded topic of an output role: the metadata's topic map, else ``NS/<role>``
+    beside the state topic."""
+    topic = meta.topics.get(role)
+    if topic:
+        return topic
+    state = meta.topics.get("state") or C.STATE_TOPIC
+    guess = state.rsplit("/", 1)[0] + "/" + role
+    return guess if res.topic(guess) is not None else None
 
 
 def members(run: RunData) -> list[tuple[str, RunData]]:
@@ -129,9 +165,13 @@ def members(run: RunData) -> list[tuple[str, RunData]]:
         applied = [r for r in run.applied if r.actuator == i]
         if not applied:
             raise ReplayError(f"no applied-input records for actuator `{m.name}` (index {i})")
+        outs = {}
+        for role, (ks, vals) in run.outputs.items():
+            n = vals.shape[1] // len(run.meta.bank)
+            outs[role] = (ks, np.ascontiguousarray(vals[:, n * i:n * i + n]))
         out.append((m.name, RunData(run.scan, meta, applied, run.state_steps,
                                     np.ascontiguousarray(run.state_fields[:, :, 4 * i:4 * i + 4]),
-                                    run.notes)))
+                                    run.notes, outs)))
     return out
 
 
@@ -168,15 +208,22 @@ def replay_twin(run: RunData) -> dict[str, Any]:
     expected = np.empty((m, 3, 4))
     before: dict[int, np.ndarray] = {}   # state message at k as it was before k's records
 
+    inputs = np.empty((m, 11))            # y, f and the voltage behind each expected message
+    before_in: dict[int, np.ndarray] = {}
+
     def arrays() -> np.ndarray:
         return np.array(C.state_arrays(integ._state[:5].tolist(), integ._state[5:10].tolist(),
                                        u_hold, P))
+
+    def now_inputs() -> np.ndarray:
+        return np.concatenate([integ._state[:10], [u_hold]])
 
     def take_records(k: int) -> None:
         nonlocal ai, u_hold, failure
         while ai < len(applied) and applied[ai].step <= k:
             r = applied[ai]
             before.setdefault(integ.k, arrays())
+            before_in.setdefault(integ.k, now_inputs())
             if r.event == C.EVENT_RESET:
                 integ.reset()
                 failure = None
@@ -199,13 +246,16 @@ def replay_twin(run: RunData) -> dict[str, Any]:
                 failure = r.failure
                 failures.append(str(failure))
         expected[i] = arrays()
+        inputs[i] = now_inputs()
     got = run.state_fields
     same = (_bits(got) == _bits(expected)).reshape(m, 12).all(axis=1)
     for i in np.nonzero(~same)[0]:
         alt = before.get(int(run.state_steps[i]))
         if alt is not None and (_bits(got[i]) == _bits(alt)).all():
             expected[i] = alt
+            inputs[i] = before_in[int(run.state_steps[i])]
             same[i] = True
+    outputs = _check_outputs(run, inputs, P)
     with np.errstate(invalid="ignore"):
         diff = np.abs(got - expected)
     state_same = (_bits(run.state_y) == _bits(_y_of(expected))).all(axis=1)
@@ -219,8 +269,10 @@ def replay_twin(run: RunData) -> dict[str, Any]:
         "mismatched_messages": int((~same).sum()),
         "max_abs_diff": {f: float(np.nanmax(diff[:, j, :], initial=0.0))
                          for j, f in enumerate(_FIELDS)},
-        "passed": bool(same.all()),
+        "passed": bool(same.all()) and all(o["bitwise_equal"] for o in outputs.values()),
     }
+    if outputs:
+        report["outputs"] = outputs
     if not same.all():
         i = int(np.argmin(same))
         neq = (_bits(got[i]) != _bits(expected[i])).reshape(12)
@@ -232,6 +284,29 @@ def replay_twin(run: RunData) -> dict[str, Any]:
                                     "replayed": float(expected[i, j, c])}
     if failures:
         report["integrator_failures"] = failures
+    return report
+
+
+def _check_outputs(run: RunData, inputs: np.ndarray, P: np.ndarray) -> dict[str, Any]:
+    """Every recorded output-topic message against its channels' formulas, bit for bit, at
+    the replayed state, derivative and voltage of the state message of its step."""
+    at = {int(k): i for i, k in enumerate(run.state_steps.tolist())}
+    report = {}
+    for role, (ks, vals) in run.outputs.items():
+        rows = [at.get(int(k)) for k in ks.tolist()]
+        known = np.array([r is not None for r in rows], dtype=bool)
+        idx = np.array([r for r in rows if r is not None], dtype=np.int64)
+        want = output_values(role, inputs[idx, :5], inputs[idx, 10], P, inputs[idx, 5:10])
+        same = (_bits(vals[known]) == _bits(want)).all(axis=1)
+        report[role] = {"messages_compared": int(known.sum()),
+                        "without_state": int((~known).sum()),
+                        "bitwise_equal": bool(same.all()),
+                        "mismatched_messages": int((~same).sum())}
+        if not same.all():
+            j = int(np.argmin(same))
+            report[role]["first_mismatch"] = {"step": int(ks[known][j]),
+                                              "recorded": vals[known][j].tolist(),
+                                              "replayed": want[j].tolist()}
     return report
 
 

@@ -77,7 +77,7 @@ def read_bag(path, *, topic: str | None = None, name: str = "stretch") -> BagMea
     from ..bag.load import load_twin_bag
     found: list[str] = []
 
-    def measurement_topic(first) -> tuple[str]:
+    def measurement_topic(first, meta) -> tuple[str]:
         found.append(_find_measurement_topic(first, topic))
         return (found[0],)
 

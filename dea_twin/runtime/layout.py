@@ -42,6 +42,7 @@ has them.
 from __future__ import annotations
 
 import decimal
+import functools
 import math
 from dataclasses import dataclass
 from typing import Callable, Sequence
@@ -276,6 +277,18 @@ def channel_table() -> str:
     return "\n".join(lines)
 
 
+def _fixed_point(n: int, places: int) -> str:
+    """The decimal text of n·10^-places, with at least one digit after the point."""
+    sign = "-" if n < 0 else ""
+    n = abs(n)
+    if places <= 0:
+        return f"{sign}{n * 10 ** -places}.0"
+    whole, frac = divmod(n, 10 ** places)
+    if not frac:
+        return f"{sign}{whole}.0"
+    return f"{sign}{whole}.{frac:0{places}d}".rstrip("0")
+
+
 def step_time_text(step: int, dt_ns: int) -> str:
     """The time k·dt (s) of step `step` as an exact decimal, e.g. ``0.015``, ``2.0``.
 
@@ -283,25 +296,24 @@ def step_time_text(step: int, dt_ns: int) -> str:
     (``0.015000000000000001``); ``float()`` of the text is the nearest double, and
     whole seconds read as Python prints floats (``2.0``).
     """
-    ns = int(step) * int(dt_ns)
-    sign = "-" if ns < 0 else ""
-    whole, frac = divmod(abs(ns), 1_000_000_000)
-    if not frac:
-        return f"{sign}{whole}.0"
-    return f"{sign}{whole}.{frac:09d}".rstrip("0")
+    return _fixed_point(int(step) * int(dt_ns), 9)
+
+
+@functools.lru_cache(maxsize=64)
+def _decimal_of(dt_s: float) -> tuple[int, int]:
+    """(mantissa, places) with dt_s's shortest decimal = mantissa·10^-places."""
+    sign, digits, exponent = decimal.Decimal(repr(float(dt_s))).as_tuple()
+    mant = int("".join(map(str, digits)) or "0")
+    return (-mant if sign else mant), -int(exponent)
 
 
 def step_time_text_s(step: int, dt_s: float) -> str:
-    """:func:`step_time_text` for a step length given in seconds (its shortest decimal)."""
-    with decimal.localcontext() as ctx:
-        ctx.prec = 60   # exact: 17 digits of dt times at most 20 of the step count
-        d = decimal.Decimal(repr(float(dt_s))) * int(step)
-    text = format(d, "f")
-    if len(text) > 32:   # an extreme step: the shortest repr of the product
-        return repr(float(d))
-    if "." in text:
-        text = text.rstrip("0")
-    return text + "0" if text.endswith(".") else (text if "." in text else text + ".0")
+    """:func:`step_time_text` for a step length given in seconds: k times the shortest
+    decimal of `dt_s`, exactly (an extreme step falls back to the float's repr)."""
+    mant, places = _decimal_of(dt_s)
+    if places > 40:
+        return repr(float(step) * float(dt_s))
+    return _fixed_point(int(step) * mant, places)
 
 
 #: Joint names of the ``state`` message, in the order of its arrays.
