@@ -1,7 +1,7 @@
 """The node's bag recorder: a :class:`~dea_twin.runtime.sinks.Sink` feeding a :class:`Recorder`.
 
-Attach it to the node (``DeaTwinNode(sinks=[BagSink(path)])``, or append
-:func:`demo_sink_factory` to ``dea_twin.node.demo.SINK_FACTORIES``). The file
+Attach it to the node (``DeaTwinNode(sinks=[BagSink(path)])``, or set the node's
+``record_path`` parameter: :data:`dea_twin.runtime.sinks.OPTIONAL_SINKS`). The file
 is created when the node activates (:class:`RunInfo` gives the resolved topic
 names); every hook only queues work for the recorder's writer thread. ROS-free:
 the sink interface module (``dea_twin.runtime.sinks``) does not import rclpy.
@@ -28,7 +28,7 @@ from . import contract as C
 from .recorder import Recorder
 from .writer import SENSOR_DATA_QOS, QosProfile, WriterStatus
 
-__all__ = ["BagSink", "demo_sink_factory", "numbered_path"]
+__all__ = ["BagSink", "numbered_path"]
 
 
 def numbered_path(path: str | os.PathLike, index: int) -> Path:
@@ -187,10 +187,3 @@ class BagSink(Sink):
         if self.recorder is None:
             return [("bag_path", str(self.path)), ("bag_state", "waiting for activation")]
         return self.recorder.diagnostic_values() + [("bag_files", str(len(self.paths)))]
-
-
-def demo_sink_factory(ctx) -> BagSink:
-    """For ``dea_twin.node.demo.SINK_FACTORIES``: records ``run.mcap`` into the demo folder."""
-    path = ctx.out_dir / "run.mcap"
-    ctx.outputs["bag"] = str(path)
-    return BagSink(path)

@@ -14,10 +14,11 @@ the demo writes into the output folder
   with ``dea-twin replay``),
 * ``run.rrd`` — the Rerun views of that recording (open it with ``rerun run.rrd``),
 
-plus whatever the sinks made by :data:`SINK_FACTORIES` write (the bag recorder
-and the Rerun view plug in there: ``SINK_FACTORIES.append(lambda ctx: MySink(ctx.out_dir))``;
-each factory gets a :class:`DemoContext` and returns a :class:`~dea_twin.runtime.sinks.Sink`
-or None, and may register files in ``ctx.outputs``).
+plus whatever the sinks made by :data:`SINK_FACTORIES` write: a user's own sinks plug in
+there (``SINK_FACTORIES.append(lambda ctx: MySink(ctx.out_dir))``; each factory gets a
+:class:`DemoContext` and returns a :class:`~dea_twin.runtime.sinks.Sink` or None, and may
+register files in ``ctx.outputs``). The recorder is the node's own (its ``record_path``
+parameter, one row of :data:`dea_twin.runtime.sinks.OPTIONAL_SINKS`).
 """
 from __future__ import annotations
 
@@ -292,11 +293,12 @@ def run_demo(*, duration_s: float = 60.0, waveform_spec: str | None = None,
     out = default_out_dir() if out_dir is None else Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     ctx = DemoContext(out, spec, duration_s, preset, params_file, namespace)
-    from ..bag.sink import demo_sink_factory  # the demo always records
-    factories = [demo_sink_factory, *(f for f in SINK_FACTORIES if f is not demo_sink_factory)]
-    sinks = [s for s in (f(ctx) for f in factories) if s is not None]
+    # the demo always records: through the node's own `record_path`, as any other run does
+    bag = out / "run.mcap"
+    ctx.outputs["bag"] = str(bag)
+    sinks = [s for s in (f(ctx) for f in SINK_FACTORIES) if s is not None]
 
-    overrides = []
+    overrides = [Parameter("record_path", value=str(bag))]
     if preset:
         overrides.append(Parameter("preset", value=preset))
     if params_file:
