@@ -177,8 +177,7 @@ def analyse(est, cov, truth: dict, state: Sequence, *, estimate_params: Sequence
         d = {"n": len(part),
              "lambda_rms_error": float(np.sqrt(np.mean(err[:, 0] ** 2))),
              "lambda_mean_sigma": float(np.mean(sd[:, 0])),
-             "within_2sigma": {k: float(v) for k, v in zip((csv_name(j, "position")
-                                                            for j in JOINT_NAMES),
+             "within_2sigma": {k: float(v) for k, v in zip(("lambda", "xi_1", "xi_2", "xi_3"),
                                                            within)},
              "xi_rms_error": [float(np.sqrt(np.mean(err[:, i] ** 2))) for i in (1, 2, 3)]}
         # the open-loop twin against the plant at every plant sample of the window that a
