@@ -133,9 +133,7 @@ def rt_lag(rp, tmp: Path, seconds: float, with_bag: bool) -> dict:
     def on_publish(s):
         if disp.active:
             data = cdr.encode_joint_state(s.stamp_ns, C.STATE_NAMES,
-                                          [s.y[0], s.y[2], s.y[3], s.y[4]],
-                                          [s.y[1], s.dydt[2], s.dydt[3], s.dydt[4]],
-                                          list(s.stresses_Pa))
+                                          s.position, s.velocity, s.effort)
             disp.emit(PublishedMessage("/state", C.STATE_TYPE, None, time.time_ns(), data))
 
     eng = Engine(integ, dt_ns=100_000, publish_stride=20, epoch_ns=time.time_ns(),

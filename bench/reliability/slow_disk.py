@@ -53,9 +53,7 @@ def slow_disk_run(path: str, seconds: float = 10.0, stall_s: float = 0.5) -> dic
     lock = threading.Lock()
 
     def on_publish(s):
-        data = cdr.encode_joint_state(s.stamp_ns, C.STATE_NAMES, [s.y[0], s.y[2], s.y[3], s.y[4]],
-                                      [s.y[1], s.dydt[2], s.dydt[3], s.dydt[4]],
-                                      list(s.stresses_Pa))
+        data = cdr.encode_joint_state(s.stamp_ns, C.STATE_NAMES, s.position, s.velocity, s.effort)
         disp.emit(PublishedMessage(topics["state"], C.STATE_TYPE, None, s.stamp_ns, data))
         with lock:
             seen["published"] += 1

@@ -69,9 +69,7 @@ def lockstep_soak(sim_s: float, *, sample_s: float = 60.0, record: str | None = 
     def on_publish(s):
         if record:
             data = cdr.encode_joint_state(s.stamp_ns, C.STATE_NAMES,
-                                          [s.y[0], s.y[2], s.y[3], s.y[4]],
-                                          [s.y[1], s.dydt[2], s.dydt[3], s.dydt[4]],
-                                          list(s.stresses_Pa))
+                                          s.position, s.velocity, s.effort)
             disp.emit(PublishedMessage(topics["state"], C.STATE_TYPE, None, s.stamp_ns, data))
         with cond:
             seen["k"] = s.step
