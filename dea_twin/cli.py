@@ -53,6 +53,12 @@ def _cmd_simulate(args) -> int:
             bar.close()
     except ValueError as exc:
         return fail(prog, str(exc))
+    if args.out not in (None, "-"):
+        from .cli_support import make_parents
+        try:
+            make_parents(args.out, "`--out`")
+        except ValueError as exc:
+            return fail(prog, str(exc))
     try:
         if args.out in (None, "-"):
             write_csv(traj, sys.stdout, rp.params)
@@ -71,7 +77,7 @@ def _cmd_simulate(args) -> int:
                f"{rtf:.0f}x real time, max local error estimate {traj.max_error_estimate:.2e}")
     else:
         how = f"scipy DOP853 reference (rtol 1e-10) in {traj.wall_s:.3f} s"
-    print(f"simulated {sim_s:g} s of {wave.spec} [{rp.preset or 'custom'}]: {how}; "
+    print(f"simulated {sim_s:g} s of {wave.spec} [{rp.label}]: {how}; "
           f"lambda in [{lam.min():.6f}, {lam.max():.6f}]; {traj.t_s.size} rows -> {dest}",
           file=sys.stderr)
     if traj.failure is not None:
@@ -182,10 +188,11 @@ def _print_bank(bank, info: dict, u_max: float) -> None:
 
 
 def _cmd_presets(args) -> int:
-    from .config import load_preset, preset_names
+    from .config import DEFAULT_PRESET, load_preset, preset_names
     for name in preset_names():
         rp = load_preset(name)
-        print(f"{name:20s} dt={rp.recommended_dt_s:g} s  {rp.description}")
+        label = f"{name} (default)" if name == DEFAULT_PRESET else name
+        print(f"{label:20s} {f'dt={rp.recommended_dt_s:g} s':13s} {rp.description}")
     return 0
 
 

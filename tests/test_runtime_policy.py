@@ -62,7 +62,7 @@ def test_optional_sinks_come_from_one_table(tmp_path, monkeypatch):
     assert S.optional_sinks(off.get, said.append) == ([], []) and said == []
     on = dict(off, record_path=str(tmp_path / "r.mcap"), foxglove_port=8765)
 
-    def broken(v, report, name):
+    def broken(v, report, name, info):
         raise ImportError("no foxglove-sdk")
     kinds = tuple(S.SinkKind(k.label, k.parameters, broken) if k.label == "Foxglove server" else k
                   for k in S.OPTIONAL_SINKS)

@@ -337,14 +337,15 @@ class SinkDispatcher:
 
 
 # --- the optional sinks a node's parameters turn on -------------------------------------------
-def _bag_sink(v: dict, report: Callable[[str], None], node_name: str):
+def _bag_sink(v: dict, report: Callable[[str], None], node_name: str, info: Callable[[str], None]):
     if not v["record_path"]:
         return None
     from ..bag.sink import BagSink
     return BagSink(v["record_path"])
 
 
-def _rerun_sink(v: dict, report: Callable[[str], None], node_name: str):
+def _rerun_sink(v: dict, report: Callable[[str], None], node_name: str,
+                info: Callable[[str], None]):
     save, serve, spawn = v["rerun_save"], v["rerun_serve"], v["rerun_spawn"]
     if not (save or serve or spawn):
         return None
@@ -353,19 +354,23 @@ def _rerun_sink(v: dict, report: Callable[[str], None], node_name: str):
                          spawn=bool(spawn), report=report)
 
 
-def _foxglove_sink(v: dict, report: Callable[[str], None], node_name: str):
+def _foxglove_sink(v: dict, report: Callable[[str], None], node_name: str,
+                   info: Callable[[str], None]):
     if not v["foxglove_port"]:
         return None
     from ..foxglove.sink import FoxgloveSink
-    return FoxgloveSink(int(v["foxglove_port"]), name=node_name, report=report)
+    fox = FoxgloveSink(int(v["foxglove_port"]), name=node_name, report=report)
+    if fox.url:
+        info(f"Foxglove: serving on {fox.url} (Foxglove app: Open connection -> Foxglove WebSocket)")
+    return fox
 
 
 @dataclass(frozen=True)
 class SinkKind:
     """A sink that node parameters turn on: which ones, and how it is built.
 
-    ``build(values, report, node_name)`` gets the values of `parameters` and returns the
-    sink, or None when they leave it off; an exception (a missing or broken optional
+    ``build(values, report, node_name, info)`` gets the values of `parameters` and returns
+    the sink, or None when they leave it off (`info` says where it serves, if it does); an exception (a missing or broken optional
     package) is reported as ``"<label> unavailable: ..."`` and the twin runs on.
     ``recorder`` sinks are the ones whose status goes into ``/diagnostics``.
     """
@@ -385,13 +390,18 @@ OPTIONAL_SINKS: tuple[SinkKind, ...] = (
 
 
 def optional_sinks(value_of: Callable[[str], Any], report: Callable[[str], None],
-                   node_name: str = "") -> tuple[list, list]:
-    """(recorder sinks, viewer sinks) that the parameters (``value_of(name)``) ask for."""
+                   node_name: str = "", info: Callable[[str], None] | None = None
+                   ) -> tuple[list, list]:
+    """(recorder sinks, viewer sinks) that the parameters (``value_of(name)``) ask for.
+
+    `report` gets the warnings (a sink unavailable), `info` the notes (where one serves).
+    """
     recorders: list = []
     viewers: list = []
     for kind in OPTIONAL_SINKS:
         try:
-            sink = kind.build({n: value_of(n) for n in kind.parameters}, report, node_name)
+            sink = kind.build({n: value_of(n) for n in kind.parameters}, report, node_name,
+                              info or (lambda t: None))
         except Exception as exc:  # a missing/broken optional package must not stop the twin
             report(f"{kind.label} unavailable: {exc}")
             continue
