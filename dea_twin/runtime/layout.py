@@ -42,6 +42,7 @@ has them.
 from __future__ import annotations
 
 import decimal
+import functools
 import math
 from dataclasses import dataclass
 from typing import Callable, Sequence
@@ -53,8 +54,8 @@ from ..model import N_BRANCHES, P_ELEC, P_J_B, P_SIZE, P_TWO_MU_B
 __all__ = ["Channel", "CHANNELS", "STATE_TOPIC_ROLE", "TIME_COLUMN", "INPUT_COLUMN", "INPUT_UNIT",
            "JOINT_NAMES", "CAUSES", "CAUSE_NAMES", "APPLIED_ROWS_LABEL", "APPLIED_LABEL",
            "BANK_APPLIED_LABEL", "joint_names", "bank_applied_dims", "applied_dims",
-           "finite_derivative", "state_arrays", "bank_state_arrays", "y_from_arrays",
-           "channel", "state_channels", "output_topics", "output_names", "output_values",
+           "finite_derivative", "state_arrays", "bank_state_arrays", "y_from_arrays", "positions_of",
+           "channel", "csv_name", "state_channels", "output_topics", "output_names", "output_values",
            "csv_columns", "channel_table", "held_voltages", "step_time_text", "step_time_text_s",
            "states_csv_header", "write_states_csv", "write_applied_csv"]
 
@@ -190,6 +191,14 @@ def channel(name: str) -> Channel:
     raise KeyError(f"no output channel {name!r} (known: {', '.join(c.name for c in CHANNELS)})")
 
 
+def csv_name(joint: str, field: str) -> str:
+    """The channel name (CSV column) of a state-message entry, e.g. ("xi_1", "velocity") -> dxi1."""
+    for c in state_channels():
+        if c.joint == joint and c.field == field:
+            return c.name
+    raise KeyError(f"the state message has no {field} entry for joint {joint!r}")
+
+
 def state_channels() -> tuple[Channel, ...]:
     """The rows of :data:`CHANNELS` carried by the state message."""
     return tuple(c for c in CHANNELS if c.topic == STATE_TOPIC_ROLE)
@@ -268,6 +277,18 @@ def channel_table() -> str:
     return "\n".join(lines)
 
 
+def _fixed_point(n: int, places: int) -> str:
+    """The decimal text of n·10^-places, with at least one digit after the point."""
+    sign = "-" if n < 0 else ""
+    n = abs(n)
+    if places <= 0:
+        return f"{sign}{n * 10 ** -places}.0"
+    whole, frac = divmod(n, 10 ** places)
+    if not frac:
+        return f"{sign}{whole}.0"
+    return f"{sign}{whole}.{frac:0{places}d}".rstrip("0")
+
+
 def step_time_text(step: int, dt_ns: int) -> str:
     """The time k·dt (s) of step `step` as an exact decimal, e.g. ``0.015``, ``2.0``.
 
@@ -275,25 +296,24 @@ def step_time_text(step: int, dt_ns: int) -> str:
     (``0.015000000000000001``); ``float()`` of the text is the nearest double, and
     whole seconds read as Python prints floats (``2.0``).
     """
-    ns = int(step) * int(dt_ns)
-    sign = "-" if ns < 0 else ""
-    whole, frac = divmod(abs(ns), 1_000_000_000)
-    if not frac:
-        return f"{sign}{whole}.0"
-    return f"{sign}{whole}.{frac:09d}".rstrip("0")
+    return _fixed_point(int(step) * int(dt_ns), 9)
+
+
+@functools.lru_cache(maxsize=64)
+def _decimal_of(dt_s: float) -> tuple[int, int]:
+    """(mantissa, places) with dt_s's shortest decimal = mantissa·10^-places."""
+    sign, digits, exponent = decimal.Decimal(repr(float(dt_s))).as_tuple()
+    mant = int("".join(map(str, digits)) or "0")
+    return (-mant if sign else mant), -int(exponent)
 
 
 def step_time_text_s(step: int, dt_s: float) -> str:
-    """:func:`step_time_text` for a step length given in seconds (its shortest decimal)."""
-    with decimal.localcontext() as ctx:
-        ctx.prec = 60   # exact: 17 digits of dt times at most 20 of the step count
-        d = decimal.Decimal(repr(float(dt_s))) * int(step)
-    text = format(d, "f")
-    if len(text) > 32:   # an extreme step: the shortest repr of the product
-        return repr(float(d))
-    if "." in text:
-        text = text.rstrip("0")
-    return text + "0" if text.endswith(".") else (text if "." in text else text + ".0")
+    """:func:`step_time_text` for a step length given in seconds: k times the shortest
+    decimal of `dt_s`, exactly (an extreme step falls back to the float's repr)."""
+    mant, places = _decimal_of(dt_s)
+    if places > 40:
+        return repr(float(step) * float(dt_s))
+    return _fixed_point(int(step) * mant, places)
 
 
 #: Joint names of the ``state`` message, in the order of its arrays.
@@ -397,6 +417,12 @@ def state_arrays(y: Sequence[float], f: Sequence[float], voltage_V: float,
     P = params if isinstance(params, np.ndarray) else pack(params)
     effort = stresses(yy, float(voltage_V), P).tolist()
     return position, velocity, effort
+
+
+def positions_of(y) -> np.ndarray:
+    """The ``position`` entries of the state message from states y, shape (..., n_joints)."""
+    idx = [channel(csv_name(j, "position")).state_index for j in JOINT_NAMES]
+    return np.asarray(y, dtype=np.float64)[..., idx]
 
 
 def y_from_arrays(position, velocity) -> np.ndarray:
