@@ -33,6 +33,7 @@ from ..control.law import Controller, LawConfig
 from ..control.reference import TargetError
 from ..control.status import controller_status
 from ..runtime.parameters import ParamSpec, ParameterValueError
+from ..runtime.layout import joint_names
 
 __all__ = ["ControllerNode", "CONTROL_PARAMETERS", "run_controller"]
 
@@ -129,7 +130,9 @@ class ControllerNode(Node):
         self.lead_param = p("feedforward_lead")
         self.timeout_ns = int(p("measurement_timeout") * 1e9)
         act = p("actuator")
-        self.joint = f"{act}/stretch" if act else "stretch"
+        # the state's joints of this actuator, named by the output contract: λ, then ξ1..3
+        self.joints = joint_names((act,) if act else ())
+        self.joint = self.joints[0]
         prefix = f"{act}/" if act else ""
         self.fqn = self.get_fully_qualified_name()
         self.hw = p("hardware_id") or self.fqn
@@ -226,9 +229,8 @@ class ControllerNode(Node):
                 self.waiting_for = None
                 xi = None
                 names = list(msg.name)
-                pre = self.joint[:-len("stretch")]
-                if all(f"{pre}xi_{k}" in names for k in (1, 2, 3)):
-                    xi = [float(msg.position[names.index(f"{pre}xi_{k}")]) for k in (1, 2, 3)]
+                if all(j in names for j in self.joints[1:]):
+                    xi = [float(msg.position[names.index(j)]) for j in self.joints[1:]]
                 try:
                     self.law.start(lam, xi)
                 except TargetError as exc:
