@@ -32,8 +32,8 @@ from ..cli_support import fail
 from ..control.law import Controller, LawConfig
 from ..control.reference import TargetError
 from ..control.status import controller_status
-from ..runtime.parameters import ParamSpec, ParameterValueError
 from ..runtime.layout import joint_names
+from ..runtime.parameters import ParamSpec, ParameterValueError
 
 __all__ = ["ControllerNode", "CONTROL_PARAMETERS", "run_controller"]
 
