@@ -12,7 +12,6 @@ import math
 import os
 import subprocess
 import sys
-import threading
 import time
 
 import numpy as np
@@ -22,25 +21,22 @@ from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64
-from support.domains import free_domain, isolated_context
+from support.diagnostics import statuses
+from support.domains import isolated_context
+from support.events import Events
 from support.spin import spinning
+from support.twin_graph import DOMAIN, node_env
 
 from dea_twin.control.law import Controller, LawConfig, simulate_loop
 from dea_twin.control.reference import LeadIn, parse_target
 
 pytestmark = pytest.mark.ros
 
-DOMAIN = free_domain()
 TIMEOUT = 60.0
 SINE = "sine:offset=3.1,amplitude=0.05,freq=1"
 DURATION = 3.0
 STIFF = ("base = 'vhb4910'\n[params]\nmu_alpha_Pa = 17664.0\n"
          "mu_beta_Pa = [29969.0, 30509.5, 12454.5]\n")   # every modulus × 1.15, τ kept
-
-
-def _env():
-    return dict(os.environ, ROS_DOMAIN_ID=str(DOMAIN), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST",
-                PYTHONUNBUFFERED="1")
 
 
 def _higher_priority():
@@ -53,17 +49,19 @@ def _higher_priority():
 
 
 def _popen(*args):
-    return subprocess.Popen([sys.executable, "-m", *args], env=_env(), stdout=subprocess.PIPE,
+    return subprocess.Popen([sys.executable, "-m", *args], env=node_env(), stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True, preexec_fn=_higher_priority)
 
 
-class Watcher:
+class Watcher(Events):
     """The plant's states and the controller's outputs and diagnostics in namespace `ns`."""
 
+    timeout_s = TIMEOUT
+
     def __init__(self, ns: str, context) -> None:
+        super().__init__()
         self.ns = ns
         self.node = rclpy.create_node(f"watch_{ns.strip('/')}", context=context)
-        self.cond = threading.Condition()
         self.states: list[tuple[int, float]] = []
         self.errors: list[tuple[int, float]] = []
         self.targets: list[tuple[int, float]] = []
@@ -92,16 +90,11 @@ class Watcher:
             self.cond.notify_all()
 
     def _on_diag(self, m):
-        for s in m.status:
-            if s.name == f"{self.ns}/dea_control: controller":
-                lvl = int.from_bytes(s.level, "little") if isinstance(s.level, bytes) else int(s.level)
-                with self.cond:
-                    self.diag.append((lvl, s.message, {kv.key: kv.value for kv in s.values}))
-                    self.cond.notify_all()
-
-    def wait(self, pred, what: str, timeout: float = TIMEOUT):
-        with self.cond:
-            assert self.cond.wait_for(pred, timeout), f"timed out waiting for {what}"
+        status = statuses(m, f"{self.ns}/dea_control").get("controller")
+        if status is not None:
+            with self.cond:
+                self.diag.append(status)
+                self.cond.notify_all()
 
 
 @contextlib.contextmanager
