@@ -26,6 +26,8 @@ from .cli_support import (EXIT_MODEL_FAILURE, Progress, add_param_args, fail,  #
 
 # --- simulate ----------------------------------------------------------------------
 def _cmd_simulate(args) -> int:
+    import numpy as np
+
     from .integrate import default_dt
     from .signals import parse_waveform
     from .simulate import simulate, write_csv
@@ -73,8 +75,14 @@ def _cmd_simulate(args) -> int:
                f"{rtf:.0f}x real time, max local error estimate {traj.max_error_estimate:.2e}")
     else:
         how = f"scipy DOP853 reference (rtol 1e-10) in {traj.wall_s:.3f} s"
+    rig = ""
+    if traj.electrical is not None and traj.t_s.size:
+        rig = f"; breakdown margin up to {float(np.max(traj.electrical.breakdown_margin)):.3g}"
+    if rp.params.amplifier_limited:
+        rig += (f"; amplifier: {traj.slew_limited_steps} steps slew-limited, "
+                f"{traj.current_limited_steps} current-limited")
     print(f"simulated {sim_s:g} s of {wave.spec} [{rp.preset or 'custom'}]: {how}; "
-          f"lambda in [{lam.min():.6f}, {lam.max():.6f}]; {traj.t_s.size} rows -> {dest}",
+          f"lambda in [{lam.min():.6f}, {lam.max():.6f}]{rig}; {traj.t_s.size} rows -> {dest}",
           file=sys.stderr)
     if traj.failure is not None:
         return fail(prog, str(traj.failure), EXIT_MODEL_FAILURE)
@@ -85,7 +93,11 @@ def _add_simulate(sub) -> None:
     from .signals import DEFAULT_WAVEFORM
     p = sub.add_parser("simulate", help="simulate offline and write CSV",
                        description="Integrate the model under a voltage waveform from the rest "
-                                   "state and write t,U,lambda,dlambda,xi1,xi2,xi3 as CSV.")
+                                   "state and write t,U,lambda,dlambda,xi1,xi2,xi3 and the "
+                                   "electrical outputs capacitance,charge,current,power,energy,"
+                                   "field,breakdown_margin as CSV (U: the voltage the membrane "
+                                   "gets, after the amplifier). A dielectric breakdown or Gent "
+                                   "lock ends the run with exit status 3.")
     add_param_args(p)
     p.add_argument("--waveform", default=DEFAULT_WAVEFORM, metavar="SPEC",
                    help=f"voltage waveform KIND:key=value,... (default {DEFAULT_WAVEFORM})")

@@ -35,13 +35,19 @@ from .tableau import DORMAND_PRINCE, ButcherTableau
 
 __all__ = ["FixedStepDP5", "StepFailure", "StepSizeError", "StabilityBound", "stability_bound",
            "check_dt", "default_dt", "DtChoice", "pure_kernel", "numba_available",
-           "STATUS_MESSAGES"]
+           "STATUS_MESSAGES", "STATUS_NAMES", "STATUSES"]
 
-STATUS_MESSAGES = {
-    _compiled.GENT_LOCK: "the step would cross a Gent lock (a denominator reached 0)",
-    _compiled.NON_FINITE: "the step produced a non-finite state",
-    _compiled.NON_PHYSICAL: "the step produced a non-positive stretch",
+#: The kernels' failure codes: (status name, message).
+STATUSES = {
+    _compiled.GENT_LOCK: ("gent_lock", "the step would cross a Gent lock (a denominator reached 0)"),
+    _compiled.NON_FINITE: ("non_finite", "the step produced a non-finite state"),
+    _compiled.NON_PHYSICAL: ("non_physical", "the step produced a non-positive stretch"),
+    _compiled.DIELECTRIC_BREAKDOWN: (
+        "dielectric_breakdown", "dielectric breakdown: the true field U·λ²/H of the step's end "
+                                "state reached the breakdown field E_B(λ) (margin >= 1)"),
 }
+STATUS_MESSAGES = {code: message for code, (_, message) in STATUSES.items()}
+STATUS_NAMES = {code: name for code, (name, _) in STATUSES.items()}
 
 def load_pure(module, name: str):
     """`module`'s source executed a second time as plain Python, as module `name`.
@@ -88,6 +94,11 @@ class StepFailure:
     code: int
     reason: str
 
+    @property
+    def status(self) -> str:
+        """The failure's name (``gent_lock``, ``dielectric_breakdown``, ...)."""
+        return STATUS_NAMES.get(self.code, f"status_{self.code}")
+
     def __str__(self) -> str:
         y = ", ".join(f"{v:.9g}" for v in self.state)
         return (f"step {self.step} at t = {self.t_s:.9g} s (U = {self.voltage_V:.6g} V) "
@@ -104,6 +115,9 @@ class RunResult:
     sample_steps: np.ndarray  # step index at each sample, shape (m,)
     failure: StepFailure | None
     err_steps: np.ndarray | None
+    #: The voltage the membrane got over each step taken (V), behind a limiting amplifier
+    #: (None without one: then it is the held or waveform voltage itself).
+    applied_u: np.ndarray | None = None
 
 
 class FixedStepDP5:
@@ -176,6 +190,12 @@ class FixedStepDP5:
             self._arr = dict(P=P, A=A, B=B, C=C, E=E)
             self._K = np.zeros(self._NS * 5)
             self._Y = np.zeros(15)
+        # the amplifier: [S·dt (V), I_max·dt (C), the voltage applied last (V)], inf: unlimited
+        self._amp = np.array([
+            math.inf if params.amplifier_slew_V_s is None else params.amplifier_slew_V_s * self.dt_s,
+            math.inf if params.amplifier_current_A is None else params.amplifier_current_A * self.dt_s,
+            0.0])
+        self._amp_cnt = np.zeros(2, dtype=np.int64)
         self._y_init = (initial_state(params) if y0 is None
                         else np.array(y0, dtype=np.float64).reshape(N_STATES))
         if not np.all(np.isfinite(self._y_init)):
@@ -194,6 +214,8 @@ class FixedStepDP5:
         if k0 is not None:
             self.k = int(k0)
         self.failure: StepFailure | None = None
+        self._amp[2] = 0.0          # U_{-1} = 0: the rest state
+        self._amp_cnt[:] = 0
         self.monitor_reset()
 
     def monitor_reset(self) -> None:
@@ -227,6 +249,30 @@ class FixedStepDP5:
     def min_gent_denominator(self) -> float:
         """Smallest Gent denominator met at any stage since the last monitor reset (1 = unloaded, 0 = lock)."""
         return float(self._mon[1])
+
+    @property
+    def amplifier_limited(self) -> bool:
+        """True when the parameters set a slew-rate or current limit (the stepping goes through it)."""
+        return self.params.amplifier_limited
+
+    @property
+    def u_applied(self) -> float:
+        """The voltage (V) the amplifier applied over the last step taken (0 after a reset)."""
+        return float(self._amp[2])
+
+    @u_applied.setter
+    def u_applied(self, value: float) -> None:
+        self._amp[2] = float(value)
+
+    @property
+    def slew_limited_steps(self) -> int:
+        """Steps taken slew-rate limited since the last reset."""
+        return int(self._amp_cnt[0])
+
+    @property
+    def current_limited_steps(self) -> int:
+        """Steps taken current limited since the last reset."""
+        return int(self._amp_cnt[1])
 
     def get_full_state(self) -> np.ndarray:
         """[y, f, u_f] and k, for checkpointing; see :meth:`set_full_state`."""
@@ -315,6 +361,8 @@ class FixedStepDP5:
             raise ValueError(f"`n` must be >= 0, got {n}")
         if not np.all(np.isfinite(u)):
             raise ValueError("held voltages `u_V` must be finite")
+        if self.amplifier_limited:
+            return self._call_amp(u, stride, store_err)
         n_out = _count_samples(self.k, n, stride)
         dummy = np.zeros(1)
         if self.backend == "python":
@@ -327,6 +375,10 @@ class FixedStepDP5:
         """Advance `n` steps under a :class:`~dea_twin.signals.Waveform` evaluated at stage times."""
         if n < 0:
             raise ValueError(f"`n` must be >= 0, got {n}")
+        if self.amplifier_limited:
+            # behind an amplifier the command is sampled at each step's start and the
+            # voltage the membrane gets is held over the step
+            return self._call_amp(self.waveform_commands(waveform, n), stride, store_err)
         n_out = _count_samples(self.k, n, stride)
         wp, tt, tu = waveform.wp, waveform.table_t_s, waveform.table_u_V
         if self.backend == "python":
@@ -335,6 +387,63 @@ class FixedStepDP5:
                               n_out, store_err)
         return self._call(n, waveform.code, wp, tt, tu, waveform.n_table, np.zeros(1), stride,
                           n_out, store_err)
+
+
+    def waveform_commands(self, waveform, n: int) -> np.ndarray:
+        """The waveform at the start of each of the next `n` steps (V): what the loop holds first."""
+        out = np.zeros(int(n))
+        if n > 0:
+            self._mod.wave_commands(waveform.code, waveform.wp, waveform.table_t_s,
+                                    waveform.table_u_V, waveform.n_table, self.k, int(n),
+                                    self.dt_s, out)
+        return out
+
+    def _call_amp(self, u_cmd: np.ndarray, stride: int, store_err: bool) -> RunResult:
+        """Step by step behind the amplifier (:func:`dea_twin.kernel.run_amp`)."""
+        if self.failure is not None:
+            raise RuntimeError("attempt to step a failed integrator; call reset() first "
+                               f"({self.failure})")
+        n = int(u_cmd.shape[0])
+        n_out_max = _count_samples(self.k, n, stride)
+        out_y = np.zeros(max(n_out_max, 1) * 5)
+        out_u = np.zeros(max(n_out_max, 1))
+        u_out = np.zeros(n)
+        err = np.zeros(n if store_err else 0)
+        a = self._arr
+        k0 = self.k
+        if self.backend == "python":
+            state, mon, amp = self._state.tolist(), self._mon.tolist(), self._amp.tolist()
+            cnt, oy, ou, uo, el = (self._amp_cnt.tolist(), out_y.tolist(), out_u.tolist(),
+                                   u_out.tolist(), err.tolist())
+            done, status, n_out = self._mod.run_amp(
+                state, k0, n, self.dt_s, a["P"], a["A"], a["B"], a["C"], a["E"], self._NS,
+                u_cmd.tolist(), amp, cnt, stride, oy, ou, uo, mon, el, self.refine_factor,
+                self.refine_tol, self._K, self._Y, [0.0], [0.0] * 5, [0.0], [0.0])
+            self._state[:], self._mon[:], self._amp[:], self._amp_cnt[:] = state, mon, amp, cnt
+            out_y[:], out_u[:], u_out[:] = oy, ou, uo
+            if store_err:
+                err[:] = el
+        else:
+            done, status, n_out = self._mod.run_amp(
+                self._state, k0, n, self.dt_s, a["P"], a["A"], a["B"], a["C"], a["E"], self._NS,
+                np.ascontiguousarray(u_cmd, dtype=np.float64), self._amp, self._amp_cnt, stride,
+                out_y, out_u, u_out, self._mon, err, self.refine_factor, self.refine_tol,
+                self._K, self._Y, np.zeros(1), np.zeros(5), np.zeros(1), np.zeros(1))
+        self.k = k0 + int(done)
+        failure = None
+        if status != _compiled.OK:
+            kf = self.k
+            failure = StepFailure(step=kf, t_s=kf * self.dt_s, state=tuple(self._state[:5].tolist()),
+                                  voltage_V=float(u_out[done]), code=int(status),
+                                  reason=STATUS_MESSAGES[int(status)])
+            self.failure = failure
+        samples = out_y[: n_out * 5].reshape(n_out, 5).copy()
+        steps = np.empty(n_out, dtype=np.int64)
+        if n_out:
+            first = ((k0 // stride) + 1) * stride
+            steps[:] = first + stride * np.arange(n_out)
+        return RunResult(int(done), samples, out_u[:n_out].copy(), steps, failure,
+                         err[:done] if store_err else None, u_out[:done].copy())
 
 
 def _count_samples(k0: int, n: int, stride: int) -> int:

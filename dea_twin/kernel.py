@@ -59,6 +59,7 @@ OK = 0
 GENT_LOCK = 1
 NON_FINITE = 2
 NON_PHYSICAL = 3
+DIELECTRIC_BREAKDOWN = 4
 
 # Waveform codes (see dea_twin.signals for the meaning of each parameter slot).
 W_HELD = -1
@@ -80,6 +81,11 @@ _P_TWO_MU_B = 5
 _P_J_B = 8
 _P_TWO_SIGMA = 9
 _P_RATE_B = 10
+_P_CAP = 13
+_P_THICK = 14
+_P_BD_COEF = 15
+_P_BD_EXP = 16
+_P_BD_FLOOR = 17
 
 _TWO_PI = 6.283185307179586
 
@@ -126,6 +132,19 @@ def rhs5(lam, v, x1, x2, x3, u, P):
     if d_3 < d_min:
         d_min = d_3
     return v, acc, r_1, r_2, r_3, d_min
+
+
+@_jit_inline
+def broke_down(lam, u, P):
+    """True when the breakdown margin |U|·λ²/H / E_B(λ) is >= 1 (:func:`dea_twin.electrical.breakdown_margin`).
+
+    Below P[_P_BD_FLOOR] the field cannot reach E_B (E_B >= the floor for λ >= 1), and
+    the power is not taken: the same decision at no cost in normal operation.
+    """
+    e = abs(u) * (lam * lam) / P[_P_THICK]
+    if e >= P[_P_BD_FLOOR] or lam < 1.0:
+        return e / (P[_P_BD_COEF] * lam ** P[_P_BD_EXP]) >= 1.0
+    return False
 
 
 @_jit
@@ -564,6 +583,10 @@ def _run7(state, k0, n, dt, P, A, B, C, E, code, WP, TT, TU, nT, u_steps,
                 nsub = refine_factor
             else:
                 break
+        if not bad and broke_down(z0, us, P):
+            # the end state's field reached the breakdown field: the step is the failure
+            bad = True
+            status = DIELECTRIC_BREAKDOWN
         if bad:
             # the step is not taken: keep f = dy/dt at the unchanged start
             break
@@ -821,6 +844,10 @@ def _run_generic(state, k0, n, dt, P, A, B, C, E, NS, code, WP, TT, TU, nT, u_st
                 break
             for c5 in range(5):
                 K[c5] = Y[10 + c5]
+        if not bad and broke_down(z0, us, P):
+            # the end state's field reached the breakdown field: the step is the failure
+            bad = True
+            status = DIELECTRIC_BREAKDOWN
         if bad:
             # the step is not taken: keep f = dy/dt at the unchanged start
             for c5 in range(5):
@@ -862,3 +889,80 @@ def _run_generic(state, k0, n, dt, P, A, B, C, E, NS, code, WP, TT, TU, nT, u_st
     state[9] = K[4]
     state[10] = uf
     return done, status, n_out
+
+
+@_jit_inline
+def amp_step(u_prev, u_cmd, cap, d_slew, q_max):
+    """The amplifier over one step: (U_k, 0 free | 1 slew-limited | 2 current-limited).
+
+    The operations of :func:`dea_twin.electrical._amp`: Δ = min(S·dt, I_max·dt / C),
+    U_k = U_{k−1} ± Δ where the command lies beyond, else the command itself.
+    """
+    d_cur = q_max / cap
+    d = d_slew if d_slew <= d_cur else d_cur
+    why = 1 if d_slew <= d_cur else 2
+    diff = u_cmd - u_prev
+    if diff > d:
+        return u_prev + d, why
+    if diff < -d:
+        return u_prev - d, why
+    return u_cmd, 0
+
+
+@_jit
+def run_amp(state, k0, n, dt, P, A, B, C, E, NS, u_cmd, amp, cnt, stride, out_y, out_u, u_out,
+            mon, err_steps, refine_factor, refine_tol, K, Y, ub, yb, ob, eb):
+    """:func:`run` in held mode behind an amplifier: `u_cmd[i]` is the command of step i.
+
+    Step by step, the voltage the membrane gets is :func:`amp_step` of the previous
+    applied voltage ``amp[2]`` (updated), the command and the capacitance at the
+    step's start, with ``amp[0]`` = S·dt (V) and ``amp[1]`` = I_max·dt (C) (``inf``:
+    unlimited); the step is then :func:`run` with that voltage held. ``u_out[i]`` gets
+    the applied voltage of step i (also of a failed step), ``cnt[0]``/``cnt[1]`` count
+    the steps taken slew-/current-limited. ``ub``, ``ob`` (1), ``yb`` (5) and ``eb``
+    (1) are scratch. Samples and the return value as :func:`run`'s.
+    """
+    n_out = 0
+    done = 0
+    status = OK
+    store_err = len(err_steps) >= n
+    for i in range(n):
+        lam = state[0]
+        l2 = lam * lam
+        u, why = amp_step(amp[2], u_cmd[i], P[_P_CAP] * (l2 * l2), amp[0], amp[1])
+        u_out[i] = u
+        ub[0] = u
+        d1, status, m = run(state, k0 + i, 1, dt, P, A, B, C, E, NS, W_HELD, ub, ub, ub, 1, ub,
+                            stride, yb, ob, mon, eb, refine_factor, refine_tol, K, Y)
+        if status != OK:
+            break
+        amp[2] = u
+        if why == 1:
+            cnt[0] += 1
+        elif why == 2:
+            cnt[1] += 1
+        if store_err:
+            err_steps[i] = eb[0]
+        if m > 0:
+            o = n_out * 5
+            out_y[o] = yb[0]
+            out_y[o + 1] = yb[1]
+            out_y[o + 2] = yb[2]
+            out_y[o + 3] = yb[3]
+            out_y[o + 4] = yb[4]
+            out_u[n_out] = ob[0]
+            n_out += 1
+        done += 1
+    return done, status, n_out
+
+
+@_jit
+def wave_commands(code, WP, TT, TU, nT, k0, n, dt, out):
+    """``out[i]`` = the waveform at the start of step k0 + i (on the piece of its midpoint).
+
+    The value the loop holds for that step's first stage: the command an amplifier sees.
+    """
+    for i in range(n):
+        tk = (k0 + i) * dt
+        piece = wave_piece(code, WP, TT, nT, tk + 0.5 * dt)
+        out[i] = wave_eval(code, WP, TT, TU, nT, piece, tk)

@@ -109,6 +109,19 @@ class Params:
     electrostatic_factor : float
         Factor e in front of ε(U/H)²λ³ (-). 1 as printed in the paper; 2 is the
         value implied by the free energy of the elastic terms.
+    breakdown_field_V_m, breakdown_thickness_exponent, breakdown_stretch_exponent : float
+        Dielectric breakdown law E_B(λ) = E_B0·(h / 1 mm)^a·λ^b, h = H/λ² (V/m; Huang
+        et al. 2012 for acrylic VHB: 51e6 V/m, a = −0.25, b = 0.63). See
+        :mod:`dea_twin.electrical`.
+    breakdown_warn_margin : float
+        Breakdown margin E/E_B above which the twin warns (0 < w <= 1; 0.8, the usual
+        derating).
+    amplifier_slew_V_s, amplifier_current_A : float or None
+        Slew-rate (V/s) and current (A) limits of the high-voltage amplifier; ``None``
+        (the default) is unlimited: the membrane gets the commanded voltage.
+    leakage_resistance_Ohm : float or None
+        Leakage resistance of the membrane (Ω) that adds U/R to the current; ``None``
+        (the default) is no leakage.
     """
 
     side_length_m: float
@@ -125,6 +138,13 @@ class Params:
     eta_beta_Ns_m: tuple[float, float, float] | None = None
     xi0: tuple[float, float, float] | None = None
     electrostatic_factor: float = 1.0
+    breakdown_field_V_m: float = 51e6
+    breakdown_thickness_exponent: float = -0.25
+    breakdown_stretch_exponent: float = 0.63
+    breakdown_warn_margin: float = 0.8
+    amplifier_slew_V_s: float | None = None
+    amplifier_current_A: float | None = None
+    leakage_resistance_Ohm: float | None = None
     # Derived in __post_init__, never set by hand.
     sigma_Pa: float = field(init=False)
     mass_factor_kg_m: float = field(init=False)
@@ -146,6 +166,8 @@ class Params:
             raise ParameterError(
                 f"`electrostatic_factor` must be finite and non-negative, got {e!r}")
         object.__setattr__(self, "electrostatic_factor", e)
+
+        self._check_rig()
 
         object.__setattr__(self, "mu_beta_Pa", _as_triple("mu_beta_Pa", self.mu_beta_Pa))
         for i, mu in enumerate(self.mu_beta_Pa):
@@ -208,7 +230,13 @@ class Params:
         object.__setattr__(self, "mass_factor_kg_m", mass)
         # finite inputs can still overflow the derived coefficients (e.g. mu_alpha_Pa = 1e308
         # gives sigma = inf), which would poison every later computation: refuse them here
+        try:
+            bd_coef = self.breakdown_field_V_m * (H / 1e-3) ** self.breakdown_thickness_exponent
+        except OverflowError:
+            bd_coef = math.inf
         for name, value, source in (
+                ("breakdown field coefficient E_B0·(H / 1 mm)^a", bd_coef,
+                 "`breakdown_field_V_m`, `breakdown_thickness_exponent` or `thickness_m`"),
                 ("sigma_Pa", sigma, "`mu_alpha_Pa`, `lambda0` or `J_alpha`"),
                 ("mass_factor_kg_m", self.mass_factor_kg_m, "`density_kg_m3` or `side_length_m`"),
                 ("eta_alpha_Ns_m / thickness_m", eta_a / H + 1.0,  # may be 0: test only finiteness
@@ -220,6 +248,38 @@ class Params:
             if not (math.isfinite(value) and value > 0.0):
                 raise ParameterError(f"the derived `{name}` is {value!r}, not a positive finite "
                                      f"number: {source} out of range")
+
+    def _check_rig(self) -> None:
+        """Validate the electrical (rig) fields: the breakdown law, warn margin, amplifier."""
+        e0 = _as_float("breakdown_field_V_m", self.breakdown_field_V_m)
+        _check_positive("breakdown_field_V_m", e0)
+        object.__setattr__(self, "breakdown_field_V_m", e0)
+        for name in ("breakdown_thickness_exponent", "breakdown_stretch_exponent"):
+            v = _as_float(name, getattr(self, name))
+            if not math.isfinite(v):
+                raise ParameterError(f"`{name}` must be finite, got {v!r}")
+            object.__setattr__(self, name, v)
+        w = _as_float("breakdown_warn_margin", self.breakdown_warn_margin)
+        if not (math.isfinite(w) and 0.0 < w <= 1.0):
+            raise ParameterError(f"`breakdown_warn_margin` must lie in (0, 1] (a fraction of the "
+                                 f"breakdown field; 0.8 is the usual derating), got {w!r}")
+        object.__setattr__(self, "breakdown_warn_margin", w)
+        for name, what in (("amplifier_slew_V_s", "a slew-rate limit in V/s"),
+                           ("amplifier_current_A", "a current limit in A"),
+                           ("leakage_resistance_Ohm", "a leakage resistance in Ω")):
+            v = getattr(self, name)
+            if v is None:
+                continue
+            v = _as_float(name, v)
+            if not (math.isfinite(v) and v > 0.0):
+                raise ParameterError(f"`{name}` must be {what}, positive and finite, or left "
+                                     f"out (unlimited / none), got {v!r}")
+            object.__setattr__(self, name, v)
+
+    @property
+    def amplifier_limited(self) -> bool:
+        """True when a slew-rate or current limit of the amplifier is set."""
+        return self.amplifier_slew_V_s is not None or self.amplifier_current_A is not None
 
     # -- construction ------------------------------------------------------------
     @classmethod
@@ -264,6 +324,8 @@ class Params:
             if name == "eta_beta_Ns_m":
                 continue
             value = getattr(self, name)
+            if value is None:   # an unset optional limit: left out, as in a parameter file
+                continue
             out[name] = list(value) if isinstance(value, tuple) else value
         if all(x == self.lambda0 for x in self.xi0):
             out.pop("xi0")
@@ -278,6 +340,8 @@ class Params:
             "eta_beta_Ns_m": list(self.eta_beta_Ns_m),
             "tau_beta_s": list(self.tau_beta_s),
             "lambda_lock_alpha": lock_stretch(self.J_alpha),
+            "capacitance_rest_F": (self.permittivity_F_m * self.side_length_m ** 2
+                                   * self.lambda0 ** 4 / self.thickness_m),
         }
 
 
@@ -332,7 +396,14 @@ P_TWO_MU_B = 5      # 2μ_βi (Pa), 3 entries
 P_J_B = 8           # J_β
 P_TWO_SIGMA = 9     # 2σ (Pa)
 P_RATE_B = 10       # 2Hμ_βi/η_βi (1/s), 3 entries
-P_SIZE = 13
+P_MECH_SIZE = 13    # the slots above: the mechanics (what runs recorded before the rig read)
+# the rig (dea_twin.electrical): capacitance and the breakdown check
+P_CAP = 13          # εL²/H (F): C = P_CAP·λ⁴
+P_THICK = 14        # H (m): E = U·λ²/H
+P_BD_COEF = 15      # E_B0·(H / 1 mm)^a (V/m): E_B = P_BD_COEF·λ^(b − 2a)
+P_BD_EXP = 16       # b − 2a
+P_BD_FLOOR = 17     # P_BD_COEF when b − 2a >= 0 (then E_B >= it for λ >= 1), else 0
+P_SIZE = 18
 
 
 def pack(p: Params) -> np.ndarray:
@@ -349,6 +420,11 @@ def pack(p: Params) -> np.ndarray:
     for i in range(N_BRANCHES):
         a[P_TWO_MU_B + i] = 2.0 * p.mu_beta_Pa[i]
         a[P_RATE_B + i] = 2.0 * H * p.mu_beta_Pa[i] / p.eta_beta_Ns_m[i]
+    a[P_CAP] = p.permittivity_F_m * p.side_length_m ** 2 / H
+    a[P_THICK] = H
+    a[P_BD_COEF] = p.breakdown_field_V_m * (H / 1e-3) ** p.breakdown_thickness_exponent
+    a[P_BD_EXP] = p.breakdown_stretch_exponent - 2.0 * p.breakdown_thickness_exponent
+    a[P_BD_FLOOR] = a[P_BD_COEF] if a[P_BD_EXP] >= 0.0 else 0.0
     return a
 
 

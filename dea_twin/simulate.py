@@ -9,13 +9,17 @@ from typing import Callable, TextIO
 
 import numpy as np
 
+from . import electrical
 from .integrate import FixedStepDP5, StepFailure, check_dt
 from .model import Params, initial_state
 from .reference import reference_waveform
 
-__all__ = ["Trajectory", "simulate", "steps_for", "write_csv", "CSV_HEADER"]
+__all__ = ["Trajectory", "simulate", "steps_for", "write_csv", "CSV_HEADER", "STATE_HEADER"]
 
-CSV_HEADER = ("t", "U", "lambda", "dlambda", "xi1", "xi2", "xi3")
+#: The mechanical columns: time, the voltage the membrane gets, the state.
+STATE_HEADER = ("t", "U", "lambda", "dlambda", "xi1", "xi2", "xi3")
+#: Every CSV column: the state, then the electrical outputs (:data:`dea_twin.electrical.CHANNELS`).
+CSV_HEADER = STATE_HEADER + tuple(name for name, _, _ in electrical.CHANNELS)
 #: Steps per kernel call in long runs (keeps the progress bar alive; results do not depend on it).
 CHUNK_STEPS = 200_000
 
@@ -28,7 +32,8 @@ class Trajectory:
     ----------
     t_s : ndarray, shape (m,)
     u_V : ndarray, shape (m,)
-        Voltage at each sample time (right limit at an edge: the value the next step starts with).
+        Voltage the membrane gets at each sample time (right limit at an edge: the value the
+        next step starts with), after the amplifier when its limits are set.
     y : ndarray, shape (m, 5)
         States [λ, dλ/dt, ξ1, ξ2, ξ3].
     failure : StepFailure or None
@@ -39,6 +44,12 @@ class Trajectory:
         Fixed steps taken (0 for the reference).
     max_error_estimate : float
         Largest embedded local error estimate of the fixed-step run.
+    electrical : ElectricalRows or None
+        Capacitance, charge, current, power, energy, field and breakdown margin at each
+        sample (:mod:`dea_twin.electrical`); the current is the average over the step
+        that ends at the sample.
+    slew_limited_steps, current_limited_steps : int
+        Steps the amplifier spent slew- or current-limited.
     """
 
     t_s: np.ndarray
@@ -50,6 +61,9 @@ class Trajectory:
     max_error_estimate: float = float("nan")
     solver: str = "fixed"
     backend: str = ""
+    electrical: electrical.ElectricalRows | None = None
+    slew_limited_steps: int = 0
+    current_limited_steps: int = 0
 
 
 #: Most steps one run may take (1e10 steps: about 12 h of compute at 4 µs/step).
@@ -95,52 +109,110 @@ def simulate(params: Params, waveform, duration_s: float, dt_s: float, sample_pe
         check_dt(params, dt_s, waveform.max_abs_V)
     y_start = initial_state(params) if y0 is None else np.asarray(y0, dtype=np.float64)
     if solver == "reference":
+        if params.amplifier_limited:
+            raise ValueError("the scipy reference integrates the ideal voltage: it has no "
+                             "amplifier; use --solver fixed, or leave out `amplifier_slew_V_s` "
+                             "and `amplifier_current_A`")
         if not (math.isfinite(duration_s) and duration_s >= 0):
             raise ValueError(f"`duration` must be non-negative and finite, got {duration_s!r}")
         m = int(math.floor(duration_s / sample_period_s + 1e-9))
         t = np.arange(m + 1) * sample_period_s
+        # each sample and one step dt before it (for the step-averaged current), in order
+        tb = t[1:] - dt_s
+        both = np.sort(np.concatenate([t, tb[tb > 0.0]]))
         t0 = time.perf_counter()
-        y = reference_waveform(params, waveform, t, y0=y_start, progress=progress)
+        yb = reference_waveform(params, waveform, both, y0=y_start, progress=progress)
         wall = time.perf_counter() - t0
-        return Trajectory(t, np.asarray(waveform(t)), y, None, wall, 0, solver="reference",
-                          backend="scipy-dop853")
+        at = {float(v): j for j, v in enumerate(both)}
+        y = yb[[at[float(v)] for v in t]]
+        u = np.asarray(waveform(t), dtype=np.float64)
+        prev = np.array([at.get(float(v), -1) for v in np.concatenate([[-1.0], tb])])
+        lam_prev = np.where(prev >= 0, yb[prev, 0], math.nan)
+        lam_prev[0] = math.nan
+        u_prev = np.where(prev >= 0, np.asarray(waveform(np.maximum(both[prev], 0.0))), math.nan)
+        u_prev[0] = math.nan
+        rows = electrical.electrical_rows(y[:, 0], u, lam_prev, u_prev, dt_s, params)
+        return Trajectory(t, u, y, None, wall, 0, solver="reference", backend="scipy-dop853",
+                          electrical=rows)
     n = steps_for(duration_s, dt_s)
     stride = steps_for(sample_period_s, dt_s, "sample_period")
     if stride == 0:
         raise ValueError(f"`sample_period` must be at least dt = {dt_s!r} s")
     integ = FixedStepDP5(params, dt_s, y0=y_start, backend=backend)
-    ts = [np.zeros(1)]
-    us = [np.array([waveform.value_on_piece(waveform.piece(0.5 * dt_s), 0.0)])]
-    ys = [y_start.reshape(1, 5).copy()]
+    amp = integ.amplifier_limited
+
+    def next_voltage() -> float:
+        """U_k of the step that starts now: the waveform's right limit, or what the amplifier makes of it."""
+        k = integ.k
+        cmd = waveform.value_on_piece(waveform.piece((k + 0.5) * dt_s), k * dt_s)
+        if not amp:
+            return cmd
+        return electrical.amplifier_step(integ.u_applied, cmd, float(integ.y[0]), dt_s, params)[0]
+
+    # every step is recorded (the current needs the step before each sample); the rows at
+    # multiples of `stride` are kept with the one before each
+    keep_y, keep_u, keep_ly, keep_lu, keep_k = [], [], [], [], []
+    last_y = y_start.copy()
+    last_u = next_voltage()
+    keep_y.append(last_y.reshape(1, 5))
+    keep_u.append(np.array([last_u]))
+    keep_ly.append(np.array([math.nan]))
+    keep_lu.append(np.array([math.nan]))
+    keep_k.append(np.zeros(1, dtype=np.int64))
     done = 0
     integ.advance_waveform(waveform, 0)  # load/compile the kernel outside the timed span
     t0 = time.perf_counter()
     while done < n:
+        k0 = integ.k
         batch = min(CHUNK_STEPS, n - done)
-        res = integ.advance_waveform(waveform, batch, stride=stride)
+        res = integ.advance_waveform(waveform, batch, stride=1)
         done += res.n_done
-        ts.append(res.sample_steps * dt_s)
-        us.append(res.samples_u)
-        ys.append(res.samples_y)
+        if res.n_done:
+            ys = np.concatenate([last_y.reshape(1, 5), res.samples_y])   # rows k0 .. k0 + n_done
+            if amp:
+                us = np.concatenate([res.applied_u, [res.failure.voltage_V if res.failure
+                                                     else next_voltage()]])
+            else:
+                us = np.concatenate([[last_u], res.samples_u])
+            ks = k0 + np.arange(res.n_done + 1)
+            pick = np.flatnonzero((ks % stride == 0) & (ks > k0))
+            keep_y.append(ys[pick])
+            keep_u.append(us[pick])
+            keep_ly.append(ys[pick - 1, 0])
+            keep_lu.append(us[pick - 1])
+            keep_k.append(ks[pick])
+            last_y, last_u = ys[-1].copy(), float(us[-1])
         if progress is not None:
             progress(done / n if n else 1.0)
         if res.failure is not None:
             break
     wall = time.perf_counter() - t0
-    return Trajectory(np.concatenate(ts), np.concatenate(us), np.concatenate(ys), integ.failure,
-                      wall, done, integ.max_error_estimate, backend=integ.backend)
+    y = np.concatenate(keep_y)
+    u = np.concatenate(keep_u)
+    rows = electrical.electrical_rows(y[:, 0], u, np.concatenate(keep_ly), np.concatenate(keep_lu),
+                                      dt_s, params)
+    return Trajectory(np.concatenate(keep_k) * dt_s, u, y, integ.failure, wall, done,
+                      integ.max_error_estimate, backend=integ.backend, electrical=rows,
+                      slew_limited_steps=integ.slew_limited_steps,
+                      current_limited_steps=integ.current_limited_steps)
 
 
 def write_csv(traj: Trajectory, out: TextIO | str) -> None:
-    """Write ``t,U,lambda,dlambda,xi1,xi2,xi3`` rows (SI units, shortest exact floats)."""
+    """Write the :data:`CSV_HEADER` rows: the state, then the electrical outputs (SI units,
+    shortest exact floats)."""
     close = False
     if isinstance(out, str):
         out = open(out, "w", newline="")
         close = True
     try:
         buf = io.StringIO()
-        buf.write(",".join(CSV_HEADER) + "\n")
-        rows = np.column_stack([traj.t_s, traj.u_V, traj.y]).tolist()
+        cols = [traj.t_s, traj.u_V, traj.y]
+        header = STATE_HEADER
+        if traj.electrical is not None:
+            cols += traj.electrical.columns()
+            header = CSV_HEADER
+        buf.write(",".join(header) + "\n")
+        rows = np.column_stack(cols).tolist()
         for row in rows:
             buf.write(",".join(map(repr, row)) + "\n")
         out.write(buf.getvalue())

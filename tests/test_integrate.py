@@ -248,7 +248,8 @@ def test_bound_is_where_the_method_goes_unstable(vhb):
 
 # --- failures are statuses, not integrated through ----------------------------------
 def test_gent_lock_crossing_reported(vhb):
-    ig = FixedStepDP5(vhb.params, 1e-4)
+    # a membrane that does not break down first (30 kV breaks vhb4910 down at once)
+    ig = FixedStepDP5(vhb.params.replace(breakdown_field_V_m=1e12), 1e-4)
     r = ig.advance_held(30_000.0, 10_000)
     assert r.failure is not None and r.n_done < 10_000
     f = r.failure

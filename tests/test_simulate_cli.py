@@ -65,7 +65,8 @@ def test_simulate_bad_input_is_a_clear_error(args, match):
 
 def test_simulate_lock_is_exit_3(tmp_path):
     f = tmp_path / "p.toml"
-    f.write_text('base = "vhb4910"\n')
+    # no breakdown (35 kV breaks vhb4910 down at once, see test_simulate_breakdown_is_exit_3)
+    f.write_text('base = "vhb4910"\n[params]\nbreakdown_field_V_m = 1e12\n')
     # 35 kV at a dt just inside the guard: even the refined sub-steps jump the lock
     r = _run("simulate", "--params", str(f), "--waveform", "constant:value=35000",
              "--duration", "0.0099", "--dt", "3e-5", "--sample-period", "3e-4",

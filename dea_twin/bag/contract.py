@@ -303,7 +303,7 @@ def parse_run_metadata(rec: Mapping[str, str]) -> RunMetadata:
         resolved = json.loads(rec["resolved_params"])
         params = Params.from_mapping(resolved["params"])
         packed = [hex_float(s) for s in json.loads(rec["params_packed"])]
-        if [float(v) for v in pack(params)] != packed:
+        if not _same_packed(params, packed):
             diff = [i for i, (a, b) in enumerate(zip(pack(params), packed)) if a != b]
             raise ValueError("the recorded parameters do not rebuild the same model bit for bit "
                              f"(packed entries {diff} differ); replay would not be exact")
@@ -333,12 +333,27 @@ def parse_run_metadata(rec: Mapping[str, str]) -> RunMetadata:
         raise ValueError(f"the dea_twin metadata record is malformed: {exc}") from None
 
 
+def _same_packed(params, packed: list) -> bool:
+    """Whether `params` packs to the recorded `packed`, bit for bit.
+
+    A run recorded before the rig's slots (13 mechanical entries) matches on those,
+    provided the parameters leave the rig at its defaults (no amplifier limit or leakage:
+    what that run integrated).
+    """
+    from ..model import P_MECH_SIZE, pack
+    mine = [float(v) for v in pack(params)]
+    if len(packed) == P_MECH_SIZE:
+        return (mine[:P_MECH_SIZE] == packed and not params.amplifier_limited
+                and params.leakage_resistance_Ohm is None)
+    return mine == packed
+
+
 def _bank_member(m: Mapping[str, Any]) -> BankMember:
     from ..model import Params, pack
     name = m["name"]
     params = Params.from_mapping(m["resolved_params"]["params"])
     packed = [hex_float(s) for s in m["params_packed"]]
-    if [float(v) for v in pack(params)] != packed:
+    if not _same_packed(params, packed):
         raise ValueError(f"actuator `{name}`: the recorded parameters do not rebuild the same "
                          "model bit for bit; replay would not be exact")
     y0 = tuple(hex_float(s) for s in m["initial_state"])

@@ -81,6 +81,7 @@ OK = 0
 GENT_LOCK = 1
 NON_FINITE = 2
 NON_PHYSICAL = 3
+DIELECTRIC_BREAKDOWN = 4
 #: BAD value of a lane that takes no part in an attempt (frozen before it).
 INACTIVE = -1
 
@@ -94,7 +95,20 @@ _P_TWO_MU_B = 5
 _P_J_B = 8
 _P_TWO_SIGMA = 9
 _P_RATE_B = 10
-P_ROWS = 13
+_P_THICK = 14
+_P_BD_COEF = 15
+_P_BD_EXP = 16
+_P_BD_FLOOR = 17
+P_ROWS = 18
+
+
+@_jit
+def broke_down1(lam, u, thick, coef, expo, floor):
+    """:func:`dea_twin.kernel.broke_down` of one lane (its packed rows as scalars), same operations."""
+    e = abs(u) * (lam * lam) / thick
+    if e >= floor or lam < 1.0:
+        return e / (coef * lam ** expo) >= 1.0
+    return False
 
 
 @_jit
@@ -158,7 +172,7 @@ def attempt(M, nsub, h, Y0, K, U, PT, Z, S, SE, EST, BAD, MON1, A, B, E, NS):
         return rows ``(NS-1)*5 ..`` hold the FSAL derivative at the new state.
     U : row (>=M,)
         Held voltage of each lane (V).
-    PT : rows (13, >=M)
+    PT : rows (P_ROWS = 18, >=M)
         Packed parameters (:func:`dea_twin.model.pack`) of each lane.
     Z, S, SE : rows (5, >=M)
         Scratch; on return S holds the new state.
@@ -667,7 +681,7 @@ def run_bank(N, k0, n, dt, Y, F, UF, ST, FK, ND, MON0, MON1, PT, U, per_step, A,
         Steps taken by each lane in this call (added to).
     MON0, MON1 : rows (N,)
         Monitors: max error estimate of the taken steps, min Gent denominator.
-    PT : rows (13, N)
+    PT : rows (P_ROWS = 18, N)
         Packed parameters of each lane.
     U : rows (n or 1, N)
         Held voltage per step and lane (``U[i][a]``), or one row for all steps
@@ -680,7 +694,7 @@ def run_bank(N, k0, n, dt, Y, F, UF, ST, FK, ND, MON0, MON1, PT, U, per_step, A,
         As in :func:`dea_twin.kernel.run`.
     K, Z, S, SE, EST, BAD : scratch rows (NS*5, N), (5, N) x3, (N,), (N,) int.
     Yc, Uc, PTc, MON1c, BADc, R : scratch for the refined lanes: rows (5, N), (N,),
-        (13, N), (N,), (N,) int, (N,) int.
+        (P_ROWS, N), (N,), (N,) int, (N,) int.
 
     Returns
     -------
@@ -739,6 +753,11 @@ def run_bank(N, k0, n, dt, Y, F, UF, ST, FK, ND, MON0, MON1, PT, U, per_step, A,
                 ST[a] = b
                 FK[a] = k
                 n_failed += 1
+            elif broke_down1(S[0][a], ur[a], PT[_P_THICK][a], PT[_P_BD_COEF][a],
+                             PT[_P_BD_EXP][a], PT[_P_BD_FLOOR][a]):
+                ST[a] = DIELECTRIC_BREAKDOWN
+                FK[a] = k
+                n_failed += 1
             else:
                 for c in range(5):
                     Y[c][a] = S[c][a]
@@ -768,6 +787,9 @@ def run_bank(N, k0, n, dt, Y, F, UF, ST, FK, ND, MON0, MON1, PT, U, per_step, A,
                 a = R[j]
                 MON1[a] = MON1c[j]
                 b = BADc[j]
+                if b == OK and broke_down1(S[0][j], Uc[j], PT[_P_THICK][a], PT[_P_BD_COEF][a],
+                                           PT[_P_BD_EXP][a], PT[_P_BD_FLOOR][a]):
+                    b = DIELECTRIC_BREAKDOWN
                 if b != OK:
                     ST[a] = b
                     FK[a] = k

@@ -279,7 +279,7 @@ class Engine:
         self.params: Params = self._plant.params[0]
         self._Ps = [pack(p) for p in self._plant.params]
         self._P = self._Ps[0]
-        self._PT = np.stack(self._Ps, axis=1)   # (13, N), for the bank's message arrays
+        self._PT = np.stack(self._Ps, axis=1)   # (P_SIZE, N), for the bank's message arrays
         self.dt_ns = int(dt_ns)
         self.epoch_ns = int(epoch_ns)
         self.on_publish = on_publish

@@ -117,7 +117,7 @@ def bank_state_arrays(Y: np.ndarray, F: np.ndarray, U: np.ndarray, PT: np.ndarra
                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """:func:`state_arrays` of every actuator of a bank at once, as (N, 4) arrays.
 
-    `Y`, `F` (N, 5), `U` (N,), `PT` the packed parameters, shape (13, N). The
+    `Y`, `F` (N, 5), `U` (N,), `PT` the packed parameters, shape (P_SIZE, N). The
     arithmetic is that of :func:`dea_twin.model.stresses`, operation for operation,
     so each row equals the single twin's arrays bit for bit.
     """

@@ -1,0 +1,333 @@
+"""The electrical side: formulas against hand computations and an independent scipy
+integration, the kernels' copies of the breakdown check and the amplifier held to
+dea_twin.electrical, breakdown as a failure status, the amplifier in the stepping."""
+import math
+
+import numpy as np
+import pytest
+from scipy.integrate import solve_ivp
+
+from dea_twin import electrical as el
+from dea_twin import kernel
+from dea_twin.bank.integrator import BankIntegrator
+from dea_twin.integrate import STATUS_NAMES, FixedStepDP5, pure_kernel
+from dea_twin.model import P_BD_COEF, P_BD_EXP, ParameterError, pack
+from dea_twin.signals import parse_waveform
+from dea_twin.simulate import CSV_HEADER, simulate
+
+EPS, L, H = 4.11e-11, 0.01, 0.001     # vhb4910, written out
+
+
+def _eb_huang(lam):
+    """Huang et al. 2012 as published: 51 MV/m · (h / mm)^-0.25 · λ^0.63, h = H/λ²."""
+    h_mm = (H / lam ** 2) / 1e-3
+    return 51e6 * h_mm ** -0.25 * lam ** 0.63
+
+
+# --- formulas -------------------------------------------------------------------------
+def test_formulas_by_hand(vhb):
+    p = vhb.params
+    assert el.capacitance(3.0, p) == pytest.approx(EPS * L * L * 81 / H, rel=1e-15)
+    assert el.capacitance(3.0, p) == pytest.approx(3.33e-10, rel=2e-3)   # MODEL.md: 0.33 nF
+    assert p.derived()["capacitance_rest_F"] == pytest.approx(3.3291e-10, rel=1e-12)
+    lam, u = 3.4, 2500.0
+    c = EPS * L * L * lam ** 4 / H
+    assert el.charge(lam, u, p) == pytest.approx(c * u, rel=1e-15)
+    assert el.stored_energy(lam, u, p) == pytest.approx(0.5 * c * u * u, rel=1e-15)
+    assert el.field(lam, u, p) == pytest.approx(u * lam ** 2 / H, rel=1e-15)
+    assert el.field(lam, -u, p) == -el.field(lam, u, p)
+    for x in (1.0, 3.0, 5.5, 7.0):
+        assert el.breakdown_field(x, p) == pytest.approx(_eb_huang(x), rel=1e-13)
+    assert el.breakdown_margin(lam, u, p) == pytest.approx(u * lam ** 2 / H / _eb_huang(lam),
+                                                           rel=1e-13)
+    assert el.breakdown_margin(lam, -u, p) == el.breakdown_margin(lam, u, p)
+    # at rest the instantaneous breakdown voltage is E_B(λ0)·H/λ0²
+    assert el.breakdown_voltage_at(3.0, p) == pytest.approx(_eb_huang(3.0) * H / 9, rel=1e-13)
+
+
+def test_current_and_power(vhb):
+    p = vhb.params
+    dt = 1e-4
+    q0 = el.charge(3.0, 1000.0, p)
+    q1 = el.charge(3.01, 1100.0, p)
+    i = el.current(3.01, 1100.0, 3.0, 1000.0, dt, p)
+    assert i == pytest.approx((q1 - q0) / dt, rel=1e-12)
+    assert el.current(3.0, 1000.0, None, None, dt, p) == 0.0   # no leakage: I_0 = 0
+    leaky = p.replace(leakage_resistance_Ohm=1e9)
+    assert el.current(3.0, 1000.0, None, None, dt, leaky) == pytest.approx(1e-6, rel=1e-15)
+    assert el.current(3.01, 1100.0, 3.0, 1000.0, dt, leaky) == pytest.approx(
+        (q1 - q0) / dt + 1100.0 / 1e9, rel=1e-12)
+    assert el.power(1100.0, i) == 1100.0 * i
+    rows = el.electrical_rows([3.0, 3.01], [1000.0, 1100.0], [math.nan, 3.0],
+                              [math.nan, 1000.0], dt, leaky)
+    assert rows.current[0] == pytest.approx(1e-6, rel=1e-15)
+    assert rows.current[1] == el.current(3.01, 1100.0, 3.0, 1000.0, dt, leaky)
+    assert [n for n, _, _ in el.CHANNELS] == ["capacitance", "charge", "current", "power",
+                                             "energy", "field", "breakdown_margin"]
+
+
+@pytest.mark.parametrize("change,match", [
+    ({"breakdown_field_V_m": 0.0}, "`breakdown_field_V_m` must be positive"),
+    ({"breakdown_stretch_exponent": math.inf}, "`breakdown_stretch_exponent` must be finite"),
+    ({"breakdown_warn_margin": 1.5}, r"`breakdown_warn_margin` must lie in \(0, 1\]"),
+    ({"amplifier_slew_V_s": -1.0}, "`amplifier_slew_V_s` must be a slew-rate limit in V/s"),
+    ({"amplifier_current_A": 0.0}, "`amplifier_current_A` must be a current limit in A"),
+    ({"leakage_resistance_Ohm": "1e9"}, "`leakage_resistance_Ohm` must be a number"),
+])
+def test_rig_parameters_validated(vhb, change, match):
+    with pytest.raises(ParameterError, match=match):
+        vhb.params.replace(**change)
+
+
+def test_rig_parameters_round_trip(vhb):
+    p = vhb.params.replace(amplifier_current_A=2e-4, leakage_resistance_Ohm=1e12)
+    m = p.to_mapping()
+    assert m["amplifier_current_A"] == 2e-4 and "amplifier_slew_V_s" not in m
+    assert type(p).from_mapping(m) == p
+    assert "amplifier_current_A" not in vhb.params.to_mapping()   # unset: left out
+    assert vhb.params.breakdown_warn_margin == 0.8
+
+
+# --- independent figures (scipy, the equations written out here) --------------------------
+def _rhs_independent(t, y, u_of_t):
+    """MODEL.md's equations with vhb4910's values, written out (not the twin's code)."""
+    lam, v, *xi = y
+    mu_a, J, eta_a, rho = 15.36e3, 104.64, 1.0, 960.0
+    mu_b = (26.06e3, 26.53e3, 10.83e3)
+    tau = (0.6074, 6.56, 61.25)
+    eta_b = [12 * H * m * t_ / 9.0 for m, t_ in zip(mu_b, tau)]
+    lam0 = 3.0
+    sigma = mu_a * (lam0 - lam0 ** -5) / (1 - (2 * lam0 ** 2 + lam0 ** -4 - 3) / J)
+    u = u_of_t(t)
+    f = (EPS * (u / H) ** 2 * lam ** 3
+         - 2 * mu_a * (lam - lam ** -5) / (1 - (2 * lam ** 2 + lam ** -4 - 3) / J) + 2 * sigma
+         - (eta_a / H) * v)
+    dxi = []
+    for m, e, x in zip(mu_b, eta_b, xi):
+        d = 1 - (2 * lam ** 2 / x ** 2 + x ** 4 / lam ** 4 - 3) / J
+        f -= 2 * m * (lam / x ** 2 - x ** 4 / lam ** 5) / d
+        dxi.append(2 * H * m / e * (lam ** 2 / x ** 3 - x ** 3 / lam ** 4) / d)
+    return [v, f / (2 * rho * L * L / 3), *dxi]
+
+
+def _independent_ramp_breakdown():
+    def margin(t, y, _u):
+        lam = y[0]
+        return 1000.0 * t * lam ** 2 / H / _eb_huang(lam) - 1.0
+    margin.terminal = True
+    margin.direction = 1
+    sol = solve_ivp(_rhs_independent, (0.0, 12.0), [3.0, 0.0, 3.0, 3.0, 3.0],
+                    args=(lambda t: 1000.0 * t,), method="LSODA", rtol=1e-10, atol=1e-12,
+                    events=margin)
+    t_b = float(sol.t_events[0][0])
+    lam_b = float(sol.y_events[0][0][0])
+    return t_b, lam_b
+
+
+def test_ramp_breaks_down_where_an_independent_integration_says(vhb):
+    """1 kV/s from rest: MODEL.md says t ≈ 9.73 s, U ≈ 9.7 kV, λ ≈ 6.72, E ≈ 439 MV/m."""
+    t_b, lam_b = _independent_ramp_breakdown()
+    assert t_b == pytest.approx(9.73, abs=0.01) and lam_b == pytest.approx(6.72, abs=0.01)
+    assert 1000.0 * t_b * lam_b ** 2 / H == pytest.approx(439e6, rel=2e-3)
+    w = parse_waveform("triangle:amplitude=10000,freq=0.025")   # 1 kV/s up to 10 kV at 10 s
+    tr = simulate(vhb.params, w, 10.0, 1e-4, 0.01, check_step=False)
+    f = tr.failure
+    assert f is not None and f.status == "dielectric_breakdown" and "breakdown" in str(f)
+    assert abs(f.t_s - t_b) < 2e-3                           # within a few ms
+    assert f.state[0] == pytest.approx(lam_b, abs=1e-3)
+    # the failing step is not taken: the state reported is the last valid one, below breakdown
+    assert el.breakdown_margin(f.state[0], f.voltage_V, vhb.params) < 1.0
+    assert tr.electrical.breakdown_margin.max() < 1.0
+    assert tr.electrical.breakdown_margin[-1] > 0.99
+
+
+def test_margin_relaxed_at_4kv(vhb):
+    """MODEL.md: at 4 kV relaxed m ≈ 0.23; the relaxed stretch from scipy's own root."""
+    from scipy.optimize import brentq
+
+    def resid(lam):
+        J, mu_a = 104.64, 15.36e3
+        sigma = mu_a * (3 - 3.0 ** -5) / (1 - (2 * 9 + 3.0 ** -4 - 3) / J)
+        return (EPS * (4000 / H) ** 2 * lam ** 3
+                - 2 * mu_a * (lam - lam ** -5) / (1 - (2 * lam ** 2 + lam ** -4 - 3) / J)
+                + 2 * sigma)
+    lam = brentq(resid, 3.0, 5.0, xtol=1e-14)
+    assert lam == pytest.approx(3.510, abs=1e-3)
+    m_ind = 4000 * lam ** 2 / H / _eb_huang(lam)
+    assert m_ind == pytest.approx(0.23, abs=0.005)
+    from dea_twin.model import relaxed_equilibrium
+    assert el.breakdown_margin(relaxed_equilibrium(4000.0, vhb.params), 4000.0,
+                               vhb.params) == pytest.approx(m_ind, rel=1e-9)
+    tr = simulate(vhb.params, parse_waveform("constant:value=4000"), 600.0, 1e-4, 10.0)
+    assert tr.failure is None
+    assert tr.electrical.breakdown_margin[-1] == pytest.approx(m_ind, rel=2e-3)
+
+
+# --- the kernels' copies ------------------------------------------------------------------
+def test_kernel_breakdown_check_is_the_margin_function(vhb):
+    """broke_down (numba and plain) decides exactly where breakdown_margin reaches 1."""
+    P = pack(vhb.params)
+    pk = pure_kernel()
+    rng = np.random.default_rng(7)
+    lam = rng.uniform(0.9, 7.3, 4000)
+    u_b = el.breakdown_field(lam, P) * H / lam ** 2
+    u = u_b * rng.uniform(0.995, 1.005, lam.size)
+    # and values right at the threshold, one ulp either side
+    lam = np.concatenate([lam, lam[:200], lam[:200]])
+    u = np.concatenate([u, np.nextafter(u_b[:200], 0), np.nextafter(u_b[:200], np.inf)])
+    for x, v in zip(lam.tolist(), u.tolist()):
+        want = el.breakdown_margin(x, v, P) >= 1.0
+        assert pk.broke_down(x, v, P.tolist()) == want
+        assert kernel.broke_down(x, v, P) == want
+    m = el.breakdown_margin(lam, u, P)
+    assert m.min() < 1.0 < m.max()
+    # the packed law is Huang's E_B0·(h/1 mm)^a·λ^b with h = H/λ²
+    assert P[P_BD_COEF] == pytest.approx(51e6, rel=1e-15) and P[P_BD_EXP] == 0.63 + 0.5
+
+
+def test_kernel_amplifier_is_amplifier_step(vhb):
+    p = vhb.params.replace(amplifier_slew_V_s=5e5, amplifier_current_A=2e-4)
+    P = pack(p)
+    pk = pure_kernel()
+    dt = 1e-4
+    rng = np.random.default_rng(3)
+    seen = set()
+    for _ in range(3000):
+        lam = rng.uniform(3.0, 6.0)
+        prev = rng.uniform(0, 8000)
+        cmd = prev + rng.normal(0, 120)
+        want = el.amplifier_step(prev, cmd, lam, dt, p)
+        cap = el.capacitance(lam, P)
+        got = kernel.amp_step(prev, cmd, cap, 5e5 * dt, 2e-4 * dt)
+        assert got == want == pk.amp_step(prev, cmd, cap, 5e5 * dt, 2e-4 * dt)
+        seen.add(want[1])
+    assert seen == {el.AMP_FREE, el.AMP_SLEW, el.AMP_CURRENT}
+
+
+# --- breakdown is a failure status ----------------------------------------------------------
+@pytest.mark.parametrize("backend", ["numba", "python"])
+def test_breakdown_step_is_a_failure_not_taken(vhb, backend):
+    ig = FixedStepDP5(vhb.params, 1e-4, backend=backend)
+    r = ig.advance_held(25_000.0, 100)      # 25 kV from rest: E = 225 MV/m > E_B(3) ≈ 177 MV/m
+    f = r.failure
+    assert f.code == kernel.DIELECTRIC_BREAKDOWN and STATUS_NAMES[f.code] == "dielectric_breakdown"
+    assert f.status == "dielectric_breakdown" and f.step == 0 and r.n_done == 0
+    assert f.voltage_V == 25_000.0 and np.array_equal(ig.y, [3.0, 0.0, 3.0, 3.0, 3.0])
+    with pytest.raises(RuntimeError, match="failed integrator"):
+        ig.advance_held(0.0, 1)
+
+
+def test_bank_breaks_down_like_the_scalar_kernel(vhb):
+    """A bank lane breaks down at the same step with the same state as a single twin."""
+    strong = vhb.params.replace(breakdown_field_V_m=80e6)
+    ps = [vhb.params, strong, vhb.params]
+    n = 3000
+    u = np.zeros((n, 3))
+    u[:, 0] = np.linspace(0, 16_000, n)        # breaks down mid-run
+    u[:, 1] = np.linspace(0, 16_000, n)        # a stronger membrane: later, or not at all
+    u[:, 2] = 3000.0
+    singles = []
+    for a, p in enumerate(ps):
+        ig = FixedStepDP5(p, 1e-4)
+        ig.advance_held(u[:, a])
+        singles.append(ig)
+    assert singles[0].failure.code == kernel.DIELECTRIC_BREAKDOWN
+    for route in ("soa", "scalar"):
+        bank = BankIntegrator(ps, 1e-4)
+        bank.route = route
+        for lo in range(0, n, 700):
+            bank.advance_held(u[lo:lo + 700])
+        for a, ig in enumerate(singles):
+            assert np.array_equal(bank.y[a], ig.y), (route, a)
+            fb, fs = bank.failures[a], ig.failure
+            assert (fb is None) == (fs is None)
+            if fs is not None:
+                assert (fb.code, fb.step) == (fs.code, fs.step)
+
+
+# --- the amplifier in the stepping ---------------------------------------------------------
+def test_current_limit_turns_a_step_into_a_ramp(vhb):
+    """amplifier_current_A = 2e-4: a 3 kV step reaches the membrane in increments I·dt/C(λ)."""
+    p = vhb.params.replace(amplifier_current_A=2e-4)
+    dt = 1e-4
+    ig = FixedStepDP5(p, dt)
+    r = ig.advance_held(3000.0, 200, stride=1)
+    u = r.applied_u
+    lam_start = np.concatenate([[3.0], r.samples_y[:-1, 0]])   # λ_k at each step's start
+    inc = np.diff(np.concatenate([[0.0], u]))
+    ramp = u < 3000.0
+    n_ramp = int(ramp.sum())
+    assert 45 <= n_ramp <= 55                     # 3 kV / (2e-4·1e-4 / 0.333 nF ≈ 60 V)
+    want = 2e-4 * dt / (EPS * L * L * lam_start[ramp] ** 4 / H)
+    np.testing.assert_allclose(inc[ramp], want, rtol=1e-12)
+    assert np.all(u[n_ramp:] == 3000.0) and inc[n_ramp] <= want[-1] * 1.01
+    assert ig.current_limited_steps == n_ramp and ig.slew_limited_steps == 0
+    # the step-averaged current through the membrane is the limit plus U·ΔC/dt, which the
+    # limit ignores (MODEL.md): row j (λ_{j+1}, U_{j+1}) gets I_max + U_j·(C_{j+1} − C_j)/dt
+    rows = el.electrical_rows(r.samples_y[:, 0], np.concatenate([u[1:], [3000.0]]),
+                              lam_start, u, dt, p)
+    j = np.arange(n_ramp - 1)
+    c_next, c_now = rows.capacitance[j], el.capacitance(lam_start[j], p)
+    np.testing.assert_allclose(rows.current[j], 2e-4 + u[j] * (c_next - c_now) / dt,
+                               rtol=1e-6, atol=1e-12)
+
+
+def test_slew_limit_and_unlimited_bits(vhb):
+    dt = 1e-4
+    slow = vhb.params.replace(amplifier_slew_V_s=1e6)      # 100 V per step
+    ig = FixedStepDP5(slow, dt)
+    r = ig.advance_held(2000.0, 30)
+    assert r.applied_u[:19].tolist() == [100.0 * (i + 1) for i in range(19)]
+    assert np.all(r.applied_u[19:] == 2000.0) and ig.slew_limited_steps == 19
+    # limits far above what the step asks for: the commanded voltage exactly, and without
+    # limits set the results are those of the plain path, bit for bit
+    u = np.concatenate([np.full(50, 3000.0), np.linspace(3000, 0, 50)])
+    plain = FixedStepDP5(vhb.params, dt)
+    rp = plain.advance_held(u, stride=1)
+    wide = FixedStepDP5(vhb.params.replace(amplifier_slew_V_s=1e12), dt)
+    rw = wide.advance_held(u, stride=1)
+    assert np.array_equal(rw.applied_u, u)
+    assert np.array_equal(rw.samples_y, rp.samples_y) and np.array_equal(wide.f, plain.f)
+    # the python backend gives the same bits behind the amplifier
+    py = FixedStepDP5(slow, dt, backend="python")
+    rpy = py.advance_held(2000.0, 30)
+    assert np.array_equal(rpy.applied_u, r.applied_u) and np.array_equal(py.y, ig.y)
+
+
+def test_simulate_behind_the_amplifier(vhb):
+    p = vhb.params.replace(amplifier_current_A=2e-4)
+    tr = simulate(p, parse_waveform("step:level=3000"), 0.02, 1e-4, 1e-4)
+    assert tr.u_V[0] == pytest.approx(2e-4 * 1e-4 / el.capacitance(3.0, p), rel=1e-12)
+    assert tr.current_limited_steps > 40
+    assert np.all(np.diff(tr.u_V) >= 0) and tr.u_V[-1] == 3000.0
+    # the batch split does not change the bits (the amplifier state carries across)
+    import dea_twin.simulate as S
+    old = S.CHUNK_STEPS
+    try:
+        S.CHUNK_STEPS = 7
+        tr7 = simulate(p, parse_waveform("step:level=3000"), 0.02, 1e-4, 1e-4)
+    finally:
+        S.CHUNK_STEPS = old
+    assert np.array_equal(tr7.y, tr.y) and np.array_equal(tr7.u_V, tr.u_V)
+    assert np.array_equal(tr7.electrical.current, tr.electrical.current)
+    with pytest.raises(ValueError, match="reference .* has no amplifier"):
+        simulate(p, parse_waveform("step:level=3000"), 0.02, 1e-4, 1e-4, solver="reference")
+
+
+def test_simulate_electrical_columns_match_the_formulas(vhb):
+    tr = simulate(vhb.params, parse_waveform("sine:offset=2000,amplitude=2000,freq=1"), 0.5,
+                  1e-4, 0.01)
+    p = vhb.params
+    lam, u = tr.y[:, 0], tr.u_V
+    np.testing.assert_allclose(tr.electrical.capacitance, EPS * L * L * lam ** 4 / H,
+                               rtol=1e-14, atol=0)
+    np.testing.assert_allclose(tr.electrical.field, u * lam ** 2 / H, rtol=1e-14)
+    np.testing.assert_allclose(tr.electrical.breakdown_margin,
+                               np.abs(u) * lam ** 2 / H / _eb_huang(lam), rtol=1e-12)
+    # the current is the step-averaged ΔQ/dt over the step before each row: the same bits
+    # as from a run that keeps every step
+    fine = simulate(p, parse_waveform("sine:offset=2000,amplitude=2000,freq=1"), 0.5, 1e-4,
+                    1e-4)
+    q = fine.electrical.charge
+    np.testing.assert_array_equal(tr.electrical.current[1:], ((q[100::100] - q[99:-1:100]) / 1e-4))
+    assert list(CSV_HEADER[7:]) == [n for n, _, _ in el.CHANNELS]
