@@ -23,10 +23,14 @@ def same(a, b) -> bool:
 
 
 def perturbed(base, seed):
-    """`base` with its moduli, dashpots and relaxation times perturbed (heterogeneous bank)."""
+    """`base` with its moduli, dashpots and relaxation times perturbed (heterogeneous bank).
+
+    Its breakdown field is out of reach, so that the voltages of :func:`lock_lane` reach
+    the Gent lock (they would break a vhb4910 membrane down first).
+    """
     r = np.random.default_rng(seed)
     return dataclasses.replace(
-        base, mu_alpha_Pa=base.mu_alpha_Pa * r.uniform(0.8, 1.2),
+        base, breakdown_field_V_m=1e12, mu_alpha_Pa=base.mu_alpha_Pa * r.uniform(0.8, 1.2),
         eta_alpha_Ns_m=base.eta_alpha_Ns_m * r.uniform(0.5, 2.0),
         mu_beta_Pa=tuple(m * r.uniform(0.8, 1.2) for m in base.mu_beta_Pa),
         tau_beta_s=tuple(t * r.uniform(0.5, 2.0) for t in base.tau_beta_s), eta_beta_Ns_m=None)
@@ -116,7 +120,8 @@ def test_each_actuator_is_a_single_twin(vhb, N, route):
     y0 = None
     if N >= 7:
         lock_lane(u, 3, 700)             # a Gent lock mid-run, inside a step
-        u[1100:1140, 5] = 60_000.0       # ... and one in a short spike
+        u[1100:1140, 5] = 60_000.0       # ... and a dielectric breakdown in a short spike
+        params[5] = params[5].replace(breakdown_field_V_m=51e6)
         params[6], y6 = unphysical_lane(vhb)  # a negative stretch on the first step
         y0 = BankIntegrator(params, DT).y  # each actuator's rest state ...
         y0[6] = y6                         # ... but the unphysical one's
@@ -129,7 +134,8 @@ def test_each_actuator_is_a_single_twin(vhb, N, route):
     assert_matches(bank, res, refs, n)
     if N >= 7:
         codes = {a: f.code for a, f in res.failures.items()}
-        assert codes == {3: kernel.GENT_LOCK, 5: kernel.GENT_LOCK, 6: kernel.NON_PHYSICAL}
+        assert codes == {3: kernel.GENT_LOCK, 5: kernel.DIELECTRIC_BREAKDOWN,
+                         6: kernel.NON_PHYSICAL}
     # the refinement was exercised: without it the trajectories differ
     plain = BankIntegrator(params, DT, y0=y0, refine_factor=1)
     plain.advance_held(u)

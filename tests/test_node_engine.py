@@ -152,3 +152,68 @@ def test_no_command_is_lost_in_real_time():
     applied = [r.voltage_V for r in records if r.cause == "command"]
     assert sorted(set(values) - set(applied)) == []
     assert applied == values      # in order, each once
+
+
+def test_breakdown_is_a_fault_until_reset_and_warns_before():
+    """Dielectric breakdown freezes the engine like the Gent lock (ERROR until ~/reset); the
+    breakdown margin of the published states is reported and WARNs above the derating."""
+    from dea_twin.electrical import breakdown_margin
+    from dea_twin.runtime import diagnostics as D
+    records = []
+    rp, eng, disp, states = _engine(records)
+    eng.start()
+    eng.submit(6000.0, 0)       # m ≈ 0.31 at once, relaxing to ≈ 0.4: never breaks down
+    wait_delivered(lambda: states and states[-1].step > 100, "100 steps", eng.dispatcher)
+    st = eng.stats()
+    assert 0.25 < st.breakdown_margin < 0.5 and st.fault is None
+    last = states[-1]
+    assert st.breakdown_margin_run >= breakdown_margin(last.y[0], 6000.0, rp.params)
+    eng.submit(25_000.0, 0)     # the field jumps past E_B: the step is the failure
+    wait_delivered(lambda: eng.fault is not None, "the breakdown fault", eng.dispatcher)
+    st = eng.stats()
+    assert "dielectric breakdown" in st.fault
+    info = D.EngineInfo(running=True, lockstep=True, backend="numba", thread_priority="normal",
+                        epoch_ns=0, dt_ns=100_000, publish_stride=10, gent_margin=0.02,
+                        command_timeout_s=0.0, preset="vhb4910")
+    s = D.integrator_status("n: integrator", "hw", lifecycle="active", stats=st, info=info)
+    assert s.level == D.ERROR and "dielectric breakdown" in s.message and "~/reset" in s.message
+    frozen = eng.integ.y.copy()
+    assert breakdown_margin(frozen[0], 25_000.0, rp.params) < 5.0   # the last valid state
+    k = eng.request("reset")
+    assert k is not None and eng.fault is None
+    eng.stop()
+    disp.stop()
+    assert any(isinstance(r, RunEvent) and r.kind == "fault" and "breakdown" in r.detail
+               for r in records)
+
+
+def test_amplifier_limited_engine_replays_from_its_commands():
+    """Behind a current-limited amplifier the run is a deterministic function of the commands:
+    integrating the recorded commands offline gives the published states bit for bit."""
+    rp = resolve("vhb4910")
+    p = rp.params.replace(amplifier_current_A=2e-4)
+    integ = FixedStepDP5(p, 1e-4)
+    records, states = [], []
+    disp = SinkDispatcher([CallbackSink(on_applied=records.append, on_event=records.append)])
+    disp.start()
+    eng = Engine(integ, dt_ns=100_000, publish_stride=10, epoch_ns=0, on_publish=states.append,
+                 dispatcher=disp, lockstep=True, real_time_factor=0.0)
+    eng.start()
+    for v in (3000.0, 500.0):
+        eng.submit(v, 0)
+        wait_delivered(lambda: any(isinstance(r, AppliedInput) and r.voltage_V == v
+                                   for r in records), f"{v} V applied", eng.dispatcher)
+        k = states[-1].step if states else 0
+        wait_delivered(lambda: states and states[-1].step > k + 300, "300 steps", eng.dispatcher)
+    st = eng.stats()
+    eng.stop()
+    disp.stop()
+    assert st.current_limited_steps > 40 and st.slew_limited_steps == 0
+    applied = [r for r in records if isinstance(r, AppliedInput)]
+    last = states[-1]
+    u = np.zeros(last.step)
+    for a in applied:
+        u[a.step:] = a.voltage_V
+    ref = FixedStepDP5(p, 1e-4)
+    ref.advance_held(u)
+    assert tuple(ref.y.tolist()) == last.y

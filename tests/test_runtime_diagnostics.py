@@ -46,6 +46,21 @@ def test_integrator_levels():
     assert _level(_stats(), stopped).level == D.STALE
 
 
+def test_breakdown_margin_levels():
+    s = _level(_stats(breakdown_margin=0.79))
+    assert s.level == D.OK and s.as_dict()["breakdown_margin"] == "0.79"
+    s = _level(_stats(breakdown_margin=0.85))
+    assert s.level == D.WARN and s.message.startswith("close to dielectric breakdown")
+    assert _level(_stats(breakdown_margin=0.85, breakdown_warn_margin=0.9)).level == D.OK
+    s = _level(_stats(fault="step 7 at t = 0.0007 s (U = 25000 V) not taken: dielectric "
+                            "breakdown: ...", fault_step=7, breakdown_margin=0.9))
+    assert s.level == D.ERROR and "dielectric breakdown" in s.message
+    v = _level(_stats(slew_limited_steps=3, current_limited_steps=4, membrane_voltage_V=120.0,
+                      limit_point_voltage_V=float("nan"))).as_dict()
+    assert (v["slew_limited_steps"], v["current_limited_steps"], v["membrane_voltage_V"],
+            v["limit_point_voltage_V"]) == ("3", "4", "120", "nan")
+
+
 def test_not_configured_and_failed_configuration():
     s = D.integrator_status("n: integrator", "hw", lifecycle="unconfigured")
     assert s.level == D.STALE and s.as_dict() == {"lifecycle_state": "unconfigured"}

@@ -21,11 +21,17 @@ def test_simulate_csv_format(tmp_path, vhb):
     r = _run("simulate", "--duration", "0.5", "--sample-period", "0.01", "--out", str(out))
     assert r.returncode == 0, r.stderr
     rows = list(csv.reader(out.open()))
-    assert rows[0] == ["t", "U", "lambda", "dlambda", "xi1", "xi2", "xi3"]
+    assert rows[0] == ["t", "U", "lambda", "dlambda", "xi1", "xi2", "xi3", "capacitance",
+                       "charge", "current", "power", "energy", "field", "breakdown_margin"]
     data = np.array(rows[1:], dtype=float)
-    assert data.shape == (51, 7)
+    assert data.shape == (51, 14)
     np.testing.assert_allclose(data[:, 0], np.arange(51) * 0.01, rtol=0, atol=1e-12)
-    assert data[0].tolist() == [0.0, 2000.0, 3.0, 0.0, 3.0, 3.0, 3.0]
+    assert data[0, :7].tolist() == [0.0, 2000.0, 3.0, 0.0, 3.0, 3.0, 3.0]
+    c0 = 4.11e-11 * 0.01 ** 2 * 81 / 0.001
+    assert data[0, 7:].tolist() == pytest.approx([c0, c0 * 2000, 0.0, 0.0, 0.5 * c0 * 2000 ** 2,
+                                                  2000 * 9 / 0.001, 2000 * 9 / 0.001 / (
+                                                      51e6 * (1 / 9) ** -0.25 * 3 ** 0.63)],
+                                                 rel=1e-13)
     w = parse_waveform("sine:offset=2000,amplitude=2000,freq=0.1")
     np.testing.assert_allclose(data[:, 1], w(data[:, 0]), rtol=1e-12)
     ref = reference_waveform(vhb.params, w, data[:, 0])
@@ -37,7 +43,7 @@ def test_simulate_to_stdout_and_reference_solver(capsys):
     assert main(["simulate", "--duration", "0.02", "--sample-period", "0.01",
                  "--waveform", "step:level=3000", "--solver", "reference"]) == 0
     out = capsys.readouterr().out.splitlines()
-    assert out[0] == "t,U,lambda,dlambda,xi1,xi2,xi3" and len(out) == 4
+    assert out[0].startswith("t,U,lambda,dlambda,xi1,xi2,xi3,capacitance,") and len(out) == 4
 
 
 def test_simulate_seed_preset_uses_its_dt(tmp_path):
@@ -73,6 +79,20 @@ def test_simulate_lock_is_exit_3(tmp_path):
              "--out", str(tmp_path / "x.csv"))
     assert r.returncode == 3, r.stderr
     assert "Gent lock" in r.stderr
+
+
+def test_simulate_breakdown_is_exit_3(tmp_path):
+    """A 1 kV/s ramp on vhb4910 breaks down near 9.73 s (tests/test_electrical.py has the
+    independent figure): exit status 3, the failure named, the rows up to it written."""
+    out = tmp_path / "ramp.csv"
+    r = _run("simulate", "--waveform", "triangle:amplitude=10000,freq=0.025", "--duration", "10",
+             "--sample-period", "0.01", "--out", str(out))
+    assert r.returncode == 3, r.stderr
+    assert "dielectric breakdown" in r.stderr and "Traceback" not in r.stderr
+    assert "at t = 9.72" in r.stderr
+    rows = list(csv.DictReader(out.open()))
+    assert 0.99 < float(rows[-1]["breakdown_margin"]) < 1.0
+    assert float(rows[-1]["t"]) == pytest.approx(9.72)
 
 
 def test_params_command_prints_derived(capsys):

@@ -122,6 +122,11 @@ class BankIntegrator:
         for i, p in enumerate(params_list):
             if not isinstance(p, Params):
                 raise TypeError(f"`params_list[{i}]` must be a Params, got {type(p).__name__}")
+            if p.amplifier_limited:
+                raise ValueError(f"`params_list[{i}]` sets an amplifier limit "
+                                 "(`amplifier_slew_V_s` / `amplifier_current_A`): a bank steps "
+                                 "its actuators with the voltages held as commanded; run that "
+                                 "actuator as a single twin, or leave the limits out")
         if not (isinstance(dt_s, (int, float)) and math.isfinite(dt_s) and dt_s > 0):
             raise ValueError(f"`dt_s` must be positive and finite, got {dt_s!r}")
         if not tableau.fsal:

@@ -84,6 +84,9 @@ def integrator_level(stats: EngineStats, info: EngineInfo, lifecycle: str) -> tu
         return WARN, "falling behind real time"
     if stats.gent_min_denominator < 5 * info.gent_margin:
         return WARN, "close to the Gent lock"
+    if stats.breakdown_margin >= stats.breakdown_warn_margin:
+        return WARN, (f"close to dielectric breakdown: field at {stats.breakdown_margin:.3g} of "
+                      f"the breakdown field (warns from {stats.breakdown_warn_margin:g})")
     return OK, "running"
 
 
@@ -117,6 +120,13 @@ def integrator_status(name: str, hardware_id: str, *, lifecycle: str,
         "stamp_offset_s": st.stamp_offset_s,
         "fault": st.fault or "", "fault_step": st.fault_step if st.fault else "",
         "sink_dropped": sink_dropped, "sink_errors": sink_errors, "preset": info.preset,
+        "breakdown_margin": st.breakdown_margin, "breakdown_margin_run": st.breakdown_margin_run,
+        "breakdown_warn_margin": st.breakdown_warn_margin,
+        "membrane_voltage_V": st.membrane_voltage_V,
+        "slew_limited_steps": st.slew_limited_steps,
+        "current_limited_steps": st.current_limited_steps,
+        "limit_point_voltage_V": st.limit_point_voltage_V,
+        "limit_point_margin": st.limit_point_margin,
     })
     level, message = integrator_level(st, info, lifecycle)
     return Status(level, name, message, hardware_id, _values(values))
@@ -176,6 +186,8 @@ def actuator_status(name: str, hardware_id: str, act, *, info: EngineInfo,
         "integrator_error_estimate": act.integrator_error_estimate,
         "command_age_s": act.command_age_s, "command_timed_out": act.command_timed_out,
         "timeouts": act.timeouts, "voltage_limit_V": voltage_limit_V,
+        "breakdown_margin": act.breakdown_margin, "breakdown_margin_run": act.breakdown_margin_run,
+        "breakdown_warn_margin": act.breakdown_warn_margin,
     }
     for key in BANK_COUNTERS:
         values[key] = totals.get(key, 0)
@@ -184,6 +196,9 @@ def actuator_status(name: str, hardware_id: str, act, *, info: EngineInfo,
         level, message = ERROR, f"fault: {act.fault} (call its reset service)"
     elif act.gent_min_denominator < 5 * info.gent_margin:
         level, message = WARN, "close to the Gent lock"
+    elif act.breakdown_margin >= act.breakdown_warn_margin:
+        level, message = WARN, (f"close to dielectric breakdown: field at "
+                                f"{act.breakdown_margin:.3g} of the breakdown field")
     else:
         level, message = command_level({k: period.get(k, 0) for k in BANK_COUNTERS},
                                        act.command_timed_out)

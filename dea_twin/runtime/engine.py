@@ -41,6 +41,7 @@ from typing import Callable
 
 import numpy as np
 
+from ..electrical import breakdown_margin
 from ..integrate import FixedStepDP5
 from ..model import Params, pack
 from .layout import bank_state_arrays, finite_derivative, state_arrays
@@ -93,6 +94,12 @@ class ActuatorStats:
     command_age_s: float
     command_timed_out: bool
     timeouts: int
+    breakdown_margin: float = 0.0        # largest E/E_B at a published state, this period
+    breakdown_margin_run: float = 0.0
+    breakdown_warn_margin: float = 0.8
+    membrane_voltage_V: float = 0.0      # what the membrane gets (after the amplifier)
+    slew_limited_steps: int = 0          # steps the amplifier spent slew-/current-limited
+    current_limited_steps: int = 0
 
 
 @dataclass(frozen=True)
@@ -136,6 +143,15 @@ class EngineStats:
     pending_commands: int
     stamp_offset_s: float           # wall time − stamp of the current step (real time only)
     actuators: tuple = ()           # ActuatorStats per actuator
+    # the rig (the first actuator's, the largest margin of all): dea_twin.electrical
+    breakdown_margin: float = 0.0         # largest |E|/E_B(λ) at a published state, this period
+    breakdown_margin_run: float = 0.0
+    breakdown_warn_margin: float = 0.8    # WARN from this margin (parameter breakdown_warn_margin)
+    membrane_voltage_V: float = 0.0       # the voltage the membrane gets now, after the amplifier
+    slew_limited_steps: int = 0           # steps spent slew-limited since the run start / reset
+    current_limited_steps: int = 0        # ... current-limited
+    limit_point_voltage_V: float = math.nan   # the quasi-static pull-in voltage (nan: none)
+    limit_point_margin: float = math.nan      # membrane voltage / limit-point voltage
 
 
 class _Request:
@@ -195,6 +211,14 @@ class _SinglePlant:
     def freeze(self, i: int) -> None:   # the engine freezes itself
         pass
 
+    def applied(self, u: np.ndarray) -> list:
+        """The voltage each membrane gets over the next step: behind the amplifier, the last
+        one it applied (the next one moves from there), else the held command."""
+        return [self.integ.u_applied] if self.integ.amplifier_limited else [float(u[0])]
+
+    def amplifier_counts(self) -> tuple[int, int]:
+        return self.integ.slew_limited_steps, self.integ.current_limited_steps
+
 
 class _BankPlant:
     """A :class:`~dea_twin.bank.integrator.BankIntegrator`: a failure freezes one actuator."""
@@ -229,6 +253,12 @@ class _BankPlant:
 
     def freeze(self, i: int) -> None:
         self.bank.freeze(i)
+
+    def applied(self, u: np.ndarray) -> list:
+        return u.tolist()        # a bank has no amplifier limits (BankIntegrator refuses them)
+
+    def amplifier_counts(self) -> tuple[int, int]:
+        return 0, 0
 
 
 class Engine:
@@ -277,6 +307,7 @@ class Engine:
                        else _BankPlant(integrator))
         self.n = self._plant.n
         self.params: Params = self._plant.params[0]
+        self.params_all = self._plant.params
         self._Ps = [pack(p) for p in self._plant.params]
         self._P = self._Ps[0]
         self._PT = np.stack(self._Ps, axis=1)   # (P_SIZE, N), for the bank's message arrays
@@ -317,6 +348,10 @@ class Engine:
         self.dropped_overflow = 0
         self.timeouts = [0] * n
         self.first_step = integrator.k
+        from ..analysis.statics import static_curve
+        lim = static_curve(self.params, n=2000).limit_voltage_V
+        self.limit_voltage_V = math.nan if lim is None else float(lim)
+        self.warn_margin = float(self.params.breakdown_warn_margin)
         self._reset_stats()
 
     # -- the single twin's names ---------------------------------------------------
@@ -343,6 +378,8 @@ class Engine:
         self.max_err_period = np.zeros(n)
         self.min_gent_run = np.full(n, math.inf)
         self.max_err_run = np.zeros(n)
+        self.margin_period = np.zeros(n)
+        self.margin_run = np.zeros(n)
         self.paused_total_ns = 0
         self._pause_start_mono: int | None = None
         now = time.monotonic_ns()
@@ -360,6 +397,7 @@ class Engine:
                                                 if self._pause_start_mono is not None else 0)
             wall_period = (now - self._period_mono) * 1e-9
             wall_run = (now - self._run_mono - paused_ns) * 1e-9
+            u_all = self._plant.applied(self.u)
             acts = tuple(ActuatorStats(
                 u_held_V=float(self.u[i]), u_since_step=self.u_since[i],
                 fault=self.fault or self.faults[i],
@@ -369,9 +407,15 @@ class Engine:
                 integrator_error_estimate=float(self.max_err_period[i]),
                 command_age_s=((now - self._last_cmd_mono[i]) * 1e-9
                                if self._last_cmd_mono[i] is not None else math.inf),
-                command_timed_out=self._timed_out[i], timeouts=self.timeouts[i])
+                command_timed_out=self._timed_out[i], timeouts=self.timeouts[i],
+                breakdown_margin=float(self.margin_period[i]),
+                breakdown_margin_run=float(self.margin_run[i]),
+                breakdown_warn_margin=float(self.params_all[i].breakdown_warn_margin),
+                membrane_voltage_V=float(u_all[i]))
                 for i in range(self.n))
             a0 = acts[0]
+            u_mem = float(self._plant.applied(self.u)[0])
+            slew_n, cur_n = self._plant.amplifier_counts()
             out = EngineStats(
                 step=k,
                 t_s=k * self.dt_ns * 1e-9,
@@ -407,12 +451,21 @@ class Engine:
                 stamp_offset_s=((time.time_ns() - (self.epoch_ns + k * self.dt_ns)) * 1e-9
                                 if not self.lockstep and self.epoch_ns else math.nan),
                 actuators=acts,
+                breakdown_margin=float(self.margin_period.max()),
+                breakdown_margin_run=float(self.margin_run.max()),
+                breakdown_warn_margin=self.warn_margin,
+                membrane_voltage_V=u_mem,
+                slew_limited_steps=slew_n,
+                current_limited_steps=cur_n,
+                limit_point_voltage_V=self.limit_voltage_V,
+                limit_point_margin=abs(u_mem) / self.limit_voltage_V,
             )
             if new_period:
                 self.hist_period = np.zeros(_LAG_BINS, dtype=np.int64)
                 self.lag_max_period_ns = 0
                 self.min_gent_period = np.full(self.n, math.inf)
                 self.max_err_period = np.zeros(self.n)
+                self.margin_period = np.zeros(self.n)
                 self._period_mono = now
                 self._period_k = k
             return out
@@ -499,6 +552,7 @@ class Engine:
         with self._lock:
             self.min_gent_run[i] = math.inf
             self.max_err_run[i] = 0.0
+            self.margin_run[i] = 0.0
         self.dispatcher.emit(AppliedInput(k, self.u0, "reset", i))
         self.dispatcher.emit(RunEvent("reset", k, time.time_ns(), f"actuator {i}"))
 
@@ -607,6 +661,17 @@ class Engine:
         """(k, ys, fs, us) of the current step: what a state message is made of."""
         ys, fs = self._plant.rows()
         return (self._plant.k, ys, fs, self.u.tolist())
+
+    def _track_margin(self, snap: tuple) -> None:
+        """The breakdown margin of each actuator at a published state (under the voltage
+        its membrane gets)."""
+        _, ys, _, _ = snap
+        for i, (y, u) in enumerate(zip(ys, self._plant.applied(self.u))):
+            m = float(breakdown_margin(y[0], u, self._Ps[i]))
+            if m > self.margin_period[i]:
+                self.margin_period[i] = m
+            if m > self.margin_run[i]:
+                self.margin_run[i] = m
 
     def _publish(self, fresh: bool, snap: tuple | None = None) -> None:
         k, ys, fs, us = self._snapshot() if snap is None else snap
@@ -741,6 +806,7 @@ class Engine:
                     # the voltage from this step on belongs with the published state
                     ci = self._apply_changes(changes, ci, plant.k)
                     to_publish.append(self._snapshot())
+                    self._track_margin(to_publish[-1])
             if plant.k == target:
                 # a command due at the batch's last step, when that step is no publish
                 # boundary (a late wake-up in real time): it holds from there, the next
@@ -751,6 +817,7 @@ class Engine:
             after = time.monotonic_ns()
             for snap in to_publish:
                 self._publish(fresh=True, snap=snap)
+
             # changes mapped beyond a fault are dropped with the run; monitors per iteration
             mg, me = plant.monitors()
             with self._lock:
