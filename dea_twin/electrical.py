@@ -36,7 +36,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .model import P_BD_COEF, P_BD_EXP, P_CAP, P_THICK, Params, pack
+from .model import P_BD_COEF, P_BD_EXP, P_CAP, P_LEAK, P_THICK, Params, pack
 
 __all__ = ["capacitance", "charge", "field", "breakdown_field", "breakdown_margin",
            "stored_energy", "current", "power", "amplifier_step", "ElectricalRows",
@@ -98,12 +98,12 @@ def stored_energy(lam, u, params):
     return 0.5 * capacitance(lam, params) * u * u
 
 
-def _leak(u, params: Params):
-    r = params.leakage_resistance_Ohm
-    return u * 0.0 if r is None else u / r
+def _leak(u, params):
+    """The leakage current U/R_leak (A), as U·(1/R_leak) from the packed conductance (0: none)."""
+    return u * _P(params)[P_LEAK]
 
 
-def current(lam, u, lam_prev, u_prev, dt_s: float, params: Params):
+def current(lam, u, lam_prev, u_prev, dt_s: float, params):
     """I_k = (Q_k − Q_{k−1})/dt + U_k/R_leak (A); `lam_prev`/`u_prev` None: I_0 = U_0/R_leak."""
     if lam_prev is None:
         return _leak(u, params) + 0.0 * u
@@ -157,7 +157,7 @@ class ElectricalRows:
         return [getattr(self, name) for name, _, _ in CHANNELS]
 
 
-def electrical_rows(lam, u, lam_prev, u_prev, dt_s: float, params: Params) -> ElectricalRows:
+def electrical_rows(lam, u, lam_prev, u_prev, dt_s: float, params) -> ElectricalRows:
     """The outputs at rows (λ_k, U_k), with (λ_{k−1}, U_{k−1}) one step earlier for the current.
 
     `lam_prev`/`u_prev` may hold NaN where there is no previous step (the first row:
@@ -167,13 +167,12 @@ def electrical_rows(lam, u, lam_prev, u_prev, dt_s: float, params: Params) -> El
     u = np.asarray(u, dtype=np.float64)
     lam_prev = np.asarray(lam_prev, dtype=np.float64)
     u_prev = np.asarray(u_prev, dtype=np.float64)
-    P = pack(params)
+    P = _P(params)
     c = capacitance(lam, P)
     q = c * u
     first = np.isnan(lam_prev) | np.isnan(u_prev)
     with np.errstate(invalid="ignore"):
-        i = np.where(first, _leak(u, params) + 0.0 * u,
-                     current(lam, u, lam_prev, u_prev, dt_s, params))
+        i = np.where(first, _leak(u, P) + 0.0 * u, current(lam, u, lam_prev, u_prev, dt_s, P))
     return ElectricalRows(c, q, i, power(u, i), 0.5 * c * u * u, field(lam, u, P),
                           breakdown_margin(lam, u, P))
 

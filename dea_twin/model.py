@@ -403,7 +403,8 @@ P_THICK = 14        # H (m): E = U·λ²/H
 P_BD_COEF = 15      # E_B0·(H / 1 mm)^a (V/m): E_B = P_BD_COEF·λ^(b − 2a)
 P_BD_EXP = 16       # b − 2a
 P_BD_FLOOR = 17     # P_BD_COEF when b − 2a >= 0 (then E_B >= it for λ >= 1), else 0
-P_SIZE = 18
+P_LEAK = 18         # 1/R_leak (S), 0 without leakage: the leakage current U·P_LEAK
+P_SIZE = 19
 
 
 def pack(p: Params) -> np.ndarray:
@@ -425,6 +426,7 @@ def pack(p: Params) -> np.ndarray:
     a[P_BD_COEF] = p.breakdown_field_V_m * (H / 1e-3) ** p.breakdown_thickness_exponent
     a[P_BD_EXP] = p.breakdown_stretch_exponent - 2.0 * p.breakdown_thickness_exponent
     a[P_BD_FLOOR] = a[P_BD_COEF] if a[P_BD_EXP] >= 0.0 else 0.0
+    a[P_LEAK] = 0.0 if p.leakage_resistance_Ohm is None else 1.0 / p.leakage_resistance_Ohm
     return a
 
 
@@ -464,7 +466,10 @@ def rhs(t: float, y: np.ndarray, u: float, params: Params | np.ndarray) -> np.nd
 
 
 def gent_denominators(y: np.ndarray, params: Params | np.ndarray) -> np.ndarray:
-    """The four Gent denominators [D_α, D_β1, D_β2, D_β3]; the model holds while all > 0."""
+    """The four Gent denominators [D_α, D_β1, D_β2, D_β3]; the model holds while all > 0.
+
+    The kernel's operations in its order, so the smallest is its monitor bit for bit.
+    """
     P = _packed(params)
     lam = float(y[0])
     l2 = lam * lam
@@ -472,8 +477,10 @@ def gent_denominators(y: np.ndarray, params: Params | np.ndarray) -> np.ndarray:
     out = [1.0 - (2.0 * l2 + lm4 - 3.0) / P[P_J_A]]
     for i in range(N_BRANCHES):
         x = float(y[2 + i])
-        ix2 = 1.0 / (x * x)
-        out.append(1.0 - (2.0 * l2 * ix2 + lm4 * (x * x) * (x * x) - 3.0) / P[P_J_B])
+        x2 = x * x
+        ix2 = 1.0 / x2
+        x4 = x2 * x2
+        out.append(1.0 - (2.0 * l2 * ix2 + lm4 * x4 - 3.0) / P[P_J_B])
     return np.array(out)
 
 

@@ -11,15 +11,20 @@ import numpy as np
 
 from . import electrical
 from .integrate import FixedStepDP5, StepFailure, check_dt
-from .model import Params, initial_state
+from .model import Params, initial_state, pack
 from .reference import reference_waveform
+from .runtime import layout
 
-__all__ = ["Trajectory", "simulate", "steps_for", "write_csv", "CSV_HEADER", "STATE_HEADER"]
+__all__ = ["Trajectory", "simulate", "steps_for", "write_csv", "csv_header"]
 
-#: The mechanical columns: time, the voltage the membrane gets, the state.
-STATE_HEADER = ("t", "U", "lambda", "dlambda", "xi1", "xi2", "xi3")
-#: Every CSV column: the state, then the electrical outputs (:data:`dea_twin.electrical.CHANNELS`).
-CSV_HEADER = STATE_HEADER + tuple(name for name, _, _ in electrical.CHANNELS)
+
+def csv_header() -> tuple[str, ...]:
+    """Columns of ``simulate``'s CSV: ``t,U,lambda,dlambda,xi1,xi2,xi3`` and every output
+    channel of :data:`dea_twin.runtime.layout.CHANNELS` that a state alone gives (with the
+    step before it, for the current: ``capacitance,charge,current,power,energy,field,
+    breakdown_margin``)."""
+    return layout.csv_columns(with_rates=False)
+
 #: Steps per kernel call in long runs (keeps the progress bar alive; results do not depend on it).
 CHUNK_STEPS = 200_000
 
@@ -64,6 +69,13 @@ class Trajectory:
     electrical: electrical.ElectricalRows | None = None
     slew_limited_steps: int = 0
     current_limited_steps: int = 0
+    #: sample times as whole steps of `time_step_s` (t_s = steps · time_step_s), for exact text
+    steps: np.ndarray | None = None
+    time_step_s: float = float("nan")
+    #: λ and U one step before each sample (NaN at the first), for the step-averaged current
+    prev_lambda: np.ndarray | None = None
+    prev_u_V: np.ndarray | None = None
+    dt_s: float = float("nan")
 
 
 #: Most steps one run may take (1e10 steps: about 12 h of compute at 4 µs/step).
@@ -133,7 +145,8 @@ def simulate(params: Params, waveform, duration_s: float, dt_s: float, sample_pe
         u_prev[0] = math.nan
         rows = electrical.electrical_rows(y[:, 0], u, lam_prev, u_prev, dt_s, params)
         return Trajectory(t, u, y, None, wall, 0, solver="reference", backend="scipy-dop853",
-                          electrical=rows)
+                          electrical=rows, steps=np.arange(m + 1), time_step_s=sample_period_s,
+                          prev_lambda=lam_prev, prev_u_V=u_prev, dt_s=dt_s)
     n = steps_for(duration_s, dt_s)
     stride = steps_for(sample_period_s, dt_s, "sample_period")
     if stride == 0:
@@ -189,32 +202,49 @@ def simulate(params: Params, waveform, duration_s: float, dt_s: float, sample_pe
     wall = time.perf_counter() - t0
     y = np.concatenate(keep_y)
     u = np.concatenate(keep_u)
-    rows = electrical.electrical_rows(y[:, 0], u, np.concatenate(keep_ly), np.concatenate(keep_lu),
-                                      dt_s, params)
-    return Trajectory(np.concatenate(keep_k) * dt_s, u, y, integ.failure, wall, done,
+    lam_prev, u_prev = np.concatenate(keep_ly), np.concatenate(keep_lu)
+    rows = electrical.electrical_rows(y[:, 0], u, lam_prev, u_prev, dt_s, params)
+    steps = np.concatenate(keep_k)
+    return Trajectory(steps * dt_s, u, y, integ.failure, wall, done,
                       integ.max_error_estimate, backend=integ.backend, electrical=rows,
                       slew_limited_steps=integ.slew_limited_steps,
-                      current_limited_steps=integ.current_limited_steps)
+                      current_limited_steps=integ.current_limited_steps, steps=steps,
+                      time_step_s=dt_s, prev_lambda=lam_prev, prev_u_V=u_prev, dt_s=dt_s)
 
 
-def write_csv(traj: Trajectory, out: TextIO | str) -> None:
-    """Write the :data:`CSV_HEADER` rows: the state, then the electrical outputs (SI units,
-    shortest exact floats)."""
+def write_csv(traj: Trajectory, out: TextIO | str, params: Params | None = None) -> None:
+    """Write the :func:`csv_header` rows (SI units, shortest exact floats).
+
+    ``t`` is printed from the step count as an exact decimal (``0.015``, not
+    ``0.015000000000000001``). `params` is needed when the output contract has channels
+    beyond the state (:func:`dea_twin.runtime.layout.output_topics`).
+    """
     close = False
     if isinstance(out, str):
         out = open(out, "w", newline="")
         close = True
     try:
         buf = io.StringIO()
-        cols = [traj.t_s, traj.u_V, traj.y]
-        header = STATE_HEADER
-        if traj.electrical is not None:
-            cols += traj.electrical.columns()
-            header = CSV_HEADER
-        buf.write(",".join(header) + "\n")
+        buf.write(",".join(csv_header()) + "\n")
+        cols = [traj.u_V.reshape(-1, 1), traj.y]
+        topics = layout.output_topics()
+        if topics:
+            if params is None:
+                raise ValueError("`params` is needed to write the output channels "
+                                 f"{', '.join(c.name for t in topics.values() for c in t)}")
+            P = pack(params)
+            prev = None
+            if traj.prev_lambda is not None:
+                prev = (traj.prev_lambda, traj.prev_u_V, traj.dt_s)
+            cols += [layout.output_values(topic, traj.y, traj.u_V, P, prev=prev)
+                     for topic in topics]
         rows = np.column_stack(cols).tolist()
-        for row in rows:
-            buf.write(",".join(map(repr, row)) + "\n")
+        if traj.steps is not None and math.isfinite(traj.time_step_s):
+            times = [layout.step_time_text_s(k, traj.time_step_s) for k in traj.steps.tolist()]
+        else:
+            times = [repr(float(t)) for t in traj.t_s]
+        for t, row in zip(times, rows):
+            buf.write(t + "," + ",".join(map(repr, row)) + "\n")
         out.write(buf.getvalue())
     finally:
         if close:

@@ -56,7 +56,7 @@ def test_lockstep_run_is_bit_identical_to_the_recorded_inputs():
         u[a.step:] = a.voltage_V
     ref = FixedStepDP5(rp.params, 1e-4)
     ref.advance_held(u)
-    assert tuple(ref.y.tolist()) == last.y
+    assert tuple(ref.y.tolist()) == last.actuators[0].y
     assert all(s.step % 10 == 0 for s in states)
     assert all(s.stamp_ns == s.step * 100_000 for s in states)
 
@@ -77,8 +77,8 @@ def test_reset_keeps_time_moving_and_restores_the_state():
     assert after, "no state after the reset"
     # integrated from the initial (rest) state under 0 V: it stays at rest
     y0 = [rp.params.lambda0, 0.0, *rp.params.xi0]
-    assert all(np.max(np.abs(np.array(s.y) - y0)) < 1e-12 for s in after)
-    assert all(s.u_V == 0.0 for s in after)
+    assert all(np.max(np.abs(np.array(s.actuators[0].y) - y0)) < 1e-12 for s in after)
+    assert all(s.actuators[0].u_V == 0.0 for s in after)
 
 
 def test_command_timeout_falls_back_to_zero():
@@ -167,7 +167,17 @@ def test_breakdown_is_a_fault_until_reset_and_warns_before():
     st = eng.stats()
     assert 0.25 < st.breakdown_margin < 0.5 and st.fault is None
     last = states[-1]
-    assert st.breakdown_margin_run >= breakdown_margin(last.y[0], 6000.0, rp.params)
+    assert st.breakdown_margin_run >= breakdown_margin(last.actuators[0].y[0], 6000.0, rp.params)
+    # the electrical outputs of a published state: MODEL.md's formulas, the current from
+    # the step before it (the engine stops one step short of each published state)
+    from dea_twin import electrical as el
+    out = dict(zip([n for n, _, _ in el.CHANNELS], last.outputs["electrical"]))
+    lam = last.actuators[0].y[0]
+    assert out["capacitance"] == el.capacitance(lam, rp.params)
+    assert out["field"] == el.field(lam, 6000.0, rp.params)
+    assert out["breakdown_margin"] == breakdown_margin(lam, 6000.0, rp.params)
+    assert out["energy"] == 0.5 * out["capacitance"] * 6000.0 ** 2
+    assert np.isfinite(out["current"]) and out["power"] == 6000.0 * out["current"]
     eng.submit(25_000.0, 0)     # the field jumps past E_B: the step is the failure
     wait_delivered(lambda: eng.fault is not None, "the breakdown fault", eng.dispatcher)
     st = eng.stats()
@@ -193,6 +203,7 @@ def test_amplifier_limited_engine_replays_from_its_commands():
     rp = resolve("vhb4910")
     p = rp.params.replace(amplifier_current_A=2e-4)
     integ = FixedStepDP5(p, 1e-4)
+    integ.advance_held(0.0, 0)   # compile the amplifier's kernel before the timed waits
     records, states = [], []
     disp = SinkDispatcher([CallbackSink(on_applied=records.append, on_event=records.append)])
     disp.start()
@@ -216,4 +227,4 @@ def test_amplifier_limited_engine_replays_from_its_commands():
         u[a.step:] = a.voltage_V
     ref = FixedStepDP5(p, 1e-4)
     ref.advance_held(u)
-    assert tuple(ref.y.tolist()) == last.y
+    assert tuple(ref.y.tolist()) == last.actuators[0].y

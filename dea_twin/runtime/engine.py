@@ -36,19 +36,20 @@ import collections
 import math
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Callable
 
 import numpy as np
 
-from ..electrical import breakdown_margin
+from ..electrical import amplifier_step, breakdown_margin
 from ..integrate import FixedStepDP5
 from ..model import Params, pack
-from .layout import bank_state_arrays, finite_derivative, state_arrays
+from .layout import (bank_state_arrays, finite_derivative, output_topics, output_values,
+                     state_arrays)
 from .priority import ThreadPriority, rt_priority_from_env
 from .sinks import AppliedInput, RunEvent, Sample, SinkDispatcher
 
-__all__ = ["Engine", "EngineStats", "StateOut", "LAG_BIN_NS"]
+__all__ = ["Engine", "EngineStats", "StateOut", "ActuatorOut", "LAG_BIN_NS"]
 
 #: Lag histogram resolution (ns) and range (bins); beyond the range the last bin counts.
 LAG_BIN_NS = 5_000
@@ -58,26 +59,34 @@ _MAX_BATCH_S = 0.05
 
 
 @dataclass(frozen=True)
+class ActuatorOut:
+    """One actuator's part of a state message, for viewers (see :mod:`.layout`)."""
+
+    y: tuple           # [λ, dλ/dt, ξ1, ξ2, ξ3]
+    dydt: tuple        # f of the integrator, or [dλ/dt, nan, ...] when unknown
+    u_V: float         # the voltage in force from this step on
+    stresses_Pa: tuple # the effort entries of its joints
+    outputs: tuple = ()   # values of the output-topic channels, in ``output_topics`` order
+
+
+@dataclass(frozen=True)
 class StateOut:
     """What the engine hands to the publisher for one state message (see :mod:`.layout`).
 
     ``position``, ``velocity`` and ``effort`` are the message arrays of all actuators, in
-    :func:`~dea_twin.runtime.layout.joint_names` order (4 entries per actuator);
-    ``y``, ``dydt``, ``u_V`` and ``stresses_Pa`` are those of the first actuator (the
-    single twin's, for viewers).
+    :func:`~dea_twin.runtime.layout.joint_names` order; ``outputs`` the ``position``
+    arrays of every output topic (topic role -> values, actuator after actuator);
+    ``actuators`` the same state per actuator, for viewers.
     """
 
     step: int
     stamp_ns: int
-    y: tuple
-    dydt: tuple        # f of the integrator, or [dλ/dt, nan, ...] when unknown
-    u_V: float
-    stresses_Pa: tuple
     fresh: bool        # False when a frozen state is republished (paused or faulted)
-    position: tuple = ()
-    velocity: tuple = ()
-    ys: tuple = ()     # per actuator: (y, dydt, u_V, stresses_Pa)
-    effort: tuple = ()
+    position: tuple
+    velocity: tuple
+    effort: tuple
+    actuators: tuple   # ActuatorOut per actuator
+    outputs: dict = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
@@ -212,9 +221,13 @@ class _SinglePlant:
         pass
 
     def applied(self, u: np.ndarray) -> list:
-        """The voltage each membrane gets over the next step: behind the amplifier, the last
-        one it applied (the next one moves from there), else the held command."""
-        return [self.integ.u_applied] if self.integ.amplifier_limited else [float(u[0])]
+        """The voltage each membrane gets over the next step: behind the amplifier what it
+        makes of the held command from the current state (what the kernel applies next),
+        else the held command."""
+        if not self.integ.amplifier_limited:
+            return [float(u[0])]
+        ig = self.integ
+        return [amplifier_step(ig.u_applied, float(u[0]), float(ig.y[0]), ig.dt_s, ig.params)[0]]
 
     def amplifier_counts(self) -> tuple[int, int]:
         return self.integ.slew_limited_steps, self.integ.current_limited_steps
@@ -311,6 +324,9 @@ class Engine:
         self._Ps = [pack(p) for p in self._plant.params]
         self._P = self._Ps[0]
         self._PT = np.stack(self._Ps, axis=1)   # (P_SIZE, N), for the bank's message arrays
+        self._output_topics = tuple(output_topics())
+        self._wants_prev = any(c.uses_prev for t in output_topics().values() for c in t)
+        self._prev: tuple | None = None     # (k, λ per actuator, U per actuator) of a step
         self.dt_ns = int(dt_ns)
         self.epoch_ns = int(epoch_ns)
         self.on_publish = on_publish
@@ -658,9 +674,16 @@ class Engine:
         return self._origin_k + -((self._origin_mono - t_mono) // self.dt_ns)
 
     def _snapshot(self) -> tuple:
-        """(k, ys, fs, us) of the current step: what a state message is made of."""
+        """(k, ys, fs, us) of the current step: what a state message is made of (us: the
+        voltages the membranes get from k on, after the amplifier)."""
         ys, fs = self._plant.rows()
-        return (self._plant.k, ys, fs, self.u.tolist())
+        return (self._plant.k, ys, fs, self._plant.applied(self.u))
+
+    def _keep_prev(self) -> None:
+        """Keep λ and the applied voltages of the current step: the step before the next
+        published state, for the step-averaged current of the electrical outputs."""
+        ys, _ = self._plant.rows()
+        self._prev = (self._plant.k, [y[0] for y in ys], self._plant.applied(self.u))
 
     def _track_margin(self, snap: tuple) -> None:
         """The breakdown margin of each actuator at a published state (under the voltage
@@ -677,27 +700,40 @@ class Engine:
         k, ys, fs, us = self._snapshot() if snap is None else snap
         if self.n == 1:
             p, v, e = state_arrays(ys[0], fs[0], us[0], self._P)
-            per = ((tuple(ys[0]), tuple(finite_derivative(ys[0], fs[0])), us[0], tuple(e)),)
+            d = [tuple(finite_derivative(ys[0], fs[0]))]
             pos, vel, eff = tuple(p), tuple(v), tuple(e)
+            per_e = [tuple(e)]
         else:   # every actuator at once, bit for bit the single twin's arrays
             Y = np.asarray(ys)
             P4, V4, E4 = bank_state_arrays(Y, fs, np.asarray(us), self._PT)
             D = np.array(fs)
             D[~np.isfinite(D).all(axis=1)] = np.nan
             D[:, 0] = np.where(np.isnan(D[:, 0]), Y[:, 1], D[:, 0])
-            per = tuple(zip(map(tuple, ys), map(tuple, D.tolist()), us, map(tuple, E4.tolist())))
+            d = list(map(tuple, D.tolist()))
+            per_e = list(map(tuple, E4.tolist()))
             pos, vel, eff = P4.ravel(), V4.ravel(), E4.ravel()
-        y0, d0, u0, e0 = per[0]
-        out = StateOut(k, self.epoch_ns + k * self.dt_ns, y0, d0, u0, e0, fresh, pos, vel, per,
-                       eff)
+        outputs: dict = {}
+        per_o: list = [()] * self.n
+        if self._output_topics:
+            prev = None
+            if self._prev is not None and self._prev[0] == k - 1:
+                prev = (self._prev[1], self._prev[2], self.integ.dt_s)
+            values = [output_values(t, ys, us, self._PT, fs, prev=prev)
+                      for t in self._output_topics]
+            outputs = {t: v.ravel() for t, v in zip(self._output_topics, values)}
+            per_o = [tuple(x for v in values for x in v[i].tolist()) for i in range(self.n)]
+        per = tuple(ActuatorOut(tuple(ys[i]), d[i], us[i], per_e[i], per_o[i])
+                    for i in range(self.n))
+        out = StateOut(k, self.epoch_ns + k * self.dt_ns, fresh, pos, vel, eff, per, outputs)
         try:
             self.on_publish(out)
         except Exception as exc:   # publishing after shutdown started, etc.
             self._log(f"state publish failed: {exc!r}")
         self.published += 1
         if self.dispatcher.wants_samples:
-            for i, (y, d, u, e) in enumerate(per):
-                self.dispatcher.emit(Sample(k, k * self.dt_ns * 1e-9, u, y, d, e, out.stamp_ns, i))
+            for i, a in enumerate(per):
+                self.dispatcher.emit(Sample(k, k * self.dt_ns * 1e-9, a.u_V, a.y, a.dydt,
+                                            a.stresses_Pa, out.stamp_ns, i, a.outputs))
 
     def _set_fault(self, reason: str) -> None:
         """Freeze the whole engine (the single twin, or an internal error)."""
@@ -795,6 +831,11 @@ class Engine:
                 b = min(target, (k // self.stride + 1) * self.stride)
                 if ci < len(changes):
                     b = min(b, changes[ci][0])
+                if self._wants_prev and b % self.stride == 0:
+                    if b - k > 1:
+                        b -= 1          # stop one step short of the published state ...
+                    else:
+                        self._keep_prev()   # ... and keep the step before it
                 failures = plant.advance(self.u, b - k)
                 if failures:
                     if plant.freezes_all:
