@@ -129,7 +129,9 @@ def _cmd_params(args) -> int:
     except ValueError as exc:   # StepSizeError too: name `--u-max`, the range it judged
         msg = str(exc).replace("the voltage range", "`--u-max`")
         return fail("dea-twin params", msg)
+    from .electrical import envelope
     info = rp.as_dict()
+    info["envelope"] = envelope(rp.params).as_dict()
     b = choice.bound
     info["stability"] = {"u_max_V": args.u_max, "dt_max_s": b.dt_max_s,
                          "limiting_eigenvalue_per_s": [b.eigenvalue.real, b.eigenvalue.imag],
@@ -142,7 +144,9 @@ def _cmd_params(args) -> int:
             d["stability"] = {"u_max_V": args.u_max, "dt_max_s": bounds[name].dt_max_s}
             info["actuators"][name] = d
     if args.json:
-        print(json.dumps(info, indent=2))
+        print(json.dumps({**info, "envelope": {k: (None if isinstance(v, float) and not math.isfinite(v)
+                                                  else v) for k, v in info["envelope"].items()}},
+                         indent=2))
         return 0
     if bank.names:
         _print_bank(bank, info, args.u_max)
@@ -155,6 +159,10 @@ def _cmd_params(args) -> int:
     print("parameters:")
     for k, v in info["params"].items():
         print(f"  {k:24s} {v}")
+    for k, unset in (("amplifier_slew_V_s", "unlimited"), ("amplifier_current_A", "unlimited"),
+                     ("leakage_resistance_Ohm", "none")):
+        if k not in info["params"]:
+            print(f"  {k:24s} {unset} (unset)")
     print("derived:")
     for k, v in info["derived"].items():
         if isinstance(v, list):
@@ -162,6 +170,21 @@ def _cmd_params(args) -> int:
         elif isinstance(v, float):
             v = f"{v:.6g}"
         print(f"  {k:24s} {v}")
+    env = info["envelope"]
+    print("envelope (where operation ends):")
+    print(f"  breakdown voltage at rest (λ0 = {rp.params.lambda0:g}): "
+          f"{env['breakdown_voltage_rest_V']:.6g} V")
+    if math.isfinite(env["breakdown_voltage_relaxed_V"]):
+        print(f"  breakdown voltage, relaxed (quasi-static): {env['breakdown_voltage_relaxed_V']:.6g} V "
+              f"at λ = {env['breakdown_stretch_relaxed']:.6g}")
+    else:
+        print("  breakdown voltage, relaxed (quasi-static): none below the Gent lock")
+    if math.isfinite(env["limit_point_voltage_V"]):
+        print(f"  limit point (pull-in): {env['limit_point_voltage_V']:.6g} V at "
+              f"λ = {env['limit_point_stretch']:.6g}")
+    else:
+        print("  limit point (pull-in): none (the relaxed curve rises up to the Gent lock)")
+    print(f"  Gent lock stretch: {env['lock_stretch']:.6g}")
     return 0
 
 

@@ -41,7 +41,7 @@ from .model import P_BD_COEF, P_BD_EXP, P_CAP, P_LEAK, P_THICK, Params, pack
 __all__ = ["capacitance", "charge", "field", "breakdown_field", "breakdown_margin",
            "stored_energy", "current", "power", "amplifier_step", "ElectricalRows",
            "electrical_rows", "breakdown_voltage_at", "CHANNELS",
-           "AMP_FREE", "AMP_SLEW", "AMP_CURRENT"]
+           "AMP_FREE", "AMP_SLEW", "AMP_CURRENT", "Envelope", "envelope"]
 
 #: The electrical outputs: (name, unit, meaning), in the order they are published.
 CHANNELS = (
@@ -181,3 +181,64 @@ def breakdown_voltage_at(lam: float, params: Params) -> float:
     """The voltage (V) at which the field reaches E_B at stretch `lam`: E_B(λ)·H/λ²."""
     P = _P(params)
     return float(breakdown_field(lam, P) * P[P_THICK] / (lam * lam))
+
+
+@dataclass(frozen=True)
+class Envelope:
+    """Where the operating envelope of a parameter set ends (voltages in V).
+
+    Attributes
+    ----------
+    breakdown_voltage_rest_V : float
+        The voltage whose field reaches E_B at the rest stretch λ0: a voltage applied at once
+        from rest breaks the membrane down from the first step above it.
+    breakdown_voltage_relaxed_V, breakdown_stretch_relaxed : float
+        The lowest voltage on the relaxed (quasi-static, ξ = λ) curve at which the margin
+        reaches 1, and its stretch; NaN when the curve reaches the Gent lock first.
+    limit_point_voltage_V, limit_point_stretch : float
+        The quasi-static pull-in limit point (:func:`dea_twin.analysis.statics.static_curve`);
+        NaN where the curve has none.
+    lock_stretch : float
+        The Gent lock of branch α.
+    """
+
+    breakdown_voltage_rest_V: float
+    breakdown_voltage_relaxed_V: float
+    breakdown_stretch_relaxed: float
+    limit_point_voltage_V: float
+    limit_point_stretch: float
+    lock_stretch: float
+
+    def as_dict(self) -> dict:
+        return dict(self.__dict__)
+
+
+def envelope(params: Params, *, n: int = 4000) -> Envelope:
+    """The :class:`Envelope` of `params`: breakdown at rest and along the relaxed curve, pull-in."""
+    from scipy.optimize import brentq
+
+    from .analysis.statics import static_curve, voltage_at_stretch
+    P = pack(params)
+    curve = static_curve(params, n=n)
+    lam, u = curve.stretch, curve.voltage_V
+    ok = np.isfinite(u)
+    m = np.where(ok, breakdown_margin(lam, np.where(ok, u, 0.0), P), np.nan)
+    bd_u = bd_l = math.nan
+    above = np.flatnonzero(ok & (m >= 1.0))
+    if above.size:
+        j = int(above[0])
+        if j == 0:
+            bd_l, bd_u = float(lam[0]), float(u[0])
+        else:
+            def g(x):
+                return float(breakdown_margin(x, voltage_at_stretch(x, params), P)) - 1.0
+            bd_l = float(brentq(g, float(lam[j - 1]), float(lam[j]), xtol=1e-13, rtol=1e-15))
+            bd_u = float(voltage_at_stretch(bd_l, params))
+    return Envelope(
+        breakdown_voltage_rest_V=breakdown_voltage_at(params.lambda0, P),
+        breakdown_voltage_relaxed_V=bd_u, breakdown_stretch_relaxed=bd_l,
+        limit_point_voltage_V=(math.nan if curve.limit_voltage_V is None
+                               else float(curve.limit_voltage_V)),
+        limit_point_stretch=(math.nan if curve.limit_stretch is None
+                             else float(curve.limit_stretch)),
+        lock_stretch=float(curve.lock_stretch))

@@ -13,7 +13,7 @@ from dea_twin.bank.integrator import BankIntegrator
 from dea_twin.integrate import STATUS_NAMES, FixedStepDP5, pure_kernel
 from dea_twin.model import P_BD_COEF, P_BD_EXP, ParameterError, pack
 from dea_twin.signals import parse_waveform
-from dea_twin.simulate import CSV_HEADER, simulate
+from dea_twin.simulate import csv_header, simulate
 
 EPS, L, H = 4.11e-11, 0.01, 0.001     # vhb4910, written out
 
@@ -330,4 +330,50 @@ def test_simulate_electrical_columns_match_the_formulas(vhb):
                     1e-4)
     q = fine.electrical.charge
     np.testing.assert_array_equal(tr.electrical.current[1:], ((q[100::100] - q[99:-1:100]) / 1e-4))
-    assert list(CSV_HEADER[7:]) == [n for n, _, _ in el.CHANNELS]
+    assert list(csv_header()[7:]) == [n for n, _, _ in el.CHANNELS]
+
+
+# --- the envelope -------------------------------------------------------------------------------
+def test_envelope_against_an_independent_static_solve(vhb):
+    """Relaxed curve U(λ) = H·sqrt((2μ(λ − λ⁻⁵)/D − 2σ)/(ελ³)) written out; breakdown where
+    U(λ)λ²/H = E_B(λ); at rest U = E_B(3)·H/9."""
+    from scipy.optimize import brentq
+    J, mu_a = 104.64, 15.36e3
+    sigma = mu_a * (3 - 3.0 ** -5) / (1 - (2 * 9 + 3.0 ** -4 - 3) / J)
+
+    def u_of(lam):
+        d = 1 - (2 * lam ** 2 + lam ** -4 - 3) / J
+        return H * math.sqrt((2 * mu_a * (lam - lam ** -5) / d - 2 * sigma) / (EPS * lam ** 3))
+    lam_b = brentq(lambda x: u_of(x) * x ** 2 / H - _eb_huang(x), 4.0, 7.3, xtol=1e-13)
+    env = el.envelope(vhb.params)
+    assert env.breakdown_stretch_relaxed == pytest.approx(lam_b, rel=1e-9)
+    assert env.breakdown_voltage_relaxed_V == pytest.approx(u_of(lam_b), rel=1e-9)
+    assert env.breakdown_voltage_rest_V == pytest.approx(_eb_huang(3.0) * H / 9, rel=1e-12)
+    assert math.isnan(env.limit_point_voltage_V)          # vhb4910: no pull-in
+    soft = el.envelope(vhb.params.replace(J_alpha=300.0))  # a limit point appears for J ≳ 235
+    assert 3000 < soft.limit_point_voltage_V < 5000
+
+
+def test_params_statics_and_map_show_the_envelope(vhb, tmp_path):
+    import json
+    import subprocess
+    import sys
+    run = [sys.executable, "-m", "dea_twin"]
+    r = subprocess.run(run + ["params"], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    assert "breakdown voltage at rest (λ0 = 3): 19609.9 V" in r.stdout
+    assert "breakdown voltage, relaxed (quasi-static): 9697" in r.stdout
+    assert "limit point (pull-in): none" in r.stdout
+    assert "amplifier_current_A      unlimited (unset)" in r.stdout
+    r = subprocess.run(run + ["params", "--json"], capture_output=True, text=True)
+    env = json.loads(r.stdout)["envelope"]
+    assert env["limit_point_voltage_V"] is None and env["breakdown_voltage_rest_V"] > 19_000
+    r = subprocess.run(run + ["statics", "--json"], capture_output=True, text=True)
+    assert json.loads(r.stdout)["breakdown_voltage_relaxed_V"] == pytest.approx(9697.0, abs=1.0)
+    # a map cell whose run from rest breaks down is marked with the failure's status
+    from dea_twin.analysis.dmap import MAP_KEYS, analyse_case
+    assert MAP_KEYS[-2:] == ("breakdown_margin_max", "failure")
+    row = analyse_case(vhb.params, 10.0, 12_000.0, 12_000.0, 1e-4)
+    assert row["failure"] == "dielectric_breakdown"
+    ok = analyse_case(vhb.params, 10.0, 1000.0, 2000.0, 1e-4)
+    assert ok["failure"] == "" and 0.05 < ok["breakdown_margin_max"] < 0.3

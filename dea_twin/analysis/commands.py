@@ -126,9 +126,14 @@ def _cmd_statics(args) -> int:
         rp = _resolve(args)
         out = _outdir(prog, args.out)
         curve = static_curve(rp.params, stretch=args.stretch)
+        from ..electrical import envelope
+        env = envelope(rp.params)
     except ValueError as exc:
         return _fail(prog, str(exc))
     info = curve.as_dict()
+    for key in ("breakdown_voltage_rest_V", "breakdown_voltage_relaxed_V",
+                "breakdown_stretch_relaxed"):
+        info[key] = getattr(env, key)
     info["preset"] = rp.preset
     if args.json:
         print(json.dumps({k: (None if isinstance(v, float) and not math.isfinite(v) else v)
@@ -141,6 +146,13 @@ def _cmd_statics(args) -> int:
         else:
             print(f"  limit point (pull-in): λ = {curve.limit_stretch:.6g} at U = "
                   f"{curve.limit_voltage_V:.6g} V")
+        if math.isfinite(env.breakdown_voltage_relaxed_V):
+            print(f"  dielectric breakdown (relaxed): λ = {env.breakdown_stretch_relaxed:.6g} at "
+                  f"U = {env.breakdown_voltage_relaxed_V:.6g} V (the envelope ends there); "
+                  f"at rest from U = {env.breakdown_voltage_rest_V:.6g} V")
+        else:
+            print(f"  dielectric breakdown (relaxed): none below the Gent lock; at rest from "
+                  f"U = {env.breakdown_voltage_rest_V:.6g} V")
         if curve.query_stretch is not None:
             print(f"  voltage at λ = {curve.query_stretch:g}: {curve.query_voltage_V:.6g} V")
         print(f"  {'λ':>8} {'U (V)':>10}")
@@ -157,7 +169,8 @@ def _cmd_statics(args) -> int:
                 w.writerow(["lambda", "voltage_V"])
                 for lam, u in zip(curve.stretch, curve.voltage_V):
                     w.writerow([repr(float(lam)), "" if not math.isfinite(u) else repr(float(u))])
-            plot_statics(curve, os.path.join(out, "statics.png"), title=rp.preset or "custom")
+            plot_statics(curve, os.path.join(out, "statics.png"), title=rp.preset or "custom",
+                         breakdown=(env.breakdown_stretch_relaxed, env.breakdown_voltage_relaxed_V))
         except OSError as exc:
             return _fail(prog, f"cannot write into `--out` {out!r}: {exc.strerror}")
     return 0
@@ -188,7 +201,8 @@ def _cmd_map(args) -> int:
     else:
         buf = io.StringIO()
         rows_to_csv(rows, buf, keys=("freq_hz", "amplitude_V", "amplitude_pp", "loop_area_V",
-                                     "max_floquet_abs", "verdict"))
+                                     "max_floquet_abs", "verdict", "breakdown_margin_max",
+                                     "failure"))
         print(buf.getvalue(), end="")
         print(f"{len(rows)} cases in {wall:.1f} s on {args.scheduler or 'a local Dask cluster'}",
               file=sys.stderr)
@@ -199,6 +213,7 @@ def _cmd_map(args) -> int:
                 rows_to_csv(rows, fh, keys=MAP_KEYS)
             for key, label in (("amplitude_pp", "amplitude p-p (-)"),
                                ("loop_area_V", "loop area (V)"),
+                               ("breakdown_margin_max", "max breakdown margin E/E_B (-)"),
                                ("max_floquet_abs", "max |Floquet multiplier|")):
                 grid = np.array([r[key] for r in rows], dtype=float).reshape(len(amps), len(freqs))
                 plot_map(freqs, amps, grid, os.path.join(out, f"map_{key}.png"), label)

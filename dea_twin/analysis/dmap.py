@@ -17,7 +17,10 @@ from .sweep import METRIC_KEYS, analyse_frequency
 
 __all__ = ["MAP_KEYS", "make_cases", "analyse_case", "run_local", "run_dask"]
 
-MAP_KEYS = METRIC_KEYS + ("max_floquet_abs",)
+#: ``breakdown_margin_max``: the largest E/E_B on the periodic orbit; ``failure``: the status
+#: (``dielectric_breakdown``, ``gent_lock``, ...) of a run from rest that failed, else empty:
+#: where the operating envelope ends.
+MAP_KEYS = METRIC_KEYS + ("max_floquet_abs", "breakdown_margin_max", "failure")
 
 
 def make_cases(freqs_hz: Sequence[float], amplitudes_V: Sequence[float]) -> list[tuple[float, float]]:
@@ -35,6 +38,8 @@ def analyse_case(params: Params, freq_hz: float, amplitude_V: float, offset_V: f
     row = dict(res.row)
     mu = row["floquet_abs"]
     row["max_floquet_abs"] = max(mu) if mu else math.nan
+    row["breakdown_margin_max"] = res.extra.get("breakdown_margin_max", math.nan)
+    row["failure"] = res.extra.get("failure", "")
     return row
 
 

@@ -80,10 +80,14 @@ def plot_frequency(res, path: str, title: str = "") -> None:
     plt.close(fig)
 
 
-def plot_statics(curve, path: str, title: str = "") -> None:
+def plot_statics(curve, path: str, title: str = "", breakdown=None) -> None:
+    """The relaxed curve, its lock and limit point; `breakdown` (λ, U): where E reaches E_B."""
     plt = _plt()
     fig, ax = plt.subplots(figsize=(5, 3.5), dpi=90)
     ax.plot(curve.stretch, curve.voltage_V / 1e3)
+    if breakdown is not None and np.isfinite(breakdown[1]):
+        ax.plot([breakdown[0]], [breakdown[1] / 1e3], "mx", ms=9,
+                label=f"dielectric breakdown {breakdown[1]:.0f} V")
     ax.axvline(curve.lock_stretch, ls=":", color="k", label=f"Gent lock λ = {curve.lock_stretch:.4g}")
     if curve.limit_stretch is not None:
         ax.plot([curve.limit_stretch], [curve.limit_voltage_V / 1e3], "rv",

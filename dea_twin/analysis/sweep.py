@@ -36,6 +36,7 @@ from ..integrate import FixedStepDP5, check_dt
 from ..model import Params, initial_state
 from ..signals import parse_waveform
 from . import metrics
+from ..electrical import breakdown_margin
 from .shooting import FlowError, VERDICT_STABLE, shoot
 
 __all__ = ["PAPER_FREQS_HZ", "METRIC_KEYS", "FrequencyResult", "analyse_frequency",
@@ -173,7 +174,8 @@ def analyse_frequency(params: Params, freq_hz: float, *, offset_V: float = 2000.
         return FrequencyResult(row, np.array([], complex), np.zeros(0), np.zeros(0),
                                np.zeros((0, 5)), np.concatenate(rest_k) * dt,
                                np.concatenate(rest_u), np.concatenate(rest_y), np.zeros(0),
-                               math.nan, message=f"the run from rest failed: {r1.failure}")
+                               math.nan, message=f"the run from rest failed: {r1.failure}",
+                               extra={"failure": r1.failure.status})
 
     s2 = n_T // PLOT_SAMPLES_LATER
     block = max(1, 2_000_000 // n_T)
@@ -257,7 +259,9 @@ def analyse_frequency(params: Params, freq_hz: float, *, offset_V: float = 2000.
     return FrequencyResult(row, orbit.multipliers, ot, ou, oy,
                            np.concatenate(rest_k) * dt, np.concatenate(rest_u),
                            np.concatenate(rest_y), d, tol, message=orbit.message,
-                           extra={"flow_evals": orbit.flow_evals})
+                           extra={"flow_evals": orbit.flow_evals,
+                                  "breakdown_margin_max": float(np.max(
+                                      breakdown_margin(lam, ou, params)))})
 
 
 def _case(args):
