@@ -6,6 +6,7 @@ so the applied steps differ from run to run. The bag must reproduce each run exa
 """
 from __future__ import annotations
 
+import dataclasses
 import threading
 import time
 
@@ -20,7 +21,7 @@ sinks_mod = pytest.importorskip("dea_twin.runtime.sinks")
 from dea_twin.bag.sink import BagSink  # noqa: E402
 
 
-def _run_engine(path, steps_between: int = 400):
+def _run_engine(path, steps_between: int = 400, changes=None):
     from dea_twin import __version__
     from dea_twin.config import resolve
     from dea_twin.integrate import FixedStepDP5
@@ -28,8 +29,11 @@ def _run_engine(path, steps_between: int = 400):
     from dea_twin.runtime.sinks import PublishedMessage, RunInfo, SinkDispatcher
 
     rp = resolve("vhb4910")
+    if changes:
+        rp = dataclasses.replace(rp, params=rp.params.replace(**changes))
     dt_ns = 100_000
     integ = FixedStepDP5(rp.params, dt_ns * 1e-9)
+    integ.advance_held(0.0, 0)   # compile its kernel before the timed waits
     sink = BagSink(path, flush_interval_s=0.05)
     disp = SinkDispatcher([sink])
     topics = {"state": "/dea/state", "voltage_cmd": "/dea/voltage_cmd",
@@ -95,3 +99,14 @@ def test_engine_run_replays_bit_for_bit(tmp_path):
     assert rep["messages_compared"] >= 140
     ref = replay(path, "reference", tolerance=1e-6)
     assert ref["passed"], ref
+
+
+def test_amplifier_limited_run_replays_bit_for_bit(tmp_path):
+    """Behind a current- and slew-limited amplifier the recorded commands replay the run bit
+    for bit: the amplifier is part of the deterministic stepping, and the states' stresses are
+    those at the voltage the membrane got."""
+    path = tmp_path / "amp.mcap"
+    _run_engine(path, changes={"amplifier_current_A": 2e-4, "amplifier_slew_V_s": 2e6})
+    rep = replay(path, "twin")
+    assert rep["bitwise_equal"], rep
+    assert rep["messages_compared"] >= 140

@@ -180,6 +180,7 @@ def replay_twin(run: RunData) -> dict[str, Any]:
     reset), so that exact alternative is accepted too. After a model failure
     the state stays frozen until the next reset, as in the node.
     """
+    from ..electrical import amplifier_step
     from ..integrate import FixedStepDP5
     from ..model import pack
     meta = run.meta
@@ -198,8 +199,14 @@ def replay_twin(run: RunData) -> dict[str, Any]:
     before: dict[int, np.ndarray] = {}   # state message at k as it was before k's records
 
     def arrays() -> np.ndarray:
+        # the stresses at the voltage the membrane gets: behind a limiting amplifier what it
+        # makes of the held command from the current state (as the engine publishes)
+        u = u_hold
+        if integ.amplifier_limited:
+            u = amplifier_step(integ.u_applied, u_hold, float(integ._state[0]), integ.dt_s,
+                               meta.params)[0]
         return np.array(C.state_arrays(integ._state[:5].tolist(), integ._state[5:10].tolist(),
-                                       u_hold, P))
+                                       u, P))
 
     def take_records(k: int) -> None:
         nonlocal ai, u_hold, failure
