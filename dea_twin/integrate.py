@@ -351,10 +351,7 @@ class FixedStepDP5:
                                   voltage_V=uf, code=int(status), reason=STATUS_MESSAGES[int(status)])
             self.failure = failure
         samples = out_y[: n_out * 5].reshape(n_out, 5).copy()
-        steps = np.empty(n_out, dtype=np.int64)
-        if n_out:
-            first = ((k0 // stride) + 1) * stride
-            steps[:] = first + stride * np.arange(n_out)
+        steps = _sample_steps(k0, stride, n_out)
         return RunResult(int(done), samples, out_u[:n_out].copy(), steps, failure,
                          err[:done] if store_err else None)
 
@@ -369,7 +366,8 @@ class FixedStepDP5:
         n : int, optional
             Number of steps (required when `u_V` is a scalar).
         stride : int
-            Record the state every `stride` steps of the global step index (0: never).
+            Record the state every `stride` steps of the global step index (0: never; a
+            negative value records the step before each multiple of ``-stride`` as well).
         store_err : bool
             Return the per-step error estimates.
         """
@@ -463,18 +461,37 @@ class FixedStepDP5:
                                   reason=STATUS_MESSAGES[int(status)])
             self.failure = failure
         samples = out_y[: n_out * 5].reshape(n_out, 5).copy()
-        steps = np.empty(n_out, dtype=np.int64)
-        if n_out:
-            first = ((k0 // stride) + 1) * stride
-            steps[:] = first + stride * np.arange(n_out)
+        steps = _sample_steps(k0, stride, n_out)
         return RunResult(int(done), samples, out_u[:n_out].copy(), steps, failure,
                          err[:done] if store_err else None, u_out[:done].copy())
 
 
 def _count_samples(k0: int, n: int, stride: int) -> int:
-    if stride <= 0:
+    """Samples the kernel records over steps k0+1 .. k0+n (end indices) for `stride`."""
+    if stride == 0:
         return 0
-    return (k0 + n) // stride - k0 // stride
+    if stride > 0 or stride == -1:
+        s = abs(stride)
+        return (k0 + n) // s - k0 // s
+    s = -stride
+    return (k0 + n) // s - k0 // s + (k0 + n + 1) // s - (k0 + 1) // s
+
+
+def _sample_steps(k0: int, stride: int, n_out: int) -> np.ndarray:
+    """End step index of each of the first `n_out` samples after k0 (see :func:`_count_samples`)."""
+    steps = np.empty(n_out, dtype=np.int64)
+    if not n_out:
+        return steps
+    s = abs(stride)
+    first = ((k0 // s) + 1) * s
+    if stride > 0 or s == 1:
+        steps[:] = first + s * np.arange(n_out)
+        return steps
+    mult = first + s * np.arange(n_out // 2 + 2)
+    both = np.stack([mult - 1, mult], axis=1).ravel()
+    both = both[both > k0]
+    steps[:] = both[:n_out]
+    return steps
 
 
 # --- the step-size guard ----------------------------------------------------------------

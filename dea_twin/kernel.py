@@ -318,6 +318,10 @@ def _run7(state, k0, n, dt, P, A, B, C, E, code, WP, TT, TU, nT, u_steps,
     status = OK
     done = 0
     store_err = len(err_steps) >= n
+    # stride < 0: record the step before each multiple of -stride too (pairs)
+    pair = stride < 0
+    if pair:
+        stride = -stride
     # the sine's slots, read once (the operands of wave_eval's sine, with its invariant
     # product _TWO_PI * f taken once: the same value every time)
     ws0 = 0.0
@@ -609,7 +613,7 @@ def _run7(state, k0, n, dt, P, A, B, C, E, code, WP, TT, TU, nT, u_steps,
         f4 = k04
         uf = us
         done += 1
-        if stride > 0 and (k + 1) % stride == 0:
+        if stride > 0 and ((k + 1) % stride == 0 or (pair and (k + 2) % stride == 0)):
             o = n_out * 5
             out_y[o] = y0
             out_y[o + 1] = y1
@@ -660,7 +664,8 @@ def run(state, k0, n, dt, P, A, B, C, E, NS, code, WP, TT, TU, nT, u_steps,
         waveform is evaluated at the stage times on the piece of the step midpoint.
     stride : int
         Record the state after every step whose end index is a multiple of `stride`
-        (0: never) into ``out_y[j*5 + c]`` and the voltage into ``out_u[j]``.
+        (0: never) into ``out_y[j*5 + c]`` and the voltage into ``out_u[j]``; a negative
+        `stride` records the step before each multiple of ``-stride`` as well (pairs).
     mon : array, shape (2,)
         Monitors, updated: [max local error estimate, min Gent denominator].
     err_steps : array
@@ -706,6 +711,9 @@ def _run_generic(state, k0, n, dt, P, A, B, C, E, NS, code, WP, TT, TU, nT, u_st
     status = OK
     done = 0
     store_err = len(err_steps) >= n
+    pair = stride < 0
+    if pair:
+        stride = -stride
     last = NS - 1
     # memo of the last waveform evaluation: stages with equal times share it, and the
     # end of one step is the start of the next
@@ -866,7 +874,7 @@ def _run_generic(state, k0, n, dt, P, A, B, C, E, NS, code, WP, TT, TU, nT, u_st
         y4 = z4
         uf = us
         done += 1
-        if stride > 0 and (k + 1) % stride == 0:
+        if stride > 0 and ((k + 1) % stride == 0 or (pair and (k + 2) % stride == 0)):
             o = n_out * 5
             out_y[o] = y0
             out_y[o + 1] = y1

@@ -162,8 +162,7 @@ def simulate(params: Params, waveform, duration_s: float, dt_s: float, sample_pe
             return cmd
         return electrical.amplifier_step(integ.u_applied, cmd, float(integ.y[0]), dt_s, params)[0]
 
-    # every step is recorded (the current needs the step before each sample); the rows at
-    # multiples of `stride` are kept with the one before each
+    # the kernel records each sample and the step before it (for the step-averaged current)
     keep_y, keep_u, keep_ly, keep_lu, keep_k = [], [], [], [], []
     last_y = y_start.copy()
     last_u = next_voltage()
@@ -178,23 +177,30 @@ def simulate(params: Params, waveform, duration_s: float, dt_s: float, sample_pe
     while done < n:
         k0 = integ.k
         batch = min(CHUNK_STEPS, n - done)
-        res = integ.advance_waveform(waveform, batch, stride=1)
+        res = integ.advance_waveform(waveform, batch, stride=-stride)
         done += res.n_done
         if res.n_done:
-            ys = np.concatenate([last_y.reshape(1, 5), res.samples_y])   # rows k0 .. k0 + n_done
+            # rows: the chunk's start, then the recorded ones (k0 < k <= k0 + n_done)
+            ys = np.concatenate([last_y.reshape(1, 5), res.samples_y])
+            ks = np.concatenate([[k0], res.sample_steps])
             if amp:
-                us = np.concatenate([res.applied_u, [res.failure.voltage_V if res.failure
-                                                     else next_voltage()]])
+                # what the membrane got over the step starting at each row
+                end = k0 + res.n_done
+                nxt = res.failure.voltage_V if res.failure else next_voltage()
+                us = np.where(ks < end, res.applied_u[np.minimum(ks - k0, res.n_done - 1)], nxt)
             else:
                 us = np.concatenate([[last_u], res.samples_u])
-            ks = k0 + np.arange(res.n_done + 1)
             pick = np.flatnonzero((ks % stride == 0) & (ks > k0))
             keep_y.append(ys[pick])
             keep_u.append(us[pick])
             keep_ly.append(ys[pick - 1, 0])
             keep_lu.append(us[pick - 1])
             keep_k.append(ks[pick])
-            last_y, last_u = ys[-1].copy(), float(us[-1])
+            if ks[-1] == k0 + res.n_done:
+                last_y, last_u = ys[-1].copy(), float(us[-1])
+            else:   # the chunk ended between samples: its last state is the integrator's
+                last_y = integ.y
+                last_u = (res.failure.voltage_V if res.failure and amp else next_voltage())
         if progress is not None:
             progress(done / n if n else 1.0)
         if res.failure is not None:

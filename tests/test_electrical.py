@@ -310,6 +310,19 @@ def test_simulate_behind_the_amplifier(vhb):
         S.CHUNK_STEPS = old
     assert np.array_equal(tr7.y, tr.y) and np.array_equal(tr7.u_V, tr.u_V)
     assert np.array_equal(tr7.electrical.current, tr.electrical.current)
+    # rows every 10 steps, chunks that end between rows: the same rows as every step
+    for prm in (p, vhb.params):
+        wave = parse_waveform("sine:offset=2000,amplitude=2000,freq=20")
+        every = simulate(prm, wave, 0.05, 1e-4, 1e-4)
+        try:
+            S.CHUNK_STEPS = 7
+            rows = simulate(prm, wave, 0.05, 1e-4, 1e-3)
+        finally:
+            S.CHUNK_STEPS = old
+        assert np.array_equal(rows.y, every.y[::10]) and np.array_equal(rows.u_V, every.u_V[::10])
+        for name in ("current", "capacitance", "breakdown_margin"):
+            assert np.array_equal(getattr(rows.electrical, name),
+                                  getattr(every.electrical, name)[::10]), name
     with pytest.raises(ValueError, match="reference .* has no amplifier"):
         simulate(p, parse_waveform("step:level=3000"), 0.02, 1e-4, 1e-4, solver="reference")
 
