@@ -55,6 +55,12 @@ def _cmd_simulate(args) -> int:
             bar.close()
     except ValueError as exc:
         return fail(prog, str(exc))
+    if args.out not in (None, "-"):
+        from .cli_support import make_parents
+        try:
+            make_parents(args.out, "`--out`")
+        except ValueError as exc:
+            return fail(prog, str(exc))
     try:
         if args.out in (None, "-"):
             write_csv(traj, sys.stdout, rp.params)
@@ -79,7 +85,7 @@ def _cmd_simulate(args) -> int:
     if rp.params.amplifier_limited:
         rig += (f"; amplifier: {traj.slew_limited_steps} steps slew-limited, "
                 f"{traj.current_limited_steps} current-limited")
-    print(f"simulated {sim_s:g} s of {wave.spec} [{rp.preset or 'custom'}]: {how}; "
+    print(f"simulated {sim_s:g} s of {wave.spec} [{rp.label}]: {how}; "
           f"lambda in [{lam.min():.6f}, {lam.max():.6f}]{rig}; {traj.t_s.size} rows -> {dest}",
           file=sys.stderr)
     if traj.failure is not None:
@@ -217,10 +223,11 @@ def _print_bank(bank, info: dict, u_max: float) -> None:
 
 
 def _cmd_presets(args) -> int:
-    from .config import load_preset, preset_names
+    from .config import DEFAULT_PRESET, load_preset, preset_names
     for name in preset_names():
         rp = load_preset(name)
-        print(f"{name:20s} dt={rp.recommended_dt_s:g} s  {rp.description}")
+        label = f"{name} (default)" if name == DEFAULT_PRESET else name
+        print(f"{label:20s} {f'dt={rp.recommended_dt_s:g} s':13s} {rp.description}")
     return 0
 
 

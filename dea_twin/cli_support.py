@@ -14,7 +14,8 @@ import time
 
 __all__ = ["EXIT_OK", "EXIT_MISMATCH", "EXIT_USAGE", "EXIT_MODEL_FAILURE", "fail", "Progress",
            "add_param_args", "resolve_args", "finite_float", "positive_float",
-           "nonnegative_float", "positive_int", "ros_args_option", "ros_argv"]
+           "nonnegative_float", "positive_int", "ros_args_option", "ros_argv", "make_parents",
+           "make_folder"]
 
 EXIT_OK = 0
 EXIT_MISMATCH = 1        # replay found a difference; a run did not reach its goal
@@ -30,17 +31,25 @@ def fail(prog: str, message: str, code: int = EXIT_USAGE) -> int:
 
 
 class Progress:
-    """A progress bar on stderr that appears only once a run has lasted `delay_s`."""
+    """A progress bar on stderr that appears only once a run has lasted `delay_s`.
 
-    def __init__(self, label: str, *, delay_s: float = 1.0, stream=None) -> None:
+    With `eta` (the default) it prints the time left, extrapolated from the fraction
+    done: right for work of a known size (steps of a simulation). Work whose size is not
+    known in advance (the iterations of a fit) passes ``eta=False`` and a `note` that says
+    what is being done instead of a time it cannot back.
+    """
+
+    def __init__(self, label: str, *, delay_s: float = 1.0, stream=None, eta: bool = True) -> None:
         self.label = label
         self.delay_s = delay_s
         self.stream = stream if stream is not None else sys.stderr
+        self.eta = eta
         self.t0 = time.perf_counter()
         self.shown = False
         self.last = 0.0
+        self._width = 0
 
-    def __call__(self, fraction: float) -> None:
+    def __call__(self, fraction: float, note: str | None = None) -> None:
         now = time.perf_counter()
         if now - self.t0 < self.delay_s or (now - self.last < 0.1 and fraction < 1.0):
             return
@@ -49,15 +58,47 @@ class Progress:
         width = 30
         filled = int(round(width * min(max(fraction, 0.0), 1.0)))
         elapsed = now - self.t0
-        eta = elapsed * (1 - fraction) / fraction if fraction > 0 else float("nan")
-        self.stream.write(f"\r{self.label} [{'#' * filled}{'.' * (width - filled)}] "
-                          f"{100 * fraction:5.1f}%  {elapsed:5.1f} s elapsed, ~{eta:4.1f} s left ")
+        if self.eta:
+            left = elapsed * (1 - fraction) / fraction if fraction > 0 else float("nan")
+            tail = f"{100 * fraction:5.1f}%  {elapsed:5.1f} s elapsed, ~{left:4.1f} s left"
+        else:
+            tail = f"{note or f'{100 * fraction:.0f}%'}; {elapsed:.1f} s elapsed"
+        text = f"{self.label} [{'#' * filled}{'.' * (width - filled)}] {tail} "
+        self.stream.write("\r" + text.ljust(self._width))
+        self._width = max(self._width, len(text))
         self.stream.flush()
 
     def close(self) -> None:
         if self.shown:
             self.stream.write("\n")
             self.stream.flush()
+
+
+def make_parents(path, option: str) -> None:
+    """Create the missing parent folders of the output file `path` (``mkdir -p``).
+
+    The one rule of every command that writes a file: a missing folder on the way is
+    created; one that cannot be (a file in the way, no permission) is a ValueError that
+    names `option` and the reason.
+    """
+    import os
+    parent = os.path.dirname(os.path.abspath(os.fspath(path)))
+    try:
+        os.makedirs(parent, exist_ok=True)
+    except OSError as exc:
+        raise ValueError(f"{option} {os.fspath(path)!r}: cannot create the folder {parent}: "
+                         f"{exc.strerror or exc}") from None
+
+
+def make_folder(path, option: str) -> None:
+    """Create the output folder `path` and its missing parents (``mkdir -p``); ValueError
+    naming `option` when it cannot be (a file of that name, no permission)."""
+    import os
+    try:
+        os.makedirs(os.fspath(path), exist_ok=True)
+    except OSError as exc:
+        raise ValueError(f"{option} {os.fspath(path)!r}: cannot create the folder: "
+                         f"{exc.strerror or exc}") from None
 
 
 def add_param_args(p: argparse.ArgumentParser) -> None:

@@ -23,8 +23,9 @@ import numpy as np
 
 from ..runtime.stop import SignalStop
 
-from .demo import (_clean, close_demo_graph, default_out_dir, phase_and_amplitude,
-                   spin_demo_graph, wait_client_caught_up)
+from .demo import (LiveStatus, _clean, close_demo_graph, default_out_dir, kernel_notice,
+                   phase_and_amplitude, relative_outputs, say_interrupted, spin_demo_graph,
+                   wait_client_caught_up)
 
 __all__ = ["run_bank_demo"]
 
@@ -96,7 +97,8 @@ def run_bank_demo(*, n_actuators: int, duration_s: float = 60.0, waveform_spec: 
     twin = driver = client = executor = spin = None
     try:
         twin = DeaTwinNode(namespace=namespace, parameter_overrides=overrides)
-        twin.trigger_configure()
+        with kernel_notice(bank=True, print_fn=print_fn):
+            twin.trigger_configure()
         if twin.engine is None:
             raise ValueError(f"the twin could not be configured: {twin.config_error}")
         client = Node("dea_bank_demo_client", namespace=namespace)
@@ -108,8 +110,11 @@ def run_bank_demo(*, n_actuators: int, duration_s: float = 60.0, waveform_spec: 
         print_fn(f"dea-twin demo: a bank of {n_actuators} actuators, {spec} travelling across "
                  f"them (actuator i {360.0 / n_actuators:g}·i degrees later) on `commands` for "
                  f"{duration_s:g} s (dt = {dt_ns * 1e-9:g} s), writing to {out}", flush=True)
-        res = driver.run(duration_s, stop, match_timeout_s=10.0)
+        with LiveStatus(twin.engine, duration_s):
+            res = driver.run(duration_s, stop, match_timeout_s=10.0)
         interrupted = stop.is_set()
+        if interrupted:
+            say_interrupted(print_fn, res.duration_s, duration_s)
         if not res.matched and not interrupted:
             raise RuntimeError("the twin's commands subscription was not matched within 10 s")
         wait_client_caught_up(twin, stop, lambda: len(col.applied),
@@ -155,19 +160,21 @@ def run_bank_demo(*, n_actuators: int, duration_s: float = 60.0, waveform_spec: 
                "phase_step_deg": 360.0 / n_actuators, "dt_s": dt_ns * 1e-9,
                "epoch_ns": int(epoch_ns), "namespace": namespace, "analysis": per,
                "real_time": rt, "faults": {n: a.fault for n, a in zip(names, st.actuators) if a.fault},
-               "outputs": {"states": "states.csv", "applied_inputs": "applied_inputs.csv",
-                           "summary": "summary.json"}}
+               "outputs": {"states": out / "states.csv",
+                           "applied_inputs": out / "applied_inputs.csv",
+                           "summary": out / "summary.json"}}
     rrd_note = "Rerun views: no recording to show"
     if bag.exists():
-        summary["outputs"]["bag"] = str(bag)
+        summary["outputs"]["bag"] = bag
         try:
             from ..viz.bagview import bag_to_rrd
             rrd, _ = bag_to_rrd(bag, actuator=names[0])
-            summary["outputs"]["rerun"] = str(rrd)
+            summary["outputs"]["rerun"] = rrd
             rrd_note = (f"Rerun views: {rrd}  (open with: rerun {rrd}; another actuator: "
                         f"dea-twin view {bag} --actuator {names[-1]})")
         except Exception as exc:  # the views are a convenience: never lose the run over them
             rrd_note = f"Rerun views not written: {exc}"
+    summary["outputs"] = relative_outputs(summary["outputs"], out)
     with open(out / "summary.json", "w") as fh:
         json.dump(_clean(summary), fh, indent=2)
     print_fn(f"received {steps.size} states of {n_actuators} actuators, {len(applied)} input changes")

@@ -12,6 +12,7 @@ from __future__ import annotations
 import array
 import math
 import os
+import signal
 import sys
 import threading
 import time
@@ -42,8 +43,10 @@ from ..model import ParameterError
 from ..runtime import diagnostics as diag
 from ..runtime import parameters as node_params
 from ..config import resolve_bank
-from ..runtime.layout import CAUSES, applied_dims, bank_applied_dims, joint_names, output_topics
+from ..runtime.layout import (CAUSES, JOINT_NAMES, applied_dims, bank_applied_dims, joint_names,
+                              output_topics)
 from ..runtime.parameters import PARAMETERS
+from ..runtime import joints as jc
 from ..bag.cdr import JointStateEncoder
 from ..bag.contract import encode_outputs
 from ..runtime.engine import Engine, StateOut
@@ -126,7 +129,7 @@ class _StateEncoders:
     def __init__(self, joint_names: Sequence[str], actuators: Sequence[str], frame_id: str) -> None:
         self.frame_id = frame_id
         self.state = JointStateEncoder(joint_names, frame_id)
-        self.joints = JointStateEncoder(actuators, frame_id)
+        self.joints = JointStateEncoder(actuators, frame_id)   # joint_states
 
 
 class DeaTwinNode(LifecycleNode):
@@ -160,6 +163,8 @@ class DeaTwinNode(LifecycleNode):
         self.engine: Engine | None = None
         self.resolved = None
         self.config_error: str | None = None
+        # set by run_node around its own (autostart) configure: a failure then ends the process
+        self.exit_on_config_failure = False
         self.lifecycle_label = "unconfigured"
         self._state_pub = self._clock_pub = self._applied_pub = self._cmd_sub = None
         self._joint_pub = None
@@ -187,6 +192,11 @@ class DeaTwinNode(LifecycleNode):
         if self._p("estimator"):   # the observer beside the twin (msgs_doc/observer.md)
             from .estimator import Estimator
             self._estimator = Estimator(self)
+        self._joint_sub = None
+        self._joints: tuple[str, ...] = ()
+        self._reset_joint_counts()
+        for text in node_params.undeclared(list(self._parameter_overrides), list(self._parameters)):
+            self.get_logger().warning(text)
 
     # -- parameters --------------------------------------------------------------
     def _declare_parameters(self) -> None:
@@ -251,8 +261,12 @@ class DeaTwinNode(LifecycleNode):
         if port:
             try:
                 from ..foxglove.sink import FoxgloveSink
-                viewers.append(FoxgloveSink(int(port), name=self.get_fully_qualified_name(),
-                                            report=lambda t: self.get_logger().warning(t)))
+                fox = FoxgloveSink(int(port), name=self.get_fully_qualified_name(),
+                                   report=lambda t: self.get_logger().warning(t))
+                viewers.append(fox)
+                if fox.url:
+                    self.get_logger().info(f"Foxglove: serving on {fox.url} (Foxglove app: "
+                                           "Open connection -> Foxglove WebSocket)")
             except Exception as exc:  # a missing/broken foxglove-sdk must not stop the twin
                 self.get_logger().warning(f"Foxglove server unavailable: {exc}")
         return bags, viewers
@@ -331,8 +345,19 @@ class DeaTwinNode(LifecycleNode):
         except Exception as exc:
             self._teardown()
             self.config_error = f"internal error while configuring: {exc!r}"
-            self.get_logger().error(f"configuration failed: {self.config_error}")
+            self.get_logger().error(f"configuration failed: {self.config_error}"
+                                    f"{self._config_failure_hint()}")
             return TransitionCallbackReturn.FAILURE
+
+    def _config_failure_hint(self) -> str:
+        if self.exit_on_config_failure:
+            return (". Exiting (status 2): the node configured itself (autostart); start it "
+                    "again with corrected --ros-args, or with -p autostart:=false to stay up "
+                    "unconfigured for a lifecycle manager")
+        return (". The node stays UNCONFIGURED and keeps serving its parameters, lifecycle "
+                "services and /diagnostics: fix the parameter (e.g. `ros2 param set`), then "
+                "request the lifecycle transitions configure and activate, or stop it and "
+                "start again with corrected --ros-args")
 
     def _configure(self) -> TransitionCallbackReturn:
         try:
@@ -354,11 +379,7 @@ class DeaTwinNode(LifecycleNode):
             state_rel = _reliability("state_reliability", self._p("state_reliability"))
         except (ValueError, ParameterError, StepSizeError) as exc:
             self.config_error = str(exc)
-            self.get_logger().error(
-                f"configuration failed: {exc}. The node stays UNCONFIGURED and keeps serving its "
-                "parameters, lifecycle services and /diagnostics: fix the parameter (e.g. "
-                "`ros2 param set`), then request the lifecycle transitions configure and "
-                "activate, or stop it and start again with corrected --ros-args")
+            self.get_logger().error(f"configuration failed: {exc}{self._config_failure_hint()}")
             return TransitionCallbackReturn.FAILURE
         self.config_error = None
         self.resolved = rp
@@ -400,6 +421,7 @@ class DeaTwinNode(LifecycleNode):
         if self.publish_clock:
             self._clock_pub = self.create_publisher(ClockMsg, "/clock", 10)
         cmd_qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=cmd_rel)
+        self._create_joint_entities(state_rel)
         if self.names:
             self._create_bank_entities(cmd_qos, state_rel)
         else:
@@ -411,6 +433,8 @@ class DeaTwinNode(LifecycleNode):
         if self._cmd_sub is not None:
             self._topics["voltage_cmd"] = self._cmd_sub.topic_name
         self._topics.update(self._bank_topics)
+        self._topics["joint_commands"] = self._joint_sub.topic_name
+        self._topics["joint_states"] = self._joint_pub.topic_name
         if self._clock_pub:
             self._topics["clock"] = "/clock"
         sim_time = self.lockstep or self.publish_clock
@@ -472,6 +496,9 @@ class DeaTwinNode(LifecycleNode):
         for pub in self._output_pubs.values():
             self.destroy_publisher(pub)
         self._output_pubs = {}
+        if self._joint_sub is not None:
+            self.destroy_subscription(self._joint_sub)
+        self._joint_sub = None
         for kind, ent in self._bank_entities:
             (self.destroy_subscription if kind == "sub" else self.destroy_service)(ent)
         self._bank_entities = []
@@ -496,6 +523,14 @@ class DeaTwinNode(LifecycleNode):
         self._teardown()
         self.lifecycle_label = "unconfigured"
         return TransitionCallbackReturn.SUCCESS
+
+    def run_summary(self) -> str:
+        """Where the twin stands, for the line it logs when it exits."""
+        eng = self.engine
+        if eng is None:
+            return f"{self.lifecycle_label}, nothing simulated"
+        k = eng.integ.k
+        return f"{self.lifecycle_label}, {k} steps simulated (t = {k * eng.dt_ns * 1e-9:.6g} s)"
 
     def shutdown(self) -> None:
         """Stop the engine, then deliver what the sinks have queued and close them (idempotent)."""
@@ -601,10 +636,6 @@ class DeaTwinNode(LifecycleNode):
             ents.append(("srv", self.create_service(
                 Trigger, f"{name}/reset", lambda req, res, i=i: self._srv_reset(req, res, i))))
         self._bank_entities = ents
-        self._joint_pub = self.create_publisher(
-            JointState, "joint_states", QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
-                                                   reliability=state_rel,
-                                                   durability=DurabilityPolicy.VOLATILE))
 
     def _p_cached(self, name):
         # get_parameter takes a lock and builds an object; fine at 10 kHz, but keep it cheap
@@ -629,7 +660,7 @@ class DeaTwinNode(LifecycleNode):
             msg.effort = list(s.effort)
         enc = self._state_enc
         if enc is None or enc.frame_id != self.frame_id:   # frame_id is a live parameter
-            enc = self._state_enc = _StateEncoders(self._joint_names, self.names, self.frame_id)
+            enc = self._state_enc = _StateEncoders(self._joint_names, self._joints, self.frame_id)
         # serialised once, here: published as bytes and handed to the sinks (the recorder)
         if self.names:
             data = enc.state.encode(s.stamp_ns, s.position, s.velocity, s.effort)
@@ -638,10 +669,8 @@ class DeaTwinNode(LifecycleNode):
                                                   (s.position, s.velocity, s.effort)))
         now = time.time_ns()
         pub.publish(data)
-        if self._joint_pub is not None:   # a bank: the stretches alone, one joint per actuator
-            self._joint_pub.publish(enc.joints.encode(
-                s.stamp_ns, np.ascontiguousarray(s.position[0::4]),
-                np.ascontiguousarray(s.velocity[0::4]), np.ascontiguousarray(s.effort[0::4])))
+        if self._joint_pub is not None:
+            self._publish_joint_states(enc, s)
         if self.dispatcher.active:
             self.dispatcher.emit(PublishedMessage(self._topics["state"], "sensor_msgs/msg/JointState",
                                                   msg, now, data))
@@ -656,6 +685,77 @@ class DeaTwinNode(LifecycleNode):
             self._clock_pub.publish(cm)
             self.dispatcher.emit(PublishedMessage("/clock", "rosgraph_msgs/msg/Clock", cm, now))
 
+    # -- ros2_control: joint_commands in, joint_states out (runtime/joints.py) -------
+    def _create_joint_entities(self, state_rel) -> None:
+        """``joint_states`` and ``joint_commands``, one joint per actuator (msgs_doc/node.md).
+
+        The command subscription is RELIABLE: ros2_control's topic-based hardware sends a
+        command once (reliable, depth 1) and then holds it, so none may be lost.
+        """
+        self._joints = jc.joint_names_for(self.names, self._p("joint_name"))
+        self._reset_joint_counts()
+        self._joint_pub = self.create_publisher(
+            JointState, "joint_states", QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
+                                                   reliability=state_rel,
+                                                   durability=DurabilityPolicy.VOLATILE))
+        self._joint_sub = self.create_subscription(
+            JointState, "joint_commands", self._on_joint_commands,
+            QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
+                       reliability=ReliabilityPolicy.RELIABLE), raw=True)
+
+    def _publish_joint_states(self, enc: "_StateEncoders", s: StateOut) -> None:
+        # per actuator: position λ, velocity dλ/dt, effort the voltage held from this step on
+        self._joint_pub.publish(enc.joints.encode(
+            s.stamp_ns, np.ascontiguousarray(s.position[0::len(JOINT_NAMES)], dtype=np.float64),
+            np.ascontiguousarray(s.velocity[0::len(JOINT_NAMES)], dtype=np.float64),
+            np.array([a.u_V for a in s.actuators], dtype=np.float64)))
+
+    def _reset_joint_counts(self) -> None:
+        self.joint_counts = dict.fromkeys(jc.JOINT_COUNTERS, 0)
+        self.joint_counts_period = dict.fromkeys(jc.JOINT_COUNTERS, 0)
+        self._joint_last_unknown: tuple[str, ...] = ()
+        self._joint_last_refusal = ""
+
+    def _count_joint(self, key: str, n: int = 1) -> None:
+        with self._counts_lock:
+            self.joint_counts[key] += n
+            self.joint_counts_period[key] += n
+
+    def _on_joint_commands(self, raw: bytes) -> None:
+        """Voltages by joint name in ``effort``; a partial message changes only the named ones."""
+        recv_mono = time.monotonic_ns()
+        self._count_joint("messages")
+        try:
+            m = deserialize_message(raw, JointState)
+            cmd = jc.match_command(m.name, m.effort, self._joints, positions=len(m.position),
+                                   velocities=len(m.velocity))
+        except Exception as exc:
+            cmd = jc.JointCommand(refused=f"undecodable message ({type(exc).__name__})")
+        if cmd.refused is not None:
+            self._joint_last_refusal = cmd.refused
+            self._count_joint("refused")
+            return
+        if cmd.unknown:
+            self._joint_last_unknown = cmd.unknown
+            self._count_joint("unknown_names", len(cmd.unknown))
+        if cmd.targets:
+            self._count_joint("applied")
+        for i, v in cmd.targets:
+            self._count("received", i)
+            verdict, _ = self._verdict(v, i, recv_mono)
+            self._count(verdict, i)
+
+    def _joint_statuses(self, hw: str) -> list:
+        if self._joint_sub is None:
+            return []
+        with self._counts_lock:
+            totals, period = dict(self.joint_counts), self.joint_counts_period
+            self.joint_counts_period = dict.fromkeys(jc.JOINT_COUNTERS, 0)
+        return [jc.joint_commands_status(f"{self.fqn}: joint_commands", hw, joints=self._joints,
+                                         totals=totals, period=period,
+                                         last_unknown=self._joint_last_unknown,
+                                         last_refusal=self._joint_last_refusal)]
+
     # -- services ------------------------------------------------------------------
     def _srv_reset(self, request, response, i: int | None = None):
         if self.engine is None:
@@ -668,6 +768,8 @@ class DeaTwinNode(LifecycleNode):
             return response
         with self._counts_lock:
             self._reset_counts(i)
+            if i is None:
+                self._reset_joint_counts()
         response.success = True
         who = f"actuator `{self.names[i]}`: " if i is not None else ""
         response.message = (f"reset at step {step}: {who}initial state restored, held command "
@@ -735,7 +837,7 @@ class DeaTwinNode(LifecycleNode):
             self.fqn, hw, stamp_ns or None, eng.epoch_ns if eng is not None else 0))
         arr = DiagnosticArray()
         arr.header.stamp = _stamp(stamp_ns) if stamp_ns else self.get_clock().now().to_msg()
-        arr.status = [_to_msg(s) for s in [integ, *per, *recorders, *est]]
+        arr.status = [_to_msg(s) for s in [integ, *per, *self._joint_statuses(hw), *recorders, *est]]
         self._diag_pub.publish(arr)
         if self.dispatcher.active:
             now = time.time_ns()
@@ -764,6 +866,7 @@ def run_node(argv: Sequence[str] | None = None, *, sinks: Sequence[Sink] = ()) -
         return 2
     signals = SignalStop()
     stop = signals.event
+    stopping = ""
     node = None
     executor = None
     spin_thread = None
@@ -776,17 +879,28 @@ def run_node(argv: Sequence[str] | None = None, *, sinks: Sequence[Sink] = ()) -
         executor = _make_executor()
         executor.add_node(node)
         if node.get_parameter("autostart").value:
-            node.trigger_configure()
+            node.exit_on_config_failure = True
+            from .demo import kernel_notice   # a first run compiles for tens of seconds: say so
+            with kernel_notice(bool(node._p("actuators")), prog="dea-twin node",
+                               print_fn=lambda text, flush=False: node.get_logger().info(text)):
+                node.trigger_configure()
+            node.exit_on_config_failure = False
+            if node.config_error is not None:
+                return 2   # the ERROR line said why; a lifecycle manager would set autostart off
             if node.lifecycle_label == "inactive":
                 node.trigger_activate()
         spin_thread = threading.Thread(target=_spin, args=(executor, stop), name="dea_twin-spin")
         spin_thread.start()
         stop.wait()
+        stopping = (f"stopping on {signal.Signals(signals.signum).name}" if signals.signum
+                    else "stopping")
         return 0
     finally:
         stop.set()
         if node is not None:
             node.shutdown()
+            if stopping:
+                node.get_logger().info(f"{stopping}: {node.run_summary()}")
         # the spin loop sees `stop` within one spin_once timeout; then the executor is idle
         if spin_thread is not None:
             spin_thread.join(2.0)
