@@ -390,3 +390,40 @@ def test_params_statics_and_map_show_the_envelope(vhb, tmp_path):
     assert row["failure"] == "dielectric_breakdown"
     ok = analyse_case(vhb.params, 10.0, 1000.0, 2000.0, 1e-4)
     assert ok["failure"] == "" and 0.05 < ok["breakdown_margin_max"] < 0.3
+
+
+def test_recorded_electrical_messages_follow_model_md(vhb, tmp_path):
+    """The engine records `electrical` beside `state` under a 3 kV step: capacitance to 1e-12,
+    field and margin to 1e-9 of MODEL.md's formulas at the recorded state and voltage."""
+    from test_contract import _engine_bag     # the engine and bag sink of the contract's test
+
+    from dea_twin.bag.cdr import decode_joint_state
+    from dea_twin.bag.reader import scan
+    from dea_twin.bag.replay import load_run
+    from dea_twin.runtime import layout
+    bag = tmp_path / "run.mcap"
+    _engine_bag(bag)
+    msgs = [decode_joint_state(m[2])
+            for m in scan(bag, keep_topics=("/dea/electrical",)).messages["/dea/electrical"]]
+    assert msgs and all(m.name == tuple(n for n, _, _ in el.CHANNELS) for m in msgs)
+    run = load_run(bag)
+    y = {int(k): row for k, row in zip(run.state_steps, run.state_y)}
+    rows = ([r.step for r in run.applied], [r.voltage_V for r in run.applied])
+    seen_3kv = 0
+    for m in msgs:
+        k = m.stamp_ns // 100_000
+        lam = y[k][0]
+        c, q, i, pw, w, e, mg = m.position
+        assert c == pytest.approx(EPS * L * L * lam ** 4 / H, rel=1e-12)
+        # the voltage in force at k (in lockstep a command may be taken right after the state)
+        for u in {float(layout.held_voltages(*rows, [k])[0]), float(layout.held_voltages(*rows, [k - 1])[0])}:
+            if e == pytest.approx(u * lam ** 2 / H, rel=1e-9, abs=1e-9):
+                break
+        else:
+            raise AssertionError(f"field {e} at step {k} matches no held voltage")
+        assert mg == pytest.approx(abs(u) * lam ** 2 / H / _eb_huang(lam), rel=1e-9, abs=1e-15)
+        assert w == pytest.approx(0.5 * c * u * u, rel=1e-12, abs=1e-30)
+        assert q == pytest.approx(c * u, rel=1e-12, abs=1e-30) and math.isfinite(i)
+        assert pw == pytest.approx(u * i, rel=1e-12, abs=1e-30)
+        seen_3kv += u == 3000.0
+    assert seen_3kv > 10
