@@ -396,6 +396,30 @@ def test_gent_lock_margin_faults_until_reset(ros):
     c.state_after(kf + 100, epoch)
 
 
+def test_dielectric_breakdown_faults_until_reset(ros):
+    """20 kV from rest: the field (180 MV/m) passes E_B(3) ≈ 177 MV/m on the first step; the
+    node faults (ERROR naming the breakdown, the last valid state republished) until ~/reset."""
+    c = ros["c1"]
+    assert c.call("reset", Trigger.Request()).success
+    epoch = _epoch(c)
+    assert c.set_params(voltage_limit=20_000.0)[0].successful
+    try:
+        c.send_until_applied(20_000.0)
+        d = c.next_diag(lambda d: d.get("integrator", (0,))[0] == 2, "an ERROR diagnostic")
+        assert "dielectric breakdown" in d["integrator"][1] and "~/reset" in d["integrator"][1]
+        kf = int(d["integrator"][2]["fault_step"])
+        n0 = len(c.states)
+        c.wait(lambda: len(c.states) >= n0 + 5, "states while faulted")
+        with c.cond:
+            assert {_step(s, epoch) for s in c.states[n0 + 1:]} == {kf}
+        assert c.call("reset", Trigger.Request()).success
+        d = c.next_diag(lambda d: "integrator" in d and d["integrator"][0] in (0, 1)
+                        and d["integrator"][2]["fault"] == "", "a diagnostic without fault")
+        c.state_after(kf + 100, epoch)
+    finally:
+        assert c.set_params(voltage_limit=5000.0)[0].successful
+
+
 def test_malformed_params_file_then_repair_while_another_instance_runs(ros):
     c1, c2 = ros["c1"], ros["c2"]
     configure = ChangeState.Request(transition=Transition(id=Transition.TRANSITION_CONFIGURE))
