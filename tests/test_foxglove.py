@@ -164,7 +164,7 @@ def test_node_recording_decodes_in_foxglove(foxglove_js, tmp_path):
     for res, path in zip(results, files):
         counts = check_file(res, path)
         assert set(counts) == {"/voltage_cmd", "/state", "/diagnostics",
-                               "/seg/applied_input", "/clock"}, counts
+                               "/seg/applied_input", "/clock", "/electrical"}, counts
         assert all(n > 0 for n in counts.values()), counts
 
 
@@ -319,7 +319,8 @@ def test_live_twin_from_an_in_process_node(foxglove_js, tmp_path):
     with seg.inproc_twin(tmp_path, publish_clock=True, extra_sinks=[sink]) as (node, w):
         seg.transition(node, "configure", "inactive")
         seg.transition(node, "activate", "active")
-        topics = ["/state", "/clock", "/diagnostics", "/seg/applied_input", "/voltage_cmd"]
+        topics = ["/state", "/clock", "/diagnostics", "/seg/applied_input", "/voltage_cmd",
+                  "/electrical"]
         p = start_client(foxglove_js, sink.url, 2, topics)
         deadline = time.monotonic() + 30.0
         n = 0
