@@ -218,9 +218,14 @@ def default_blueprint(paths: EntityPaths | None = None, *, with_stresses: bool =
         series.append(rrb.TimeSeriesView(origin=p.stress, name="stresses [Pa]"))
     from ..runtime.layout import output_topics
     for topic, chans in output_topics().items():   # one panel per output topic of the contract
-        paths_ = [f"{p.root}/{c.rerun_path}" for c in chans if c.rerun_path is not None]
+        rel = [c.rerun_path for c in chans if c.rerun_path is not None]
+        paths_ = [f"{p.root}/{r}" for r in rel]
         if paths_:
-            series.append(rrb.TimeSeriesView(origin=p.root, contents=paths_, name=topic))
+            # the panel's origin: the channels' common folder below the root, if they share one
+            heads = {r.split("/", 1)[0] for r in rel}
+            origin = f"{p.root}/{heads.pop()}" if len(heads) == 1 and all("/" in r for r in rel) \
+                else p.root
+            series.append(rrb.TimeSeriesView(origin=origin, contents=paths_, name=topic))
     return rrb.Blueprint(
         rrb.Horizontal(
             rrb.Vertical(*series),
