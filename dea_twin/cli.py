@@ -24,6 +24,8 @@ from .cli_support import (EXIT_MODEL_FAILURE, Progress, add_param_args, fail,
 
 # --- simulate ----------------------------------------------------------------------
 def _cmd_simulate(args) -> int:
+    import numpy as np
+
     from .integrate import default_dt
     from .signals import parse_waveform
     from .simulate import simulate, write_csv
@@ -77,8 +79,14 @@ def _cmd_simulate(args) -> int:
                f"{rtf:.0f}x real time, max local error estimate {traj.max_error_estimate:.2e}")
     else:
         how = f"scipy DOP853 reference (rtol 1e-10) in {traj.wall_s:.3f} s"
+    rig = ""
+    if traj.electrical is not None and traj.t_s.size:
+        rig = f"; breakdown margin up to {float(np.max(traj.electrical.breakdown_margin)):.3g}"
+    if rp.params.amplifier_limited:
+        rig += (f"; amplifier: {traj.slew_limited_steps} steps slew-limited, "
+                f"{traj.current_limited_steps} current-limited")
     print(f"simulated {sim_s:g} s of {wave.spec} [{rp.label}]: {how}; "
-          f"lambda in [{lam.min():.6f}, {lam.max():.6f}]; {traj.t_s.size} rows -> {dest}",
+          f"lambda in [{lam.min():.6f}, {lam.max():.6f}]{rig}; {traj.t_s.size} rows -> {dest}",
           file=sys.stderr)
     if traj.failure is not None:
         return fail(prog, str(traj.failure), EXIT_MODEL_FAILURE)
@@ -89,7 +97,11 @@ def _add_simulate(sub) -> None:
     from .signals import DEFAULT_WAVEFORM
     p = sub.add_parser("simulate", help="simulate offline and write CSV",
                        description="Integrate the model under a voltage waveform from the rest "
-                                   "state and write t,U,lambda,dlambda,xi1,xi2,xi3 as CSV.")
+                                   "state and write t,U,lambda,dlambda,xi1,xi2,xi3 and the "
+                                   "electrical outputs capacitance,charge,current,power,energy,"
+                                   "field,breakdown_margin as CSV (U: the voltage the membrane "
+                                   "gets, after the amplifier). A dielectric breakdown or Gent "
+                                   "lock ends the run with exit status 3.")
     add_param_args(p)
     p.add_argument("--waveform", default=DEFAULT_WAVEFORM, metavar="SPEC",
                    help=f"voltage waveform KIND:key=value,... (default {DEFAULT_WAVEFORM})")
@@ -123,7 +135,9 @@ def _cmd_params(args) -> int:
     except ValueError as exc:   # StepSizeError too: name `--u-max`, the range it judged
         msg = str(exc).replace("the voltage range", "`--u-max`")
         return fail("dea-twin params", msg)
+    from .electrical import envelope
     info = rp.as_dict()
+    info["envelope"] = envelope(rp.params).as_dict()
     b = choice.bound
     info["stability"] = {"u_max_V": args.u_max, "dt_max_s": b.dt_max_s,
                          "limiting_eigenvalue_per_s": [b.eigenvalue.real, b.eigenvalue.imag],
@@ -136,7 +150,9 @@ def _cmd_params(args) -> int:
             d["stability"] = {"u_max_V": args.u_max, "dt_max_s": bounds[name].dt_max_s}
             info["actuators"][name] = d
     if args.json:
-        print(json.dumps(info, indent=2))
+        print(json.dumps({**info, "envelope": {k: (None if isinstance(v, float) and not math.isfinite(v)
+                                                  else v) for k, v in info["envelope"].items()}},
+                         indent=2))
         return 0
     if bank.names:
         _print_bank(bank, info, args.u_max)
@@ -149,6 +165,10 @@ def _cmd_params(args) -> int:
     print("parameters:")
     for k, v in info["params"].items():
         print(f"  {k:24s} {v}")
+    for k, unset in (("amplifier_slew_V_s", "unlimited"), ("amplifier_current_A", "unlimited"),
+                     ("leakage_resistance_Ohm", "none")):
+        if k not in info["params"]:
+            print(f"  {k:24s} {unset} (unset)")
     print("derived:")
     for k, v in info["derived"].items():
         if isinstance(v, list):
@@ -156,6 +176,21 @@ def _cmd_params(args) -> int:
         elif isinstance(v, float):
             v = f"{v:.6g}"
         print(f"  {k:24s} {v}")
+    env = info["envelope"]
+    print("envelope (where operation ends):")
+    print(f"  breakdown voltage at rest (λ0 = {rp.params.lambda0:g}): "
+          f"{env['breakdown_voltage_rest_V']:.6g} V")
+    if math.isfinite(env["breakdown_voltage_relaxed_V"]):
+        print(f"  breakdown voltage, relaxed (quasi-static): {env['breakdown_voltage_relaxed_V']:.6g} V "
+              f"at λ = {env['breakdown_stretch_relaxed']:.6g}")
+    else:
+        print("  breakdown voltage, relaxed (quasi-static): none below the Gent lock")
+    if math.isfinite(env["limit_point_voltage_V"]):
+        print(f"  limit point (pull-in): {env['limit_point_voltage_V']:.6g} V at "
+              f"λ = {env['limit_point_stretch']:.6g}")
+    else:
+        print("  limit point (pull-in): none (the relaxed curve rises up to the Gent lock)")
+    print(f"  Gent lock stretch: {env['lock_stretch']:.6g}")
     return 0
 
 

@@ -45,10 +45,12 @@ def test_names_are_unique_and_the_state_rows_cover_every_joint_and_array():
 
 def test_simulate_header_is_kept_exactly():
     from dea_twin.simulate import csv_header
-    assert ",".join(csv_header()) == "t,U,lambda,dlambda,xi1,xi2,xi3"
+    # the state columns as always, then the electrical outputs (issue 24: the rig)
+    elec = ("capacitance", "charge", "current", "power", "energy", "field", "breakdown_margin")
+    assert ",".join(csv_header()) == "t,U,lambda,dlambda,xi1,xi2,xi3," + ",".join(elec)
     assert L.states_csv_header() == (
         "stamp_ns", "step", "t", "U", "lambda", "dlambda", "xi1", "xi2", "xi3", "dxi1", "dxi2",
-        "dxi3", "stress_elec", "stress_b1", "stress_b2", "stress_b3")
+        "dxi3", "stress_elec", "stress_b1", "stress_b2", "stress_b3", *elec)
 
 
 def test_the_state_message_is_the_table_bit_for_bit():
@@ -105,7 +107,12 @@ def test_simulate_csv_times_carry_no_float_noise():
     assert [r[0] for r in rows[1:]] == ["0.0", "0.005", "0.01", "0.015", "0.02", "0.025", "0.03"]
     # the other columns are the trajectory's floats, bit for bit
     vals = np.array([[float(x) for x in r[1:]] for r in rows[1:]])
-    assert (_bits(vals[:, 1:]) == _bits(tr.y)).all() and (_bits(vals[:, 0]) == _bits(tr.u_V)).all()
+    assert (_bits(vals[:, 1:6]) == _bits(tr.y)).all() and (_bits(vals[:, 0]) == _bits(tr.u_V)).all()
+    # then the electrical outputs, those of dea_twin.electrical (the current over the step
+    # before each row)
+    names = [n for n, _, _ in __import__("dea_twin.electrical").electrical.CHANNELS]
+    for j, name in enumerate(names):
+        assert (_bits(vals[:, 6 + j]) == _bits(getattr(tr.electrical, name))).all(), name
 
 
 # --- a new channel is one row -----------------------------------------------------------------
@@ -159,6 +166,7 @@ def _engine_bag(path):
     sink = BagSink(path, flush_interval_s=0.05)
     disp = SinkDispatcher([sink])
     topics = {"state": "/dea/state", "voltage_cmd": "/dea/voltage_cmd", "dummy_out": "/dea/dummy_out",
+              "electrical": "/dea/electrical",
               "applied_input": "/dea/dea_twin/applied_input", "diagnostics": "/diagnostics"}
     reached = {"k": 0}
     cond = threading.Condition()
@@ -216,7 +224,8 @@ def test_a_dummy_channel_reaches_a_bag_and_its_rerun_view(dummy_channel, tmp_pat
     assert rep["outputs"]["dummy_out"]["messages_compared"] == len(msgs)
     data = read_bag(bag)
     assert data.topics["dummy_out"] == "/dea/dummy_out"
-    assert data.outputs.shape == (data.t_s.size, 1) and np.isfinite(data.outputs).all()
+    n_out = sum(len(t) for t in L.output_topics().values())     # the electrical ones too
+    assert data.outputs.shape == (data.t_s.size, n_out) and np.isfinite(data.outputs[1:]).all()
     rrd = tmp_path / "run.rrd"
     bag_to_rrd(bag, rrd)
     from rerun.chunk import RrdReader

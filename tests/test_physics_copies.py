@@ -25,7 +25,8 @@ from dea_twin.bank import kernel as BK
 from dea_twin.config import resolve
 from dea_twin.observer import _kernels as OK
 
-SLOTS = ("MASS", "ETA_A", "ELEC", "TWO_MU_A", "J_A", "TWO_MU_B", "J_B", "TWO_SIGMA", "RATE_B")
+SLOTS = ("MASS", "ETA_A", "ELEC", "TWO_MU_A", "J_A", "TWO_MU_B", "J_B", "TWO_SIGMA", "RATE_B",
+         "CAP", "THICK", "BD_COEF", "BD_EXP", "BD_FLOOR", "LEAK")
 
 
 def _bits(x) -> np.ndarray:
@@ -71,7 +72,7 @@ def test_bank_rhs_is_the_kernel_rhs_bit_for_bit():
     for p in _params():
         P = M.pack(p)
         want = _rhs_all(K.rhs5, Y, U, P)
-        got = np.array([BK.rhs1(*Y[i].tolist(), float(U[i]), *P.tolist())[:6]
+        got = np.array([BK.rhs1(*Y[i].tolist(), float(U[i]), *P.tolist()[:M.P_MECH_SIZE])[:6]
                         for i in range(len(U))])
         assert (_bits(got) == _bits(want)).all()
 

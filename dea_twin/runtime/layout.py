@@ -51,7 +51,7 @@ import numpy as np
 
 from ..model import N_BRANCHES, P_ELEC, P_J_B, P_SIZE, P_TWO_MU_B
 
-__all__ = ["Channel", "CHANNELS", "STATE_TOPIC_ROLE", "TIME_COLUMN", "INPUT_COLUMN", "INPUT_UNIT",
+__all__ = ["Channel", "CHANNELS", "STATE_TOPIC_ROLE", "ELECTRICAL_TOPIC_ROLE", "TIME_COLUMN", "INPUT_COLUMN", "INPUT_UNIT",
            "JOINT_NAMES", "CAUSES", "CAUSE_NAMES", "APPLIED_ROWS_LABEL", "APPLIED_LABEL",
            "BANK_APPLIED_LABEL", "joint_names", "bank_applied_dims", "applied_dims",
            "finite_derivative", "state_arrays", "bank_state_arrays", "y_from_arrays", "positions_of",
@@ -92,6 +92,11 @@ class Channel:
         channel that does not use it (``uses_f`` False).
     uses_f : bool
         Whether `compute` reads F (such channels are not in ``simulate``'s CSV).
+    uses_prev : bool
+        Whether the value needs the step before (the step-averaged current): `compute`
+        then takes a fifth argument ``prev = (λ_{k−1} (m,), U_{k−1} (m,), dt_s)``, NaN
+        where there is no step before (the first row), or None when the caller has no
+        previous step (then the value is NaN).
     state_index : int or None
         Index in y when the channel is a component of the state vector.
     rerun : str or None
@@ -109,6 +114,7 @@ class Channel:
     field: str
     compute: Callable
     uses_f: bool = False
+    uses_prev: bool = False
     state_index: int | None = None
     rerun: str | None = ""
     color: tuple = (120, 120, 120)
@@ -159,6 +165,49 @@ def _branch_stress(i: int) -> Callable:
 
 _XI_COLORS = ((200, 60, 60), (150, 80, 200), (90, 90, 90))
 
+#: Topic role of the electrical outputs (``<node>/electrical``): what the rig measures.
+ELECTRICAL_TOPIC_ROLE = "electrical"
+
+
+def _elec(fn_name: str) -> Callable:
+    def compute(Y, F, U, PT):   # dea_twin.electrical's function, on the rows
+        from .. import electrical
+        lam = Y[:, 0]
+        fn = getattr(electrical, fn_name)
+        return fn(lam, PT) if fn_name == "capacitance" else fn(lam, U, PT)
+    return compute
+
+
+def _elec_current(Y, F, U, PT, prev):
+    from .. import electrical
+    if prev is None:
+        return np.full(Y.shape[0], np.nan)
+    lam_prev, u_prev, dt_s = prev
+    return electrical.electrical_rows(Y[:, 0], U, lam_prev, u_prev, dt_s, PT).current
+
+
+def _elec_power(Y, F, U, PT, prev):
+    return U * _elec_current(Y, F, U, PT, prev)
+
+
+_ELEC_COLORS = {"capacitance": (40, 120, 220), "charge": (40, 170, 90), "current": (230, 120, 30),
+                "power": (200, 60, 60), "energy": (150, 80, 200), "field": (90, 90, 90),
+                "breakdown_margin": (220, 30, 30)}
+
+
+def _electrical_channels() -> tuple:
+    from ..electrical import CHANNELS as ELEC
+    out = []
+    for name, unit, doc in ELEC:
+        if name in ("current", "power"):
+            compute, prev = (_elec_current if name == "current" else _elec_power), True
+        else:
+            compute, prev = _elec({"energy": "stored_energy"}.get(name, name)), False
+        out.append(Channel(name, unit, doc, ELECTRICAL_TOPIC_ROLE, name, "position", compute,
+                           uses_prev=prev, rerun=f"electrical/{name}", color=_ELEC_COLORS[name]))
+    return tuple(out)
+
+
 #: Every output of the twin, in publishing order. The ``state`` rows fix the joints and
 #: arrays of the state message (:func:`state_arrays` builds them; a test holds it to
 #: these rows bit for bit).
@@ -178,6 +227,7 @@ CHANNELS: tuple[Channel, ...] = (
     *(Channel(f"stress_b{i + 1}", "Pa", f"stress of Maxwell branch {i + 1}", STATE_TOPIC_ROLE,
               f"xi_{i + 1}", "effort", _branch_stress(i), rerun=f"stress/branch_{i + 1}",
               color=_XI_COLORS[i]) for i in range(N_BRANCHES)),
+    *_electrical_channels(),
 )
 
 _FIELDS = ("position", "velocity", "effort")
@@ -238,11 +288,13 @@ def _rows(Y, U, PT) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return Y, U, PT
 
 
-def output_values(topic: str, Y, U, PT, F=None) -> np.ndarray:
+def output_values(topic: str, Y, U, PT, F=None, prev=None) -> np.ndarray:
     """Values of the channels of `topic` for each row, shape (m, n_channels).
 
     `Y` (m, 5) states, `U` (m,) voltages in force, `PT` packed parameters, shape
-    (P_SIZE,) (shared) or (P_SIZE, m); `F` (m, 5) derivatives where a channel uses them.
+    (P_SIZE,) (shared) or (P_SIZE, m); `F` (m, 5) derivatives where a channel uses them;
+    `prev` ``(λ_{k−1}, U_{k−1}, dt_s)`` one step before each row for the channels that use
+    it (``uses_prev``; NaN values without it).
     """
     Y, U, PT = _rows(Y, U, PT)
     chans = output_topics()[topic] if topic != STATE_TOPIC_ROLE else state_channels()
@@ -251,7 +303,13 @@ def output_values(topic: str, Y, U, PT, F=None) -> np.ndarray:
     for j, c in enumerate(chans):
         if c.uses_f and Fa is None:
             raise ValueError(f"channel {c.name!r} needs the derivatives `F`")
-        out[:, j] = c.compute(Y, Fa, U, PT)
+        if c.uses_prev:
+            pv = None if prev is None else (np.asarray(prev[0], dtype=np.float64).reshape(-1),
+                                            np.asarray(prev[1], dtype=np.float64).reshape(-1),
+                                            float(prev[2]))
+            out[:, j] = c.compute(Y, Fa, U, PT, pv)
+        else:
+            out[:, j] = c.compute(Y, Fa, U, PT)
     return out
 
 
