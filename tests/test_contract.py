@@ -8,11 +8,11 @@ from __future__ import annotations
 
 import csv
 import io
-import threading
-import time
 
 import numpy as np
 import pytest
+
+from support.engine_bag import engine_bag
 
 from dea_twin.config import resolve
 from dea_twin.model import pack
@@ -153,59 +153,13 @@ def test_a_dummy_channel_reaches_states_csv(dummy_channel, tmp_path):
     assert [r["dlambda"] for r in rows] == ["4.0", "16.0"]    # stretch velocity: column 4
 
 
-def _engine_bag(path):
-    """The engine (ROS-free) records into a bag through BagSink, publishing what the node
-    publishes: the state and every output topic (`bag.contract.encode_outputs`)."""
-    from dea_twin import __version__
-    from dea_twin.bag import cdr, contract as C
-    from dea_twin.bag.sink import BagSink
-    from dea_twin.integrate import FixedStepDP5
-    from dea_twin.runtime.engine import Engine
-    from dea_twin.runtime.sinks import PublishedMessage, RunInfo, SinkDispatcher
-    rp = resolve("vhb4910")
-    sink = BagSink(path, flush_interval_s=0.05)
-    disp = SinkDispatcher([sink])
-    topics = {"state": "/dea/state", "voltage_cmd": "/dea/voltage_cmd", "dummy_out": "/dea/dummy_out",
-              "electrical": "/dea/electrical",
-              "applied_input": "/dea/dea_twin/applied_input", "diagnostics": "/diagnostics"}
-    reached = {"k": 0}
-    cond = threading.Condition()
-
-    def on_publish(s):
-        data = cdr.encode_joint_state(s.stamp_ns, C.STATE_NAMES, s.position, s.velocity, s.effort)
-        disp.emit(PublishedMessage(topics["state"], C.STATE_TYPE, None, time.time_ns(), data))
-        for role, blob in C.encode_outputs(s.stamp_ns, s.outputs):
-            disp.emit(PublishedMessage(topics[role], C.STATE_TYPE, None, time.time_ns(), blob))
-        with cond:
-            reached["k"] = s.step
-            cond.notify_all()
-
-    eng = Engine(FixedStepDP5(rp.params, 1e-4), dt_ns=100_000, publish_stride=20, epoch_ns=0,
-                 on_publish=on_publish, dispatcher=disp, lockstep=True, real_time_factor=0.0)
-    disp.start()
-    disp.emit(RunInfo(params=rp.as_dict(), dt_ns=100_000, preset=rp.preset, version=__version__,
-                      epoch_ns=0, start_wall_ns=time.time_ns(), node_name="dea_twin",
-                      namespace="/dea", mode="lockstep", publish_clock=False, first_step=0,
-                      topics=topics))
-    eng.start()
-    with cond:
-        assert cond.wait_for(lambda: reached["k"] >= 400, timeout=60)
-    eng.submit(3000.0, time.monotonic_ns())
-    with cond:
-        k0 = reached["k"]
-        assert cond.wait_for(lambda: reached["k"] >= k0 + 800, timeout=60)
-    eng.stop()
-    disp.stop(timeout_s=30)
-    sink.close()
-
-
 def test_a_dummy_channel_reaches_a_bag_and_its_rerun_view(dummy_channel, tmp_path):
     from dea_twin.bag.cdr import decode_joint_state
     from dea_twin.bag.reader import scan
     from dea_twin.bag.replay import load_run, replay
     from dea_twin.viz.bagview import bag_to_rrd, read_bag
     bag = tmp_path / "run.mcap"
-    _engine_bag(bag)
+    engine_bag(bag)
     res = scan(bag, keep_topics=("/dea/dummy_out",))
     msgs = [decode_joint_state(m[2]) for m in res.messages["/dea/dummy_out"]]
     assert msgs and all(m.name == ("dummy",) for m in msgs)
@@ -255,9 +209,11 @@ def test_a_dummy_channel_reaches_the_live_rerun_view(dummy_channel, tmp_path):
     rrd = tmp_path / "live.rrd"
     sink = RerunNodeSink(save_path=str(rrd))
     y = (3.0, 0.0, 3.0, 3.0, 3.0)
+    # the output-topic values in table order: every other output channel, then the dummy
+    n_other = sum(len(c) for t, c in L.output_topics().items() if t != "dummy_out")
     for k in range(5):
         sink.on_sample(Sample(k, k * 1e-3, 2000.0, y, (0.0,) * 5, (0.0,) * 4, k * 10 ** 6, 0,
-                              (4003.0 + k,)))
+                              (1.0,) * n_other + (4003.0 + k,)))
     sink.close()
     entities = {ch.entity_path for ch in RrdReader(str(rrd)).stream().to_chunks()}
     assert any(e.endswith("/series/dummy") for e in entities), sorted(entities)

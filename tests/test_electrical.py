@@ -6,6 +6,7 @@ import math
 import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
+from support.engine_bag import engine_bag
 
 from dea_twin import electrical as el
 from dea_twin import kernel
@@ -395,14 +396,12 @@ def test_params_statics_and_map_show_the_envelope(vhb, tmp_path):
 def test_recorded_electrical_messages_follow_model_md(vhb, tmp_path):
     """The engine records `electrical` beside `state` under a 3 kV step: capacitance to 1e-12,
     field and margin to 1e-9 of MODEL.md's formulas at the recorded state and voltage."""
-    from test_contract import _engine_bag     # the engine and bag sink of the contract's test
-
     from dea_twin.bag.cdr import decode_joint_state
     from dea_twin.bag.reader import scan
     from dea_twin.bag.replay import load_run
     from dea_twin.runtime import layout
     bag = tmp_path / "run.mcap"
-    _engine_bag(bag)
+    engine_bag(bag)
     msgs = [decode_joint_state(m[2])
             for m in scan(bag, keep_topics=("/dea/electrical",)).messages["/dea/electrical"]]
     assert msgs and all(m.name == tuple(n for n, _, _ in el.CHANNELS) for m in msgs)

@@ -215,7 +215,7 @@ def test_dielectric_breakdown_faults_until_reset(ros):
         n0 = len(c.states)
         c.wait(lambda: len(c.states) >= n0 + 5, "states while faulted")
         with c.cond:
-            assert {_step(s, epoch) for s in c.states[n0 + 1:]} == {kf}
+            assert {state_step(s, epoch) for s in c.states[n0 + 1:]} == {kf}
         assert c.call("reset", Trigger.Request()).success
         d = c.next_diag(lambda d: "integrator" in d and d["integrator"][0] in (0, 1)
                         and d["integrator"][2]["fault"] == "", "a diagnostic without fault")

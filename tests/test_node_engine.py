@@ -176,7 +176,7 @@ def test_breakdown_is_a_fault_until_reset_and_warns_before():
     assert out["capacitance"] == el.capacitance(lam, rp.params)
     assert out["field"] == el.field(lam, 6000.0, rp.params)
     assert out["breakdown_margin"] == breakdown_margin(lam, 6000.0, rp.params)
-    assert out["energy"] == 0.5 * out["capacitance"] * 6000.0 ** 2
+    assert out["energy"] == 0.5 * out["capacitance"] * 6000.0 * 6000.0   # ½·C·U·U
     assert np.isfinite(out["current"]) and out["power"] == 6000.0 * out["current"]
     eng.submit(25_000.0, 0)     # the field jumps past E_B: the step is the failure
     wait_delivered(lambda: eng.fault is not None, "the breakdown fault", eng.dispatcher)

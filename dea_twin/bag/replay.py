@@ -209,24 +209,29 @@ def replay_twin(run: RunData) -> dict[str, Any]:
     expected = np.empty((m, 3, 4))
     before: dict[int, np.ndarray] = {}   # state message at k as it was before k's records
 
-    inputs = np.empty((m, 11))            # y, f and the voltage behind each expected message
+    inputs = np.empty((m, 13))            # y, f, U and (λ, U) of the step before, per message
+    prev = np.array([np.nan, np.nan])     # λ and U of the step before integ.k, if it was taken
     before_in: dict[int, np.ndarray] = {}
 
-    def arrays() -> np.ndarray:
-        # the stresses at the voltage the membrane gets: behind a limiting amplifier what it
-        # makes of the held command from the current state (as the engine publishes)
-        u = u_hold
+    def u_now() -> float:
+        # the voltage the membrane gets from this step on: behind a limiting amplifier what
+        # it makes of the held command from the current state (as the engine publishes)
         if integ.amplifier_limited:
-            u = amplifier_step(integ.u_applied, u_hold, float(integ._state[0]), integ.dt_s,
-                               meta.params)[0]
+            return amplifier_step(integ.u_applied, u_hold, float(integ._state[0]), integ.dt_s,
+                                  meta.params)[0]
+        return u_hold
+
+    def arrays() -> np.ndarray:
         return np.array(C.state_arrays(integ._state[:5].tolist(), integ._state[5:10].tolist(),
-                                       u, P))
+                                       u_now(), P))
 
     def now_inputs() -> np.ndarray:
-        return np.concatenate([integ._state[:10], [u_hold]])
+        # y, f, U at this step, then λ and U of the step before it (NaN where there is none:
+        # the first step of the run or of a reset), for the step-averaged electrical current
+        return np.concatenate([integ._state[:10], [u_now()], prev])
 
     def take_records(k: int) -> None:
-        nonlocal ai, u_hold, failure
+        nonlocal ai, u_hold, failure, prev
         while ai < len(applied) and applied[ai].step <= k:
             r = applied[ai]
             before.setdefault(integ.k, arrays())
@@ -234,6 +239,7 @@ def replay_twin(run: RunData) -> dict[str, Any]:
             if r.event == C.EVENT_RESET:
                 integ.reset()
                 failure = None
+                prev = np.array([np.nan, np.nan])
             u_hold = r.voltage_V
             ai += 1
 
@@ -246,12 +252,17 @@ def replay_twin(run: RunData) -> dict[str, Any]:
             take_records(integ.k)
             if failure is not None or integ.k >= k:
                 break
-            nxt = applied[ai].step if ai < len(applied) else k
-            r = integ.advance_held(u_hold, min(k, nxt) - integ.k)
+            nxt = min(k, applied[ai].step if ai < len(applied) else k)
+            if nxt == k and k - integ.k > 1:
+                nxt = k - 1                 # stop one step short of the state: keep its step before
+            if integ.k == k - 1:
+                prev = np.array([integ._state[0], u_now()])
+            r = integ.advance_held(u_hold, nxt - integ.k)
             n_steps += r.n_done
             if r.failure is not None:
                 failure = r.failure
                 failures.append(str(failure))
+                prev = np.array([np.nan, np.nan])   # a frozen state has no step before it
         expected[i] = arrays()
         inputs[i] = now_inputs()
     got = run.state_fields
@@ -303,7 +314,8 @@ def _check_outputs(run: RunData, inputs: np.ndarray, P: np.ndarray) -> dict[str,
         rows = [at.get(int(k)) for k in ks.tolist()]
         known = np.array([r is not None for r in rows], dtype=bool)
         idx = np.array([r for r in rows if r is not None], dtype=np.int64)
-        want = output_values(role, inputs[idx, :5], inputs[idx, 10], P, inputs[idx, 5:10])
+        want = output_values(role, inputs[idx, :5], inputs[idx, 10], P, inputs[idx, 5:10],
+                             prev=(inputs[idx, 11], inputs[idx, 12], run.meta.dt_s))
         same = (_bits(vals[known]) == _bits(want)).all(axis=1)
         report[role] = {"messages_compared": int(known.sum()),
                         "without_state": int((~known).sum()),

@@ -557,6 +557,7 @@ class Engine:
     # -- engine thread ---------------------------------------------------------------
     def _reset_one(self, i: int, k: int) -> None:
         self._plant.reset(i, k0=k)
+        self._forget_prev(i)
         self.faults[i] = None
         self.fault_steps[i] = None
         self._pending = collections.deque(c for c in self._pending if c[1] != i)
@@ -580,6 +581,7 @@ class Engine:
         elif req.kind == "reset":
             was_frozen = self.fault is not None
             self._plant.reset(k0=k)
+            self._forget_prev()
             self.fault = None
             self.fault_step = None
             self.faults = [None] * self.n
@@ -735,9 +737,21 @@ class Engine:
                 self.dispatcher.emit(Sample(k, k * self.dt_ns * 1e-9, a.u_V, a.y, a.dydt,
                                             a.stresses_Pa, out.stamp_ns, i, a.outputs))
 
+    def _forget_prev(self, i: int | None = None) -> None:
+        """The states of actuator `i` (all: None) from now until their next step have no step
+        before them (after a reset, or frozen by a fault): their current is U/R_leak, the
+        first-row rule of the electrical outputs, as replay expects."""
+        if i is None or self._prev is None:
+            self._prev = None
+            return
+        lam, us = list(self._prev[1]), list(self._prev[2])
+        lam[i] = us[i] = math.nan
+        self._prev = (self._prev[0], lam, us)
+
     def _set_fault(self, reason: str) -> None:
         """Freeze the whole engine (the single twin, or an internal error)."""
         k = self._plant.k
+        self._forget_prev()
         self.fault = reason
         self.fault_step = k
         self._pause_start_mono = None
@@ -747,6 +761,7 @@ class Engine:
     def _set_actuator_fault(self, i: int, step: int, reason: str) -> None:
         """Freeze actuator `i` of a bank at its last valid state; the others go on."""
         self._plant.freeze(i)
+        self._forget_prev(i)
         self.faults[i] = reason
         self.fault_steps[i] = step
         self.dispatcher.emit(RunEvent("fault", step, time.time_ns(), f"actuator {i}: {reason}"))

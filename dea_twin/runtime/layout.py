@@ -95,8 +95,9 @@ class Channel:
     uses_prev : bool
         Whether the value needs the step before (the step-averaged current): `compute`
         then takes a fifth argument ``prev = (λ_{k−1} (m,), U_{k−1} (m,), dt_s)``, NaN
-        where there is no step before (the first row), or None when the caller has no
-        previous step (then the value is NaN).
+        where there is no step before (the first row of a run or of a reset, a state frozen
+        by a fault), or None when no row has one; such rows take the first-row rule
+        (U/R_leak).
     state_index : int or None
         Index in y when the channel is a component of the state vector.
     rerun : str or None
@@ -180,8 +181,9 @@ def _elec(fn_name: str) -> Callable:
 
 def _elec_current(Y, F, U, PT, prev):
     from .. import electrical
-    if prev is None:
-        return np.full(Y.shape[0], np.nan)
+    if prev is None:   # no step before these rows (a run's or a reset's first): U/R_leak
+        nan = np.full(Y.shape[0], np.nan)
+        prev = (nan, nan, 0.0)
     lam_prev, u_prev, dt_s = prev
     return electrical.electrical_rows(Y[:, 0], U, lam_prev, u_prev, dt_s, PT).current
 
