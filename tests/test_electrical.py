@@ -426,3 +426,17 @@ def test_recorded_electrical_messages_follow_model_md(vhb, tmp_path):
         assert pw == pytest.approx(u * i, rel=1e-12, abs=1e-30)
         seen_3kv += u == 3000.0
     assert seen_3kv > 10
+
+
+def test_states_caught_up_in_one_batch_replay_their_current(tmp_path):
+    """A late wake-up makes the engine step across several publish boundaries in one batch
+    and publish their states after it: each keeps the λ and U of its own step before, so the
+    step-averaged current and power of every state replay bit for bit."""
+    from dea_twin.bag.replay import replay
+    bag = tmp_path / "late.mcap"
+    stats = engine_bag(bag, late_wakeup_s=0.01)      # 10 ms: about five 2 ms boundaries a batch
+    assert stats.published >= 2 * stats.iterations   # most batches published several states
+    rep = replay(bag)
+    assert rep["passed"], rep
+    el_rep = rep["outputs"]["electrical"]
+    assert el_rep["bitwise_equal"] and el_rep["messages_compared"] >= 60, el_rep

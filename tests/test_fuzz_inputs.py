@@ -273,6 +273,7 @@ TOKENS = st.one_of(
                      "--wait", "--reliability", "best_effort", "--ros-args", "-p", "-r",
                      "--max-messages", "-o", "--save", "--period", "--t-ref", "--no-period",
                      "--namespace", "--trail", "--frame-rate", "--max-points", "--grpc-port",
+                     "--target", "--row-period", "--lead-in", "--transition", "--detail",
                      "nan", "inf", "-inf", "-1", "0", "1e308", "1e-300", "0.001", "3.5", "x",
                      "", "--", "-", "=", "--preset=", "--duration=0.01"]),
     st.text(max_size=6))
@@ -281,7 +282,7 @@ SAFE = {"params": [], "presets": [], "statics": [], "bag": ["info"], "replay": [
         "simulate": []}
 # subcommands that would start ROS nodes, long runs or servers: their argument parsing only
 PARSE_ONLY = ["node", "drive", "demo", "record", "play", "sweep", "map", "bench", "view",
-              "fit", "tensile", "screenshot", "estimate",
+              "fit", "tensile", "screenshot", "estimate", "plan", "control",
               "bag recover", "simulate"]
 
 

@@ -676,10 +676,16 @@ class Engine:
         return self._origin_k + -((self._origin_mono - t_mono) // self.dt_ns)
 
     def _snapshot(self) -> tuple:
-        """(k, ys, fs, us) of the current step: what a state message is made of (us: the
-        voltages the membranes get from k on, after the amplifier)."""
+        """(k, ys, fs, us, prev) of the current step: what a state message is made of (us: the
+        voltages the membranes get from k on, after the amplifier; prev: λ and U of each
+        actuator at step k − 1 when it was kept, else None). Taken when the step is reached:
+        a batch that crosses several publish boundaries publishes them after it."""
         ys, fs = self._plant.rows()
-        return (self._plant.k, ys, fs, self._plant.applied(self.u))
+        k = self._plant.k
+        prev = None
+        if self._prev is not None and self._prev[0] == k - 1:
+            prev = (self._prev[1], self._prev[2], self.integ.dt_s)
+        return (k, ys, fs, self._plant.applied(self.u), prev)
 
     def _keep_prev(self) -> None:
         """Keep λ and the applied voltages of the current step: the step before the next
@@ -690,8 +696,7 @@ class Engine:
     def _track_margin(self, snap: tuple) -> None:
         """The breakdown margin of each actuator at a published state (under the voltage
         its membrane gets)."""
-        _, ys, _, _ = snap
-        for i, (y, u) in enumerate(zip(ys, self._plant.applied(self.u))):
+        for i, (y, u) in enumerate(zip(snap[1], snap[3])):
             m = float(breakdown_margin(y[0], u, self._Ps[i]))
             if m > self.margin_period[i]:
                 self.margin_period[i] = m
@@ -699,7 +704,7 @@ class Engine:
                 self.margin_run[i] = m
 
     def _publish(self, fresh: bool, snap: tuple | None = None) -> None:
-        k, ys, fs, us = self._snapshot() if snap is None else snap
+        k, ys, fs, us, prev = self._snapshot() if snap is None else snap
         if self.n == 1:
             p, v, e = state_arrays(ys[0], fs[0], us[0], self._P)
             d = [tuple(finite_derivative(ys[0], fs[0]))]
@@ -717,9 +722,6 @@ class Engine:
         outputs: dict = {}
         per_o: list = [()] * self.n
         if self._output_topics:
-            prev = None
-            if self._prev is not None and self._prev[0] == k - 1:
-                prev = (self._prev[1], self._prev[2], self.integ.dt_s)
             values = [output_values(t, ys, us, self._PT, fs, prev=prev)
                       for t in self._output_topics]
             outputs = {t: v.ravel() for t, v in zip(self._output_topics, values)}
