@@ -1,6 +1,5 @@
 """`dea-twin plan`: smoothed targets, the inversion against the twin, infeasible and bad targets."""
 import json
-import math
 import subprocess
 import sys
 
@@ -9,7 +8,7 @@ import pytest
 
 from dea_twin.cli import main
 from dea_twin.control.plan import RigLimits, check_plan, invert, make_plan
-from dea_twin.control.reference import (LeadIn, SetpointTransition, TargetError, parse_target,
+from dea_twin.control.reference import (LeadIn, SetpointTransition, parse_target,
                                         smoothstep5, smoothstep7)
 from dea_twin.signals import parse_waveform
 from dea_twin.simulate import simulate

@@ -1,6 +1,5 @@
 """Calibration: data recognition, synthetic-truth fits, identifiability, outputs and errors."""
 import json
-import math
 from pathlib import Path
 
 import numpy as np

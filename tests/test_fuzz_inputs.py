@@ -15,7 +15,6 @@ import io
 import math
 import os
 import re
-from pathlib import Path
 
 import pytest
 from hypothesis import given

@@ -13,7 +13,7 @@ from dea_twin.model import jacobian, pack, rhs, P_RATE_B, P_TWO_MU_A
 from dea_twin.observer import _kernels as K
 from dea_twin.observer import health as H
 from dea_twin.observer.filter import Observer, ObserverConfig, ObserverError, scaled_packed
-from dea_twin.observer.plant import held_voltages, simulate_plant, sine_commands, write_plant_bag
+from dea_twin.observer.plant import simulate_plant, sine_commands, write_plant_bag
 
 RP = resolve("vhb4910")
 NOM = RP.params

@@ -24,7 +24,7 @@ def _cmd_info(args) -> int:
 
 
 def _cmd_recover(args) -> int:
-    from .reader import BagReadError, recover
+    from .reader import recover
     from .writer import BagWriteError
     prog = "dea-twin bag recover"
     try:

@@ -370,7 +370,7 @@ def _same_packed(params, packed: list) -> bool:
 
 
 def _bank_member(m: Mapping[str, Any]) -> BankMember:
-    from ..model import Params, pack
+    from ..model import Params
     name = m["name"]
     params = Params.from_mapping(m["resolved_params"]["params"])
     packed = [hex_float(s) for s in m["params_packed"]]
