@@ -416,3 +416,54 @@ def test_node_sink_adapter_feeds_the_views(tmp_path):
     assert ts.tolist() == [0, 400_000_000, 490_000_000]
     assert [x[0] for x in txt] == ["start: dea_twin (realtime, dt 100000 ns, preset vhb4910)",
                                    "reset at step 4000", "[WARN] slow (overruns=2)"]
+
+
+def _views(container):
+    """(origin, name) of every view below `container`, depth first."""
+    out = []
+    for c in container.contents:
+        out += _views(c) if not hasattr(c, "origin") else [(str(c.origin), str(c.name))]
+    return out
+
+
+def test_blueprint_has_one_view_per_output_channel_grouped_by_topic(monkeypatch):
+    import rerun.blueprint as rrb
+
+    from dea_twin.runtime import layout as L
+    from dea_twin.viz.layout import default_blueprint
+    cols = default_blueprint(EntityPaths("/dea1")).root_container.contents
+    assert len(cols) == 4 and isinstance(cols[-1], rrb.Tabs)
+    assert [str(t.name) for t in cols[-1].contents] == list(L.output_topics())
+    elec = cols[-1].contents[list(L.output_topics()).index("electrical")]
+    want = [(f"/dea1/{c.rerun_path}", c.label) for c in L.output_topics()["electrical"]]
+    assert _views(elec) == want and len(want) == 7
+    assert ("/dea1/electrical/capacitance", "capacitance [F]") in want
+    assert ("/dea1/electrical/field", "field [V/m]") in want
+    # the other views are not touched, and no output view holds more than one channel
+    assert ("/dea1/series/voltage", "voltage U [V]") == _views(cols[0])[0]
+    assert not any(o.startswith("/dea1/electrical") for c in cols[:3] for o, _ in _views(c))
+    # a new channel on a new topic gets its own group and view, from the table alone
+    row = L.Channel("probe", "K", "a probe", "thermal", "probe", "position",
+                    lambda Y, F, U, PT: Y[:, 0], rerun="thermal/probe")
+    monkeypatch.setattr(L, "CHANNELS", L.CHANNELS + (row,))
+    tabs = default_blueprint(EntityPaths("/dea1")).root_container.contents[-1]
+    assert [str(t.name) for t in tabs.contents][-1] == "thermal"
+    assert _views(tabs.contents[-1]) == [("/dea1/thermal/probe", "probe [K]")]
+    # only the topics asked for; none: the three columns alone
+    tabs = default_blueprint(EntityPaths("/dea1"), outputs=("thermal",)).root_container.contents[-1]
+    assert [str(t.name) for t in tabs.contents] == ["thermal"]
+    assert len(default_blueprint(outputs=()).root_container.contents) == 3
+
+
+def test_view_shows_the_output_topics_the_bag_recorded():
+    from types import SimpleNamespace
+
+    from dea_twin.viz.bank import view_layout
+    base = dict(stresses=None, actuators=(), namespace="/dea", actuator=None)
+    old = SimpleNamespace(**base, topics={"state": "/dea/state"}, outputs=None)
+    assert len(view_layout(old)[2].root_container.contents) == 3        # no electrical: no column
+    new = SimpleNamespace(**base, topics={"state": "/dea/state", "electrical": "/dea/electrical"},
+                          outputs=np.zeros((1, 7)))
+    cols = view_layout(new)[2].root_container.contents
+    assert len(cols) == 4 and [str(t.name) for t in cols[-1].contents] == ["electrical"]
+    assert _views(cols[-1])[0] == ("/dea/electrical/capacitance", "capacitance [F]")

@@ -251,3 +251,10 @@ def test_the_blueprint_has_the_summary_above_the_actuators_views(bank):
     tabs = bp.root_container.contents[1]
     assert [str(t.name) for t in tabs.contents] == list(NAMES) and tabs.active_tab == 1
     assert "/rig/right/phase" in _origins(tabs)
+    assert not any("/electrical/" in o for o in _origins(top))   # not recorded: no views of it
+    from dea_twin.viz.bank import bank_blueprint
+    from dea_twin.viz.layout import EntityPaths
+    bp = bank_blueprint(paths, summary, n_actuators=3, n_shown=3, outputs=("electrical",),
+                        tabs=[EntityPaths(f"/{a}") for a in NAMES])
+    for a in NAMES:
+        assert f"/{a}/electrical/capacitance" in _origins(bp.root_container.contents[1])

@@ -57,16 +57,17 @@ def view_layout(data, root: str | None = None, *, all_actuators: bool = False):
     one tab per actuator (the selected one open) below the summary.
     """
     with_stresses = data.stresses is not None
+    outputs = tuple(data.topics) if data.outputs is not None else ()   # the output topics recorded
     if not data.actuators:
         paths = EntityPaths(root or data.namespace or "/dea")
-        return paths, None, default_blueprint(paths, with_stresses=with_stresses)
+        return paths, None, default_blueprint(paths, with_stresses=with_stresses, outputs=outputs)
     paths = actuator_paths(root, data.actuator)
     summary = _join(root, SUMMARY)
     n = len(data.actuators)
     shown = summary_selection(n, data.actuators.index(data.actuator)).size
     tabs = [actuator_paths(root, a) for a in data.actuators] if all_actuators else None
     return paths, summary, bank_blueprint(paths, summary, n_actuators=n, n_shown=shown,
-                                          with_stresses=with_stresses, tabs=tabs)
+                                          with_stresses=with_stresses, tabs=tabs, outputs=outputs)
 
 
 def summary_selection(n: int, selected: int = 0, max_series: int = MAX_SUMMARY_SERIES) -> np.ndarray:
@@ -128,9 +129,11 @@ def log_summary(rec, data, root: str, *, max_series: int = MAX_SUMMARY_SERIES) -
 
 
 def bank_blueprint(paths: EntityPaths, summary_root: str, *, n_actuators: int, n_shown: int,
-                   with_stresses: bool = True, tabs: list[EntityPaths] | None = None):
+                   with_stresses: bool = True, tabs: list[EntityPaths] | None = None,
+                   outputs=None):
     """The default blueprint of the selected actuator (`paths`), below a summary view of the
-    stretches; with `tabs`, one tab per actuator's paths, the selected one open."""
+    stretches; with `tabs`, one tab per actuator's paths, the selected one open. `outputs`:
+    the output topics shown (as in :func:`~dea_twin.viz.layout.default_blueprint`)."""
     import rerun.blueprint as rrb
 
     if n_shown >= n_actuators:
@@ -141,13 +144,13 @@ def bank_blueprint(paths: EntityPaths, summary_root: str, *, n_actuators: int, n
     if tabs:
         parts = []
         for p in tabs:
-            c = default_blueprint(p, with_stresses=with_stresses).root_container
+            c = default_blueprint(p, with_stresses=with_stresses, outputs=outputs).root_container
             c.name = p.root.rsplit("/", 1)[-1]
             parts.append(c)
         below = rrb.Tabs(*parts, active_tab=[p.root for p in tabs].index(paths.root))
         where = "below: one tab per actuator"
     else:
-        below = default_blueprint(paths, with_stresses=with_stresses).root_container
+        below = default_blueprint(paths, with_stresses=with_stresses, outputs=outputs).root_container
         where = f"below: {name}"
     return rrb.Blueprint(
         rrb.Vertical(

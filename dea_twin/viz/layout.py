@@ -11,9 +11,11 @@ entity                                  content
 ``ROOT/series/stretch_rate``            dλ/dt (1/s), Scalars
 ``ROOT/series/xi/1`` … ``/3``           ξ1..ξ3 (-), Scalars
 ``ROOT/stress/electrostatic`` …         stresses (Pa), Scalars (when given)
-``ROOT/series/<name>``                  each channel of an output topic of
+``ROOT/<channel.rerun_path>``          each channel of an output topic of
                                         :data:`dea_twin.runtime.layout.CHANNELS`
-                                        (one panel per topic), Scalars
+                                        (``ROOT/electrical/<name>``; default
+                                        ``ROOT/series/<name>``), Scalars; one view
+                                        per channel, grouped by topic
 ``ROOT/phase/trail``                    LineStrips2D, the last `trail_s` of (λ, dλ/dt)
 ``ROOT/phase/state``                    Points2D, the current (λ, dλ/dt)
 ``ROOT/phase/axes``                     LineStrips2D: frame and ticks (``/grid``,
@@ -40,7 +42,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-__all__ = ["TIMELINE", "EntityPaths", "default_blueprint", "SERIES_STYLE", "STRESS_NAMES",
+__all__ = ["TIMELINE", "EntityPaths", "default_blueprint", "output_views", "SERIES_STYLE", "STRESS_NAMES",
            "LEVEL_NAMES", "VIEW_AXES"]
 
 #: The timeline every entity is logged on (seconds of simulated time, a duration).
@@ -183,8 +185,46 @@ class EntityPaths:
         return f"{self.root}/diagnostics/log"
 
 
-def default_blueprint(paths: EntityPaths | None = None, *, with_stresses: bool = True):
-    """The default layout: time series left, the three 2-D views in the middle, diagnostics right.
+def output_views(paths: EntityPaths | None = None, topics=None) -> list:
+    """One container per output topic of the contract (:func:`dea_twin.runtime.layout.output_topics`),
+    named after the topic, holding one time-series view per channel, titled with its label
+    (name and unit, e.g. ``capacitance [F]``): the channels of a topic differ in scale by
+    many orders of magnitude, so each gets its own y axis.
+
+    Parameters
+    ----------
+    paths : EntityPaths, optional
+        Which root to show (default ``/dea``).
+    topics : iterable of str, optional
+        The topic roles to show (default: every output topic); unknown ones are ignored.
+
+    Returns
+    -------
+    list of rerun.blueprint.Vertical
+        In table order; topics without a plotted channel are left out.
+    """
+    import rerun.blueprint as rrb
+
+    from ..runtime.layout import output_topics
+
+    p = paths or EntityPaths()
+    want = None if topics is None else set(topics)
+    out = []
+    for topic, chans in output_topics().items():
+        if want is not None and topic not in want:
+            continue
+        views = [rrb.TimeSeriesView(origin=f"{p.root}/{c.rerun_path}", name=c.label,
+                                    plot_legend=rrb.PlotLegend(visible=False))
+                 for c in chans if c.rerun_path is not None]
+        if views:
+            out.append(rrb.Vertical(*views, name=topic))
+    return out
+
+
+def default_blueprint(paths: EntityPaths | None = None, *, with_stresses: bool = True,
+                      outputs=None):
+    """The default layout: time series left, the 2-D views in the middle, diagnostics next,
+    and the output topics (:func:`output_views`) in a column of their own on the right.
 
     Parameters
     ----------
@@ -192,6 +232,8 @@ def default_blueprint(paths: EntityPaths | None = None, *, with_stresses: bool =
         Which root to show (default ``/dea``).
     with_stresses : bool
         Add a time-series view of the stresses.
+    outputs : iterable of str, optional
+        The output topics to show (default: all of the contract's; ``()``: none).
 
     Returns
     -------
@@ -216,31 +258,23 @@ def default_blueprint(paths: EntityPaths | None = None, *, with_stresses: bool =
     ]
     if with_stresses:
         series.append(rrb.TimeSeriesView(origin=p.stress, name="stresses [Pa]"))
-    from ..runtime.layout import output_topics
-    for topic, chans in output_topics().items():   # one panel per output topic of the contract
-        rel = [c.rerun_path for c in chans if c.rerun_path is not None]
-        paths_ = [f"{p.root}/{r}" for r in rel]
-        if paths_:
-            # the panel's origin: the channels' common folder below the root, if they share one
-            heads = {r.split("/", 1)[0] for r in rel}
-            origin = f"{p.root}/{heads.pop()}" if len(heads) == 1 and all("/" in r for r in rel) \
-                else p.root
-            series.append(rrb.TimeSeriesView(origin=origin, contents=paths_, name=topic))
-    return rrb.Blueprint(
-        rrb.Horizontal(
-            rrb.Vertical(*series),
-            rrb.Vertical(
-                view2d(p.phase, "phase portrait: dλ/dt [1/s] vs stretch λ [–]"),
-                view2d(p.hysteresis, "hysteresis: stretch λ [–] vs voltage U [V]"),
-            ),
-            rrb.Vertical(
-                view2d(p.poincare, "stroboscopic, 1 per period: dλ/dt [1/s] vs λ"),
-                rrb.TimeSeriesView(origin=p.level, name="diagnostic level (0 OK … 3 STALE)"),
-                rrb.TimeSeriesView(origin=p.real_time_factor, name="real-time factor"),
-                rrb.TextLogView(origin=p.diagnostics_log, name="diagnostic messages"),
-                row_shares=[2.2, 1, 1, 1.2],
-            ),
-            column_shares=[2, 2, 1.5],
+    columns = [
+        rrb.Vertical(*series),
+        rrb.Vertical(
+            view2d(p.phase, "phase portrait: dλ/dt [1/s] vs stretch λ [–]"),
+            view2d(p.hysteresis, "hysteresis: stretch λ [–] vs voltage U [V]"),
         ),
-        collapse_panels=True,
-    )
+        rrb.Vertical(
+            view2d(p.poincare, "stroboscopic, 1 per period: dλ/dt [1/s] vs λ"),
+            rrb.TimeSeriesView(origin=p.level, name="diagnostic level (0 OK … 3 STALE)"),
+            rrb.TimeSeriesView(origin=p.real_time_factor, name="real-time factor"),
+            rrb.TextLogView(origin=p.diagnostics_log, name="diagnostic messages"),
+            row_shares=[2.2, 1, 1, 1.2],
+        ),
+    ]
+    shares = [2, 2, 1.5]
+    topics = output_views(p, outputs)
+    if topics:
+        columns.append(rrb.Tabs(*topics, active_tab=0))
+        shares.append(2)
+    return rrb.Blueprint(rrb.Horizontal(*columns, column_shares=shares), collapse_panels=True)
