@@ -50,20 +50,26 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
+from .. import electrical
 from ..integrate import FixedStepDP5
 from ..runtime.layout import JOINT_NAMES
-from ..model import (P_ELEC, P_ETA_A, P_RATE_B, P_TWO_MU_A, Params, pack,
+from ..model import (P_CAP, P_ELEC, P_ETA_A, P_RATE_B, P_TWO_MU_A, Params, pack,
                      stresses)
 from . import _kernels as K
 from . import health as H
 from .history import Checkpoint, Entry, History
 
-__all__ = ["PARAM_NAMES", "PUBLISHED_STATES", "STATUSES", "ObserverConfig", "ObserverError",
+__all__ = ["PARAM_NAMES", "MEASUREMENT_KINDS", "capacitance_jacobian", "PUBLISHED_STATES", "STATUSES", "ObserverConfig", "ObserverError",
            "Observer", "Update", "Estimate", "scaled_packed", "published_names"]
 
 PARAM_NAMES = ("mu_alpha_scale", "eta_beta_scale", "eta_alpha_scale", "electrostatic_scale")
 #: Published state order (the ``estimate`` message's position then velocity entries).
 PUBLISHED_STATES = (*JOINT_NAMES, *(f"{j}_rate" for j in JOINT_NAMES))
+
+#: What a measurement measures: the stretch λ (-) or the capacitance C(λ) = εL²λ⁴/H (F).
+STRETCH = "stretch"
+CAPACITANCE = "capacitance"
+MEASUREMENT_KINDS = (STRETCH, CAPACITANCE)
 
 ACCEPTED = "accepted"
 RECOVERED = "recovered"      # taken after a run of gated ones, covariance re-inflated
@@ -95,6 +101,11 @@ class ObserverConfig:
     ----------
     measurement_noise : float
         Standard deviation of the measured stretch λ (-).
+    capacitance_noise_rel : float
+        Standard deviation of a measured capacitance (self-sensing), relative to the
+        capacitance at rest C(λ0) of the nominal parameters: σ_C = this × εL²λ0⁴/H (F),
+        the same for every measurement (0.1 % by default, a typical LCR/self-sensing
+        circuit).
     process_noise_lambda, process_noise_dlambda, process_noise_xi, process_noise_param : float
         Square roots of the continuous white-noise spectral densities driving
         λ (1/√s), dλ/dt (1/s/√s), each ξ_i (1/√s) and each parameter scale
@@ -127,6 +138,7 @@ class ObserverConfig:
     """
 
     measurement_noise: float = 1e-3
+    capacitance_noise_rel: float = 1e-3
     process_noise_lambda: float = 0.0
     process_noise_dlambda: float = 2.0
     process_noise_xi: float = 2e-3
@@ -171,7 +183,7 @@ class ObserverConfig:
             if isinstance(v, bool) or not isinstance(v, (int, float, np.floating, np.integer)):
                 raise ObserverError(f"`{f.name}` must be a number, got {v!r}")
             v = float(v)
-            strict = f.name in ("measurement_noise", "gate_nis", "linearization_interval_s",
+            strict = f.name in ("measurement_noise", "capacitance_noise_rel", "gate_nis", "linearization_interval_s",
                                 "gap_s", "param_min") or f.name.startswith("initial_std")
             if not math.isfinite(v) or v < 0 or (strict and v == 0):
                 raise ObserverError(f"`{f.name}` must be finite and "
@@ -274,6 +286,8 @@ class Update:
         ν²/S at the measurement's own step (NaN when not computed: nan, duplicate, too_old)
     reapplied : later measurements re-applied after this late one (0 in order)
     head_step : the filter's newest step after this measurement
+    kind : what `value` measures, one of :data:`MEASUREMENT_KINDS`; for a capacitance
+        ν is in F and S in F²
     """
 
     seq: int
@@ -286,6 +300,7 @@ class Update:
     nis: float
     reapplied: int
     head_step: int
+    kind: str = STRETCH
 
     @property
     def taken(self) -> bool:
@@ -294,6 +309,11 @@ class Update:
     def innovation_row(self) -> list[float]:
         """Data of the ``innovation`` message: [ν, S, NIS]."""
         return [self.innovation, self.variance, self.nis]
+
+
+def capacitance_jacobian(lam: float, P: np.ndarray) -> float:
+    """dC/dλ = 4εL²λ³/H (F), the exact derivative of :func:`dea_twin.electrical.capacitance`."""
+    return 4.0 * P[P_CAP] * lam * lam * lam
 
 
 class Observer:
@@ -350,6 +370,10 @@ class Observer:
         self._integ = FixedStepDP5(params, self.dt_s, y0=y0, k0=int(k0), backend=backend)
         y_init = self._integ.y
         self._R = cfg.measurement_noise ** 2
+        #: σ_C of a measured capacitance (F): relative to C at the nominal rest stretch
+        self.capacitance_noise_F = cfg.capacitance_noise_rel * float(
+            electrical.capacitance(float(params.lambda0), self._P0))
+        self._R_cap = self.capacitance_noise_F ** 2
         q = [cfg.process_noise_lambda ** 2, cfg.process_noise_dlambda ** 2] \
             + [cfg.process_noise_xi ** 2] * 3 + [cfg.process_noise_param ** 2] * self.p
         self._q = np.array(q, dtype=np.float64)
@@ -442,8 +466,14 @@ class Observer:
         q, r = divmod(int(stamp_ns) - self.epoch_ns, self.dt_ns)
         return q + (1 if 2 * r >= self.dt_ns else 0)
 
-    def process(self, stamp_ns: int, value: float) -> Update:
-        """Take one measurement of λ stamped `stamp_ns` (when it was measured).
+    def process(self, stamp_ns: int, value: float, kind: str = STRETCH) -> Update:
+        """Take one measurement stamped `stamp_ns` (when it was measured).
+
+        `kind` says what `value` is: ``"stretch"`` (λ, variance
+        ``measurement_noise²``) or ``"capacitance"`` (C in F, measurement function
+        C(λ) = εL²λ⁴/H linearised at the prior mean, σ_C = :attr:`capacitance_noise_F`).
+        A stretch and a capacitance measured at one stamp are two calls: with
+        independent noise the two scalar updates in a row are the joint update.
 
         Returns
         -------
@@ -452,6 +482,9 @@ class Observer:
             Never raises for a bad value: NaN, duplicates, stamps older than the
             history and gated values are refused and counted in :attr:`counts`.
         """
+        if kind not in MEASUREMENT_KINDS:
+            raise ObserverError(f"`kind` must be one of {', '.join(MEASUREMENT_KINDS)}, "
+                                f"got {kind!r}")
         seq = self._seq
         self._seq += 1
         stamp_ns = int(stamp_ns)
@@ -459,13 +492,13 @@ class Observer:
         self.last_arrival_stamp_ns = stamp_ns
         head = self._hist.head.k
         if not math.isfinite(z):
-            return self._refused(seq, stamp_ns, z, NAN, head)
+            return self._refused(seq, stamp_ns, z, NAN, head, kind)
         k = self.step_of(stamp_ns)
         if k < self._hist.base.k:
-            return self._refused(seq, stamp_ns, z, TOO_OLD, head)
+            return self._refused(seq, stamp_ns, z, TOO_OLD, head, kind)
         if self._hist.is_duplicate(stamp_ns, z):
-            return self._refused(seq, stamp_ns, z, DUPLICATE, head)
-        e = Entry(k, seq, stamp_ns, z)
+            return self._refused(seq, stamp_ns, z, DUPLICATE, head, kind)
+        e = Entry(k, seq, stamp_ns, z, kind=kind)
         pos = self._hist.position(e.key)
         n_after = len(self._hist.entries) - pos
         if n_after == 0:
@@ -490,13 +523,13 @@ class Observer:
         self._hist.fold()
         self._prune_inputs()
         return Update(seq, stamp_ns, k, z, e.status, e.innovation, e.variance, e.nis,
-                      n_after, self._hist.head.k)
+                      n_after, self._hist.head.k, kind)
 
-    def _refused(self, seq, stamp_ns, z, status, head) -> Update:
+    def _refused(self, seq, stamp_ns, z, status, head, kind=STRETCH) -> Update:
         self.counts[status] += 1
         k = self.step_of(stamp_ns)
         nan = math.nan
-        return Update(seq, stamp_ns, k, z, status, nan, nan, nan, 0, head)
+        return Update(seq, stamp_ns, k, z, status, nan, nan, nan, 0, head, kind)
 
     def _replay(self, pos: int) -> None:
         """Re-process entries[pos:] from the restored checkpoint, updating their counts."""
@@ -568,8 +601,20 @@ class Observer:
         if not self._propagate(e.k):
             self._reinitialize(e)
             return
-        nu = e.z - self._x[0]
-        S = self._C[0, 0] + self._R
+        if e.kind == STRETCH:
+            z_lam, r_lam = e.z, self._R
+            nu = e.z - self._x[0]
+            S = self._C[0, 0] + self._R
+        else:
+            # C(λ) linearised at the prior mean: h = C(λ̂), H = (dC/dλ) e0. The EKF update
+            # with it is exactly the λ-update with z_λ = λ̂ + ν/H, r_λ = R_C/H² (same gain,
+            # same Joseph covariance, same NIS), so the one kernel serves both kinds.
+            lam = float(self._x[0])
+            h = float(electrical.capacitance(lam, self._Pw))
+            Hc = capacitance_jacobian(lam, self._Pw)
+            nu = e.z - h
+            S = Hc * Hc * self._C[0, 0] + self._R_cap
+            z_lam, r_lam = lam + nu / Hc, self._R_cap / (Hc * Hc)
         e.innovation, e.variance, e.nis = nu, S, nu * nu / S
         run = run + 1 if e.z == last_z else 0
         last_z = e.z
@@ -585,7 +630,7 @@ class Observer:
                 e.status = RECOVERED
                 self._C = self._C0.copy()
             gated_run = 0
-            K.joseph_update(self._x, self._C, e.z, self._R)
+            K.joseph_update(self._x, self._C, z_lam, r_lam)
             self._check_spd()
             if self.p:
                 low = self._x[5:] < cfg.param_min
@@ -600,15 +645,15 @@ class Observer:
 
     def _reinitialize(self, e: Entry) -> None:
         self.events["model_failures"] += 1
-        z = e.z
+        z = e.z if e.kind == STRETCH else float((e.z / self._P0[P_CAP]) ** 0.25)
         y = np.array([z, 0.0, z, z, z])
         self._integ.reset(k0=e.k, y0=y)
         self._x = np.concatenate([y, np.ones(self.p)])
         self._C = self._C0.copy()
         e.status = REINIT
         e.innovation = e.variance = e.nis = math.nan
-        self._aux = (z, 0, 0)
-        e.cp = self._checkpoint(z, 0, 0)
+        self._aux = (e.z, 0, 0)
+        e.cp = self._checkpoint(e.z, 0, 0)
 
     def _check_spd(self) -> None:
         C = self._C

@@ -52,6 +52,7 @@ class Entry:
     variance: float = float("nan")
     nis: float = float("nan")
     cp: Checkpoint | None = None
+    kind: str = "stretch"     # what z measures: "stretch" (-) or "capacitance" (F)
 
     @property
     def key(self) -> tuple[int, int]:
