@@ -17,13 +17,22 @@ DT_NS = 100_000
 
 
 def test_parse_measurement_single_and_bank():
-    assert parse_measurement(["x", "stretch"], [1.0, 3.1], 5) == ([(0, 5, 3.1)], None)
+    assert parse_measurement(["x", "stretch"], [1.0, 3.1], 5) == ([(0, 5, 3.1, "stretch")], None)
+    # self-sensing: the capacitance in place of or beside the stretch (stretch first)
+    assert parse_measurement(["capacitance"], [3.3e-10], 5) == ([(0, 5, 3.3e-10, "capacitance")],
+                                                                None)
+    assert parse_measurement(["capacitance", "stretch"], [3.3e-10, 3.1], 5) == (
+        [(0, 5, 3.1, "stretch"), (0, 5, 3.3e-10, "capacitance")], None)
     assert parse_measurement(["x"], [1.0], 5) == ([], "no_stretch")
     assert parse_measurement(["stretch", "x"], [1.0], 5) == ([], "bad_length")
     assert parse_measurement(["stretch"], [1.0], 0) == ([], "no_stamp")
     got, why = parse_measurement(["b/stretch", "a/stretch", "c/stretch", "b/stretch"],
                                  [2.0, 1.0, 9.0, 7.0], 5, ("a", "b"))
-    assert why is None and sorted(got) == [(0, 5, 1.0), (1, 5, 2.0)]   # first entry of a name
+    assert why is None and sorted(got) == [(0, 5, 1.0, "stretch"), (1, 5, 2.0, "stretch")]
+    got, why = parse_measurement(["b/capacitance", "a/stretch", "b/stretch"],
+                                 [4e-10, 1.0, 2.0], 5, ("a", "b"))
+    assert why is None and got == [(1, 5, 4e-10, "capacitance"), (0, 5, 1.0, "stretch"),
+                                   (1, 5, 2.0, "stretch")]
     nan = parse_measurement(["stretch"], [math.nan], 5)[0][0][2]
     assert math.isnan(nan)   # passed on: the filter refuses and counts it
 
@@ -130,9 +139,9 @@ def test_a_pass_never_takes_what_arrives_while_it_runs():
     real = obs.process
     arrived = []
 
-    def process_and_one_more_arrives(t, v):
+    def process_and_one_more_arrives(t, v, kind="stretch"):
         arrived.append(s.submit(["stretch"], [3.0], t + 10 * DT_NS))
-        return real(t, v)
+        return real(t, v, kind)
     obs.process = process_and_one_more_arrives
     b = s.step()
     assert len(b.rows) == 3 and arrived == [1, 1, 1] and len(s._meas) == 3

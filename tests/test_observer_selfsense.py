@@ -165,3 +165,46 @@ def test_stretch_path_unchanged_by_the_capacitance_setting(drift_run):
             obs.process(int(run.stamps_ns[i]), float(run.values[i]))
         outs.append(obs.estimate().C.tobytes() + obs.estimate().x.tobytes())
     assert outs[0] == outs[1]
+
+
+@pytest.mark.parametrize("stretch", [False, True])
+def test_offline_estimate_of_a_capacitance_bag_is_the_live_computation(tmp_path, capsys, stretch):
+    """`dea-twin estimate` on a bag whose `measurement` carries `capacitance` (with or without
+    `stretch`): the rows of the same Observer calls, bit for bit, and the kind in the CSV."""
+    from dea_twin.cli import main
+    from dea_twin.observer.offline import estimate_bag
+    from dea_twin.observer.plant import write_plant_bag
+    n = int(1.0 / DT)
+    cmds = sine_commands(n, DT, every=100)
+    run = simulate_plant(NOM.replace(eta_alpha_Ns_m=1.3), DT, n, cmds, measure_every=10,
+                         noise_std=SIGMA, seed=5, epoch_ns=EPOCH)
+    P = pack(NOM)
+    cap = electrical.capacitance(run.truth[:, 0], P) * (
+        1 + REL * np.random.default_rng(4).standard_normal(len(run.truth)))
+    cfg = ObserverConfig(measurement_noise=SIGMA, capacitance_noise_rel=REL,
+                         estimate_params=("mu_alpha_scale",))
+    bag = tmp_path / "run.mcap"
+    st = write_plant_bag(bag, RP, run, observer=cfg.as_dict(), capacitance_F=cap, stretch=stretch)
+    assert st.level == 0
+    live = Observer(NOM, DT, epoch_ns=EPOCH, config=cfg)
+    live.add_input(0, 0.0)
+    for k, u in cmds:
+        live.add_input(k, u)
+    rows = []
+    for i in range(len(run.values)):
+        if stretch:
+            rows.append(live.process(int(run.stamps_ns[i]), float(run.values[i])))
+        rows.append(live.process(int(run.stamps_ns[i]), float(cap[i]), kind="capacitance"))
+    data, res = estimate_bag(bag)
+    assert len(res.updates) == len(rows)
+    assert all(vars(a) == vars(b) for a, b in zip(res.updates, rows))
+    assert np.array_equal(res.estimates[-1].C, live.estimate().C)
+    out = tmp_path / "est"
+    assert main(["estimate", str(bag), "--out", str(out)]) == 0
+    capsys.readouterr()
+    lines = (out / "innovation.csv").read_text().splitlines()
+    assert lines[0].endswith(",kind") and len(lines) == len(rows) + 1
+    kinds = [ln.rsplit(",", 1)[1] for ln in lines[1:]]
+    assert kinds.count("capacitance") == len(run.values)
+    assert kinds.count("stretch") == (len(run.values) if stretch else 0)
+    assert (out / "estimate.png").stat().st_size > 0

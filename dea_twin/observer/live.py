@@ -38,7 +38,7 @@ import numpy as np
 
 from ..runtime.layout import joint_names
 from ..runtime.sinks import AppliedInput, PublishedMessage, RunInfo, Sink
-from .filter import Estimate, Observer, ObserverConfig, Update
+from .filter import MEASUREMENT_KINDS, Estimate, Observer, ObserverConfig, Update
 
 __all__ = ["MESSAGE_REFUSALS", "parse_measurement", "ObserverSink", "Batch", "estimate_arrays",
            "covariance_array", "innovation_array", "innovation_label"]
@@ -49,13 +49,17 @@ MESSAGE_REFUSALS = ("undecodable", "no_stretch", "bad_length", "no_stamp", "futu
 
 
 def parse_measurement(names: Sequence[str], positions: Sequence[float], stamp_ns: int,
-                      actuators: Sequence[str] = ()) -> tuple[list[tuple[int, int, float]], str | None]:
-    """The measurements in one ``measurement`` message: ``[(actuator, stamp_ns, value)]``.
+                      actuators: Sequence[str] = ()
+                      ) -> tuple[list[tuple[int, int, float, str]], str | None]:
+    """The measurements in one ``measurement`` message: ``[(actuator, stamp_ns, value, kind)]``.
 
-    The single twin (`actuators` empty) takes the entry named ``stretch``; a bank
-    the entries ``<name>/stretch`` of its actuators (others are ignored). Returns
-    the list and None, or ``[]`` and the reason of :data:`MESSAGE_REFUSALS` it is
-    refused for. NaN values are passed on (the filter refuses and counts them).
+    The single twin (`actuators` empty) takes the entries named ``stretch`` (λ) and
+    ``capacitance`` (F, self-sensing), the stretch first; a bank the entries
+    ``<name>/stretch`` and ``<name>/capacitance`` of its actuators, in message order
+    (others are ignored). `kind` is ``"stretch"`` or ``"capacitance"`` (the argument of
+    :meth:`Observer.process`). Returns the list and None, or ``[]`` and the reason of
+    :data:`MESSAGE_REFUSALS` it is refused for (``no_stretch``: neither entry). NaN
+    values are passed on (the filter refuses and counts them).
     """
     if len(names) != len(positions):
         return [], "bad_length"
@@ -63,17 +67,20 @@ def parse_measurement(names: Sequence[str], positions: Sequence[float], stamp_ns
         return [], "no_stamp"
     stamp_ns = int(stamp_ns)
     if not actuators:
-        for n, v in zip(names, positions):
-            if n == "stretch":
-                return [(0, stamp_ns, float(v))], None
-        return [], "no_stretch"
-    want = {f"{a}/stretch": i for i, a in enumerate(actuators)}
+        out = []
+        for kind in MEASUREMENT_KINDS:
+            for n, v in zip(names, positions):
+                if n == kind:
+                    out.append((0, stamp_ns, float(v), kind))
+                    break
+        return (out, None) if out else ([], "no_stretch")
+    want = {f"{a}/{kind}": (i, kind) for i, a in enumerate(actuators) for kind in MEASUREMENT_KINDS}
     out, seen = [], set()
     for n, v in zip(names, positions):
-        i = want.get(n)
-        if i is not None and i not in seen:
-            seen.add(i)
-            out.append((i, stamp_ns, float(v)))
+        ik = want.get(n)
+        if ik is not None and ik not in seen:
+            seen.add(ik)
+            out.append((ik[0], stamp_ns, float(v), ik[1]))
     return (out, None) if out else ([], "no_stretch")
 
 
@@ -314,11 +321,11 @@ class ObserverSink(Sink):
             return 0
         now = time.monotonic_ns()
         n = 0
-        for i, t, v in items:
+        for i, t, v, kind in items:
             if len(self._meas) >= self.max_queue:
                 self.refuse("dropped_overflow", i)
                 continue
-            self._meas.append((i, t, v, now))
+            self._meas.append((i, t, v, now, kind))
             n += 1
         self._wake.set()
         return n
@@ -367,7 +374,7 @@ class ObserverSink(Sink):
             for _ in range(len(self._meas)):   # those queued now; later ones next pass
                 if rows and time.monotonic_ns() - t_pass >= self.max_pass_ns:
                     break
-                i, t, v, recv = self._meas[0]
+                i, t, v, recv, kind = self._meas[0]
                 k = obs[i].step_of(t)
                 if k > known and now - recv < self.hold_ns:
                     break   # wait for the twin's inputs up to this step (arrival order kept)
@@ -379,7 +386,7 @@ class ObserverSink(Sink):
                     while self._inputs:
                         j, kk, u, cause = self._inputs.popleft()
                         obs[j].add_input(kk, u, cause)
-                rows.append((i, obs[i].process(t, v)))
+                rows.append((i, obs[i].process(t, v, kind)))
                 updated.add(i)
             if not rows:
                 return None

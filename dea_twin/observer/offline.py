@@ -1,8 +1,10 @@
 """Run the observer over a recorded bag: the same calls as the live node, in the same order.
 
 Input: a twin bag (its ``dea_twin`` metadata record and applied-input channel)
-with a ``measurement`` topic (``sensor_msgs/msg/JointState``: the entry named
-``stretch`` — or the only entry — of ``position``, stamped when measured). The
+with a ``measurement`` topic (``sensor_msgs/msg/JointState``: the entries named
+``stretch`` (λ) and/or ``capacitance`` (F, self-sensing) — or the only entry, taken as
+the stretch — of ``position``, stamped when measured; a message with both is two
+measurements, stretch first, as in the live node). The
 measurements are fed in *file order*, which is the order the recorder received
 them, i.e. their arrival order in the live node; every applied-input record is
 added first (offline the inputs are all known in advance, which is what the live
@@ -24,6 +26,7 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
+from .. import electrical
 from ..runtime.layout import INPUT_COLUMN, JOINT_NAMES, TIME_COLUMN, csv_name, step_time_text
 from .filter import Estimate, Observer, ObserverConfig, ObserverError, Update, published_names
 
@@ -42,7 +45,9 @@ class BagMeasurements:
     path: str
     meta: Any                                # contract.RunMetadata
     applied: list                            # contract.AppliedRecord, in file order
-    measurements: list[tuple[int, float]]    # (stamp_ns, value) in arrival (file) order
+    #: (stamp_ns, value) for a stretch, (stamp_ns, value, "capacitance") for a capacitance,
+    #: in arrival (file) order: the arguments of :meth:`Observer.process`
+    measurements: list[tuple]
     topic: str
     observer_config: dict | None
     state_steps: np.ndarray                  # open-loop twin states, when recorded
@@ -71,7 +76,8 @@ def _find_measurement_topic(res, topic: str | None) -> str:
     raise OfflineError(f"several measurement topics ({', '.join(cands)}); choose one with --topic")
 
 
-def read_bag(path, *, topic: str | None = None, name: str = "stretch") -> BagMeasurements:
+def read_bag(path, *, topic: str | None = None, name: str = "stretch",
+             capacitance_name: str = "capacitance") -> BagMeasurements:
     """Scan `path` for the metadata, applied inputs, measurements (and open-loop states)."""
     from ..bag.cdr import CdrError, decode_joint_state
     from ..bag.load import load_twin_bag
@@ -88,7 +94,7 @@ def read_bag(path, *, topic: str | None = None, name: str = "stretch") -> BagMea
     state_topic = bag.state_topic
     if not applied:
         notes.append(f"no applied-input records on {bag.applied_topic!r}: assuming 0 V throughout")
-    meas: list[tuple[int, float]] = []
+    meas: list[tuple] = []
     bad = 0
     for log_ns, _, data in res.messages.get(mtopic, []):
         try:
@@ -96,19 +102,22 @@ def read_bag(path, *, topic: str | None = None, name: str = "stretch") -> BagMea
         except CdrError:
             bad += 1
             continue
+        got = []
         if name in js.name:
-            i = js.name.index(name)
-        elif len(js.position) == 1:
-            i = 0
-        else:
+            got.append((js.name.index(name), None))
+        if capacitance_name in js.name:
+            got.append((js.name.index(capacitance_name), "capacitance"))
+        if not got and len(js.position) == 1:
+            got.append((0, None))
+        if not got or any(i >= len(js.position) for i, _ in got):
             bad += 1
             continue
-        if i >= len(js.position):
-            bad += 1
-            continue
-        meas.append((int(js.stamp_ns), float(js.position[i])))
+        for i, kind in got:
+            v = float(js.position[i])
+            meas.append((int(js.stamp_ns), v) if kind is None else (int(js.stamp_ns), v, kind))
     if bad:
-        notes.append(f"{bad} measurement messages without a readable `{name}` position skipped")
+        notes.append(f"{bad} measurement messages without a readable `{name}` or "
+                     f"`{capacitance_name}` position skipped")
     if not meas:
         raise OfflineError(f"{path}: no measurements on {mtopic!r}")
     st_steps, st_lam = [], []
@@ -142,7 +151,7 @@ class OfflineResult:
     wall_s: float
 
 
-def run_observer(meta, applied: Sequence, measurements: Sequence[tuple[int, float]],
+def run_observer(meta, applied: Sequence, measurements: Sequence[tuple],
                  config: ObserverConfig, *, keep_estimates: bool = True) -> OfflineResult:
     """Feed an :class:`Observer` as the live node does and collect its outputs.
 
@@ -158,8 +167,8 @@ def run_observer(meta, applied: Sequence, measurements: Sequence[tuple[int, floa
         obs.add_input(r.step, r.voltage_V, r.event)
     ups, ests, mm = [], [], []
     t0 = time.perf_counter()
-    for stamp, z in measurements:
-        ups.append(obs.process(stamp, z))
+    for m in measurements:     # (stamp_ns, value[, kind])
+        ups.append(obs.process(*m))
         if keep_estimates:
             ests.append(obs.estimate())
         mm.append((obs.mismatch.level, obs.mismatch.since_ns))
@@ -222,11 +231,11 @@ def write_outputs(out_dir, bag: BagMeasurements, res: OfflineResult, *,
     with open(out / "innovation.csv", "w", newline="") as fh:
         w = csv.writer(fh)
         w.writerow(["seq", "stamp_ns", TIME_COLUMN, "step", "value", "status", "innovation",
-                    "variance", "nis", "reapplied"])
+                    "variance", "nis", "reapplied", "kind"])
         for up in res.updates:
             w.writerow([up.seq, up.stamp_ns, step_time_text(up.stamp_ns - meta.epoch_ns, 1), up.step,
                         _f(up.value), up.status, _f(up.innovation), _f(up.variance),
-                        _f(up.nis), up.reapplied])
+                        _f(up.nis), up.reapplied, up.kind])
     health = obs.health()
     summary = {
         "bag": bag.path, "measurement_topic": bag.topic, "measurements": len(res.updates),
@@ -297,7 +306,9 @@ def plot(path, bag: BagMeasurements, res: OfflineResult) -> None:
     std = np.array([e.std for e in est])[order]
     ups = res.updates
     tm = np.array([(u.stamp_ns - t0) * 1e-9 for u in ups])
-    zm = np.array([u.value for u in ups])
+    # a capacitance is drawn as the stretch it means, λ = (C·H/(εL²))^(1/4)
+    cap0 = float(electrical.capacitance(1.0, meta.params))
+    zm = np.array([u.value if u.kind == "stretch" else (u.value / cap0) ** 0.25 for u in ups])
     taken = np.array([u.taken for u in ups])
     p = obs.p
     nrow = 4 if p else 3

@@ -123,7 +123,8 @@ def simulate_plant(params: Params, dt_s: float, n_steps: int,
 def write_plant_bag(path, resolved, run: PlantRun, *, order: Sequence[int] | None = None,
                     arrival_delay_ns: Sequence[int] | int = 0, values: Sequence[float] | None = None,
                     stamps_ns: Sequence[int] | None = None, observer: Mapping | None = None,
-                    measurement_topic: str = MEASUREMENT_TOPIC, state_every: int = 0):
+                    measurement_topic: str = MEASUREMENT_TOPIC, state_every: int = 0,
+                    capacitance_F: Sequence[float] | None = None, stretch: bool = True):
     """Record a plant run as the live node would: metadata, applied inputs, measurements.
 
     Parameters
@@ -140,6 +141,11 @@ def write_plant_bag(path, resolved, run: PlantRun, *, order: Sequence[int] | Non
         ``ObserverConfig.as_dict()`` stored as the metadata extra ``observer``.
     state_every : int
         Also record the open-loop twin's ``state`` every this many steps (0: none).
+    capacitance_F : sequence of float, optional
+        Measured capacitances (F), one per measurement: each message then also carries
+        the entry ``capacitance`` (self-sensing), after ``stretch``.
+    stretch : bool
+        Whether the messages carry the entry ``stretch`` (False: capacitance only).
 
     Returns
     -------
@@ -149,6 +155,9 @@ def write_plant_bag(path, resolved, run: PlantRun, *, order: Sequence[int] | Non
     from ..bag import contract as C
     from ..bag.recorder import Recorder
     vals = np.asarray(run.values if values is None else values, dtype=np.float64)
+    caps = None if capacitance_F is None else np.asarray(capacitance_F, dtype=np.float64)
+    if not stretch and caps is None:
+        raise ValueError("`stretch=False` needs `capacitance_F`: a message must measure something")
     stamps = np.asarray(run.stamps_ns if stamps_ns is None else stamps_ns, dtype=np.int64)
     idx = list(range(len(vals))) if order is None else list(order)
     delays = (np.full(len(vals), int(arrival_delay_ns)) if np.ndim(arrival_delay_ns) == 0
@@ -193,7 +202,11 @@ def write_plant_bag(path, resolved, run: PlantRun, *, order: Sequence[int] | Non
             rec.record_applied(payload[1], payload[2], "command")
         elif payload[0] == "meas":
             i = payload[2]
-            data = cdr.encode_joint_state(int(stamps[i]), ["stretch"], [float(vals[i])], [], [])
+            names, pos = (["stretch"], [float(vals[i])]) if stretch else ([], [])
+            if caps is not None:
+                names.append("capacitance")
+                pos.append(float(caps[i]))
+            data = cdr.encode_joint_state(int(stamps[i]), names, pos, [], [])
             rec.record_message(measurement_topic, C.STATE_TYPE, data, t_log)
         else:
             rec.record_state(payload[1], t_log)

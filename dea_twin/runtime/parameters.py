@@ -138,6 +138,9 @@ PARAMETERS: tuple[ParamSpec, ...] = (
               "estimate_covariance, innovation and an estimator status in /diagnostics out."),
     ParamSpec("measurement_noise", 1e-3, "Standard deviation of the measured stretch (-), > 0.",
               "start", 0.0, 1.0),
+    ParamSpec("capacitance_noise_rel", 1e-3, "Standard deviation of a measured capacitance "
+              "(self-sensing entry `capacitance`, F), relative to the capacitance at rest, > 0.",
+              "start", 0.0, 1.0),
     ParamSpec("process_noise_lambda", 0.0, "Process noise of λ: square root of its white-noise "
               "spectral density (1/√s).", "start", 0.0, 100.0),
     ParamSpec("process_noise_dlambda", 2.0, "Process noise of dλ/dt (1/s/√s).", "start",
@@ -158,6 +161,7 @@ PARAMETERS: tuple[ParamSpec, ...] = (
 #: Node parameter -> :class:`dea_twin.observer.filter.ObserverConfig` field, for the observer.
 OBSERVER_SETTINGS: dict[str, str] = {
     "measurement_noise": "measurement_noise",
+    "capacitance_noise_rel": "capacitance_noise_rel",
     "process_noise_lambda": "process_noise_lambda",
     "process_noise_dlambda": "process_noise_dlambda",
     "process_noise_xi": "process_noise_xi",
