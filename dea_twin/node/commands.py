@@ -76,7 +76,8 @@ def _cmd_demo(args) -> int:
                                     measurement_rate_hz=args.measurement_rate,
                                     drift_at_s=args.drift_at, estimate_params=tuple(
                                         s for s in (args.estimate_params or "").replace(",", " ").split()
-                                        if s != "none"))
+                                        if s != "none"),
+                                    self_sensing=args.self_sensing)
         if args.duration is None:
             args.duration = 60.0
         if args.actuators:
@@ -149,6 +150,9 @@ def add_commands(sub) -> None:
                         "drift (mu_alpha_scale 1 -> 0.8 at --drift-at) measured by a noisy sensor "
                         "on `measurement`; prints the tracking errors and when the mismatch "
                         "status turned on, and writes Rerun views (observe.rrd)")
+    m.add_argument("--self-sensing", action="store_true",
+                   help="with --observe: measure the plant's capacitance C(λ) (0.1 %% noise) "
+                        "instead of its stretch (entry `capacitance` of `measurement`)")
     m.add_argument("--measurement-rate", type=positive_float, default=200.0, metavar="HZ",
                    help="with --observe: sensor rate (default 200)")
     m.add_argument("--drift-at", type=finite_float, default=None, metavar="S",

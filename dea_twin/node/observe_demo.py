@@ -122,8 +122,13 @@ def _wait_estimator_done(twin, col: "_Client", n_sent: int, stop: threading.Even
 
 
 def _feed(plant, tap: _Tap, pub, epoch_ns: int, dt_ns: int, end_step: int, stop: threading.Event,
-          truth: dict, lag_steps: int) -> None:
-    """Run the plant behind the twin, publishing a measurement per sample (a thread)."""
+          truth: dict, lag_steps: int, capacitance=None) -> None:
+    """Run the plant behind the twin, publishing a measurement per sample (a thread).
+
+    `capacitance`: None (the stretch is measured), or ``(params, σ_C, rng)``: the plant's
+    capacitance C(λ) (F) with Gaussian noise σ_C is measured instead (self-sensing).
+    """
+    from ..electrical import capacitance as cap_of
     from sensor_msgs.msg import JointState
     seen = 0
     while not stop.is_set() and plant.integ.k < end_step:
@@ -141,8 +146,12 @@ def _feed(plant, tap: _Tap, pub, epoch_ns: int, dt_ns: int, end_step: int, stop:
             truth[stamp] = (y, scales)
             m = JointState()
             m.header.stamp.sec, m.header.stamp.nanosec = divmod(stamp, 1_000_000_000)
-            m.name = ["stretch"]
-            m.position = [value]
+            if capacitance is None:
+                m.name, m.position = ["stretch"], [value]
+            else:
+                P, sigma_c, rng = capacitance
+                m.name = ["capacitance"]
+                m.position = [float(cap_of(float(y[0]), P) + sigma_c * rng.standard_normal())]
             pub.publish(m)
 
 
@@ -295,6 +304,7 @@ def run_observe_demo(*, duration_s: float = 20.0, waveform_spec: str | None = No
                      measurement_rate_hz: float = 200.0, noise_std: float = 1e-3,
                      drift_at_s: float | None = None, drift: dict | None = None,
                      estimate_params: Sequence[str] = ("mu_alpha_scale",), seed: int = 0,
+                     self_sensing: bool = False, capacitance_noise_rel: float = 1e-3,
                      namespace: str = "/dea_observe", print_fn=print) -> int:
     """Run the observer demo; returns 0, or 130 when interrupted (files are still written)."""
     import rclpy
@@ -322,7 +332,8 @@ def run_observe_demo(*, duration_s: float = 20.0, waveform_spec: str | None = No
                          f"got {drift_at_s:g}")
     drift = dict(drift or {"mu_alpha_scale": 0.8})
     try:
-        cfg = ObserverConfig(measurement_noise=noise_std, estimate_params=tuple(estimate_params))
+        cfg = ObserverConfig(measurement_noise=noise_std, estimate_params=tuple(estimate_params),
+                             capacitance_noise_rel=capacitance_noise_rel)
     except ObserverError as exc:
         raise ValueError(str(exc)) from None
     rp = resolve(preset, params_file)
@@ -332,6 +343,7 @@ def run_observe_demo(*, duration_s: float = 20.0, waveform_spec: str | None = No
     out.mkdir(parents=True, exist_ok=True)
     overrides = [Parameter("estimator", value=True),
                  Parameter("measurement_noise", value=float(noise_std)),
+                 Parameter("capacitance_noise_rel", value=float(capacitance_noise_rel)),
                  Parameter("diagnostics_period", value=0.25),
                  Parameter("voltage_limit", value=max(5000.0, float(wave.max_abs_V)))]
     if estimate_params:
@@ -366,13 +378,23 @@ def run_observe_demo(*, duration_s: float = 20.0, waveform_spec: str | None = No
         plant = LivePlant(twin.resolved.params, dt_ns * 1e-9, measure_every=every,
                           noise_std=noise_std, seed=seed, drift=[(drift_step, drift)])
         drift_label = ", ".join(f"{k} → {v:g}" for k, v in drift.items())
+        cap_feed, sensed = None, f"the stretch measured at {1 / (every * dt_ns * 1e-9):g} Hz, " \
+                                 f"σ = {noise_std:g}"
+        if self_sensing:
+            from ..electrical import capacitance as cap_of
+            from ..model import pack
+            P = pack(twin.resolved.params)
+            c0 = float(cap_of(float(twin.resolved.params.lambda0), P))
+            cap_feed = (P, capacitance_noise_rel * c0, np.random.default_rng([seed, 1]))
+            sensed = (f"self-sensing: the capacitance measured at {1 / (every * dt_ns * 1e-9):g} "
+                      f"Hz, σ = {capacitance_noise_rel * c0:.3g} F ({100 * capacitance_noise_rel:g} "
+                      f"% of C at rest)")
         print_fn(f"dea-twin demo --observe: plant = the twin's parameters with a hidden drift "
-                 f"({drift_label}) at t = {drift_at_s:g} s; {spec} on voltage_cmd; the stretch "
-                 f"measured at {1 / (every * dt_ns * 1e-9):g} Hz, σ = {noise_std:g}, for "
+                 f"({drift_label}) at t = {drift_at_s:g} s; {spec} on voltage_cmd; {sensed}, for "
                  f"{duration_s:g} s; writing to {out}", flush=True)
         feeder = threading.Thread(target=_feed, name="dea_observe-plant", args=(
             plant, tap, col.pub, epoch_ns, dt_ns, end_step, feed_stop, truth,
-            int(round(_LAG_S / (dt_ns * 1e-9)))))
+            int(round(_LAG_S / (dt_ns * 1e-9))), cap_feed))
         feeder.start()
         with LiveStatus(twin.engine, duration_s):
             res = driver.run(duration_s + 0.2, stop, match_timeout_s=10.0)
@@ -482,6 +504,8 @@ def run_observe_demo(*, duration_s: float = 20.0, waveform_spec: str | None = No
     summary = {"duration_s": duration_s, "waveform": spec, "dt_s": dt_ns * 1e-9,
                "epoch_ns": int(epoch_ns), "measurement_rate_hz": 1 / (every * dt_ns * 1e-9),
                "measurement_noise": noise_std, "drift": drift, "drift_at_s": drift_at_s,
+               "measured": "capacitance" if self_sensing else "stretch",
+               "capacitance_noise_rel": capacitance_noise_rel if self_sensing else None,
                "estimate_params": list(cfg.estimate_params), "measurements_sent": len(truth),
                "innovation_rows": int(len(inn)), "estimates_received": len(col.est),
                "counts": counts, "events": h.get("events", {}), "figures": fig,
