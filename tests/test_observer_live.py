@@ -165,3 +165,26 @@ def test_the_demo_figures_compare_the_open_loop_twin_at_every_shared_plant_sampl
         assert d["open_loop_n"] == len(want)
         assert d["open_loop_lambda_rms_error"] == pytest.approx(0.01, rel=1e-9)
         assert d["lambda_rms_error"] == 0.0
+
+
+def test_the_sink_takes_capacitance_beside_and_in_place_of_stretch():
+    """Self-sensing through the node's sink: the entries by name, the same rows as the filter."""
+    cfg = ObserverConfig(estimate_params=("mu_alpha_scale",))
+    s = ObserverSink(cfg, hold_s=100.0)
+    s.configure([RP.params], DT_NS * 1e-9, DT_NS)
+    s.on_start(RunInfo({}, DT_NS, None, "", 0, 0, "n", "/", "lockstep", False, 0,
+                       {"state": "/state"}))
+    s.on_applied(AppliedInput(0, 2000.0, "start"))
+    assert s.submit(["capacitance", "stretch"], [3.40e-10, 3.02], 20 * DT_NS) == 2
+    assert s.submit(["capacitance"], [3.45e-10], 40 * DT_NS) == 1
+    assert s.submit(["force"], [1.0], 50 * DT_NS) == 0
+    s.on_published(_state("/state", 60))
+    b = s.step()
+    ref = Observer(RP.params, DT_NS * 1e-9, dt_ns=DT_NS, config=cfg)
+    ref.add_input(0, 2000.0)
+    want = [ref.process(20 * DT_NS, 3.02), ref.process(20 * DT_NS, 3.40e-10, "capacitance"),
+            ref.process(40 * DT_NS, 3.45e-10, "capacitance")]
+    assert [vars(r[1]) for r in b.rows] == [vars(w) for w in want]
+    assert [r[1].kind for r in b.rows] == ["stretch", "capacitance", "capacitance"]
+    assert all(r[1].status == "accepted" for r in b.rows)
+    assert s.refused[0]["no_stretch"] == 1
