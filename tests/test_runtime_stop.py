@@ -70,3 +70,30 @@ def test_as_a_context_manager_and_twice_in_a_row():
             os.kill(os.getpid(), signal.SIGINT)
             assert s.event.wait(10.0)
     assert signal.getsignal(signal.SIGINT) is before
+
+
+# SIGINT delivered to a thread other than the main one (the kernel may choose any
+# thread that does not block it) only flags the main thread; one blocked in an
+# unbounded Event.wait() never runs the handler. Exit 1 from faulthandler = stuck.
+_OTHER_THREAD = textwrap.dedent("""
+    import faulthandler, signal, threading, time
+    from dea_twin.runtime.stop import SignalStop
+    s = SignalStop()
+    t = threading.Thread(target=lambda: time.sleep(8.0), daemon=True)
+    t.start()
+    signal.pthread_kill(t.ident, signal.SIGINT)
+    faulthandler.dump_traceback_later(5.0, exit=True)
+    {wait}
+    print("stopped", s.signum == signal.SIGINT)
+""")
+
+
+def test_a_signal_to_another_thread_stops_the_main_threads_wait():
+    r = _run(_OTHER_THREAD.format(wait="s.wait()"))
+    assert r.returncode == 0 and r.stdout.split() == ["stopped", "True"], (r.stdout, r.stderr)
+
+
+def test_an_unbounded_event_wait_misses_that_signal():
+    """Why SignalStop.wait polls: the plain wait is stuck until faulthandler ends it."""
+    r = _run(_OTHER_THREAD.format(wait="s.event.wait()"))
+    assert r.returncode == 1 and "stopped" not in r.stdout, (r.returncode, r.stdout)

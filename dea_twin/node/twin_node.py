@@ -822,7 +822,7 @@ def run_node(argv: Sequence[str] | None = None, *, sinks: Sequence[Sink] = ()) -
                 node.trigger_activate()
         spin_thread = threading.Thread(target=_spin, args=(executor, stop), name="dea_twin-spin")
         spin_thread.start()
-        stop.wait()
+        signals.wait()   # bounded waits: see runtime/stop.py
         stopping = (f"stopping on {signal.Signals(signals.signum).name}" if signals.signum
                     else "stopping")
         return 0

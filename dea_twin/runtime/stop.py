@@ -7,6 +7,11 @@ lock its own thread holds, and the process never stops (seen about once in a
 thousand SIGINTs to ``dea-twin drive``, whose main thread waits on the event 500
 times a second). Here the handler only writes a byte to a pipe, which takes no
 Python lock, and a watcher thread sets the event.
+
+The main thread must wait for the event in bounded pieces (:meth:`SignalStop.wait`):
+a signal that the kernel delivers to another thread only flags the main thread,
+and a main thread blocked in an unbounded ``Event.wait()`` never looks at the flag,
+so its handler never runs (seen once in CI: a node that ignored SIGINT for 30 s).
 """
 from __future__ import annotations
 
@@ -55,6 +60,12 @@ class SignalStop:
             if not data:   # the write end closed: restore()
                 return
             self.event.set()
+
+    def wait(self, poll_s: float = 0.2) -> None:
+        """Block until the event is set, waking every `poll_s` so that the main thread
+        runs a pending signal handler even when the signal reached another thread."""
+        while not self.event.wait(poll_s):
+            pass
 
     def restore(self) -> None:
         """Give the previous handlers back and end the watcher (idempotent)."""
