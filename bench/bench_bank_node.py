@@ -48,7 +48,8 @@ def run_once(n: int, rate_hz: float, seconds: float) -> dict:
     import rclpy
     from rclpy.parameter import Parameter
 
-    from dea_twin.node.twin_node import DeaTwinNode, _make_executor
+    from dea_twin.node.session import make_executor
+    from dea_twin.node.twin_node import DeaTwinNode
     from dea_twin.runtime.engine import _percentile_ns
 
     names = [f"a{i}" for i in range(n)] if n > 1 else []
@@ -61,7 +62,7 @@ def run_once(n: int, rate_hz: float, seconds: float) -> dict:
         over.append(Parameter("record_path", value=bag))
     rclpy.init()
     node = DeaTwinNode(parameter_overrides=over)
-    ex = _make_executor()
+    ex = make_executor()
     stop = threading.Event()
     spin = None
 

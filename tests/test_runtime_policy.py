@@ -6,6 +6,7 @@ import math
 import pytest
 
 from dea_twin.config import resolve
+from dea_twin.integrate import StepSizeError
 from dea_twin.runtime import policy
 
 
@@ -71,3 +72,120 @@ def test_optional_sinks_come_from_one_table(tmp_path, monkeypatch):
     assert [type(r) for r in recorders] == [BagSink] and viewers == []
     assert said == ["Foxglove server unavailable: no foxglove-sdk"]
     recorders[0].close()
+
+
+BANK_TOML = """base = "vhb4910"
+[actuators.left]
+mu_alpha_Pa = 16000.0
+[actuators.right]
+"""
+
+
+def test_configure_plan_of_the_single_twin_and_of_a_bank(tmp_path):
+    from support.runtime_fakes import parameter_values
+    warned: list[str] = []
+    plan = policy.configure_plan(parameter_values(), warned.append)
+    rp = resolve("vhb4910")
+    assert plan.bank.names == () and plan.actuators == (plan.base,) and plan.base.params == rp.params
+    assert plan.dt_ns == round(plan.dt_s * 1e9) == round(rp.recommended_dt_s * 1e9)
+    assert (plan.cmd_reliability, plan.state_reliability) == ("best_effort", "best_effort")
+    f = tmp_path / "bank.toml"
+    f.write_text(BANK_TOML)
+    plan = policy.configure_plan(parameter_values(params_file=str(f), initial_stretch=1.2,
+                                                  dt=5e-5, state_reliability="reliable"),
+                                 warned.append)
+    assert plan.bank.names == ("left", "right") and plan.dt_ns == 50_000
+    assert [a.params.lambda0 for a in plan.actuators] == [1.2, 1.2]
+    assert plan.actuators[0].params.mu_alpha_Pa == 16000.0 and plan.state_reliability == "reliable"
+    assert plan.base.sources[-1] == "initial_stretch=1.2" and warned == []
+
+
+def test_configure_plan_refusals_are_one_line():
+    from support.runtime_fakes import parameter_values
+    with pytest.raises(ValueError, match=r"^`publish_rate` = 20000 Hz is faster than one state"):
+        policy.configure_plan(parameter_values(publish_rate=20_000.0), print)
+    with pytest.raises(ValueError, match="`cmd_reliability` must be 'best_effort' or 'reliable'"):
+        policy.configure_plan(parameter_values(cmd_reliability="sometimes"), print)
+    with pytest.raises(ValueError, match="not a whole number of nanoseconds"):
+        policy.configure_plan(parameter_values(dt=1.00000001e-4 + 3e-17), print)
+    with pytest.raises(StepSizeError):
+        policy.configure_plan(parameter_values(dt=0.05), print)
+
+
+def test_a_moved_default_step_is_said():
+    from support.runtime_fakes import parameter_values
+    warned: list[str] = []
+    # far above the presets' limit, the recommended step is not stable: the default moves
+    plan = policy.configure_plan(parameter_values(voltage_limit=40_000.0), warned.append)
+    assert len(warned) == 1 and warned[0].startswith("`dt` = 0: ")
+    assert plan.dt_s < resolve("vhb4910").recommended_dt_s
+
+
+def test_initial_stretch_zero_keeps_the_preset():
+    rp = resolve("vhb4910")
+    assert policy.with_initial_stretch(rp, 0.0) is rp
+    assert policy.with_initial_stretch(rp, 1.5).params == rp.params.replace(lambda0=1.5)
+
+
+def test_service_replies_and_the_exit_line():
+    assert policy.reset_reply(configured=False, lifecycle="unconfigured", step=None) == (
+        False, "not configured (unconfigured); nothing to reset")
+    assert policy.reset_reply(configured=True, lifecycle="active", step=None) == (
+        False, "the integration thread did not answer")
+    assert policy.reset_reply(configured=True, lifecycle="active", step=42,
+                              who="actuator `left`: ", u0_V=0.0) == (
+        True, "reset at step 42: actuator `left`: initial state restored, held command 0 V, "
+              "counters cleared")
+    assert policy.pause_reply(configured=True, lifecycle="active", step=9, pause=True) == (
+        True, "paused at step 9")
+    assert policy.pause_reply(configured=True, lifecycle="active", step=9, pause=False) == (
+        True, "running from step 9")
+    assert policy.pause_reply(configured=False, lifecycle="inactive", step=None, pause=True) == (
+        False, "not configured (inactive)")
+    assert policy.run_summary("inactive", None) == "inactive, nothing simulated"
+    assert policy.run_summary("active", 2000, 100_000) == \
+        "active, 2000 steps simulated (t = 0.2 s)"
+    assert "Exiting (status 2)" in policy.config_failure_hint(True)
+    assert "stays UNCONFIGURED" in policy.config_failure_hint(False)
+    assert policy.configured_line("configured: ", preset=None, dt_s=1e-4, stride=20,
+                                  lockstep=True, publish_clock=True, backend="numba") == (
+        "configured: preset custom, dt = 0.0001 s, publish every 20 steps, lockstep, "
+        "publishing /clock, backend numba")
+
+
+def test_qos_of_every_role_and_the_parameters_it_reads():
+    from dea_twin.runtime.qos import QOS, qos
+    params = {"state_reliability": "reliable", "cmd_reliability": "best_effort",
+              "measurement_reliability": "reliable"}
+    assert qos("state", params) == (10, "reliable", "volatile")
+    assert qos("voltage_cmd", params) == (10, "best_effort", None)
+    assert qos("applied_input", {}) == (1000, "reliable", "transient_local")
+    assert qos("joint_commands", {}).reliability == "reliable"
+    for role in QOS:
+        assert qos(role, params).reliability in policy.RELIABILITIES
+
+
+def test_applied_rows_are_batched_in_the_shapes_layout():
+    from dea_twin.runtime.layout import CAUSES
+    from dea_twin.runtime.shape import SINGLE, Bank
+    from dea_twin.runtime.sinks import AppliedInput, AppliedRows, RunEvent
+    sent = []
+    shape = [SINGLE]
+    rows = AppliedRows(lambda: shape[0], lambda dims, data: sent.append((dims, data)) or True)
+    rows.on_applied(AppliedInput(step=0, voltage_V=0.0, cause="start"))   # flushed at once
+    rows.on_applied(AppliedInput(step=5, voltage_V=100.0, cause="command"))
+    rows.on_applied(AppliedInput(step=9, voltage_V=200.0, cause="command"))
+    assert len(sent) == 1 and rows.buf == [5.0, 100.0, 1.0, 9.0, 200.0, 1.0]
+    rows.on_event(RunEvent("pause", 10, 0))
+    assert sent[1] == (SINGLE.applied_dims(2), [5.0, 100.0, 1.0, 9.0, 200.0, 1.0])
+    assert rows.rows_published == 3 and rows.buf == []
+    shape[0] = Bank(["a", "b"])
+    for k in range(256):
+        rows.on_applied(AppliedInput(step=k, voltage_V=1.0, cause="command", actuator=k % 2))
+    assert sent[-1][0] == shape[0].applied_dims(256) and sent[-1][1][4:8] == [
+        1.0, 1.0, 1.0, float(CAUSES["command"])]
+    rows.on_applied(AppliedInput(step=300, voltage_V=0.0, cause="timeout", actuator=1))
+    assert sent[-1][1] == [300.0, 1.0, 0.0, float(CAUSES["timeout"])]
+    lost = AppliedRows(lambda: SINGLE, lambda dims, data: False)   # no publisher (unconfigured)
+    lost.on_applied(AppliedInput(step=0, voltage_V=0.0, cause="reset"))
+    assert lost.rows_published == 0 and lost.buf == []

@@ -2,8 +2,8 @@
 
 Importing this package does not import rclpy; the modules do:
 
-* :mod:`dea_twin.node.twin_node` — :class:`DeaTwinNode`, the managed twin node,
-  and :func:`run_node` (``dea-twin node``, ``python -m dea_twin.node``);
+* :mod:`dea_twin.node.twin_node` — :class:`DeaTwinNode`, the managed twin node;
+  :mod:`dea_twin.node.process` runs it (``dea-twin node``, ``python -m dea_twin.node``);
 * the integration thread and the observer (sink) interface are ROS-free and live in
   :mod:`dea_twin.runtime` (:mod:`~dea_twin.runtime.engine`, :mod:`~dea_twin.runtime.sinks`);
 * :mod:`dea_twin.node.driver` — ``dea-twin drive``, a waveform publisher;

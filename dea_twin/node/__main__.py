@@ -1,6 +1,6 @@
 """``python -m dea_twin.node [--ros-args ...]``: run the twin node."""
 import sys
 
-from .twin_node import main
+from .process import main
 
 sys.exit(main(sys.argv))

@@ -16,7 +16,7 @@ from ..cli_support import (fail as _fail, finite_float, positive_float, positive
 
 def _cmd_node(args) -> int:
     try:
-        from .twin_node import main
+        from .process import main
     except ImportError as exc:
         return _fail("dea-twin node", f"cannot import rclpy ({exc}); install ros-jazzy-rclpy")
     return main(["dea-twin-node", *ros_argv(args)])

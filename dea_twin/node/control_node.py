@@ -442,20 +442,6 @@ def control_rt_priority(environ=None) -> int:
         return 0
 
 
-def _make_executor():
-    """The events executor (far less CPU per callback); DEA_TWIN_CONTROL_EXECUTOR=single: the
-    classic one."""
-    import os
-    if os.environ.get("DEA_TWIN_CONTROL_EXECUTOR", "events") == "events":
-        try:
-            from rclpy.experimental import EventsExecutor
-            return EventsExecutor()
-        except ImportError:
-            pass
-    from rclpy.executors import SingleThreadedExecutor
-    return SingleThreadedExecutor()
-
-
 def run_controller(args) -> int:
     prog = "dea-twin control"
     sys.setswitchinterval(5e-4)
@@ -469,7 +455,7 @@ def run_controller(args) -> int:
         return fail(prog, str(exc))
     from ..cli_support import ros_argv
     from ..runtime.priority import ThreadPriority
-    from .session import start_ros
+    from .session import make_executor, start_ros
     # a 500 Hz loop on a shared machine: SCHED_FIFO where allowed (else 10 nice levels up)
     # taken before ROS starts, so that the DDS threads that deliver the measurements and
     # send the commands inherit it; the loop below gives it up above half a core
@@ -491,7 +477,7 @@ def run_controller(args) -> int:
               + (f"PI at {node.config.bandwidth_hz:g} Hz" if node.config.feedback
                  else "off (feedforward only)"),
               file=sys.stderr, flush=True)
-        ex = _make_executor()
+        ex = make_executor("DEA_TWIN_CONTROL_EXECUTOR")
         ex.add_node(node)
         # the loop runs on the main thread, SCHED_FIFO while it sleeps between measurements
         # and given up above half a core (dea_twin.runtime.priority, as the twin's

@@ -280,8 +280,8 @@ def say_interrupted(print_fn, ran_s: float, duration_s: float) -> None:
 def spin_demo_graph(stop: threading.Event, nodes, name: str):
     """The executor of a demo's nodes and the thread that spins it until `stop` (started)."""
     import rclpy
-    from .twin_node import _make_executor
-    executor = _make_executor()
+    from .session import make_executor
+    executor = make_executor()
     for n in nodes:
         executor.add_node(n)
 

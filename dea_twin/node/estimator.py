@@ -12,7 +12,6 @@ from __future__ import annotations
 import array
 import time
 
-from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.serialization import deserialize_message
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
@@ -22,6 +21,7 @@ from ..observer.live import Batch, ObserverSink, covariance_array, estimate_arra
 from ..runtime import diagnostics as diag
 from ..runtime import parameters as node_params
 from ..runtime.sinks import PublishedMessage
+from .qos import qos_profile
 
 __all__ = ["Estimator"]
 
@@ -58,24 +58,15 @@ class Estimator:
     # -- lifecycle ---------------------------------------------------------------
     def configure(self) -> None:
         node = self.node
-        names = tuple(node.names)
-        if names:
-            params = [node._with_stretch(a).params for a in node.bank.actuators]
-        else:
-            params = [node.resolved.params]
         eng = node.engine
-        self.sink.configure(params, eng.dt_ns * 1e-9, eng.dt_ns, names)
+        self.sink.configure([a.params for a in node.plan.actuators], eng.dt_ns * 1e-9, eng.dt_ns,
+                            tuple(node.names))
         self.frame_id = node.frame_id
-        rel = (ReliabilityPolicy.RELIABLE if node._p("measurement_reliability") == "reliable"
-               else ReliabilityPolicy.BEST_EFFORT)
         self._sub = node.create_subscription(
             JointState, "measurement", self._on_measurement,
-            QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000, reliability=rel), raw=True)
-        # reliable KEEP_LAST overwrites what a slow reader has not acknowledged: 1000 is 10 s
-        # of estimates at 100 Hz for a client that falls behind on a loaded machine
-        out = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000,
-                         reliability=ReliabilityPolicy.RELIABLE,
-                         durability=DurabilityPolicy.VOLATILE)
+            qos_profile("measurement", {"measurement_reliability":
+                                        node._p("measurement_reliability")}), raw=True)
+        out = qos_profile("estimate", {})
         self._est_pub = node.create_publisher(JointState, "estimate", out)
         self._cov_pub = node.create_publisher(Float64MultiArray, "estimate_covariance", out)
         self._inn_pub = node.create_publisher(Float64MultiArray, "innovation", out)

@@ -1,6 +1,7 @@
 """rclpy set up for a command-line tool that stops on Ctrl-C / SIGTERM without tracebacks."""
 from __future__ import annotations
 
+import os
 import threading
 from typing import Callable, Sequence
 
@@ -28,3 +29,17 @@ def start_ros(argv: Sequence[str]) -> tuple[threading.Event, Callable[[], None]]
         signals.restore()
 
     return signals.event, finish
+
+
+def make_executor(env_var: str = "DEA_TWIN_EXECUTOR"):
+    """The executor of a tool's nodes: rclpy's events executor, which costs far less CPU
+    per callback than the wait-set based ``SingleThreadedExecutor`` (measured: see
+    msgs_doc/node.md); ``<env_var>=single`` selects the classic one."""
+    if os.environ.get(env_var, "events") == "events":
+        try:
+            from rclpy.experimental import EventsExecutor
+            return EventsExecutor()
+        except ImportError:
+            pass
+    from rclpy.executors import SingleThreadedExecutor
+    return SingleThreadedExecutor()

@@ -6,8 +6,8 @@ ros2_control's topic-based hardware interface (``JointStateTopicSystem``) sends
 reads back ``sensor_msgs/JointState`` states. The twin's joints are its actuators
 (a single twin has one, named by the ``joint_name`` parameter); the effort command
 is the voltage (V). :func:`match_command` decides what one command message does;
-the node applies the result (each known entry is then judged like any other voltage
-command) and :func:`joint_commands_status` reports the counts.
+:class:`JointInput` counts what each message did (each known entry is then judged like
+any other voltage command) and :func:`joint_commands_status` reports the counts.
 
 ``joint_states`` (one entry per actuator): position = stretch λ, velocity = dλ/dt,
 effort = the voltage held from that step on (V).
@@ -18,9 +18,10 @@ from dataclasses import dataclass
 from typing import Mapping, Sequence
 
 from . import diagnostics as diag
+from .commands import Counters
 
 __all__ = ["JointCommand", "joint_names_for", "match_command", "JOINT_COUNTERS",
-           "joint_commands_status"]
+           "joint_commands_status", "JointInput"]
 
 #: Counters of the ``joint_commands`` topic (per message, or per name for ``unknown_names``).
 JOINT_COUNTERS = ("messages", "applied", "refused", "unknown_names")
@@ -102,3 +103,38 @@ def joint_commands_status(name: str, hardware_id: str, *, joints: Sequence[str],
         level, msg = diag.OK, "ok"
     return diag.Status(level, name, msg, hardware_id,
                        tuple((k, diag.fmt(v)) for k, v in values.items()))
+
+
+class JointInput:
+    """The ``joint_commands`` topic of a twin whose joints are `joints`: counts and last refusals."""
+
+    def __init__(self, joints: Sequence[str] = ()) -> None:
+        self.joints = tuple(joints)
+        self.reset()
+
+    def reset(self) -> None:
+        self.counters = Counters(JOINT_COUNTERS)
+        self.last_unknown: tuple[str, ...] = ()
+        self.last_refusal = ""
+
+    def take(self, cmd: JointCommand) -> tuple[tuple[int, float], ...]:
+        """Count one message's :class:`JointCommand`; returns the (joint, voltage) to judge."""
+        c = self.counters
+        c.add("messages")
+        if cmd.refused is not None:
+            self.last_refusal = cmd.refused
+            c.add("refused")
+            return ()
+        if cmd.unknown:
+            self.last_unknown = cmd.unknown
+            c.add("unknown_names", n=len(cmd.unknown))
+        if cmd.targets:
+            c.add("applied")
+        return cmd.targets
+
+    def status(self, name: str, hardware_id: str) -> diag.Status:
+        """:func:`joint_commands_status` of the period that ends now."""
+        totals, period = self.counters.take_period()
+        return joint_commands_status(name, hardware_id, joints=self.joints, totals=totals[0],
+                                     period=period[0], last_unknown=self.last_unknown,
+                                     last_refusal=self.last_refusal)

@@ -48,12 +48,13 @@ from __future__ import annotations
 
 import collections
 import threading
+import time
 from dataclasses import dataclass, field
 from typing import Any, Callable, Sequence
 
 __all__ = ["RunInfo", "CommandRecord", "AppliedInput", "RunEvent", "PublishedMessage", "Sample",
            "DiagnosticsRecord", "Sink", "SinkDispatcher", "CallbackSink", "SinkKind",
-           "OPTIONAL_SINKS", "optional_sinks"]
+           "OPTIONAL_SINKS", "optional_sinks", "AppliedRows"]
 
 
 @dataclass(frozen=True)
@@ -334,6 +335,54 @@ class SinkDispatcher:
                 self._call(s, hook, rec)
         for s in self._sinks:
             self._call(s, "close")
+
+
+class AppliedRows(Sink):
+    """The applied-input records as rows of ``~/applied_input`` messages, batched.
+
+    Rows are laid out by the node's shape (:mod:`dea_twin.runtime.shape`; ``shape()``
+    gives the current one). A batch goes out after :attr:`BATCH_S` of wall time, at 256
+    rows, on any cause but a command (start, timeout, reset) and before any run event;
+    ``publish(dims, data)`` sends it and returns False when there is no publisher (the
+    rows are then dropped).
+    """
+
+    #: Commands are batched for up to this long (s of wall time) into one message.
+    BATCH_S = 0.02
+
+    def __init__(self, shape: Callable[[], Any], publish: Callable[[Any, list], bool]) -> None:
+        self._shape = shape
+        self._publish = publish
+        self.buf: list[float] = []
+        self.first_ns = 0
+        #: Rows handed to the publisher so far (an in-process client can wait for them).
+        self.rows_published = 0
+
+    def on_applied(self, rec: AppliedInput) -> None:
+        from .layout import CAUSES
+        if not self.buf:
+            self.first_ns = time.monotonic_ns()
+        self.buf += self._shape().applied_row(rec.step, rec.actuator, rec.voltage_V,
+                                              float(CAUSES.get(rec.cause, -1)))
+        if len(self.buf) >= 4 * 256 or rec.cause != "command":
+            self.flush()
+
+    def on_published(self, rec: PublishedMessage) -> None:
+        if self.buf and time.monotonic_ns() - self.first_ns >= self.BATCH_S * 1e9:
+            self.flush()
+
+    def on_event(self, rec: RunEvent) -> None:
+        if self.buf:
+            self.flush()
+
+    def flush(self) -> None:
+        buf, self.buf = self.buf, []
+        if not buf:
+            return
+        shape = self._shape()
+        n_rows = len(buf) // shape.applied_width
+        if self._publish(shape.applied_dims(n_rows), buf):
+            self.rows_published += n_rows
 
 
 # --- the optional sinks a node's parameters turn on -------------------------------------------

@@ -1,0 +1,106 @@
+"""The node's ``/diagnostics`` array assembled without ROS (runtime/report.py)."""
+from __future__ import annotations
+
+import math
+import types
+
+from dea_twin.runtime import diagnostics as diag
+from dea_twin.runtime import report
+from dea_twin.runtime.shape import SINGLE, Bank
+from support.runtime_fakes import healthy_actuator, healthy_stats
+
+
+def _engine(**kw):
+    base = dict(running=True, integ=types.SimpleNamespace(backend="numba"), priority="normal",
+                epoch_ns=5_000, dt_ns=100_000, stride=10, gent_margin=0.02,
+                command_timeout_ns=250_000_000)
+    base.update(kw)
+    return types.SimpleNamespace(**base)
+
+
+def _counts(shape):
+    return [dict.fromkeys(shape.counters, 0) for _ in range(shape.n)]
+
+
+def _report(shape, stats, info, **kw):
+    args = dict(shape=shape, lifecycle="active", config_error=None, stats=stats, info=info,
+                publish_rate_hz=100.0, sink_dropped=0, sink_errors=0, totals=_counts(shape),
+                period=_counts(shape), voltage_limit_V=5000.0, allow_negative=False)
+    args.update(kw)
+    return report.node_report("/ns/dea_twin", "hw", **args)
+
+
+def test_the_publish_rate_is_per_second_of_the_period():
+    r = report.PublishRate(0)
+    assert r.update(2_000_000_000, 100) == 50.0
+    # no engine: no rate; the period still ends, the count is kept
+    assert math.isnan(r.update(3_000_000_000, None))
+    assert r.update(4_000_000_000, 300) == 200.0
+    assert math.isnan(r.update(4_000_000_000, 400))    # an empty period
+
+
+def test_engine_info_reads_the_engine_settings():
+    info = report.engine_info(_engine(), lockstep=True, preset=None)
+    assert info == diag.EngineInfo(running=True, lockstep=True, backend="numba",
+                                   thread_priority="normal", epoch_ns=5_000, dt_ns=100_000,
+                                   publish_stride=10, gent_margin=0.02, command_timeout_s=0.25,
+                                   preset="custom")
+    assert report.engine_info(_engine(), lockstep=False, preset="vhb4910").preset == "vhb4910"
+
+
+def test_an_unconfigured_bank_reports_as_an_unconfigured_twin():
+    for shape in (SINGLE, Bank(["a", "b"])):
+        rep = _report(shape, None, None, lifecycle="unconfigured", config_error="bad preset")
+        assert [(s.name, s.level) for s in rep.statuses] == [
+            ("/ns/dea_twin: integrator", diag.ERROR), ("/ns/dea_twin: command input", diag.STALE)]
+        assert rep.record.stamp_ns == 0 and rep.record.level == diag.STALE
+        assert rep.record.message == "configuration failed: bad preset; not configured"
+        assert math.isnan(rep.record.real_time_factor)
+
+
+def test_statuses_come_in_the_published_order_and_the_record_sums_them_up():
+    bank = Bank(["left", "right"])
+    st = healthy_stats(stamp_ns=7_000, real_time_factor=0.98, published=40,
+                       actuators=(healthy_actuator(), healthy_actuator(command_timed_out=True)))
+    info = report.engine_info(_engine(), lockstep=True, preset="vhb4910")
+    calls = []
+    joints = [diag.Status(diag.OK, "/ns/dea_twin: joint_commands", "ok", "hw")]
+    recs = [diag.Status(diag.OK, "/ns/dea_twin: recorder", "recording", "hw")]
+
+    def estimator(now_ns, epoch_ns):
+        calls.append((now_ns, epoch_ns))
+        return [diag.Status(diag.WARN, "/ns/dea_twin: estimator left", "no measurement", "hw")]
+    rep = _report(bank, st, info, joints=joints, recorders=recs, estimator=estimator)
+    assert [s.name.split(": ")[1] for s in rep.statuses] == [
+        "engine", "left", "right", "joint_commands", "recorder", "estimator left"]
+    assert calls == [(7_000, 5_000)]
+    right = rep.statuses[2]
+    assert right.level == diag.WARN and rep.record.level == diag.WARN
+    assert rep.record.message == f"running; {right.message}"
+    assert rep.record.stamp_ns == 7_000 and rep.record.real_time_factor == 0.98
+    assert rep.record.values == {**rep.statuses[0].as_dict(), **right.as_dict()}
+    assert rep.record.values["publish_rate_hz"] == "100"
+    single = _report(SINGLE, st, info)
+    assert [s.name for s in single.statuses] == ["/ns/dea_twin: integrator",
+                                                 "/ns/dea_twin: command input"]
+
+
+def test_the_estimator_gets_no_stamp_before_the_first_state():
+    calls = []
+    _report(SINGLE, healthy_stats(stamp_ns=0), report.engine_info(_engine(epoch_ns=0),
+                                                                 lockstep=True, preset=None),
+            estimator=lambda now, epoch: calls.append((now, epoch)) or [])
+    assert calls == [(None, 0)]
+
+
+def test_recorders_are_numbered_after_the_first():
+    class Rec:
+        def __init__(self, level):
+            self.status = types.SimpleNamespace(level=level, message=f"level {level}")
+
+        def diagnostic_values(self):
+            return [("bag_path", "/x.mcap")]
+    out = report.recorder_statuses("/n", "hw", [Rec(0), Rec(2)])
+    assert [(s.name, s.level, s.message) for s in out] == [
+        ("/n: recorder", diag.OK, "level 0"), ("/n: recorder 1", diag.ERROR, "level 2")]
+    assert out[0].values == (("bag_path", "/x.mcap"),)
