@@ -1,14 +1,13 @@
 """README's two commands exist, and CI runs exactly README's test command."""
-import re
 from pathlib import Path
+
+from support.readme import bash_blocks, section
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
 def _commands():
-    text = (ROOT / "README.md").read_text()
-    section = text.split("## Two commands", 1)[1].split("\n## ", 1)[0]
-    return re.findall(r"```bash\n(.*?)\n```", section, flags=re.S)
+    return bash_blocks(section("Two commands"))
 
 
 def test_readme_has_exactly_two_commands():

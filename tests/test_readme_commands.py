@@ -23,6 +23,7 @@ from pathlib import Path
 
 import pytest
 from support.domains import free_domain, isolated_context
+from support.readme import README, bash_blocks, command_lines
 from support.spin import spinning
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -34,15 +35,10 @@ SLOW_COMMANDS = ("bench", "sweep", "map", "demo", "screenshot")
 
 def tour_lines() -> list[str]:
     """The ``.venv/bin/dea-twin ...`` lines of README outside the two setup commands."""
-    text = (ROOT / "README.md").read_text()
+    text = README.read_text()
     text = re.sub(r"## Two commands.*?(?=\n## )", "", text, count=1, flags=re.S)
-    out = []
-    for block in re.findall(r"```bash\n(.*?)\n```", text, flags=re.S):
-        for line in block.splitlines():
-            line = re.sub(r"\s+#.*$", "", line).strip()
-            if line.startswith(".venv/bin/dea-twin"):
-                out.append(line)
-    return out
+    return [line for block in bash_blocks(text) for line in command_lines(block)
+            if line.startswith(".venv/bin/dea-twin")]
 
 
 def _argv(line: str) -> list[str]:

@@ -14,7 +14,6 @@ cache of its own, and compiling it cold would cost this test some 13 s per kerne
 from __future__ import annotations
 
 import os
-import re
 import shlex
 import signal
 import subprocess
@@ -30,6 +29,7 @@ import rclpy
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
 from support.domains import free_domain, isolated_context
+from support.readme import bash_blocks, command_lines, section
 from support.spin import spinning
 
 from dea_twin.node.executables import EXECUTABLES
@@ -45,11 +45,7 @@ NOT_HERE = ("git", "rosdep", "pip")
 
 def readme_ros_lines() -> list[str]:
     """The command lines of README's ROS-user block, comments dropped."""
-    text = (ROOT / "README.md").read_text()
-    section = text.split("## As a ROS 2 package", 1)[1].split("\n## ", 1)[0]
-    block = re.findall(r"```bash\n(.*?)\n```", section, flags=re.S)[0]
-    lines = [re.sub(r"\s+#.*$", "", ln).strip() for ln in block.splitlines()]
-    return [ln for ln in lines if ln]
+    return command_lines(bash_blocks(section("As a ROS 2 package"))[0])
 
 
 LINES = readme_ros_lines()

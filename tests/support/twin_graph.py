@@ -72,25 +72,60 @@ def state_step(m: JointState, epoch_ns: int, dt_ns: int = DT_NS) -> int:
     return (ns - epoch_ns) // dt_ns
 
 
-class Client(Events):
-    """A client node in this process: subscriptions, a command publisher and service calls."""
+def applied_rows(data, width: int) -> list[tuple]:
+    """The rows of an ``~/applied_input`` message of `width` values each (3: step, voltage_V,
+    cause; 4: step, actuator, voltage_V, cause): the voltage as float, the others as int."""
+    d = list(data)
+    return [tuple(v if j == width - 2 else int(v) for j, v in enumerate(d[i:i + width]))
+            for i in range(0, len(d) - width + 1, width)]
+
+
+class _Listener(Events):
+    """A twin's applied-input rows (:attr:`width` values each) and its ``/diagnostics``."""
 
     timeout_s = TIMEOUT
+    width = 3
+
+    def _listen(self, node, ns: str) -> None:
+        self.ns = ns
+        self.applied: list[tuple] = []
+        self.layouts: list[str] = []
+        self.diag: list[dict] = []
+        node.create_subscription(Float64MultiArray, f"{ns}/dea_twin/applied_input", self._on_applied,
+                                 QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE,
+                                            durability=DurabilityPolicy.TRANSIENT_LOCAL))
+        node.create_subscription(DiagnosticArray, "/diagnostics", self._on_diag, 50)
+
+    def _on_applied(self, m):
+        rows = applied_rows(m.data, self.width)
+        with self.cond:
+            self.layouts.append(m.layout.dim[1].label if len(m.layout.dim) > 1 else "")
+            self.applied += rows
+            self.cond.notify_all()
+
+    def _on_diag(self, m):
+        out = statuses(m, f"{self.ns}/dea_twin")
+        if out:
+            with self.cond:
+                self.diag.append(out)
+                self.cond.notify_all()
+
+    def next_diag(self, pred=lambda d: True, what="a diagnostics message"):
+        return self.next_in(self.diag, pred, what)
+
+
+class Client(_Listener):
+    """A client node in this process: subscriptions, a command publisher and service calls.
+    :attr:`applied` holds rows (step, volts, cause)."""
 
     def __init__(self, ns: str, context) -> None:
         super().__init__()
-        self.ns = ns
         self.node = rclpy.create_node(f"client_{ns.strip('/')}", context=context)
         self.states: list[JointState] = []
-        self.applied: list[tuple[int, float, int]] = []
-        self.diag: list[dict] = []
         n = self.node
         n.create_subscription(JointState, f"{ns}/state", self.collector(self.states),
                               QoSProfile(depth=100, reliability=ReliabilityPolicy.BEST_EFFORT))
-        n.create_subscription(Float64MultiArray, f"{ns}/dea_twin/applied_input", self._on_applied,
-                              QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE,
-                                         durability=DurabilityPolicy.TRANSIENT_LOCAL))
-        n.create_subscription(DiagnosticArray, "/diagnostics", self._on_diag, 50)
+        self._listen(n, ns)
         self.pub = n.create_publisher(Float64, f"{ns}/voltage_cmd", 10)
         self.pub_be = n.create_publisher(Float64, f"{ns}/voltage_cmd",
                                          QoSProfile(depth=10, reliability=ReliabilityPolicy.BEST_EFFORT))
@@ -102,25 +137,7 @@ class Client(Events):
         return (f"{len(self.states)} states, {len(self.applied)} applied inputs, "
                 f"{len(self.diag)} diagnostics")
 
-    # -- callbacks
-    def _on_applied(self, m):
-        d = list(m.data)
-        with self.cond:
-            for i in range(0, len(d) - 2, 3):
-                self.applied.append((int(d[i]), d[i + 1], int(d[i + 2])))
-            self.cond.notify_all()
-
-    def _on_diag(self, m):
-        out = statuses(m, f"{self.ns}/dea_twin")
-        if out:
-            with self.cond:
-                self.diag.append(out)
-                self.cond.notify_all()
-
     # -- waiting
-    def next_diag(self, pred=lambda d: True, what="a diagnostics message"):
-        return self.next_in(self.diag, pred, what)
-
     def state_after(self, step: int, epoch_ns: int):
         return self.wait(lambda: next((s for s in reversed(self.states)
                                        if state_step(s, epoch_ns) > step), None),
@@ -200,28 +217,21 @@ class Client(Events):
             self.pause(0.05)
 
 
-class BankClient(Events):
+class BankClient(_Listener):
     """A client of a bank node in namespace `ns`, on `node`: states, joint states, applied rows
     (step, actuator, volts, cause), diagnostics, the commands publishers and two services."""
 
-    timeout_s = TIMEOUT
+    width = 4
 
     def __init__(self, node, ns: str) -> None:
         super().__init__()
         self.node = node
-        self.ns = ns
         self.states: list[JointState] = []
         self.joints: list[JointState] = []
-        self.applied: list[tuple[int, int, float, int]] = []
-        self.layouts: list[str] = []
-        self.diag: list[dict] = []
         be = QoSProfile(depth=100, reliability=ReliabilityPolicy.BEST_EFFORT)
         node.create_subscription(JointState, f"{ns}/state", self.collector(self.states), be)
         node.create_subscription(JointState, f"{ns}/joint_states", self.collector(self.joints), be)
-        node.create_subscription(Float64MultiArray, f"{ns}/dea_twin/applied_input", self._on_applied,
-                                 QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE,
-                                            durability=DurabilityPolicy.TRANSIENT_LOCAL))
-        node.create_subscription(DiagnosticArray, "/diagnostics", self._on_diag, 50)
+        self._listen(node, ns)
         self.commands = node.create_publisher(Float64MultiArray, f"{ns}/commands", 10)
         self.left = node.create_publisher(Float64, f"{ns}/left/voltage_cmd", 10)
         self.reset_mid = node.create_client(Trigger, f"{ns}/mid/reset")
@@ -230,24 +240,6 @@ class BankClient(Events):
     def describe(self) -> str:
         return (f"{len(self.states)} states, {len(self.joints)} joint_states, "
                 f"{len(self.applied)} applied, {len(self.diag)} diagnostics")
-
-    def _on_applied(self, m):
-        d = list(m.data)
-        with self.cond:
-            self.layouts.append(m.layout.dim[1].label)
-            for i in range(0, len(d) - 3, 4):
-                self.applied.append((int(d[i]), int(d[i + 1]), d[i + 2], int(d[i + 3])))
-            self.cond.notify_all()
-
-    def _on_diag(self, m):
-        out = statuses(m, f"{self.ns}/dea_twin")
-        if out:
-            with self.cond:
-                self.diag.append(out)
-                self.cond.notify_all()
-
-    def next_diag(self, pred, what):
-        return self.next_in(self.diag, pred, what)
 
     def until_applied(self, publish, want: set, what: str) -> None:
         """Publish (best effort on the twin's side) until every (actuator, volts) in `want` is applied."""
