@@ -20,9 +20,10 @@ the same clock through their MCAP log times (mapped onto the stamps of the state
 messages logged around them), so the recorder's clock does not matter. Stamps that
 look like wall-clock time (more than 10⁶ s) are taken relative to the first state.
 
-Reading goes through the project's tolerant reader :func:`dea_twin.bag.reader.scan`,
-so a bag cut short (a kill, a full disk) shows what was written up to its last
-complete chunk, with a note, as ``replay`` does; messages are decoded by
+Reading goes through the project's bag loader (:func:`dea_twin.bag.load.scan_bag`: the
+scan, the metadata record, the applied inputs), so a bag cut short (a kill, a full
+disk) shows what was written up to its last complete chunk, with a note, as
+``replay`` does; messages are decoded by
 :mod:`dea_twin.bag.cdr` and :mod:`dea_twin.bag.contract` (JointState messages with one
 layout all at once, :func:`dea_twin.bag.cdr.decode_joint_states_bulk`). Names and the
 state ↔ array mapping come from the output contract, :mod:`dea_twin.runtime.layout`;
@@ -31,7 +32,6 @@ every output topic of that contract found as ``NS/<topic>`` is read too
 """
 from __future__ import annotations
 
-import json
 import math
 import struct
 from dataclasses import dataclass, field
@@ -41,6 +41,7 @@ import numpy as np
 
 from .cycles import PeriodEstimate, ViewState, detect_period
 from ..bag.cdr import decode_joint_states_bulk
+from ..bag.load import BagScan, scan_bag
 from ..runtime.layout import JOINT_NAMES, held_voltages, output_topics, y_from_arrays
 from .writer import Diagnostic
 
@@ -174,45 +175,20 @@ def _rtf_of(values: dict) -> float | None:
     return None
 
 
-def _applied_rows(data: bytes) -> list[tuple[int, float]]:
-    """(step, voltage) rows of one applied-input message: the contract's layout, or bare rows of 3."""
-    from ..bag import cdr
-    from ..bag.contract import decode_applied
-    try:
-        return [(r.step, r.voltage_V) for r in decode_applied(data)]
-    except (cdr.CdrError, struct.error, ValueError):
-        pass
-    try:
-        _, _, vals = cdr.decode_float64_multi_array(data)
-    except (cdr.CdrError, struct.error, ValueError, UnicodeDecodeError):
-        return []
-    if len(vals) % 3:
-        return []
-    return [(int(vals[i]), float(vals[i + 1])) for i in range(0, len(vals), 3)
-            if math.isfinite(vals[i]) and vals[i] >= 0 and math.isfinite(vals[i + 1])]
-
-
 # --- a bank: one state topic holding N actuators ---------------------------------------------
 _BANK_SHOWN = 20
 
 
-def _bank_names(run: dict | None, first: bytes) -> list[str] | None:
-    """The actuators of a bank bag, in order: the ``dea_twin`` record's ``actuators`` when
-    every ``<name>/stretch`` is a joint of the first state message, else the ``<name>`` of
-    its ``<name>/stretch`` joints; None for a single twin (joints ``stretch, xi_1..3``)."""
+def _bank_names(listed: list[str] | None, first: bytes) -> list[str] | None:
+    """The actuators of a bank bag, in order: `listed` (the ``dea_twin`` record's
+    ``actuators``) when every ``<name>/stretch`` is a joint of the first state message, else
+    the ``<name>`` of its ``<name>/stretch`` joints; None for a single twin (joints
+    ``stretch, xi_1..3``)."""
     from ..bag.cdr import CdrError, decode_joint_state
     try:
         joints = list(decode_joint_state(first).name)
     except (CdrError, struct.error, ValueError, UnicodeDecodeError):
         joints = []
-    listed = None
-    if run and run.get("actuators"):
-        try:
-            listed = json.loads(run["actuators"])
-        except json.JSONDecodeError:
-            listed = None
-        if not (isinstance(listed, list) and listed and all(isinstance(n, str) for n in listed)):
-            listed = None
     have = set(joints)
     if listed and all(f"{n}/stretch" in have for n in listed):
         return listed
@@ -286,23 +262,6 @@ def _bank_states(raw: list[bytes], names: list[str], sel: int):
             np.array(good, dtype=np.int64), np.array(lams, dtype=float).reshape(-1, len(names)))
 
 
-def _bank_applied_rows(cache: dict, topic: str, items, sel: int) -> list[tuple[int, float]]:
-    """(step, voltage) rows of actuator `sel` in a bank's applied-input messages (decoded
-    once per scan, kept in `cache`), in their recorded order."""
-    from ..bag import cdr
-    from ..bag.contract import decode_applied
-    key = ("applied", topic)
-    if key not in cache:
-        rows = []
-        for _, data in items:
-            try:
-                rows += [(r.step, r.actuator, r.voltage_V) for r in decode_applied(data)]
-            except (cdr.CdrError, struct.error, ValueError):
-                continue
-        cache[key] = rows
-    return [(k, v) for k, i, v in cache[key] if i == sel]
-
-
 def _commands_matrix(cache: dict, topic: str, items, n: int):
     """(log times, volts (m, n)) of the ``commands`` messages with n values (decoded once)."""
     from ..bag import cdr
@@ -348,28 +307,6 @@ def _bank_commands(msgs: dict, cache: dict, by_topic: dict, named: dict, ns: str
     return (" + ".join(used) or None, [g[0] for g in got], [g[1] for g in got])
 
 
-def _drive_spec(run: dict | None, metadata) -> str | None:
-    """The waveform spec of the drive, if the bag records one (``dea_twin`` ``x_waveform``, or a
-    ``dea_twin_drive`` record with ``waveform``)."""
-    for name, rec in metadata:
-        if name == "dea_twin_drive" and rec.get("waveform"):
-            return str(rec["waveform"])
-    if run:
-        for key in ("x_waveform", "x_drive", "waveform"):
-            v = run.get(key)
-            if v:
-                try:
-                    v = json.loads(v) if v.startswith('"') else v
-                except json.JSONDecodeError:
-                    pass
-                return str(v)
-    return None
-
-
-def _where(res, path: Path) -> str:
-    return f"{str(path)!r} is incomplete ({res.error} at byte {res.stop_offset})"
-
-
 def read_bag(path, *, namespace: str | None = None, actuator: str | None = None) -> BagData:
     """Read the state, voltage and diagnostics of one actuator from an MCAP bag.
 
@@ -398,7 +335,7 @@ def read_bag(path, *, namespace: str | None = None, actuator: str | None = None)
         short.
     """
     path = Path(path)
-    return _read(path, _scan_bag(path), namespace, actuator)
+    return _read(path, scan_bag(path, types=_TYPES, error=BagError), namespace, actuator)
 
 
 def read_bank(path, *, namespace: str | None = None, actuator: str | None = None) -> list[BagData]:
@@ -408,7 +345,7 @@ def read_bank(path, *, namespace: str | None = None, actuator: str | None = None
     `actuator`, when given, is checked as by :func:`read_bag` (a BagError for a
     single-twin bag or a name not in the bank)."""
     path = Path(path)
-    scanned = _scan_bag(path)
+    scanned = scan_bag(path, types=_TYPES, error=BagError)
     first = _read(path, scanned, namespace, actuator)
     if not first.actuators:
         return [first]
@@ -416,43 +353,11 @@ def read_bank(path, *, namespace: str | None = None, actuator: str | None = None
             for name in first.actuators]
 
 
-def _scan_bag(path: Path):
-    """(scan result, {topic: [(log_time, data)]} of the messages of the types read here, a
-    cache of what :func:`_read` decodes for every actuator alike)."""
-    from ..bag.reader import BagReadError, scan
-
-    msgs: dict[str, list] = {}
-
-    def on_record(kind, rec) -> None:
-        if kind == "message":
-            ch, m = rec
-            if ch.type_name in _TYPES:
-                lst = msgs.get(ch.topic)
-                if lst is None:
-                    lst = msgs[ch.topic] = []
-                lst.append((m.log_time, m.data))
-
-    try:
-        res = scan(path, on_record=on_record)
-    except BagReadError as exc:
-        text = str(exc)
-        try:
-            empty = path.is_file() and path.stat().st_size == 0
-        except OSError:
-            empty = False
-        if empty:
-            text = f"`BAG` {str(path)!r} is empty (0 bytes): nothing was recorded in it"
-        raise BagError(text) from None
-    return res, msgs, {}
-
-
-def _read(path: Path, scanned, namespace: str | None, actuator: str | None) -> BagData:
-    """:func:`read_bag` from the messages of :func:`_scan_bag`."""
+def _read(path: Path, bag: BagScan, namespace: str | None, actuator: str | None) -> BagData:
+    """:func:`read_bag` from one scan of the bag (messages of the types read here)."""
     from ..bag import cdr
 
-    res, msgs, cache = scanned
-    cut = "" if res.complete else _where(res, path)
-    by_topic = {c.topic: c.type_name for c in res.channels.values()}
+    res, msgs, cache, by_topic, cut = bag.scan, bag.messages, bag.cache, bag.types, bag.cut
     states = {t: _namespace_of(t, "state") for t, ty in by_topic.items()
               if _namespace_of(t, "state") is not None and ty == _STATE_TYPE}
     if not states:
@@ -475,12 +380,7 @@ def _read(path: Path, scanned, namespace: str | None, actuator: str | None) -> B
         chosen = list(states)
     state_topic = chosen[0]
     ns = states[state_topic]
-    run = res.metadata_record("dea_twin") or {}
-    try:
-        named = json.loads(run.get("topics", "{}")) if run else {}
-        named = named if isinstance(named, dict) else {}
-    except json.JSONDecodeError:
-        named = {}
+    named = bag.topics
     recorded_for_ns = named.get("state") == state_topic
     cmd_topic = named.get("command") if recorded_for_ns else None
     if by_topic.get(cmd_topic) != _FLOAT64:
@@ -492,14 +392,9 @@ def _read(path: Path, scanned, namespace: str | None, actuator: str | None) -> B
         applied_topic = f"{ns}/applied_input"
         if by_topic.get(applied_topic) != _MULTI:
             applied_topic = None
-    epoch_ns = dt_ns = None
-    if applied_topic:
-        try:
-            epoch_ns, dt_ns = int(run["epoch_ns"]), int(run["dt_ns"])
-        except (KeyError, ValueError, TypeError):
-            epoch_ns = dt_ns = None
-        if epoch_ns is None or not dt_ns or dt_ns <= 0:
-            applied_topic = None
+    epoch_ns, dt_ns = bag.clock() or (None, None)
+    if epoch_ns is None:
+        applied_topic = None
     diag_topic = next((t for t in (f"{ns}/diagnostics", "/diagnostics", "diagnostics")
                        if by_topic.get(t) == _DIAG), None)
 
@@ -514,7 +409,7 @@ def _read(path: Path, scanned, namespace: str | None, actuator: str | None) -> B
     notes = []
     if cut:
         notes.append(f"{cut}; showing the {len(raw)} states read before that point ({RECOVER_HINT})")
-    bank_names = _bank_names(run if recorded_for_ns else None, raw[0])
+    bank_names = _bank_names(bag.actuators() if recorded_for_ns else None, raw[0])
     sel = bank_stretch = None
     if bank_names:
         sel = _select_actuator(bank_names, actuator, state_topic)
@@ -548,11 +443,7 @@ def _read(path: Path, scanned, namespace: str | None, actuator: str | None) -> B
                 cmd_log.append(lt)
             except (cdr.CdrError, struct.error, ValueError):
                 continue
-    applied = []
-    if sel is not None and applied_topic:
-        applied = _bank_applied_rows(cache, applied_topic, msgs.get(applied_topic, []), sel)
-    for _, data in msgs.get(applied_topic, []) if applied_topic and sel is None else []:
-        applied += _applied_rows(data)
+    applied = bag.applied_rows(applied_topic, sel) if applied_topic else []
     if applied_topic and applied:
         origin = epoch_ns
     else:
@@ -609,7 +500,7 @@ def _read(path: Path, scanned, namespace: str | None, actuator: str | None) -> B
                     "voltage_cmd": cmd_what if bank_names else cmd_topic,
                     "diagnostics": diag_topic, "applied_input": applied_topic, **out_topics},
                    input_t_s=np.asarray(input_t, float), input_u_V=np.asarray(input_u, float),
-                   drive_spec=_drive_spec(run, res.metadata), complete=res.complete, notes=notes,
+                   drive_spec=bag.drive_spec(), complete=res.complete, notes=notes,
                    actuator=bank_names[sel] if bank_names else None,
                    actuators=tuple(bank_names or ()), bank_stretch=bank_stretch, outputs=outputs)
 
@@ -740,7 +631,7 @@ def frame_times(t_s: np.ndarray, frame_rate_hz: float, max_frames: int) -> np.nd
 def drive_period(data: BagData) -> PeriodEstimate | None:
     """The period of the bag's drive: from its recorded waveform spec, else detected.
 
-    A recorded spec (see :func:`_drive_spec`) with a period gives cycle starts from the
+    A recorded spec (see :meth:`dea_twin.bag.load.BagScan.drive_spec`) with a period gives cycle starts from the
     first change of the recorded input on. Otherwise the period is detected
     (:func:`~dea_twin.viz.cycles.detect_period`) from the recorded input (the
     applied-input changes or the voltage commands), and from the held voltage at the
