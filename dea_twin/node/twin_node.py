@@ -87,7 +87,7 @@ class DeaTwinNode(LifecycleNode):
         self.dispatcher.start()
         self.engine: Engine | None = None
         self.resolved = self.plan = self.config_error = None
-        # set by run_node around its own (autostart) configure: a failure then ends the process
+        # set by process.run_node around its own (autostart) configure: a failure then ends it
         self.exit_on_config_failure = False
         self.lifecycle_label = "unconfigured"
         self._joint_sub = None
