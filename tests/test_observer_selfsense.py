@@ -130,12 +130,12 @@ def test_capacitance_alone_tracks_stretch_and_mu_alpha_drift(drift_run, by_capac
 
 
 def test_capacitance_and_stretch_together(drift_run, by_capacitance, by_stretch):
-    """Both sensors at each stamp (two scalar updates). λ is tighter than with either alone.
+    """Both sensors at each stamp (two scalar updates). λ is tighter than with either alone,
+    and the scale tracks the drift as with either sensor alone.
 
-    At the drift the gate refuses 19 measurements in a row and the 20th re-inflates the
-    covariance (a recovery); μ_α then overshoots (0.68) and creeps back with the slow ξ
-    modes: measured 0.781 ± 0.003 at t = 8 s, outside its 2σ of the plant's 0.8. Asserted:
-    within 0.03 of it, and the λ band honest.
+    At the drift the gate refuses the measurements of 19 stamps in a row (38 readings) and
+    the first of the 20th re-inflates the covariance (one recovery): the gate's run counts
+    stamps, so two sensors do not halve its length. Measured: 0.7984 ± 0.0029 at t = 8 s.
     """
     run, cap = drift_run
     obs, ups, xs, sd = _run(run, cap, stretch=True, capacitance=True)
@@ -145,11 +145,43 @@ def test_capacitance_and_stretch_together(drift_run, by_capacitance, by_stretch)
     print("both:", f, "\nstretch only:", f_s)
     assert [u.kind for u in ups[:4]] == ["stretch", "capacitance"] * 2
     assert f["lam_2sigma"] >= 0.9
-    assert abs(f["mu_end"] - 0.8) < 0.03 and f["mu_end_std"] < 0.01
+    assert f["mu_2sigma"] >= 0.9           # tracked within 1 s of the drift
+    assert abs(f["mu_end"] - 0.8) <= 2 * f["mu_end_std"] and f["mu_end_std"] < 0.01
     assert obs.counts["reinitialized"] == 0
+    # the recovery comes after 19 gated stamps, each with both readings gated
+    recovered = [i for i, u in enumerate(ups) if u.status == "recovered"]
+    assert len(recovered) == 1
+    run_before = ups[recovered[0] - 38:recovered[0]]
+    assert [u.status for u in run_before] == ["gated"] * 38
+    assert len({u.stamp_ns for u in run_before}) == 19
     # two independent sensors: λ tighter than with either alone, and more accurate
     assert f["lam_std"] < min(f_c["lam_std"], f_s["lam_std"])
     assert f["lam_rms"] < min(f_c["lam_rms"], f_s["lam_rms"])
+
+
+def test_gate_run_counts_stamps_not_readings():
+    """Two wild readings per stamp: the covariance is re-inflated at the 20th gated stamp (the
+    first reading of it), not at the 20th reading; one reading per stamp recovers at the 20th."""
+    cfg = ObserverConfig(measurement_noise=SIGMA)
+    P = pack(NOM)
+    for per_stamp in (1, 2):
+        obs = Observer(NOM, DT, epoch_ns=EPOCH, config=cfg)
+        obs.add_input(0, 0.0)
+        statuses = []
+        for j in range(1, 21):
+            stamp = EPOCH + j * 1_000_000
+            lam = 3.5 + 1e-5 * j           # no two alike: not a stuck sensor
+            statuses.append(obs.process(stamp, lam).status)
+            if per_stamp == 2:
+                statuses.append(obs.process(stamp, float(electrical.capacitance(lam, P)),
+                                            kind="capacitance").status)
+        # with two, the second reading of the recovering stamp meets the re-inflated filter
+        want = ["gated"] * (19 * per_stamp) + ["recovered"] + ["accepted"] * (per_stamp - 1)
+        assert statuses == want, per_stamp
+        # a rewind to before the run replays it to the same statuses (the run is in the checkpoints)
+        late = obs.process(EPOCH + 500_000, 3.0)
+        assert late.status == "accepted" and late.reapplied == len(want)
+        assert obs.counts["recovered"] == 1 and obs.counts["gated"] == 19 * per_stamp
 
 
 def test_stretch_path_unchanged_by_the_capacitance_setting(drift_run):

@@ -27,9 +27,10 @@ Measurement update
     the gate away in NIS (χ²₁), an exact repeat of the same stamp and value
     (duplicate), or the `stuck_count`-th exact repeat in a row of a value
     (stuck sensor) is refused, counted and never absorbed. After
-    ``gate_recover_count`` gated measurements in a row the covariance is
-    re-inflated to its initial size and the measurement taken (counted as a
-    recovery): the gate must not lock the filter out for good.
+    ``gate_recover_count`` stamps in a row whose measurements were gated (the
+    stretch and the capacitance read at one stamp count once) the covariance is
+    re-inflated to its initial size and the next measurement of a new stamp taken
+    (counted as a recovery): the gate must not lock the filter out for good.
 
 Latency
     see :mod:`.history`: late and out-of-order measurements are put in stamp
@@ -59,8 +60,9 @@ from . import _kernels as K
 from . import health as H
 from .history import Checkpoint, Entry, History
 
-__all__ = ["PARAM_NAMES", "MEASUREMENT_KINDS", "capacitance_jacobian", "PUBLISHED_STATES", "STATUSES", "ObserverConfig", "ObserverError",
-           "Observer", "Update", "Estimate", "scaled_packed", "published_names"]
+__all__ = ["PARAM_NAMES", "MEASUREMENT_KINDS", "capacitance_jacobian", "PUBLISHED_STATES",
+           "STATUSES", "ObserverConfig", "ObserverError", "Observer", "Update", "Estimate",
+           "scaled_packed", "published_names"]
 
 PARAM_NAMES = ("mu_alpha_scale", "eta_beta_scale", "eta_alpha_scale", "electrostatic_scale")
 #: Published state order (the ``estimate`` message's position then velocity entries).
@@ -117,7 +119,8 @@ class ObserverConfig:
     gate_nis : float
         Refuse a measurement whose NIS exceeds this (χ²₁; 25 = 5σ, p ≈ 6e-7).
     gate_recover_count : int
-        After this many gated measurements in a row, re-inflate and take the next.
+        After this many stamps in a row with gated measurements (the readings of one
+        stamp count once), re-inflate and take the next measurement of a new stamp.
     stuck_count : int
         The `stuck_count`-th bit-identical value in a row is refused as a stuck sensor.
     history : int
@@ -183,8 +186,9 @@ class ObserverConfig:
             if isinstance(v, bool) or not isinstance(v, (int, float, np.floating, np.integer)):
                 raise ObserverError(f"`{f.name}` must be a number, got {v!r}")
             v = float(v)
-            strict = f.name in ("measurement_noise", "capacitance_noise_rel", "gate_nis", "linearization_interval_s",
-                                "gap_s", "param_min") or f.name.startswith("initial_std")
+            strict = f.name in ("measurement_noise", "capacitance_noise_rel", "gate_nis",
+                                "linearization_interval_s", "gap_s",
+                                "param_min") or f.name.startswith("initial_std")
             if not math.isfinite(v) or v < 0 or (strict and v == 0):
                 raise ObserverError(f"`{f.name}` must be finite and "
                                     f"{'positive' if strict else 'non-negative'}, got {v!r}")
@@ -386,9 +390,9 @@ class Observer:
         self._x = x0
         self._C = self._C0.copy()
         self._A = np.zeros((self.n, self.n))
-        self._aux = (math.nan, 0, 0)      # stuck-sensor monitor and gated run of the state
+        self._aux = (math.nan, 0, 0, None)   # stuck-sensor monitor and gated run of the state
         base = Checkpoint(int(k0), x0.copy(), self._C0.copy(), self._integ.get_full_state(),
-                          math.nan, 0, 0)
+                          math.nan, 0, 0, None)
         self._hist = History(base, cfg.history,
                              int(round(cfg.max_latency_s / self.dt_s)))
         self._in_steps: list[int] = []
@@ -562,11 +566,11 @@ class Observer:
         self._x = cp.x.copy()
         self._C = cp.C.copy()
         self._integ.set_full_state(cp.full)
-        self._aux = (cp.last_z, cp.run, cp.gated_run)
+        self._aux = (cp.last_z, cp.run, cp.gated_run, cp.gated_stamp_ns)
 
-    def _checkpoint(self, last_z, run, gated_run) -> Checkpoint:
+    def _checkpoint(self, last_z, run, gated_run, gated_stamp_ns) -> Checkpoint:
         return Checkpoint(self._integ.k, self._x.copy(), self._C.copy(),
-                          self._integ.get_full_state(), last_z, run, gated_run)
+                          self._integ.get_full_state(), last_z, run, gated_run, gated_stamp_ns)
 
     def _set_params(self) -> None:
         if self.p:
@@ -597,7 +601,7 @@ class Observer:
     def _apply(self, e: Entry) -> None:
         """Process entry `e` from the current filter state (at a step <= e.k)."""
         cfg = self.config
-        last_z, run, gated_run = self._aux
+        last_z, run, gated_run, gated_stamp = self._aux
         if not self._propagate(e.k):
             self._reinitialize(e)
             return
@@ -620,16 +624,20 @@ class Observer:
         last_z = e.z
         if run >= cfg.stuck_count - 1:
             e.status = STUCK
-        elif e.nis > cfg.gate_nis and gated_run + 1 < cfg.gate_recover_count:
+        elif e.nis > cfg.gate_nis and (e.stamp_ns == gated_stamp
+                                       or gated_run + 1 < cfg.gate_recover_count):
+            # the run counts stamps: the sensors read at one stamp are one gated instant
             e.status = GATED
-            gated_run += 1
+            if e.stamp_ns != gated_stamp:
+                gated_run += 1
+                gated_stamp = e.stamp_ns
         else:
             e.status = ACCEPTED
             if e.nis > cfg.gate_nis:
                 # a run of gated values: the filter is lost, not the sensor; start over
                 e.status = RECOVERED
                 self._C = self._C0.copy()
-            gated_run = 0
+            gated_run, gated_stamp = 0, None
             K.joseph_update(self._x, self._C, z_lam, r_lam)
             self._check_spd()
             if self.p:
@@ -640,8 +648,8 @@ class Observer:
             st = self._integ._state
             st[:5] = self._x[:5]
             st[10] = math.nan   # the FSAL derivative belongs to the prior mean
-        self._aux = (last_z, run, gated_run)
-        e.cp = self._checkpoint(last_z, run, gated_run)
+        self._aux = (last_z, run, gated_run, gated_stamp)
+        e.cp = self._checkpoint(last_z, run, gated_run, gated_stamp)
 
     def _reinitialize(self, e: Entry) -> None:
         self.events["model_failures"] += 1
@@ -652,8 +660,8 @@ class Observer:
         self._C = self._C0.copy()
         e.status = REINIT
         e.innovation = e.variance = e.nis = math.nan
-        self._aux = (e.z, 0, 0)
-        e.cp = self._checkpoint(e.z, 0, 0)
+        self._aux = (e.z, 0, 0, None)
+        e.cp = self._checkpoint(e.z, 0, 0, None)
 
     def _check_spd(self) -> None:
         C = self._C

@@ -36,7 +36,8 @@ class Checkpoint:
     full: np.ndarray         # (12,) FixedStepDP5.get_full_state()
     last_z: float            # last measured value taken (stuck-sensor monitor), NaN if none
     run: int                 # how many measurements in a row repeated it exactly
-    gated_run: int           # consecutive gated measurements
+    gated_run: int           # consecutive stamps whose measurements were gated
+    gated_stamp_ns: int | None = None   # the stamp of the last gated one, None after a take
 
 
 @dataclass
