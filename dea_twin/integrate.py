@@ -35,7 +35,7 @@ from .tableau import DORMAND_PRINCE, ButcherTableau
 
 __all__ = ["check_integrator_args", "is_integer", "is_real", "FixedStepDP5", "StepFailure", "StepSizeError", "StabilityBound", "stability_bound",
            "check_dt", "default_dt", "DtChoice", "pure_kernel", "numba_available",
-           "STATUS_MESSAGES", "STATUS_NAMES", "STATUSES"]
+           "STATUS_MESSAGES", "STATUS_NAMES", "STATUSES", "FULL_STATE_SIZE", "applied_from_u_f"]
 
 #: The kernels' failure codes: (status name, message).
 STATUSES = {
@@ -118,6 +118,15 @@ class RunResult:
     #: The voltage the membrane got over each step taken (V), behind a limiting amplifier
     #: (None without one: then it is the held or waveform voltage itself).
     applied_u: np.ndarray | None = None
+
+
+#: Length of :meth:`FixedStepDP5.get_full_state`: [y (5), f (5), u_f, k, U_applied].
+FULL_STATE_SIZE = 13
+
+
+def applied_from_u_f(u_f: float) -> float:
+    """The amplifier's last voltage of a 12-entry full state: u_f where finite, else 0 V."""
+    return float(u_f) if math.isfinite(u_f) else 0.0
 
 
 def is_integer(value) -> bool:
@@ -300,12 +309,28 @@ class FixedStepDP5:
         return int(self._amp_cnt[1])
 
     def get_full_state(self) -> np.ndarray:
-        """[y, f, u_f] and k, for checkpointing; see :meth:`set_full_state`."""
-        return np.concatenate([self._state, [float(self.k)]])
+        """[y (5), f (5), u_f, k, U_applied], for checkpointing; see :meth:`set_full_state`.
+
+        ``U_applied`` is :attr:`u_applied`, the voltage the amplifier applied over the last
+        step (0 unless the amplifier is limited): the next limited step starts from it.
+        """
+        return np.concatenate([self._state, [float(self.k), float(self._amp[2])]])
 
     def set_full_state(self, full: np.ndarray) -> None:
-        self._state = np.array(full[:11], dtype=np.float64)
-        self.k = int(full[11])
+        """Continue from a :meth:`get_full_state` (bit for bit as the run it was taken from).
+
+        A 12-entry [y, f, u_f, k] (the layout before ``U_applied``) takes the amplifier's last
+        voltage as u_f where it is finite (the voltage of the last step taken), else 0 V.
+        Clears the failure; keeps the monitors and the amplifier's counters.
+        """
+        arr = np.array(full, dtype=np.float64).reshape(-1)
+        if arr.shape[0] not in (FULL_STATE_SIZE - 1, FULL_STATE_SIZE):
+            raise ValueError(f"`full` must have {FULL_STATE_SIZE} entries [y, f, u_f, k, "
+                             f"U_applied] (or the first 12), got {arr.shape[0]}")
+        self._state = arr[:11].copy()
+        self.k = int(arr[11])
+        self._amp[2] = (arr[12] if arr.shape[0] == FULL_STATE_SIZE
+                        else applied_from_u_f(arr[10]))
         self.failure = None
 
     # -- stepping ---------------------------------------------------------------

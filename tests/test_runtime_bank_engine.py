@@ -129,3 +129,55 @@ def test_bank_message_arrays_are_the_single_twins_bit_for_bit(params_list):
             want = np.array(want)
             assert ((got.view(np.uint64) == want.view(np.uint64))
                     | (np.isnan(got) & np.isnan(want))).all(), i
+
+
+def test_bank_behind_amplifiers_is_each_single_twin_with_its_limits(params_list):
+    """Amplifier limits on some actuators: each one's published states, membrane voltages and
+    limited-step counters are the single twin's behind the same limits, bit for bit; the
+    actuator statuses carry the counters."""
+    from dea_twin.runtime.diagnostics import EngineInfo, actuator_status
+    limited = [params_list[0].replace(amplifier_current_A=2e-4),
+               params_list[1].replace(amplifier_slew_V_s=5e5), params_list[2]]
+    records, states = [], []
+    eng, disp = _engine(limited, records, states)
+    eng.start()
+    for i, v in ((0, 3000.0), (1, 2500.0), (2, 3500.0), (0, 1000.0), (1, 0.0)):
+        eng.submit(v, 0, actuator=i)
+        wait_delivered(lambda: any(r.voltage_V == v and r.cause == "command" and r.actuator == i
+                                   for r in _applied(records, i)), f"{v} V applied to {i}", disp)
+        k = eng.stats(new_period=False).step
+        wait_delivered(lambda: states and states[-1].step > k + 500, "500 steps more", disp)
+    eng.stop()
+    disp.stop()
+    st = eng.stats(new_period=False)
+    last = states[-1].step
+    for i, p in enumerate(limited):
+        u = np.zeros(last)
+        for a in _applied(records, i):
+            u[a.step:] = a.voltage_V
+        ref = FixedStepDP5(p, DT)
+        res = ref.advance_held(u, stride=10)
+        want = dict(zip(res.sample_steps.tolist(), res.samples_y))
+        applied = res.applied_u if res.applied_u is not None else u
+        got = {s.step: s.actuators[i] for s in states}
+        common = sorted(set(want) & set(got))
+        assert len(common) > 100
+        # in lockstep a command is picked up at the step already published: its state holds
+        # the voltage from before it
+        moved = {a.step for a in _applied(records, i)}
+        for k in common:
+            assert (np.array(got[k].y).view(np.uint64) == want[k].view(np.uint64)).all(), (i, k)
+            if k < last and k not in moved:
+                # the voltage from step k on: what the single twin applied over step k
+                assert got[k].u_V == applied[k], (i, k)
+        assert st.actuators[i].slew_limited_steps == ref.slew_limited_steps, i
+        assert st.actuators[i].current_limited_steps == ref.current_limited_steps, i
+    assert st.actuators[0].current_limited_steps > 40 and st.actuators[1].slew_limited_steps > 40
+    assert st.current_limited_steps == st.actuators[0].current_limited_steps
+    info = EngineInfo(running=True, lockstep=True, backend="numba", thread_priority="", dt_ns=100_000,
+                      publish_stride=10, epoch_ns=0, gent_margin=0.02, preset="vhb4910",
+                      command_timeout_s=0.0)
+    values = dict(actuator_status("a1", "hw", st.actuators[1], info=info, totals={},
+                                  period={}).values)
+    assert values["slew_limited_steps"] == str(st.actuators[1].slew_limited_steps)
+    assert "membrane_voltage_V" in values and "current_limited_steps" in values

@@ -250,9 +250,10 @@ def run_metadata_record(resolved, *, epoch_ns: int, start_wall_ns: int,
         The initial state, restored by every reset (default: the rest state).
     first_step : int
         Step index at which the recording starts.
-    start_full_state : array_like, shape (12,), optional
+    start_full_state : array_like, shape (13,) or (12,), optional
         ``FixedStepDP5.get_full_state()`` at `first_step` when the recording
-        starts in the middle of a run (default: `y0` with no derivative).
+        starts in the middle of a run (default: `y0` with no derivative); 12 entries
+        leave out the amplifier's last voltage (see ``FixedStepDP5.set_full_state``).
     actuators : sequence of (name, resolved), optional
         A bank: each actuator's name and resolved parameters (as `resolved`), in
         the bank's order. Stored as ``actuators`` (the names) and ``bank`` (per
@@ -295,8 +296,8 @@ def run_metadata_record(resolved, *, epoch_ns: int, start_wall_ns: int,
     }
     if start_full_state is not None:
         full = [float(v) for v in start_full_state]
-        if len(full) != 12:
-            raise ValueError(f"`start_full_state` must have 12 entries, got {len(full)}")
+        if len(full) not in (12, 13):
+            raise ValueError(f"`start_full_state` must have 13 entries (or 12), got {len(full)}")
         rec["start_full_state"] = json.dumps([float_hex(v) for v in full])
     if actuators:
         if start_full_state is not None:
@@ -334,8 +335,9 @@ def parse_run_metadata(rec: Mapping[str, str]) -> RunMetadata:
         full = None
         if "start_full_state" in rec:
             full = tuple(hex_float(s) for s in json.loads(rec["start_full_state"]))
-            if len(full) != 12:
-                raise ValueError(f"`start_full_state` must have 12 entries, got {len(full)}")
+            if len(full) not in (12, 13):
+                raise ValueError(f"`start_full_state` must have 13 entries (or 12), "
+                                 f"got {len(full)}")
         extra = {k[2:]: v for k, v in rec.items() if k.startswith("x_")}
         bank = tuple(_bank_member(m) for m in json.loads(rec["bank"])) if "bank" in rec else ()
         if bank and [m.name for m in bank] != json.loads(rec.get("actuators", "[]")):

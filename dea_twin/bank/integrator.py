@@ -8,7 +8,10 @@ statuses, and it advances in batches of steps with held voltages.
 
 Determinism: each actuator's trajectory is bit-identical to a single-actuator
 ``FixedStepDP5(params_i, dt).advance_held(u_i)`` with the same voltages, whatever
-the number of actuators, their order, the split into batches or the backend.
+the number of actuators, their order, the split into batches or the backend. Behind
+limiting amplifiers (``amplifier_slew_V_s`` / ``amplifier_current_A``, :mod:`.amplifier`)
+the voltages are commands, and each actuator is bit-identical to the single twin with the
+same commands.
 """
 from __future__ import annotations
 
@@ -19,11 +22,13 @@ from typing import Sequence
 import numpy as np
 
 from .. import kernel as _scalar_compiled
-from ..integrate import (REFINE_FACTOR, REFINE_TOL, STATUS_MESSAGES, FixedStepDP5, StepFailure,
-                         check_integrator_args, is_integer, load_pure, pure_kernel)
+from ..integrate import (FULL_STATE_SIZE, REFINE_FACTOR, REFINE_TOL, STATUS_MESSAGES,
+                         FixedStepDP5, StepFailure, applied_from_u_f, check_integrator_args,
+                         is_integer, load_pure, pure_kernel)
 from ..model import N_STATES, Params, initial_state, pack
 from ..tableau import DORMAND_PRINCE, ButcherTableau
 from . import kernel as _compiled
+from .amplifier import BankAmplifier
 
 __all__ = ["BankIntegrator", "BankResult", "pure_bank_kernel", "FULL_STATE_SIZE"]
 
@@ -32,8 +37,6 @@ __all__ = ["BankIntegrator", "BankResult", "pure_bank_kernel", "FULL_STATE_SIZE"
 #: lanes the vectorised kernel's per-step overhead costs about what it saves. Same bits.
 SCALAR_MAX_N = 1
 
-#: Length of :meth:`BankIntegrator.get_full_state`: [y (5), f (5), u_f, k], as FixedStepDP5's.
-FULL_STATE_SIZE = 12
 
 def pure_bank_kernel():
     """The bank kernel module loaded as plain Python (same source, no numba)."""
@@ -61,6 +64,10 @@ class BankResult:
         The held voltage (V) of the step that ended at each sample.
     sample_steps : ndarray of int, shape (m,)
         Global step index k of each sample (state at t = k·dt).
+    applied_u : ndarray, shape (n, N), or None
+        Behind limiting amplifiers (:mod:`.amplifier`): the voltage each membrane got over
+        each step it took (NaN for steps it did not take); None without them (the held
+        voltages are what the membranes get).
     """
 
     n_steps: int
@@ -69,6 +76,7 @@ class BankResult:
     samples_y: np.ndarray
     samples_u: np.ndarray
     sample_steps: np.ndarray
+    applied_u: np.ndarray | None = None
 
 
 class BankIntegrator:
@@ -122,11 +130,6 @@ class BankIntegrator:
         for i, p in enumerate(params_list):
             if not isinstance(p, Params):
                 raise TypeError(f"`params_list[{i}]` must be a Params, got {type(p).__name__}")
-            if p.amplifier_limited:
-                raise ValueError(f"`params_list[{i}]` sets an amplifier limit "
-                                 "(`amplifier_slew_V_s` / `amplifier_current_A`): a bank steps "
-                                 "its actuators with the voltages held as commanded; run that "
-                                 "actuator as a single twin, or leave the limits out")
         check_integrator_args(dt_s, tableau, backend, refine_factor, refine_tol, k0)
         self.params = params_list
         self.n_actuators = N = len(params_list)
@@ -172,6 +175,10 @@ class BankIntegrator:
         self._no_u = np.zeros((1, N))
         self._scalar_scratch = None
         self.failures: list[StepFailure | None] = [None] * N
+        #: The actuators' amplifiers (:class:`~dea_twin.bank.amplifier.BankAmplifier`) when
+        #: any of them sets a limit, else None: the held voltages go to the membranes.
+        self.amplifier = (BankAmplifier(params_list, self.dt_s)
+                          if any(p.amplifier_limited for p in params_list) else None)
         self.k = int(k0)
         self.reset(k0=k0)
 
@@ -233,6 +240,8 @@ class BankIntegrator:
             self._ST[a] = _compiled.OK
             self._FK[a] = 0
             self.failures[a] = None
+        if self.amplifier is not None:
+            self.amplifier.reset(list(lanes))
         self.monitor_reset(i)
 
     def monitor_reset(self, i: int | None = None) -> None:
@@ -281,24 +290,28 @@ class BankIntegrator:
         return self._MON1.copy()
 
     def get_full_state(self, i: int) -> np.ndarray:
-        """[y (5), f (5), u_f, k] of actuator `i`: FixedStepDP5's 12-entry layout.
+        """[y (5), f (5), u_f, k, U_applied] of actuator `i`: FixedStepDP5's layout.
 
         ``FixedStepDP5(params_i, dt).set_full_state(bank.get_full_state(i))`` continues
-        the actuator bit for bit as a single twin.
+        the actuator bit for bit as a single twin (U_applied: its amplifier's last voltage).
         """
         a = self._index(i)
-        return np.concatenate([self._Y[:, a], self._F[:, a], [self._UF[a], float(self.k)]])
+        u_amp = 0.0 if self.amplifier is None else float(self.amplifier.u_last[a])
+        return np.concatenate([self._Y[:, a], self._F[:, a],
+                               [self._UF[a], float(self.k), u_amp]])
 
     def set_full_state(self, i: int, full) -> None:
-        """Set actuator `i` from a 12-entry [y, f, u_f, k] (e.g. FixedStepDP5.get_full_state()).
+        """Set actuator `i` from a [y, f, u_f, k, U_applied] (e.g. FixedStepDP5.get_full_state();
+        12 entries without U_applied are read as :meth:`FixedStepDP5.set_full_state` reads them).
 
-        Its k must be the bank's step index. Clears the actuator's failure; keeps its monitors.
+        Its k must be the bank's step index. Clears the actuator's failure; keeps its monitors
+        and its amplifier's counters.
         """
         a = self._index(i)
         arr = np.array(full, dtype=np.float64)
-        if arr.shape != (FULL_STATE_SIZE,):
-            raise ValueError(f"`full` must have {FULL_STATE_SIZE} entries [y, f, u_f, k], "
-                             f"got shape {arr.shape}")
+        if arr.shape not in ((FULL_STATE_SIZE,), (FULL_STATE_SIZE - 1,)):
+            raise ValueError(f"`full` must have {FULL_STATE_SIZE} entries [y, f, u_f, k, "
+                             f"U_applied] (or the first 12), got shape {arr.shape}")
         if int(arr[11]) != self.k:
             raise ValueError(f"`full` is at step {int(arr[11])}, the bank at step {self.k}")
         if not np.all(np.isfinite(arr[:5])):
@@ -309,6 +322,9 @@ class BankIntegrator:
         self._ST[a] = _compiled.OK
         self._FK[a] = 0
         self.failures[a] = None
+        if self.amplifier is not None:
+            self.amplifier.set_last(a, arr[12] if arr.shape[0] == FULL_STATE_SIZE
+                                    else applied_from_u_f(arr[10]))
 
     def freeze(self, i: int) -> None:
         """Freeze actuator `i` at its current state (a fault found outside the kernel, e.g. a
@@ -370,6 +386,13 @@ class BankIntegrator:
         if not is_integer(stride) or stride < 0:
             raise ValueError(f"`stride` must be an integer >= 0, got {stride!r}")
         stride = int(stride)
+        if self.amplifier is not None:
+            return self.amplifier.advance(self, u, per_step, n, stride)
+        return self._advance_held(u, per_step, n, stride)
+
+    def _advance_held(self, u: np.ndarray, per_step: bool, n: int, stride: int) -> BankResult:
+        """:meth:`advance_held` of validated arguments, `u` (1 or n, N) what the membranes get."""
+        N = self.n_actuators
         k0 = self.k
         m = (k0 + n) // stride - k0 // stride if stride > 0 else 0
         if m:

@@ -33,7 +33,7 @@ class Checkpoint:
     k: int
     x: np.ndarray            # (n,) mean of the augmented state
     C: np.ndarray            # (n, n) covariance
-    full: np.ndarray         # (12,) FixedStepDP5.get_full_state()
+    full: np.ndarray         # (13,) FixedStepDP5.get_full_state()
     last_z: float            # last measured value taken (stuck-sensor monitor), NaN if none
     run: int                 # how many measurements in a row repeated it exactly
     gated_run: int           # consecutive stamps whose measurements were gated

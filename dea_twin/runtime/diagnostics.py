@@ -188,6 +188,9 @@ def actuator_status(name: str, hardware_id: str, act, *, info: EngineInfo,
         "timeouts": act.timeouts, "voltage_limit_V": voltage_limit_V,
         "breakdown_margin": act.breakdown_margin, "breakdown_margin_run": act.breakdown_margin_run,
         "breakdown_warn_margin": act.breakdown_warn_margin,
+        "membrane_voltage_V": act.membrane_voltage_V,
+        "slew_limited_steps": act.slew_limited_steps,
+        "current_limited_steps": act.current_limited_steps,
     }
     for key in BANK_COUNTERS:
         values[key] = totals.get(key, 0)

@@ -229,8 +229,9 @@ class _SinglePlant:
         ig = self.integ
         return [amplifier_step(ig.u_applied, float(u[0]), float(ig.y[0]), ig.dt_s, ig.params)[0]]
 
-    def amplifier_counts(self) -> tuple[int, int]:
-        return self.integ.slew_limited_steps, self.integ.current_limited_steps
+    def amplifier_counts(self) -> tuple[list, list]:
+        """Steps spent slew- and current-limited per actuator since its reset."""
+        return [self.integ.slew_limited_steps], [self.integ.current_limited_steps]
 
 
 class _BankPlant:
@@ -268,10 +269,17 @@ class _BankPlant:
         self.bank.freeze(i)
 
     def applied(self, u: np.ndarray) -> list:
-        return u.tolist()        # a bank has no amplifier limits (BankIntegrator refuses them)
+        """The voltage each membrane gets over the next step (behind its amplifier, if limited)."""
+        amp = self.bank.amplifier
+        if amp is None:
+            return u.tolist()
+        return amp.applied(self.bank.y[:, 0], u).tolist()
 
-    def amplifier_counts(self) -> tuple[int, int]:
-        return 0, 0
+    def amplifier_counts(self) -> tuple[list, list]:
+        amp = self.bank.amplifier
+        if amp is None:
+            return [0] * self.n, [0] * self.n
+        return amp.slew_limited_steps.tolist(), amp.current_limited_steps.tolist()
 
 
 class Engine:
@@ -414,6 +422,7 @@ class Engine:
             wall_period = (now - self._period_mono) * 1e-9
             wall_run = (now - self._run_mono - paused_ns) * 1e-9
             u_all = self._plant.applied(self.u)
+            slew_n, cur_n = self._plant.amplifier_counts()
             acts = tuple(ActuatorStats(
                 u_held_V=float(self.u[i]), u_since_step=self.u_since[i],
                 fault=self.fault or self.faults[i],
@@ -427,11 +436,11 @@ class Engine:
                 breakdown_margin=float(self.margin_period[i]),
                 breakdown_margin_run=float(self.margin_run[i]),
                 breakdown_warn_margin=float(self.params_all[i].breakdown_warn_margin),
-                membrane_voltage_V=float(u_all[i]))
+                membrane_voltage_V=float(u_all[i]), slew_limited_steps=int(slew_n[i]),
+                current_limited_steps=int(cur_n[i]))
                 for i in range(self.n))
             a0 = acts[0]
-            u_mem = float(self._plant.applied(self.u)[0])
-            slew_n, cur_n = self._plant.amplifier_counts()
+            u_mem = a0.membrane_voltage_V
             out = EngineStats(
                 step=k,
                 t_s=k * self.dt_ns * 1e-9,
@@ -471,8 +480,8 @@ class Engine:
                 breakdown_margin_run=float(self.margin_run.max()),
                 breakdown_warn_margin=self.warn_margin,
                 membrane_voltage_V=u_mem,
-                slew_limited_steps=slew_n,
-                current_limited_steps=cur_n,
+                slew_limited_steps=a0.slew_limited_steps,
+                current_limited_steps=a0.current_limited_steps,
                 limit_point_voltage_V=self.limit_voltage_V,
                 limit_point_margin=abs(u_mem) / self.limit_voltage_V,
             )
