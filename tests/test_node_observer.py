@@ -383,6 +383,41 @@ def test_observe_demo_shows_the_drift_detected_and_tracked(tmp_path):
     assert r.returncode == 2 and "`--drift-at`" in r.stderr and "Traceback" not in r.stderr
 
 
+def test_self_sensing_observe_demo_measures_the_capacitance(tmp_path):
+    """`demo --observe --self-sensing`: the plant's capacitance (0.1 % of C at rest) is what the
+    node's observer gets, and the estimate still follows the plant through the drift."""
+    import json
+    import subprocess
+    import sys
+    from dea_twin import electrical
+    from dea_twin.model import pack
+    env = dict(os.environ, ROS_DOMAIN_ID=str(free_domain()),
+               ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
+    out = tmp_path / "selfsense"
+    r = subprocess.run([sys.executable, "-m", "dea_twin", "demo", "--observe", "--self-sensing",
+                        "--duration", "4", "--drift-at", "2", "--out", str(out)], env=env,
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr[-3000:]
+    sigma_c = 1e-3 * float(electrical.capacitance(NOM.lambda0, pack(NOM)))
+    first = r.stdout.splitlines()[0]
+    assert "self-sensing: the capacitance measured at" in first, first
+    assert f"σ = {sigma_c:.3g} F (0.1 % of C at rest)" in first, first
+    s = json.loads((out / "summary.json").read_text())
+    assert s["measured"] == "capacitance" and s["capacitance_noise_rel"] == 1e-3
+    assert s["counts"]["accepted"] >= s["measurements_sent"] // 2, s["counts"]
+    assert s["counts"].get("reinitialized", 0) == 0
+    before, after = s["figures"]["before_drift"], s["figures"]["after_drift"]
+    # as in the stretch-measured demo: a handful of estimates per window, an honest 2σ band
+    assert before["within_2sigma"]["lambda"] >= 2 / 3 and after["within_2sigma"]["lambda"] >= 2 / 3
+    assert after["open_loop_lambda_rms_error"] > 20 * after["lambda_rms_error"]
+    q = after["mu_alpha_scale"]
+    assert abs(q["final"] - 0.8) < 3 * q["final_sigma"], q
+    rows = (out / "estimate.csv").read_text().splitlines()
+    assert rows[0].startswith("stamp_ns,") and len(rows) > 50
+    assert (out / "observe.rrd").stat().st_size > 10_000
+    assert f"output: {out}" in r.stdout and "Traceback" not in r.stderr
+
+
 def test_the_sink_reads_the_state_step_from_the_message_or_its_cdr():
     from rclpy.serialization import serialize_message
 
