@@ -75,6 +75,27 @@ def test_a_bank_replays_bit_for_bit_per_actuator(tmp_path, bank_file):
         assert (r.state_y.view(np.uint64) == want.view(np.uint64)).all()
 
 
+def test_a_bank_behind_amplifiers_replays_bit_for_bit(tmp_path):
+    """Amplifier limits on some actuators: replay re-runs each as the single twin behind the
+    same limits and meets every state message bit for bit (stresses at the membrane voltage)."""
+    f = tmp_path / "amp.toml"
+    f.write_text('base = "vhb4910"\n[actuators.cur]\namplifier_current_A = 2e-4\n'
+                 '[actuators.free]\n[actuators.slew]\namplifier_slew_V_s = 4e5\n'
+                 'amplifier_current_A = 5e-4\n')
+    names = ("cur", "free", "slew")
+    rb = resolve_bank(None, f, names)
+    run = write_synthetic_bank(tmp_path / "amp.mcap", list(rb.actuators), names, n_steps=2000,
+                               base=rb.base,
+                               commands=[(100, 0, 3000.0), (100, 2, 3000.0), (300, 1, 1500.0),
+                                         (700, 0, 500.0), (900, 2, 0.0)],
+                               resets=[(1200, 0)])
+    assert [p.amplifier_limited for p in run.params] == [True, False, True]
+    rep = replay(run.path)
+    assert rep["passed"] and rep["bitwise_equal"], rep
+    assert all(a["bitwise_equal"] and a["messages_compared"] == len(run.state_steps)
+               for a in rep["actuators"].values())
+
+
 def test_the_order_of_the_actuators_does_not_change_any_trajectory(tmp_path, bank_file):
     a = _write(tmp_path / "a.mcap", bank_file, ("left", "right", "soft"),
                commands=[(100, 0, 2000.0), (100, 1, 3000.0), (400, 2, 1000.0)], resets=())

@@ -202,7 +202,9 @@ def write_synthetic_bank(path, resolved: Sequence, names: Sequence[str], *, dt_s
             stamp = epoch_ns + k * out.dt_ns
             rec.record_applied_rows(rows)
             rows = []
-            pos, vel, eff = bank_state_arrays(bank.y, bank.f, u, PT)
+            # the stresses at the voltages the membranes get (after their amplifiers)
+            us = u if bank.amplifier is None else bank.amplifier.applied(bank.y[:, 0], u)
+            pos, vel, eff = bank_state_arrays(bank.y, bank.f, us, PT)
             rec.record_state(cdr.encode_joint_state(stamp, jn, pos.ravel().tolist(),
                                                     vel.ravel().tolist(), eff.ravel().tolist()),
                              stamp)
