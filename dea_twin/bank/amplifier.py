@@ -114,8 +114,7 @@ class BankAmplifier:
         held, or (n, N) per step). Returns its BankResult for the whole batch, with
         ``applied_u`` (n, N): what each membrane got over each step it took (NaN elsewhere)."""
         from .integrator import BankResult
-        N = self.n
-        applied = np.full((n, N), math.nan)
+        applied = np.full((n, self.n), math.nan)
         parts = []
         i = 0
         while i < n:
@@ -124,8 +123,8 @@ class BankAmplifier:
             parts.append(r)
             self._commit(u_chunk, why, r.n_done, applied[i:j])
             i = j
-        if not parts:
-            r = bank._advance_held(u, per_step, 0, stride)
+        if len(parts) <= 1:
+            r = parts[0] if parts else bank._advance_held(u, per_step, 0, stride)
             r.applied_u = applied
             return r
         failures = {}
@@ -138,11 +137,11 @@ class BankAmplifier:
             np.concatenate([r.sample_steps for r in parts]), applied)
 
     def _chunk(self, bank, u, per_step, i, n):
-        """Steps i .. j−1 whose voltages are known from the state at step i: (j, voltages, why)."""
+        """Steps i .. j−1 whose voltages are known from the state at step i: (j, voltages (j − i,
+        N), what limited them (same shape; None: nothing))."""
         active = self.limited & (bank.status == 0)    # frozen actuators take no steps
-        needs_lam = active & self._current
-        cap = self._cap(bank.y[:, 0])
         prev = self.u_last.copy()
+        cap = None
         rows, whys = [], []
         j = i
         while j < n:
@@ -153,29 +152,44 @@ class BankAmplifier:
                 # the commands of the limited actuators stay there
                 if per_step:
                     same = (u[j:, active] == prev[active]).all(axis=1)
-                    m = int(np.argmin(same)) if not same.all() else n - j
+                    m = n - j if same.all() else int(np.argmin(same))
+                    rows.append(u[j:j + m])
                 else:
                     m = n - j
-                rows.append(u[j:j + m] if per_step else np.broadcast_to(u[0], (m, self.n)))
-                whys.append(np.zeros((m, self.n), dtype=np.int64))
+                    rows.append(np.broadcast_to(u[0], (m, self.n)))
+                whys.append(None)
                 j += m
                 continue
-            if j > i and (needs_lam & ~settled).any():
+            if j > i and (active & self._current & ~settled).any():
                 break   # a current limit needs the stretch at this step's start
+            if cap is None:
+                cap = self._cap(bank.y[:, 0])    # the stretches at step i
             uj, wj = amp_lanes(prev, cmd, cap, self.d_slew, self.q_max)
             rows.append(uj[None, :])
             whys.append(wj[None, :])
             prev = uj
             j += 1
-        return j, np.ascontiguousarray(np.concatenate(rows)), np.concatenate(whys)
+        if len(rows) == 1:
+            return j, np.ascontiguousarray(rows[0]), whys[0]
+        why = np.concatenate([np.zeros((r.shape[0], self.n), dtype=np.int64) if w is None else w
+                              for r, w in zip(rows, whys)])
+        return j, np.ascontiguousarray(np.concatenate(rows)), why
 
     def _commit(self, u_chunk, why, n_done, applied_out) -> None:
         """Keep what the steps each actuator took did: its last voltage and its counters."""
-        for a in np.flatnonzero(n_done):
-            d = int(n_done[a])
-            applied_out[:d, a] = u_chunk[:d, a]
-            if self.limited[a]:
-                self.u_last[a] = u_chunk[d - 1, a]
-                w = why[:d, a]
-                self.counts[0, a] += int(np.count_nonzero(w == _SLEW))
-                self.counts[1, a] += int(np.count_nonzero(w == _CURRENT))
+        m = u_chunk.shape[0]
+        if (n_done == m).all():
+            applied_out[...] = u_chunk
+            lanes = self.limited
+            self.u_last[lanes] = u_chunk[m - 1, lanes]
+            took = None
+        else:
+            took = np.arange(m)[:, None] < n_done[None, :]
+            applied_out[took] = u_chunk[took]
+            lanes = np.flatnonzero(self.limited & (n_done > 0))
+            self.u_last[lanes] = u_chunk[n_done[lanes] - 1, lanes]
+        if why is None:
+            return
+        w = np.where(self.limited if took is None else took & self.limited, why, _FREE)
+        self.counts[0] += np.count_nonzero(w == _SLEW, axis=0)
+        self.counts[1] += np.count_nonzero(w == _CURRENT, axis=0)
