@@ -277,6 +277,31 @@ def test_out_of_order_equals_stamp_order_bit_for_bit(short_run):
     assert len(late) > 50 and all(by_stamp[u.stamp_ns] == u.nis for u in late)
 
 
+def test_out_of_order_behind_a_limiting_amplifier_equals_stamp_order():
+    """The observed twin behind a current-limited amplifier (every command change a ramp of
+    several steps): late measurements send the filter back to checkpoints in the middle of
+    ramps, and the checkpoints hold the amplifier's last voltage, so the result is stamp
+    order's, bit for bit."""
+    p = NOM.replace(amplifier_current_A=2e-5)        # about 6 V per step at rest
+    n = int(0.6 / DT)
+    run = simulate_plant(p, DT, n, sine_commands(n, DT, every=100), measure_every=10,
+                         noise_std=SIGMA, seed=4, epoch_ns=EPOCH)
+    m = len(run.values)
+    delay = np.random.default_rng(12).integers(0, 5_000_000, size=m)
+    outs = []
+    for order in (np.arange(m), np.argsort(run.stamps_ns + delay, kind="stable")):
+        obs = Observer(p, DT, epoch_ns=run.epoch_ns, config=ObserverConfig(measurement_noise=SIGMA))
+        for k, u in run.commands:
+            obs.add_input(k, u)
+        for i in order:
+            obs.process(int(run.stamps_ns[i]), float(run.values[i]))
+        outs.append(obs)
+    assert outs[0]._integ.current_limited_steps > 300       # the ramps are there
+    assert outs[1].events["reordered"] > 50
+    assert np.array_equal(outs[0]._hist.head.x, outs[1]._hist.head.x)
+    assert np.array_equal(outs[0]._hist.head.C, outs[1]._hist.head.C)
+
+
 def test_bad_streams_are_refused_counted_and_survived(short_run):
     run = short_run
     stamps = [int(s) for s in run.stamps_ns]
