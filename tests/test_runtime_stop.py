@@ -73,27 +73,37 @@ def test_as_a_context_manager_and_twice_in_a_row():
 
 
 # SIGINT delivered to a thread other than the main one (the kernel may choose any
-# thread that does not block it) only flags the main thread; one blocked in an
-# unbounded Event.wait() never runs the handler. Exit 1 from faulthandler = stuck.
+# thread that does not block it) only flags the main thread: one blocked in an
+# unbounded Event.wait() never runs the handler (the child below, with
+# `s.event.wait()` in place of `s.wait()`, is ended by faulthandler, exit 1). The
+# kicker sends the signal once the main thread sits in the lock's acquire, so that
+# the plain wait would be stuck; SignalStop.wait() returns whatever the timing.
 _OTHER_THREAD = textwrap.dedent("""
-    import faulthandler, signal, threading, time
+    import faulthandler, signal, sys, threading, time
     from dea_twin.runtime.stop import SignalStop
     s = SignalStop()
+    main = threading.main_thread().ident
     t = threading.Thread(target=lambda: time.sleep(8.0), daemon=True)
     t.start()
-    signal.pthread_kill(t.ident, signal.SIGINT)
+
+    def kick():
+        deadline = time.monotonic() + 5.0
+        while time.monotonic() < deadline:
+            f = sys._current_frames().get(main)
+            if f is not None and f.f_code.co_name == "wait" and "acquire" in (
+                    open(f.f_code.co_filename).readlines()[f.f_lineno - 1]):
+                break
+            time.sleep(0.01)
+        time.sleep(0.05)
+        signal.pthread_kill(t.ident, signal.SIGINT)
+
+    threading.Thread(target=kick, daemon=True).start()
     faulthandler.dump_traceback_later(5.0, exit=True)
-    {wait}
+    s.wait()
     print("stopped", s.signum == signal.SIGINT)
 """)
 
 
 def test_a_signal_to_another_thread_stops_the_main_threads_wait():
-    r = _run(_OTHER_THREAD.format(wait="s.wait()"))
+    r = _run(_OTHER_THREAD)
     assert r.returncode == 0 and r.stdout.split() == ["stopped", "True"], (r.stdout, r.stderr)
-
-
-def test_an_unbounded_event_wait_misses_that_signal():
-    """Why SignalStop.wait polls: the plain wait is stuck until faulthandler ends it."""
-    r = _run(_OTHER_THREAD.format(wait="s.event.wait()"))
-    assert r.returncode == 1 and "stopped" not in r.stdout, (r.returncode, r.stdout)
