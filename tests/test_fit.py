@@ -432,16 +432,17 @@ def test_simulate_names_the_parameter_file_it_runs_on(tmp_path, capsys):
 
 
 def test_actuator_jacobian_is_the_same_on_one_thread_and_on_several(tmp_path, base):
-    """The Jacobian's columns run on threads: the same computations, so the same bits; and the
-    residuals the solver just had at the centre are reused, not recomputed."""
+    """Forward differences (jac="fd"): the Jacobian's columns run on threads, the same
+    computations, so the same bits; and the residuals the solver just had at the centre are
+    reused, not recomputed. (Sensitivities: tests/test_sensitivity.py.)"""
     f = synthetic_actuator(tmp_path, base, "step:level=3000", 1.0, "a.csv", 4)
     sets = [read_dataset(f)]
     free = F.make_free(["electrostatic_factor", "eta_alpha_Ns_m", "tau_beta_s[0]"], base, sets)
-    one, four = (F.Problem(base, sets, free, threads=n) for n in (1, 4))
+    one, four = (F.Problem(base, sets, free, threads=n, jac="fd") for n in (1, 4))
     z = one.z_of(base) + 0.1
     r1, r4 = one.residuals(z), four.residuals(z)
     J1, J4 = one.jacobian(z), four.jacobian(z)
     assert np.array_equal(r1, r4) and np.array_equal(J1, J4)
     assert one.n_runs == four.n_runs == 1 + len(free)     # the centre once, one run per column
-    fresh = F.Problem(base, sets, free, threads=1)
+    fresh = F.Problem(base, sets, free, threads=1, jac="fd")
     assert np.array_equal(fresh.jacobian(z), J1) and fresh.n_runs == 1 + len(free)

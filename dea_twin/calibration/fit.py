@@ -18,7 +18,11 @@ bootstrap (over files when there are enough, else over blocks of residuals)
 can run on Dask.
 
 Forward models: tensile files through :mod:`.tensile` (compiled), actuator
-files through :class:`~dea_twin.integrate.FixedStepDP5` (the twin's kernel).
+files through :class:`~dea_twin.integrate.FixedStepDP5` (the twin's kernel). The
+Jacobian's actuator rows come from forward sensitivities (:mod:`.sensitivity`: the run
+and its derivatives in one pass, exact for the discrete run), its tensile rows from
+forward differences; ``Problem(jac="fd")`` differentiates actuator runs by one perturbed
+run per parameter instead.
 """
 from __future__ import annotations
 
@@ -35,7 +39,9 @@ from typing import Sequence
 import numpy as np
 
 from ..integrate import FixedStepDP5, stability_bound
-from ..model import N_BRANCHES, Params, ParameterError, initial_state, relaxed_equilibrium
+from ..model import N_BRANCHES, Params, ParameterError, initial_state, pack, relaxed_equilibrium
+from ..tableau import DORMAND_PRINCE
+from . import sensitivity as SENS
 from . import tensile as T
 from .data import ACTUATOR, TENSILE, Dataset
 
@@ -50,6 +56,9 @@ NOT_IDENTIFIED_LOG_SE = 0.5
 RCOND = 1e-10
 #: Log-space step of the finite-difference Jacobian.
 FD_STEP = 1e-6
+#: How the Jacobian's actuator rows are computed: forward sensitivities (one pass of the run
+#: with its tangents) or forward differences (one perturbed run per free parameter).
+JAC_MODES = ("sensitivity", "fd")
 
 _LIST_FIELDS = ("mu_beta_Pa", "tau_beta_s")
 _TENSILE_DEFAULT = ("mu_alpha_Pa", "J_alpha", "mu_beta_Pa", "tau_beta_s", "J_beta")
@@ -163,6 +172,48 @@ def _run_actuator(p: Params, ds: Dataset, dt_s: float, initial: str) -> np.ndarr
     return lam_rec[idx]
 
 
+def _run_actuator_sens(p: Params, ds: Dataset, dt_s: float, initial: str, dP: np.ndarray,
+                       dy0: np.ndarray, pool=None) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`_run_actuator` (the same stretch, bit for bit) and ∂λ/∂z at every sample,
+    shape (n, nz), from the packed-parameter and initial-state tangents `dP`, `dy0`
+    (:func:`.sensitivity.param_tangents`). With a thread `pool`, the tangents are split
+    over its threads (each integrates the state with its share; the same numbers)."""
+    dt, u, steps = _actuator_grid(ds, dt_s)
+    y0 = _actuator_y0(p, u, initial)
+    g = int(np.gcd.reduce(np.diff(steps))) if steps.size > 1 else 1
+    g = max(g, 1)
+    A, B, _, E = DORMAND_PRINCE.arrays()
+    P = pack(p)
+    u = np.ascontiguousarray(u, dtype=np.float64)
+    nz = dP.shape[0]
+    n_out = u.size // g
+
+    def run(idx):
+        k = len(idx)
+        y = y0.copy()
+        S = np.ascontiguousarray(dy0[idx].T).ravel().copy()     # component-major
+        Q = np.ascontiguousarray(dP[idx]).ravel()
+        lam = np.zeros(max(n_out, 1))
+        dlam = np.zeros(max(n_out * k, 1))
+        done, status, m = SENS.run_held(y, S, u, dt, P, Q, k, A, B, E, g, lam, dlam)
+        if status != SENS.OK:
+            from ..integrate import STATUS_MESSAGES
+            raise T.TensileError(f"{ds.name}: the membrane model stopped: "
+                                 f"{STATUS_MESSAGES[int(status)]} at t = {done * dt:.6g} s")
+        return lam[:m], dlam[:m * k].reshape(m, k)
+
+    n_chunks = 1 if pool is None else min(nz, pool._max_workers)
+    chunks = [c for c in np.array_split(np.arange(nz), max(n_chunks, 1)) if c.size]
+    if len(chunks) <= 1:
+        parts = [run(np.arange(nz))]
+    else:
+        parts = [f.result() for f in [pool.submit(run, c) for c in chunks]]
+    lam_rec = np.concatenate([[y0[0]], parts[0][0]])
+    d_rec = np.vstack([dy0[:, 0][None, :], np.hstack([d for _, d in parts])])
+    idx = steps // g
+    return lam_rec[idx], d_rec[idx]
+
+
 def _actuator_y0(p: Params, u: np.ndarray, initial: str) -> np.ndarray:
     y0 = initial_state(p)
     if initial == "equilibrium" and u.size:
@@ -195,6 +246,12 @@ class Problem:
         Threads for the columns of the finite-difference Jacobian when there are actuator
         files (the compiled kernel releases the GIL; each column is the same computation
         as on one thread, so the result does not depend on it). 0: one per CPU, at most 8.
+        With sensitivities, the threads share the tangents of the actuator runs.
+    jac : {"sensitivity", "fd"}
+        The Jacobian's actuator rows: forward sensitivities (one pass per file that gives
+        the run and its exact derivatives) or forward differences (one perturbed run per
+        free parameter; kept to compare with). Tensile rows are forward differences in
+        both (their runs take milliseconds).
     """
 
     base: Params
@@ -206,8 +263,11 @@ class Problem:
     sigma: list = field(default_factory=list)
     accuracy: float = 0.5
     threads: int = 0
+    jac: str = "sensitivity"
 
     def __post_init__(self) -> None:
+        if self.jac not in JAC_MODES:
+            raise FitError(f"`jac` must be one of {', '.join(JAC_MODES)}, got {self.jac!r}")
         if not self.sigma:
             self.sigma = [noise_level(d.measured) for d in self.datasets]
         self._cache: dict = {}
@@ -335,8 +395,75 @@ class Problem:
         return int(sum(int(d.used.sum()) for d in self.datasets))
 
     def jacobian(self, z: np.ndarray, measured=None) -> np.ndarray:
-        """Forward-difference Jacobian in log space, on the discretisation of `z`."""
+        """Jacobian of :meth:`residuals` in log space, on the discretisation of `z`:
+        sensitivities for the actuator rows (``jac="sensitivity"``), forward differences
+        elsewhere."""
         r0, grid = self.residuals(z, None, measured, want_grid=True)
+        if self.jac == "sensitivity" and self._sensitivities_apply(z):
+            J = self._sensitivity_jacobian(z, r0, grid, measured)
+            if J is not None:
+                return J
+        return self._fd_jacobian(z, r0, grid, measured)
+
+    def _sensitivities_apply(self, z) -> bool:
+        return (any(d.kind == ACTUATOR for d in self.datasets)
+                and not self.params_at(z).amplifier_limited)
+
+    def _rows(self) -> list[slice]:
+        """The rows of each file in the residual vector."""
+        out, k = [], 0
+        for d in self.datasets:
+            n = int(d.used.sum())
+            out.append(slice(k, k + n))
+            k += n
+        return out
+
+    def _sensitivity_jacobian(self, z, r0, grid, measured):
+        """Actuator rows from one sensitivity pass per file, tensile rows by forward
+        differences of the tensile files alone; None where the centre is not a model run
+        (a bounded fill: the difference quotient then decides, as before)."""
+        J = np.zeros((r0.size, z.size))
+        if grid is None:          # the centre is the bounded fill of a failed run
+            return J
+        p = self.params_at(z)
+        self._count_run()
+        pool = self._pool()
+        rows = self._rows()
+        tens = []
+        try:
+            for j, d in enumerate(self.datasets):
+                if d.kind != ACTUATOR:
+                    tens.append(j)
+                    continue
+                u_first = _actuator_grid(d, grid[j])[1][:1]
+                dP, dy0 = SENS.param_tangents(
+                    z, self.params_at, lambda q: _actuator_y0(q, u_first, self.initial))
+                _, dy = _run_actuator_sens(p, d, grid[j], self.initial, dP, dy0, pool)
+                J[rows[j]] = (math.sqrt(d.weight) / self.sigma[j]) * dy[d.used]
+        except (ValueError, ParameterError, FloatingPointError):
+            return None
+        if not np.all(np.isfinite(J)):
+            return None
+        if tens:
+            lo, hi = self.bounds()
+            meas = measured if measured is not None else [d.measured for d in self.datasets]
+            sets = [self.datasets[j] for j in tens]
+            for k in range(z.size):
+                step = FD_STEP if z[k] + FD_STEP <= hi[k] else -FD_STEP
+                zz = z.copy()
+                zz[k] += step
+                try:
+                    preds, _ = self.predict(self.params_at(zz), [grid[j] for j in tens], sets)
+                except (ValueError, ParameterError, FloatingPointError):
+                    return None
+                for j, y in zip(tens, preds):
+                    d = self.datasets[j]
+                    rj = (math.sqrt(d.weight) * (y - meas[j]) / self.sigma[j])[d.used]
+                    J[rows[j], k] = (rj - r0[rows[j]]) / step
+        return J
+
+    def _fd_jacobian(self, z, r0, grid, measured):
+        """Forward-difference Jacobian: one perturbed run of every file per column."""
         J = np.empty((r0.size, z.size))
         lo, hi = self.bounds()
         points = []
@@ -668,7 +795,7 @@ def _drop_outliers(problem: Problem, z: np.ndarray, k: float):
         return problem, report
     prob = Problem(problem.base, new_sets, problem.free, problem.law, problem.dt_s,
                    problem.initial, sigma=list(problem.sigma), accuracy=problem.accuracy,
-                   threads=problem.threads)
+                   threads=problem.threads, jac=problem.jac)
     return prob, report
 
 
@@ -756,7 +883,7 @@ def _boot_one(problem: Problem, z_opt: np.ndarray, preds: list, seed: int, mode:
         sig = [problem.sigma[i] for i in idx]
         prob = Problem(problem.base, sets, problem.free, problem.law, problem.dt_s,
                        problem.initial, sigma=sig, accuracy=problem.accuracy,
-                       threads=problem.threads)
+                       threads=problem.threads, jac=problem.jac)
         res = _solve(prob, z_opt, max_nfev=100)
     else:
         meas = []
