@@ -14,18 +14,22 @@ real fit with ``--scipy-fit`` (one start; slow).
 
 Actuator side: one synthetic run of the twin (U = 2000 + 2000·sin(2π·0.2 t) V, sampled at
 200 Hz, noise 2e-4 in λ) fitted for electrostatic_factor, eta_alpha_Ns_m and tau_beta_s[0..2]
-from the preset, the old way (:class:`OldProblem`: the Jacobian's columns one after the other,
-its centre run again, the stability polynomial rebuilt for every bound) and the new way (the
-columns on one thread per CPU), in the same process; fitted values and errors must be
-identical (the same computations).
+(or ``--actuator-free default``: the 11 unknowns `dea-twin fit` frees for an actuator run)
+from the preset, with the Jacobian's actuator rows by forward differences (``jac="fd"``: one
+perturbed run per free parameter, the columns on one thread per CPU) and by forward
+sensitivities (``jac="sensitivity"``, the default: the run and its derivatives in one pass),
+in the same process. Both solve the same least-squares problem; the fitted values must agree
+to a small fraction of their standard errors (the Jacobians differ by the forward difference's
+truncation error, so the solver's path differs in the last digits), and the sensitivity
+Jacobian at the optimum is compared with the difference quotient.
 
     .venv/bin/python bench/bench_fit.py [--starts 4] [--repeats 3] [--scipy-fit]
                                         [--actuator-s 120] [--actuator-starts 1] [--skip-tensile]
+                                        [--actuator-free five|default]
 """
 from __future__ import annotations
 
 import argparse
-import contextlib
 import statistics
 import sys
 import time
@@ -95,28 +99,7 @@ class ScipyProblem(F.Problem):
         return [plain_forward(p, d, self.law) for d in sets], [None] * len(sets)
 
 
-class OldProblem(F.Problem):
-    """The actuator fit as it was: every Jacobian column a run of its own, the residuals at
-    the Jacobian's centre computed again, the stability polynomial rebuilt in exact
-    arithmetic for every stability bound."""
-
-    def residuals(self, z, grid=None, measured=None, want_grid=False):
-        r, g = self._residuals(z, grid, measured)
-        return (r, g) if want_grid else r
-
-
-@contextlib.contextmanager
-def uncached_stability_polynomial():
-    from dea_twin import tableau
-    cached = tableau._stability_coefficients
-    tableau._stability_coefficients = cached.__wrapped__
-    try:
-        yield
-    finally:
-        tableau._stability_coefficients = cached
-
-
-def actuator_bench(seconds: float, n_starts: int) -> None:
+def actuator_bench(seconds: float, n_starts: int, free_names: str = "five") -> None:
     """Old vs new actuator fit on the same data, in the same process."""
     from dea_twin.signals import parse_waveform
     from dea_twin.simulate import simulate
@@ -127,33 +110,40 @@ def actuator_bench(seconds: float, n_starts: int) -> None:
                   1e-4, 0.005)
     lam = tr.y[:, 0] + np.random.default_rng(5).normal(0.0, 2e-4, tr.t_s.size)
     ds = Dataset("actuator.csv", "actuator", tr.t_s, tr.u_V, lam, "–", 1.0)
-    names = ["electrostatic_factor", "eta_alpha_Ns_m", "tau_beta_s"]
+    names = (["electrostatic_factor", "eta_alpha_Ns_m", "tau_beta_s"] if free_names == "five"
+             else F.default_free([ds]))     # "default": what `dea-twin fit RUN.csv` frees
     free = F.make_free(names, base, [ds])
     print(f"actuator run: {seconds:g} s at 200 Hz ({ds.n} samples, {int(round(seconds / 1e-4))} "
           f"steps of 1e-4 s per model run), {len(free)} free parameters, {n_starts} start(s)")
-    F.Problem(base, [ds], free).jacobian(F.Problem(base, [ds], free).z_of(base))   # compile
+    warm = F.Problem(base, [ds], free)
+    warm.jacobian(warm.z_of(base))                      # compile / load the kernels
     out = {}
-    for label, make in (("old", lambda: OldProblem(base, [ds], free, threads=1)),
-                        ("new", lambda: F.Problem(base, [ds], free))):
-        prob = make()
-        ctx = uncached_stability_polynomial() if label == "old" else contextlib.nullcontext()
-        with ctx:
-            t0 = time.perf_counter()
-            res = F.fit(prob, n_starts=n_starts, outlier_sigma=0)
-            wall = time.perf_counter() - t0
-        out[label] = (res, wall)
-        runs = res.problem.n_runs
-        print(f"  fit ({label}): {wall:7.1f} s, {runs} model runs, {res.nfev} function + "
-              f"{res.njev} Jacobian evaluations, residual scale {res.residual_scale:.4f}")
-    (r1, w1), (r2, w2) = out["old"], out["new"]
-    same = np.array_equal(r1.z, r2.z) and np.array_equal(r1.stderr_log, r2.stderr_log)
-    print(f"  ratio old/new {w1 / w2:.2f}x; fitted values and errors "
-          f"{'identical' if same else 'DIFFER'}: " + ", ".join(
-              f"{l} {v:.5g} ± {e:.2g}" for l, v, e in zip(r2.labels, r2.values, r2.stderr)))
+    for mode in ("fd", "sensitivity"):
+        prob = F.Problem(base, [ds], free, jac=mode)
+        t0 = time.perf_counter()
+        res = F.fit(prob, n_starts=n_starts, outlier_sigma=0)
+        wall = time.perf_counter() - t0
+        out[mode] = (res, wall)
+        print(f"  fit (jac={mode:11s}): {wall:7.1f} s, {res.problem.n_runs} model passes, "
+              f"{res.nfev} function + {res.njev} Jacobian evaluations, residual scale "
+              f"{res.residual_scale:.4f}")
+    (r1, w1), (r2, w2) = out["fd"], out["sensitivity"]
+    ok = np.isfinite(r2.stderr_log) & (r2.stderr_log > 0)
+    dev = np.abs(r2.z - r1.z)[ok] / r2.stderr_log[ok]
+    print(f"  ratio fd/sensitivity {w1 / w2:.2f}x; |Δ fitted| / σ at most "
+          f"{np.max(dev) if dev.size else float('nan'):.1e} ({int(ok.sum())} identified): "
+          + ", ".join(f"{l} {v:.6g} ± {e:.2g}" for l, v, e in zip(r2.labels, r2.values, r2.stderr)))
+    prob = F.Problem(base, [ds], free, jac="fd")
+    J_fd = prob.jacobian(r2.z)
+    J_s = F.Problem(base, [ds], free).jacobian(r2.z)
+    col = np.max(np.abs(J_s), axis=0)
+    print("  Jacobian at the optimum, max |J_sens − J_fd| / max |J_sens| per column: "
+          + ", ".join(f"{l} {e:.1e}" for l, e in zip(r2.labels,
+                                                      np.max(np.abs(J_s - J_fd), axis=0) / col)))
     if seconds < 120:
         scale = 120.0 / seconds
-        print(f"  a 120 s run is {scale:.0f}x longer: about {w1 * scale:.0f} s old, "
-              f"{w2 * scale:.0f} s new per {n_starts} start(s) (extrapolated)")
+        print(f"  a 120 s run is {scale:.0f}x longer: about {w1 * scale:.0f} s fd, "
+              f"{w2 * scale:.0f} s sensitivity per {n_starts} start(s) (extrapolated)")
 
 
 def main(argv=None) -> int:
@@ -164,10 +154,13 @@ def main(argv=None) -> int:
     ap.add_argument("--actuator-s", type=float, default=120.0,
                     help="length of the actuator run (s; 0: skip the actuator benchmark)")
     ap.add_argument("--actuator-starts", type=int, default=1)
+    ap.add_argument("--actuator-free", choices=("five", "default"), default="five",
+                    help="five: e, eta_alpha, tau_beta[0..2]; default: the 11 unknowns that "
+                         "`dea-twin fit` frees for an actuator run")
     ap.add_argument("--skip-tensile", action="store_true", help="only the actuator benchmark")
     args = ap.parse_args(argv)
     if args.actuator_s > 0:
-        actuator_bench(args.actuator_s, args.actuator_starts)
+        actuator_bench(args.actuator_s, args.actuator_starts, args.actuator_free)
     if args.skip_tensile:
         return 0
 

@@ -2,8 +2,8 @@
 
 On a fresh clone nothing is cached: without this, both workers (and the node processes
 they start) would each compile the same kernels at once, for tens of CPU-seconds each.
-``tests/conftest.py`` runs ``python -m support.warm_kernels single``, ``... bank`` and
-``... observer`` side by side once per parallel session; a kernel whose cache is already newer than its source is
+``tests/conftest.py`` runs ``python -m support.warm_kernels single``, ``... bank``,
+``... observer`` and ``... sensitivity`` side by side once per parallel session; a kernel whose cache is already newer than its source is
 left alone. The calls are those of the tests and the node (held and waveform inputs,
 sampled or not, with and without the error record); any other signature still compiles on
 first use.
@@ -16,7 +16,8 @@ from pathlib import Path
 PACKAGE = Path(__file__).resolve().parents[2] / "dea_twin"
 #: kernel source → what warms it
 SOURCES = {"single": PACKAGE / "kernel.py", "bank": PACKAGE / "bank" / "kernel.py",
-           "observer": PACKAGE / "observer" / "_kernels.py"}
+           "observer": PACKAGE / "observer" / "_kernels.py",
+           "sensitivity": PACKAGE / "calibration" / "sensitivity.py"}
 
 
 def is_cached(which: str) -> bool:
@@ -52,6 +53,15 @@ def warm(which: str) -> None:
         K.propagate_cov(A, np.full(7, 1e-6), 1e-4, 20, C)
         K.joseph_update(np.zeros(7), C, 0.1, 1e-6)
         K.is_spd(C)
+    elif which == "sensitivity":
+        from dea_twin.calibration import sensitivity as S
+        from dea_twin.model import P_SIZE, pack
+        from dea_twin.tableau import DORMAND_PRINCE
+        A, B, _, E = DORMAND_PRINCE.arrays()
+        y, nd = np.array([3.0, 0.0, 3.0, 3.0, 3.0]), 2
+        S.run_held(y, np.zeros(5 * nd), np.full(20, 2000.0), 1e-4, pack(p), np.zeros(P_SIZE * nd),
+                   nd, A, B, E, 5, np.zeros(4), np.zeros(4 * nd))
+        S.rhs5_partials(3.0, 0.0, 3.0, 3.0, 3.0, 2000.0, pack(p))
     else:
         from dea_twin.bank import BankIntegrator
         bank = BankIntegrator([p, p.replace(mu_alpha_Pa=16000.0)], 1e-4)
