@@ -125,3 +125,18 @@ def test_the_live_status_prints_nothing_when_not_a_terminal():
     with LiveStatus(_engine(), 60.0, stream=plain, period_s=0.01) as status:
         pass
     assert not status.enabled and plain.getvalue() == ""
+
+
+@pytest.mark.skipif(not kernel.NUMBA, reason="numba is not in use")
+def test_the_observer_demo_s_notice_names_the_filter_kernels_on_an_empty_cache(tmp_path):
+    # only the cache index is read: nothing is compiled here
+    code = ("from dea_twin.node.demo import kernel_notice; "
+            "n = kernel_notice(bank=False, observer=True, print_fn=print); print(n.names); "
+            "print(kernel_notice(bank=False, print_fn=print).names)")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
+                       env=dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path)))
+    assert r.returncode == 0, r.stderr
+    with_filter, without = r.stdout.strip().splitlines()
+    assert with_filter == ("['run', 'aug_jacobian', 'propagate_cov', 'joseph_update', 'is_spd', "
+                           "'symmetrize']")
+    assert without == "['run']"

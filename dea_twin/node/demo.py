@@ -215,9 +215,11 @@ def _views_from_bag(ctx: DemoContext) -> str:
     return f"Rerun views: {rrd}  (open with: rerun {rrd})"
 
 
-def kernel_notice(bank: bool, print_fn=print, prog: str = "dea-twin demo"):
+def kernel_notice(bank: bool, print_fn=print, prog: str = "dea-twin demo",
+                  observer: bool = False):
     """The :class:`~dea_twin.jitcache.CompileNotice` of the kernels a twin compiles when it
-    is configured: the single twin's, and for a bank also the bank kernel's."""
+    is configured: the single twin's, for a bank also the bank kernel's, and with the
+    estimator (`observer`) the filter's (its sink warms them when it is configured)."""
     from .. import kernel
     from ..jitcache import COLD_COMPILE_S, CompileNotice
     dispatchers, estimate = [kernel.run], COLD_COMPILE_S["twin"]
@@ -225,6 +227,12 @@ def kernel_notice(bank: bool, print_fn=print, prog: str = "dea-twin demo"):
         from ..bank import kernel as bank_kernel
         dispatchers.append(bank_kernel.run_bank)
         estimate += COLD_COMPILE_S["bank"]
+    if observer:
+        from ..observer import _kernels as observer_kernels
+        dispatchers += [observer_kernels.aug_jacobian, observer_kernels.propagate_cov,
+                        observer_kernels.joseph_update, observer_kernels.is_spd,
+                        observer_kernels.symmetrize]
+        estimate += COLD_COMPILE_S["observer"]
     return CompileNotice(prog, dispatchers, estimate, print_fn=print_fn)
 
 

@@ -30,8 +30,8 @@ import numpy as np
 from ..runtime.layout import JOINT_NAMES, TIME_COLUMN, csv_name, positions_of, step_time_text
 from ..runtime.stop import SignalStop
 
-from .demo import (LiveStatus, _clean, close_demo_graph, default_out_dir, relative_outputs,
-                   say_interrupted, spin_demo_graph)
+from .demo import (LiveStatus, _clean, close_demo_graph, default_out_dir, kernel_notice,
+                   relative_outputs, say_interrupted, spin_demo_graph)
 
 __all__ = ["run_observe_demo", "analyse", "DEFAULT_OBSERVE_WAVEFORM"]
 
@@ -363,7 +363,9 @@ def run_observe_demo(*, duration_s: float = 20.0, waveform_spec: str | None = No
     truth: dict = {}
     try:
         twin = DeaTwinNode(namespace=namespace, sinks=[tap.sink], parameter_overrides=overrides)
-        twin.trigger_configure()
+        with kernel_notice(bank=False, print_fn=print_fn, prog="dea-twin demo --observe",
+                           observer=True):
+            twin.trigger_configure()
         if twin.engine is None:
             raise ValueError(f"the twin could not be configured: {twin.config_error}")
         dt_ns = twin.engine.dt_ns

@@ -813,7 +813,8 @@ def run_node(argv: Sequence[str] | None = None, *, sinks: Sequence[Sink] = ()) -
             node.exit_on_config_failure = True
             from .demo import kernel_notice   # a first run compiles for tens of seconds: say so
             with kernel_notice(bool(node._p("actuators")), prog="dea-twin node",
-                               print_fn=lambda text, flush=False: node.get_logger().info(text)):
+                               print_fn=lambda text, flush=False: node.get_logger().info(text),
+                               observer=node._estimator is not None):
                 node.trigger_configure()
             node.exit_on_config_failure = False
             if node.config_error is not None:
