@@ -18,9 +18,10 @@ from typing import Callable, Iterable
 __all__ = ["uncached", "CompileNotice", "COLD_COMPILE_S"]
 
 #: Cold compiles measured on the project's 2-core machine (numba 0.68; a fresh clone: the first
-#: demo 20 s, the first 8-actuator demo 55 s, the observer's filter kernels 6 s more; several
-#: times that on a loaded machine), per kernel: what CompileNotice quotes as "~N s".
-COLD_COMPILE_S = {"twin": 20.0, "bank": 35.0, "observer": 6.0}
+#: demo 20 s, the first 8-actuator demo 55 s, the observer's filter kernels 6 s more, the fit's
+#: sensitivity kernel 18 s; several times that on a loaded machine), per kernel: what
+#: CompileNotice quotes as "~N s".
+COLD_COMPILE_S = {"twin": 20.0, "bank": 35.0, "observer": 6.0, "sensitivity": 18.0}
 
 
 def _has_machine_code(dispatcher) -> bool:

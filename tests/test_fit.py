@@ -5,6 +5,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from dea_twin import kernel
 from dea_twin.calibration import fit as F
 from dea_twin.calibration import tensile as T
 from dea_twin.calibration.data import DataError, DataOptions, parse_columns, read_dataset
@@ -446,3 +447,31 @@ def test_actuator_jacobian_is_the_same_on_one_thread_and_on_several(tmp_path, ba
     assert one.n_runs == four.n_runs == 1 + len(free)     # the centre once, one run per column
     fresh = F.Problem(base, sets, free, threads=1, jac="fd")
     assert np.array_equal(fresh.jacobian(z), J1) and fresh.n_runs == 1 + len(free)
+
+
+# every kernel reported as uncached (faked: the cache index decides, and a real cold compile
+# takes minutes), then the fit as the CLI runs it
+_FIT_COLD = """
+import sys
+import dea_twin.jitcache as j
+j.uncached = lambda ds: [d.py_func.__qualname__ for d in ds if getattr(d, "py_func", None)]
+from dea_twin.cli import main
+sys.exit(main(["fit", sys.argv[1], "--free", "electrostatic_factor", "--starts", "1",
+               "--out", sys.argv[2]]))
+"""
+
+
+@pytest.mark.skipif(not kernel.NUMBA, reason="numba is not in use")
+def test_an_actuator_fit_says_it_compiles_its_kernels_before_it_starts(tmp_path, base):
+    import subprocess
+    import sys
+    f = synthetic_actuator(tmp_path, base, "step:level=3000", 0.5, "a.csv", 6)
+    r = subprocess.run([sys.executable, "-c", _FIT_COLD, f, str(tmp_path / "cal")],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-3000:]
+    lines = [t.split("\r")[-1] for t in r.stderr.splitlines()]
+    i = next(k for k, t in enumerate(lines) if "compiling the numba kernels" in t)
+    assert lines[i].startswith("dea-twin fit: compiling the numba kernels (run, run_held), "
+                               "once: ~38 s"), lines
+    assert lines[i + 1].startswith("dea-twin fit: compiled in "), lines
+    assert (tmp_path / "cal" / "fitted.toml").exists()

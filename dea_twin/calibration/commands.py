@@ -108,6 +108,19 @@ def _cmd_tensile(args) -> int:
 
 
 # --- fit ------------------------------------------------------------------------------------
+def _warm_actuator_kernels(prog: str, params) -> None:
+    """Compile (or load) the kernels of an actuator fit before the fit, saying so when they
+    compile (minutes of silence otherwise on a fresh install)."""
+    from .. import kernel
+    from ..jitcache import COLD_COMPILE_S, CompileNotice
+    from . import fit as F
+    from . import sensitivity as SENS
+    say = lambda text, flush=False: print(text, file=sys.stderr, flush=True)   # noqa: E731
+    with CompileNotice(prog, [kernel.run, SENS.run_held],
+                       COLD_COMPILE_S["twin"] + COLD_COMPILE_S["sensitivity"], print_fn=say):
+        F.warm_actuator_kernels(params)
+
+
 def _cmd_fit(args) -> int:
     import numpy as np
     from . import fit as F
@@ -144,6 +157,8 @@ def _cmd_fit(args) -> int:
     for d in datasets + validation:
         for note in d.notes:
             print(f"{prog}: {d.name}: {note}", file=sys.stderr)
+    if any(d.kind == "actuator" for d in datasets + validation):
+        _warm_actuator_kernels(prog, rp.params)
     fits, errors = {}, {}
     bar = Progress("fit", eta=False)
     try:

@@ -214,6 +214,17 @@ def _run_actuator_sens(p: Params, ds: Dataset, dt_s: float, initial: str, dP: np
     return lam_rec[idx], d_rec[idx]
 
 
+def warm_actuator_kernels(p: Params) -> None:
+    """Call the kernels of an actuator fit once on a few steps (compiling them, or loading them
+    from numba's cache), with the argument types the fit passes."""
+    u = np.full(10, 1000.0)
+    FixedStepDP5(p, 1e-4, refine_factor=1).advance_held(u, stride=2)
+    A, B, _, E = DORMAND_PRINCE.arrays()
+    y, nd = initial_state(p), 1
+    SENS.run_held(y, np.zeros(5 * nd), u, 1e-4, pack(p), np.zeros(pack(p).size * nd), nd,
+                  A, B, E, 2, np.zeros(5), np.zeros(5 * nd))
+
+
 def _actuator_y0(p: Params, u: np.ndarray, initial: str) -> np.ndarray:
     y0 = initial_state(p)
     if initial == "equilibrium" and u.size:
@@ -420,8 +431,9 @@ class Problem:
 
     def _sensitivity_jacobian(self, z, r0, grid, measured):
         """Actuator rows from one sensitivity pass per file, tensile rows by forward
-        differences of the tensile files alone; None where the centre is not a model run
-        (a bounded fill: the difference quotient then decides, as before)."""
+        differences of the tensile files alone. Zeros where the centre is the bounded fill
+        of a failed run; None (forward differences of everything decide) where a pass fails
+        or gives a non-finite entry."""
         J = np.zeros((r0.size, z.size))
         if grid is None:          # the centre is the bounded fill of a failed run
             return J
@@ -445,7 +457,7 @@ class Problem:
         if not np.all(np.isfinite(J)):
             return None
         if tens:
-            lo, hi = self.bounds()
+            hi = self.bounds()[1]
             meas = measured if measured is not None else [d.measured for d in self.datasets]
             sets = [self.datasets[j] for j in tens]
             for k in range(z.size):
@@ -459,6 +471,8 @@ class Problem:
                 for j, y in zip(tens, preds):
                     d = self.datasets[j]
                     rj = (math.sqrt(d.weight) * (y - meas[j]) / self.sigma[j])[d.used]
+                    if not np.all(np.isfinite(rj)):
+                        return None
                     J[rows[j], k] = (rj - r0[rows[j]]) / step
         return J
 

@@ -284,8 +284,11 @@ def run_held(y, S, u_steps, dt, P, Q, nd, A, B, E, stride, out_lam, out_dlam):
         Qc[10 * nd + d] = Q[b + _P_RATE_B]
         Qc[11 * nd + d] = Q[b + _P_RATE_B + 1]
         Qc[12 * nd + d] = Q[b + _P_RATE_B + 2]
-    # stage tangents: KS[(s*5 + c)*nd + d]
-    KS = np.zeros(7 * 5 * ncd)
+    # stage tangents: KS2[s*5 + c, d]; 2-D views, indexed by literals and the loop
+    # variable (no negative-index wrap-around in the loops over the directions)
+    KS2 = np.zeros((7 * 5, nd))
+    S2 = S.reshape((5, nd))
+    Qc2 = Qc.reshape((13, ncd))
     y0 = y[0]
     y1 = y[1]
     y2 = y[2]
@@ -317,16 +320,16 @@ def run_held(y, S, u_steps, dt, P, Q, nd, A, B, E, stride, out_lam, out_dlam):
             f4 = g4
             uf = u1
             for d in range(nd):
-                t0 = S[d]
-                t1 = S[nd + d]
-                t2 = S[2 * nd + d]
-                t3 = S[3 * nd + d]
-                t4 = S[4 * nd + d]
-                KS[d] = t1
-                KS[1 * nd + d] = (D0 * t0 + D1 * t1 + D2 * t2 + D3 * t3 + D4 * t4 + D11 * Qc[d] + D12 * Qc[nd + d] + D13 * Qc[2 * nd + d] + D14 * Qc[3 * nd + d] + D15 * Qc[4 * nd + d] + D16 * Qc[5 * nd + d] + D17 * Qc[6 * nd + d] + D18 * Qc[7 * nd + d] + D19 * Qc[8 * nd + d] + D20 * Qc[9 * nd + d])
-                KS[2 * nd + d] = D5 * t0 + D8 * t2 + D21 * Qc[10 * nd + d] + D24 * Qc[8 * nd + d]
-                KS[3 * nd + d] = D6 * t0 + D9 * t3 + D22 * Qc[11 * nd + d] + D25 * Qc[8 * nd + d]
-                KS[4 * nd + d] = D7 * t0 + D10 * t4 + D23 * Qc[12 * nd + d] + D26 * Qc[8 * nd + d]
+                t0 = S2[0, d]
+                t1 = S2[1, d]
+                t2 = S2[2, d]
+                t3 = S2[3, d]
+                t4 = S2[4, d]
+                KS2[0, d] = t1
+                KS2[1, d] = (D0 * t0 + D1 * t1 + D2 * t2 + D3 * t3 + D4 * t4 + D11 * Qc2[0, d] + D12 * Qc2[1, d] + D13 * Qc2[2, d] + D14 * Qc2[3, d] + D15 * Qc2[4, d] + D16 * Qc2[5, d] + D17 * Qc2[6, d] + D18 * Qc2[7, d] + D19 * Qc2[8, d] + D20 * Qc2[9, d])
+                KS2[2, d] = D5 * t0 + D8 * t2 + D21 * Qc2[10, d] + D24 * Qc2[8, d]
+                KS2[3, d] = D6 * t0 + D9 * t3 + D22 * Qc2[11, d] + D25 * Qc2[8, d]
+                KS2[4, d] = D7 * t0 + D10 * t4 + D23 * Qc2[12, d] + D26 * Qc2[8, d]
         k00 = f0
         k01 = f1
         k02 = f2
@@ -346,16 +349,16 @@ def run_held(y, S, u_steps, dt, P, Q, nd, A, B, E, stride, out_lam, out_dlam):
             status = GENT_LOCK
             break
         for d in range(nd):
-            t0 = S[d] + h * (0.0 + a10 * KS[d])
-            t1 = S[1 * nd + d] + h * (0.0 + a10 * KS[1 * nd + d])
-            t2 = S[2 * nd + d] + h * (0.0 + a10 * KS[2 * nd + d])
-            t3 = S[3 * nd + d] + h * (0.0 + a10 * KS[3 * nd + d])
-            t4 = S[4 * nd + d] + h * (0.0 + a10 * KS[4 * nd + d])
-            KS[5 * nd + d] = t1
-            KS[6 * nd + d] = (D0 * t0 + D1 * t1 + D2 * t2 + D3 * t3 + D4 * t4 + D11 * Qc[d] + D12 * Qc[nd + d] + D13 * Qc[2 * nd + d] + D14 * Qc[3 * nd + d] + D15 * Qc[4 * nd + d] + D16 * Qc[5 * nd + d] + D17 * Qc[6 * nd + d] + D18 * Qc[7 * nd + d] + D19 * Qc[8 * nd + d] + D20 * Qc[9 * nd + d])
-            KS[7 * nd + d] = D5 * t0 + D8 * t2 + D21 * Qc[10 * nd + d] + D24 * Qc[8 * nd + d]
-            KS[8 * nd + d] = D6 * t0 + D9 * t3 + D22 * Qc[11 * nd + d] + D25 * Qc[8 * nd + d]
-            KS[9 * nd + d] = D7 * t0 + D10 * t4 + D23 * Qc[12 * nd + d] + D26 * Qc[8 * nd + d]
+            t0 = S2[0, d] + h * (0.0 + a10 * KS2[0, d])
+            t1 = S2[1, d] + h * (0.0 + a10 * KS2[1, d])
+            t2 = S2[2, d] + h * (0.0 + a10 * KS2[2, d])
+            t3 = S2[3, d] + h * (0.0 + a10 * KS2[3, d])
+            t4 = S2[4, d] + h * (0.0 + a10 * KS2[4, d])
+            KS2[5, d] = t1
+            KS2[6, d] = (D0 * t0 + D1 * t1 + D2 * t2 + D3 * t3 + D4 * t4 + D11 * Qc2[0, d] + D12 * Qc2[1, d] + D13 * Qc2[2, d] + D14 * Qc2[3, d] + D15 * Qc2[4, d] + D16 * Qc2[5, d] + D17 * Qc2[6, d] + D18 * Qc2[7, d] + D19 * Qc2[8, d] + D20 * Qc2[9, d])
+            KS2[7, d] = D5 * t0 + D8 * t2 + D21 * Qc2[10, d] + D24 * Qc2[8, d]
+            KS2[8, d] = D6 * t0 + D9 * t3 + D22 * Qc2[11, d] + D25 * Qc2[8, d]
+            KS2[9, d] = D7 * t0 + D10 * t4 + D23 * Qc2[12, d] + D26 * Qc2[8, d]
         # stage 3
         (k20, k21, k22, k23, k24, dmin, D0, D1, D2, D3, D4, D5, D6, D7, D8, D9, D10,
          D11, D12, D13, D14, D15, D16, D17, D18, D19, D20, D21, D22, D23, D24, D25,
@@ -370,16 +373,16 @@ def run_held(y, S, u_steps, dt, P, Q, nd, A, B, E, stride, out_lam, out_dlam):
             status = GENT_LOCK
             break
         for d in range(nd):
-            t0 = S[d] + h * (0.0 + a20 * KS[d] + a21 * KS[5 * nd + d])
-            t1 = S[1 * nd + d] + h * (0.0 + a20 * KS[1 * nd + d] + a21 * KS[6 * nd + d])
-            t2 = S[2 * nd + d] + h * (0.0 + a20 * KS[2 * nd + d] + a21 * KS[7 * nd + d])
-            t3 = S[3 * nd + d] + h * (0.0 + a20 * KS[3 * nd + d] + a21 * KS[8 * nd + d])
-            t4 = S[4 * nd + d] + h * (0.0 + a20 * KS[4 * nd + d] + a21 * KS[9 * nd + d])
-            KS[10 * nd + d] = t1
-            KS[11 * nd + d] = (D0 * t0 + D1 * t1 + D2 * t2 + D3 * t3 + D4 * t4 + D11 * Qc[d] + D12 * Qc[nd + d] + D13 * Qc[2 * nd + d] + D14 * Qc[3 * nd + d] + D15 * Qc[4 * nd + d] + D16 * Qc[5 * nd + d] + D17 * Qc[6 * nd + d] + D18 * Qc[7 * nd + d] + D19 * Qc[8 * nd + d] + D20 * Qc[9 * nd + d])
-            KS[12 * nd + d] = D5 * t0 + D8 * t2 + D21 * Qc[10 * nd + d] + D24 * Qc[8 * nd + d]
-            KS[13 * nd + d] = D6 * t0 + D9 * t3 + D22 * Qc[11 * nd + d] + D25 * Qc[8 * nd + d]
-            KS[14 * nd + d] = D7 * t0 + D10 * t4 + D23 * Qc[12 * nd + d] + D26 * Qc[8 * nd + d]
+            t0 = S2[0, d] + h * (0.0 + a20 * KS2[0, d] + a21 * KS2[5, d])
+            t1 = S2[1, d] + h * (0.0 + a20 * KS2[1, d] + a21 * KS2[6, d])
+            t2 = S2[2, d] + h * (0.0 + a20 * KS2[2, d] + a21 * KS2[7, d])
+            t3 = S2[3, d] + h * (0.0 + a20 * KS2[3, d] + a21 * KS2[8, d])
+            t4 = S2[4, d] + h * (0.0 + a20 * KS2[4, d] + a21 * KS2[9, d])
+            KS2[10, d] = t1
+            KS2[11, d] = (D0 * t0 + D1 * t1 + D2 * t2 + D3 * t3 + D4 * t4 + D11 * Qc2[0, d] + D12 * Qc2[1, d] + D13 * Qc2[2, d] + D14 * Qc2[3, d] + D15 * Qc2[4, d] + D16 * Qc2[5, d] + D17 * Qc2[6, d] + D18 * Qc2[7, d] + D19 * Qc2[8, d] + D20 * Qc2[9, d])
+            KS2[12, d] = D5 * t0 + D8 * t2 + D21 * Qc2[10, d] + D24 * Qc2[8, d]
+            KS2[13, d] = D6 * t0 + D9 * t3 + D22 * Qc2[11, d] + D25 * Qc2[8, d]
+            KS2[14, d] = D7 * t0 + D10 * t4 + D23 * Qc2[12, d] + D26 * Qc2[8, d]
         # stage 4
         (k30, k31, k32, k33, k34, dmin, D0, D1, D2, D3, D4, D5, D6, D7, D8, D9, D10,
          D11, D12, D13, D14, D15, D16, D17, D18, D19, D20, D21, D22, D23, D24, D25,
@@ -394,16 +397,16 @@ def run_held(y, S, u_steps, dt, P, Q, nd, A, B, E, stride, out_lam, out_dlam):
             status = GENT_LOCK
             break
         for d in range(nd):
-            t0 = S[d] + h * (0.0 + a30 * KS[d] + a31 * KS[5 * nd + d] + a32 * KS[10 * nd + d])
-            t1 = S[1 * nd + d] + h * (0.0 + a30 * KS[1 * nd + d] + a31 * KS[6 * nd + d] + a32 * KS[11 * nd + d])
-            t2 = S[2 * nd + d] + h * (0.0 + a30 * KS[2 * nd + d] + a31 * KS[7 * nd + d] + a32 * KS[12 * nd + d])
-            t3 = S[3 * nd + d] + h * (0.0 + a30 * KS[3 * nd + d] + a31 * KS[8 * nd + d] + a32 * KS[13 * nd + d])
-            t4 = S[4 * nd + d] + h * (0.0 + a30 * KS[4 * nd + d] + a31 * KS[9 * nd + d] + a32 * KS[14 * nd + d])
-            KS[15 * nd + d] = t1
-            KS[16 * nd + d] = (D0 * t0 + D1 * t1 + D2 * t2 + D3 * t3 + D4 * t4 + D11 * Qc[d] + D12 * Qc[nd + d] + D13 * Qc[2 * nd + d] + D14 * Qc[3 * nd + d] + D15 * Qc[4 * nd + d] + D16 * Qc[5 * nd + d] + D17 * Qc[6 * nd + d] + D18 * Qc[7 * nd + d] + D19 * Qc[8 * nd + d] + D20 * Qc[9 * nd + d])
-            KS[17 * nd + d] = D5 * t0 + D8 * t2 + D21 * Qc[10 * nd + d] + D24 * Qc[8 * nd + d]
-            KS[18 * nd + d] = D6 * t0 + D9 * t3 + D22 * Qc[11 * nd + d] + D25 * Qc[8 * nd + d]
-            KS[19 * nd + d] = D7 * t0 + D10 * t4 + D23 * Qc[12 * nd + d] + D26 * Qc[8 * nd + d]
+            t0 = S2[0, d] + h * (0.0 + a30 * KS2[0, d] + a31 * KS2[5, d] + a32 * KS2[10, d])
+            t1 = S2[1, d] + h * (0.0 + a30 * KS2[1, d] + a31 * KS2[6, d] + a32 * KS2[11, d])
+            t2 = S2[2, d] + h * (0.0 + a30 * KS2[2, d] + a31 * KS2[7, d] + a32 * KS2[12, d])
+            t3 = S2[3, d] + h * (0.0 + a30 * KS2[3, d] + a31 * KS2[8, d] + a32 * KS2[13, d])
+            t4 = S2[4, d] + h * (0.0 + a30 * KS2[4, d] + a31 * KS2[9, d] + a32 * KS2[14, d])
+            KS2[15, d] = t1
+            KS2[16, d] = (D0 * t0 + D1 * t1 + D2 * t2 + D3 * t3 + D4 * t4 + D11 * Qc2[0, d] + D12 * Qc2[1, d] + D13 * Qc2[2, d] + D14 * Qc2[3, d] + D15 * Qc2[4, d] + D16 * Qc2[5, d] + D17 * Qc2[6, d] + D18 * Qc2[7, d] + D19 * Qc2[8, d] + D20 * Qc2[9, d])
+            KS2[17, d] = D5 * t0 + D8 * t2 + D21 * Qc2[10, d] + D24 * Qc2[8, d]
+            KS2[18, d] = D6 * t0 + D9 * t3 + D22 * Qc2[11, d] + D25 * Qc2[8, d]
+            KS2[19, d] = D7 * t0 + D10 * t4 + D23 * Qc2[12, d] + D26 * Qc2[8, d]
         # stage 5
         (k40, k41, k42, k43, k44, dmin, D0, D1, D2, D3, D4, D5, D6, D7, D8, D9, D10,
          D11, D12, D13, D14, D15, D16, D17, D18, D19, D20, D21, D22, D23, D24, D25,
@@ -418,16 +421,16 @@ def run_held(y, S, u_steps, dt, P, Q, nd, A, B, E, stride, out_lam, out_dlam):
             status = GENT_LOCK
             break
         for d in range(nd):
-            t0 = S[d] + h * (0.0 + a40 * KS[d] + a41 * KS[5 * nd + d] + a42 * KS[10 * nd + d] + a43 * KS[15 * nd + d])
-            t1 = S[1 * nd + d] + h * (0.0 + a40 * KS[1 * nd + d] + a41 * KS[6 * nd + d] + a42 * KS[11 * nd + d] + a43 * KS[16 * nd + d])
-            t2 = S[2 * nd + d] + h * (0.0 + a40 * KS[2 * nd + d] + a41 * KS[7 * nd + d] + a42 * KS[12 * nd + d] + a43 * KS[17 * nd + d])
-            t3 = S[3 * nd + d] + h * (0.0 + a40 * KS[3 * nd + d] + a41 * KS[8 * nd + d] + a42 * KS[13 * nd + d] + a43 * KS[18 * nd + d])
-            t4 = S[4 * nd + d] + h * (0.0 + a40 * KS[4 * nd + d] + a41 * KS[9 * nd + d] + a42 * KS[14 * nd + d] + a43 * KS[19 * nd + d])
-            KS[20 * nd + d] = t1
-            KS[21 * nd + d] = (D0 * t0 + D1 * t1 + D2 * t2 + D3 * t3 + D4 * t4 + D11 * Qc[d] + D12 * Qc[nd + d] + D13 * Qc[2 * nd + d] + D14 * Qc[3 * nd + d] + D15 * Qc[4 * nd + d] + D16 * Qc[5 * nd + d] + D17 * Qc[6 * nd + d] + D18 * Qc[7 * nd + d] + D19 * Qc[8 * nd + d] + D20 * Qc[9 * nd + d])
-            KS[22 * nd + d] = D5 * t0 + D8 * t2 + D21 * Qc[10 * nd + d] + D24 * Qc[8 * nd + d]
-            KS[23 * nd + d] = D6 * t0 + D9 * t3 + D22 * Qc[11 * nd + d] + D25 * Qc[8 * nd + d]
-            KS[24 * nd + d] = D7 * t0 + D10 * t4 + D23 * Qc[12 * nd + d] + D26 * Qc[8 * nd + d]
+            t0 = S2[0, d] + h * (0.0 + a40 * KS2[0, d] + a41 * KS2[5, d] + a42 * KS2[10, d] + a43 * KS2[15, d])
+            t1 = S2[1, d] + h * (0.0 + a40 * KS2[1, d] + a41 * KS2[6, d] + a42 * KS2[11, d] + a43 * KS2[16, d])
+            t2 = S2[2, d] + h * (0.0 + a40 * KS2[2, d] + a41 * KS2[7, d] + a42 * KS2[12, d] + a43 * KS2[17, d])
+            t3 = S2[3, d] + h * (0.0 + a40 * KS2[3, d] + a41 * KS2[8, d] + a42 * KS2[13, d] + a43 * KS2[18, d])
+            t4 = S2[4, d] + h * (0.0 + a40 * KS2[4, d] + a41 * KS2[9, d] + a42 * KS2[14, d] + a43 * KS2[19, d])
+            KS2[20, d] = t1
+            KS2[21, d] = (D0 * t0 + D1 * t1 + D2 * t2 + D3 * t3 + D4 * t4 + D11 * Qc2[0, d] + D12 * Qc2[1, d] + D13 * Qc2[2, d] + D14 * Qc2[3, d] + D15 * Qc2[4, d] + D16 * Qc2[5, d] + D17 * Qc2[6, d] + D18 * Qc2[7, d] + D19 * Qc2[8, d] + D20 * Qc2[9, d])
+            KS2[22, d] = D5 * t0 + D8 * t2 + D21 * Qc2[10, d] + D24 * Qc2[8, d]
+            KS2[23, d] = D6 * t0 + D9 * t3 + D22 * Qc2[11, d] + D25 * Qc2[8, d]
+            KS2[24, d] = D7 * t0 + D10 * t4 + D23 * Qc2[12, d] + D26 * Qc2[8, d]
         # stage 6
         (k50, k51, k52, k53, k54, dmin, D0, D1, D2, D3, D4, D5, D6, D7, D8, D9, D10,
          D11, D12, D13, D14, D15, D16, D17, D18, D19, D20, D21, D22, D23, D24, D25,
@@ -442,16 +445,16 @@ def run_held(y, S, u_steps, dt, P, Q, nd, A, B, E, stride, out_lam, out_dlam):
             status = GENT_LOCK
             break
         for d in range(nd):
-            t0 = S[d] + h * (0.0 + a50 * KS[d] + a51 * KS[5 * nd + d] + a52 * KS[10 * nd + d] + a53 * KS[15 * nd + d] + a54 * KS[20 * nd + d])
-            t1 = S[1 * nd + d] + h * (0.0 + a50 * KS[1 * nd + d] + a51 * KS[6 * nd + d] + a52 * KS[11 * nd + d] + a53 * KS[16 * nd + d] + a54 * KS[21 * nd + d])
-            t2 = S[2 * nd + d] + h * (0.0 + a50 * KS[2 * nd + d] + a51 * KS[7 * nd + d] + a52 * KS[12 * nd + d] + a53 * KS[17 * nd + d] + a54 * KS[22 * nd + d])
-            t3 = S[3 * nd + d] + h * (0.0 + a50 * KS[3 * nd + d] + a51 * KS[8 * nd + d] + a52 * KS[13 * nd + d] + a53 * KS[18 * nd + d] + a54 * KS[23 * nd + d])
-            t4 = S[4 * nd + d] + h * (0.0 + a50 * KS[4 * nd + d] + a51 * KS[9 * nd + d] + a52 * KS[14 * nd + d] + a53 * KS[19 * nd + d] + a54 * KS[24 * nd + d])
-            KS[25 * nd + d] = t1
-            KS[26 * nd + d] = (D0 * t0 + D1 * t1 + D2 * t2 + D3 * t3 + D4 * t4 + D11 * Qc[d] + D12 * Qc[nd + d] + D13 * Qc[2 * nd + d] + D14 * Qc[3 * nd + d] + D15 * Qc[4 * nd + d] + D16 * Qc[5 * nd + d] + D17 * Qc[6 * nd + d] + D18 * Qc[7 * nd + d] + D19 * Qc[8 * nd + d] + D20 * Qc[9 * nd + d])
-            KS[27 * nd + d] = D5 * t0 + D8 * t2 + D21 * Qc[10 * nd + d] + D24 * Qc[8 * nd + d]
-            KS[28 * nd + d] = D6 * t0 + D9 * t3 + D22 * Qc[11 * nd + d] + D25 * Qc[8 * nd + d]
-            KS[29 * nd + d] = D7 * t0 + D10 * t4 + D23 * Qc[12 * nd + d] + D26 * Qc[8 * nd + d]
+            t0 = S2[0, d] + h * (0.0 + a50 * KS2[0, d] + a51 * KS2[5, d] + a52 * KS2[10, d] + a53 * KS2[15, d] + a54 * KS2[20, d])
+            t1 = S2[1, d] + h * (0.0 + a50 * KS2[1, d] + a51 * KS2[6, d] + a52 * KS2[11, d] + a53 * KS2[16, d] + a54 * KS2[21, d])
+            t2 = S2[2, d] + h * (0.0 + a50 * KS2[2, d] + a51 * KS2[7, d] + a52 * KS2[12, d] + a53 * KS2[17, d] + a54 * KS2[22, d])
+            t3 = S2[3, d] + h * (0.0 + a50 * KS2[3, d] + a51 * KS2[8, d] + a52 * KS2[13, d] + a53 * KS2[18, d] + a54 * KS2[23, d])
+            t4 = S2[4, d] + h * (0.0 + a50 * KS2[4, d] + a51 * KS2[9, d] + a52 * KS2[14, d] + a53 * KS2[19, d] + a54 * KS2[24, d])
+            KS2[25, d] = t1
+            KS2[26, d] = (D0 * t0 + D1 * t1 + D2 * t2 + D3 * t3 + D4 * t4 + D11 * Qc2[0, d] + D12 * Qc2[1, d] + D13 * Qc2[2, d] + D14 * Qc2[3, d] + D15 * Qc2[4, d] + D16 * Qc2[5, d] + D17 * Qc2[6, d] + D18 * Qc2[7, d] + D19 * Qc2[8, d] + D20 * Qc2[9, d])
+            KS2[27, d] = D5 * t0 + D8 * t2 + D21 * Qc2[10, d] + D24 * Qc2[8, d]
+            KS2[28, d] = D6 * t0 + D9 * t3 + D22 * Qc2[11, d] + D25 * Qc2[8, d]
+            KS2[29, d] = D7 * t0 + D10 * t4 + D23 * Qc2[12, d] + D26 * Qc2[8, d]
         # stage 7
         (k60, k61, k62, k63, k64, dmin, D0, D1, D2, D3, D4, D5, D6, D7, D8, D9, D10,
          D11, D12, D13, D14, D15, D16, D17, D18, D19, D20, D21, D22, D23, D24, D25,
@@ -466,16 +469,16 @@ def run_held(y, S, u_steps, dt, P, Q, nd, A, B, E, stride, out_lam, out_dlam):
             status = GENT_LOCK
             break
         for d in range(nd):
-            t0 = S[d] + h * (0.0 + a60 * KS[d] + a61 * KS[5 * nd + d] + a62 * KS[10 * nd + d] + a63 * KS[15 * nd + d] + a64 * KS[20 * nd + d] + a65 * KS[25 * nd + d])
-            t1 = S[1 * nd + d] + h * (0.0 + a60 * KS[1 * nd + d] + a61 * KS[6 * nd + d] + a62 * KS[11 * nd + d] + a63 * KS[16 * nd + d] + a64 * KS[21 * nd + d] + a65 * KS[26 * nd + d])
-            t2 = S[2 * nd + d] + h * (0.0 + a60 * KS[2 * nd + d] + a61 * KS[7 * nd + d] + a62 * KS[12 * nd + d] + a63 * KS[17 * nd + d] + a64 * KS[22 * nd + d] + a65 * KS[27 * nd + d])
-            t3 = S[3 * nd + d] + h * (0.0 + a60 * KS[3 * nd + d] + a61 * KS[8 * nd + d] + a62 * KS[13 * nd + d] + a63 * KS[18 * nd + d] + a64 * KS[23 * nd + d] + a65 * KS[28 * nd + d])
-            t4 = S[4 * nd + d] + h * (0.0 + a60 * KS[4 * nd + d] + a61 * KS[9 * nd + d] + a62 * KS[14 * nd + d] + a63 * KS[19 * nd + d] + a64 * KS[24 * nd + d] + a65 * KS[29 * nd + d])
-            KS[30 * nd + d] = t1
-            KS[31 * nd + d] = (D0 * t0 + D1 * t1 + D2 * t2 + D3 * t3 + D4 * t4 + D11 * Qc[d] + D12 * Qc[nd + d] + D13 * Qc[2 * nd + d] + D14 * Qc[3 * nd + d] + D15 * Qc[4 * nd + d] + D16 * Qc[5 * nd + d] + D17 * Qc[6 * nd + d] + D18 * Qc[7 * nd + d] + D19 * Qc[8 * nd + d] + D20 * Qc[9 * nd + d])
-            KS[32 * nd + d] = D5 * t0 + D8 * t2 + D21 * Qc[10 * nd + d] + D24 * Qc[8 * nd + d]
-            KS[33 * nd + d] = D6 * t0 + D9 * t3 + D22 * Qc[11 * nd + d] + D25 * Qc[8 * nd + d]
-            KS[34 * nd + d] = D7 * t0 + D10 * t4 + D23 * Qc[12 * nd + d] + D26 * Qc[8 * nd + d]
+            t0 = S2[0, d] + h * (0.0 + a60 * KS2[0, d] + a61 * KS2[5, d] + a62 * KS2[10, d] + a63 * KS2[15, d] + a64 * KS2[20, d] + a65 * KS2[25, d])
+            t1 = S2[1, d] + h * (0.0 + a60 * KS2[1, d] + a61 * KS2[6, d] + a62 * KS2[11, d] + a63 * KS2[16, d] + a64 * KS2[21, d] + a65 * KS2[26, d])
+            t2 = S2[2, d] + h * (0.0 + a60 * KS2[2, d] + a61 * KS2[7, d] + a62 * KS2[12, d] + a63 * KS2[17, d] + a64 * KS2[22, d] + a65 * KS2[27, d])
+            t3 = S2[3, d] + h * (0.0 + a60 * KS2[3, d] + a61 * KS2[8, d] + a62 * KS2[13, d] + a63 * KS2[18, d] + a64 * KS2[23, d] + a65 * KS2[28, d])
+            t4 = S2[4, d] + h * (0.0 + a60 * KS2[4, d] + a61 * KS2[9, d] + a62 * KS2[14, d] + a63 * KS2[19, d] + a64 * KS2[24, d] + a65 * KS2[29, d])
+            KS2[30, d] = t1
+            KS2[31, d] = (D0 * t0 + D1 * t1 + D2 * t2 + D3 * t3 + D4 * t4 + D11 * Qc2[0, d] + D12 * Qc2[1, d] + D13 * Qc2[2, d] + D14 * Qc2[3, d] + D15 * Qc2[4, d] + D16 * Qc2[5, d] + D17 * Qc2[6, d] + D18 * Qc2[7, d] + D19 * Qc2[8, d] + D20 * Qc2[9, d])
+            KS2[32, d] = D5 * t0 + D8 * t2 + D21 * Qc2[10, d] + D24 * Qc2[8, d]
+            KS2[33, d] = D6 * t0 + D9 * t3 + D22 * Qc2[11, d] + D25 * Qc2[8, d]
+            KS2[34, d] = D7 * t0 + D10 * t4 + D23 * Qc2[12, d] + D26 * Qc2[8, d]
         n0 = y0 + h * (0.0 + b0 * k00 + b1 * k10 + b2 * k20 + b3 * k30 + b4 * k40 + b5 * k50 + b6 * k60)
         n1 = y1 + h * (0.0 + b0 * k01 + b1 * k11 + b2 * k21 + b3 * k31 + b4 * k41 + b5 * k51 + b6 * k61)
         n2 = y2 + h * (0.0 + b0 * k02 + b1 * k12 + b2 * k22 + b3 * k32 + b4 * k42 + b5 * k52 + b6 * k62)
@@ -497,16 +500,16 @@ def run_held(y, S, u_steps, dt, P, Q, nd, A, B, E, stride, out_lam, out_dlam):
             status = DIELECTRIC_BREAKDOWN
             break
         for d in range(nd):
-            S[d] = S[d] + h * (0.0 + b0 * KS[d] + b1 * KS[5 * nd + d] + b2 * KS[10 * nd + d] + b3 * KS[15 * nd + d] + b4 * KS[20 * nd + d] + b5 * KS[25 * nd + d] + b6 * KS[30 * nd + d])
-            S[1 * nd + d] = S[1 * nd + d] + h * (0.0 + b0 * KS[1 * nd + d] + b1 * KS[6 * nd + d] + b2 * KS[11 * nd + d] + b3 * KS[16 * nd + d] + b4 * KS[21 * nd + d] + b5 * KS[26 * nd + d] + b6 * KS[31 * nd + d])
-            S[2 * nd + d] = S[2 * nd + d] + h * (0.0 + b0 * KS[2 * nd + d] + b1 * KS[7 * nd + d] + b2 * KS[12 * nd + d] + b3 * KS[17 * nd + d] + b4 * KS[22 * nd + d] + b5 * KS[27 * nd + d] + b6 * KS[32 * nd + d])
-            S[3 * nd + d] = S[3 * nd + d] + h * (0.0 + b0 * KS[3 * nd + d] + b1 * KS[8 * nd + d] + b2 * KS[13 * nd + d] + b3 * KS[18 * nd + d] + b4 * KS[23 * nd + d] + b5 * KS[28 * nd + d] + b6 * KS[33 * nd + d])
-            S[4 * nd + d] = S[4 * nd + d] + h * (0.0 + b0 * KS[4 * nd + d] + b1 * KS[9 * nd + d] + b2 * KS[14 * nd + d] + b3 * KS[19 * nd + d] + b4 * KS[24 * nd + d] + b5 * KS[29 * nd + d] + b6 * KS[34 * nd + d])
-            KS[d] = KS[30 * nd + d]
-            KS[1 * nd + d] = KS[31 * nd + d]
-            KS[2 * nd + d] = KS[32 * nd + d]
-            KS[3 * nd + d] = KS[33 * nd + d]
-            KS[4 * nd + d] = KS[34 * nd + d]
+            S2[0, d] = S2[0, d] + h * (0.0 + b0 * KS2[0, d] + b1 * KS2[5, d] + b2 * KS2[10, d] + b3 * KS2[15, d] + b4 * KS2[20, d] + b5 * KS2[25, d] + b6 * KS2[30, d])
+            S2[1, d] = S2[1, d] + h * (0.0 + b0 * KS2[1, d] + b1 * KS2[6, d] + b2 * KS2[11, d] + b3 * KS2[16, d] + b4 * KS2[21, d] + b5 * KS2[26, d] + b6 * KS2[31, d])
+            S2[2, d] = S2[2, d] + h * (0.0 + b0 * KS2[2, d] + b1 * KS2[7, d] + b2 * KS2[12, d] + b3 * KS2[17, d] + b4 * KS2[22, d] + b5 * KS2[27, d] + b6 * KS2[32, d])
+            S2[3, d] = S2[3, d] + h * (0.0 + b0 * KS2[3, d] + b1 * KS2[8, d] + b2 * KS2[13, d] + b3 * KS2[18, d] + b4 * KS2[23, d] + b5 * KS2[28, d] + b6 * KS2[33, d])
+            S2[4, d] = S2[4, d] + h * (0.0 + b0 * KS2[4, d] + b1 * KS2[9, d] + b2 * KS2[14, d] + b3 * KS2[19, d] + b4 * KS2[24, d] + b5 * KS2[29, d] + b6 * KS2[34, d])
+            KS2[0, d] = KS2[30, d]
+            KS2[1, d] = KS2[31, d]
+            KS2[2, d] = KS2[32, d]
+            KS2[3, d] = KS2[33, d]
+            KS2[4, d] = KS2[34, d]
         y0 = n0
         y1 = n1
         y2 = n2
@@ -521,7 +524,7 @@ def run_held(y, S, u_steps, dt, P, Q, nd, A, B, E, stride, out_lam, out_dlam):
         if stride > 0 and (i + 1) % stride == 0:
             out_lam[n_out] = y0
             for d in range(nd):
-                out_dlam[n_out * nd + d] = S[d]
+                out_dlam[n_out * nd + d] = S2[0, d]
             n_out += 1
     y[0] = y0
     y[1] = y1
