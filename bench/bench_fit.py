@@ -17,15 +17,16 @@ Actuator side: one synthetic run of the twin (U = 2000 + 2000·sin(2π·0.2 t) V
 (or ``--actuator-free default``: the 11 unknowns `dea-twin fit` frees for an actuator run)
 from the preset, with the Jacobian's actuator rows by forward differences (``jac="fd"``: one
 perturbed run per free parameter, the columns on one thread per CPU) and by forward
-sensitivities (``jac="sensitivity"``, the default: the run and its derivatives in one pass),
-in the same process. Both solve the same least-squares problem; the fitted values must agree
+sensitivities (``jac="sensitivity"``: the run and its derivatives in one pass), in the same
+process; it prints which of the two ``jac="auto"`` (the default) takes. Both solve the same least-squares problem; the fitted values must agree
 to a small fraction of their standard errors (the Jacobians differ by the forward difference's
 truncation error, so the solver's path differs in the last digits), and the sensitivity
-Jacobian at the optimum is compared with the difference quotient.
+Jacobian at the optimum is compared with the difference quotient. Then one Jacobian of a
+``--jacobian-s`` run (20 s) is timed both ways for 5 and 11 free parameters on 1 and 2 threads.
 
     .venv/bin/python bench/bench_fit.py [--starts 4] [--repeats 3] [--scipy-fit]
                                         [--actuator-s 120] [--actuator-starts 1] [--skip-tensile]
-                                        [--actuator-free five|default]
+                                        [--actuator-free five|default] [--jacobian-s 20]
 """
 from __future__ import annotations
 
@@ -99,8 +100,7 @@ class ScipyProblem(F.Problem):
         return [plain_forward(p, d, self.law) for d in sets], [None] * len(sets)
 
 
-def actuator_bench(seconds: float, n_starts: int, free_names: str = "five") -> None:
-    """Old vs new actuator fit on the same data, in the same process."""
+def _sine_run(seconds: float):
     from dea_twin.signals import parse_waveform
     from dea_twin.simulate import simulate
     base = load_preset("vhb4910").params
@@ -109,14 +109,48 @@ def actuator_bench(seconds: float, n_starts: int, free_names: str = "five") -> N
     tr = simulate(truth, parse_waveform("sine:offset=2000,amplitude=2000,freq=0.2"), seconds,
                   1e-4, 0.005)
     lam = tr.y[:, 0] + np.random.default_rng(5).normal(0.0, 2e-4, tr.t_s.size)
-    ds = Dataset("actuator.csv", "actuator", tr.t_s, tr.u_V, lam, "–", 1.0)
+    return base, Dataset("actuator.csv", "actuator", tr.t_s, tr.u_V, lam, "–", 1.0)
+
+
+def jacobian_bench(seconds: float, repeats: int = 3) -> None:
+    """One Jacobian both ways, per number of free parameters and threads (best of `repeats`,
+    each at a point whose residuals the solver has just had)."""
+    base, ds = _sine_run(seconds)
+    print(f"one Jacobian of a {seconds:g} s run at 200 Hz ({int(round(seconds / 1e-4))} steps of "
+          f"1e-4 s), near the preset, best of {repeats}: fd / sensitivity")
+    for label, names in (("5 free", ["electrostatic_factor", "eta_alpha_Ns_m", "tau_beta_s"]),
+                         ("11 free (the default)", F.default_free([ds]))):
+        free = F.make_free(names, base, [ds])
+        for threads in (1, 2):
+            best = {}
+            for mode in ("fd", "sensitivity"):
+                prob = F.Problem(base, [ds], free, threads=threads, jac=mode)
+                z = prob.z_of(base)
+                prob.jacobian(z)
+                times = []
+                for k in range(repeats):
+                    zz = z + 1e-3 * (k + 1)
+                    prob.residuals(zz)
+                    t0 = time.perf_counter()
+                    prob.jacobian(zz)
+                    times.append(time.perf_counter() - t0)
+                best[mode] = min(times)
+            print(f"  {label:22s} {threads} thread(s): {best['fd']:6.3f} s / "
+                  f"{best['sensitivity']:6.3f} s   ratio {best['fd'] / best['sensitivity']:.2f}x")
+
+
+def actuator_bench(seconds: float, n_starts: int, free_names: str = "five") -> None:
+    """Old vs new actuator fit on the same data, in the same process."""
+    base, ds = _sine_run(seconds)
     names = (["electrostatic_factor", "eta_alpha_Ns_m", "tau_beta_s"] if free_names == "five"
              else F.default_free([ds]))     # "default": what `dea-twin fit RUN.csv` frees
     free = F.make_free(names, base, [ds])
     print(f"actuator run: {seconds:g} s at 200 Hz ({ds.n} samples, {int(round(seconds / 1e-4))} "
           f"steps of 1e-4 s per model run), {len(free)} free parameters, {n_starts} start(s)")
-    warm = F.Problem(base, [ds], free)
-    warm.jacobian(warm.z_of(base))                      # compile / load the kernels
+    F.warm_actuator_kernels(base)                       # compile / load the kernels
+    print(f"  (jac=\"auto\", the default, takes {F.Problem(base, [ds], free).jacobian_mode()} "
+          f"here: {len(free)} free parameters, {F.Problem(base, [ds], free)._pool_threads()} "
+          "thread(s))")
     out = {}
     for mode in ("fd", "sensitivity"):
         prob = F.Problem(base, [ds], free, jac=mode)
@@ -135,7 +169,7 @@ def actuator_bench(seconds: float, n_starts: int, free_names: str = "five") -> N
           + ", ".join(f"{l} {v:.6g} ± {e:.2g}" for l, v, e in zip(r2.labels, r2.values, r2.stderr)))
     prob = F.Problem(base, [ds], free, jac="fd")
     J_fd = prob.jacobian(r2.z)
-    J_s = F.Problem(base, [ds], free).jacobian(r2.z)
+    J_s = F.Problem(base, [ds], free, jac="sensitivity").jacobian(r2.z)
     col = np.max(np.abs(J_s), axis=0)
     print("  Jacobian at the optimum, max |J_sens − J_fd| / max |J_sens| per column: "
           + ", ".join(f"{l} {e:.1e}" for l, e in zip(r2.labels,
@@ -157,10 +191,14 @@ def main(argv=None) -> int:
     ap.add_argument("--actuator-free", choices=("five", "default"), default="five",
                     help="five: e, eta_alpha, tau_beta[0..2]; default: the 11 unknowns that "
                          "`dea-twin fit` frees for an actuator run")
+    ap.add_argument("--jacobian-s", type=float, default=20.0,
+                    help="run length (s) of the per-Jacobian timings (0: skip them)")
     ap.add_argument("--skip-tensile", action="store_true", help="only the actuator benchmark")
     args = ap.parse_args(argv)
     if args.actuator_s > 0:
         actuator_bench(args.actuator_s, args.actuator_starts, args.actuator_free)
+    if args.jacobian_s > 0:
+        jacobian_bench(args.jacobian_s)
     if args.skip_tensile:
         return 0
 

@@ -471,7 +471,20 @@ def test_an_actuator_fit_says_it_compiles_its_kernels_before_it_starts(tmp_path,
     assert r.returncode == 0, r.stderr[-3000:]
     lines = [t.split("\r")[-1] for t in r.stderr.splitlines()]
     i = next(k for k, t in enumerate(lines) if "compiling the numba kernels" in t)
-    assert lines[i].startswith("dea-twin fit: compiling the numba kernels (run, run_held), "
-                               "once: ~38 s"), lines
+    # one free parameter: forward differences (jac="auto"), so the twin's kernel alone
+    assert lines[i].startswith("dea-twin fit: compiling the numba kernels (run), once: ~20 s"), lines
     assert lines[i + 1].startswith("dea-twin fit: compiled in "), lines
     assert (tmp_path / "cal" / "fitted.toml").exists()
+
+
+@pytest.mark.skipif(not kernel.NUMBA, reason="numba is not in use")
+def test_a_fit_with_sensitivities_names_their_kernel_in_its_compile_notice(monkeypatch, base):
+    import dea_twin.jitcache as J
+    from dea_twin.calibration.commands import _warm_actuator_kernels
+    monkeypatch.setattr(J, "uncached", lambda ds: [d.py_func.__qualname__ for d in ds
+                                                   if getattr(d, "py_func", None)])
+    lines = []
+    _warm_actuator_kernels("dea-twin fit", base, True,
+                           print_fn=lambda text, flush=False: lines.append(text))
+    assert lines[0].startswith("dea-twin fit: compiling the numba kernels (run, run_held), "
+                               "once: ~38 s") and lines[1].startswith("dea-twin fit: compiled in ")

@@ -165,8 +165,8 @@ def test_problem_jacobian_sensitivity_and_forward_differences_agree():
     free = F.make_free(["electrostatic_factor", "eta_alpha_Ns_m", "tau_beta_s", "mu_alpha_Pa"],
                        base, [ds])
     fd = F.Problem(base, [ds], free, jac="fd", threads=1)
-    one = F.Problem(base, [ds], free, threads=1)
-    many = F.Problem(base, [ds], free, threads=3)
+    one = F.Problem(base, [ds], free, threads=1, jac="sensitivity")
+    many = F.Problem(base, [ds], free, threads=3, jac="sensitivity")
     z = one.z_of(base) + 0.05
     J_fd, J1, J3 = fd.jacobian(z), one.jacobian(z), many.jacobian(z)
     assert np.array_equal(J1, J3)
@@ -186,8 +186,8 @@ def test_tensile_and_actuator_files_together():
     ts = Dataset("t.csv", "tensile", t, lam, s, "kPa", 1e3)
     free = F.make_free(["mu_alpha_Pa", "J_alpha", "electrostatic_factor", "tau_beta_s[0]"], base,
                        [ts, ds])
-    z = F.Problem(base, [ts, ds], free).z_of(base) + 0.02
-    J_s = F.Problem(base, [ts, ds], free).jacobian(z)
+    z = F.Problem(base, [ts, ds], free, jac="sensitivity").z_of(base) + 0.02
+    J_s = F.Problem(base, [ts, ds], free, jac="sensitivity").jacobian(z)
     J_fd = F.Problem(base, [ts, ds], free, jac="fd").jacobian(z)
     n_t = int(ts.used.sum())
     assert np.array_equal(J_s[:n_t], J_fd[:n_t])
@@ -199,5 +199,24 @@ def test_tensile_and_actuator_files_together():
 def test_a_bad_jacobian_mode_is_refused():
     base, ds = _actuator(0.2)
     free = F.make_free(["electrostatic_factor"], base, [ds])
-    with pytest.raises(F.FitError, match="`jac` must be one of sensitivity, fd"):
+    with pytest.raises(F.FitError, match="`jac` must be one of auto, sensitivity, fd"):
         F.Problem(base, [ds], free, jac="complex")
+
+
+@pytest.mark.parametrize("n_free, threads, mode", [
+    (3, 1, "fd"), (4, 1, "sensitivity"), (5, 1, "sensitivity"), (5, 2, "fd"), (7, 2, "sensitivity"),
+    (11, 2, "sensitivity"), (11, 4, "fd"), (11, 3, "sensitivity")])
+def test_auto_takes_sensitivities_from_four_difference_runs_per_thread_on(n_free, threads, mode):
+    base, ds = _actuator(0.2)
+    names = ["electrostatic_factor", "eta_alpha_Ns_m", "mu_alpha_Pa", "J_alpha", "J_beta",
+             "mu_beta_Pa", "tau_beta_s"]
+    free = F.make_free(names, base, [ds])[:n_free]
+    assert len(free) == n_free
+    prob = F.Problem(base, [ds], free, threads=threads)
+    assert prob.jac == "auto" and prob.jacobian_mode() == mode
+    assert F.Problem(base, [ds], free, threads=threads, jac="fd").jacobian_mode() == "fd"
+    # tensile files alone: differences (their runs take milliseconds)
+    from dea_twin.calibration import tensile as T
+    t, lam = T.parse_history("cycle:max=2,rate=0.05,dt=0.5")
+    ts = Dataset("t.csv", "tensile", t, lam, T.simulate_tensile(base, t, lam).stress_Pa, "kPa", 1e3)
+    assert F.Problem(base, [ts], free, threads=threads, jac="sensitivity").jacobian_mode() == "fd"

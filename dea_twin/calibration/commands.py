@@ -108,17 +108,21 @@ def _cmd_tensile(args) -> int:
 
 
 # --- fit ------------------------------------------------------------------------------------
-def _warm_actuator_kernels(prog: str, params) -> None:
-    """Compile (or load) the kernels of an actuator fit before the fit, saying so when they
-    compile (minutes of silence otherwise on a fresh install)."""
+def _warm_actuator_kernels(prog: str, params, sensitivity: bool, print_fn=None) -> None:
+    """Compile (or load) the kernels of an actuator fit (the twin's run, and the sensitivity
+    pass where the Jacobian uses it) before the fit, saying so when they compile (a silent
+    first start otherwise on a fresh install)."""
     from .. import kernel
     from ..jitcache import COLD_COMPILE_S, CompileNotice
     from . import fit as F
     from . import sensitivity as SENS
-    say = lambda text, flush=False: print(text, file=sys.stderr, flush=True)   # noqa: E731
-    with CompileNotice(prog, [kernel.run, SENS.run_held],
-                       COLD_COMPILE_S["twin"] + COLD_COMPILE_S["sensitivity"], print_fn=say):
-        F.warm_actuator_kernels(params)
+    say = print_fn or (lambda text, flush=False: print(text, file=sys.stderr, flush=True))
+    kernels, estimate = [kernel.run], COLD_COMPILE_S["twin"]
+    if sensitivity:
+        kernels.append(SENS.run_held)
+        estimate += COLD_COMPILE_S["sensitivity"]
+    with CompileNotice(prog, kernels, estimate, print_fn=say):
+        F.warm_actuator_kernels(params, sensitivity)
 
 
 def _cmd_fit(args) -> int:
@@ -158,7 +162,8 @@ def _cmd_fit(args) -> int:
         for note in d.notes:
             print(f"{prog}: {d.name}: {note}", file=sys.stderr)
     if any(d.kind == "actuator" for d in datasets + validation):
-        _warm_actuator_kernels(prog, rp.params)
+        _warm_actuator_kernels(prog, rp.params, any(p.jacobian_mode() == "sensitivity"
+                                                    for p in problems.values()))
     fits, errors = {}, {}
     bar = Progress("fit", eta=False)
     try:

@@ -20,9 +20,10 @@ can run on Dask.
 Forward models: tensile files through :mod:`.tensile` (compiled), actuator
 files through :class:`~dea_twin.integrate.FixedStepDP5` (the twin's kernel). The
 Jacobian's actuator rows come from forward sensitivities (:mod:`.sensitivity`: the run
-and its derivatives in one pass, exact for the discrete run), its tensile rows from
-forward differences; ``Problem(jac="fd")`` differentiates actuator runs by one perturbed
-run per parameter instead.
+and its derivatives in one pass, exact for the discrete run) or from forward differences
+(one perturbed run per parameter), whichever does less work per thread
+(``Problem(jac="auto")``; ``"sensitivity"`` and ``"fd"`` force one); its tensile rows from
+forward differences.
 """
 from __future__ import annotations
 
@@ -57,8 +58,14 @@ RCOND = 1e-10
 #: Log-space step of the finite-difference Jacobian.
 FD_STEP = 1e-6
 #: How the Jacobian's actuator rows are computed: forward sensitivities (one pass of the run
-#: with its tangents) or forward differences (one perturbed run per free parameter).
-JAC_MODES = ("sensitivity", "fd")
+#: with its tangents), forward differences (one perturbed run per free parameter), or "auto":
+#: the one that does less work per thread (see :meth:`Problem.jacobian_mode`).
+JAC_MODES = ("auto", "sensitivity", "fd")
+#: "auto" takes sensitivities when forward differences would give each thread at least this
+#: many perturbed runs: a sensitivity pass costs about 2.3 runs (the state and the right-hand
+#: side's partial derivatives) plus 0.37 of a run per tangent (bench/bench_fit.py), so it
+#: beats k runs per thread from k = 2.3 / (1 − 0.37) ≈ 3.7 on.
+SENS_MIN_RUNS_PER_THREAD = 4
 
 _LIST_FIELDS = ("mu_beta_Pa", "tau_beta_s")
 _TENSILE_DEFAULT = ("mu_alpha_Pa", "J_alpha", "mu_beta_Pa", "tau_beta_s", "J_beta")
@@ -214,11 +221,14 @@ def _run_actuator_sens(p: Params, ds: Dataset, dt_s: float, initial: str, dP: np
     return lam_rec[idx], d_rec[idx]
 
 
-def warm_actuator_kernels(p: Params) -> None:
+def warm_actuator_kernels(p: Params, sensitivity: bool = True) -> None:
     """Call the kernels of an actuator fit once on a few steps (compiling them, or loading them
-    from numba's cache), with the argument types the fit passes."""
+    from numba's cache), with the argument types the fit passes: the twin's run, and with
+    `sensitivity` the sensitivity pass."""
     u = np.full(10, 1000.0)
     FixedStepDP5(p, 1e-4, refine_factor=1).advance_held(u, stride=2)
+    if not sensitivity:
+        return
     A, B, _, E = DORMAND_PRINCE.arrays()
     y, nd = initial_state(p), 1
     SENS.run_held(y, np.zeros(5 * nd), u, 1e-4, pack(p), np.zeros(pack(p).size * nd), nd,
@@ -258,11 +268,15 @@ class Problem:
         files (the compiled kernel releases the GIL; each column is the same computation
         as on one thread, so the result does not depend on it). 0: one per CPU, at most 8.
         With sensitivities, the threads share the tangents of the actuator runs.
-    jac : {"sensitivity", "fd"}
+    jac : {"auto", "sensitivity", "fd"}
         The Jacobian's actuator rows: forward sensitivities (one pass per file that gives
-        the run and its exact derivatives) or forward differences (one perturbed run per
-        free parameter; kept to compare with). Tensile rows are forward differences in
-        both (their runs take milliseconds).
+        the run and its exact derivatives; the tangents split over the threads), forward
+        differences (one perturbed run per free parameter, the columns over the threads), or
+        ``auto`` (the default): sensitivities where forward differences would give each thread
+        at least :data:`SENS_MIN_RUNS_PER_THREAD` runs, e.g. 5 free parameters on one thread,
+        11 on two, else differences. The two agree to the differences' truncation error
+        (~1e-6 of a column); tensile rows are forward differences in all modes (their runs
+        take milliseconds).
     """
 
     base: Params
@@ -274,7 +288,7 @@ class Problem:
     sigma: list = field(default_factory=list)
     accuracy: float = 0.5
     threads: int = 0
-    jac: str = "sensitivity"
+    jac: str = "auto"
 
     def __post_init__(self) -> None:
         if self.jac not in JAC_MODES:
@@ -410,15 +424,21 @@ class Problem:
         sensitivities for the actuator rows (``jac="sensitivity"``), forward differences
         elsewhere."""
         r0, grid = self.residuals(z, None, measured, want_grid=True)
-        if self.jac == "sensitivity" and self._sensitivities_apply(z):
+        if self.jacobian_mode() == "sensitivity" and not self.params_at(z).amplifier_limited:
             J = self._sensitivity_jacobian(z, r0, grid, measured)
             if J is not None:
                 return J
         return self._fd_jacobian(z, r0, grid, measured)
 
-    def _sensitivities_apply(self, z) -> bool:
-        return (any(d.kind == ACTUATOR for d in self.datasets)
-                and not self.params_at(z).amplifier_limited)
+    def jacobian_mode(self) -> str:
+        """"sensitivity" or "fd": what :meth:`jacobian` uses for the actuator rows (`jac`,
+        with "auto" resolved by the free parameters per thread)."""
+        if not any(d.kind == ACTUATOR for d in self.datasets):
+            return "fd"
+        if self.jac != "auto":
+            return self.jac
+        per_thread = -(-len(self.free) // self._pool_threads())
+        return "sensitivity" if per_thread >= SENS_MIN_RUNS_PER_THREAD else "fd"
 
     def _rows(self) -> list[slice]:
         """The rows of each file in the residual vector."""
@@ -498,6 +518,10 @@ class Problem:
             self._count_run()
             J[:, j] = (r - r0) / step
         return J
+
+    def _pool_threads(self) -> int:
+        pool = self._pool()
+        return 1 if pool is None else pool._max_workers
 
     def _pool(self):
         """The thread pool for Jacobian columns, or None where one thread does as well
