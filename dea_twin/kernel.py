@@ -250,7 +250,8 @@ def _run7(state, k0, n, dt, P, A, B, C, E, code, WP, TT, TU, nT, u_steps,
 
     The same operations on the same operands in the same order as :func:`_run_generic`
     (sums from 0.0, every coefficient of the tableau, zeros included, taken from the
-    arrays), so the same bits; the stages live in local scalars instead of the scratch
+    arrays), so the same bits; one sum is not taken again: the 5th-order solution is the
+    last stage's state (FSAL: the weights B are that stage's row of A, then a 0); the stages live in local scalars instead of the scratch
     arrays (left untouched), the coefficients are read once per call, and the monitors
     are kept in locals (written through to `mon` as they change, as the loop does).
 
@@ -280,13 +281,6 @@ def _run7(state, k0, n, dt, P, A, B, C, E, code, WP, TT, TU, nT, u_steps,
     a63 = A[45]
     a64 = A[46]
     a65 = A[47]
-    b0 = B[0]
-    b1 = B[1]
-    b2 = B[2]
-    b3 = B[3]
-    b4 = B[4]
-    b5 = B[5]
-    b6 = B[6]
     e0 = E[0]
     e1 = E[1]
     e2 = E[2]
@@ -533,13 +527,15 @@ def _run7(state, k0, n, dt, P, A, B, C, E, code, WP, TT, TU, nT, u_steps,
                         t_memo = ts
                         p_memo = piece
                         u_memo = us
-                k60, k61, k62, k63, k64, dmin = _rhs(
-                    z0 + h * (0.0 + a60 * k00 + a61 * k10 + a62 * k20 + a63 * k30 + a64 * k40 + a65 * k50),
-                    z1 + h * (0.0 + a60 * k01 + a61 * k11 + a62 * k21 + a63 * k31 + a64 * k41 + a65 * k51),
-                    z2 + h * (0.0 + a60 * k02 + a61 * k12 + a62 * k22 + a63 * k32 + a64 * k42 + a65 * k52),
-                    z3 + h * (0.0 + a60 * k03 + a61 * k13 + a62 * k23 + a63 * k33 + a64 * k43 + a65 * k53),
-                    z4 + h * (0.0 + a60 * k04 + a61 * k14 + a62 * k24 + a63 * k34 + a64 * k44 + a65 * k54),
-                    us, P)
+                # FSAL: the last stage is taken at the 5th-order solution (its row of A is
+                # the weights B and the last weight is 0, so the solution's sum is this
+                # stage's sum plus 0·k6: the same value), so that solution is this state
+                n0 = z0 + h * (0.0 + a60 * k00 + a61 * k10 + a62 * k20 + a63 * k30 + a64 * k40 + a65 * k50)
+                n1 = z1 + h * (0.0 + a60 * k01 + a61 * k11 + a62 * k21 + a63 * k31 + a64 * k41 + a65 * k51)
+                n2 = z2 + h * (0.0 + a60 * k02 + a61 * k12 + a62 * k22 + a63 * k32 + a64 * k42 + a65 * k52)
+                n3 = z3 + h * (0.0 + a60 * k03 + a61 * k13 + a62 * k23 + a63 * k33 + a64 * k43 + a65 * k53)
+                n4 = z4 + h * (0.0 + a60 * k04 + a61 * k14 + a62 * k24 + a63 * k34 + a64 * k44 + a65 * k54)
+                k60, k61, k62, k63, k64, dmin = _rhs(n0, n1, n2, n3, n4, us, P)
                 if not (dmin > 0.0):
                     bad = True
                     status = GENT_LOCK
@@ -547,12 +543,7 @@ def _run7(state, k0, n, dt, P, A, B, C, E, code, WP, TT, TU, nT, u_steps,
                 if dmin < mon1:
                     mon1 = dmin
                     mon[1] = dmin
-                # 5th-order solution and embedded error estimate
-                n0 = z0 + h * (0.0 + b0 * k00 + b1 * k10 + b2 * k20 + b3 * k30 + b4 * k40 + b5 * k50 + b6 * k60)
-                n1 = z1 + h * (0.0 + b0 * k01 + b1 * k11 + b2 * k21 + b3 * k31 + b4 * k41 + b5 * k51 + b6 * k61)
-                n2 = z2 + h * (0.0 + b0 * k02 + b1 * k12 + b2 * k22 + b3 * k32 + b4 * k42 + b5 * k52 + b6 * k62)
-                n3 = z3 + h * (0.0 + b0 * k03 + b1 * k13 + b2 * k23 + b3 * k33 + b4 * k43 + b5 * k53 + b6 * k63)
-                n4 = z4 + h * (0.0 + b0 * k04 + b1 * k14 + b2 * k24 + b3 * k34 + b4 * k44 + b5 * k54 + b6 * k64)
+                # embedded error estimate
                 q0 = h * (0.0 + e0 * k00 + e1 * k10 + e2 * k20 + e3 * k30 + e4 * k40 + e5 * k50 + e6 * k60)
                 q1 = h * (0.0 + e0 * k01 + e1 * k11 + e2 * k21 + e3 * k31 + e4 * k41 + e5 * k51 + e6 * k61)
                 q2 = h * (0.0 + e0 * k02 + e1 * k12 + e2 * k22 + e3 * k32 + e4 * k42 + e5 * k52 + e6 * k62)

@@ -352,6 +352,66 @@ def test_bad_arguments(vhb):
     assert bank.advance_held(np.ones(2), 0).n_steps == 0 and bank.k == 0
 
 
+@pytest.mark.parametrize("backend", ["numba", "python"])
+def test_thread_count_changes_no_bit(vhb, backend):
+    """1, 2 and 3 threads (lane ranges split unevenly, on multiples of 8), and blocks smaller
+    than a range: every actuator is its single twin, bit for bit."""
+    if backend == "numba" and NUMBA_OFF:
+        pytest.skip("DEA_TWIN_DISABLE_NUMBA=1 turns the compiled kernels off for this run")
+    import dea_twin.bank.integrator as integrator
+    N, n = 45, 400
+    params = bank_params(vhb, N, seed=45)
+    u = schedule(n, N, seed=45)
+    lock_lane(u, 20, 150)
+    refs = reference(params, u, stride=9, backend=backend)
+    runs = []
+    for threads, block in ((1, integrator.BLOCK), (2, integrator.BLOCK), (3, integrator.BLOCK),
+                           (3, 5)):
+        bank = BankIntegrator(params, DT, backend=backend, threads=threads)
+        assert bank.threads == threads and len(bank._ranges) == threads
+        old_block, integrator.BLOCK = integrator.BLOCK, block
+        try:
+            res = bank.advance_held(u[:250], stride=9)
+            res2 = bank.advance_held(u[250:], stride=9)
+        finally:
+            integrator.BLOCK = old_block
+        runs.append((bank, res, res2))
+        whole = dataclasses.replace(
+            res, n_steps=n, n_done=res.n_done + res2.n_done, failures={**res.failures, **res2.failures},
+            samples_y=np.concatenate([res.samples_y, res2.samples_y]),
+            samples_u=np.concatenate([res.samples_u, res2.samples_u]),
+            sample_steps=np.concatenate([res.sample_steps, res2.sample_steps]))
+        assert_matches(bank, whole, refs, n)
+    for other in runs[1:]:
+        assert_same_banks(runs[0], other)
+
+
+def test_lane_ranges_and_the_thread_setting(vhb, monkeypatch):
+    from dea_twin.bank.integrator import THREADS_ENV, default_threads, lane_ranges
+    assert lane_ranges(45, 3) == [(0, 16), (16, 32), (32, 45)]
+    assert lane_ranges(1000, 2) == [(0, 504), (504, 1000)]
+    assert lane_ranges(5, 4) == [(0, 5)]           # fewer lanes than a cache line each
+    for N, t in ((1, 1), (7, 3), (1000, 7), (4096, 16)):
+        r = lane_ranges(N, t)
+        assert r[0][0] == 0 and r[-1][1] == N and all(a < b for a, b in r)
+        assert all(b0 == a1 for (_, b0), (a1, _) in zip(r[:-1], r[1:]))
+        assert all(a % 8 == 0 for a, _ in r)
+    monkeypatch.delenv(THREADS_ENV, raising=False)
+    assert default_threads(10) == 1
+    monkeypatch.setenv(THREADS_ENV, "3")
+    assert default_threads(10) == 3 and BankIntegrator([vhb.params] * 2, DT).threads == 3
+    monkeypatch.setenv(THREADS_ENV, "two")
+    with pytest.raises(ValueError, match=THREADS_ENV):
+        default_threads(10)
+    monkeypatch.delenv(THREADS_ENV)
+    bank = BankIntegrator([vhb.params] * 2, DT, threads=2)
+    for bad in (0, 1.5, True, "2"):
+        with pytest.raises(ValueError, match="`threads` must be an integer >= 1"):
+            bank.threads = bad
+    with pytest.raises(ValueError, match="`threads`"):
+        BankIntegrator([vhb.params], DT, threads=0)
+
+
 # --- the kernel itself ------------------------------------------------------------------
 @pytest.mark.parametrize("backend", ["numba", "python"])
 def test_fused_seven_stage_attempt_equals_the_tableau_loops(vhb, backend):
@@ -393,10 +453,10 @@ def test_fused_seven_stage_attempt_equals_the_tableau_loops(vhb, backend):
                 args = [x.tolist() for x in args]
             Y0_, K_, U_, PT_, S_, EST_, BAD_, MON1_, Z_, SE_, A_, B_, E_ = args
             if fused:
-                mod.attempt7(M, nsub, 1e-4 / nsub, Y0_, K_, U_, PT_, S_, EST_, BAD_, MON1_,
+                mod.attempt7(0, M, nsub, 1e-4 / nsub, Y0_, K_, U_, PT_, S_, EST_, BAD_, MON1_,
                              A_, B_, E_)
             else:
-                mod.attempt(M, nsub, 1e-4 / nsub, Y0_, K_, U_, PT_, Z_, S_, SE_, EST_, BAD_,
+                mod.attempt(0, M, nsub, 1e-4 / nsub, Y0_, K_, U_, PT_, Z_, S_, SE_, EST_, BAD_,
                             MON1_, A_, B_, E_, 7)
             args = args[:8]
             out.append([np.array(x) for x in args[1:]])

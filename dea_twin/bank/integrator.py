@@ -13,6 +13,9 @@ the number of actuators, their order, the split into batches or the backend.
 from __future__ import annotations
 
 import math
+import os
+import threading
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Sequence
 
@@ -25,15 +28,83 @@ from ..model import N_STATES, Params, initial_state, pack
 from ..tableau import DORMAND_PRINCE, ButcherTableau
 from . import kernel as _compiled
 
-__all__ = ["BankIntegrator", "BankResult", "pure_bank_kernel", "FULL_STATE_SIZE"]
+__all__ = ["BankIntegrator", "BankResult", "pure_bank_kernel", "FULL_STATE_SIZE", "default_threads",
+           "THREADS_ENV"]
 
 #: Banks of up to this many actuators are stepped one actuator after the other by the
 #: scalar kernel (:func:`dea_twin.kernel.run`, the very code of FixedStepDP5): below a few
 #: lanes the vectorised kernel's per-step overhead costs about what it saves. Same bits.
 SCALAR_MAX_N = 1
 
+#: Lanes stepped together through a whole batch (:func:`dea_twin.bank.kernel.run_bank`'s
+#: `block`): their rows (~0.5 kB a lane) stay in a core's second-level cache (0.5–1 MB),
+#: and each block-step pays a few µs of fixed cost (the kernel takes ~60 row views).
+BLOCK = 1024
+
+#: Banks below this many actuators run on one thread by default: below it a batch is too
+#: short for a second thread to pay for its start (tens of µs).
+THREADS_MIN_N = 256
+
+#: Environment variable that sets the default thread count of every bank (an integer >= 1).
+THREADS_ENV = "DEA_TWIN_BANK_THREADS"
+
 #: Length of :meth:`BankIntegrator.get_full_state`: [y (5), f (5), u_f, k], as FixedStepDP5's.
 FULL_STATE_SIZE = 12
+
+def _usable_cpus() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):  # pragma: no cover - not Linux
+        return os.cpu_count() or 1
+
+
+def default_threads(n_actuators: int) -> int:
+    """Threads a bank of `n_actuators` steps on when none is asked for.
+
+    ``$DEA_TWIN_BANK_THREADS`` when set; else 1 below :data:`THREADS_MIN_N` actuators, and
+    above it one thread per 256 actuators up to the usable CPUs, less one where there
+    are more than two (the ROS executor, the recorder and the sinks keep a core). On two
+    cores a large bank takes both, for the time of a batch only: the batch is computed
+    while the engine waits for it, and the threads release the GIL, so the ROS side
+    runs between batches and beside them. Results never depend on the count.
+    """
+    env = os.environ.get(THREADS_ENV, "").strip()
+    if env:
+        try:
+            t = int(env)
+        except ValueError:
+            t = 0
+        if t < 1:
+            raise ValueError(f"${THREADS_ENV} must be an integer >= 1, got {env!r}")
+        return t
+    if n_actuators < THREADS_MIN_N:
+        return 1
+    cpus = _usable_cpus()
+    cap = cpus - 1 if cpus > 2 else cpus
+    return max(1, min(cap, n_actuators // 256))
+
+
+_POOL: ThreadPoolExecutor | None = None
+_POOL_LOCK = threading.Lock()
+
+
+def _pool(workers: int) -> ThreadPoolExecutor:
+    """The process's worker threads for bank batches (at least `workers` of them)."""
+    global _POOL
+    with _POOL_LOCK:
+        if _POOL is None or _POOL._max_workers < workers:
+            _POOL = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="dea_twin_bank")
+        return _POOL
+
+
+def lane_ranges(n_actuators: int, threads: int) -> list[tuple[int, int]]:
+    """The contiguous lane ranges of `threads` threads: near-equal, split on multiples of 8
+    lanes (a cache line of float64: no two threads write one line), none empty."""
+    t = max(1, min(int(threads), -(-n_actuators // 8)))
+    cuts = [0] + [min(n_actuators, (n_actuators * i // t + 4) // 8 * 8) for i in range(1, t)]
+    cuts.append(n_actuators)
+    return [(a, b) for a, b in zip(cuts[:-1], cuts[1:]) if b > a]
+
 
 def pure_bank_kernel():
     """The bank kernel module loaded as plain Python (same source, no numba)."""
@@ -93,6 +164,10 @@ class BankIntegrator:
         As in :class:`~dea_twin.integrate.FixedStepDP5`: a step whose embedded
         estimate exceeds `refine_tol` is redone as `refine_factor` sub-steps, per
         actuator.
+    threads : int, optional
+        Threads that step the actuators, each a contiguous share of them (numba
+        backend; :attr:`threads` may be set later). :func:`default_threads` when None.
+        Every actuator's bits are the same for any count.
 
     Notes
     -----
@@ -115,7 +190,8 @@ class BankIntegrator:
 
     def __init__(self, params_list: Sequence[Params], dt_s: float, *, y0=None, k0: int = 0,
                  tableau: ButcherTableau = DORMAND_PRINCE, backend: str = "auto",
-                 refine_factor: int = REFINE_FACTOR, refine_tol: float = REFINE_TOL) -> None:
+                 refine_factor: int = REFINE_FACTOR, refine_tol: float = REFINE_TOL,
+                 threads: int | None = None) -> None:
         params_list = tuple(params_list)
         if len(params_list) == 0:
             raise ValueError("`params_list` must hold at least one Params")
@@ -172,8 +248,21 @@ class BankIntegrator:
         self._no_u = np.zeros((1, N))
         self._scalar_scratch = None
         self.failures: list[StepFailure | None] = [None] * N
+        self.threads = default_threads(N) if threads is None else threads
         self.k = int(k0)
         self.reset(k0=k0)
+
+    @property
+    def threads(self) -> int:
+        """Threads the actuators are stepped on (an integer >= 1; the bits never depend on it)."""
+        return self._threads
+
+    @threads.setter
+    def threads(self, value) -> None:
+        if not (is_integer(value) and value >= 1):
+            raise ValueError(f"`threads` must be an integer >= 1, got {value!r}")
+        self._threads = int(value)
+        self._ranges = lane_ranges(self.n_actuators, self._threads)
 
     def _check_states(self, y, name: str) -> np.ndarray:
         arr = np.array(y, dtype=np.float64)
@@ -406,23 +495,36 @@ class BankIntegrator:
                           np.empty(0, dtype=np.int64))
 
     def _run(self, k0, n, u, per_step, stride, out_y, out_u, nd) -> int:
-        N = self.n_actuators
         args = (self._Y, self._F, self._UF, self._ST, self._FK, nd, self._MON0, self._MON1,
                 self._PT, u)
         scratch = (self._K, self._Z, self._S, self._SE, self._EST, self._BAD, self._Yc,
                    self._Uc, self._PTc, self._MON1c, self._BADc, self._R)
+        tab = (self._A, self._B, self._E, self._NS)
         if self.backend == "numba":
-            _, n_fail = self._mod.run_bank(N, k0, n, self.dt_s, *args, per_step, self._A,
-                                           self._B, self._E, self._NS, stride, out_y, out_u,
-                                           self.refine_factor, self.refine_tol, *scratch)
-            return n_fail
-        # plain Python: rows as lists (numpy scalars are slow), copied back afterwards
+            run = self._mod.run_bank
+
+            def part(lo, hi):
+                return run(lo, hi, BLOCK, k0, n, self.dt_s, *args, per_step, *tab, stride, out_y,
+                           out_u, self.refine_factor, self.refine_tol, *scratch)[1]
+
+            ranges = self._ranges
+            if len(ranges) == 1:
+                return part(*ranges[0])
+            # the kernel releases the GIL: the other ranges on worker threads, the first here
+            futs = [_pool(len(ranges) - 1).submit(part, lo, hi) for lo, hi in ranges[1:]]
+            n_fail = part(*ranges[0])
+            return n_fail + sum(f.result() for f in futs)
+        # plain Python: rows as lists (numpy scalars are slow), copied back afterwards; the
+        # ranges one after the other (the same split as the threads')
         la = [x.tolist() for x in args]
         ls = [x.tolist() for x in scratch]
         lo_y, lo_u = out_y.tolist(), out_u.tolist()
-        _, n_fail = self._mod.run_bank(N, k0, n, self.dt_s, *la, per_step, self._A.tolist(),
-                                       self._B.tolist(), self._E.tolist(), self._NS, stride,
-                                       lo_y, lo_u, self.refine_factor, self.refine_tol, *ls)
+        ltab = (self._A.tolist(), self._B.tolist(), self._E.tolist(), self._NS)
+        n_fail = 0
+        for lo, hi in self._ranges:
+            n_fail += self._mod.run_bank(lo, hi, BLOCK, k0, n, self.dt_s, *la, per_step, *ltab,
+                                         stride, lo_y, lo_u, self.refine_factor, self.refine_tol,
+                                         *ls)[1]
         for dst, src in zip(args[:8], la[:8]):
             dst[...] = src
         out_y[...] = lo_y

@@ -11,19 +11,29 @@ fed the same voltages, whatever the number of lanes, their order or the batching
 
 Layout: every per-lane quantity is a row of length >= N (lanes along the last
 axis), so the innermost loops run over lanes with unit stride and LLVM
-vectorises them. Per step:
+vectorises them (4 lanes per AVX2 instruction; lane indices are unsigned so that
+numba's negative-index wraparound does not stop it). :func:`run_bank` advances a
+range of lanes, a block of them at a time through the whole batch; calls on
+disjoint ranges touch disjoint columns, so :class:`~dea_twin.bank.BankIntegrator`
+runs them on several threads (the kernel releases the GIL). Per step of a block:
 
 1. lanes whose held voltage differs from the one their FSAL derivative was
    taken with re-evaluate stage 1 (a scalar pass over those lanes);
 2. the full step for all lanes, stage by stage over all lanes (:func:`attempt7`, the
    7-stage form with each stage's sums, rates and checks fused into one pass over the
-   lanes; :func:`attempt`, the same operations with loops over the tableau, for
-   other stage counts);
+   lanes, the last stage fused with the solution and the estimate; :func:`attempt`,
+   the same operations with loops over the tableau, for other stage counts);
 3. lanes whose estimate exceeds ``refine_tol`` (or that failed the full step) are
-   gathered into compact rows and stepped again by :func:`attempt` with
-   ``refine_factor`` sub-steps, then scattered back;
+   gathered into compact rows and stepped again with ``refine_factor`` sub-steps,
+   then scattered back;
 4. accepted lanes commit; a lane that fails is frozen at its last valid state
    with its status code and the failing step index.
+
+Where the time goes (AMD EPYC, AVX2, no FMA: contraction would change the bits):
+a step is about 700 multiplications and 500 additions per lane, in the scalar
+kernel's order; two multiply pipes of 4 lanes bound it at roughly 35 ns per
+lane-step, and the loop runs at about half that rate (the 125 divisions are not
+what binds it: with 13 instead, measured, the step took 66 ns instead of 70).
 
 A lane computed past its own failure produces garbage that nothing reads; the
 compiled kernel uses numba's ``error_model='numpy'`` so that garbage cannot raise.
@@ -40,6 +50,8 @@ views (``K[r]``) and indexed with the lane, so numpy 2-D arrays and lists of
 lists both work.
 """
 import os
+
+import numpy as np
 
 _PURE = __name__.endswith("_pure") or os.environ.get("DEA_TWIN_DISABLE_NUMBA", "") == "1"
 
@@ -74,6 +86,15 @@ def _jit(fn):
     if _numba is None:
         return fn
     return _numba.njit(cache=True, fastmath=False, nogil=True, error_model="numpy")(fn)
+
+
+def _jit_inline(fn):
+    """:func:`_jit`, and inlined into its callers by numba (the same operations): the lane
+    loops that call it stay free of calls, so LLVM vectorises them."""
+    if _numba is None:
+        return fn
+    return _numba.njit(cache=True, fastmath=False, nogil=True, error_model="numpy",
+                       inline="always")(fn)
 
 
 # Status codes, the same as dea_twin.kernel's (literal for numba).
@@ -114,7 +135,7 @@ def broke_down1(lam, u, thick, coef, expo, floor):
     return False
 
 
-@_jit
+@_jit_inline
 def rhs1(lam, v, x1, x2, x3, u, p_mass, p_eta_a, p_elec, p_two_mu_a, p_j_a, p_mu_b1, p_mu_b2,
          p_mu_b3, J_b, p_two_sigma, p_rate_b1, p_rate_b2, p_rate_b3):
     """dy/dt of one lane; the operations of :func:`dea_twin.kernel.rhs5`, in its order.
@@ -159,43 +180,45 @@ def rhs1(lam, v, x1, x2, x3, u, p_mass, p_eta_a, p_elec, p_two_mu_a, p_j_a, p_mu
 
 
 @_jit
-def attempt(M, nsub, h, Y0, K, U, PT, Z, S, SE, EST, BAD, MON1, A, B, E, NS):
-    """One step of `nsub` sub-steps of size `h` for lanes 0..M-1, stage-major.
+def attempt(lo, hi, nsub, h, Y0, K, U, PT, Z, S, SE, EST, BAD, MON1, A, B, E, NS):
+    """One step of `nsub` sub-steps of size `h` for lanes lo..hi-1, stage-major.
 
     Parameters
     ----------
-    M : int
-        Number of lanes (columns used in every row).
+    lo, hi : int
+        The lanes (columns of every row) to step.
     nsub : int
         Sub-steps; ``h`` = dt / nsub (s).
-    Y0 : rows (5, >=M)
+    Y0 : rows (5, >=hi)
         Start state (read only).
-    K : rows (NS*5, >=M)
+    K : rows (NS*5, >=hi)
         Stages, row ``s*5 + c``; rows 0..4 hold stage 1 at the start on entry. On
         return rows ``(NS-1)*5 ..`` hold the FSAL derivative at the new state.
-    U : row (>=M,)
+    U : row (>=hi,)
         Held voltage of each lane (V).
-    PT : rows (P_ROWS, >=M)
+    PT : rows (P_ROWS, >=hi)
         Packed parameters (:func:`dea_twin.model.pack`) of each lane.
-    Z, S, SE : rows (5, >=M)
+    Z, S, SE : rows (5, >=hi)
         Scratch; on return S holds the new state.
-    EST : row (>=M,)
+    EST : row (>=hi,)
         Out: the step's error estimate (max over the sub-steps).
-    BAD : row (>=M,) int
+    BAD : row (>=hi,) int
         In: 0 for a lane to step, nonzero for a lane to leave alone. Out: the
         first failure code of a lane (GENT_LOCK, NON_FINITE, NON_PHYSICAL) or 0.
-    MON1 : row (>=M,)
+    MON1 : row (>=hi,)
         Min Gent denominator monitor, updated with every stage a lane evaluates
         before its failure.
     A, B, E, NS : tableau (A flattened ``A[s*NS + r]``), number of stages.
     """
     last = NS - 1
+    lo = np.uint64(lo)
+    hi = np.uint64(hi)
     for c in range(5):
         sr = S[c]
         yr = Y0[c]
-        for j in range(M):
+        for j in range(lo, hi):
             sr[j] = yr[j]
-    for j in range(M):
+    for j in range(lo, hi):
         EST[j] = 0.0
     p_mass = PT[_P_MASS]
     p_eta_a = PT[_P_ETA_A]
@@ -230,19 +253,19 @@ def attempt(M, nsub, h, Y0, K, U, PT, Z, S, SE, EST, BAD, MON1, A, B, E, NS):
             # stage state offsets, summed as the scalar kernel does: 0.0 + a_s0 k_0 + ...
             for c in range(5):
                 zr = Z[c]
-                for j in range(M):
+                for j in range(lo, hi):
                     zr[j] = 0.0
                 for r in range(s):
                     a = A[s * NS + r]
                     kr = K[r * 5 + c]
-                    for j in range(M):
+                    for j in range(lo, hi):
                         zr[j] += a * kr[j]
             k0r = K[s * 5]
             k1r = K[s * 5 + 1]
             k2r = K[s * 5 + 2]
             k3r = K[s * 5 + 3]
             k4r = K[s * 5 + 4]
-            for j in range(M):
+            for j in range(lo, hi):
                 b = BAD[j]
                 if _SKIP_BAD and b != 0:
                     continue
@@ -265,18 +288,18 @@ def attempt(M, nsub, h, Y0, K, U, PT, Z, S, SE, EST, BAD, MON1, A, B, E, NS):
         for c in range(5):
             zr = Z[c]
             er = SE[c]
-            for j in range(M):
+            for j in range(lo, hi):
                 zr[j] = 0.0
                 er[j] = 0.0
             for r in range(NS):
                 bw = B[r]
                 ew = E[r]
                 kr = K[r * 5 + c]
-                for j in range(M):
+                for j in range(lo, hi):
                     kv = kr[j]
                     zr[j] += bw * kv
                     er[j] += ew * kv
-        for j in range(M):
+        for j in range(lo, hi):
             b = BAD[j]
             if _SKIP_BAD and b != 0:
                 continue
@@ -323,19 +346,25 @@ def attempt(M, nsub, h, Y0, K, U, PT, Z, S, SE, EST, BAD, MON1, A, B, E, NS):
             for c in range(5):
                 dst = K[c]
                 src = K[last * 5 + c]
-                for j in range(M):
+                for j in range(lo, hi):
                     dst[j] = src[j]
 
 
 @_jit
-def attempt7(M, nsub, h, Y0, K, U, PT, S, EST, BAD, MON1, A, B, E):
-    """:func:`attempt` for a 7-stage tableau (Dormand–Prince), each stage one pass over the lanes.
+def attempt7(lo, hi, nsub, h, Y0, K, U, PT, S, EST, BAD, MON1, A, B, E):
+    """:func:`attempt` for a 7-stage FSAL tableau (Dormand–Prince), each stage one pass over the lanes.
 
     The stage sums, the rates, the solution and the estimate of a lane are formed in
-    registers in the same order as :func:`attempt` (and the scalar kernel): every term
-    ``a_sr k_r`` of a row, zero coefficients included, added to ``0.0`` left to right.
-    Same arguments as :func:`attempt` without the scratch rows Z and SE and NS.
+    registers in the order of the scalar kernel's unrolled loop
+    (:func:`dea_twin.kernel._run7`): every term ``a_sr k_r`` of a row, zero
+    coefficients included, added to ``0.0`` left to right; the last stage is taken at
+    the solution and fused with the estimate. Same arguments as :func:`attempt`
+    without the scratch rows Z and SE and NS.
     """
+    # unsigned lane indices: numba then adds no negative-index wraparound to the loads and
+    # stores below, which would keep LLVM from vectorising the lane loops
+    lo = np.uint64(lo)
+    hi = np.uint64(hi)
     a10 = A[7]
     a20 = A[14]
     a21 = A[15]
@@ -357,13 +386,6 @@ def attempt7(M, nsub, h, Y0, K, U, PT, S, EST, BAD, MON1, A, B, E):
     a63 = A[45]
     a64 = A[46]
     a65 = A[47]
-    b0 = B[0]
-    b1 = B[1]
-    b2 = B[2]
-    b3 = B[3]
-    b4 = B[4]
-    b5 = B[5]
-    b6 = B[6]
     e0 = E[0]
     e1 = E[1]
     e2 = E[2]
@@ -429,7 +451,7 @@ def attempt7(M, nsub, h, Y0, K, U, PT, S, EST, BAD, MON1, A, B, E):
     y2 = Y0[2]
     y3 = Y0[3]
     y4 = Y0[4]
-    for j in range(M):
+    for j in range(lo, hi):
         s0[j] = y0[j]
         s1[j] = y1[j]
         s2[j] = y2[j]
@@ -438,7 +460,7 @@ def attempt7(M, nsub, h, Y0, K, U, PT, S, EST, BAD, MON1, A, B, E):
         EST[j] = 0.0
     for jsub in range(nsub):
         # stage 2
-        for j in range(M):
+        for j in range(lo, hi):
             b = BAD[j]
             if _SKIP_BAD and b != 0:
                 continue
@@ -462,7 +484,7 @@ def attempt7(M, nsub, h, Y0, K, U, PT, S, EST, BAD, MON1, A, B, E):
             MON1[j] = dmin if ((b == 0) & ok & (dmin < m)) else m
             BAD[j] = b if ((b != 0) | ok) else GENT_LOCK
         # stage 3
-        for j in range(M):
+        for j in range(lo, hi):
             b = BAD[j]
             if _SKIP_BAD and b != 0:
                 continue
@@ -486,7 +508,7 @@ def attempt7(M, nsub, h, Y0, K, U, PT, S, EST, BAD, MON1, A, B, E):
             MON1[j] = dmin if ((b == 0) & ok & (dmin < m)) else m
             BAD[j] = b if ((b != 0) | ok) else GENT_LOCK
         # stage 4
-        for j in range(M):
+        for j in range(lo, hi):
             b = BAD[j]
             if _SKIP_BAD and b != 0:
                 continue
@@ -510,7 +532,7 @@ def attempt7(M, nsub, h, Y0, K, U, PT, S, EST, BAD, MON1, A, B, E):
             MON1[j] = dmin if ((b == 0) & ok & (dmin < m)) else m
             BAD[j] = b if ((b != 0) | ok) else GENT_LOCK
         # stage 5
-        for j in range(M):
+        for j in range(lo, hi):
             b = BAD[j]
             if _SKIP_BAD and b != 0:
                 continue
@@ -534,7 +556,7 @@ def attempt7(M, nsub, h, Y0, K, U, PT, S, EST, BAD, MON1, A, B, E):
             MON1[j] = dmin if ((b == 0) & ok & (dmin < m)) else m
             BAD[j] = b if ((b != 0) | ok) else GENT_LOCK
         # stage 6
-        for j in range(M):
+        for j in range(lo, hi):
             b = BAD[j]
             if _SKIP_BAD and b != 0:
                 continue
@@ -557,26 +579,22 @@ def attempt7(M, nsub, h, Y0, K, U, PT, S, EST, BAD, MON1, A, B, E):
             m = MON1[j]
             MON1[j] = dmin if ((b == 0) & ok & (dmin < m)) else m
             BAD[j] = b if ((b != 0) | ok) else GENT_LOCK
-        # stage 7
-        for j in range(M):
+        # stage 7 at the 5th-order solution, fused with the estimate and the checks: FSAL,
+        # the weights B are this stage's row of A and then a 0, so the solution's sum
+        # is this stage's sum plus 0·k_6 (the same value)
+        for j in range(lo, hi):
             b = BAD[j]
             if _SKIP_BAD and b != 0:
                 continue
-            q0 = (0.0 + a60 * k00[j] + a61 * k10[j] + a62 * k20[j] + a63 * k30[j]
-                  + a64 * k40[j] + a65 * k50[j])
-            q1 = (0.0 + a60 * k01[j] + a61 * k11[j] + a62 * k21[j] + a63 * k31[j]
-                  + a64 * k41[j] + a65 * k51[j])
-            q2 = (0.0 + a60 * k02[j] + a61 * k12[j] + a62 * k22[j] + a63 * k32[j]
-                  + a64 * k42[j] + a65 * k52[j])
-            q3 = (0.0 + a60 * k03[j] + a61 * k13[j] + a62 * k23[j] + a63 * k33[j]
-                  + a64 * k43[j] + a65 * k53[j])
-            q4 = (0.0 + a60 * k04[j] + a61 * k14[j] + a62 * k24[j] + a63 * k34[j]
-                  + a64 * k44[j] + a65 * k54[j])
+            n0 = s0[j] + h * (0.0 + a60 * k00[j] + a61 * k10[j] + a62 * k20[j] + a63 * k30[j] + a64 * k40[j] + a65 * k50[j])
+            n1 = s1[j] + h * (0.0 + a60 * k01[j] + a61 * k11[j] + a62 * k21[j] + a63 * k31[j] + a64 * k41[j] + a65 * k51[j])
+            n2 = s2[j] + h * (0.0 + a60 * k02[j] + a61 * k12[j] + a62 * k22[j] + a63 * k32[j] + a64 * k42[j] + a65 * k52[j])
+            n3 = s3[j] + h * (0.0 + a60 * k03[j] + a61 * k13[j] + a62 * k23[j] + a63 * k33[j] + a64 * k43[j] + a65 * k53[j])
+            n4 = s4[j] + h * (0.0 + a60 * k04[j] + a61 * k14[j] + a62 * k24[j] + a63 * k34[j] + a64 * k44[j] + a65 * k54[j])
             g0, g1, g2, g3, g4, dmin = rhs1(
-                s0[j] + h * q0, s1[j] + h * q1, s2[j] + h * q2, s3[j] + h * q3, s4[j] + h * q4,
-                U[j], p_mass[j], p_eta_a[j], p_elec[j], p_two_mu_a[j], p_j_a[j], p_mu_b1[j],
-                p_mu_b2[j], p_mu_b3[j], p_j_b[j], p_two_sigma[j], p_rate_b1[j], p_rate_b2[j],
-                p_rate_b3[j])
+                n0, n1, n2, n3, n4, U[j], p_mass[j], p_eta_a[j], p_elec[j], p_two_mu_a[j],
+                p_j_a[j], p_mu_b1[j], p_mu_b2[j], p_mu_b3[j], p_j_b[j], p_two_sigma[j],
+                p_rate_b1[j], p_rate_b2[j], p_rate_b3[j])
             k60[j] = g0
             k61[j] = g1
             k62[j] = g2
@@ -585,42 +603,12 @@ def attempt7(M, nsub, h, Y0, K, U, PT, S, EST, BAD, MON1, A, B, E):
             ok = dmin > 0.0
             m = MON1[j]
             MON1[j] = dmin if ((b == 0) & ok & (dmin < m)) else m
-            BAD[j] = b if ((b != 0) | ok) else GENT_LOCK
-        # 5th-order solution and embedded error estimate
-        for j in range(M):
-            b = BAD[j]
-            if _SKIP_BAD and b != 0:
-                continue
-            q0 = (0.0 + b0 * k00[j] + b1 * k10[j] + b2 * k20[j] + b3 * k30[j]
-                  + b4 * k40[j] + b5 * k50[j] + b6 * k60[j])
-            r0 = (0.0 + e0 * k00[j] + e1 * k10[j] + e2 * k20[j] + e3 * k30[j]
-                  + e4 * k40[j] + e5 * k50[j] + e6 * k60[j])
-            q1 = (0.0 + b0 * k01[j] + b1 * k11[j] + b2 * k21[j] + b3 * k31[j]
-                  + b4 * k41[j] + b5 * k51[j] + b6 * k61[j])
-            r1 = (0.0 + e0 * k01[j] + e1 * k11[j] + e2 * k21[j] + e3 * k31[j]
-                  + e4 * k41[j] + e5 * k51[j] + e6 * k61[j])
-            q2 = (0.0 + b0 * k02[j] + b1 * k12[j] + b2 * k22[j] + b3 * k32[j]
-                  + b4 * k42[j] + b5 * k52[j] + b6 * k62[j])
-            r2 = (0.0 + e0 * k02[j] + e1 * k12[j] + e2 * k22[j] + e3 * k32[j]
-                  + e4 * k42[j] + e5 * k52[j] + e6 * k62[j])
-            q3 = (0.0 + b0 * k03[j] + b1 * k13[j] + b2 * k23[j] + b3 * k33[j]
-                  + b4 * k43[j] + b5 * k53[j] + b6 * k63[j])
-            r3 = (0.0 + e0 * k03[j] + e1 * k13[j] + e2 * k23[j] + e3 * k33[j]
-                  + e4 * k43[j] + e5 * k53[j] + e6 * k63[j])
-            q4 = (0.0 + b0 * k04[j] + b1 * k14[j] + b2 * k24[j] + b3 * k34[j]
-                  + b4 * k44[j] + b5 * k54[j] + b6 * k64[j])
-            r4 = (0.0 + e0 * k04[j] + e1 * k14[j] + e2 * k24[j] + e3 * k34[j]
-                  + e4 * k44[j] + e5 * k54[j] + e6 * k64[j])
-            n0 = s0[j] + h * q0
-            n1 = s1[j] + h * q1
-            n2 = s2[j] + h * q2
-            n3 = s3[j] + h * q3
-            n4 = s4[j] + h * q4
-            d0 = h * r0
-            d1 = h * r1
-            d2 = h * r2
-            d3 = h * r3
-            d4 = h * r4
+            b = b if ((b != 0) | ok) else GENT_LOCK
+            d0 = h * (0.0 + e0 * k00[j] + e1 * k10[j] + e2 * k20[j] + e3 * k30[j] + e4 * k40[j] + e5 * k50[j] + e6 * g0)
+            d1 = h * (0.0 + e0 * k01[j] + e1 * k11[j] + e2 * k21[j] + e3 * k31[j] + e4 * k41[j] + e5 * k51[j] + e6 * g1)
+            d2 = h * (0.0 + e0 * k02[j] + e1 * k12[j] + e2 * k22[j] + e3 * k32[j] + e4 * k42[j] + e5 * k52[j] + e6 * g2)
+            d3 = h * (0.0 + e0 * k03[j] + e1 * k13[j] + e2 * k23[j] + e3 * k33[j] + e4 * k43[j] + e5 * k53[j] + e6 * g3)
+            d4 = h * (0.0 + e0 * k04[j] + e1 * k14[j] + e2 * k24[j] + e3 * k34[j] + e4 * k44[j] + e5 * k54[j] + e6 * g4)
             total = n0 + n1 + n2 + n3 + n4 + d0 + d1 + d2 + d3 + d4
             finite = total - total == 0.0
             physical = (n0 > 0.0) & (n2 > 0.0) & (n3 > 0.0) & (n4 > 0.0)
@@ -651,7 +639,7 @@ def attempt7(M, nsub, h, Y0, K, U, PT, S, EST, BAD, MON1, A, B, E):
             s4[j] = n4
         if jsub < nsub - 1:
             # the last stage was evaluated at the new state (FSAL): the next stage 1
-            for j in range(M):
+            for j in range(lo, hi):
                 k00[j] = k60[j]
                 k01[j] = k61[j]
                 k02[j] = k62[j]
@@ -660,15 +648,21 @@ def attempt7(M, nsub, h, Y0, K, U, PT, S, EST, BAD, MON1, A, B, E):
 
 
 @_jit
-def run_bank(N, k0, n, dt, Y, F, UF, ST, FK, ND, MON0, MON1, PT, U, per_step, A, B, E, NS,
-             stride, out_y, out_u, refine_factor, refine_tol,
+def run_bank(lo, hi, block, k0, n, dt, Y, F, UF, ST, FK, ND, MON0, MON1, PT, U, per_step,
+             A, B, E, NS, stride, out_y, out_u, refine_factor, refine_tol,
              K, Z, S, SE, EST, BAD, Yc, Uc, PTc, MON1c, BADc, R):
-    """Advance all N lanes `n` steps from step index `k0` with held voltages, in place.
+    """Advance lanes lo..hi-1 `n` steps from step index `k0` with held voltages, in place.
+
+    The lanes are taken `block` at a time, each block through all `n` steps before the
+    next (its rows stay in the core's cache). Every row is indexed by lane and a call
+    reads and writes only the columns lo..hi-1, so calls on disjoint lane ranges may run
+    at once on different threads; no lane's arithmetic depends on the range, the block
+    or the other lanes.
 
     Parameters
     ----------
-    N : int
-        Number of lanes.
+    lo, hi, block : int
+        The lanes to advance, and how many are stepped together.
     k0, n : int
         First global step index (t = k0·dt) and number of steps.
     dt : float
@@ -707,113 +701,117 @@ def run_bank(N, k0, n, dt, Y, F, UF, ST, FK, ND, MON0, MON1, PT, U, per_step, A,
     last = NS - 1
     n_out = 0
     n_failed = 0
-    for i in range(n):
-        k = k0 + i
-        ur = U[i] if per_step else U[0]
-        # 1. stage 1 again where the held voltage changed (FSAL is for the old one)
-        for a in range(N):
-            if ST[a] != OK:
-                continue
-            u = ur[a]
-            if not (u == UF[a]):
-                f0, f1, f2, f3, f4, dmin = rhs1(
-                    Y[0][a], Y[1][a], Y[2][a], Y[3][a], Y[4][a], u,
-                    PT[_P_MASS][a], PT[_P_ETA_A][a], PT[_P_ELEC][a], PT[_P_TWO_MU_A][a],
-                    PT[_P_J_A][a], PT[_P_TWO_MU_B][a], PT[_P_TWO_MU_B + 1][a],
-                    PT[_P_TWO_MU_B + 2][a], PT[_P_J_B][a], PT[_P_TWO_SIGMA][a], PT[_P_RATE_B][a],
-                    PT[_P_RATE_B + 1][a], PT[_P_RATE_B + 2][a])
-                if not (dmin > 0.0):
-                    ST[a] = GENT_LOCK
+    for b0 in range(lo, hi, block):
+        b1 = b0 + block if b0 + block < hi else hi
+        n_out = 0
+        for i in range(n):
+            k = k0 + i
+            ur = U[i] if per_step else U[0]
+            # 1. stage 1 again where the held voltage changed (FSAL is for the old one)
+            for a in range(b0, b1):
+                if ST[a] != OK:
+                    continue
+                u = ur[a]
+                if not (u == UF[a]):
+                    f0, f1, f2, f3, f4, dmin = rhs1(
+                        Y[0][a], Y[1][a], Y[2][a], Y[3][a], Y[4][a], u,
+                        PT[_P_MASS][a], PT[_P_ETA_A][a], PT[_P_ELEC][a], PT[_P_TWO_MU_A][a],
+                        PT[_P_J_A][a], PT[_P_TWO_MU_B][a], PT[_P_TWO_MU_B + 1][a],
+                        PT[_P_TWO_MU_B + 2][a], PT[_P_J_B][a], PT[_P_TWO_SIGMA][a],
+                        PT[_P_RATE_B][a], PT[_P_RATE_B + 1][a], PT[_P_RATE_B + 2][a])
+                    if not (dmin > 0.0):
+                        ST[a] = GENT_LOCK
+                        FK[a] = k
+                        n_failed += 1
+                    else:
+                        F[0][a] = f0
+                        F[1][a] = f1
+                        F[2][a] = f2
+                        F[3][a] = f3
+                        F[4][a] = f4
+                        UF[a] = u
+            # 2. the full step, all lanes of the block
+            for c in range(5):
+                dst = K[c]
+                src = F[c]
+                for a in range(b0, b1):
+                    dst[a] = src[a]
+            for a in range(b0, b1):
+                BAD[a] = OK if ST[a] == OK else INACTIVE
+            if NS == 7:
+                attempt7(b0, b1, 1, dt, Y, K, ur, PT, S, EST, BAD, MON1, A, B, E)
+            else:
+                attempt(b0, b1, 1, dt, Y, K, ur, PT, Z, S, SE, EST, BAD, MON1, A, B, E, NS)
+            # 3. commit, fail, or queue for sub-steps
+            M = 0
+            for a in range(b0, b1):
+                if ST[a] != OK:
+                    continue
+                b = BAD[a]
+                if refine_factor > 1 and (b != OK or EST[a] > refine_tol):
+                    R[b0 + M] = a
+                    M += 1
+                elif b != OK:
+                    ST[a] = b
                     FK[a] = k
                     n_failed += 1
-                else:
-                    F[0][a] = f0
-                    F[1][a] = f1
-                    F[2][a] = f2
-                    F[3][a] = f3
-                    F[4][a] = f4
-                    UF[a] = u
-        # 2. the full step, all lanes
-        for c in range(5):
-            dst = K[c]
-            src = F[c]
-            for a in range(N):
-                dst[a] = src[a]
-        for a in range(N):
-            BAD[a] = OK if ST[a] == OK else INACTIVE
-        if NS == 7:
-            attempt7(N, 1, dt, Y, K, ur, PT, S, EST, BAD, MON1, A, B, E)
-        else:
-            attempt(N, 1, dt, Y, K, ur, PT, Z, S, SE, EST, BAD, MON1, A, B, E, NS)
-        # 3. commit, fail, or queue for sub-steps
-        M = 0
-        for a in range(N):
-            if ST[a] != OK:
-                continue
-            b = BAD[a]
-            if refine_factor > 1 and (b != OK or EST[a] > refine_tol):
-                R[M] = a
-                M += 1
-            elif b != OK:
-                ST[a] = b
-                FK[a] = k
-                n_failed += 1
-            elif broke_down1(S[0][a], ur[a], PT[_P_THICK][a], PT[_P_BD_COEF][a],
-                             PT[_P_BD_EXP][a], PT[_P_BD_FLOOR][a]):
-                ST[a] = DIELECTRIC_BREAKDOWN
-                FK[a] = k
-                n_failed += 1
-            else:
-                for c in range(5):
-                    Y[c][a] = S[c][a]
-                    F[c][a] = K[last * 5 + c][a]
-                if EST[a] > MON0[a]:
-                    MON0[a] = EST[a]
-                ND[a] += 1
-        # 4. the queued lanes again in sub-steps, from the same start and stage 1
-        if M > 0:
-            for j in range(M):
-                a = R[j]
-                for c in range(5):
-                    Yc[c][j] = Y[c][a]
-                    K[c][j] = F[c][a]
-                for p in range(P_ROWS):
-                    PTc[p][j] = PT[p][a]
-                Uc[j] = ur[a]
-                MON1c[j] = MON1[a]
-                BADc[j] = OK
-            if NS == 7:
-                attempt7(M, refine_factor, dt / refine_factor, Yc, K, Uc, PTc, S, EST, BADc,
-                         MON1c, A, B, E)
-            else:
-                attempt(M, refine_factor, dt / refine_factor, Yc, K, Uc, PTc, Z, S, SE, EST,
-                        BADc, MON1c, A, B, E, NS)
-            for j in range(M):
-                a = R[j]
-                MON1[a] = MON1c[j]
-                b = BADc[j]
-                if b == OK and broke_down1(S[0][j], Uc[j], PT[_P_THICK][a], PT[_P_BD_COEF][a],
-                                           PT[_P_BD_EXP][a], PT[_P_BD_FLOOR][a]):
-                    b = DIELECTRIC_BREAKDOWN
-                if b != OK:
-                    ST[a] = b
+                elif broke_down1(S[0][a], ur[a], PT[_P_THICK][a], PT[_P_BD_COEF][a],
+                                 PT[_P_BD_EXP][a], PT[_P_BD_FLOOR][a]):
+                    ST[a] = DIELECTRIC_BREAKDOWN
                     FK[a] = k
                     n_failed += 1
                 else:
                     for c in range(5):
-                        Y[c][a] = S[c][j]
-                        F[c][a] = K[last * 5 + c][j]
-                    if EST[j] > MON0[a]:
-                        MON0[a] = EST[j]
+                        Y[c][a] = S[c][a]
+                        F[c][a] = K[last * 5 + c][a]
+                    if EST[a] > MON0[a]:
+                        MON0[a] = EST[a]
                     ND[a] += 1
-        if stride > 0 and (k + 1) % stride == 0:
-            for c in range(5):
-                dst = out_y[n_out * 5 + c]
-                src = Y[c]
-                for a in range(N):
-                    dst[a] = src[a]
-            dst = out_u[n_out]
-            for a in range(N):
-                dst[a] = ur[a]
-            n_out += 1
+            # 4. the queued lanes again in sub-steps, from the same start and stage 1,
+            # gathered into columns b0.. of the scratch rows
+            if M > 0:
+                for j in range(b0, b0 + M):
+                    a = R[j]
+                    for c in range(5):
+                        Yc[c][j] = Y[c][a]
+                        K[c][j] = F[c][a]
+                    for p in range(P_ROWS):
+                        PTc[p][j] = PT[p][a]
+                    Uc[j] = ur[a]
+                    MON1c[j] = MON1[a]
+                    BADc[j] = OK
+                if NS == 7:
+                    attempt7(b0, b0 + M, refine_factor, dt / refine_factor, Yc, K, Uc, PTc, S,
+                             EST, BADc, MON1c, A, B, E)
+                else:
+                    attempt(b0, b0 + M, refine_factor, dt / refine_factor, Yc, K, Uc, PTc, Z, S,
+                            SE, EST, BADc, MON1c, A, B, E, NS)
+                for j in range(b0, b0 + M):
+                    a = R[j]
+                    MON1[a] = MON1c[j]
+                    b = BADc[j]
+                    if b == OK and broke_down1(S[0][j], Uc[j], PT[_P_THICK][a], PT[_P_BD_COEF][a],
+                                               PT[_P_BD_EXP][a], PT[_P_BD_FLOOR][a]):
+                        b = DIELECTRIC_BREAKDOWN
+                    if b != OK:
+                        ST[a] = b
+                        FK[a] = k
+                        n_failed += 1
+                    else:
+                        for c in range(5):
+                            Y[c][a] = S[c][j]
+                            F[c][a] = K[last * 5 + c][j]
+                        if EST[j] > MON0[a]:
+                            MON0[a] = EST[j]
+                        ND[a] += 1
+            if stride > 0 and (k + 1) % stride == 0:
+                for c in range(5):
+                    dst = out_y[n_out * 5 + c]
+                    src = Y[c]
+                    for a in range(b0, b1):
+                        dst[a] = src[a]
+                dst = out_u[n_out]
+                for a in range(b0, b1):
+                    dst[a] = ur[a]
+                n_out += 1
     return n_out, n_failed
