@@ -105,7 +105,7 @@ class StepFailure:
                 f"not taken: {self.reason}; state [{y}]")
 
 
-@dataclass
+@dataclass(slots=True)
 class RunResult:
     """Outcome of one batch: steps done, samples recorded and the failure, if any."""
 
@@ -118,6 +118,10 @@ class RunResult:
     #: The voltage the membrane got over each step taken (V), behind a limiting amplifier
     #: (None without one: then it is the held or waveform voltage itself).
     applied_u: np.ndarray | None = None
+
+
+# the samples of every batch that records none (empty: nothing to share but the shape)
+_NO_Y, _NO_U, _NO_STEPS = np.empty((0, 5)), np.empty(0), np.empty(0, dtype=np.int64)
 
 
 def is_integer(value) -> bool:
@@ -207,14 +211,31 @@ class FixedStepDP5:
         A, B, C, E = tableau.arrays()
         self._NS = tableau.n_stages
         P = pack(params)
+        self._ws = None
         if self.backend == "python":
             self._arr = dict(P=P.tolist(), A=A.tolist(), B=B.tolist(), C=C.tolist(), E=E.tolist())
             self._K = [0.0] * (self._NS * 5)
             self._Y = [0.0] * 15
         else:
-            self._arr = dict(P=P, A=A, B=B, C=C, E=E)
-            self._K = np.zeros(self._NS * 5)
-            self._Y = np.zeros(15)
+            # one workspace for the kernel's arrays (kernel.run_ws): the state, monitors,
+            # parameters, tableau and scratch below are views of it
+            NS = self._NS
+            sizes = (P.size, NS * NS, NS, NS, NS, NS * 5, 15)
+            offs = np.cumsum((_compiled.WS_ARRAYS,) + sizes)
+            ws = np.zeros(int(offs[-1]))
+            ws[_compiled.WS_DT] = self.dt_s
+            ws[_compiled.WS_TOL] = self.refine_tol
+            views = [ws[o:o + m] for o, m in zip(offs[:-1], sizes)]
+            for v, src in zip(views, (P, A, B, C, E)):
+                v[:] = src
+            self._arr = dict(zip("PABCE", views[:5]))
+            self._K, self._Y = views[5], views[6]
+            self._ws = ws
+            self._iw = np.array([NS, self.refine_factor, offs[0], P.size, *offs[1:7]],
+                                dtype=np.int64)
+            # out rows of a batch that records nothing, and the held mode's waveform
+            self._no_out = (np.zeros(5), np.zeros(1), np.zeros(0))
+            self._no_wave = np.zeros(1)
         # the amplifier: [S·dt (V), I_max·dt (C), the voltage applied last (V)], inf: unlimited
         self._amp = np.array([
             math.inf if params.amplifier_slew_V_s is None else params.amplifier_slew_V_s * self.dt_s,
@@ -232,7 +253,8 @@ class FixedStepDP5:
         """Restore the initial state (or `y0`) and clear monitors and failure."""
         if y0 is not None:
             self._y_init = np.array(y0, dtype=np.float64).reshape(N_STATES)
-        self._state = np.empty(11)
+        self._state = np.empty(11) if self._ws is None else self._ws[_compiled.WS_STATE:
+                                                                       _compiled.WS_STATE + 11]
         self._state[:5] = self._y_init
         self._state[5:10] = 0.0
         self._state[10] = math.nan  # f unknown: the first step evaluates stage 1
@@ -245,7 +267,12 @@ class FixedStepDP5:
 
     def monitor_reset(self) -> None:
         """Reset the running monitors (max error estimate, min Gent denominator)."""
-        self._mon = np.array([0.0, math.inf])
+        if self._ws is None:
+            self._mon = np.array([0.0, math.inf])
+        else:
+            self._mon = self._ws[_compiled.WS_MON:_compiled.WS_MON + 2]
+            self._mon[0] = 0.0
+            self._mon[1] = math.inf
 
     @property
     def y(self) -> np.ndarray:
@@ -304,7 +331,7 @@ class FixedStepDP5:
         return np.concatenate([self._state, [float(self.k)]])
 
     def set_full_state(self, full: np.ndarray) -> None:
-        self._state = np.array(full[:11], dtype=np.float64)
+        self._state[:] = np.asarray(full[:11], dtype=np.float64)
         self.k = int(full[11])
         self.failure = None
 
@@ -314,11 +341,22 @@ class FixedStepDP5:
         if self.failure is not None:
             raise RuntimeError("attempt to step a failed integrator; call reset() first "
                                f"({self.failure})")
+        k0 = self.k
+        if self._ws is not None and n_out_max == 0 and not store_err:
+            # the common call of a node: nothing recorded, one compiled call of few arguments
+            # (the waveform's arrays are not read in held mode, nor written ever)
+            out_y, out_u, err = self._no_out
+            done, status, _ = _compiled.run_ws(self._ws, self._iw, k0, n, code, nT, stride,
+                                               u_steps, wp, tt, tu, out_y, out_u, err)
+            self.k = k0 + done
+            if status != _compiled.OK:
+                return self._failed(done, status, code, wp, tt, tu, nT, u_steps, k0, stride,
+                                    out_y, out_u, 0, None)
+            return RunResult(done, _NO_Y, _NO_U, _NO_STEPS, None, None)
         out_y = np.zeros(max(n_out_max, 1) * 5)
         out_u = np.zeros(max(n_out_max, 1))
         err = np.zeros(n if store_err else 0)
         a = self._arr
-        k0 = self.k
         if self.backend == "python":
             state = self._state.tolist()
             mon = self._mon.tolist()
@@ -337,6 +375,12 @@ class FixedStepDP5:
                 code, wp, tt, tu, nT, u_steps, stride, out_y, out_u, self._mon, err,
                 self.refine_factor, self.refine_tol, self._K, self._Y)
         self.k = k0 + int(done)
+        return self._failed(int(done), int(status), code, wp, tt, tu, nT, u_steps, k0, stride,
+                            out_y, out_u, int(n_out), err if store_err else None)
+
+    def _failed(self, done, status, code, wp, tt, tu, nT, u_steps, k0, stride, out_y, out_u,
+                n_out, err) -> RunResult:
+        """The RunResult of a batch (its failure recorded when `status` is one)."""
         failure = None
         if status != _compiled.OK:
             kf = self.k
@@ -348,12 +392,12 @@ class FixedStepDP5:
                 piece = pk.wave_piece(code, list(wp), list(tt), nT, t + 0.5 * self.dt_s)
                 uf = pk.wave_eval(code, list(wp), list(tt), list(tu), nT, piece, t)
             failure = StepFailure(step=kf, t_s=kf * self.dt_s, state=tuple(self._state[:5].tolist()),
-                                  voltage_V=uf, code=int(status), reason=STATUS_MESSAGES[int(status)])
+                                  voltage_V=uf, code=status, reason=STATUS_MESSAGES[status])
             self.failure = failure
         samples = out_y[: n_out * 5].reshape(n_out, 5).copy()
         steps = _sample_steps(k0, stride, n_out)
-        return RunResult(int(done), samples, out_u[:n_out].copy(), steps, failure,
-                         err[:done] if store_err else None)
+        return RunResult(done, samples, out_u[:n_out].copy(), steps, failure,
+                         None if err is None else err[:done])
 
     def advance_held(self, u_V, n: int | None = None, *, stride: int = 0,
                      store_err: bool = False) -> RunResult:
@@ -371,7 +415,13 @@ class FixedStepDP5:
         store_err : bool
             Return the per-step error estimates.
         """
-        if np.ndim(u_V) == 0:
+        if (type(u_V) is np.ndarray and u_V.dtype == np.float64 and u_V.ndim == 1
+                and u_V.flags.c_contiguous):
+            u = u_V   # already what the kernel takes
+            if n is not None and n != u.shape[0]:
+                raise ValueError(f"`n` = {n} does not match len(`u_V`) = {u.shape[0]}")
+            n = u.shape[0]
+        elif np.ndim(u_V) == 0:
             if n is None:
                 raise ValueError("`n` is required when `u_V` is a scalar")
             u = np.full(int(n), float(u_V))
@@ -382,16 +432,32 @@ class FixedStepDP5:
             n = u.shape[0]
         if n < 0:
             raise ValueError(f"`n` must be >= 0, got {n}")
+        if self._ws is not None and not stride and not store_err and not self.params.amplifier_limited:
+            # the call of a node, once per batch: one compiled call of five arguments that
+            # also checks the voltages, and nothing recorded
+            if self.failure is not None:
+                raise RuntimeError("attempt to step a failed integrator; call reset() first "
+                                   f"({self.failure})")
+            k0 = self.k
+            done, status, _ = _compiled.run_held_ws(self._ws, self._iw, k0, n, u)
+            if status == _compiled.NOT_FINITE_INPUT:
+                raise ValueError("held voltages `u_V` must be finite")
+            self.k = k0 + done
+            if status != _compiled.OK:
+                d = self._no_wave
+                return self._failed(done, status, _compiled.W_HELD, d, d, d, 1, u, k0, 0,
+                                    self._no_out[0], self._no_out[1], 0, None)
+            return RunResult(done, _NO_Y, _NO_U, _NO_STEPS, None, None)
         if not np.all(np.isfinite(u)):
             raise ValueError("held voltages `u_V` must be finite")
         if self.amplifier_limited:
             return self._call_amp(u, stride, store_err)
-        n_out = _count_samples(self.k, n, stride)
-        dummy = np.zeros(1)
+        n_out = _count_samples(self.k, n, stride) if stride else 0
         if self.backend == "python":
             return self._call(n, _compiled.W_HELD, [0.0], [0.0], [0.0], 1, u.tolist(), stride,
                               n_out, store_err)
-        return self._call(n, _compiled.W_HELD, dummy, dummy, dummy, 1, u, stride, n_out, store_err)
+        d = self._no_wave
+        return self._call(n, _compiled.W_HELD, d, d, d, 1, u, stride, n_out, store_err)
 
     def advance_waveform(self, waveform, n: int, *, stride: int = 0,
                          store_err: bool = False) -> RunResult:

@@ -60,6 +60,8 @@ GENT_LOCK = 1
 NON_FINITE = 2
 NON_PHYSICAL = 3
 DIELECTRIC_BREAKDOWN = 4
+#: run_held_ws's answer to a voltage that is not finite (nothing stepped; not a failure)
+NOT_FINITE_INPUT = -1
 
 # Waveform codes (see dea_twin.signals for the meaning of each parameter slot).
 W_HELD = -1
@@ -681,6 +683,55 @@ def run(state, k0, n, dt, P, A, B, C, E, NS, code, WP, TT, TU, nT, u_steps,
                      stride, out_y, out_u, mon, err_steps, refine_factor, refine_tol)
     return _run_generic(state, k0, n, dt, P, A, B, C, E, NS, code, WP, TT, TU, nT, u_steps,
                         stride, out_y, out_u, mon, err_steps, refine_factor, refine_tol, K, Y)
+
+
+#: Slots of the float64 workspace of :func:`run_ws` before the arrays; the int64 one holds
+#: [NS, refine_factor, then the offsets and lengths of P, A, B, C, E, K, Y].
+WS_STATE = 0      # 11: the state of run()
+WS_MON = 11       # 2: the monitors
+WS_DT = 13        # the step (s)
+WS_TOL = 14       # refine_tol
+WS_ARRAYS = 15    # P, A, B, C, E, K, Y from here
+
+
+@_jit
+def run_ws(ws, iw, k0, n, code, nT, stride, u_steps, WP, TT, TU, out_y, out_u, err):
+    """:func:`run` with the state, monitors, parameters, tableau and scratch in one workspace.
+
+    ``ws`` (float64) holds the slots WS_* and then the arrays at the offsets ``iw`` gives
+    (int64: [NS, refine_factor, oP, nP, oA, oB, oC, oE, oK, oY]); the arrays are views of
+    it, so this is :func:`run` on the same arrays. It exists for the call: numba's
+    dispatcher checks the type of every argument, and fourteen cost much less than 25
+    (:class:`~dea_twin.integrate.FixedStepDP5` calls it once per batch).
+    """
+    NS = iw[0]
+    oP = iw[2]
+    oA = iw[4]
+    oB = iw[5]
+    oC = iw[6]
+    oE = iw[7]
+    oK = iw[8]
+    oY = iw[9]
+    return run(ws[WS_STATE:WS_STATE + 11], k0, n, ws[WS_DT], ws[oP:oP + iw[3]],
+               ws[oA:oA + NS * NS], ws[oB:oB + NS], ws[oC:oC + NS], ws[oE:oE + NS], NS, code,
+               WP, TT, TU, nT, u_steps, stride, out_y, out_u, ws[WS_MON:WS_MON + 2], err,
+               iw[1], ws[WS_TOL], ws[oK:oK + NS * 5], ws[oY:oY + 15])
+
+
+@_jit
+def run_held_ws(ws, iw, k0, n, u_steps):
+    """:func:`run_ws` in held mode recording nothing (no samples, no error record): the
+    call a node makes once per batch, with five arguments.
+
+    Refuses a voltage that is not finite before any step: returns (0, NOT_FINITE_INPUT, 0).
+    """
+    for i in range(n):
+        x = u_steps[i]
+        if not (x - x == 0.0):
+            return 0, NOT_FINITE_INPUT, 0
+    none = ws[0:0]
+    return run_ws(ws, iw, k0, n, W_HELD, 1, 0, u_steps, ws[0:1], ws[0:1], ws[0:1], none, none,
+                  none)
 
 
 @_jit

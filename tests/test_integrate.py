@@ -349,3 +349,33 @@ def test_single_and_bank_integrators_check_arguments_alike(vhb, kind):
                     ({"backend": "gpu"}, "`backend` must be 'auto', 'numba' or 'python'")):
         with pytest.raises(ValueError, match=msg):
             make(**kw)
+
+
+@pytest.mark.parametrize("backend", ["auto", "python"])
+def test_the_unrecorded_held_call_is_the_recorded_one(vhb, backend):
+    """advance_held without samples (one compiled call of few arguments on numba) steps the
+    same bits as with samples and the error record, fails the same way, and refuses a
+    non-finite voltage before stepping."""
+    u = np.concatenate([np.full(40, 3000.0), np.linspace(3000.0, 500.0, 60), np.full(30, 70_000.0)])
+    fast, full = FixedStepDP5(vhb.params, 1e-4, backend=backend), FixedStepDP5(vhb.params, 1e-4,
+                                                                               backend=backend)
+    r_fast, r_full = [], []
+    for i in range(0, u.size, 10):
+        r_fast.append(fast.advance_held(u[i:i + 10]))
+        r_full.append(full.advance_held(u[i:i + 10], stride=3, store_err=True))
+        if r_full[-1].failure is not None:
+            break
+    assert np.array_equal(fast.get_full_state().view(np.uint64), full.get_full_state().view(np.uint64))
+    assert fast.max_error_estimate == full.max_error_estimate
+    assert fast.min_gent_denominator == full.min_gent_denominator
+    assert [r.n_done for r in r_fast] == [r.n_done for r in r_full]
+    assert r_fast[-1].samples_y.shape == (0, 5) and r_fast[-1].err_steps is None
+    fails = [(r.failure.step, r.failure.code, r.failure.state) for r in r_fast if r.failure]
+    assert fails and fails == [(r.failure.step, r.failure.code, r.failure.state)
+                               for r in r_full if r.failure]
+    tw = FixedStepDP5(vhb.params, 1e-4, backend=backend)
+    tw.advance_held(2000.0, 5)
+    before = tw.get_full_state()
+    with pytest.raises(ValueError, match="must be finite"):
+        tw.advance_held(np.array([2000.0, 2000.0, math.inf]))
+    assert np.array_equal(tw.get_full_state(), before) and tw.k == 5
