@@ -703,6 +703,8 @@ def run_bank(lo, hi, block, k0, n, dt, Y, F, UF, ST, FK, ND, MON0, MON1, PT, U, 
     n_failed = 0
     for b0 in range(lo, hi, block):
         b1 = b0 + block if b0 + block < hi else hi
+        ub0 = np.uint64(b0)   # unsigned: the copy loops vectorise (see attempt7)
+        ub1 = np.uint64(b1)
         n_out = 0
         for i in range(n):
             k = k0 + i
@@ -734,9 +736,9 @@ def run_bank(lo, hi, block, k0, n, dt, Y, F, UF, ST, FK, ND, MON0, MON1, PT, U, 
             for c in range(5):
                 dst = K[c]
                 src = F[c]
-                for a in range(b0, b1):
+                for a in range(ub0, ub1):
                     dst[a] = src[a]
-            for a in range(b0, b1):
+            for a in range(ub0, ub1):
                 BAD[a] = OK if ST[a] == OK else INACTIVE
             if NS == 7:
                 attempt7(b0, b1, 1, dt, Y, K, ur, PT, S, EST, BAD, MON1, A, B, E)
@@ -808,10 +810,10 @@ def run_bank(lo, hi, block, k0, n, dt, Y, F, UF, ST, FK, ND, MON0, MON1, PT, U, 
                 for c in range(5):
                     dst = out_y[n_out * 5 + c]
                     src = Y[c]
-                    for a in range(b0, b1):
+                    for a in range(ub0, ub1):
                         dst[a] = src[a]
                 dst = out_u[n_out]
-                for a in range(b0, b1):
+                for a in range(ub0, ub1):
                     dst[a] = ur[a]
                 n_out += 1
     return n_out, n_failed
