@@ -231,6 +231,8 @@ class FixedStepDP5:
             self._arr = dict(zip("PABCE", views[:5]))
             self._K, self._Y = views[5], views[6]
             self._ws = ws
+            self._st = ws[_compiled.WS_STATE:_compiled.WS_STATE + 11]
+            self._mn = ws[_compiled.WS_MON:_compiled.WS_MON + 2]
             self._iw = np.array([NS, self.refine_factor, offs[0], P.size, *offs[1:7]],
                                 dtype=np.int64)
             # out rows of a batch that records nothing, and the held mode's waveform
@@ -253,8 +255,7 @@ class FixedStepDP5:
         """Restore the initial state (or `y0`) and clear monitors and failure."""
         if y0 is not None:
             self._y_init = np.array(y0, dtype=np.float64).reshape(N_STATES)
-        self._state = np.empty(11) if self._ws is None else self._ws[_compiled.WS_STATE:
-                                                                       _compiled.WS_STATE + 11]
+        self._state = np.empty(11)
         self._state[:5] = self._y_init
         self._state[5:10] = 0.0
         self._state[10] = math.nan  # f unknown: the first step evaluates stage 1
@@ -267,12 +268,31 @@ class FixedStepDP5:
 
     def monitor_reset(self) -> None:
         """Reset the running monitors (max error estimate, min Gent denominator)."""
+        self._mon = np.array([0.0, math.inf])
+
+    # The state [y, f, u_f] and the monitors live in the kernel's workspace on the numba
+    # backend (kernel.run_ws reads them there): assigning either copies into it.
+    @property
+    def _state(self) -> np.ndarray:
+        return self._st
+
+    @_state.setter
+    def _state(self, value) -> None:
         if self._ws is None:
-            self._mon = np.array([0.0, math.inf])
+            self._st = np.array(value, dtype=np.float64)
         else:
-            self._mon = self._ws[_compiled.WS_MON:_compiled.WS_MON + 2]
-            self._mon[0] = 0.0
-            self._mon[1] = math.inf
+            self._st[:] = value
+
+    @property
+    def _mon(self) -> np.ndarray:
+        return self._mn
+
+    @_mon.setter
+    def _mon(self, value) -> None:
+        if self._ws is None:
+            self._mn = np.array(value, dtype=np.float64)
+        else:
+            self._mn[:] = value
 
     @property
     def y(self) -> np.ndarray:
@@ -331,7 +351,7 @@ class FixedStepDP5:
         return np.concatenate([self._state, [float(self.k)]])
 
     def set_full_state(self, full: np.ndarray) -> None:
-        self._state[:] = np.asarray(full[:11], dtype=np.float64)
+        self._state = np.asarray(full[:11], dtype=np.float64)
         self.k = int(full[11])
         self.failure = None
 
