@@ -60,6 +60,8 @@ GENT_LOCK = 1
 NON_FINITE = 2
 NON_PHYSICAL = 3
 DIELECTRIC_BREAKDOWN = 4
+#: run_held_ws's answer to a voltage that is not finite (nothing stepped; not a failure)
+NOT_FINITE_INPUT = -1
 
 # Waveform codes (see dea_twin.signals for the meaning of each parameter slot).
 W_HELD = -1
@@ -250,7 +252,8 @@ def _run7(state, k0, n, dt, P, A, B, C, E, code, WP, TT, TU, nT, u_steps,
 
     The same operations on the same operands in the same order as :func:`_run_generic`
     (sums from 0.0, every coefficient of the tableau, zeros included, taken from the
-    arrays), so the same bits; the stages live in local scalars instead of the scratch
+    arrays), so the same bits; one sum is not taken again: the 5th-order solution is the
+    last stage's state (FSAL: the weights B are that stage's row of A, then a 0); the stages live in local scalars instead of the scratch
     arrays (left untouched), the coefficients are read once per call, and the monitors
     are kept in locals (written through to `mon` as they change, as the loop does).
 
@@ -280,13 +283,6 @@ def _run7(state, k0, n, dt, P, A, B, C, E, code, WP, TT, TU, nT, u_steps,
     a63 = A[45]
     a64 = A[46]
     a65 = A[47]
-    b0 = B[0]
-    b1 = B[1]
-    b2 = B[2]
-    b3 = B[3]
-    b4 = B[4]
-    b5 = B[5]
-    b6 = B[6]
     e0 = E[0]
     e1 = E[1]
     e2 = E[2]
@@ -533,13 +529,15 @@ def _run7(state, k0, n, dt, P, A, B, C, E, code, WP, TT, TU, nT, u_steps,
                         t_memo = ts
                         p_memo = piece
                         u_memo = us
-                k60, k61, k62, k63, k64, dmin = _rhs(
-                    z0 + h * (0.0 + a60 * k00 + a61 * k10 + a62 * k20 + a63 * k30 + a64 * k40 + a65 * k50),
-                    z1 + h * (0.0 + a60 * k01 + a61 * k11 + a62 * k21 + a63 * k31 + a64 * k41 + a65 * k51),
-                    z2 + h * (0.0 + a60 * k02 + a61 * k12 + a62 * k22 + a63 * k32 + a64 * k42 + a65 * k52),
-                    z3 + h * (0.0 + a60 * k03 + a61 * k13 + a62 * k23 + a63 * k33 + a64 * k43 + a65 * k53),
-                    z4 + h * (0.0 + a60 * k04 + a61 * k14 + a62 * k24 + a63 * k34 + a64 * k44 + a65 * k54),
-                    us, P)
+                # FSAL: the last stage is taken at the 5th-order solution (its row of A is
+                # the weights B and the last weight is 0, so the solution's sum is this
+                # stage's sum plus 0·k6: the same value), so that solution is this state
+                n0 = z0 + h * (0.0 + a60 * k00 + a61 * k10 + a62 * k20 + a63 * k30 + a64 * k40 + a65 * k50)
+                n1 = z1 + h * (0.0 + a60 * k01 + a61 * k11 + a62 * k21 + a63 * k31 + a64 * k41 + a65 * k51)
+                n2 = z2 + h * (0.0 + a60 * k02 + a61 * k12 + a62 * k22 + a63 * k32 + a64 * k42 + a65 * k52)
+                n3 = z3 + h * (0.0 + a60 * k03 + a61 * k13 + a62 * k23 + a63 * k33 + a64 * k43 + a65 * k53)
+                n4 = z4 + h * (0.0 + a60 * k04 + a61 * k14 + a62 * k24 + a63 * k34 + a64 * k44 + a65 * k54)
+                k60, k61, k62, k63, k64, dmin = _rhs(n0, n1, n2, n3, n4, us, P)
                 if not (dmin > 0.0):
                     bad = True
                     status = GENT_LOCK
@@ -547,12 +545,7 @@ def _run7(state, k0, n, dt, P, A, B, C, E, code, WP, TT, TU, nT, u_steps,
                 if dmin < mon1:
                     mon1 = dmin
                     mon[1] = dmin
-                # 5th-order solution and embedded error estimate
-                n0 = z0 + h * (0.0 + b0 * k00 + b1 * k10 + b2 * k20 + b3 * k30 + b4 * k40 + b5 * k50 + b6 * k60)
-                n1 = z1 + h * (0.0 + b0 * k01 + b1 * k11 + b2 * k21 + b3 * k31 + b4 * k41 + b5 * k51 + b6 * k61)
-                n2 = z2 + h * (0.0 + b0 * k02 + b1 * k12 + b2 * k22 + b3 * k32 + b4 * k42 + b5 * k52 + b6 * k62)
-                n3 = z3 + h * (0.0 + b0 * k03 + b1 * k13 + b2 * k23 + b3 * k33 + b4 * k43 + b5 * k53 + b6 * k63)
-                n4 = z4 + h * (0.0 + b0 * k04 + b1 * k14 + b2 * k24 + b3 * k34 + b4 * k44 + b5 * k54 + b6 * k64)
+                # embedded error estimate
                 q0 = h * (0.0 + e0 * k00 + e1 * k10 + e2 * k20 + e3 * k30 + e4 * k40 + e5 * k50 + e6 * k60)
                 q1 = h * (0.0 + e0 * k01 + e1 * k11 + e2 * k21 + e3 * k31 + e4 * k41 + e5 * k51 + e6 * k61)
                 q2 = h * (0.0 + e0 * k02 + e1 * k12 + e2 * k22 + e3 * k32 + e4 * k42 + e5 * k52 + e6 * k62)
@@ -690,6 +683,55 @@ def run(state, k0, n, dt, P, A, B, C, E, NS, code, WP, TT, TU, nT, u_steps,
                      stride, out_y, out_u, mon, err_steps, refine_factor, refine_tol)
     return _run_generic(state, k0, n, dt, P, A, B, C, E, NS, code, WP, TT, TU, nT, u_steps,
                         stride, out_y, out_u, mon, err_steps, refine_factor, refine_tol, K, Y)
+
+
+#: Slots of the float64 workspace of :func:`run_ws` before the arrays; the int64 one holds
+#: [NS, refine_factor, then the offsets and lengths of P, A, B, C, E, K, Y].
+WS_STATE = 0      # 11: the state of run()
+WS_MON = 11       # 2: the monitors
+WS_DT = 13        # the step (s)
+WS_TOL = 14       # refine_tol
+WS_ARRAYS = 15    # P, A, B, C, E, K, Y from here
+
+
+@_jit
+def run_ws(ws, iw, k0, n, code, nT, stride, u_steps, WP, TT, TU, out_y, out_u, err):
+    """:func:`run` with the state, monitors, parameters, tableau and scratch in one workspace.
+
+    ``ws`` (float64) holds the slots WS_* and then the arrays at the offsets ``iw`` gives
+    (int64: [NS, refine_factor, oP, nP, oA, oB, oC, oE, oK, oY]); the arrays are views of
+    it, so this is :func:`run` on the same arrays. It exists for the call: numba's
+    dispatcher checks the type of every argument, and fourteen cost much less than 25
+    (:class:`~dea_twin.integrate.FixedStepDP5` calls it once per batch).
+    """
+    NS = iw[0]
+    oP = iw[2]
+    oA = iw[4]
+    oB = iw[5]
+    oC = iw[6]
+    oE = iw[7]
+    oK = iw[8]
+    oY = iw[9]
+    return run(ws[WS_STATE:WS_STATE + 11], k0, n, ws[WS_DT], ws[oP:oP + iw[3]],
+               ws[oA:oA + NS * NS], ws[oB:oB + NS], ws[oC:oC + NS], ws[oE:oE + NS], NS, code,
+               WP, TT, TU, nT, u_steps, stride, out_y, out_u, ws[WS_MON:WS_MON + 2], err,
+               iw[1], ws[WS_TOL], ws[oK:oK + NS * 5], ws[oY:oY + 15])
+
+
+@_jit
+def run_held_ws(ws, iw, k0, n, u_steps):
+    """:func:`run_ws` in held mode recording nothing (no samples, no error record): the
+    call a node makes once per batch, with five arguments.
+
+    Refuses a voltage that is not finite before any step: returns (0, NOT_FINITE_INPUT, 0).
+    """
+    for i in range(n):
+        x = u_steps[i]
+        if not (x - x == 0.0):
+            return 0, NOT_FINITE_INPUT, 0
+    none = ws[0:0]
+    return run_ws(ws, iw, k0, n, W_HELD, 1, 0, u_steps, ws[0:1], ws[0:1], ws[0:1], none, none,
+                  none)
 
 
 @_jit
