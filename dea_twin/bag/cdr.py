@@ -76,7 +76,10 @@ class _W:
         self.u32(n)
         if n:
             self._align(8)
-            self.b += struct.pack(f"<{n}d", *vals)
+            if isinstance(vals, np.ndarray):   # a float64 array: its bytes, little-endian
+                self.b += np.ascontiguousarray(vals, dtype="<f8").tobytes()
+            else:
+                self.b += struct.pack(f"<{n}d", *vals)
 
     def string_seq(self, vals: Sequence[str]) -> None:
         self.u32(len(vals))

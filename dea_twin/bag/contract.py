@@ -141,6 +141,12 @@ def encode_bank_applied_rows(rows: Sequence[tuple[int, int, float, int]]) -> byt
     return cdr.encode_float64_multi_array(data, bank_applied_dims(len(rows)))
 
 
+def encode_bank_applied_block(block) -> bytes:
+    """:func:`encode_bank_applied_rows` of rows given as a float array (m, 4), the same bytes."""
+    block = np.ascontiguousarray(block, dtype=np.float64)
+    return cdr.encode_float64_multi_array(block.reshape(-1), bank_applied_dims(block.shape[0]))
+
+
 def check_applied(step: int, voltage_V: float, event: int) -> None:
     if not (0 <= step < _MAX_EXACT_STEP):
         raise ValueError(f"`step` must be in [0, 2**53), got {step!r}")

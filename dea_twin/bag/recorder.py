@@ -251,6 +251,12 @@ class Recorder(TopicRecorder):
         if rows:
             self._w.submit((_write_bank_applied, self, tuple(rows)))
 
+    def record_applied_block(self, block) -> None:
+        """:meth:`record_applied_rows` of rows given as an array (m, 4) of floats
+        [step, actuator, voltage_V, cause code], as one message (the same bytes)."""
+        if len(block):
+            self._w.submit((_write_bank_applied_block, self, block))
+
 
 def _write_applied(bag, rec: Recorder, step, voltage_V, cause) -> None:
     try:
@@ -283,3 +289,18 @@ def _write_bank_applied(bag, rec: Recorder, rows) -> None:
         return
     t = (rec._epoch_ns or 0) + good[0][0] * (rec._dt_ns or 0)
     bag.write(rec.topics["applied_input"], C.encode_bank_applied_rows(good), t, t)
+
+
+def _write_bank_applied_block(bag, rec: Recorder, block) -> None:
+    import numpy as np
+    step, actuator, voltage, event = block.T
+    good = ((step >= 0) & (step < C._MAX_EXACT_STEP) & (step == np.floor(step))
+            & (actuator >= 0) & (actuator == np.floor(actuator)) & np.isfinite(voltage)
+            & np.isin(event, list(C.CAUSES.values())))
+    if not good.all():
+        rec.rejected += int((~good).sum())
+        block = block[good]
+    if not len(block):
+        return
+    t = (rec._epoch_ns or 0) + int(block[0, 0]) * (rec._dt_ns or 0)
+    bag.write(rec.topics["applied_input"], C.encode_bank_applied_block(block), t, t)

@@ -23,12 +23,25 @@ import os
 from pathlib import Path
 from typing import Any
 
-from ..runtime.sinks import AppliedInput, CommandRecord, PublishedMessage, RunEvent, RunInfo, Sink
+import numpy as np
+
+from ..runtime.sinks import (AppliedInput, AppliedInputs, CommandRecord, PublishedMessage, RunEvent,
+                             RunInfo, Sink)
 from . import contract as C
 from .recorder import Recorder
 from .writer import SENSOR_DATA_QOS, QosProfile, WriterStatus
 
 __all__ = ["BagSink", "numbered_path"]
+
+
+def _event(cause) -> float:
+    """The cause code of an applied row (-1, rejected by the recorder, when unknown)."""
+    if isinstance(cause, str):
+        return float(C.CAUSES.get(cause, -1))
+    try:
+        return float(int(cause))
+    except (TypeError, ValueError):
+        return -1.0
 
 
 def numbered_path(path: str | os.PathLike, index: int) -> Path:
@@ -69,7 +82,8 @@ class BagSink(Sink):
         self._run_key: tuple | None = None
         self._last_step = 0
         self._bank = False
-        self._bank_rows: list[tuple] = []     # a bank's applied rows not yet written
+        self._bank_rows: list[np.ndarray] = []   # a bank's applied rows not yet written: (m, 4)
+        self._bank_count = 0                      # ... rows in them
 
     # -- hooks (dispatcher thread) --------------------------------------------------------------
     @staticmethod
@@ -102,7 +116,7 @@ class BagSink(Sink):
         if "commands" in t:
             self.recorder.topics["commands"] = t["commands"]
         self._bank = bool(bank)
-        self._bank_rows = []
+        self._bank_rows, self._bank_count = [], 0
         self._run_key = key
         self._last_step = first_step
         self.events = []
@@ -134,16 +148,48 @@ class BagSink(Sink):
         if not self._bank:
             self.recorder.record_applied(rec.step, rec.voltage_V, rec.cause)
             return
-        # a bank changes many held values per step: one message per batch of rows, written
-        # at the next state message at the latest (what a crash may lose is bounded the same)
-        self._bank_rows.append((rec.step, rec.actuator, rec.voltage_V, rec.cause))
-        if len(self._bank_rows) >= self.BANK_BATCH_ROWS:
+        try:
+            row = np.array([[rec.step, rec.actuator, rec.voltage_V, _event(rec.cause)]],
+                           dtype=np.float64)
+        except (TypeError, ValueError):   # not a row at all: the recorder counts it as rejected
             self._flush_rows()
+            self.recorder.record_applied_rows([(rec.step, rec.actuator, rec.voltage_V, rec.cause)])
+            return
+        self._add_rows(row)
+
+    def on_applied_rows(self, rec: AppliedInputs) -> None:
+        if self.recorder is None:
+            return
+        if not self._bank:
+            for row in rec.rows():
+                self.on_applied(row)
+            return
+        self._last_step = max(self._last_step, int(rec.step))
+        m = len(rec.actuators)
+        block = np.empty((m, 4))
+        block[:, 0] = rec.step
+        block[:, 1] = rec.actuators
+        block[:, 2] = rec.voltages_V
+        block[:, 3] = _event(rec.cause)
+        self._add_rows(block)
+
+    def _add_rows(self, block: np.ndarray) -> None:
+        # a bank changes many held values per step: messages of BANK_BATCH_ROWS rows, the rest
+        # written at the next state message at the latest (what a crash may lose is bounded)
+        self._bank_rows.append(block)
+        self._bank_count += len(block)
+        if self._bank_count >= self.BANK_BATCH_ROWS:
+            rows = np.concatenate(self._bank_rows)
+            full = len(rows) - len(rows) % self.BANK_BATCH_ROWS
+            for j in range(0, full, self.BANK_BATCH_ROWS):
+                self.recorder.record_applied_block(rows[j:j + self.BANK_BATCH_ROWS])
+            self._bank_rows = [rows[full:]] if full < len(rows) else []
+            self._bank_count = len(rows) - full
 
     def _flush_rows(self) -> None:
         if self._bank_rows and self.recorder is not None:
-            self.recorder.record_applied_rows(self._bank_rows)
-        self._bank_rows = []
+            self.recorder.record_applied_block(np.concatenate(self._bank_rows))
+        self._bank_rows, self._bank_count = [], 0
 
     def on_published(self, rec: PublishedMessage) -> None:
         r = self.recorder

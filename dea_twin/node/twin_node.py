@@ -45,11 +45,10 @@ from ..runtime import parameters as node_params
 from ..runtime import policy
 from ..config import resolve_bank
 from ..runtime.layout import (CAUSES, JOINT_NAMES, applied_dims, bank_applied_dims, joint_names,
-                              output_topics)
+                              output_names, output_topics)
 from ..runtime.parameters import PARAMETERS
 from ..runtime import joints as jc
 from ..bag.cdr import JointStateEncoder
-from ..bag.contract import encode_outputs
 from ..runtime.engine import Engine, StateOut
 from ..runtime.stop import SignalStop
 from ..runtime.sinks import (AppliedInput, CommandRecord, DiagnosticsRecord, PublishedMessage, RunEvent,
@@ -60,6 +59,9 @@ __all__ = ["DeaTwinNode", "main", "run_node"]
 
 # Parameters that define the model: changeable only while the node is unconfigured.
 _CONFIGURE_TIME = tuple(p.name for p in PARAMETERS if p.applies == "configure")
+
+
+_NO_VALUES = np.empty(0)
 
 
 def _stamp(ns: int) -> TimeMsg:
@@ -99,6 +101,30 @@ class _AppliedInputTopic(Sink):
         if len(self.buf) >= 4 * 256 or rec.cause != "command":
             self.flush()
 
+    def on_applied_rows(self, rec) -> None:
+        """A bank's changes of one step (AppliedInputs): the same rows as one by one."""
+        if not self.node.names:
+            for row in rec.rows():
+                self.on_applied(row)
+            return
+        block = np.empty((len(rec.actuators), 4))
+        block[:, 0] = rec.step
+        block[:, 1] = rec.actuators
+        block[:, 2] = rec.voltages_V
+        block[:, 3] = float(CAUSES.get(rec.cause, -1))
+        flat = block.ravel().tolist()
+        cap = 4 * 256
+        while flat:
+            if not self.buf:
+                self.first_ns = time.monotonic_ns()
+            take = cap - len(self.buf)
+            self.buf += flat[:take]
+            flat = flat[take:]
+            if len(self.buf) >= cap:
+                self.flush()
+        if rec.cause != "command" and self.buf:
+            self.flush()
+
     def on_published(self, rec: PublishedMessage) -> None:
         if self.buf and time.monotonic_ns() - self.first_ns >= self.BATCH_S * 1e9:
             self.flush()
@@ -117,7 +143,7 @@ class _AppliedInputTopic(Sink):
         msg = Float64MultiArray()
         msg.layout.dim = [MultiArrayDimension(label=label, size=size, stride=stride)
                           for label, size, stride in dims]
-        msg.data = self.buf
+        msg.data = array.array("d", self.buf)
         n_rows = len(self.buf) // width
         self.buf = []
         pub.publish(msg)
@@ -127,10 +153,13 @@ class _AppliedInputTopic(Sink):
 class _StateEncoders:
     """CDR encoders of ``state`` (and a bank's ``joint_states``) for fixed names and frame_id."""
 
-    def __init__(self, joint_names: Sequence[str], actuators: Sequence[str], frame_id: str) -> None:
+    def __init__(self, joint_names: Sequence[str], actuators: Sequence[str], frame_id: str,
+                 bank: Sequence[str] = ()) -> None:
         self.frame_id = frame_id
         self.state = JointStateEncoder(joint_names, frame_id)
         self.joints = JointStateEncoder(actuators, frame_id)   # joint_states
+        self.outputs = {t: JointStateEncoder(output_names(t, bank), frame_id)   # other topics
+                        for t in output_topics()}
 
 
 class DeaTwinNode(LifecycleNode):
@@ -523,31 +552,58 @@ class DeaTwinNode(LifecycleNode):
                      else self._topics.get("voltage_cmd", ""))
             self.dispatcher.emit(CommandRecord(recv_ns, bytes(raw), v, verdict, passed, topic))
 
+    def _count_many(self, counted) -> None:
+        """``_count(key, i)`` for every (key, actuator indices) of `counted`, under one lock."""
+        with self._counts_lock:
+            for key, idx in counted:
+                for i in idx:
+                    self.counts[i][key] += 1
+                    self.counts_period[i][key] += 1
+
+    def _verdicts(self, values: np.ndarray, recv_mono: int) -> tuple[list, list, np.ndarray]:
+        """:meth:`_verdict` of a whole ``commands`` message (value j for actuator j), the
+        passed values submitted together: (verdict names, actuator indices per verdict,
+        passed values (NaN where none))."""
+        codes, passed = policy.command_verdicts(values, self._p_cached("voltage_limit"),
+                                                self._p_cached("allow_negative"))
+        names = list(policy.VERDICTS)
+        ok = np.flatnonzero(codes <= 1)    # accepted or clamped: passed on
+        if ok.size:
+            eng = self.engine
+            late = None
+            if eng is None or not eng.running:
+                late = "ignored_inactive"
+            elif not eng.submit_many(passed[ok], recv_mono, ok):
+                late = "dropped_overflow"
+            if late is not None:
+                codes[ok] = len(names)
+                names.append(late)
+                passed[ok] = np.nan
+        groups = [np.flatnonzero(codes == c).tolist() for c in range(len(names))]
+        return names, groups, passed
+
     def _on_commands(self, raw: bytes) -> None:
         """``commands``: N voltages in `actuators` order, each judged as on its own topic."""
         recv_mono = time.monotonic_ns()
         recv_ns = time.time_ns()
         n = len(self.names)
-        for i in range(n):
-            self._count("received", i)
+        everyone = range(n)
         first = (math.nan, "undecodable", None)
         try:
-            values = list(deserialize_message(raw, Float64MultiArray).data)
+            values = np.array(deserialize_message(raw, Float64MultiArray).data, dtype=np.float64)
         except Exception:
             values = None
-            for i in range(n):
-                self._count("undecodable", i)
+            self._count_many([("received", everyone), ("undecodable", everyone)])
         if values is not None and len(values) != n:
             # which entry is whose is unknown: refuse the whole message
-            first = (float(values[0]) if values else math.nan, "rejected_length", None)
-            for i in range(n):
-                self._count("rejected_length", i)
+            first = (float(values[0]) if len(values) else math.nan, "rejected_length", None)
+            self._count_many([("received", everyone), ("rejected_length", everyone)])
         elif values is not None:
-            for i, v in enumerate(values):
-                verdict, passed = self._verdict(float(v), i, recv_mono)
-                self._count(verdict, i)
-                if i == 0:
-                    first = (float(v), verdict, passed)
+            names, groups, passed = self._verdicts(values, recv_mono)
+            self._count_many([("received", everyone), *zip(names, groups)])
+            if n:
+                v0 = next(nm for nm, g in zip(names, groups) if g and g[0] == 0)
+                first = (float(values[0]), v0, None if math.isnan(passed[0]) else float(passed[0]))
         if self.dispatcher.active:
             self.dispatcher.emit(CommandRecord(recv_ns, bytes(raw), *first,
                                                self._topics.get("commands", ""),
@@ -591,7 +647,8 @@ class DeaTwinNode(LifecycleNode):
             msg.effort = list(s.effort)
         enc = self._state_enc
         if enc is None or enc.frame_id != self.frame_id:   # frame_id is a live parameter
-            enc = self._state_enc = _StateEncoders(self._joint_names, self._joints, self.frame_id)
+            enc = self._state_enc = _StateEncoders(self._joint_names, self._joints, self.frame_id,
+                                                    self.names)
         # serialised once, here: published as bytes and handed to the sinks (the recorder)
         if self.names:
             data = enc.state.encode(s.stamp_ns, s.position, s.velocity, s.effort)
@@ -605,7 +662,9 @@ class DeaTwinNode(LifecycleNode):
         if self.dispatcher.active:
             self.dispatcher.emit(PublishedMessage(self._topics["state"], "sensor_msgs/msg/JointState",
                                                   msg, now, data))
-        for topic, data in encode_outputs(s.stamp_ns, s.outputs, self.names, self.frame_id):
+        for topic, values in s.outputs.items():
+            data = enc.outputs[topic].encode(s.stamp_ns, np.ascontiguousarray(values, dtype=np.float64),
+                                             _NO_VALUES, _NO_VALUES)
             opub = self._output_pubs[topic]
             opub.publish(data)
             if self.dispatcher.active:
@@ -639,7 +698,7 @@ class DeaTwinNode(LifecycleNode):
         self._joint_pub.publish(enc.joints.encode(
             s.stamp_ns, np.ascontiguousarray(s.position[0::len(JOINT_NAMES)], dtype=np.float64),
             np.ascontiguousarray(s.velocity[0::len(JOINT_NAMES)], dtype=np.float64),
-            np.array([a.u_V for a in s.actuators], dtype=np.float64)))
+            np.ascontiguousarray(s.u, dtype=np.float64)))
 
     def _reset_joint_counts(self) -> None:
         self.joint_counts = dict.fromkeys(jc.JOINT_COUNTERS, 0)

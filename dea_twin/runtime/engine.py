@@ -36,7 +36,7 @@ import collections
 import math
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Callable
 
 import numpy as np
@@ -47,7 +47,7 @@ from ..model import Params, pack
 from .layout import (bank_state_arrays, finite_derivative, output_topics, output_values,
                      state_arrays)
 from .priority import ThreadPriority, rt_priority_from_env
-from .sinks import AppliedInput, RunEvent, Sample, SinkDispatcher
+from .sinks import AppliedInput, AppliedInputs, RunEvent, Sample, SinkDispatcher
 
 __all__ = ["Engine", "EngineStats", "StateOut", "ActuatorOut", "LAG_BIN_NS"]
 
@@ -56,6 +56,11 @@ LAG_BIN_NS = 5_000
 _LAG_BINS = 40_000   # 200 ms
 #: Longest batch per iteration (s of sim time) so that control requests stay responsive.
 _MAX_BATCH_S = 0.05
+#: In real time, with publish periods longer than this (s), the thread also wakes every
+#: slice to catch up, so that a publish boundary finds at most one slice left to compute.
+_SLICE_S = 0.002
+#: ``Engine._last_cmd_mono`` of an actuator that has had no command yet.
+_NO_COMMAND = np.iinfo(np.int64).min
 
 
 @dataclass(frozen=True)
@@ -69,24 +74,41 @@ class ActuatorOut:
     outputs: tuple = ()   # values of the output-topic channels, in ``output_topics`` order
 
 
-@dataclass(frozen=True)
 class StateOut:
     """What the engine hands to the publisher for one state message (see :mod:`.layout`).
 
     ``position``, ``velocity`` and ``effort`` are the message arrays of all actuators, in
     :func:`~dea_twin.runtime.layout.joint_names` order; ``outputs`` the ``position``
     arrays of every output topic (topic role -> values, actuator after actuator);
-    ``actuators`` the same state per actuator, for viewers.
+    ``u`` the voltage each membrane gets from this step on (N,); ``actuators`` the same
+    state per actuator (:class:`ActuatorOut`), for viewers: built on first access, so a
+    bank of 1000 costs nothing per message unless someone looks.
     """
 
-    step: int
-    stamp_ns: int
-    fresh: bool        # False when a frozen state is republished (paused or faulted)
-    position: tuple
-    velocity: tuple
-    effort: tuple
-    actuators: tuple   # ActuatorOut per actuator
-    outputs: dict = field(default_factory=dict)
+    __slots__ = ("step", "stamp_ns", "fresh", "position", "velocity", "effort", "outputs", "u",
+                 "_actuators", "_make")
+
+    def __init__(self, step: int, stamp_ns: int, fresh: bool, position, velocity, effort,
+                 actuators=None, outputs: dict | None = None, *, u=None,
+                 make_actuators: Callable[[], tuple] | None = None) -> None:
+        self.step = step
+        self.stamp_ns = stamp_ns
+        self.fresh = fresh           # False when a frozen state is republished (paused or faulted)
+        self.position = position
+        self.velocity = velocity
+        self.effort = effort
+        self.outputs = {} if outputs is None else outputs
+        self._actuators = None if actuators is None else tuple(actuators)
+        self._make = make_actuators
+        self.u = (np.array([a.u_V for a in self._actuators]) if u is None and self._actuators
+                  is not None else u)
+
+    @property
+    def actuators(self) -> tuple:
+        """:class:`ActuatorOut` per actuator."""
+        if self._actuators is None:
+            self._actuators = self._make() if self._make is not None else ()
+        return self._actuators
 
 
 @dataclass(frozen=True)
@@ -210,6 +232,9 @@ class _SinglePlant:
     def rows(self) -> tuple[list, list]:
         return [self.integ.y.tolist()], [self.integ.f.tolist()]
 
+    def stretches(self) -> list:
+        return [float(self.integ.y[0])]
+
     def monitors(self) -> tuple[np.ndarray, np.ndarray]:
         """(min Gent denominator, max error estimate) per actuator since the last call."""
         out = (np.array([self.integ.min_gent_denominator]),
@@ -256,8 +281,11 @@ class _BankPlant:
         else:
             self.bank.reset(i)
 
-    def rows(self) -> tuple[list, list]:
-        return self.bank.y.tolist(), self.bank.f.tolist()
+    def rows(self) -> tuple[np.ndarray, np.ndarray]:
+        return self.bank.y, self.bank.f          # (N, 5) copies
+
+    def stretches(self) -> np.ndarray:
+        return self.bank.y[:, 0].copy()
 
     def monitors(self) -> tuple[np.ndarray, np.ndarray]:
         out = (self.bank.min_gent_denominator, self.bank.max_error_estimate)
@@ -267,8 +295,8 @@ class _BankPlant:
     def freeze(self, i: int) -> None:
         self.bank.freeze(i)
 
-    def applied(self, u: np.ndarray) -> list:
-        return u.tolist()        # a bank has no amplifier limits (BankIntegrator refuses them)
+    def applied(self, u: np.ndarray) -> np.ndarray:
+        return u.copy()          # a bank has no amplifier limits (BankIntegrator refuses them)
 
     def amplifier_counts(self) -> tuple[int, int]:
         return 0, 0
@@ -344,7 +372,14 @@ class Engine:
                                         nice_increment=nice_increment)
         self._log = log or (lambda text: None)
         self._pending: collections.deque = collections.deque()
+        self._pending_values = 0     # commands queued (a batch of submit_many counts each)
         self._max_pending = int(max_pending)
+        self._all = np.arange(self.n)
+        self._slice_steps = 0 if self.lockstep else max(1, int(_SLICE_S * 1e9 // self.dt_ns))
+        # where the electrical topic carries each actuator's breakdown margin (tracked from it)
+        self._margin_col = next(((j, c) for j, t in enumerate(self._output_topics)
+                                 for c, ch in enumerate(output_topics()[t])
+                                 if ch.name == "breakdown_margin"), None)
         self._requests: collections.deque = collections.deque()
         self._wake = threading.Event()
         self._stop = False
@@ -353,16 +388,18 @@ class Engine:
         # run state
         n = self.n
         self.u = np.full(n, self.u0)                 # held voltage per actuator
-        self.u_since = [integrator.k] * n
+        self.u_since = np.full(n, integrator.k, dtype=np.int64)
         self.paused = False
         self.fault: str | None = None                # freezes the whole engine
         self.fault_step: int | None = None
         self.faults: list[str | None] = [None] * n   # freezes one actuator (bank)
         self.fault_steps: list[int | None] = [None] * n
-        self._last_cmd_mono: list[int | None] = [None] * n
-        self._timed_out = [False] * n
+        self._faulted = np.zeros(n, dtype=bool)      # faults[i] is not None, for masks
+        # monotonic receive time of the last command per actuator (_NO_COMMAND: none yet)
+        self._last_cmd_mono = np.full(n, _NO_COMMAND, dtype=np.int64)
+        self._timed_out = np.zeros(n, dtype=bool)
         self.dropped_overflow = 0
-        self.timeouts = [0] * n
+        self.timeouts = np.zeros(n, dtype=np.int64)
         self.first_step = integrator.k
         from ..analysis.statics import static_curve
         lim = static_curve(self.params, n=2000).limit_voltage_V
@@ -378,7 +415,7 @@ class Engine:
 
     @property
     def u_since_step(self) -> int:
-        return self.u_since[0]
+        return int(self.u_since[0])
 
     # -- statistics ------------------------------------------------------------
     def _reset_stats(self) -> None:
@@ -414,16 +451,19 @@ class Engine:
             wall_period = (now - self._period_mono) * 1e-9
             wall_run = (now - self._run_mono - paused_ns) * 1e-9
             u_all = self._plant.applied(self.u)
+            u_held, u_since = self.u.tolist(), self.u_since.tolist()
+            last_cmd, timed_out = self._last_cmd_mono.tolist(), self._timed_out.tolist()
+            timeouts = self.timeouts.tolist()
             acts = tuple(ActuatorStats(
-                u_held_V=float(self.u[i]), u_since_step=self.u_since[i],
+                u_held_V=u_held[i], u_since_step=u_since[i],
                 fault=self.fault or self.faults[i],
                 fault_step=self.fault_step if self.fault else self.fault_steps[i],
                 gent_min_denominator=float(self.min_gent_period[i]),
                 gent_min_denominator_run=float(self.min_gent_run[i]),
                 integrator_error_estimate=float(self.max_err_period[i]),
-                command_age_s=((now - self._last_cmd_mono[i]) * 1e-9
-                               if self._last_cmd_mono[i] is not None else math.inf),
-                command_timed_out=self._timed_out[i], timeouts=self.timeouts[i],
+                command_age_s=((now - last_cmd[i]) * 1e-9
+                               if last_cmd[i] != _NO_COMMAND else math.inf),
+                command_timed_out=timed_out[i], timeouts=timeouts[i],
                 breakdown_margin=float(self.margin_period[i]),
                 breakdown_margin_run=float(self.margin_run[i]),
                 breakdown_warn_margin=float(self.params_all[i].breakdown_warn_margin),
@@ -461,9 +501,9 @@ class Engine:
                 paused_total_s=paused_ns * 1e-9,
                 command_age_s=a0.command_age_s,
                 command_timed_out=a0.command_timed_out,
-                timeouts=sum(self.timeouts),
+                timeouts=int(self.timeouts.sum()),
                 dropped_overflow=self.dropped_overflow,
-                pending_commands=len(self._pending),
+                pending_commands=self._pending_values,
                 stamp_offset_s=((time.time_ns() - (self.epoch_ns + k * self.dt_ns)) * 1e-9
                                 if not self.lockstep and self.epoch_ns else math.nan),
                 actuators=acts,
@@ -510,8 +550,7 @@ class Engine:
             self._run_k = self._period_k = k
         if on_started is not None:
             on_started()
-        for i in range(self.n):
-            self.dispatcher.emit(AppliedInput(k, float(self.u[i]), "start", i))
+        self._emit_applied(k, self._all, self.u.copy(), "start")
         self._thread = threading.Thread(target=self._run_guarded, name="dea_twin-engine", daemon=True)
         self._thread.start()
 
@@ -528,10 +567,35 @@ class Engine:
 
     def submit(self, value_V: float, recv_mono_ns: int, actuator: int = 0) -> bool:
         """Queue an already validated command for `actuator`; False (counted) when the queue is full."""
-        if len(self._pending) >= self._max_pending:
+        if self._pending_values >= self._max_pending:
             self.dropped_overflow += 1
             return False
         self._pending.append((recv_mono_ns, int(actuator), float(value_V)))
+        self._pending_values += 1
+        if self.lockstep:
+            self._wake.set()
+        return True
+
+    def submit_many(self, values_V, recv_mono_ns: int, actuators=None) -> bool:
+        """Queue already validated commands received together: ``values_V[j]`` for actuator
+        ``actuators[j]`` (None: actuator j, all N in order), in that order, as if submitted one
+        by one at `recv_mono_ns`. False (all counted in ``dropped_overflow``) when the queue
+        cannot take them all."""
+        v = np.array(values_V, dtype=np.float64).reshape(-1)
+        idx = (np.arange(v.size) if actuators is None
+               else np.array(actuators, dtype=np.int64).reshape(-1))
+        if idx.size != v.size:
+            raise ValueError(f"{v.size} values for {idx.size} actuators")
+        if v.size == 0:
+            return True
+        if actuators is not None and np.unique(idx).size != idx.size:
+            # an actuator twice in one batch: one change after the other, as submitted
+            return all([self.submit(x, recv_mono_ns, i) for i, x in zip(idx.tolist(), v.tolist())])
+        if self._pending_values + v.size > self._max_pending:
+            self.dropped_overflow += int(v.size)
+            return False
+        self._pending.append((recv_mono_ns, idx, v))
+        self._pending_values += int(v.size)
         if self.lockstep:
             self._wake.set()
         return True
@@ -560,8 +624,9 @@ class Engine:
         self._forget_prev(i)
         self.faults[i] = None
         self.fault_steps[i] = None
-        self._pending = collections.deque(c for c in self._pending if c[1] != i)
-        self._last_cmd_mono[i] = None
+        self._faulted[i] = False
+        self._drop_pending(i)
+        self._last_cmd_mono[i] = _NO_COMMAND
         self._timed_out[i] = False
         self.timeouts[i] = 0
         self.u[i] = self.u0
@@ -586,17 +651,19 @@ class Engine:
             self.fault_step = None
             self.faults = [None] * self.n
             self.fault_steps = [None] * self.n
+            self._faulted[:] = False
             self._pending.clear()
-            self._last_cmd_mono = [None] * self.n
-            self._timed_out = [False] * self.n
-            self.timeouts = [0] * self.n
+            self._pending_values = 0
+            self._last_cmd_mono[:] = _NO_COMMAND
+            self._timed_out[:] = False
+            self.timeouts[:] = 0
             self.dropped_overflow = 0
             with self._lock:
                 self._reset_stats()
             if self.paused:
                 self._pause_start_mono = now
             self.u[:] = self.u0
-            self.u_since = [k] * self.n
+            self.u_since[:] = k
             if was_frozen:
                 # k stood still during the fault: pace on from now (stamps then lag wall time
                 # by the time spent faulted, reported as stamp_offset_s)
@@ -605,8 +672,7 @@ class Engine:
                 # sim/wall since the reset counts from the time step k was due, not from now
                 with self._lock:
                     self._run_mono = self._period_mono = int(self._mono_of_step(k))
-            for i in range(self.n):
-                self.dispatcher.emit(AppliedInput(k, self.u0, "reset", i))
+            self._emit_applied(k, self._all, self.u.copy(), "reset")
             self.dispatcher.emit(RunEvent("reset", k, time.time_ns()))
             req.result = k
         elif req.kind == "pause":
@@ -679,7 +745,8 @@ class Engine:
         """(k, ys, fs, us, prev) of the current step: what a state message is made of (us: the
         voltages the membranes get from k on, after the amplifier; prev: λ and U of each
         actuator at step k − 1 when it was kept, else None). Taken when the step is reached:
-        a batch that crosses several publish boundaries publishes them after it."""
+        a batch that crosses several publish boundaries publishes them after it. The single
+        twin's rows are lists, a bank's arrays (N, 5)."""
         ys, fs = self._plant.rows()
         k = self._plant.k
         prev = None
@@ -690,52 +757,66 @@ class Engine:
     def _keep_prev(self) -> None:
         """Keep λ and the applied voltages of the current step: the step before the next
         published state, for the step-averaged current of the electrical outputs."""
-        ys, _ = self._plant.rows()
-        self._prev = (self._plant.k, [y[0] for y in ys], self._plant.applied(self.u))
+        self._prev = (self._plant.k, self._plant.stretches(), self._plant.applied(self.u))
 
-    def _track_margin(self, snap: tuple) -> None:
-        """The breakdown margin of each actuator at a published state (under the voltage
-        its membrane gets)."""
-        for i, (y, u) in enumerate(zip(snap[1], snap[3])):
-            m = float(breakdown_margin(y[0], u, self._Ps[i]))
-            if m > self.margin_period[i]:
-                self.margin_period[i] = m
-            if m > self.margin_run[i]:
-                self.margin_run[i] = m
+    def _track_margin(self, m: np.ndarray) -> None:
+        """The breakdown margins `m` of each actuator at a published state (under the voltage
+        its membrane gets): the largest of the period and of the run."""
+        np.fmax(self.margin_period, m, out=self.margin_period)
+        np.fmax(self.margin_run, m, out=self.margin_run)
 
     def _publish(self, fresh: bool, snap: tuple | None = None) -> None:
         k, ys, fs, us, prev = self._snapshot() if snap is None else snap
-        if self.n == 1:
+        n = self.n
+        if n == 1:
             p, v, e = state_arrays(ys[0], fs[0], us[0], self._P)
             d = [tuple(finite_derivative(ys[0], fs[0]))]
             pos, vel, eff = tuple(p), tuple(v), tuple(e)
             per_e = [tuple(e)]
+            y_rows = [tuple(ys[0])]
+            U = np.array(us, dtype=np.float64)
         else:   # every actuator at once, bit for bit the single twin's arrays
-            Y = np.asarray(ys)
-            P4, V4, E4 = bank_state_arrays(Y, fs, np.asarray(us), self._PT)
+            Y, U = ys, us
+            P4, V4, E4 = bank_state_arrays(Y, fs, U, self._PT)
             D = np.array(fs)
             D[~np.isfinite(D).all(axis=1)] = np.nan
             D[:, 0] = np.where(np.isnan(D[:, 0]), Y[:, 1], D[:, 0])
-            d = list(map(tuple, D.tolist()))
-            per_e = list(map(tuple, E4.tolist()))
             pos, vel, eff = P4.ravel(), V4.ravel(), E4.ravel()
+            d = per_e = y_rows = None
         outputs: dict = {}
-        per_o: list = [()] * self.n
+        values: list = []
         if self._output_topics:
-            values = [output_values(t, ys, us, self._PT, fs, prev=prev)
-                      for t in self._output_topics]
+            values = [output_values(t, ys, us, self._PT, fs, prev=prev) for t in self._output_topics]
             outputs = {t: v.ravel() for t, v in zip(self._output_topics, values)}
-            per_o = [tuple(x for v in values for x in v[i].tolist()) for i in range(self.n)]
-        per = tuple(ActuatorOut(tuple(ys[i]), d[i], us[i], per_e[i], per_o[i])
-                    for i in range(self.n))
-        out = StateOut(k, self.epoch_ns + k * self.dt_ns, fresh, pos, vel, eff, per, outputs)
+        if fresh:
+            if self._margin_col is not None:
+                m = values[self._margin_col[0]][:, self._margin_col[1]]
+            else:
+                m = breakdown_margin(np.asarray(ys, dtype=np.float64)[:, 0], U, self._PT)
+            self._track_margin(m)
+
+        def one(i: int) -> ActuatorOut:
+            o = tuple(x for v in values for x in v[i].tolist())
+            if n == 1:
+                return ActuatorOut(y_rows[0], d[0], us[0], per_e[0], o)
+            f = D[i].tolist()
+            return ActuatorOut(tuple(Y[i].tolist()), tuple(f), float(U[i]),
+                               tuple(E4[i].tolist()), o)
+
+        def make() -> tuple:
+            return tuple(one(i) for i in range(n))
+
+        out = StateOut(k, self.epoch_ns + k * self.dt_ns, fresh, pos, vel, eff, outputs=outputs,
+                       u=U, make_actuators=make)
         try:
             self.on_publish(out)
         except Exception as exc:   # publishing after shutdown started, etc.
             self._log(f"state publish failed: {exc!r}")
         self.published += 1
         if self.dispatcher.wants_samples:
-            for i, a in enumerate(per):
+            # a sink sees the first actuator unless it asks for all (the dispatcher filters)
+            acts = out.actuators if self.dispatcher.wants_all_samples else (one(0),)
+            for i, a in enumerate(acts):
                 self.dispatcher.emit(Sample(k, k * self.dt_ns * 1e-9, a.u_V, a.y, a.dydt,
                                             a.stresses_Pa, out.stamp_ns, i, a.outputs))
 
@@ -746,9 +827,35 @@ class Engine:
         if i is None or self._prev is None:
             self._prev = None
             return
-        lam, us = list(self._prev[1]), list(self._prev[2])
+        lam = np.array(self._prev[1], dtype=np.float64)
+        us = np.array(self._prev[2], dtype=np.float64)
         lam[i] = us[i] = math.nan
         self._prev = (self._prev[0], lam, us)
+
+    def _emit_applied(self, k: int, idx: np.ndarray, values: np.ndarray, cause: str) -> None:
+        """Report that actuators `idx` hold `values` from step `k` on: one AppliedInput for the
+        single twin, one AppliedInputs record (rows in `idx` order) for a bank."""
+        if self.n == 1:
+            for v in values.tolist():
+                self.dispatcher.emit(AppliedInput(k, v, cause, 0))
+        elif idx.size:
+            self.dispatcher.emit(AppliedInputs(k, idx, values, cause))
+
+    def _drop_pending(self, i: int) -> None:
+        """Forget the queued commands of actuator `i` (it was reset)."""
+        kept: collections.deque = collections.deque()
+        count = 0
+        for recv, idx, v in self._pending:
+            if isinstance(idx, np.ndarray):
+                m = idx != i
+                if m.any():
+                    kept.append((recv, idx[m], v[m]))
+                    count += int(m.sum())
+            elif idx != i:
+                kept.append((recv, idx, v))
+                count += 1
+        self._pending = kept
+        self._pending_values = count
 
     def _set_fault(self, reason: str) -> None:
         """Freeze the whole engine (the single twin, or an internal error)."""
@@ -765,6 +872,7 @@ class Engine:
         self._plant.freeze(i)
         self._forget_prev(i)
         self.faults[i] = reason
+        self._faulted[i] = True
         self.fault_steps[i] = step
         self.dispatcher.emit(RunEvent("fault", step, time.time_ns(), f"actuator {i}: {reason}"))
         self._log(f"fault of actuator {i} at step {step}: {reason}")
@@ -776,32 +884,54 @@ class Engine:
         self._wake.wait(max(period_s, 1e-3))
         self._wake.clear()
 
-    def _take_commands(self, target: int) -> list[tuple[int, int, float, str]]:
-        changes: list[tuple[int, int, float, str]] = []
+    def _steps_of_mono(self, t_mono: np.ndarray) -> np.ndarray:
+        """:meth:`_step_of_mono` of an array of monotonic times."""
+        if self.lockstep:
+            return np.full(t_mono.shape, self._plant.k, dtype=np.int64)
+        return self._origin_k + -((self._origin_mono - t_mono) // self.dt_ns)
+
+    def _take_commands(self, target: int) -> list[tuple]:
+        """The changes of the held voltages due up to step `target`, sorted by step (stable:
+        arrival order within a step): ``(step, actuator, value, cause)``, where a command
+        batch (:meth:`submit_many`) and the timeouts of one step carry arrays of actuators and
+        values."""
+        changes: list[tuple] = []
         k = self._plant.k
         keep = []
         while self._pending:
-            recv, i, v = self._pending.popleft()
+            entry = self._pending.popleft()
+            recv, i, v = entry
             ks = max(self._step_of_mono(recv), k)
             if ks > target:
-                keep.append((recv, i, v))   # for the next iteration
+                keep.append(entry)   # for the next iteration
                 continue
             changes.append((ks, i, v, "command"))
-            last = self._last_cmd_mono[i]
-            self._last_cmd_mono[i] = recv if last is None else max(last, recv)
+            if isinstance(i, np.ndarray):
+                self._pending_values -= int(i.size)
+                self._last_cmd_mono[i] = np.maximum(self._last_cmd_mono[i], recv)
+            else:
+                self._pending_values -= 1
+                self._last_cmd_mono[i] = max(int(self._last_cmd_mono[i]), recv)
             self._timed_out[i] = False
         self._pending.extendleft(reversed(keep))
         if self.command_timeout_ns > 0:
-            for i in range(self.n):
-                last = self._last_cmd_mono[i]
-                if last is None or self._timed_out[i]:
-                    continue
-                kt = max(self._step_of_mono(last + self.command_timeout_ns), k)
-                last_cmd_step = max((c[0] for c in changes if c[1] == i), default=-1)
-                if kt <= target and kt > last_cmd_step:
-                    changes.append((kt, i, 0.0, "timeout"))
-                    self._timed_out[i] = True
-                    self.timeouts[i] += 1
+            idx = np.flatnonzero((self._last_cmd_mono != _NO_COMMAND) & ~self._timed_out)
+            if idx.size:
+                kt = np.maximum(self._steps_of_mono(self._last_cmd_mono[idx]
+                                                    + self.command_timeout_ns), k)
+                last_cmd_step = np.full(self.n, -1, dtype=np.int64)
+                for c in changes:
+                    last_cmd_step[c[1]] = np.maximum(last_cmd_step[c[1]], c[0])
+                due = (kt <= target) & (kt > last_cmd_step[idx])
+                idx, kt = idx[due], kt[due]
+                for step in np.unique(kt).tolist():
+                    which = idx[kt == step]
+                    if self.n == 1:
+                        changes.append((step, 0, 0.0, "timeout"))
+                    else:
+                        changes.append((step, which, np.zeros(which.size), "timeout"))
+                self._timed_out[idx] = True
+                self.timeouts[idx] += 1
         changes.sort(key=lambda c: c[0])   # stable: arrival order within a step
         return changes
 
@@ -810,11 +940,29 @@ class Engine:
         while ci < len(changes) and changes[ci][0] <= k:
             _, i, v, cause = changes[ci]
             ci += 1
-            if (v != self.u[i] or cause == "timeout") and self.faults[i] is None:
+            if isinstance(i, np.ndarray):
+                m = ~self._faulted[i]
+                if cause != "timeout":
+                    m &= v != self.u[i]
+                sel, vals = i[m], v[m]
+                self.u[sel] = vals
+                self.u_since[sel] = k
+                self._emit_applied(k, sel, vals, cause)
+            elif (v != self.u[i] or cause == "timeout") and self.faults[i] is None:
                 self.u[i] = v
                 self.u_since[i] = k
                 self.dispatcher.emit(AppliedInput(k, v, cause, i))
         return ci
+
+    def _next_wake_step(self) -> int:
+        """The step to sleep until: the next publish boundary, or sooner, the next slice
+        (:data:`_SLICE_S`) when publish periods are longer, so that a boundary finds at most
+        one slice left to compute (the lag stays one slice's compute, not one period's)."""
+        k = self._plant.k
+        nb = (k // self.stride + 1) * self.stride
+        if self._slice_steps and nb - k > self._slice_steps:
+            return k + self._slice_steps
+        return nb
 
     def _run(self) -> None:
         plant = self._plant
@@ -832,8 +980,8 @@ class Engine:
             # in real time, catch up to the step due now (publishing at each boundary on the
             # way), so a late wake-up delays one state but never leaves sim time behind
             k = plant.k
-            if target < (k // self.stride + 1) * self.stride:
-                # the next boundary is not due yet: never chase single steps between them
+            if target < self._next_wake_step():
+                # the next boundary (or slice) is not due yet: never chase single steps
                 self._sleep_until_boundary()
                 continue
             cap = k + max(self.stride, int(_MAX_BATCH_S * 1e9 // self.dt_ns))
@@ -864,11 +1012,10 @@ class Engine:
                     # the voltage from this step on belongs with the published state
                     ci = self._apply_changes(changes, ci, plant.k)
                     to_publish.append(self._snapshot())
-                    self._track_margin(to_publish[-1])
             if plant.k == target:
                 # a command due at the batch's last step, when that step is no publish
-                # boundary (a late wake-up in real time): it holds from there and the next
-                # batch starts with it, so no command is taken without being applied
+                # boundary (a late wake-up in real time, or a slice): it holds from there and
+                # the next batch starts with it, so no command is taken without being applied
                 ci = self._apply_changes(changes, ci, plant.k)
             # sim time has caught up: the lag is measured here, and the states of the
             # boundaries crossed go out right after (their stamps are those of their steps)
@@ -914,9 +1061,7 @@ class Engine:
                 self._set_actuator_fault(i, self._plant.k, reason)
 
     def _sleep_until_boundary(self) -> None:
-        k = self._plant.k
-        nb = (k // self.stride + 1) * self.stride
-        t_wake = self._mono_of_step(nb)
+        t_wake = self._mono_of_step(self._next_wake_step())
         # time.sleep costs less CPU per wake-up than Event.wait here; sleep in slices
         # of at most 10 ms so that requests and stop are seen soon at low publish rates
         while not self._wake.is_set():

@@ -192,6 +192,25 @@ def _elec_power(Y, F, U, PT, prev):
     return U * _elec_current(Y, F, U, PT, prev)
 
 
+def _electrical_topic(Y, F, U, PT, prev):
+    """Every channel of the electrical topic at once, (m, 7): one
+    :func:`dea_twin.electrical.electrical_rows` instead of one per channel (the current
+    once, not again for the power); the same operations, so the same bits as each row's
+    ``compute`` (tests/test_electrical.py holds them to each other)."""
+    from .. import electrical
+    if prev is None:
+        nan = np.full(Y.shape[0], np.nan)
+        prev = (nan, nan, 0.0)
+    lam_prev, u_prev, dt_s = prev
+    rows = electrical.electrical_rows(Y[:, 0], U, lam_prev, u_prev, dt_s, PT)
+    return np.column_stack(rows.columns())
+
+
+#: Topics whose channels are computed together (topic role -> ``compute(Y, F, U, PT, prev)``
+#: returning the values of all its channels, in table order); the others channel by channel.
+_TOPIC_COMPUTE = {ELECTRICAL_TOPIC_ROLE: _electrical_topic}
+
+
 _ELEC_COLORS = {"capacitance": (40, 120, 220), "charge": (40, 170, 90), "current": (230, 120, 30),
                 "power": (200, 60, 60), "energy": (150, 80, 200), "field": (90, 90, 90),
                 "breakdown_margin": (220, 30, 30)}
@@ -290,26 +309,35 @@ def _rows(Y, U, PT) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return Y, U, PT
 
 
-def output_values(topic: str, Y, U, PT, F=None, prev=None) -> np.ndarray:
+def _prev_rows(prev):
+    if prev is None:
+        return None
+    return (np.asarray(prev[0], dtype=np.float64).reshape(-1),
+            np.asarray(prev[1], dtype=np.float64).reshape(-1), float(prev[2]))
+
+
+def output_values(topic: str, Y, U, PT, F=None, prev=None, *, topic_compute: bool = True
+                  ) -> np.ndarray:
     """Values of the channels of `topic` for each row, shape (m, n_channels).
 
     `Y` (m, 5) states, `U` (m,) voltages in force, `PT` packed parameters, shape
     (P_SIZE,) (shared) or (P_SIZE, m); `F` (m, 5) derivatives where a channel uses them;
     `prev` ``(λ_{k−1}, U_{k−1}, dt_s)`` one step before each row for the channels that use
-    it (``uses_prev``; NaN values without it).
+    it (``uses_prev``; NaN values without it). `topic_compute` False evaluates each
+    channel's own ``compute`` even where the topic has a joint one (the same values).
     """
     Y, U, PT = _rows(Y, U, PT)
     chans = output_topics()[topic] if topic != STATE_TOPIC_ROLE else state_channels()
+    together = _TOPIC_COMPUTE.get(topic) if topic_compute else None
+    if together is not None:
+        return together(Y, None, U, PT, _prev_rows(prev))
     out = np.empty((Y.shape[0], len(chans)))
     Fa = None if F is None else np.atleast_2d(np.asarray(F, dtype=np.float64))
     for j, c in enumerate(chans):
         if c.uses_f and Fa is None:
             raise ValueError(f"channel {c.name!r} needs the derivatives `F`")
         if c.uses_prev:
-            pv = None if prev is None else (np.asarray(prev[0], dtype=np.float64).reshape(-1),
-                                            np.asarray(prev[1], dtype=np.float64).reshape(-1),
-                                            float(prev[2]))
-            out[:, j] = c.compute(Y, Fa, U, PT, pv)
+            out[:, j] = c.compute(Y, Fa, U, PT, _prev_rows(prev))
         else:
             out[:, j] = c.compute(Y, Fa, U, PT)
     return out

@@ -10,7 +10,7 @@ from typing import Any, Callable, Mapping
 
 from ..integrate import StepSizeError, check_dt, default_dt
 
-__all__ = ["command_verdict", "whole_ns_dt", "choose_dt", "publish_stride", "ENGINE_SETTINGS",
+__all__ = ["command_verdict", "command_verdicts", "VERDICTS", "whole_ns_dt", "choose_dt", "publish_stride", "ENGINE_SETTINGS",
            "engine_settings", "parameter_change_problem"]
 
 
@@ -29,6 +29,31 @@ def command_verdict(value_V: float, limit_V: float, allow_negative: bool) -> tup
     if abs(value_V) > limit_V:
         return "clamped", math.copysign(limit_V, value_V)
     return "accepted", value_V
+
+
+#: The verdicts of :func:`command_verdicts`, by code.
+VERDICTS = ("accepted", "clamped", "rejected_nonfinite", "rejected_negative")
+
+
+def command_verdicts(values_V, limit_V: float, allow_negative: bool):
+    """:func:`command_verdict` of every value of an array at once: (codes, passed).
+
+    ``codes[j]`` indexes :data:`VERDICTS`; ``passed[j]`` is the value passed on (the
+    clamped value for ``clamped``), NaN where the value is rejected.
+    """
+    import numpy as np
+    v = np.asarray(values_V, dtype=np.float64)
+    codes = np.zeros(v.shape, dtype=np.int8)
+    passed = v.copy()
+    finite = np.isfinite(v)
+    big = finite & (np.abs(v) > limit_V)
+    codes[big] = 1
+    passed[big] = np.copysign(limit_V, v[big])
+    neg = finite & (v < 0) if not allow_negative else np.zeros(v.shape, dtype=bool)
+    codes[neg] = 3
+    codes[~finite] = 2
+    passed[neg | ~finite] = np.nan
+    return codes, passed
 
 
 def whole_ns_dt(dt_s: float) -> tuple[float, int]:

@@ -24,6 +24,9 @@ Records (all times are integer nanoseconds):
     Each time the held voltage changes, and at step 0 and after each reset:
     the voltage holds from step ``step`` on (t = step·dt) until the next record.
     These records alone rebuild the per-step inputs of a run exactly.
+:class:`AppliedInputs`
+    A bank's changes of one step together (arrays of actuators and voltages): a sink
+    with ``on_applied_rows`` takes them whole, any other gets them as AppliedInput rows.
 :class:`RunEvent`
     ``reset`` (state restored at ``step``), ``pause``/``resume``, ``fault``
     (with the reason), ``stop``.
@@ -51,7 +54,7 @@ import threading
 from dataclasses import dataclass, field
 from typing import Any, Callable, Sequence
 
-__all__ = ["RunInfo", "CommandRecord", "AppliedInput", "RunEvent", "PublishedMessage", "Sample",
+__all__ = ["RunInfo", "CommandRecord", "AppliedInput", "AppliedInputs", "RunEvent", "PublishedMessage", "Sample",
            "DiagnosticsRecord", "Sink", "SinkDispatcher", "CallbackSink", "SinkKind",
            "OPTIONAL_SINKS", "optional_sinks"]
 
@@ -99,6 +102,25 @@ class AppliedInput:
     voltage_V: float
     cause: str = "command"    # start | command | timeout | reset
     actuator: int = 0         # index in the bank (0 for the single twin)
+
+
+@dataclass(frozen=True)
+class AppliedInputs:
+    """Several actuators of a bank hold new voltages from step `step` on: the rows
+    ``AppliedInput(step, voltages_V[j], cause, actuators[j])`` in that order.
+
+    A sink with an ``on_applied_rows`` hook gets the record whole; any other gets the rows
+    one by one through ``on_applied`` (:meth:`rows`).
+    """
+
+    step: int
+    actuators: Any            # int array, indices in the bank
+    voltages_V: Any           # float array, the same length
+    cause: str = "command"
+
+    def rows(self) -> list[AppliedInput]:
+        return [AppliedInput(self.step, v, self.cause, i)
+                for i, v in zip(self.actuators.tolist(), self.voltages_V.tolist())]
 
 
 @dataclass(frozen=True)
@@ -192,6 +214,7 @@ class CallbackSink(Sink):
 
 
 _HOOK = {RunInfo: "on_start", CommandRecord: "on_command", AppliedInput: "on_applied",
+         AppliedInputs: "on_applied_rows",
          RunEvent: "on_event", PublishedMessage: "on_published", Sample: "on_sample",
          DiagnosticsRecord: "on_diagnostics"}
 
@@ -238,6 +261,8 @@ class SinkDispatcher:
     def _recompute(self) -> None:
         self.active = bool(self._sinks)
         self.wants_samples = any(s.sample_period_s is not None for s in self._sinks)
+        self.wants_all_samples = any(s.sample_period_s is not None and getattr(s, "all_actuators", False)
+                                     for s in self._sinks)
         self.wants_cdr = any(s.wants_cdr for s in self._sinks)
 
     def add(self, sink: Sink) -> None:
@@ -321,6 +346,13 @@ class SinkDispatcher:
                     self.errors += 1
                     self._log(f"cannot serialize {rec.type_name}: {exc!r}")
             for s in sinks:
+                if hook == "on_applied_rows":
+                    if hasattr(s, "on_applied_rows"):
+                        self._call(s, hook, rec)
+                    elif _overrides(s, "on_applied"):
+                        for row in rec.rows():
+                            self._call(s, "on_applied", row)
+                    continue
                 if hook == "on_sample":
                     period = s.sample_period_s
                     if period is None or (rec.actuator and not getattr(s, "all_actuators", False)):
@@ -334,6 +366,12 @@ class SinkDispatcher:
                 self._call(s, hook, rec)
         for s in self._sinks:
             self._call(s, "close")
+
+
+def _overrides(sink: Sink, hook: str) -> bool:
+    """Whether `sink` does something in `hook` (not the base class's no-op)."""
+    fn = getattr(sink, hook, None)
+    return fn is not None and getattr(fn, "__func__", None) is not getattr(Sink, hook)
 
 
 # --- the optional sinks a node's parameters turn on -------------------------------------------
