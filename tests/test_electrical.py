@@ -67,6 +67,23 @@ def test_current_and_power(vhb):
                                              "energy", "field", "breakdown_margin"]
 
 
+def test_the_electrical_topic_computed_at_once_is_each_channel_bit_for_bit(vhb):
+    from dea_twin.runtime.layout import ELECTRICAL_TOPIC_ROLE, output_values
+    rng = np.random.default_rng(5)
+    n = 40
+    PT = np.stack([pack(vhb.params.replace(leakage_resistance_Ohm=r)) for r in
+                   rng.uniform(1e8, 1e10, n)], axis=1)
+    Y = np.column_stack([rng.uniform(2.9, 3.6, n), rng.normal(0, 5, n), rng.uniform(2.9, 3.6, (n, 3))])
+    U = rng.uniform(-4000, 4000, n)
+    lam_prev, u_prev = Y[:, 0] + rng.normal(0, 1e-3, n), U + rng.normal(0, 10, n)
+    lam_prev[3] = u_prev[7] = math.nan   # no step before these rows
+    for prev in ((lam_prev, u_prev, 1e-4), None):
+        joint = output_values(ELECTRICAL_TOPIC_ROLE, Y, U, PT, prev=prev)
+        each = output_values(ELECTRICAL_TOPIC_ROLE, Y, U, PT, prev=prev, topic_compute=False)
+        assert joint.shape == each.shape == (n, len(el.CHANNELS))
+        assert (joint.view(np.uint64) == each.view(np.uint64)).all()
+
+
 @pytest.mark.parametrize("change,match", [
     ({"breakdown_field_V_m": 0.0}, "`breakdown_field_V_m` must be positive"),
     ({"breakdown_stretch_exponent": math.inf}, "`breakdown_stretch_exponent` must be finite"),

@@ -124,6 +124,9 @@ def test_bank_message_arrays_are_the_single_twins_bit_for_bit(params_list):
     F[4] = np.nan   # unknown derivative (right after a reset)
     U = rng.uniform(0, 4000, n)
     pos, vel, eff = bank_state_arrays(Y, F, U, PT)
+    from dea_twin.runtime.layout import _bank_state_arrays_by_table
+    for got, want in zip((pos, vel, eff), _bank_state_arrays_by_table(Y, F, U, PT)):
+        assert ((got.view(np.uint64) == want.view(np.uint64)) | (np.isnan(got) & np.isnan(want))).all()
     for i in range(n):
         for got, want in zip((pos[i], vel[i], eff[i]), state_arrays(Y[i], F[i], U[i], ps[i])):
             want = np.array(want)

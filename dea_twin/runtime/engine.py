@@ -588,7 +588,7 @@ class Engine:
             raise ValueError(f"{v.size} values for {idx.size} actuators")
         if v.size == 0:
             return True
-        if actuators is not None and np.unique(idx).size != idx.size:
+        if actuators is not None and not (idx[1:] > idx[:-1]).all() and np.unique(idx).size != idx.size:
             # an actuator twice in one batch: one change after the other, as submitted
             return all([self.submit(x, recv_mono_ns, i) for i, x in zip(idx.tolist(), v.tolist())])
         if self._pending_values + v.size > self._max_pending:

@@ -537,8 +537,38 @@ def bank_state_arrays(Y: np.ndarray, F: np.ndarray, U: np.ndarray, PT: np.ndarra
     `Y`, `F` (N, 5), `U` (N,), `PT` the packed parameters, shape (P_SIZE, N): the
     ``state`` rows of :data:`CHANNELS`, whose arithmetic is that of
     :func:`dea_twin.model.stresses`, operation for operation, so each row equals the
-    single twin's arrays (:func:`state_arrays`) bit for bit.
+    single twin's arrays (:func:`state_arrays`) bit for bit. The three branches are
+    evaluated together on (N, 3) columns (the same operations on the same operands as
+    each branch's row; tests/test_runtime_bank_engine.py holds this to the table).
     """
+    Y, U, PT = _rows(Y, U, PT)
+    F = np.atleast_2d(np.asarray(F, dtype=np.float64))
+    n = Y.shape[0]
+    lam = Y[:, 0]
+    pos = np.empty((n, len(JOINT_NAMES)))
+    vel = np.empty((n, len(JOINT_NAMES)))
+    eff = np.empty((n, len(JOINT_NAMES)))
+    pos[:, 0] = lam
+    pos[:, 1:] = Y[:, 2:5]
+    vel[:, 0] = Y[:, 1]
+    ok = np.isfinite(F).all(axis=1)   # the derivative is unknown (NaN) unless all of f is
+    vel[:, 1:] = np.where(ok[:, None], F[:, 2:5], np.nan)
+    eff[:, 0] = _electrostatic_stress(Y, F, U, PT)
+    lamc = lam[:, None]
+    l2 = lamc * lamc
+    lm4 = 1.0 / (l2 * l2)
+    lm5 = lm4 / lamc
+    x = Y[:, 2:5]
+    x2 = x * x
+    ix2 = 1.0 / x2
+    x4 = x2 * x2
+    d = 1.0 - (2.0 * l2 * ix2 + lm4 * x4 - 3.0) / PT[P_J_B][:, None]
+    eff[:, 1:] = PT[P_TWO_MU_B:P_TWO_MU_B + N_BRANCHES].T * (lamc * ix2 - lm5 * x4) / d
+    return pos, vel, eff
+
+
+def _bank_state_arrays_by_table(Y, F, U, PT) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`bank_state_arrays` channel by channel from :data:`CHANNELS` (its reference)."""
     Y, U, PT = _rows(Y, U, PT)
     values = output_values(STATE_TOPIC_ROLE, Y, U, PT, F)
     n = Y.shape[0]
