@@ -12,3 +12,7 @@ try:
     __version__ = _version("dea-twin")
 except PackageNotFoundError:  # running from a source tree without install
     __version__ = "0.0.0+unknown"
+
+from .jitcache import ensure_cache_dir as _ensure_cache_dir
+
+_ensure_cache_dir()   # a writable numba cache even for a read-only install (jitcache.py)

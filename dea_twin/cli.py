@@ -267,9 +267,33 @@ def _add_bench(sub) -> None:
     p.set_defaults(func=_cmd_bench)
 
 
+def _cmd_warmup(args) -> int:
+    from .jitcache import WARM, warmup_command
+    only = [w.strip() for w in args.only.split(",") if w.strip()] if args.only else list(WARM)
+    unknown = [w for w in only if w not in WARM]
+    if unknown:
+        print(f"dea-twin warmup: error: unknown kernel set {unknown[0]!r} in `--only` "
+              f"(known: {', '.join(WARM)})", file=sys.stderr)
+        return 2
+    return warmup_command(only)
+
+
+def _add_warmup(sub) -> None:
+    from .jitcache import WARM
+    p = sub.add_parser("warmup", help="compile the numba kernels ahead of a first run",
+                       description="Compile the numba kernels into numba's on-disk cache, one "
+                                   "process per kernel set, side by side, so that a first node, "
+                                   "demo or simulation loads them in about a second instead of "
+                                   "compiling for tens of seconds. Sets: " +
+                                   "; ".join(f"{k}: {v}" for k, v in WARM.items()) + ".")
+    p.add_argument("--only", default="", metavar="SETS",
+                   help=f"comma-separated kernel sets ({','.join(WARM)}; default all)")
+    p.set_defaults(func=_cmd_warmup)
+
+
 # Subcommand builders defined here, and modules that define more: each of those has a
 # function `add_commands(subparsers)` and imports its heavy dependencies lazily.
-_BUILDERS: list[Callable] = [_add_simulate, _add_params, _add_bench]
+_BUILDERS: list[Callable] = [_add_simulate, _add_params, _add_bench, _add_warmup]
 _COMMAND_MODULES: list[str] = ["dea_twin.bag.commands", "dea_twin.analysis.commands",
                                "dea_twin.node.commands", "dea_twin.viz.commands",
                                "dea_twin.node.bag_tools", "dea_twin.calibration.commands",

@@ -6,16 +6,77 @@ source and machine (a fresh install, an edited kernel, another CPU), compiles it
 takes tens of seconds on a small machine. :func:`uncached` answers the question from
 numba's own cache index (the same file, source stamp and codegen key that numba checks
 before it compiles), so a command can say "compiling" only when it is true.
-:class:`CompileNotice` prints that line and, on a terminal, the seconds elapsed.
+:class:`CompileNotice` prints that line and, on a terminal, the seconds elapsed;
+:func:`warm_up` runs an integrator's first step under it (the node's configure, however
+it is triggered) and :func:`kernels_for` says which kernels that step needs: a single
+twin never compiles the bank's, a bank never the single twin's.
+
+Where the cache lives. numba writes it beside the source (``dea_twin/__pycache__``) when
+that is writable, else in the user's cache directory (``~/.cache/numba``); where neither
+is (a read-only install under a read-only home), :func:`ensure_cache_dir`, called when
+``dea_twin`` is imported, points ``NUMBA_CACHE_DIR`` at a directory under the system's
+temporary directory, so a first run compiles once and later runs load instead of numba
+refusing to import the kernels. An explicit ``NUMBA_CACHE_DIR`` always wins.
+``dea-twin warmup`` compiles every kernel ahead of a first run, side by side.
 """
 from __future__ import annotations
 
+import os
 import sys
+import tempfile
 import threading
 import time
+from pathlib import Path
 from typing import Callable, Iterable
 
-__all__ = ["uncached", "CompileNotice", "COLD_COMPILE_S"]
+__all__ = ["uncached", "CompileNotice", "COLD_COMPILE_S", "kernels_for", "warm_up",
+           "ensure_cache_dir", "cache_dir_fallback", "WARM", "warm"]
+
+_PACKAGE = Path(__file__).resolve().parent
+
+
+def _writable(d: Path) -> bool:
+    """Whether a file can be created in `d` (created if missing): tried, not guessed (root
+    passes every permission check, a read-only mount still refuses)."""
+    try:
+        d.mkdir(parents=True, exist_ok=True)
+        fd, name = tempfile.mkstemp(dir=d, prefix=".dea_twin_probe_")
+        os.close(fd)
+        os.unlink(name)
+        return True
+    except OSError:
+        return False
+
+
+def _user_cache_dir() -> Path:
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(base) / "numba"
+
+
+def cache_dir_fallback(package_dir: Path, user_cache_dir: Path, env=None) -> str | None:
+    """The ``NUMBA_CACHE_DIR`` to set, or None: None when the environment names one, or when
+    numba can write beside the sources (`package_dir`'s ``__pycache__``) or in
+    `user_cache_dir`; else a per-user directory under the temporary directory."""
+    env = os.environ if env is None else env
+    if env.get("NUMBA_CACHE_DIR"):
+        return None
+    if _writable(Path(package_dir) / "__pycache__") or _writable(Path(user_cache_dir)):
+        return None
+    uid = os.getuid() if hasattr(os, "getuid") else "user"
+    return os.path.join(tempfile.gettempdir(), f"dea_twin-numba-cache-{uid}")
+
+
+def ensure_cache_dir() -> str | None:
+    """Set ``NUMBA_CACHE_DIR`` where numba would find no writable cache location (see the
+    module's text); returns the directory set, or None. Cheap: two probes, once."""
+    d = cache_dir_fallback(_PACKAGE, _user_cache_dir())
+    if d is None:
+        return None
+    os.environ["NUMBA_CACHE_DIR"] = d
+    cfg = sys.modules.get("numba.core.config")
+    if cfg is not None:            # numba already imported: its config was read already
+        cfg.CACHE_DIR = d
+    return d
 
 #: Cold compiles measured on the project's 2-core machine (numba 0.68; a fresh clone: the first
 #: demo 20 s, the first 8-actuator demo 55 s; several times that on a loaded machine),
@@ -49,6 +110,11 @@ def uncached(dispatchers: Iterable) -> list[str]:
         if not _has_machine_code(d):
             out.append(d.py_func.__qualname__)
     return out
+
+
+#: CompileNotice blocks open now: a warm-up inside one (a demo configuring its node) says no
+#: more than the block around it.
+_OPEN = 0
 
 
 class CompileNotice:
@@ -91,6 +157,8 @@ class CompileNotice:
             self.stream.flush()
 
     def __enter__(self) -> "CompileNotice":
+        global _OPEN
+        _OPEN += 1
         if not self.compiling:
             return self
         self._t0 = time.monotonic()
@@ -102,6 +170,8 @@ class CompileNotice:
         return self
 
     def __exit__(self, *exc) -> None:
+        global _OPEN
+        _OPEN -= 1
         if not self.compiling:
             return
         self._done.set()
@@ -120,3 +190,118 @@ def _isatty(stream) -> bool:
         return bool(stream.isatty())
     except (AttributeError, ValueError):
         return False
+
+
+def kernels_for(integ) -> list:
+    """The numba dispatchers the first step of `integ` compiles or loads: the single twin's
+    kernel (behind an amplifier, its amplifier loop), or for a bank the bank kernel (the
+    scalar one on the bank's scalar route)."""
+    from . import kernel
+    if hasattr(integ, "n_actuators"):
+        if getattr(integ, "route", "") == "scalar":
+            return [kernel.run]
+        from .bank import kernel as bank_kernel
+        return [bank_kernel.run_bank]
+    return [kernel.run_amp] if getattr(integ, "amplifier_limited", False) else [kernel.run]
+
+
+def warm_up(integ, *, prog: str, print_fn: Callable[..., None] = print) -> None:
+    """One step of `integ` from its initial state, then back to step 0: what compiles (or
+    loads) its kernels before a clock starts, said while it compiles (:class:`CompileNotice`)."""
+    import numpy as np
+    bank = hasattr(integ, "n_actuators")
+    estimate = COLD_COMPILE_S["bank" if bank and getattr(integ, "route", "") != "scalar"
+                              else "twin"]
+    kernels = kernels_for(integ) if _OPEN == 0 else []   # inside a notice: said already
+    with CompileNotice(prog, kernels, estimate, print_fn=print_fn):
+        integ.advance_held(np.zeros(integ.n_actuators) if bank else 0.0, 1)
+    integ.reset(k0=0)
+
+
+#: What ``dea-twin warmup`` compiles, one process each: name -> what it covers.
+WARM = {"twin": "the single twin (held and waveform inputs, amplifier)",
+        "bank": "a bank of actuators",
+        "observer": "the self-sensing observer"}
+
+
+def warm(which: str) -> None:
+    """Compile (or load) the kernels of `which` (:data:`WARM`) with the calls the node,
+    ``simulate`` and the demos make."""
+    import numpy as np
+
+    from .config import resolve
+    p = resolve("vhb4910").params
+    if which == "twin":
+        from .integrate import FixedStepDP5
+        from .signals import parse_waveform
+        ig = FixedStepDP5(p, 1e-4)
+        ig.advance_held(3000.0, 50)
+        ig.advance_held(np.full(50, 2000.0), stride=7, store_err=True)
+        ig.advance_waveform(parse_waveform("sine:offset=2000,amplitude=2000,freq=1"), 50,
+                            stride=10, store_err=True)
+        amp = FixedStepDP5(p.replace(amplifier_slew_V_s=1e6), 1e-4)
+        amp.advance_held(3000.0, 20)
+    elif which == "bank":
+        from .bank import BankIntegrator
+        bank = BankIntegrator([p, p.replace(mu_alpha_Pa=16000.0)], 1e-4)
+        bank.advance_held(np.array([1000.0, 2000.0]), 50)
+        bank.advance_held(np.array([3000.0, 0.0]), 50, stride=10)
+    elif which == "observer":
+        from .model import pack
+        from .observer import _kernels as K
+        y = np.array([3.05, 0.0, 3.0, 3.0, 3.0])
+        A = np.zeros((7, 7))
+        K.aug_jacobian(y, 2000.0, pack(p), np.array([0, 1], dtype=np.int64), np.ones(2), A)
+        C = np.eye(7)
+        K.propagate_cov(A, np.full(7, 1e-6), 1e-4, 20, C)
+        K.joseph_update(np.zeros(7), C, 0.1, 1e-6)
+        K.is_spd(C)
+    else:
+        raise ValueError(f"unknown kernel set {which!r} (known: {', '.join(WARM)})")
+
+
+def _dispatchers(which: str) -> list:
+    """The kernels :func:`warm` (`which`) compiles, for :func:`uncached`."""
+    if which == "twin":
+        from . import kernel
+        return [kernel.run, kernel.run_amp, kernel.wave_commands]
+    if which == "bank":
+        from .bank import kernel as bank_kernel
+        return [bank_kernel.run_bank]
+    from .observer import _kernels as K
+    return [K.aug_jacobian, K.propagate_cov, K.joseph_update, K.is_spd]
+
+
+def _warm_one(which: str) -> None:   # the child process of `dea-twin warmup`
+    todo = uncached(_dispatchers(which))
+    t0 = time.monotonic()
+    warm(which)
+    how = "compiled" if todo else "loaded from the cache"
+    print(f"{which}: {how} in {time.monotonic() - t0:.1f} s", flush=True)
+
+
+def warmup_command(only: Iterable[str], print_fn: Callable[..., None] = print) -> int:
+    """``dea-twin warmup``: compile the kernel sets `only` (:data:`WARM`), one process each,
+    side by side; 0 when all succeeded, 1 otherwise."""
+    import subprocess
+    only = list(only)
+    where = os.environ.get("NUMBA_CACHE_DIR") or f"{_PACKAGE}/**/__pycache__ (else ~/.cache/numba)"
+    print_fn(f"dea-twin warmup: compiling what is not cached yet ({', '.join(only)}), side by side; "
+             f"numba's cache: {where}", flush=True)
+    t0 = time.monotonic()
+    procs = {w: subprocess.Popen([sys.executable, "-c", "import sys; from dea_twin.jitcache import "
+                                  "_warm_one; _warm_one(sys.argv[1])", w],
+                                 stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+             for w in only}
+    bad = 0
+    for w, p in procs.items():
+        out, _ = p.communicate()
+        lines = [ln for ln in out.splitlines() if ln.strip()]
+        if p.returncode == 0 and lines:
+            print_fn(f"  {lines[-1]}", flush=True)
+        else:
+            bad += 1
+            print_fn(f"  {w}: failed (exit {p.returncode}): {lines[-1] if lines else 'no output'}",
+                     flush=True)
+    print_fn(f"dea-twin warmup: done in {time.monotonic() - t0:.1f} s", flush=True)
+    return 1 if bad else 0

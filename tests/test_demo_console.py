@@ -103,6 +103,67 @@ def test_on_a_terminal_the_notice_counts_the_seconds_in_place():
     assert tty.getvalue().startswith("\r  compiling ... ") and tty.getvalue().endswith("\r\x1b[K")
 
 
+def test_a_first_configure_says_it_compiles_once_and_a_demo_around_it_says_it_alone(monkeypatch):
+    from dea_twin import jitcache
+    fake = SimpleNamespace(py_func=test_a_first_configure_says_it_compiles_once_and_a_demo_around_it_says_it_alone)
+    monkeypatch.setattr(jitcache, "kernels_for", lambda integ: [fake])
+    steps = []
+    integ = SimpleNamespace(advance_held=lambda u, n: steps.append((u, n)),
+                            reset=lambda k0: steps.append(("reset", k0)))
+    lines: list[str] = []
+    say = lambda text, flush=False: lines.append(text)   # noqa: E731
+    jitcache.warm_up(integ, prog="dea-twin node", print_fn=say)   # what the node's configure does
+    assert steps == [(0.0, 1), ("reset", 0)]
+    assert len(lines) == 2 and lines[0].startswith("dea-twin node: compiling the numba kernels")
+    lines.clear()
+    with CompileNotice("dea-twin demo", [fake], 15.0, print_fn=say, stream=io.StringIO()):
+        jitcache.warm_up(integ, prog="dea-twin node", print_fn=say)
+    assert len(lines) == 2 and all(x.startswith("dea-twin demo: ") for x in lines), lines
+
+
+def test_each_integrator_names_the_kernels_its_first_step_needs():
+    from dea_twin.bank import BankIntegrator
+    from dea_twin.bank import kernel as bank_kernel
+    from dea_twin.jitcache import kernels_for
+    p = resolve("vhb4910").params
+    assert kernels_for(FixedStepDP5(p, 1e-4)) == [kernel.run]
+    assert kernels_for(FixedStepDP5(p.replace(amplifier_slew_V_s=1e6), 1e-4)) == [kernel.run_amp]
+    assert kernels_for(BankIntegrator([p, p], 1e-4)) == [bank_kernel.run_bank]
+    assert kernels_for(BankIntegrator([p], 1e-4)) == [kernel.run]   # the scalar route
+
+
+def test_numba_gets_a_cache_directory_where_it_could_write_none(tmp_path):
+    from dea_twin.jitcache import cache_dir_fallback
+    blocked = tmp_path / "a_file"
+    blocked.write_text("")   # nothing can be created below a file, not even by root
+    assert cache_dir_fallback(tmp_path / "pkg", blocked / "numba", env={}) is None
+    assert cache_dir_fallback(blocked / "pkg", tmp_path / "cache", env={}) is None
+    assert cache_dir_fallback(blocked / "pkg", blocked / "numba",
+                              env={"NUMBA_CACHE_DIR": "/x"}) is None
+    d = cache_dir_fallback(blocked / "pkg", blocked / "numba", env={})
+    assert d is not None and "dea_twin-numba-cache" in d
+
+
+def test_warmup_names_a_bad_kernel_set_in_one_line():
+    r = subprocess.run([sys.executable, "-m", "dea_twin", "warmup", "--only", "twin,nope"],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "Traceback" not in r.stderr
+    assert r.stderr.strip() == ("dea-twin warmup: error: unknown kernel set 'nope' in `--only` "
+                                "(known: twin, bank, observer)")
+
+
+@pytest.mark.skipif(not kernel.NUMBA, reason="numba is not in use")
+def test_warmup_loads_what_is_cached_and_says_so():
+    FixedStepDP5(resolve("vhb4910").params, 1e-4).advance_held(0.0, 1)
+    r = subprocess.run([sys.executable, "-m", "dea_twin", "warmup", "--only", "bank"],
+                       capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stdout + r.stderr
+    lines = r.stdout.splitlines()
+    assert lines[0].startswith("dea-twin warmup: compiling what is not cached yet (bank)")
+    assert lines[1].startswith("  bank: ") and " in " in lines[1]
+    assert lines[-1].startswith("dea-twin warmup: done in ")
+
+
 def _engine():
     st = SimpleNamespace(t_s=0.0, sim_over_wall_run=0.99998, u_held_V=2345.0, fault="")
     return SimpleNamespace(stats=lambda new_period=False: st, st=st)

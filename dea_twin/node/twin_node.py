@@ -39,6 +39,7 @@ from std_srvs.srv import SetBool, Trigger
 
 from .. import __version__
 from ..integrate import FixedStepDP5, StepSizeError, check_dt
+from ..jitcache import warm_up
 from ..model import ParameterError
 from ..runtime import diagnostics as diag
 from ..runtime import parameters as node_params
@@ -361,15 +362,14 @@ class DeaTwinNode(LifecycleNode):
         self.lockstep = bool(self._p("lockstep"))
         self.publish_clock = bool(self._p("publish_clock"))
         if self.names:
-            from ..bank.integrator import BankIntegrator   # the first use may compile it (numba)
+            from ..bank.integrator import BankIntegrator
             integ = BankIntegrator([a.params for a in rps], dt_s)
-            integ.advance_held(np.zeros(len(self.names)), 1)
-            integ.reset(k0=0)
         else:
             integ = FixedStepDP5(rp.params, dt_s)
-            # warm the kernel (numba compile or cache load) before the clock starts
-            integ.advance_held(0.0, 1)
-            integ.reset(k0=0)
+        # compile (a first run: said, tens of seconds) or load the kernel before the clock
+        # starts, whether autostart or a lifecycle manager configures
+        warm_up(integ, prog="dea-twin node",
+                print_fn=lambda text, flush=False: self.get_logger().info(text))
         self.frame_id = self._p("frame_id")
         self._state_pub = self.create_publisher(
             JointState, "state", QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
@@ -870,10 +870,7 @@ def run_node(argv: Sequence[str] | None = None, *, sinks: Sequence[Sink] = ()) -
         executor.add_node(node)
         if node.get_parameter("autostart").value:
             node.exit_on_config_failure = True
-            from .demo import kernel_notice   # a first run compiles for tens of seconds: say so
-            with kernel_notice(bool(node._p("actuators")), prog="dea-twin node",
-                               print_fn=lambda text, flush=False: node.get_logger().info(text)):
-                node.trigger_configure()
+            node.trigger_configure()   # says so when it compiles the kernels (jitcache.warm_up)
             node.exit_on_config_failure = False
             if node.config_error is not None:
                 return 2   # the ERROR line said why; a lifecycle manager would set autostart off
