@@ -355,18 +355,37 @@ def encode_diagnostic_array(stamp_ns: int,
                             frame_id: str = "") -> bytes:
     """CDR of diagnostic_msgs/msg/DiagnosticArray.
 
-    Each status is ``(level, name, message, hardware_id, [(key, value), ...])``.
+    Each status is ``(level, name, message, hardware_id, [(key, value), ...])``. Strings
+    are encoded once each per call (a bank's statuses repeat their keys), so a node with
+    a thousand actuators encodes its diagnostics in a few tens of milliseconds.
     """
     w = _W()
     w.header(stamp_ns, frame_id)
     w.u32(len(statuses))
+    b = w.b
+    enc: dict[str, bytes] = {}
+    pack = struct.pack
+
+    def string(text: str) -> None:
+        raw = enc.get(text)
+        if raw is None:
+            data = text.encode("utf-8")
+            raw = enc[text] = pack("<I", len(data) + 1) + data + b"\x00"
+        pad = (-(len(b) - 4)) % 4
+        if pad:
+            b.extend(_PAD * pad)
+        b.extend(raw)
+
     for level, name, message, hardware_id, values in statuses:
-        w.u8(level)
-        w.string(name)
-        w.string(message)
-        w.string(hardware_id)
-        w.u32(len(values))
+        b.append(level & 0xFF)
+        string(name)
+        string(message)
+        string(hardware_id)
+        pad = (-(len(b) - 4)) % 4
+        if pad:
+            b.extend(_PAD * pad)
+        b.extend(pack("<I", len(values)))
         for k, v in values:
-            w.string(k)
-            w.string(v)
-    return bytes(w.b)
+            string(k)
+            string(v)
+    return bytes(b)

@@ -22,7 +22,7 @@ import numpy as np
 import rclpy
 import rclpy.signals
 from builtin_interfaces.msg import Time as TimeMsg
-from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from diagnostic_msgs.msg import DiagnosticArray
 from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
                                 ParameterType, SetParametersResult)
 from rclpy.clock import Clock, ClockType
@@ -49,7 +49,7 @@ from ..runtime.layout import (CAUSES, JOINT_NAMES, applied_dims, bank_applied_di
                               output_names, output_topics)
 from ..runtime.parameters import PARAMETERS
 from ..runtime import joints as jc
-from ..bag.cdr import JointStateEncoder
+from ..bag.cdr import JointStateEncoder, encode_diagnostic_array
 from ..runtime.engine import Engine, StateOut
 from ..runtime.stop import SignalStop
 from ..runtime.sinks import (AppliedInput, CommandRecord, DiagnosticsRecord, PublishedMessage, RunEvent,
@@ -825,24 +825,21 @@ class DeaTwinNode(LifecycleNode):
         stamp_ns = st.stamp_ns if st is not None else 0
         est = ([] if self._estimator is None else self._estimator.statuses(
             self.fqn, hw, stamp_ns or None, eng.epoch_ns if eng is not None else 0))
-        arr = DiagnosticArray()
-        arr.header.stamp = _stamp(stamp_ns) if stamp_ns else self.get_clock().now().to_msg()
-        arr.status = [_to_msg(s) for s in [integ, *per, *self._joint_statuses(hw), *recorders, *est]]
-        self._diag_pub.publish(arr)
+        # serialised here, once, straight to CDR (a bank of 1000 has 1000 statuses of 30 keys:
+        # message objects cost a fifth of a second of GIL time per period), published as bytes
+        statuses = [integ, *per, *self._joint_statuses(hw), *recorders, *est]
+        data = encode_diagnostic_array(
+            stamp_ns if stamp_ns else self.get_clock().now().nanoseconds,
+            [(s.level, s.name, s.message, s.hardware_id, s.values) for s in statuses])
+        self._diag_pub.publish(data)
         if self.dispatcher.active:
             now = time.time_ns()
             self.dispatcher.emit(PublishedMessage("/diagnostics", "diagnostic_msgs/msg/DiagnosticArray",
-                                                  arr, now))
+                                                  None, now, data))
             self.dispatcher.emit(DiagnosticsRecord(
                 stamp_ns, max(integ.level, cmd.level), f"{integ.message}; {cmd.message}",
                 st.real_time_factor if st is not None else math.nan,
                 {**integ.as_dict(), **cmd.as_dict()}))
-
-
-def _to_msg(s: "diag.Status") -> DiagnosticStatus:
-    return DiagnosticStatus(level=bytes([s.level]), name=s.name, message=s.message,
-                            hardware_id=s.hardware_id,
-                            values=[KeyValue(key=k, value=v) for k, v in s.values])
 
 
 def run_node(argv: Sequence[str] | None = None, *, sinks: Sequence[Sink] = ()) -> int:
