@@ -7,6 +7,7 @@ twin integrated offline from the published applied inputs, bit for bit.
 """
 from __future__ import annotations
 
+import math
 import time
 
 import numpy as np
@@ -77,6 +78,17 @@ def test_bank_layout_commands_and_bit_identity(bank):
     d = c.next_diag(lambda d: all(int(d[n][2].get("rejected_length", 0)) >= 1 for n in NAMES),
                     "the wrong-length message counted")
     assert all(d[n][0] == 1 for n in NAMES)   # WARN for each actuator
+    # each entry of one message is judged on its own and counted for its actuator
+    before = {n: {k: int(d[n][2].get(k, 0)) for k in ("received", "rejected_nonfinite",
+                                                      "rejected_negative", "clamped")}
+              for n in NAMES}
+    c.commands.publish(Float64MultiArray(data=[math.nan, -5.0, 1e9]))
+    want = {"left": "rejected_nonfinite", "mid": "rejected_negative", "right": "clamped"}
+    d = c.next_diag(lambda d: all(int(d[n][2].get(want[n], 0)) > before[n][want[n]]
+                                  for n in NAMES), "the mixed message counted per actuator")
+    for n in NAMES:
+        got = {k: int(d[n][2].get(k, 0)) - v for k, v in before[n].items()}
+        assert got == {k: int(k in ("received", want[n])) for k in before[n]}, (n, got)
 
 
 

@@ -71,3 +71,17 @@ def test_optional_sinks_come_from_one_table(tmp_path, monkeypatch):
     assert [type(r) for r in recorders] == [BagSink] and viewers == []
     assert said == ["Foxglove server unavailable: no foxglove-sdk"]
     recorders[0].close()
+
+
+def test_verdicts_of_a_whole_message_are_each_values_verdict():
+    import math
+
+    import numpy as np
+    from dea_twin.runtime.policy import VERDICTS, command_verdict, command_verdicts
+    values = [0.0, 1500.0, -1.0, 6000.0, -6000.0, math.nan, math.inf, -math.inf, 5000.0, -0.0]
+    for allow in (False, True):
+        codes, passed = command_verdicts(np.array(values), 5000.0, allow)
+        for v, c, p in zip(values, codes, passed):
+            verdict, want = command_verdict(v, 5000.0, allow)
+            assert VERDICTS[c] == verdict, (v, allow)
+            assert (math.isnan(p) and want is None) or p == want, (v, allow)

@@ -512,10 +512,12 @@ class DeaTwinNode(LifecycleNode):
     def _reset_counts(self, i: int | None = None) -> None:
         keys = diag.BANK_COUNTERS if self.names else diag.COUNTERS
         if i is not None:
+            self._fold_counts()
             self.counts[i] = dict.fromkeys(keys, 0)
             self.counts_period[i] = dict.fromkeys(keys, 0)
             return
         n = max(1, len(self.names))
+        self._batch_counts: dict = {}     # key -> counts per actuator not folded in yet
         self.counts = [dict.fromkeys(keys, 0) for _ in range(n)]
         self.counts_period = [dict.fromkeys(keys, 0) for _ in range(n)]
 
@@ -553,12 +555,23 @@ class DeaTwinNode(LifecycleNode):
             self.dispatcher.emit(CommandRecord(recv_ns, bytes(raw), v, verdict, passed, topic))
 
     def _count_many(self, counted) -> None:
-        """``_count(key, i)`` for every (key, actuator indices) of `counted`, under one lock."""
+        """``_count(key, i)`` for every (key, actuator indices) of `counted` (each index once
+        per key): added to per-key arrays, folded into `counts` when they are read
+        (:meth:`_fold_counts`), so a message for 1000 actuators costs a few array adds."""
         with self._counts_lock:
             for key, idx in counted:
-                for i in idx:
-                    self.counts[i][key] += 1
-                    self.counts_period[i][key] += 1
+                arr = self._batch_counts.get(key)
+                if arr is None:
+                    arr = self._batch_counts[key] = np.zeros(len(self.counts), dtype=np.int64)
+                arr[np.asarray(idx, dtype=np.int64)] += 1
+
+    def _fold_counts(self) -> None:
+        """Move the counts of :meth:`_count_many` into `counts` and `counts_period` (lock held)."""
+        for key, arr in self._batch_counts.items():
+            for i, c in zip(np.flatnonzero(arr).tolist(), arr[arr != 0].tolist()):
+                self.counts[i][key] += c
+                self.counts_period[i][key] += c
+        self._batch_counts = {}
 
     def _verdicts(self, values: np.ndarray, recv_mono: int) -> tuple[list, list, np.ndarray]:
         """:meth:`_verdict` of a whole ``commands`` message (value j for actuator j), the
@@ -786,6 +799,7 @@ class DeaTwinNode(LifecycleNode):
         period_s = (now_mono - self._last_diag_mono) * 1e-9
         self._last_diag_mono = now_mono
         with self._counts_lock:
+            self._fold_counts()
             cps = self.counts_period
             self.counts_period = [dict.fromkeys(c, 0) for c in self.counts]
             all_totals = [dict(c) for c in self.counts]
