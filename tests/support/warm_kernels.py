@@ -27,36 +27,16 @@ def is_cached(which: str) -> bool:
 
 
 def warm(which: str) -> None:
-    import numpy as np
-
-    from dea_twin.config import resolve
-    from dea_twin.integrate import FixedStepDP5
-    from dea_twin.signals import parse_waveform
-    from dea_twin.simulate import simulate
-
-    p = resolve("vhb4910").params
+    """The package's own warm-up (``dea-twin warmup``), and for the single twin also the
+    calls of ``simulate``."""
+    from dea_twin.jitcache import warm as warm_set
+    warm_set("twin" if which == "single" else which)
     if which == "single":
-        ig = FixedStepDP5(p, 1e-4)
-        ig.advance_held(3000.0, 50)
-        ig.advance_held(np.full(50, 2000.0), stride=7, store_err=True)
-        ig.advance_waveform(parse_waveform("sine:offset=2000,amplitude=2000,freq=1"), 50,
-                            stride=10, store_err=True)
-        simulate(p, parse_waveform("step:level=3000,at=0"), 0.01, 1e-4, 0.005)
-    elif which == "observer":
-        from dea_twin.model import pack
-        from dea_twin.observer import _kernels as K
-        y = np.array([3.05, 0.0, 3.0, 3.0, 3.0])
-        A = np.zeros((7, 7))
-        K.aug_jacobian(y, 2000.0, pack(p), np.array([0, 1], dtype=np.int64), np.ones(2), A)
-        C = np.eye(7)
-        K.propagate_cov(A, np.full(7, 1e-6), 1e-4, 20, C)
-        K.joseph_update(np.zeros(7), C, 0.1, 1e-6)
-        K.is_spd(C)
-    else:
-        from dea_twin.bank import BankIntegrator
-        bank = BankIntegrator([p, p.replace(mu_alpha_Pa=16000.0)], 1e-4)
-        bank.advance_held(np.array([1000.0, 2000.0]), 50)
-        bank.advance_held(np.array([3000.0, 0.0]), 50, stride=10)
+        from dea_twin.config import resolve
+        from dea_twin.signals import parse_waveform
+        from dea_twin.simulate import simulate
+        simulate(resolve("vhb4910").params, parse_waveform("step:level=3000,at=0"), 0.01, 1e-4,
+                 0.005)
 
 
 if __name__ == "__main__":
