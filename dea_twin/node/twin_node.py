@@ -555,15 +555,15 @@ class DeaTwinNode(LifecycleNode):
             self.dispatcher.emit(CommandRecord(recv_ns, bytes(raw), v, verdict, passed, topic))
 
     def _count_many(self, counted) -> None:
-        """``_count(key, i)`` for every (key, actuator indices) of `counted` (each index once
-        per key): added to per-key arrays, folded into `counts` when they are read
+        """``_count(key, i)`` for every (key, actuator index array) of `counted` (each index
+        once per key): added to per-key arrays, folded into `counts` when they are read
         (:meth:`_fold_counts`), so a message for 1000 actuators costs a few array adds."""
         with self._counts_lock:
             for key, idx in counted:
                 arr = self._batch_counts.get(key)
                 if arr is None:
                     arr = self._batch_counts[key] = np.zeros(len(self.counts), dtype=np.int64)
-                arr[np.asarray(idx, dtype=np.int64)] += 1
+                arr[idx] += 1
 
     def _fold_counts(self) -> None:
         """Move the counts of :meth:`_count_many` into `counts` and `counts_period` (lock held)."""
@@ -592,7 +592,7 @@ class DeaTwinNode(LifecycleNode):
                 codes[ok] = len(names)
                 names.append(late)
                 passed[ok] = np.nan
-        groups = [np.flatnonzero(codes == c).tolist() for c in range(len(names))]
+        groups = [np.flatnonzero(codes == c) for c in range(len(names))]
         return names, groups, passed
 
     def _on_commands(self, raw: bytes) -> None:
@@ -600,7 +600,7 @@ class DeaTwinNode(LifecycleNode):
         recv_mono = time.monotonic_ns()
         recv_ns = time.time_ns()
         n = len(self.names)
-        everyone = range(n)
+        everyone = np.arange(n)
         first = (math.nan, "undecodable", None)
         try:
             values = np.array(deserialize_message(raw, Float64MultiArray).data, dtype=np.float64)
@@ -615,7 +615,7 @@ class DeaTwinNode(LifecycleNode):
             names, groups, passed = self._verdicts(values, recv_mono)
             self._count_many([("received", everyone), *zip(names, groups)])
             if n:
-                v0 = next(nm for nm, g in zip(names, groups) if g and g[0] == 0)
+                v0 = next(nm for nm, g in zip(names, groups) if g.size and g[0] == 0)
                 first = (float(values[0]), v0, None if math.isnan(passed[0]) else float(passed[0]))
         if self.dispatcher.active:
             self.dispatcher.emit(CommandRecord(recv_ns, bytes(raw), *first,
