@@ -79,9 +79,10 @@ def ensure_cache_dir() -> str | None:
     return d
 
 #: Cold compiles measured on the project's 2-core machine (numba 0.68; a fresh clone: the first
-#: demo 20 s, the first 8-actuator demo 55 s; several times that on a loaded machine),
-#: per kernel: what CompileNotice quotes as "~N s".
-COLD_COMPILE_S = {"twin": 20.0, "bank": 35.0}
+#: demo 20 s, the first 8-actuator demo 55 s, the observer's filter kernels 6 s more, the fit's
+#: sensitivity kernel 18 s; several times that on a loaded machine), per kernel: what
+#: CompileNotice quotes as "~N s".
+COLD_COMPILE_S = {"twin": 20.0, "bank": 35.0, "observer": 6.0, "sensitivity": 18.0}
 
 
 def _has_machine_code(dispatcher) -> bool:
@@ -205,16 +206,32 @@ def kernels_for(integ) -> list:
     return [kernel.run_amp] if getattr(integ, "amplifier_limited", False) else [kernel.run]
 
 
-def warm_up(integ, *, prog: str, print_fn: Callable[..., None] = print) -> None:
+def observer_kernels() -> list:
+    """The self-sensing observer's filter kernels (what its first run compiles or loads)."""
+    from .observer import _kernels as K
+    return [K.aug_jacobian, K.propagate_cov, K.joseph_update, K.is_spd, K.symmetrize]
+
+
+def warm_up(integ, *, prog: str, print_fn: Callable[..., None] = print,
+            observer: Callable[[], None] | None = None) -> None:
     """One step of `integ` from its initial state, then back to step 0: what compiles (or
-    loads) its kernels before a clock starts, said while it compiles (:class:`CompileNotice`)."""
+    loads) its kernels before a clock starts, said while it compiles (:class:`CompileNotice`).
+
+    `observer`, when given, warms the observer's filter kernels inside the same notice
+    (:func:`observer_kernels`, named after the twin's)."""
     import numpy as np
     bank = hasattr(integ, "n_actuators")
     estimate = COLD_COMPILE_S["bank" if bank and getattr(integ, "route", "") != "scalar"
                               else "twin"]
-    kernels = kernels_for(integ) if _OPEN == 0 else []   # inside a notice: said already
-    with CompileNotice(prog, kernels, estimate, print_fn=print_fn):
+    kernels = kernels_for(integ)
+    if observer is not None:
+        kernels += observer_kernels()
+        estimate += COLD_COMPILE_S["observer"]
+    with CompileNotice(prog, kernels if _OPEN == 0 else [],   # inside a notice: said already
+                       estimate, print_fn=print_fn):
         integ.advance_held(np.zeros(integ.n_actuators) if bank else 0.0, 1)
+        if observer is not None:
+            observer()
     integ.reset(k0=0)
 
 

@@ -121,6 +121,36 @@ def test_a_first_configure_says_it_compiles_once_and_a_demo_around_it_says_it_al
     assert len(lines) == 2 and all(x.startswith("dea-twin demo: ") for x in lines), lines
 
 
+def _filter_kernel():   # a stand-in kernel: its name is what the notice shows
+    pass
+
+
+def test_a_configure_with_the_estimator_warms_its_filter_inside_the_same_notice(monkeypatch):
+    from dea_twin import jitcache
+    from dea_twin.observer import _kernels as K
+    assert jitcache.observer_kernels() == [K.aug_jacobian, K.propagate_cov, K.joseph_update,
+                                           K.is_spd, K.symmetrize]
+    fake = SimpleNamespace(py_func=test_a_configure_with_the_estimator_warms_its_filter_inside_the_same_notice)
+    monkeypatch.setattr(jitcache, "kernels_for", lambda integ: [fake])
+    monkeypatch.setattr(jitcache, "observer_kernels",
+                        lambda: [SimpleNamespace(py_func=_filter_kernel)])
+    steps = []
+    integ = SimpleNamespace(advance_held=lambda u, n: steps.append((u, n)),
+                            reset=lambda k0: steps.append(("reset", k0)))
+    lines: list[str] = []
+
+    def observer():
+        steps.append(("observer", len(lines)))
+    jitcache.warm_up(integ, prog="dea-twin node", observer=observer,
+                     print_fn=lambda text, flush=False: lines.append(text))
+    # the filter is warmed after the twin's step, while the notice is open (said, not done)
+    assert steps == [(0.0, 1), ("observer", 1), ("reset", 0)]
+    assert len(lines) == 2 and lines[0].startswith(
+        "dea-twin node: compiling the numba kernels (test_a_configure_with_the_estimator_warms_"
+        "its_filter_inside_the_same_notice, _filter_kernel), once: ~26 s"), lines
+    assert lines[1].startswith("dea-twin node: compiled in ")
+
+
 def test_each_integrator_names_the_kernels_its_first_step_needs():
     from dea_twin.bank import BankIntegrator
     from dea_twin.bank import kernel as bank_kernel
@@ -186,3 +216,18 @@ def test_the_live_status_prints_nothing_when_not_a_terminal():
     with LiveStatus(_engine(), 60.0, stream=plain, period_s=0.01) as status:
         pass
     assert not status.enabled and plain.getvalue() == ""
+
+
+@pytest.mark.skipif(not kernel.NUMBA, reason="numba is not in use")
+def test_the_observer_demo_s_notice_names_the_filter_kernels_on_an_empty_cache(tmp_path):
+    # only the cache index is read: nothing is compiled here
+    code = ("from dea_twin.node.demo import kernel_notice; "
+            "n = kernel_notice(bank=False, observer=True, print_fn=print); print(n.names); "
+            "print(kernel_notice(bank=False, print_fn=print).names)")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
+                       env=dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path)))
+    assert r.returncode == 0, r.stderr
+    with_filter, without = r.stdout.strip().splitlines()
+    assert with_filter == ("['run', 'aug_jacobian', 'propagate_cov', 'joseph_update', 'is_spd', "
+                           "'symmetrize']")
+    assert without == "['run']"

@@ -5,6 +5,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from dea_twin import kernel
 from dea_twin.calibration import fit as F
 from dea_twin.calibration import tensile as T
 from dea_twin.calibration.data import DataError, DataOptions, parse_columns, read_dataset
@@ -432,16 +433,58 @@ def test_simulate_names_the_parameter_file_it_runs_on(tmp_path, capsys):
 
 
 def test_actuator_jacobian_is_the_same_on_one_thread_and_on_several(tmp_path, base):
-    """The Jacobian's columns run on threads: the same computations, so the same bits; and the
-    residuals the solver just had at the centre are reused, not recomputed."""
+    """Forward differences (jac="fd"): the Jacobian's columns run on threads, the same
+    computations, so the same bits; and the residuals the solver just had at the centre are
+    reused, not recomputed. (Sensitivities: tests/test_sensitivity.py.)"""
     f = synthetic_actuator(tmp_path, base, "step:level=3000", 1.0, "a.csv", 4)
     sets = [read_dataset(f)]
     free = F.make_free(["electrostatic_factor", "eta_alpha_Ns_m", "tau_beta_s[0]"], base, sets)
-    one, four = (F.Problem(base, sets, free, threads=n) for n in (1, 4))
+    one, four = (F.Problem(base, sets, free, threads=n, jac="fd") for n in (1, 4))
     z = one.z_of(base) + 0.1
     r1, r4 = one.residuals(z), four.residuals(z)
     J1, J4 = one.jacobian(z), four.jacobian(z)
     assert np.array_equal(r1, r4) and np.array_equal(J1, J4)
     assert one.n_runs == four.n_runs == 1 + len(free)     # the centre once, one run per column
-    fresh = F.Problem(base, sets, free, threads=1)
+    fresh = F.Problem(base, sets, free, threads=1, jac="fd")
     assert np.array_equal(fresh.jacobian(z), J1) and fresh.n_runs == 1 + len(free)
+
+
+# every kernel reported as uncached (faked: the cache index decides, and a real cold compile
+# takes minutes), then the fit as the CLI runs it
+_FIT_COLD = """
+import sys
+import dea_twin.jitcache as j
+j.uncached = lambda ds: [d.py_func.__qualname__ for d in ds if getattr(d, "py_func", None)]
+from dea_twin.cli import main
+sys.exit(main(["fit", sys.argv[1], "--free", "electrostatic_factor", "--starts", "1",
+               "--out", sys.argv[2]]))
+"""
+
+
+@pytest.mark.skipif(not kernel.NUMBA, reason="numba is not in use")
+def test_an_actuator_fit_says_it_compiles_its_kernels_before_it_starts(tmp_path, base):
+    import subprocess
+    import sys
+    f = synthetic_actuator(tmp_path, base, "step:level=3000", 0.5, "a.csv", 6)
+    r = subprocess.run([sys.executable, "-c", _FIT_COLD, f, str(tmp_path / "cal")],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-3000:]
+    lines = [t.split("\r")[-1] for t in r.stderr.splitlines()]
+    i = next(k for k, t in enumerate(lines) if "compiling the numba kernels" in t)
+    # one free parameter: forward differences (jac="auto"), so the twin's kernel alone
+    assert lines[i].startswith("dea-twin fit: compiling the numba kernels (run), once: ~20 s"), lines
+    assert lines[i + 1].startswith("dea-twin fit: compiled in "), lines
+    assert (tmp_path / "cal" / "fitted.toml").exists()
+
+
+@pytest.mark.skipif(not kernel.NUMBA, reason="numba is not in use")
+def test_a_fit_with_sensitivities_names_their_kernel_in_its_compile_notice(monkeypatch, base):
+    import dea_twin.jitcache as J
+    from dea_twin.calibration.commands import _warm_actuator_kernels
+    monkeypatch.setattr(J, "uncached", lambda ds: [d.py_func.__qualname__ for d in ds
+                                                   if getattr(d, "py_func", None)])
+    lines = []
+    _warm_actuator_kernels("dea-twin fit", base, True,
+                           print_fn=lambda text, flush=False: lines.append(text))
+    assert lines[0].startswith("dea-twin fit: compiling the numba kernels (run, run_held), "
+                               "once: ~38 s") and lines[1].startswith("dea-twin fit: compiled in ")

@@ -215,16 +215,21 @@ def _views_from_bag(ctx: DemoContext) -> str:
     return f"Rerun views: {rrd}  (open with: rerun {rrd})"
 
 
-def kernel_notice(bank: bool, print_fn=print, prog: str = "dea-twin demo"):
+def kernel_notice(bank: bool, print_fn=print, prog: str = "dea-twin demo",
+                  observer: bool = False):
     """The :class:`~dea_twin.jitcache.CompileNotice` of the kernels a twin compiles when it
-    is configured: the single twin's, and for a bank also the bank kernel's."""
+    is configured: the single twin's, for a bank also the bank kernel's, and with the
+    estimator (`observer`) the filter's (its sink warms them when it is configured)."""
     from .. import kernel
-    from ..jitcache import COLD_COMPILE_S, CompileNotice
+    from ..jitcache import COLD_COMPILE_S, CompileNotice, observer_kernels
     dispatchers, estimate = [kernel.run], COLD_COMPILE_S["twin"]
     if bank:
         from ..bank import kernel as bank_kernel
         dispatchers.append(bank_kernel.run_bank)
         estimate += COLD_COMPILE_S["bank"]
+    if observer:
+        dispatchers += observer_kernels()
+        estimate += COLD_COMPILE_S["observer"]
     return CompileNotice(prog, dispatchers, estimate, print_fn=print_fn)
 
 
@@ -280,8 +285,8 @@ def say_interrupted(print_fn, ran_s: float, duration_s: float) -> None:
 def spin_demo_graph(stop: threading.Event, nodes, name: str):
     """The executor of a demo's nodes and the thread that spins it until `stop` (started)."""
     import rclpy
-    from .twin_node import _make_executor
-    executor = _make_executor()
+    from .session import make_executor
+    executor = make_executor()
     for n in nodes:
         executor.add_node(n)
 

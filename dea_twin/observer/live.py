@@ -236,10 +236,14 @@ class ObserverSink(Sink):
             self._inputs.clear()
             self.refused = [dict.fromkeys(MESSAGE_REFUSALS, 0) for _ in range(len(self._params))]
             self.messages = self.processed = self.inputs_dropped = 0
-        # the filter's kernels (numba compile or cache load) before the clock starts
-        warm = Observer(self._params[0], self.dt_s, dt_ns=self.dt_ns, config=self.config)
+        self.warm(self._params[0], self.dt_s, self.dt_ns)
+
+    def warm(self, params, dt_s: float, dt_ns: int) -> None:
+        """The filter's kernels (numba compile or cache load) before the clock starts: a
+        short run of an observer of `params` with this sink's settings."""
+        warm = Observer(params, dt_s, dt_ns=dt_ns, config=self.config)
         warm.add_input(0, 1000.0)
-        warm.process(20 * self.dt_ns, float(warm.estimate().position[0]))
+        warm.process(20 * dt_ns, float(warm.estimate().position[0]))
         warm.estimate()
 
     def unconfigure(self) -> None:
