@@ -40,3 +40,44 @@ def test_the_observe_demo_says_it_compiles_its_kernels_before_the_run(tmp_path):
     assert lines[head].startswith("dea-twin demo --observe: compiling the numba kernels (run, "
                                   "aug_jacobian, propagate_cov, joseph_update, is_spd, symmetrize)")
     assert head < done < run, lines
+
+
+_NODE = """
+import sys
+import dea_twin.jitcache as j
+j.uncached = lambda ds: [d.py_func.__qualname__ for d in ds if getattr(d, "py_func", None)]
+from dea_twin.node.process import main
+main(sys.argv[1:])
+"""
+
+
+@pytest.mark.skipif(not kernel.NUMBA, reason="numba is not in use")
+def test_the_node_with_its_estimator_says_it_compiles_the_filter_with_the_twin_at_configure():
+    import queue
+    import signal
+    import threading
+    import time
+    env = dict(os.environ, ROS_DOMAIN_ID=str(free_domain()),
+               ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST", PYTHONUNBUFFERED="1")
+    p = subprocess.Popen([sys.executable, "-c", _NODE, "--ros-args", "-p", "estimator:=true"],
+                         env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    lines: queue.Queue = queue.Queue()
+    threading.Thread(target=lambda: [lines.put(t) for t in p.stdout], daemon=True).start()
+    seen: list[str] = []
+    try:
+        end = time.monotonic() + 120
+        while not any("configured: " in t for t in seen):
+            assert time.monotonic() < end and p.poll() is None, seen
+            try:
+                seen.append(lines.get(timeout=1.0))
+            except queue.Empty:
+                pass
+    finally:
+        p.send_signal(signal.SIGINT)
+        p.wait(timeout=30)
+    head = next(i for i, t in enumerate(seen) if "compiling the numba kernels" in t)
+    done = next(i for i, t in enumerate(seen) if "dea-twin node: compiled in" in t)
+    conf = next(i for i, t in enumerate(seen) if "configured: " in t)
+    assert ("dea-twin node: compiling the numba kernels (run, aug_jacobian, propagate_cov, "
+            "joseph_update, is_spd, symmetrize), once: ~26 s") in seen[head], seen
+    assert head < done < conf and p.returncode == 0, seen

@@ -132,3 +132,32 @@ def test_joint_commands_count_messages_and_judge_each_known_entry():
     joints.reset()
     v = joints.status("n: joint_commands", "hw").as_dict()
     assert v["messages"] == "0" and v["last_refusal"] == "" and v["last_unknown_names"] == ""
+
+
+def test_counts_added_in_arrays_are_folded_in_when_read():
+    import numpy as np
+    c = Counters(("a", "b"), n=3)
+    c.add_many([("a", np.arange(3)), ("b", np.array([2]))])
+    c.add("a", 1)
+    assert c.period == [{"a": 1, "b": 0}, {"a": 2, "b": 0}, {"a": 1, "b": 1}]
+    c.add_many([("b", np.array([0, 2]))])
+    c.reset(2)   # the other actuators' pending counts survive an actuator's reset
+    assert c.totals == [{"a": 1, "b": 1}, {"a": 2, "b": 0}, {"a": 0, "b": 0}]
+    c.add_many([("a", np.array([1]))])
+    totals, period = c.take_period()
+    assert totals[1] == {"a": 3, "b": 0} and period[1] == {"a": 3, "b": 0}
+    assert c.period == [dict.fromkeys("ab", 0)] * 3
+
+
+def test_a_commands_vector_that_passes_is_submitted_whole_or_not_at_all():
+    ci, eng = _input(n=3, engine=FakeEngine(accept=False))
+    assert ci.vector([100.0, -1.0, 9000.0], 5) == (100.0, "dropped_overflow", None)
+    assert [_period(ci, i) for i in range(3)] == [
+        {"received": 1, "dropped_overflow": 1}, {"received": 1, "rejected_negative": 1},
+        {"received": 1, "dropped_overflow": 1}]
+    ci, eng = _input(n=3, engine=FakeEngine(running=False))
+    assert ci.vector([-1.0, 100.0, math.inf], 5) == (-1.0, "rejected_negative", None)
+    assert [_period(ci, i) for i in range(3)] == [
+        {"received": 1, "rejected_negative": 1}, {"received": 1, "ignored_inactive": 1},
+        {"received": 1, "rejected_nonfinite": 1}]
+    assert eng.submitted == []

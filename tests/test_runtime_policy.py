@@ -74,6 +74,20 @@ def test_optional_sinks_come_from_one_table(tmp_path, monkeypatch):
     recorders[0].close()
 
 
+def test_verdicts_of_a_whole_message_are_each_values_verdict():
+    import math
+
+    import numpy as np
+    from dea_twin.runtime.policy import VERDICTS, command_verdict, command_verdicts
+    values = [0.0, 1500.0, -1.0, 6000.0, -6000.0, math.nan, math.inf, -math.inf, 5000.0, -0.0]
+    for allow in (False, True):
+        codes, passed = command_verdicts(np.array(values), 5000.0, allow)
+        for v, c, p in zip(values, codes, passed):
+            verdict, want = command_verdict(v, 5000.0, allow)
+            assert VERDICTS[c] == verdict, (v, allow)
+            assert (math.isnan(p) and want is None) or p == want, (v, allow)
+
+
 BANK_TOML = """base = "vhb4910"
 [actuators.left]
 mu_alpha_Pa = 16000.0
@@ -189,3 +203,33 @@ def test_applied_rows_are_batched_in_the_shapes_layout():
     lost = AppliedRows(lambda: SINGLE, lambda dims, data: False)   # no publisher (unconfigured)
     lost.on_applied(AppliedInput(step=0, voltage_V=0.0, cause="reset"))
     assert lost.rows_published == 0 and lost.buf == []
+
+
+def test_a_banks_rows_of_one_step_are_the_rows_one_by_one():
+    import numpy as np
+    from dea_twin.runtime.shape import SINGLE, Bank
+    from dea_twin.runtime.sinks import AppliedInputs, AppliedRows
+    recs = [AppliedInputs(0, np.arange(300), np.full(300, 0.0), "start"),
+            AppliedInputs(7, np.array([3, 9, 200]), np.array([10.0, -2.5, 3000.0]), "command"),
+            AppliedInputs(8, np.arange(290), np.linspace(0.0, 4000.0, 290), "command"),
+            AppliedInputs(12, np.array([5]), np.array([0.0]), "timeout")]
+    for shape in (SINGLE, Bank([f"a{i}" for i in range(300)])):
+        whole, rows = [], []
+        a = AppliedRows(lambda: shape, lambda dims, data: whole.append((dims, list(data))) or True)
+        b = AppliedRows(lambda: shape, lambda dims, data: rows.append((dims, list(data))) or True)
+        for rec in recs:
+            a.on_applied_rows(rec)
+            for row in rec.rows():
+                b.on_applied(row)
+            # anything but a command goes out at once, as one row at a time does
+            if rec.cause == "command":
+                assert a.buf and a.buf == b.buf
+            else:
+                assert a.buf == b.buf == []
+        flat = lambda sent: [x for _, data in sent for x in data]   # noqa: E731
+        assert flat(whole) == flat(rows) and a.rows_published == b.rows_published == 594
+        w = shape.applied_width
+        assert all(dims == shape.applied_dims(len(data) // w) and len(data) <= 4 * 256
+                   for dims, data in whole)
+    # a bank's rows go out at most 256 to a message, a start's in two, not one per row
+    assert [len(data) // 4 for _, data in whole] == [256, 44, 256, 38]

@@ -221,17 +221,14 @@ def kernel_notice(bank: bool, print_fn=print, prog: str = "dea-twin demo",
     is configured: the single twin's, for a bank also the bank kernel's, and with the
     estimator (`observer`) the filter's (its sink warms them when it is configured)."""
     from .. import kernel
-    from ..jitcache import COLD_COMPILE_S, CompileNotice
+    from ..jitcache import COLD_COMPILE_S, CompileNotice, observer_kernels
     dispatchers, estimate = [kernel.run], COLD_COMPILE_S["twin"]
     if bank:
         from ..bank import kernel as bank_kernel
         dispatchers.append(bank_kernel.run_bank)
         estimate += COLD_COMPILE_S["bank"]
     if observer:
-        from ..observer import _kernels as observer_kernels
-        dispatchers += [observer_kernels.aug_jacobian, observer_kernels.propagate_cov,
-                        observer_kernels.joseph_update, observer_kernels.is_spd,
-                        observer_kernels.symmetrize]
+        dispatchers += observer_kernels()
         estimate += COLD_COMPILE_S["observer"]
     return CompileNotice(prog, dispatchers, estimate, print_fn=print_fn)
 

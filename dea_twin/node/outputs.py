@@ -19,13 +19,14 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 
 from ..bag.cdr import JointStateEncoder
-from ..bag.contract import encode_outputs
 from ..runtime.engine import StateOut
-from ..runtime.layout import JOINT_NAMES, joint_names, output_topics
+from ..runtime.layout import JOINT_NAMES, joint_names, output_names, output_topics
 from ..runtime.sinks import PublishedMessage
 from .qos import qos_profile
 
 __all__ = ["StateOutput"]
+
+_NO_VALUES = np.empty(0)
 
 
 def _stamp(ns: int) -> TimeMsg:
@@ -34,12 +35,16 @@ def _stamp(ns: int) -> TimeMsg:
 
 
 class _StateEncoders:
-    """CDR encoders of ``state`` (and a bank's ``joint_states``) for fixed names and frame_id."""
+    """CDR encoders of ``state``, ``joint_states`` and the other output topics for fixed
+    names and frame_id."""
 
-    def __init__(self, joint_names: Sequence[str], actuators: Sequence[str], frame_id: str) -> None:
+    def __init__(self, joint_names: Sequence[str], actuators: Sequence[str], frame_id: str,
+                 bank: Sequence[str] = ()) -> None:
         self.frame_id = frame_id
         self.state = JointStateEncoder(joint_names, frame_id)
         self.joints = JointStateEncoder(actuators, frame_id)   # joint_states
+        self.outputs = {t: JointStateEncoder(output_names(t, bank), frame_id)   # other topics
+                        for t in output_topics()}
 
 
 class StateOutput:
@@ -101,7 +106,7 @@ class StateOutput:
         msg = Float64MultiArray()
         msg.layout.dim = [MultiArrayDimension(label=label, size=size, stride=stride)
                           for label, size, stride in dims]
-        msg.data = data
+        msg.data = array.array("d", data)
         pub.publish(msg)
         return True
 
@@ -124,7 +129,8 @@ class StateOutput:
             msg.effort = list(s.effort)
         enc = self._state_enc
         if enc is None or enc.frame_id != self.frame_id:   # frame_id is a live parameter
-            enc = self._state_enc = _StateEncoders(self._joint_names, self._joints, self.frame_id)
+            enc = self._state_enc = _StateEncoders(self._joint_names, self._joints, self.frame_id,
+                                                   self.names)
         # serialised once, here: published as bytes and handed to the sinks (the recorder)
         if self.names:
             data = enc.state.encode(s.stamp_ns, s.position, s.velocity, s.effort)
@@ -138,7 +144,10 @@ class StateOutput:
         if self.dispatcher.active:
             self.dispatcher.emit(PublishedMessage(self._topics["state"], "sensor_msgs/msg/JointState",
                                                   msg, now, data))
-        for topic, data in encode_outputs(s.stamp_ns, s.outputs, self.names, self.frame_id):
+        for topic, values in s.outputs.items():
+            data = enc.outputs[topic].encode(s.stamp_ns,
+                                             np.ascontiguousarray(values, dtype=np.float64),
+                                             _NO_VALUES, _NO_VALUES)
             opub = self._output_pubs[topic]
             opub.publish(data)
             if self.dispatcher.active:
@@ -154,4 +163,4 @@ class StateOutput:
         self._joint_pub.publish(enc.joints.encode(
             s.stamp_ns, np.ascontiguousarray(s.position[0::len(JOINT_NAMES)], dtype=np.float64),
             np.ascontiguousarray(s.velocity[0::len(JOINT_NAMES)], dtype=np.float64),
-            np.array([a.u_V for a in s.actuators], dtype=np.float64)))
+            np.ascontiguousarray(s.u, dtype=np.float64)))

@@ -15,7 +15,8 @@ from __future__ import annotations
 import time
 from typing import Sequence
 
-from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+import numpy as np
+from diagnostic_msgs.msg import DiagnosticArray
 from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
                                 ParameterType, SetParametersResult)
 from rclpy.clock import Clock, ClockType
@@ -24,15 +25,15 @@ from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackRet
 from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile
 from rclpy.serialization import deserialize_message, serialize_message
-from rclpy.time import Time
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64, Float64MultiArray
 from std_srvs.srv import SetBool, Trigger
 
 from .. import __version__
+from ..bag.cdr import encode_diagnostic_array
 from ..integrate import StepSizeError
+from ..jitcache import warm_up
 from ..model import ParameterError
-from ..runtime import diagnostics as diag
 from ..runtime import joints as jc
 from ..runtime import parameters as node_params
 from ..runtime import policy
@@ -206,6 +207,13 @@ class DeaTwinNode(LifecycleNode):
         self.lockstep = bool(self._p("lockstep"))
         self.publish_clock = bool(self._p("publish_clock"))
         integ = self.shape.integrator([a.params for a in plan.actuators], plan.dt_s)
+        # compile (a first run: said, tens of seconds) or load the kernels, the observer's with
+        # the twin's, before the clock starts, whether autostart or a lifecycle manager configures
+        est = self._estimator
+        warm_up(integ, prog="dea-twin node",
+                print_fn=lambda text, flush=False: self.get_logger().info(text),
+                observer=None if est is None else (
+                    lambda: est.sink.warm(plan.actuators[0].params, plan.dt_s, plan.dt_ns)))
         self.frame_id = self._p("frame_id")
         rel = {"state_reliability": plan.state_reliability,
                "cmd_reliability": plan.cmd_reliability}
@@ -348,7 +356,7 @@ class DeaTwinNode(LifecycleNode):
         recv_mono = time.monotonic_ns()
         recv_ns = time.time_ns()
         try:
-            values = list(deserialize_message(raw, Float64MultiArray).data)
+            values = np.array(deserialize_message(raw, Float64MultiArray).data, dtype=np.float64)
         except Exception:
             values = None
         first = self.commands.vector(values, recv_mono)
@@ -412,19 +420,13 @@ class DeaTwinNode(LifecycleNode):
             recorders=report.recorder_statuses(self.fqn, hw, self._bag_sinks),
             estimator=None if self._estimator is None else (
                 lambda now_ns, epoch_ns: self._estimator.statuses(self.fqn, hw, now_ns, epoch_ns)))
-        arr = DiagnosticArray()
-        stamp_ns = rep.record.stamp_ns
-        arr.header.stamp = (Time(nanoseconds=stamp_ns).to_msg() if stamp_ns
-                            else self.get_clock().now().to_msg())
-        arr.status = [_to_msg(s) for s in rep.statuses]
-        self._diag_pub.publish(arr)
+        # straight to CDR, once (a bank of 1000 has 1000 statuses of 30 keys: message objects
+        # cost a fifth of a second of GIL time per period), published and recorded as bytes
+        data = encode_diagnostic_array(
+            rep.record.stamp_ns or self.get_clock().now().nanoseconds,
+            [(s.level, s.name, s.message, s.hardware_id, s.values) for s in rep.statuses])
+        self._diag_pub.publish(data)
         if self.dispatcher.active:
             self.dispatcher.emit(PublishedMessage("/diagnostics", "diagnostic_msgs/msg/DiagnosticArray",
-                                                  arr, time.time_ns()))
+                                                  None, time.time_ns(), data))
             self.dispatcher.emit(rep.record)
-
-
-def _to_msg(s: "diag.Status") -> DiagnosticStatus:
-    return DiagnosticStatus(level=bytes([s.level]), name=s.name, message=s.message,
-                            hardware_id=s.hardware_id,
-                            values=[KeyValue(key=k, value=v) for k, v in s.values])

@@ -3,7 +3,10 @@
 ROS-free. The node decodes a message and hands the values here; a
 :class:`CommandInput` judges each one (:func:`~dea_twin.runtime.policy.command_verdict`,
 then the engine's answer), submits what passes and counts every verdict per actuator
-in :class:`Counters` (run totals and the counts of the current diagnostics period).
+in :class:`Counters` (run totals and the counts of the current diagnostics period). A bank's
+``commands`` message is judged, submitted and counted with array operations
+(:func:`~dea_twin.runtime.policy.command_verdicts`, ``Engine.submit_many``): a message for
+a thousand actuators costs a few array operations, not thousands of calls.
 """
 from __future__ import annotations
 
@@ -11,7 +14,9 @@ import math
 import threading
 from typing import Any, Callable, Sequence
 
-from .policy import command_verdict
+import numpy as np
+
+from .policy import VERDICTS, command_verdict, command_verdicts
 
 __all__ = ["Counters", "CommandInput"]
 
@@ -29,28 +34,66 @@ class Counters:
 
     def __init__(self, keys: Sequence[str], n: int = 1) -> None:
         self.keys = tuple(keys)
+        self.n = n
         self._lock = threading.Lock()
-        self.totals = [dict.fromkeys(self.keys, 0) for _ in range(n)]
-        self.period = [dict.fromkeys(self.keys, 0) for _ in range(n)]
+        self._totals = [dict.fromkeys(self.keys, 0) for _ in range(n)]
+        self._period = [dict.fromkeys(self.keys, 0) for _ in range(n)]
+        self._batch: dict[str, np.ndarray] = {}   # key -> counts per actuator not folded in yet
+
+    @property
+    def totals(self) -> list[dict]:
+        """The run totals per actuator."""
+        with self._lock:
+            self._fold()
+            return self._totals
+
+    @property
+    def period(self) -> list[dict]:
+        """The current period's counts per actuator."""
+        with self._lock:
+            self._fold()
+            return self._period
 
     def add(self, key: str, i: int = 0, n: int = 1) -> None:
         with self._lock:
-            self.totals[i][key] += n
-            self.period[i][key] += n
+            self._totals[i][key] += n
+            self._period[i][key] += n
+
+    def add_many(self, counted) -> None:
+        """``add(key, i)`` for every (key, actuator index array) of `counted` (each index at
+        most once per key): added to per-key arrays, folded into the dicts when they are
+        read, so a message for 1000 actuators costs a few array adds."""
+        with self._lock:
+            for key, idx in counted:
+                arr = self._batch.get(key)
+                if arr is None:
+                    arr = self._batch[key] = np.zeros(self.n, dtype=np.int64)
+                arr[idx] += 1
+
+    def _fold(self) -> None:
+        """Move the counts of :meth:`add_many` into the dicts (lock held)."""
+        for key, arr in self._batch.items():
+            nz = np.flatnonzero(arr)
+            for i, c in zip(nz.tolist(), arr[nz].tolist()):
+                self._totals[i][key] += c
+                self._period[i][key] += c
+        self._batch = {}
 
     def reset(self, i: int | None = None) -> None:
         """Clear actuator `i`'s counters (None: every actuator's)."""
         with self._lock:
-            for j in range(len(self.totals)) if i is None else (i,):
-                self.totals[j] = dict.fromkeys(self.keys, 0)
-                self.period[j] = dict.fromkeys(self.keys, 0)
+            self._fold()
+            for j in range(self.n) if i is None else (i,):
+                self._totals[j] = dict.fromkeys(self.keys, 0)
+                self._period[j] = dict.fromkeys(self.keys, 0)
 
     def take_period(self) -> tuple[list[dict], list[dict]]:
         """(copies of the totals, the period's counts) per actuator; a new period starts."""
         with self._lock:
-            period = self.period
-            self.period = [dict.fromkeys(self.keys, 0) for _ in period]
-            return [dict(c) for c in self.totals], period
+            self._fold()
+            period = self._period
+            self._period = [dict.fromkeys(self.keys, 0) for _ in period]
+            return [dict(c) for c in self._totals], period
 
 
 class CommandInput:
@@ -63,8 +106,9 @@ class CommandInput:
     limits : callable
         ``limits()`` -> (voltage_limit_V, allow_negative), read at each command.
     engine : callable
-        ``engine()`` -> the running engine (with ``running`` and
-        ``submit(value_V, recv_mono_ns, i) -> bool``), or None when there is none.
+        ``engine()`` -> the running engine (with ``running``,
+        ``submit(value_V, recv_mono_ns, i) -> bool`` and
+        ``submit_many(values_V, recv_mono_ns, actuators) -> bool``), or None when there is none.
     """
 
     def __init__(self, keys: Sequence[str], n: int, limits: Callable[[], tuple[float, bool]],
@@ -101,30 +145,49 @@ class CommandInput:
             return "undecodable", None
         return self.judge(value_V, i, recv_mono_ns)
 
+    def verdicts(self, values: np.ndarray,
+                 recv_mono_ns: int) -> tuple[list[str], list[np.ndarray], np.ndarray]:
+        """:meth:`judge` of value j for actuator j, for every entry of `values` at once, the
+        passed values submitted together (not counted): (verdict names, actuator indices
+        per verdict, passed values (NaN where none))."""
+        codes, passed = command_verdicts(values, *self._limits())
+        names = list(VERDICTS)
+        ok = np.flatnonzero(codes <= 1)    # accepted or clamped: passed on
+        if ok.size:
+            eng = self._engine()
+            late = None
+            if eng is None or not eng.running:
+                late = "ignored_inactive"
+            elif not eng.submit_many(passed[ok], recv_mono_ns, ok):
+                late = "dropped_overflow"
+            if late is not None:
+                codes[ok] = len(names)
+                names.append(late)
+                passed[ok] = np.nan
+        return names, [np.flatnonzero(codes == c) for c in range(len(names))], passed
+
     def vector(self, values: Sequence[float] | None,
                recv_mono_ns: int) -> tuple[float, str, float | None]:
         """A ``commands`` message: one voltage per actuator in order (None: it did not decode).
 
-        Each entry is judged as on its own topic; a message of the wrong length is refused
-        whole (which entry is whose is unknown). Returns (value, verdict, passed) of the
-        first entry, what the recorder keeps of the message.
+        Each entry is judged as on its own topic (:meth:`verdicts`); a message of the wrong
+        length is refused whole (which entry is whose is unknown). Returns (value, verdict,
+        passed) of the first entry, what the recorder keeps of the message.
         """
-        for i in range(self.n):
-            self.counters.add("received", i)
+        everyone = np.arange(self.n)
         if values is None:
-            for i in range(self.n):
-                self.counters.add("undecodable", i)
+            self.counters.add_many([("received", everyone), ("undecodable", everyone)])
             return math.nan, "undecodable", None
+        values = np.asarray(values, dtype=np.float64)
         if len(values) != self.n:
-            for i in range(self.n):
-                self.counters.add("rejected_length", i)
+            self.counters.add_many([("received", everyone), ("rejected_length", everyone)])
             return (float(values[0]) if len(values) else math.nan), "rejected_length", None
-        first = (math.nan, "undecodable", None)
-        for i, v in enumerate(values):
-            verdict, passed = self.judge(float(v), i, recv_mono_ns)
-            if i == 0:
-                first = (float(v), verdict, passed)
-        return first
+        names, groups, passed = self.verdicts(values, recv_mono_ns)
+        self.counters.add_many([("received", everyone), *zip(names, groups)])
+        if not self.n:
+            return math.nan, "undecodable", None
+        v0 = next(nm for nm, g in zip(names, groups) if g.size and g[0] == 0)
+        return float(values[0]), v0, None if math.isnan(passed[0]) else float(passed[0])
 
     def joint_targets(self, targets: Sequence[tuple[int, float]], recv_mono_ns: int) -> None:
         """The known entries of a ``joint_commands`` message, each received and judged."""

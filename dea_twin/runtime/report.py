@@ -3,7 +3,8 @@
 Each status is a rule of :mod:`dea_twin.runtime.diagnostics`; this module puts them
 together in the order the node publishes them (integrator or engine, the command
 input or each bank actuator, ``joint_commands``, the recorders, the estimator) and
-derives the record the sinks get. The node turns the statuses into messages.
+derives the record the sinks get. The node encodes the statuses straight to CDR
+(:func:`dea_twin.bag.cdr.encode_diagnostic_array`).
 """
 from __future__ import annotations
 

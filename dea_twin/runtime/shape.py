@@ -10,8 +10,6 @@ from __future__ import annotations
 
 from typing import Sequence
 
-import numpy as np
-
 from . import diagnostics as diag
 from .layout import applied_dims, bank_applied_dims
 
@@ -38,12 +36,9 @@ class Single:
         return applied_dims(rows)
 
     def integrator(self, params: Sequence, dt_s: float):
-        """The integrator, its kernel warmed (numba compile or cache load) before the clock starts."""
+        """The integrator (its kernels are warmed by :func:`dea_twin.jitcache.warm_up`)."""
         from ..integrate import FixedStepDP5
-        integ = FixedStepDP5(params[0], dt_s)
-        integ.advance_held(0.0, 1)
-        integ.reset(k0=0)
-        return integ
+        return FixedStepDP5(params[0], dt_s)
 
     def command_role(self, i: int) -> str:
         """The topic role (key of the node's topics) that actuator `i`'s voltage commands use."""
@@ -84,11 +79,8 @@ class Bank(Single):
         return bank_applied_dims(rows)
 
     def integrator(self, params: Sequence, dt_s: float):
-        from ..bank.integrator import BankIntegrator   # the first use may compile it (numba)
-        integ = BankIntegrator(list(params), dt_s)
-        integ.advance_held(np.zeros(self.n), 1)
-        integ.reset(k0=0)
-        return integ
+        from ..bank.integrator import BankIntegrator
+        return BankIntegrator(list(params), dt_s)
 
     def command_role(self, i: int) -> str:
         return f"{self.names[i]}/voltage_cmd"

@@ -42,7 +42,7 @@ class FakeEngine:
     """What :class:`~dea_twin.runtime.commands.CommandInput` asks of the engine.
 
     `accept` False makes every submit fail (a full queue); :attr:`submitted` keeps
-    (value_V, recv_mono_ns, actuator) of each accepted one.
+    (value_V, recv_mono_ns, actuator) of each accepted one (a batch's in its order).
     """
 
     def __init__(self, running: bool = True, accept: bool = True) -> None:
@@ -53,6 +53,13 @@ class FakeEngine:
     def submit(self, value_V: float, recv_mono_ns: int, i: int = 0) -> bool:
         if self.accept:
             self.submitted.append((value_V, recv_mono_ns, i))
+        return self.accept
+
+    def submit_many(self, values_V, recv_mono_ns: int, actuators) -> bool:
+        """All of `values_V` (for `actuators`, in order) or, refused, none of them."""
+        if self.accept:
+            self.submitted += [(float(v), recv_mono_ns, int(i))
+                               for v, i in zip(values_V, actuators)]
         return self.accept
 
 
