@@ -106,7 +106,7 @@ def view_throughput(path: Path, out: Path) -> dict:
     from mcap_ros2.decoder import DecoderFactory
 
     from dea_twin.viz.bagview import log_bag, read_bag
-    from dea_twin.viz.layout import EntityPaths, default_blueprint
+    from dea_twin.viz.blueprint import EntityPaths, default_blueprint
     from dea_twin.viz.sink import SinkOptions, open_recording
     from dea_twin.viz.writer import ViewWriter
 

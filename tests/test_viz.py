@@ -13,7 +13,7 @@ from rerun.chunk import RrdReader
 
 from dea_twin.cli import main as cli_main
 from dea_twin.viz.cycles import PeriodDetector, PeriodEstimate, ViewState, decimate, detect_period
-from dea_twin.viz.layout import EntityPaths
+from dea_twin.viz.blueprint import EntityPaths
 from dea_twin.viz.sink import RerunSink
 from support.testbag import write_bag
 
@@ -430,7 +430,7 @@ def test_blueprint_has_one_view_per_output_channel_grouped_by_topic(monkeypatch)
     import rerun.blueprint as rrb
 
     from dea_twin.runtime import layout as L
-    from dea_twin.viz.layout import default_blueprint
+    from dea_twin.viz.blueprint import default_blueprint
     cols = default_blueprint(EntityPaths("/dea1")).root_container.contents
     assert len(cols) == 4 and isinstance(cols[-1], rrb.Tabs)
     assert [str(t.name) for t in cols[-1].contents] == list(L.output_topics())

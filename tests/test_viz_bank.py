@@ -253,7 +253,7 @@ def test_the_blueprint_has_the_summary_above_the_actuators_views(bank):
     assert "/rig/right/phase" in _origins(tabs)
     assert not any("/electrical/" in o for o in _origins(top))   # not recorded: no views of it
     from dea_twin.viz.bank import bank_blueprint
-    from dea_twin.viz.layout import EntityPaths
+    from dea_twin.viz.blueprint import EntityPaths
     bp = bank_blueprint(paths, summary, n_actuators=3, n_shown=3, outputs=("electrical",),
                         tabs=[EntityPaths(f"/{a}") for a in NAMES])
     for a in NAMES:

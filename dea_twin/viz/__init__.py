@@ -2,7 +2,7 @@
 
 Nothing here imports rclpy. The submodules are
 
-* :mod:`dea_twin.viz.layout` – entity paths and the default blueprint;
+* :mod:`dea_twin.viz.blueprint` – entity paths and the default blueprint;
 * :mod:`dea_twin.viz.cycles` – excitation period detection, cycle boundaries,
   stroboscopic points and the windows the 2-D views show (numpy only);
 * :mod:`dea_twin.viz.sink` – :class:`RerunSink`, the non-blocking live sink, and
@@ -30,7 +30,7 @@ __all__ = ["RerunSink", "RerunNodeSink", "SinkOptions", "open_recording", "Entit
 _LAZY = {
     "RerunSink": "sink", "SinkOptions": "sink", "open_recording": "sink",
     "RerunNodeSink": "node_sink",
-    "EntityPaths": "layout", "default_blueprint": "layout",
+    "EntityPaths": "blueprint", "default_blueprint": "blueprint",
     "detect_period": "cycles", "PeriodEstimate": "cycles", "PeriodDetector": "cycles",
     "read_bag": "bagview", "read_bank": "bagview", "log_bag": "bagview", "bag_to_rrd": "bagview",
 }

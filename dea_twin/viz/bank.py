@@ -4,7 +4,7 @@ A bank bag (one ``state`` topic holding N actuators, see :mod:`dea_twin.runtime.
 is shown as
 
 * the selected actuator's views, exactly those of a single twin
-  (:mod:`dea_twin.viz.layout`), under ``/<name>`` (or ``ROOT/<name>`` with ``--root``):
+  (:mod:`dea_twin.viz.blueprint`), under ``/<name>`` (or ``ROOT/<name>`` with ``--root``):
   ``/<name>/series/voltage``, ``/<name>/phase/trail``, ``/<name>/hysteresis/...``, …;
 * a summary of the stretches under ``/bank`` (``ROOT/bank``): ``/bank/stretch/<name>``,
   one λ series per actuator (Scalars, every state row), in one time-series view across
@@ -24,7 +24,7 @@ import colorsys
 
 import numpy as np
 
-from .layout import EntityPaths, default_blueprint
+from .blueprint import EntityPaths, default_blueprint
 
 __all__ = ["MAX_SUMMARY_SERIES", "LEGEND_MAX", "SUMMARY", "view_layout", "actuator_paths",
            "summary_selection", "log_summary", "bank_blueprint"]
@@ -133,7 +133,7 @@ def bank_blueprint(paths: EntityPaths, summary_root: str, *, n_actuators: int, n
                    outputs=None):
     """The default blueprint of the selected actuator (`paths`), below a summary view of the
     stretches; with `tabs`, one tab per actuator's paths, the selected one open. `outputs`:
-    the output topics shown (as in :func:`~dea_twin.viz.layout.default_blueprint`)."""
+    the output topics shown (as in :func:`~dea_twin.viz.blueprint.default_blueprint`)."""
     import rerun.blueprint as rrb
 
     if n_shown >= n_actuators:

@@ -36,7 +36,7 @@ import numpy as np
 
 from ..runtime.layout import output_topics
 from .cycles import PeriodEstimate, ViewState
-from .layout import EntityPaths, default_blueprint
+from .blueprint import EntityPaths, default_blueprint
 from .writer import Diagnostic, ViewWriter
 
 __all__ = ["SinkOptions", "RerunSink", "open_recording", "OpenedRecording", "viewer_problem"]

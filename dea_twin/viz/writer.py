@@ -18,7 +18,7 @@ import rerun as rr
 from .axes import AxisBox, fit_box
 from .cycles import Boundary, Frame
 from ..runtime.layout import output_topics
-from .layout import LEVEL_NAMES, SERIES_STYLE, STRESS_NAMES, TIMELINE, VIEW_AXES, EntityPaths
+from .blueprint import LEVEL_NAMES, SERIES_STYLE, STRESS_NAMES, TIMELINE, VIEW_AXES, EntityPaths
 
 __all__ = ["ViewWriter", "Diagnostic", "TEXT_LEVEL"]
 
@@ -65,7 +65,7 @@ def _time(t_s) -> list:
 
 
 class ViewWriter:
-    """Writes the twin's entities (see :mod:`dea_twin.viz.layout`) to one recording stream.
+    """Writes the twin's entities (see :mod:`dea_twin.viz.blueprint`) to one recording stream.
 
     Parameters
     ----------
