@@ -472,6 +472,8 @@ class FixedStepDP5:
             u = np.full(int(n), float(u_V))
         else:
             u = np.ascontiguousarray(u_V, dtype=np.float64)
+            if not u.flags.writeable:   # read-only: another numba signature, a compile
+                u = u.copy()
             if n is not None and n != u.shape[0]:
                 raise ValueError(f"`n` = {n} does not match len(`u_V`) = {u.shape[0]}")
             n = u.shape[0]

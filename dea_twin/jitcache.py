@@ -254,8 +254,9 @@ def warm(which: str) -> None:
         ig = FixedStepDP5(p, 1e-4)
         ig.advance_held(3000.0, 50)
         ig.advance_held(np.full(50, 2000.0), stride=7, store_err=True)
-        ig.advance_waveform(parse_waveform("sine:offset=2000,amplitude=2000,freq=1"), 50,
-                            stride=10, store_err=True)
+        sine = parse_waveform("sine:offset=2000,amplitude=2000,freq=1")
+        ig.advance_waveform(sine, 50, stride=10, store_err=True)
+        ig.advance_waveform(sine, 50)                   # nothing recorded: one compiled call
         amp = FixedStepDP5(p.replace(amplifier_slew_V_s=1e6), 1e-4)
         amp.advance_held(3000.0, 20)
     elif which == "bank":
@@ -263,6 +264,9 @@ def warm(which: str) -> None:
         bank = BankIntegrator([p, p.replace(mu_alpha_Pa=16000.0)], 1e-4)
         bank.advance_held(np.array([1000.0, 2000.0]), 50)
         bank.advance_held(np.array([3000.0, 0.0]), 50, stride=10)
+        bank.advance_held(np.full((20, 2), 1500.0), stride=10)      # a voltage per step
+        amp = BankIntegrator([p.replace(amplifier_current_A=2e-4), p], 1e-4)
+        amp.advance_held(np.array([3000.0, 2000.0]), 20)             # behind an amplifier
     elif which == "observer":
         from .model import pack
         from .observer import _kernels as K

@@ -282,7 +282,7 @@ SAFE = {"params": [], "presets": [], "statics": [], "bag": ["info"], "replay": [
 # subcommands that would start ROS nodes, long runs or servers: their argument parsing only
 PARSE_ONLY = ["node", "drive", "demo", "record", "play", "sweep", "map", "bench", "view",
               "fit", "tensile", "screenshot", "estimate", "plan", "control",
-              "bag recover", "simulate"]
+              "bag recover", "simulate", "warmup"]
 
 
 def _bound_simulate(argv: list[str]) -> list[str] | None:

@@ -144,10 +144,12 @@ def test_bank_behind_amplifiers_is_each_single_twin_with_its_limits(params_list)
     records, states = [], []
     eng, disp = _engine(limited, records, states)
     eng.start()
-    for i, v in ((0, 3000.0), (1, 2500.0), (2, 3500.0), (0, 1000.0), (1, 0.0)):
+    for n, (i, v) in enumerate(((0, 3000.0), (1, 2500.0), (2, 3500.0), (0, 1000.0), (1, 0.0))):
         eng.submit(v, 0, actuator=i)
+        # the first may wait for a kernel compile (tens of seconds on a loaded machine)
         wait_delivered(lambda: any(r.voltage_V == v and r.cause == "command" and r.actuator == i
-                                   for r in _applied(records, i)), f"{v} V applied to {i}", disp)
+                                   for r in _applied(records, i)), f"{v} V applied to {i}", disp,
+                       timeout_s=180.0 if n == 0 else 30.0)
         k = eng.stats(new_period=False).step
         wait_delivered(lambda: states and states[-1].step > k + 500, "500 steps more", disp)
     eng.stop()

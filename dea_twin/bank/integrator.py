@@ -517,6 +517,8 @@ class BankIntegrator:
                           np.empty(0, dtype=np.int64))
 
     def _run(self, k0, n, u, per_step, stride, out_y, out_u, nd) -> int:
+        if not u.flags.writeable:   # a read-only array is another numba signature: a compile
+            u = u.copy()
         args = (self._Y, self._F, self._UF, self._ST, self._FK, nd, self._MON0, self._MON1,
                 self._PT, u)
         scratch = (self._K, self._Z, self._S, self._SE, self._EST, self._BAD, self._Yc,
