@@ -15,9 +15,9 @@ dt = 1e-4 s, three inputs:
 Each variant advances in batches of ``--batch`` steps (one batch per publish
 period of a 500 Hz node). Per repeat every (input, N) cell times, round robin,
 the bank (:class:`~dea_twin.bank.BankIntegrator`) on each thread count of
-``--threads``, the baseline bank (the kernels of main 7aecb08, frozen in
-``bench/baseline/``, driven the way that commit's BankIntegrator drove them, one
-thread) and N independent :class:`~dea_twin.integrate.FixedStepDP5` twins fed the
+``--threads``, the baseline bank (the kernels of 7aecb08, the tree before this
+work, loaded from git by ``bench/baseline.py``, driven the way that commit's
+BankIntegrator drove them, one thread) and N independent :class:`~dea_twin.integrate.FixedStepDP5` twins fed the
 same voltages; ratios are medians of the per-repeat ratios. Every variant's
 final states are checked bit for bit against the single twins once, so the
 baseline computes the same trajectories.
@@ -38,8 +38,7 @@ import time
 
 import numpy as np
 
-from baseline import bank_kernel as old_bank_kernel
-from baseline.integrate import FixedStepDP5 as OldFixedStepDP5
+import baseline
 
 from dea_twin.bank import BankIntegrator
 from dea_twin.config import load_preset
@@ -49,6 +48,9 @@ DT = 1e-4
 HOLDS = {"stair": 20, "stair100": 100, "const": 0}   # steps per command (500 Hz, 100 Hz)
 SETTLE = 300     # untimed steps before each timed run
 CALL_STEPS = 20  # steps of the per-call overhead calls
+
+old_bank_kernel = baseline.module(baseline.REV, "bank.kernel")
+OldFixedStepDP5 = baseline.module(baseline.REV, "integrate").FixedStepDP5
 
 
 class OldBank:
@@ -185,7 +187,7 @@ def main(argv=None) -> int:
     med = statistics.median
     step_const = med(single["const"])
     out = {"dt_s": DT, "batch_steps": a.batch, "repeats": a.repeats, "threads": threads,
-           "baseline": "main 7aecb08 (bench/baseline/)", "cells": [],
+           "baseline": f"{baseline.REV} (bench/baseline.py, from git)", "cells": [],
            "single_us_per_step": {k: med(v) * 1e6 for k, v in single.items()},
            "single_call_overhead_us": {
                k: (med(v) - CALL_STEPS * step_const) * 1e6 for k, v in calls.items()},
