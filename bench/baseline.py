@@ -4,17 +4,16 @@
 ``$TMPDIR/dea_twin_baselines/<sha>/`` and imports it as the package ``dea_twin_<sha>``: its
 modules import each other relatively, so they run as they were at `rev`, beside the current
 ones. numba caches the baseline's kernels there (its first run compiles them, outside
-any timed span). ``bench/bench_bank_node.py`` and ``bench/bench_cold_start.py`` take their
-baselines the same way, with ``git archive``.
+any timed span). ``export_tree`` gives a revision as plain files, which
+``bench/bench_bank_node.py`` and ``bench/bench_cold_start.py`` put first on a node
+process's PYTHONPATH.
 """
 from __future__ import annotations
 
 import importlib
-import io
 import shutil
 import subprocess
 import sys
-import tarfile
 import tempfile
 from pathlib import Path
 
@@ -22,6 +21,16 @@ ROOT = Path(__file__).resolve().parent.parent
 
 #: The kernels before issue 27's changes (the tree this work started from).
 REV = "7aecb08"
+
+
+def export_tree(rev: str, into: str) -> Path:
+    """`rev` of this repository as plain files: ``<into>/tree/dea_twin/...``."""
+    dest = Path(into) / "tree"
+    dest.mkdir()
+    arch = subprocess.run(["git", "-C", str(ROOT), "archive", rev, "dea_twin"],
+                          check=True, capture_output=True).stdout
+    subprocess.run(["tar", "-x", "-C", str(dest)], input=arch, check=True)
+    return dest
 
 
 def load(rev: str = REV):
@@ -35,14 +44,11 @@ def load(rev: str = REV):
     name = f"dea_twin_{sha}"
     top = Path(tempfile.gettempdir()) / "dea_twin_baselines" / sha
     if not (top / name / "__init__.py").is_file():
-        data = subprocess.run(["git", "-C", str(ROOT), "archive", "--format=tar", sha, "dea_twin"],
-                              capture_output=True, check=True).stdout
         part = top.with_name(sha + ".part")
         shutil.rmtree(part, ignore_errors=True)
         part.mkdir(parents=True)
-        with tarfile.open(fileobj=io.BytesIO(data)) as tf:
-            tf.extractall(part, filter="data")
-        (part / "dea_twin").rename(part / name)
+        (export_tree(sha, str(part)) / "dea_twin").rename(part / name)
+        shutil.rmtree(part / "tree")
         shutil.rmtree(top, ignore_errors=True)
         part.rename(top)
     if str(top) not in sys.path:

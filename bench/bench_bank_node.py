@@ -44,7 +44,8 @@ from pathlib import Path
 
 import numpy as np
 
-REPO = Path(__file__).resolve().parents[1]
+from baseline import export_tree
+
 DT_S = 1e-4
 
 
@@ -52,16 +53,6 @@ def _cpu_s(pid: int) -> float:
     with open(f"/proc/{pid}/stat") as fh:
         fields = fh.read().rsplit(")", 1)[1].split()
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
-
-
-def export_tree(rev: str, into: str) -> Path:
-    """`rev` of this repository as plain files under `into` (its own numba cache dir)."""
-    dest = Path(into) / "tree"
-    dest.mkdir()
-    arch = subprocess.run(["git", "-C", str(REPO), "archive", rev, "dea_twin"],
-                          check=True, capture_output=True).stdout
-    subprocess.run(["tar", "-x", "-C", str(dest)], input=arch, check=True)
-    return dest
 
 
 def _target_lag_ms(rate_hz: float) -> float:

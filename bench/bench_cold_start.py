@@ -27,17 +27,9 @@ import threading
 import time
 from pathlib import Path
 
-REPO = Path(__file__).resolve().parents[1]
+from baseline import export_tree
+
 CONFIGS = {"single": [], "bank": ["-p", "actuators:=[a0,a1,a2,a3,a4,a5,a6,a7]"]}
-
-
-def export_tree(rev: str, into: str) -> Path:
-    dest = Path(into) / "tree"
-    dest.mkdir()
-    arch = subprocess.run(["git", "-C", str(REPO), "archive", rev, "dea_twin"],
-                          check=True, capture_output=True).stdout
-    subprocess.run(["tar", "-x", "-C", str(dest)], input=arch, check=True)
-    return dest
 
 
 def start_once(tree: Path | None, cache: str, config: str, domain: int,
