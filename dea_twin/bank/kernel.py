@@ -701,6 +701,7 @@ def run_bank(lo, hi, block, k0, n, dt, Y, F, UF, ST, FK, ND, MON0, MON1, PT, U, 
     last = NS - 1
     n_out = 0
     n_failed = 0
+    one = np.int64(1)
     for b0 in range(lo, hi, block):
         b1 = b0 + block if b0 + block < hi else hi
         ub0 = np.uint64(b0)   # unsigned: the copy loops vectorise (see attempt7)
@@ -740,10 +741,12 @@ def run_bank(lo, hi, block, k0, n, dt, Y, F, UF, ST, FK, ND, MON0, MON1, PT, U, 
                     dst[a] = src[a]
             for a in range(ub0, ub1):
                 BAD[a] = OK if ST[a] == OK else INACTIVE
+            # one sub-step as np.int64, not a literal: numba would compile attempt7 (and
+            # attempt) once more for the constant, on a cold cache
             if NS == 7:
-                attempt7(b0, b1, 1, dt, Y, K, ur, PT, S, EST, BAD, MON1, A, B, E)
+                attempt7(b0, b1, one, dt, Y, K, ur, PT, S, EST, BAD, MON1, A, B, E)
             else:
-                attempt(b0, b1, 1, dt, Y, K, ur, PT, Z, S, SE, EST, BAD, MON1, A, B, E, NS)
+                attempt(b0, b1, one, dt, Y, K, ur, PT, Z, S, SE, EST, BAD, MON1, A, B, E, NS)
             # 3. commit, fail, or queue for sub-steps
             M = 0
             for a in range(b0, b1):
