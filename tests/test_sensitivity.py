@@ -220,3 +220,49 @@ def test_auto_takes_sensitivities_from_four_difference_runs_per_thread_on(n_free
     t, lam = T.parse_history("cycle:max=2,rate=0.05,dt=0.5")
     ts = Dataset("t.csv", "tensile", t, lam, T.simulate_tensile(base, t, lam).stress_Pa, "kPa", 1e3)
     assert F.Problem(base, [ts], free, threads=threads, jac="sensitivity").jacobian_mode() == "fd"
+
+
+def test_starts_side_by_side_are_the_starts_one_after_another_bit_for_bit():
+    """With two threads the starts of an actuator fit run side by side, one thread each,
+    costliest first; every start's result, the best one and the run count are those of the
+    same fit on one thread, where the starts run one after another."""
+    base, ds = _actuator(1.0)
+    free = F.make_free(["electrostatic_factor", "eta_alpha_Ns_m"], base, [ds])
+    seq = F.Problem(base, [ds], free, threads=1)
+    par = F.Problem(base, [ds], free, threads=2)
+    assert F.start_plan(seq, 3) == (1, 1) and F.start_plan(par, 3) == (2, 1)
+    assert F.start_plan(par, 1) == (1, 2)            # one start: both threads in its Jacobian
+    a = F.fit(seq, n_starts=3, outlier_sigma=0)
+    notes = []
+    b = F.fit(par, n_starts=3, outlier_sigma=0, progress=lambda f, note: notes.append((f, note)))
+    assert a.starts == b.starts
+    assert np.array_equal(_bits(a.z), _bits(b.z)) and np.array_equal(_bits(a.jac), _bits(b.jac))
+    assert seq.n_runs == par.n_runs > 0
+    assert any("side by side" in n for _, n in notes) and notes[-1][0] == 1.0
+    fractions = [f for f, _ in notes]
+    assert fractions == sorted(fractions)
+
+
+def test_a_failing_start_side_by_side_stops_the_others_and_is_raised():
+    """A start that raises (here: a broken forward model) ends the fit with that error, and
+    the other start stops at its next model run instead of running on to its optimum."""
+    base, ds = _actuator(1.0)
+    free = F.make_free(["electrostatic_factor", "eta_alpha_Ns_m"], base, [ds])
+    z_base = F.Problem(base, [ds], free).z_of(base)
+    after = []
+
+    class Broken(F.Problem):
+        def _evaluate(self, z, grid, measured):
+            if not hasattr(self, "first"):
+                self.first = np.array(z)
+            if np.array_equal(self.first, z_base):        # start 0: runs on
+                if after:
+                    after.append(self.n_runs)
+            elif self.n_runs >= 3:                        # start 1 breaks at its third run
+                after.append(self.n_runs)
+                raise RuntimeError("a broken model")
+            return super()._evaluate(z, grid, measured)
+
+    with pytest.raises(RuntimeError, match="a broken model"):
+        F.fit(Broken(base, [ds], free, threads=2), n_starts=2, outlier_sigma=0)
+    assert 1 <= len(after) <= 2, after          # start 0 made at most the run it was in

@@ -162,8 +162,9 @@ def _cmd_fit(args) -> int:
         for note in d.notes:
             print(f"{prog}: {d.name}: {note}", file=sys.stderr)
     if any(d.kind == "actuator" for d in datasets + validation):
-        _warm_actuator_kernels(prog, rp.params, any(p.jacobian_mode() == "sensitivity"
-                                                    for p in problems.values()))
+        modes = {m for p in problems.values()
+                 for m in (p.jacobian_mode(), p.jacobian_mode(F.start_plan(p, args.starts)[1]))}
+        _warm_actuator_kernels(prog, rp.params, "sensitivity" in modes)
     fits, errors = {}, {}
     bar = Progress("fit", eta=False)
     try:

@@ -27,13 +27,14 @@ forward differences.
 """
 from __future__ import annotations
 
+import copy
 import dataclasses
 import math
 import os
 import re
 import threading
 import time
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import FIRST_COMPLETED, ThreadPoolExecutor, wait
 from dataclasses import dataclass, field
 from typing import Sequence
 
@@ -72,6 +73,10 @@ _TENSILE_DEFAULT = ("mu_alpha_Pa", "J_alpha", "mu_beta_Pa", "tau_beta_s", "J_bet
 _ACTUATOR_EXTRA = ("eta_alpha_Ns_m", "electrostatic_factor")
 _FITTABLE = ("mu_alpha_Pa", "J_alpha", "mu_beta_Pa", "tau_beta_s", "J_beta", "eta_alpha_Ns_m",
              "electrostatic_factor", "permittivity_F_m", "density_kg_m3", "lambda0")
+
+
+class _Cancelled(Exception):
+    """A start stopped because another one failed or the fit was interrupted."""
 
 
 class FitError(ValueError):
@@ -300,6 +305,7 @@ class Problem:
         self.n_runs = 0
         self._on_run = None
         self._last = None
+        self._cancel = None      # a threading.Event that stops a start run side by side
 
     # -- parameter vector ----------------------------------------------------------------
     @property
@@ -387,6 +393,8 @@ class Problem:
         return (r, g) if want_grid else r
 
     def _count_run(self) -> None:
+        if self._cancel is not None and self._cancel.is_set():
+            raise _Cancelled()
         self.n_runs += 1
         if self._on_run is not None:
             self._on_run(self.n_runs)
@@ -430,15 +438,26 @@ class Problem:
                 return J
         return self._fd_jacobian(z, r0, grid, measured)
 
-    def jacobian_mode(self) -> str:
+    def jacobian_mode(self, threads: int | None = None) -> str:
         """"sensitivity" or "fd": what :meth:`jacobian` uses for the actuator rows (`jac`,
-        with "auto" resolved by the free parameters per thread)."""
+        with "auto" resolved by the free parameters per thread, on `threads` threads or
+        those of :meth:`_pool_threads`)."""
         if not any(d.kind == ACTUATOR for d in self.datasets):
             return "fd"
         if self.jac != "auto":
             return self.jac
-        per_thread = -(-len(self.free) // self._pool_threads())
+        per_thread = -(-len(self.free) // (threads or self._pool_threads()))
         return "sensitivity" if per_thread >= SENS_MIN_RUNS_PER_THREAD else "fd"
+
+    def _for_start(self) -> "Problem":
+        """A copy that runs one start on one thread of its own: its own last-evaluation
+        cache and run count, the same data, unknowns and Jacobian mode."""
+        q = copy.copy(self)
+        q.threads = 1
+        q.n_runs = 0
+        q._on_run = None
+        q._last = None
+        return q
 
     def _rows(self) -> list[slice]:
         """The rows of each file in the residual vector."""
@@ -668,6 +687,54 @@ def _starts(problem: Problem, n_starts: int, seed: int) -> list[np.ndarray]:
     return out
 
 
+def start_plan(problem: Problem, n_starts: int) -> tuple[int, int]:
+    """(starts run side by side, threads per start) of :func:`fit`. With actuator files and
+    several threads the starts take one thread each, so every core runs a whole start (its
+    forward runs too, not only its Jacobian's columns); otherwise one start at a time gets
+    them all."""
+    n = problem._pool_threads()
+    if n_starts >= 2 and n >= 2:
+        return min(n, n_starts), 1
+    return 1, n
+
+
+def _solve_side_by_side(problem: Problem, starts: list, n_threads: int, tick) -> list:
+    """:func:`_solve` from every start, `n_threads` at a time, each on a copy of `problem`
+    with one thread (:meth:`Problem._for_start`): the same numbers as one after another.
+    `tick(done, runs)` is called on this thread about every 0.2 s. The copies' runs are
+    added to `problem`'s. A failure or an interrupt stops the other starts at their next
+    model run."""
+    subs = [problem._for_start() for _ in starts]
+    cancel = threading.Event()
+    for q in subs:
+        q._cancel = cancel
+    # the costliest first (longest processing time first: the threads finish together); a
+    # start whose parameters need a finer stable step costs that many more steps per run
+    cost = [1.0 / problem.actuator_dt(problem.params_at(z0)) for z0 in starts]
+    order = sorted(range(len(starts)), key=lambda i: (-cost[i], i))
+    with ThreadPoolExecutor(n_threads, thread_name_prefix="dea-fit-start") as pool:
+        by_start = {i: pool.submit(_solve, subs[i], starts[i]) for i in order}
+        futures = [by_start[i] for i in range(len(starts))]
+        for f in futures:        # a failed start stops the others at once
+            f.add_done_callback(lambda f: f.exception() is not None and cancel.set())
+        try:
+            pending = set(futures)
+            while pending and not cancel.is_set():
+                # bounded waits: an interrupt reaches this thread while the others compute
+                _, pending = wait(pending, timeout=0.2, return_when=FIRST_COMPLETED)
+                tick(len(futures) - len(pending), sum(q.n_runs for q in subs))
+        except BaseException:
+            cancel.set()
+            raise
+        finally:
+            problem.n_runs += sum(q.n_runs for q in subs)
+    for f in futures:                          # the first real failure, in start order
+        exc = f.exception()
+        if exc is not None and not isinstance(exc, _Cancelled):
+            raise exc
+    return [f.result() for f in futures]
+
+
 def _solve(problem: Problem, z0: np.ndarray, measured=None, max_nfev: int = 200):
     from scipy.optimize import least_squares
     lo, hi = problem.bounds()
@@ -739,7 +806,10 @@ def fit(problem: Problem, *, n_starts: int = 4, seed: int = 0, outlier_sigma: fl
     ----------
     n_starts : int
         Starts: the base parameters, then random ones (fixed `seed`) spread a decade
-        around them, with relaxation times spread over the data's time scales.
+        around them, with relaxation times spread over the data's time scales. With
+        actuator files and several threads (:attr:`Problem.threads`) they run side by side,
+        one thread each (:func:`start_plan`); each start's numbers are those it gets alone
+        on one thread, and the best start is the same.
     outlier_sigma : float
         After the fit, points farther than this many robust standard deviations from
         the model are dropped (if they are few: at most 2 % of a file) and the fit is
@@ -753,22 +823,37 @@ def fit(problem: Problem, *, n_starts: int = 4, seed: int = 0, outlier_sigma: fl
     if n_starts < 1:
         raise FitError(f"`--starts` must be >= 1, got {n_starts}")
     t0 = time.perf_counter()
+    side, _ = start_plan(problem, n_starts)
     runs = []
     best = None
     phase = {"text": f"start 1/{n_starts}", "fraction": 0.0}
     counted = [problem]
+    extra = [0]                       # runs of the starts side by side, while they run
 
     def report(_n=None):
         if progress is not None:
-            total = sum(p.n_runs for p in counted)
+            total = sum(p.n_runs for p in counted) + extra[0]
             progress(phase["fraction"], f"{phase['text']}, {total} model runs")
+
+    def tick(done, n_runs):
+        phase.update(text=f"starts side by side ({side} threads), {done}/{n_starts} done",
+                     fraction=done / n_starts)
+        extra[0] = n_runs
+        report()
 
     problem._on_run = report
     try:
-        for i, z0 in enumerate(_starts(problem, n_starts, seed)):
-            phase.update(text=f"start {i + 1}/{n_starts}", fraction=i / n_starts)
-            report()
-            res = _solve(problem, z0)
+        starts = _starts(problem, n_starts, seed)
+        if side > 1:
+            results = _solve_side_by_side(problem, starts, side, tick)
+            extra[0] = 0
+        else:
+            results = []
+            for i, z0 in enumerate(starts):
+                phase.update(text=f"start {i + 1}/{n_starts}", fraction=i / n_starts)
+                report()
+                results.append(_solve(problem, z0))
+        for i, res in enumerate(results):
             runs.append({"start": i, "cost": float(res.cost), "nfev": int(res.nfev),
                          "njev": int(res.njev or 0), "status": int(res.status),
                          "message": str(res.message)})
