@@ -135,8 +135,10 @@ def _independent_ramp_breakdown():
     margin.terminal = True
     margin.direction = 1
     sol = solve_ivp(_rhs_independent, (0.0, 12.0), [3.0, 0.0, 3.0, 3.0, 3.0],
-                    args=(lambda t: 1000.0 * t,), method="LSODA", rtol=1e-10, atol=1e-12,
+                    args=(lambda t: 1000.0 * t,), method="LSODA", rtol=1e-9, atol=1e-11,
                     events=margin)
+    # rtol 1e-9: the event agrees with rtol 1e-10's to 4e-11 s and 3e-11 in λ, eight orders
+    # inside what the test compares, in 5 s instead of 30 (LSODA needs 1e6 evaluations there)
     t_b = float(sol.t_events[0][0])
     lam_b = float(sol.y_events[0][0][0])
     return t_b, lam_b
