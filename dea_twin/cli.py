@@ -12,9 +12,15 @@ import faulthandler
 import io
 import json
 import math
+import os
 import signal
 import sys
 from typing import Callable
+
+# OpenBLAS on one thread unless told otherwise, set before numpy loads it: the linear algebra
+# here is on small matrices (a fit's SVDs), where its worker threads only spin. A tensile fit
+# took 25 s wall and 37 s CPU on two cores, 19 s and 19 s on one, with the same bits.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 __all__ = ["main", "build_parser"]
 

@@ -48,11 +48,16 @@ class Progress:
         self.shown = False
         self.last = 0.0
         self._width = 0
+        self._full = False
 
     def __call__(self, fraction: float, note: str | None = None) -> None:
         now = time.perf_counter()
-        if now - self.t0 < self.delay_s or (now - self.last < 0.1 and fraction < 1.0):
+        # at most ten lines a second; the first one at 100 % always (the bar ends full), not
+        # every later one (a fit's refit and covariance report each model run at 100 %)
+        first_full = fraction >= 1.0 and not self._full
+        if now - self.t0 < self.delay_s or (now - self.last < 0.1 and not first_full):
             return
+        self._full = self._full or fraction >= 1.0
         self.last = now
         self.shown = True
         width = 30

@@ -1,5 +1,11 @@
 """Shared fixtures: presets, the paper's excitation, and set-ups that several modules use."""
-import pytest
+import os
+
+# as the `dea-twin` command does (dea_twin/cli.py): OpenBLAS's threads only spin on the small
+# matrices of the fits, taking the other worker's core; set before numpy is loaded
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import pytest  # noqa: E402
 
 from dea_twin.config import load_preset
 from dea_twin.signals import parse_waveform

@@ -300,7 +300,7 @@ class Problem:
             raise FitError(f"`jac` must be one of {', '.join(JAC_MODES)}, got {self.jac!r}")
         if not self.sigma:
             self.sigma = [noise_level(d.measured) for d in self.datasets]
-        self._cache: dict = {}
+        self._cache: dict = {}   # id(dataset) -> (dataset, its prepared tensile history)
         #: forward runs of the model (every file once) so far: the fit's real work
         self.n_runs = 0
         self._on_run = None
@@ -355,12 +355,13 @@ class Problem:
         sets = self.datasets if datasets is None else datasets
         out, used = [], []
         dt_act = None
+        Q = None
         for j, d in enumerate(sets):
             g = None if grid is None else grid[j]
             if d.kind == TENSILE:
-                Q = T.pack_uniaxial(p, self.law)
-                t, lam = T.check_history(d.t_s, d.drive)
-                res = T.simulate_tensile(p, t, lam, Q=Q, accuracy=self.accuracy, nsub=g)
+                if Q is None:
+                    Q = T.pack_uniaxial(p, self.law)
+                res = T.simulate_history(self._history(d), Q, self.accuracy, g)
                 out.append(res.stress_Pa)
                 used.append(res.nsub)
             else:
@@ -371,6 +372,13 @@ class Problem:
                 out.append(_run_actuator(p, d, g, self.initial))
                 used.append(g)
         return out, used
+
+    def _history(self, d: Dataset) -> tuple:
+        """The tensile file `d`'s history, prepared once (:func:`.tensile.prepare_history`)."""
+        hit = self._cache.get(id(d))
+        if hit is None or hit[0] is not d:
+            hit = self._cache[id(d)] = (d, T.prepare_history(d.t_s, d.drive))
+        return hit[1]
 
     def residuals(self, z: np.ndarray, grid: list | None = None, measured=None,
                   want_grid: bool = False):

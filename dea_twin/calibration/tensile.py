@@ -391,9 +391,24 @@ def simulate_tensile(params: Params, t_s, stretch, *, law: str = DEFAULT_LAW,
     TensileError
         For a bad history, or a stretch that reaches a Gent lock.
     """
-    t, lam = check_history(t_s, stretch)
     if Q is None:
         Q = pack_uniaxial(params, law)
+    return simulate_history(prepare_history(t_s, stretch), Q, accuracy, nsub)
+
+
+def prepare_history(t_s, stretch) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(t, λ, λ̇ at the samples) of a stretch history, checked (:func:`check_history`): what
+    :func:`simulate_history` takes, prepared once for the many runs of a fit."""
+    t, lam = check_history(t_s, stretch)
+    return t, lam, _rates_at_samples(t, lam)
+
+
+def simulate_history(history: tuple, Q: np.ndarray, accuracy: float = 0.5,
+                     nsub: np.ndarray | None = None) -> TensileResult:
+    """:func:`simulate_tensile` of a history from :func:`prepare_history` with packed
+    parameters `Q` (:func:`pack_uniaxial`): the same result, without checking and
+    differentiating the history again."""
+    t, lam, ldot = history
     hi = float(lam.max())
     inv = hi * hi + 2.0 / hi - 3.0
     if inv >= Q[_Q_J_A]:
@@ -401,15 +416,16 @@ def simulate_tensile(params: Params, t_s, stretch, *, law: str = DEFAULT_LAW,
                            f"(λ² + 2/λ − 3 = {inv:.6g} ≥ J_alpha = {Q[_Q_J_A]:.6g})")
     if not (math.isfinite(accuracy) and 0 < accuracy <= 3.0):
         raise TensileError(f"`accuracy` must lie in (0, 3], got {accuracy!r}")
-    return _integrate(t, lam, Q, accuracy, nsub)
+    return _integrate(t, lam, Q, accuracy, nsub, ldot)
 
 
 def _integrate(t: np.ndarray, lam: np.ndarray, Q: np.ndarray, accuracy: float = 1.0,
-               nsub: np.ndarray | None = None) -> TensileResult:
+               nsub: np.ndarray | None = None, ldot: np.ndarray | None = None) -> TensileResult:
     n = t.size
     out_s = np.zeros(n)
     out_x = np.zeros(3 * n)
-    ldot = _rates_at_samples(t, lam)
+    if ldot is None:
+        ldot = _rates_at_samples(t, lam)
     adapt = nsub is None
     arr = np.zeros(n, dtype=np.int64) if adapt else np.ascontiguousarray(nsub, dtype=np.int64)
     if arr.shape != (n,):
