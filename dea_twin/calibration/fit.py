@@ -459,7 +459,8 @@ class Problem:
 
     def _for_start(self) -> "Problem":
         """A copy that runs one start on one thread of its own: its own last-evaluation
-        cache and run count, the same data, unknowns and Jacobian mode."""
+        cache and run count, the same data and unknowns (``jac="auto"`` resolves for its
+        one thread)."""
         q = copy.copy(self)
         q.threads = 1
         q.n_runs = 0
@@ -718,8 +719,14 @@ def _solve_side_by_side(problem: Problem, starts: list, n_threads: int, tick) ->
         q._cancel = cancel
     # the costliest first (longest processing time first: the threads finish together); a
     # start whose parameters need a finer stable step costs that many more steps per run
-    cost = [1.0 / problem.actuator_dt(problem.params_at(z0)) for z0 in starts]
-    order = sorted(range(len(starts)), key=lambda i: (-cost[i], i))
+    def cost(z0):
+        try:
+            return 1.0 / problem.actuator_dt(problem.params_at(z0))
+        except (ValueError, ParameterError, FloatingPointError):
+            return 0.0       # outside the model's domain: its runs fail at once
+
+    costs = [cost(z0) for z0 in starts]
+    order = sorted(range(len(starts)), key=lambda i: (-costs[i], i))
     with ThreadPoolExecutor(n_threads, thread_name_prefix="dea-fit-start") as pool:
         by_start = {i: pool.submit(_solve, subs[i], starts[i]) for i in order}
         futures = [by_start[i] for i in range(len(starts))]
