@@ -28,8 +28,6 @@ arrays and a waveform code with its parameter array.
 import math
 import os
 
-import numpy as np
-
 _PURE = __name__.endswith("_kernel_pure") or os.environ.get("DEA_TWIN_DISABLE_NUMBA", "") == "1"
 
 if not _PURE:
@@ -732,10 +730,10 @@ def run_held_ws(ws, iw, k0, n, u_steps):
         if not (x - x == 0.0):
             return 0, NOT_FINITE_INPUT, 0
     none = ws[0:0]
-    # np.int64(): a literal argument would make numba compile run_ws (and run, _run7 and
-    # _run_generic inside it) once more, for those constants, on a cold cache
-    return run_ws(ws, iw, k0, n, np.int64(W_HELD), np.int64(1), np.int64(0), u_steps, ws[0:1],
-                  ws[0:1], ws[0:1], none, none,
+    # literal constants on purpose: numba compiles run_ws and run for them with the
+    # waveform and recording branches pruned, the node's whole path (16 s cold here, 21 s
+    # with np.int64 arguments); a process that also records compiles the general one
+    return run_ws(ws, iw, k0, n, W_HELD, 1, 0, u_steps, ws[0:1], ws[0:1], ws[0:1], none, none,
                   none)
 
 
@@ -983,16 +981,14 @@ def run_amp(state, k0, n, dt, P, A, B, C, E, NS, u_cmd, amp, cnt, stride, out_y,
     done = 0
     status = OK
     store_err = len(err_steps) >= n
-    one = np.int64(1)             # not literals: run's own overload, not one more
-    held = np.int64(W_HELD)
     for i in range(n):
         lam = state[0]
         l2 = lam * lam
         u, why = amp_step(amp[2], u_cmd[i], P[_P_CAP] * (l2 * l2), amp[0], amp[1])
         u_out[i] = u
         ub[0] = u
-        d1, status, m = run(state, k0 + i, one, dt, P, A, B, C, E, NS, held, ub, ub, ub, one,
-                            ub, stride, yb, ob, mon, eb, refine_factor, refine_tol, K, Y)
+        d1, status, m = run(state, k0 + i, 1, dt, P, A, B, C, E, NS, W_HELD, ub, ub, ub, 1, ub,
+                            stride, yb, ob, mon, eb, refine_factor, refine_tol, K, Y)
         if status != OK:
             break
         amp[2] = u
