@@ -13,7 +13,6 @@ import os
 import subprocess
 import sys
 import time
-from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import pytest
@@ -141,7 +140,7 @@ LOOP_PARAMS = ("measurement_timeout:=2.0",)
 
 
 def _run_loop(tmp_path, ns, *control_params, plant=PLANT):
-    stiff = tmp_path / f"stiff_{ns.strip('/')}.toml"
+    stiff = tmp_path / "stiff.toml"
     stiff.write_text(STIFF)
     with graph(ns, params_file=str(stiff), twin_params=plant,
                control_args=("--target", SINE, "--duration", str(DURATION)),
@@ -173,23 +172,39 @@ def _rms_from_plant(t0, states):
     return float(np.sqrt(np.mean((lam[m] - ref.eval(t[m])[0]) ** 2)))
 
 
-@pytest.fixture(scope="module", autouse=True)
-def _loops_started(tmp_path_factory):
-    """The closed and the open loop, started with the module's first test and run in the
-    background while its other tests run (their plants are in lockstep, asleep most of the
-    time: a minute and half a minute of wall time that need not add up); the two tests
-    that read them come last and wait for them."""
-    tmp = tmp_path_factory.mktemp("control")
-    pool = ThreadPoolExecutor(max_workers=2, thread_name_prefix="loop")
-    futures = {"closed": pool.submit(_run_loop, tmp, "/cl"),
-               "open": pool.submit(_run_loop, tmp, "/ol", "feedback:=false", plant=PLANT_OPEN)}
-    yield futures
-    pool.shutdown(wait=True)
-
-
 @pytest.fixture(scope="module")
-def loops(_loops_started):
-    return {k: f.result(timeout=TIMEOUT + 30 * DURATION + 600) for k, f in _loops_started.items()}
+def loops(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("control")
+    closed = _run_loop(tmp, "/cl")
+    open_ = _run_loop(tmp, "/ol", "feedback:=false", plant=PLANT_OPEN)
+    return {"closed": closed, "open": open_}
+
+
+def test_closed_loop_tracks_a_stiffer_plant_twenty_times_better_than_open_loop(loops):
+    rms_c = _rms_from_plant(loops["closed"][0], loops["closed"][1])
+    rms_o = _rms_from_plant(loops["open"][0], loops["open"][1])
+    print(f"closed-loop rms {rms_c:.3e}, open-loop rms {rms_o:.3e}, ratio {rms_o / rms_c:.1f}")
+    assert 8e-3 < rms_o < 3e-2        # measured 1.57e-2 offline (the plan on the stiffer plant)
+    assert rms_c <= 5e-4              # the issue's bound; offline (no ROS) 4.9e-5
+    assert rms_o / rms_c >= 20.0
+    # the controller's own tracking_error agrees with the plant's stretch
+    t0, _, errors, _, _ = loops["closed"]
+    e = np.array([v for s, v in errors if (s - t0) * 1e-9 >= 1.0])
+    assert e.size > 0.4 * 500 * (DURATION - 1.0)
+    assert abs(float(np.sqrt(np.mean(e ** 2))) - rms_c) < 0.3 * rms_c + 2e-5
+
+
+def test_controller_reports_cpu_per_tick_and_its_status(loops):
+    _, _, _, diags, err = loops["closed"]
+    lvl, msg, kv = diags[-1]
+    assert "tracking" in msg or "holding 0 V" in msg
+    p50 = float(kv["cpu_per_tick_us_p50"])
+    p99 = float(kv["cpu_per_tick_us_p99"])
+    print(f"controller CPU per tick: p50 {p50:.0f} µs, p99 {p99:.0f} µs, mean "
+          f"{kv['cpu_per_tick_us_mean']} µs; lead {kv['lead_s']} s, latency {kv['latency_s']} s")
+    assert 0 < p50 <= p99 < 2000.0    # within the 2 ms between measurements
+    assert float(kv["kp_Pa"]) > 0 and float(kv["ki_Pa_s"]) > 0
+    assert "rms error after the lead-in" in err and "holding 0 V" in err
 
 
 def test_offline_loop_agrees_with_the_issue_figures(vhb):
@@ -300,30 +315,3 @@ def test_bank_actuator_and_estimate_as_the_measurement():
         d = next(d for d in w.diag if d[2].get("started") == "true")
         assert d[2]["measurement_topic"] == "/est/estimate"
         w.wait(lambda: len(w.errors) > 0, "a tracking error from the estimate")
-
-
-def test_closed_loop_tracks_a_stiffer_plant_twenty_times_better_than_open_loop(loops):
-    rms_c = _rms_from_plant(loops["closed"][0], loops["closed"][1])
-    rms_o = _rms_from_plant(loops["open"][0], loops["open"][1])
-    print(f"closed-loop rms {rms_c:.3e}, open-loop rms {rms_o:.3e}, ratio {rms_o / rms_c:.1f}")
-    assert 8e-3 < rms_o < 3e-2        # measured 1.57e-2 offline (the plan on the stiffer plant)
-    assert rms_c <= 5e-4              # the issue's bound; offline (no ROS) 4.9e-5
-    assert rms_o / rms_c >= 20.0
-    # the controller's own tracking_error agrees with the plant's stretch
-    t0, _, errors, _, _ = loops["closed"]
-    e = np.array([v for s, v in errors if (s - t0) * 1e-9 >= 1.0])
-    assert e.size > 0.4 * 500 * (DURATION - 1.0)
-    assert abs(float(np.sqrt(np.mean(e ** 2))) - rms_c) < 0.3 * rms_c + 2e-5
-
-
-def test_controller_reports_cpu_per_tick_and_its_status(loops):
-    _, _, _, diags, err = loops["closed"]
-    lvl, msg, kv = diags[-1]
-    assert "tracking" in msg or "holding 0 V" in msg
-    p50 = float(kv["cpu_per_tick_us_p50"])
-    p99 = float(kv["cpu_per_tick_us_p99"])
-    print(f"controller CPU per tick: p50 {p50:.0f} µs, p99 {p99:.0f} µs, mean "
-          f"{kv['cpu_per_tick_us_mean']} µs; lead {kv['lead_s']} s, latency {kv['latency_s']} s")
-    assert 0 < p50 <= p99 < 2000.0    # within the 2 ms between measurements
-    assert float(kv["kp_Pa"]) > 0 and float(kv["ki_Pa_s"]) > 0
-    assert "rms error after the lead-in" in err and "holding 0 V" in err
