@@ -416,16 +416,14 @@ def simulate_history(history: tuple, Q: np.ndarray, accuracy: float = 0.5,
                            f"(λ² + 2/λ − 3 = {inv:.6g} ≥ J_alpha = {Q[_Q_J_A]:.6g})")
     if not (math.isfinite(accuracy) and 0 < accuracy <= 3.0):
         raise TensileError(f"`accuracy` must lie in (0, 3], got {accuracy!r}")
-    return _integrate(t, lam, Q, accuracy, nsub, ldot)
+    return _integrate(t, lam, ldot, Q, accuracy, nsub)
 
 
-def _integrate(t: np.ndarray, lam: np.ndarray, Q: np.ndarray, accuracy: float = 1.0,
-               nsub: np.ndarray | None = None, ldot: np.ndarray | None = None) -> TensileResult:
+def _integrate(t: np.ndarray, lam: np.ndarray, ldot: np.ndarray, Q: np.ndarray,
+               accuracy: float, nsub: np.ndarray | None) -> TensileResult:
     n = t.size
     out_s = np.zeros(n)
     out_x = np.zeros(3 * n)
-    if ldot is None:
-        ldot = _rates_at_samples(t, lam)
     adapt = nsub is None
     arr = np.zeros(n, dtype=np.int64) if adapt else np.ascontiguousarray(nsub, dtype=np.int64)
     if arr.shape != (n,):
