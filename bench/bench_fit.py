@@ -23,10 +23,15 @@ to a small fraction of their standard errors (the Jacobians differ by the forwar
 truncation error, so the solver's path differs in the last digits), and the sensitivity
 Jacobian at the optimum is compared with the difference quotient. Then one Jacobian of a
 ``--jacobian-s`` run (20 s) is timed both ways for 5 and 11 free parameters on 1 and 2 threads.
+Last, the whole fit of that run from ``--surrogate-starts`` starts (4, the default of
+`dea-twin fit`), as `fit` runs it (each start first on the surrogate of
+``fit.SURROGATE_INERTIA``) against every iteration on the exact model (``surrogate=1``), in
+the same process: times, ratio and how far apart the fitted values are.
 
     .venv/bin/python bench/bench_fit.py [--starts 4] [--repeats 3] [--scipy-fit]
                                         [--actuator-s 120] [--actuator-starts 1] [--skip-tensile]
                                         [--actuator-free five|default] [--jacobian-s 20]
+                                        [--surrogate-starts 4]
 """
 from __future__ import annotations
 
@@ -180,6 +185,30 @@ def actuator_bench(seconds: float, n_starts: int, free_names: str = "five") -> N
               f"{w2 * scale:.0f} s sensitivity per {n_starts} start(s) (extrapolated)")
 
 
+def surrogate_bench(seconds: float, n_starts: int) -> None:
+    """The default fit (starts begun on the surrogate) against the exact model alone."""
+    base, ds = _sine_run(seconds)
+    free = F.make_free(["electrostatic_factor", "eta_alpha_Ns_m", "tau_beta_s"], base, [ds])
+    F.warm_actuator_kernels(base)
+    k = F.Problem(base, [ds], free).surrogate_factor()
+    print(f"fit of the {seconds:g} s run, {len(free)} free parameters, {n_starts} starts "
+          f"(jac=\"auto\", the threads of `fit`): starts begun on the surrogate (k = {k}) / "
+          "exact model only")
+    out = {}
+    for label, sur in (("surrogate", F.SURROGATE_INERTIA), ("exact only", 1)):
+        t0 = time.perf_counter()
+        res = F.fit(F.Problem(base, [ds], free, surrogate=sur), n_starts=n_starts,
+                    outlier_sigma=0)
+        out[label] = (res, time.perf_counter() - t0)
+        print(f"  {label:10s}: {out[label][1]:7.1f} s, {res.problem.n_runs} model passes, "
+              f"exact iterations {res.nfev} function + {res.njev} Jacobian, start costs "
+              + ", ".join(f"{s['cost']:.6g}" for s in res.starts))
+    (a, wa), (b, wb) = out["surrogate"], out["exact only"]
+    ok = np.isfinite(b.stderr_log) & (b.stderr_log > 0)
+    print(f"  ratio {wb / wa:.2f}x; |Δ fitted| / σ at most "
+          f"{np.max(np.abs(a.z - b.z)[ok] / b.stderr_log[ok]):.1e}")
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--starts", type=int, default=4)
@@ -194,11 +223,15 @@ def main(argv=None) -> int:
     ap.add_argument("--jacobian-s", type=float, default=20.0,
                     help="run length (s) of the per-Jacobian timings (0: skip them)")
     ap.add_argument("--skip-tensile", action="store_true", help="only the actuator benchmark")
+    ap.add_argument("--surrogate-starts", type=int, default=4,
+                    help="starts of the surrogate-vs-exact fit of the actuator run (0: skip it)")
     args = ap.parse_args(argv)
     if args.actuator_s > 0:
         actuator_bench(args.actuator_s, args.actuator_starts, args.actuator_free)
     if args.jacobian_s > 0:
         jacobian_bench(args.jacobian_s)
+    if args.actuator_s > 0 and args.surrogate_starts > 0:
+        surrogate_bench(args.actuator_s, args.surrogate_starts)
     if args.skip_tensile:
         return 0
 

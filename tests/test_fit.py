@@ -131,6 +131,53 @@ def test_synthetic_actuator_truth_is_recovered(tmp_path, base):
     assert rms < 1.2 * 2e-4
 
 
+
+def test_the_starts_surrogate_lands_on_the_samples_and_only_where_it_can(tmp_path, base):
+    """k: the largest divisor (≤ 10) of the sample spacing in steps; none for tensile files,
+    a bag's per-step voltages, or ``surrogate=1``."""
+    def k_of(path, **kw):
+        sets = [read_dataset(path)]
+        free = F.make_free(["electrostatic_factor"], base, sets)
+        return F.Problem(base, sets, free, **kw).surrogate_factor()
+
+    f = synthetic_actuator(tmp_path, base, "step:level=3000", 0.2, "a.csv", 4)   # 100 steps
+    assert k_of(f) == 10 and k_of(f, surrogate=4) == 4 and k_of(f, surrogate=1) == 1
+    odd = tmp_path / "odd.csv"                         # samples 7 steps apart
+    odd.write_text("t_s,U_V,lambda\n" + "".join(f"{i * 7e-4!r},1000.0,3.0\n" for i in range(50)))
+    assert k_of(str(odd)) == 7
+    assert k_of(str(BAGS / "step_3kv.mcap")) == 1
+    tens = tensile_csv(tmp_path / "t.csv", base, FIT_SPECS[0], 1)
+    assert k_of(tens) == 1
+
+
+def test_the_surrogate_changes_where_a_start_goes_not_the_fit(tmp_path, base):
+    """The surrogate (inertia and step × 10) follows the twin's stretch to a tenth of the
+    noise (the most right after the 2 kV jump at t = 0), and a fit begun on it ends where the fit on the exact model alone ends, with
+    fewer exact iterations."""
+    truth = base.replace(electrostatic_factor=1.3, eta_alpha_Ns_m=2.0,
+                         tau_beta_s=[1.2, 6.56, 61.25])
+    f = synthetic_actuator(tmp_path, truth, "sine:offset=2000,amplitude=2000,freq=0.5", 4.0,
+                           "act.csv", 1)
+    sets = [read_dataset(f)]
+    free = F.make_free(["electrostatic_factor", "eta_alpha_Ns_m", "tau_beta_s[0]"], base, sets)
+    exact = F.Problem(base, sets, free, surrogate=1)
+    warm = F.Problem(base, sets, free)
+    assert warm.surrogate_factor() == 10
+    surrogate = warm._surrogate()
+    p_true = exact.params_at(exact.z_of(truth))
+    lam = F.predict(exact, p_true, sets)[0]
+    lam_s = F.predict(surrogate, surrogate.params_at(exact.z_of(truth)), sets)[0]
+    assert surrogate.actuator_dt(surrogate.params_at(exact.z_of(truth))) == \
+        10 * exact.actuator_dt(p_true)
+    assert 0 < np.sqrt(np.mean((lam_s - lam) ** 2)) < 0.1 * 2e-4    # 1.5e-5
+    a = F.fit(exact, n_starts=2, outlier_sigma=0)
+    b = F.fit(warm, n_starts=2, outlier_sigma=0)
+    assert all("surrogate_nfev" not in s for s in a.starts)
+    assert all(s["surrogate_nfev"] > 0 for s in b.starts)
+    assert sum(s["njev"] for s in b.starts) < sum(s["njev"] for s in a.starts)
+    assert np.all(np.abs(b.z - a.z) < 1e-3 * a.stderr_log), (a.z, b.z, a.stderr_log)
+    assert b.cost <= a.cost * (1 + 1e-9)
+
 def test_actuator_data_alone_cannot_separate_moduli_from_the_electrostatic_factor(tmp_path, base):
     """Scaling every modulus, dashpot and e together leaves the membrane's motion unchanged
     (up to the tiny inertia): the report must name that combination, not print digits."""

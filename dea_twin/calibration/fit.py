@@ -67,6 +67,18 @@ JAC_MODES = ("auto", "sensitivity", "fd")
 #: side's partial derivatives) plus 0.37 of a run per tangent (bench/bench_fit.py), so it
 #: beats k runs per thread from k = 2.3 / (1 − 0.37) ≈ 3.7 on.
 SENS_MIN_RUNS_PER_THREAD = 4
+#: Each start of an actuator fit first iterates on a surrogate: the membrane's inertia (its
+#: density) times k and the step times k, k at most this (the largest that divides the data's
+#: sample spacing). The explicit step is bound by the inertia's fast mode (damping over mass,
+#: h·μ ≈ −1.5 at 1e-4 s on vhb4910), not by accuracy, and that mode's 65 µs is far below the
+#: data's time scales: a 120 s run at 200 Hz costs 14× less, and at k = 10 its stretch is
+#: within 4e-6 RMS (2 % of a 2e-4 noise) of the twin's. The exact model then iterates from the
+#: surrogate's optimum with the fit's own tolerances, so the answer is the exact model's.
+#: 1 (``Problem.surrogate``) turns it off.
+SURROGATE_INERTIA = 10
+#: The surrogate's least-squares tolerances (ftol, xtol, gtol): it only picks where the exact
+#: iterations begin.
+SURROGATE_TOL = 1e-6
 
 _LIST_FIELDS = ("mu_beta_Pa", "tau_beta_s")
 _TENSILE_DEFAULT = ("mu_alpha_Pa", "J_alpha", "mu_beta_Pa", "tau_beta_s", "J_beta")
@@ -282,6 +294,9 @@ class Problem:
         11 on two, else differences. The two agree to the differences' truncation error
         (~1e-6 of a column); tensile rows are forward differences in all modes (their runs
         take milliseconds).
+    surrogate : int
+        The largest inertia factor of the starts' surrogate (:data:`SURROGATE_INERTIA`,
+        :meth:`surrogate_factor`); 1: every iteration on the exact model.
     """
 
     base: Params
@@ -294,6 +309,7 @@ class Problem:
     accuracy: float = 0.5
     threads: int = 0
     jac: str = "auto"
+    surrogate: int = SURROGATE_INERTIA
 
     def __post_init__(self) -> None:
         if self.jac not in JAC_MODES:
@@ -306,6 +322,7 @@ class Problem:
         self._on_run = None
         self._last = None
         self._cancel = None      # a threading.Event that stops a start run side by side
+        self._inertia = 1        # k of the surrogate (:meth:`_surrogate`), 1 on the exact model
 
     # -- parameter vector ----------------------------------------------------------------
     @property
@@ -332,14 +349,18 @@ class Problem:
                 cur = changes.get(f.field, list(getattr(self.base, f.field)))
                 cur[f.index] = v
                 changes[f.field] = cur
-        return self.base.replace(**changes) if changes else self.base
+        p = self.base.replace(**changes) if changes else self.base
+        if self._inertia != 1:
+            p = p.replace(density_kg_m3=p.density_kg_m3 * self._inertia)
+        return p
 
     # -- model ----------------------------------------------------------------------------
     def actuator_dt(self, p: Params) -> float:
-        """Fixed step for the actuator files: `dt_s`, halved until stable for `p`."""
+        """Fixed step for the actuator files: `dt_s` (k·`dt_s` on the surrogate), halved
+        until stable for `p`."""
         u_max = max([float(np.max(np.abs(d.drive))) for d in self.datasets
                      if d.kind == ACTUATOR] + [1.0])
-        dt = self.dt_s
+        dt = self.dt_s * self._inertia
         bound = stability_bound(p, u_max).dt_max_s
         while dt > 0.8 * bound and dt > 1e-9:
             dt /= 2.0
@@ -466,6 +487,35 @@ class Problem:
         q.n_runs = 0
         q._on_run = None
         q._last = None
+        return q
+
+    def surrogate_factor(self) -> int:
+        """k of the starts' surrogate: the largest k ≤ :attr:`surrogate` that divides every
+        actuator file's sample spacing in steps of `dt_s` (so the coarse grid still lands on
+        the samples); 1 (no surrogate) without actuator files or with a bag's per-step
+        voltages (they change at every step of the bag)."""
+        acts = [d for d in self.datasets if d.kind == ACTUATOR]
+        if self.surrogate <= 1 or not acts or any(d.held is not None and d.held[0] == "steps"
+                                                  for d in acts):
+            return 1
+        g = 0
+        for d in acts:
+            steps = np.rint((d.t_s - d.t_s[0]) / self.dt_s).astype(np.int64)
+            if steps.size > 1:
+                g = math.gcd(g, int(np.gcd.reduce(np.diff(steps))))
+        return max(k for k in range(1, self.surrogate + 1) if g % k == 0) if g > 0 else 1
+
+    def _surrogate(self) -> "Problem | None":
+        """A view of this problem on the surrogate (inertia and step times
+        :meth:`surrogate_factor`), or None where there is none. Its runs count, and are
+        cancelled, as this problem's."""
+        k = self.surrogate_factor()
+        if k <= 1:
+            return None
+        q = copy.copy(self)
+        q._inertia = k
+        q._last = None
+        q._count_run = self._count_run
         return q
 
     def _rows(self) -> list[slice]:
@@ -728,7 +778,7 @@ def _solve_side_by_side(problem: Problem, starts: list, n_threads: int, tick) ->
     costs = [cost(z0) for z0 in starts]
     order = sorted(range(len(starts)), key=lambda i: (-costs[i], i))
     with ThreadPoolExecutor(n_threads, thread_name_prefix="dea-fit-start") as pool:
-        by_start = {i: pool.submit(_solve, subs[i], starts[i]) for i in order}
+        by_start = {i: pool.submit(_solve_start, subs[i], starts[i]) for i in order}
         futures = [by_start[i] for i in range(len(starts))]
         for f in futures:        # a failed start stops the others at once
             f.add_done_callback(lambda f: f.exception() is not None and cancel.set())
@@ -743,6 +793,9 @@ def _solve_side_by_side(problem: Problem, starts: list, n_threads: int, tick) ->
             raise
         finally:
             problem.n_runs += sum(q.n_runs for q in subs)
+    # the last evaluation, as after the same starts one after another (a later evaluation
+    # at that point is taken from it there, and must be here)
+    problem._last = subs[-1]._last
     for f in futures:                          # the first real failure, in start order
         exc = f.exception()
         if exc is not None and not isinstance(exc, _Cancelled):
@@ -750,13 +803,28 @@ def _solve_side_by_side(problem: Problem, starts: list, n_threads: int, tick) ->
     return [f.result() for f in futures]
 
 
-def _solve(problem: Problem, z0: np.ndarray, measured=None, max_nfev: int = 200):
+def _solve(problem: Problem, z0: np.ndarray, measured=None, max_nfev: int = 200,
+           tol: float = 1e-10):
     from scipy.optimize import least_squares
     lo, hi = problem.bounds()
     res = least_squares(lambda z: problem.residuals(z, None, measured), z0,
                         jac=lambda z: problem.jacobian(z, measured), bounds=(lo, hi),
-                        method="trf", x_scale=1.0, ftol=1e-10, xtol=1e-10, gtol=1e-10,
+                        method="trf", x_scale=1.0, ftol=tol, xtol=tol, gtol=tol,
                         max_nfev=max_nfev)
+    return res
+
+
+def _solve_start(problem: Problem, z0: np.ndarray):
+    """:func:`_solve` from a start: first on the problem's surrogate (:data:`SURROGATE_INERTIA`),
+    to its looser tolerances, then on the exact model from where the surrogate ended. The
+    result is the exact model's, with the surrogate's iterations in ``surrogate_nfev`` and
+    ``surrogate_njev``."""
+    q = problem._surrogate()
+    if q is None:
+        return _solve(problem, z0)
+    warm = _solve(q, z0, tol=SURROGATE_TOL)
+    res = _solve(problem, warm.x)
+    res.surrogate_nfev, res.surrogate_njev = int(warm.nfev), int(warm.njev or 0)
     return res
 
 
@@ -867,11 +935,12 @@ def fit(problem: Problem, *, n_starts: int = 4, seed: int = 0, outlier_sigma: fl
             for i, z0 in enumerate(starts):
                 phase.update(text=f"start {i + 1}/{n_starts}", fraction=i / n_starts)
                 report()
-                results.append(_solve(problem, z0))
+                results.append(_solve_start(problem, z0))
         for i, res in enumerate(results):
             runs.append({"start": i, "cost": float(res.cost), "nfev": int(res.nfev),
                          "njev": int(res.njev or 0), "status": int(res.status),
-                         "message": str(res.message)})
+                         "message": str(res.message),
+                         **{k: res[k] for k in ("surrogate_nfev", "surrogate_njev") if k in res}})
             if best is None or res.cost < best.cost:
                 best = res
         phase.update(text=f"{n_starts} start(s) done; outliers, covariance", fraction=1.0)
@@ -933,7 +1002,7 @@ def _drop_outliers(problem: Problem, z: np.ndarray, k: float):
         return problem, report
     prob = Problem(problem.base, new_sets, problem.free, problem.law, problem.dt_s,
                    problem.initial, sigma=list(problem.sigma), accuracy=problem.accuracy,
-                   threads=problem.threads, jac=problem.jac)
+                   threads=problem.threads, jac=problem.jac, surrogate=problem.surrogate)
     return prob, report
 
 
@@ -1021,7 +1090,7 @@ def _boot_one(problem: Problem, z_opt: np.ndarray, preds: list, seed: int, mode:
         sig = [problem.sigma[i] for i in idx]
         prob = Problem(problem.base, sets, problem.free, problem.law, problem.dt_s,
                        problem.initial, sigma=sig, accuracy=problem.accuracy,
-                       threads=problem.threads, jac=problem.jac)
+                       threads=problem.threads, jac=problem.jac, surrogate=problem.surrogate)
         res = _solve(prob, z_opt, max_nfev=100)
     else:
         meas = []
