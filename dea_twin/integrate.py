@@ -105,9 +105,10 @@ class StepFailure:
                 f"not taken: {self.reason}; state [{y}]")
 
 
-@dataclass(slots=True)
+@dataclass(slots=True, frozen=True)
 class RunResult:
-    """Outcome of one batch: steps done, samples recorded and the failure, if any."""
+    """Outcome of one batch: steps done, samples recorded and the failure, if any (frozen:
+    a batch that records nothing may return one shared result per step count)."""
 
     n_done: int
     samples_y: np.ndarray   # shape (m, 5)
@@ -129,6 +130,9 @@ def applied_from_u_f(u_f: float) -> float:
     return float(u_f) if math.isfinite(u_f) else 0.0
 
 
+#: numpy's float64 dtype: the one a voltage array of the kernel's signature has (`is` is
+#: the cheap test of advance_held's per-batch path)
+_F64 = np.dtype(np.float64)
 # the samples of every batch that records none (empty: nothing to share but the shape)
 _NO_Y, _NO_U, _NO_STEPS = np.empty((0, 5)), np.empty(0), np.empty(0, dtype=np.int64)
 
@@ -247,6 +251,9 @@ class FixedStepDP5:
             # out rows of a batch that records nothing, and the held mode's waveform
             self._no_out = (np.zeros(5), np.zeros(1), np.zeros(0))
             self._no_wave = np.zeros(1)
+        # advance_held's one compiled call (no amplifier: its loop needs the stretch per step)
+        self._held_ws = None if params.amplifier_limited else self._ws
+        self._done = {}   # steps done -> the result of a batch that took them and recorded none
         # the amplifier: [S·dt (V), I_max·dt (C), the voltage applied last (V)], inf: unlimited
         self._amp = np.array([
             math.inf if params.amplifier_slew_V_s is None else params.amplifier_slew_V_s * self.dt_s,
@@ -460,7 +467,7 @@ class FixedStepDP5:
         store_err : bool
             Return the per-step error estimates.
         """
-        if (type(u_V) is np.ndarray and u_V.dtype == np.float64 and u_V.ndim == 1
+        if (type(u_V) is np.ndarray and u_V.dtype is _F64 and u_V.ndim == 1
                 and u_V.flags.c_contiguous):
             u = u_V   # already what the kernel takes
             if n is not None and n != u.shape[0]:
@@ -479,14 +486,15 @@ class FixedStepDP5:
             n = u.shape[0]
         if n < 0:
             raise ValueError(f"`n` must be >= 0, got {n}")
-        if self._ws is not None and not stride and not store_err and not self.params.amplifier_limited:
+        ws = self._held_ws
+        if ws is not None and not stride and not store_err:
             # the call of a node, once per batch: one compiled call of five arguments that
             # also checks the voltages, and nothing recorded
             if self.failure is not None:
                 raise RuntimeError("attempt to step a failed integrator; call reset() first "
                                    f"({self.failure})")
             k0 = self.k
-            done, status, _ = _compiled.run_held_ws(self._ws, self._iw, k0, n, u)
+            done, status, _ = _compiled.run_held_ws(ws, self._iw, k0, n, u)
             if status == _compiled.NOT_FINITE_INPUT:
                 raise ValueError("held voltages `u_V` must be finite")
             self.k = k0 + done
@@ -494,7 +502,12 @@ class FixedStepDP5:
                 d = self._no_wave
                 return self._failed(done, status, _compiled.W_HELD, d, d, d, 1, u, k0, 0,
                                     self._no_out[0], self._no_out[1], 0, None)
-            return RunResult(done, _NO_Y, _NO_U, _NO_STEPS, None, None)
+            r = self._done.get(done)
+            if r is None:
+                r = RunResult(done, _NO_Y, _NO_U, _NO_STEPS, None, None)
+                if len(self._done) < 64:       # a node's batches take a few step counts
+                    self._done[done] = r
+            return r
         if not np.all(np.isfinite(u)):
             raise ValueError("held voltages `u_V` must be finite")
         if self.amplifier_limited:

@@ -1,4 +1,5 @@
 """Fixed-step Dormand–Prince: accuracy against scipy, order, determinism, guards, failures."""
+import dataclasses
 import math
 import subprocess
 import sys
@@ -379,3 +380,24 @@ def test_the_unrecorded_held_call_is_the_recorded_one(vhb, backend):
     with pytest.raises(ValueError, match="must be finite"):
         tw.advance_held(np.array([2000.0, 2000.0, math.inf]))
     assert np.array_equal(tw.get_full_state(), before) and tw.k == 5
+
+
+def test_held_voltages_of_any_layout_step_the_same_bits(vhb):
+    """Native, byte-swapped, strided and read-only voltage arrays (the last three through a
+    native copy) step the same bits, and batches that record nothing report their own step
+    counts whichever lengths come in turn (their results are shared per count)."""
+    u = np.linspace(500.0, 3000.0, 40)
+    swapped = u.astype(u.dtype.newbyteorder())
+    strided = np.repeat(u, 2)[::2]
+    frozen = u.copy()
+    frozen.flags.writeable = False
+    states = []
+    for arr in (u, swapped, strided, frozen):
+        tw = FixedStepDP5(vhb.params, 1e-4)
+        done = [tw.advance_held(arr[i:i + n]).n_done for i, n in ((0, 10), (10, 5), (15, 10),
+                                                                   (25, 15))]
+        assert done == [10, 5, 10, 15]
+        states.append(tw.get_full_state().view(np.uint64))
+    assert all(np.array_equal(states[0], s) for s in states[1:])
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        tw.advance_held(u[:3]).n_done = 4
