@@ -178,6 +178,22 @@ def test_the_surrogate_changes_where_a_start_goes_not_the_fit(tmp_path, base):
     assert np.all(np.abs(b.z - a.z) < 1e-3 * a.stderr_log), (a.z, b.z, a.stderr_log)
     assert b.cost <= a.cost * (1 + 1e-9)
 
+
+def test_a_trial_point_past_the_step_floor_is_outside_the_domain(tmp_path, base):
+    """A trial point whose stable step is below 1/64 of the fit's step is refused with a
+    StepSizeError, which the residuals take as the bounded cost of a point outside the
+    model's domain (its grid would not fit in memory: 5e9 steps were asked for once)."""
+    from dea_twin.integrate import StepSizeError
+    f = synthetic_actuator(tmp_path, base, "step:level=3000", 0.2, "a.csv", 4)
+    sets = [read_dataset(f)]
+    prob = F.Problem(base, sets, F.make_free(["eta_alpha_Ns_m"], base, sets))
+    assert prob.actuator_dt(base.replace(eta_alpha_Ns_m=20.0)) == 1e-4 / 16   # within reach
+    stiff = base.replace(eta_alpha_Ns_m=500.0)
+    with pytest.raises(StepSizeError, match="below 1/64 of the step"):
+        prob.actuator_dt(stiff)
+    r, grid = prob._evaluate(prob.z_of(stiff), None, None)
+    assert grid is None and np.all(r == 1e6)
+
 def test_actuator_data_alone_cannot_separate_moduli_from_the_electrostatic_factor(tmp_path, base):
     """Scaling every modulus, dashpot and e together leaves the membrane's motion unchanged
     (up to the tiny inertia): the report must name that combination, not print digits."""

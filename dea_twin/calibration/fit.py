@@ -40,7 +40,7 @@ from typing import Sequence
 
 import numpy as np
 
-from ..integrate import FixedStepDP5, stability_bound
+from ..integrate import FixedStepDP5, StepSizeError, stability_bound
 from ..model import N_BRANCHES, Params, ParameterError, initial_state, pack, relaxed_equilibrium
 from ..tableau import DORMAND_PRINCE
 from . import sensitivity as SENS
@@ -79,6 +79,10 @@ SURROGATE_INERTIA = 10
 #: The surrogate's least-squares tolerances (ftol, xtol, gtol): it only picks where the exact
 #: iterations begin.
 SURROGATE_TOL = 1e-6
+#: An actuator run's step is halved at most this many times for a trial point's stability
+#: (1/64 of ``dt_s``: 64× the steps of a run); a point that needs more is treated as outside
+#: the model's domain, as a Gent lock is (its grid alone would not fit in memory).
+MAX_STEP_HALVINGS = 6
 
 _LIST_FIELDS = ("mu_beta_Pa", "tau_beta_s")
 _TENSILE_DEFAULT = ("mu_alpha_Pa", "J_alpha", "mu_beta_Pa", "tau_beta_s", "J_beta")
@@ -357,13 +361,20 @@ class Problem:
     # -- model ----------------------------------------------------------------------------
     def actuator_dt(self, p: Params) -> float:
         """Fixed step for the actuator files: `dt_s` (k·`dt_s` on the surrogate), halved
-        until stable for `p`."""
+        until stable for `p`. A `p` that would need more than :data:`MAX_STEP_HALVINGS`
+        halvings (a stiffness near a Gent lock) is outside the model's usable domain:
+        :class:`StepSizeError`, which a trial point gets as a large bounded cost."""
         u_max = max([float(np.max(np.abs(d.drive))) for d in self.datasets
                      if d.kind == ACTUATOR] + [1.0])
         dt = self.dt_s * self._inertia
         bound = stability_bound(p, u_max).dt_max_s
-        while dt > 0.8 * bound and dt > 1e-9:
+        for _ in range(MAX_STEP_HALVINGS):
+            if not dt > 0.8 * bound:
+                return dt
             dt /= 2.0
+        if dt > 0.8 * bound or not bound > 0.0:
+            raise StepSizeError(f"the stable step {bound:.3g} s of these parameters is below "
+                                f"1/{2 ** MAX_STEP_HALVINGS} of the step {self.dt_s:g} s")
         return dt
 
     def predict(self, p: Params, grid: list | None = None,
