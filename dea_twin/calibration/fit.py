@@ -79,6 +79,9 @@ SURROGATE_INERTIA = 10
 #: The surrogate's least-squares tolerances (ftol, xtol, gtol): it only picks where the exact
 #: iterations begin.
 SURROGATE_TOL = 1e-6
+#: ... and at most this many of its evaluations (a well-posed start needs 9-16; one that
+#: creeps along a direction the data do not fix goes on to the exact model from there).
+SURROGATE_MAX_NFEV = 50
 #: An actuator run's step is halved at most this many times for a trial point's stability
 #: (1/64 of ``dt_s``: 64× the steps of a run); a point that needs more is treated as outside
 #: the model's domain, as a Gent lock is (its grid alone would not fit in memory).
@@ -833,7 +836,7 @@ def _solve_start(problem: Problem, z0: np.ndarray):
     q = problem._surrogate()
     if q is None:
         return _solve(problem, z0)
-    warm = _solve(q, z0, tol=SURROGATE_TOL)
+    warm = _solve(q, z0, max_nfev=SURROGATE_MAX_NFEV, tol=SURROGATE_TOL)
     res = _solve(problem, warm.x)
     res.surrogate_nfev, res.surrogate_njev = int(warm.nfev), int(warm.njev or 0)
     return res
