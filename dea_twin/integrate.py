@@ -468,8 +468,9 @@ class FixedStepDP5:
             Return the per-step error estimates.
         """
         if (type(u_V) is np.ndarray and u_V.dtype is _F64 and u_V.ndim == 1
-                and u_V.flags.c_contiguous):
-            u = u_V   # already what the kernel takes
+                and u_V.flags.carray):
+            u = u_V   # already what the kernel takes (C-contiguous, aligned and writeable: a
+            #           read-only array would be another numba signature, a compile)
             if n is not None and n != u.shape[0]:
                 raise ValueError(f"`n` = {n} does not match len(`u_V`) = {u.shape[0]}")
             n = u.shape[0]

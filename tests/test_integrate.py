@@ -384,9 +384,12 @@ def test_the_unrecorded_held_call_is_the_recorded_one(vhb, backend):
 
 def test_held_voltages_of_any_layout_step_the_same_bits(vhb):
     """Native, byte-swapped, strided and read-only voltage arrays (the last three through a
-    native copy) step the same bits, and batches that record nothing report their own step
+    native copy: no other signature of the compiled call, whose compile would stall a node
+    mid-run) step the same bits, and batches that record nothing report their own step
     counts whichever lengths come in turn (their results are shared per count)."""
     u = np.linspace(500.0, 3000.0, 40)
+    FixedStepDP5(vhb.params, 1e-4).advance_held(u[:2])
+    signatures = list(getattr(kernel.run_held_ws, "signatures", []))
     swapped = u.astype(u.dtype.newbyteorder())
     strided = np.repeat(u, 2)[::2]
     frozen = u.copy()
@@ -399,5 +402,6 @@ def test_held_voltages_of_any_layout_step_the_same_bits(vhb):
         assert done == [10, 5, 10, 15]
         states.append(tw.get_full_state().view(np.uint64))
     assert all(np.array_equal(states[0], s) for s in states[1:])
+    assert list(getattr(kernel.run_held_ws, "signatures", [])) == signatures
     with pytest.raises(dataclasses.FrozenInstanceError):
         tw.advance_held(u[:3]).n_done = 4
