@@ -375,10 +375,10 @@ class Problem:
             if not dt > 0.8 * bound:
                 return dt
             dt /= 2.0
-        if dt > 0.8 * bound or not bound > 0.0:
-            raise StepSizeError(f"the stable step {bound:.3g} s of these parameters is below "
-                                f"1/{2 ** MAX_STEP_HALVINGS} of the step {self.dt_s:g} s")
-        return dt
+        if not dt > 0.8 * bound:
+            return dt
+        raise StepSizeError(f"the stable step {bound:.3g} s of these parameters is below "
+                            f"1/{2 ** MAX_STEP_HALVINGS} of the step {self.dt_s:g} s")
 
     def predict(self, p: Params, grid: list | None = None,
                 datasets: Sequence[Dataset] | None = None) -> tuple[list, list]:
