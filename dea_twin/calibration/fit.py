@@ -169,6 +169,17 @@ def noise_level(y: np.ndarray) -> float:
 
 
 # --- forward models ---------------------------------------------------------------------------
+def _sample_steps(ds: Dataset, dt_s: float) -> np.ndarray:
+    """The step index of each sample of an actuator file (not a bag's per-step voltages) on
+    a grid of `dt_s`."""
+    return np.rint((ds.t_s - ds.t_s[0]) / dt_s).astype(np.int64)
+
+
+def _sample_stride(steps: np.ndarray) -> int:
+    """Steps between the samples at `steps`: their greatest common divisor (at least 1)."""
+    return max(int(np.gcd.reduce(np.diff(steps))) if steps.size > 1 else 1, 1)
+
+
 def _actuator_grid(ds: Dataset, dt_s: float):
     """(dt, per-step voltages, sample step indices) of an actuator run on a grid of `dt_s`."""
     if ds.held is not None and ds.held[0] == "steps":
@@ -176,7 +187,7 @@ def _actuator_grid(ds: Dataset, dt_s: float):
         rep = max(1, int(round(dt_bag / dt_s)))
         return dt_bag / rep, np.repeat(u_steps, rep), steps * rep
     t = ds.t_s - ds.t_s[0]
-    steps = np.rint(t / dt_s).astype(np.int64)
+    steps = _sample_steps(ds, dt_s)
     n = int(steps[-1])
     mid = (np.arange(n) + 0.5) * dt_s
     if ds.held is not None and ds.held[0] == "zoh":
@@ -192,8 +203,7 @@ def _run_actuator(p: Params, ds: Dataset, dt_s: float, initial: str) -> np.ndarr
     dt, u, steps = _actuator_grid(ds, dt_s)
     y0 = _actuator_y0(p, u, initial)
     integ = FixedStepDP5(p, dt, y0=y0, refine_factor=1)
-    g = int(np.gcd.reduce(np.diff(steps))) if steps.size > 1 else 1
-    g = max(g, 1)
+    g = _sample_stride(steps)
     res = integ.advance_held(u, stride=g)
     if res.failure is not None:
         raise T.TensileError(f"{ds.name}: the membrane model stopped: {res.failure.reason} at "
@@ -211,8 +221,7 @@ def _run_actuator_sens(p: Params, ds: Dataset, dt_s: float, initial: str, dP: np
     over its threads (each integrates the state with its share; the same numbers)."""
     dt, u, steps = _actuator_grid(ds, dt_s)
     y0 = _actuator_y0(p, u, initial)
-    g = int(np.gcd.reduce(np.diff(steps))) if steps.size > 1 else 1
-    g = max(g, 1)
+    g = _sample_stride(steps)
     A, B, _, E = DORMAND_PRINCE.arrays()
     P = pack(p)
     u = np.ascontiguousarray(u, dtype=np.float64)
@@ -514,9 +523,9 @@ class Problem:
             return 1
         g = 0
         for d in acts:
-            steps = np.rint((d.t_s - d.t_s[0]) / self.dt_s).astype(np.int64)
+            steps = _sample_steps(d, self.dt_s)
             if steps.size > 1:
-                g = math.gcd(g, int(np.gcd.reduce(np.diff(steps))))
+                g = math.gcd(g, _sample_stride(steps))
         return max(k for k in range(1, self.surrogate + 1) if g % k == 0) if g > 0 else 1
 
     def _surrogate(self) -> "Problem | None":
