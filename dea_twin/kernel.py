@@ -28,6 +28,8 @@ arrays and a waveform code with its parameter array.
 import math
 import os
 
+import numpy as np
+
 _PURE = __name__.endswith("_kernel_pure") or os.environ.get("DEA_TWIN_DISABLE_NUMBA", "") == "1"
 
 if not _PURE:
@@ -987,8 +989,12 @@ def run_amp(state, k0, n, dt, P, A, B, C, E, NS, u_cmd, amp, cnt, stride, out_y,
         u, why = amp_step(amp[2], u_cmd[i], P[_P_CAP] * (l2 * l2), amp[0], amp[1])
         u_out[i] = u
         ub[0] = u
-        d1, status, m = run(state, k0 + i, 1, dt, P, A, B, C, E, NS, W_HELD, ub, ub, ub, 1, ub,
-                            stride, yb, ob, mon, eb, refine_factor, refine_tol, K, Y)
+        # int64, not literal, arguments: this is then the general run() that run_ws compiles
+        # for recorded batches (shared within a process), not a third specialisation of it
+        # for these constants (16 s more to compile cold, and slower: 0.7 against 0.55 µs a step)
+        d1, status, m = run(state, k0 + i, np.int64(1), dt, P, A, B, C, E, NS, np.int64(W_HELD),
+                            ub, ub, ub, np.int64(1), ub, np.int64(stride), yb, ob, mon, eb,
+                            np.int64(refine_factor), refine_tol, K, Y)
         if status != OK:
             break
         amp[2] = u
