@@ -13,6 +13,7 @@ import os
 import subprocess
 import sys
 import time
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import pytest
@@ -140,7 +141,7 @@ LOOP_PARAMS = ("measurement_timeout:=2.0",)
 
 
 def _run_loop(tmp_path, ns, *control_params, plant=PLANT):
-    stiff = tmp_path / "stiff.toml"
+    stiff = tmp_path / f"stiff_{ns.strip('/')}.toml"
     stiff.write_text(STIFF)
     with graph(ns, params_file=str(stiff), twin_params=plant,
                control_args=("--target", SINE, "--duration", str(DURATION)),
@@ -174,10 +175,13 @@ def _rms_from_plant(t0, states):
 
 @pytest.fixture(scope="module")
 def loops(tmp_path_factory):
+    """Both loops at once, in namespaces of their own: each spends most of its wall time
+    waiting on a plant slowed to a fraction of real time, which costs little CPU."""
     tmp = tmp_path_factory.mktemp("control")
-    closed = _run_loop(tmp, "/cl")
-    open_ = _run_loop(tmp, "/ol", "feedback:=false", plant=PLANT_OPEN)
-    return {"closed": closed, "open": open_}
+    with ThreadPoolExecutor(2) as pool:
+        closed = pool.submit(_run_loop, tmp, "/cl")
+        open_ = pool.submit(_run_loop, tmp, "/ol", "feedback:=false", plant=PLANT_OPEN)
+        return {"closed": closed.result(), "open": open_.result()}
 
 
 def test_closed_loop_tracks_a_stiffer_plant_twenty_times_better_than_open_loop(loops):
