@@ -23,7 +23,7 @@ from std_msgs.msg import Float64MultiArray
 from support.diagnostics import statuses
 from support.domains import free_domain, isolated_context
 from support.events import Events
-from support.spin import spinning
+from support.spin import in_spin_thread, spinning
 
 from dea_twin.config import resolve
 from dea_twin.observer.filter import STATUSES, Observer, ObserverConfig, published_names
@@ -106,7 +106,7 @@ def rig(**params):
     node.trigger_configure()
     assert node.lifecycle_label == "inactive", node.config_error
     try:
-        with spinning(ctx, node, client):
+        with spinning(ctx, node, client) as ex:
             try:
                 t_end = time.monotonic() + TIMEOUT
                 while w.pub.get_subscription_count() == 0:
@@ -119,10 +119,10 @@ def rig(**params):
                     assert time.monotonic() < t_end, "the node never received a probe measurement"
                     w.pub.publish(measurement(1, ["stretch"], [3.0]))
                     w.pause(0.05)
-                node.trigger_activate()
+                in_spin_thread(ex, node.trigger_activate)
                 yield node, w
             finally:
-                node.shutdown()
+                in_spin_thread(ex, node.shutdown)
     finally:
         client.destroy_node()
         node.destroy_node()

@@ -14,7 +14,7 @@ import rclpy
 from dea_twin.runtime.sinks import CallbackSink
 from support.domains import free_domain, isolated_context
 from support.events import Events
-from support.spin import spinning
+from support.spin import in_spin_thread, spinning
 
 __all__ = ["Watch", "inproc_twin", "command", "service", "transition", "run_lifecycle_session"]
 
@@ -73,11 +73,11 @@ def inproc_twin(tmp_path, extra_sinks=(), **params):
     node = DeaTwinNode("seg", sinks=[watch.sink(), *extra_sinks], context=ctx,
                        parameter_overrides=[Parameter(k, value=v) for k, v in defaults.items()])
     try:
-        with spinning(ctx, node):
+        with spinning(ctx, node) as ex:
             try:
                 yield node, watch
             finally:
-                node.shutdown()
+                in_spin_thread(ex, node.shutdown)
     finally:
         node.destroy_node()
         rclpy.try_shutdown(context=ctx)
@@ -106,7 +106,9 @@ def service(node, name: str, data=None):
 
 
 def transition(node, name: str, label: str) -> None:
-    getattr(node, f"trigger_{name}")()
+    """Trigger transition `name` in the node's spin thread (where a lifecycle service would:
+    cleanup destroys endpoints the executor waits on) and check the label it ends in."""
+    in_spin_thread(node.executor, getattr(node, f"trigger_{name}"))
     assert node.lifecycle_label == label, (name, node.lifecycle_label)
 
 

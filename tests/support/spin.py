@@ -10,14 +10,17 @@ the executor shut down.
 
 Do not destroy a spun node's subscriptions or publishers from another thread either
 (ros2/rclpy#1284: the executor may be adding their event handlers to its wait set, and
-dies the same way); make endpoints that come and go on a node that no executor spins.
+dies the same way); make endpoints that come and go on a node that no executor spins, or
+run what destroys them in the spin thread (:func:`in_spin_thread`), as a node's own
+lifecycle callbacks run: a twin's cleanup called from the test thread killed the spin
+thread this way (its /diagnostics stopped, the test timed out).
 """
 from __future__ import annotations
 
 import contextlib
 import threading
 
-__all__ = ["spinning"]
+__all__ = ["spinning", "in_spin_thread"]
 
 
 @contextlib.contextmanager
@@ -41,3 +44,13 @@ def spinning(context, *nodes, timeout_s: float = 10.0):
         th.join(timeout_s)
         assert not th.is_alive(), f"the spin thread did not stop within {timeout_s} s"
         ex.shutdown(timeout_sec=0)
+
+
+def in_spin_thread(executor, fn, timeout_s: float = 30.0):
+    """``fn()`` run by the thread that spins `executor` (a task of it: the executor wakes for
+    it and runs it between callbacks), waited for; its value, or its exception raised here."""
+    done = threading.Event()
+    task = executor.create_task(fn)
+    task.add_done_callback(lambda _t: done.set())
+    assert done.wait(timeout_s), f"the spin thread did not run {fn!r} within {timeout_s} s"
+    return task.result()
