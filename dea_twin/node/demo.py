@@ -327,17 +327,17 @@ def wait_client_caught_up(twin, stop: threading.Event, applied_rows: Callable[[]
 
 
 def close_demo_graph(stop: threading.Event, twin, executor, spin, others, signals) -> None:
-    """Stop a demo's graph in order: the twin (its sinks drained), the executor, the spin
-    thread, every node, rclpy; then give the signal handlers back (`signals`, a
+    """Stop a demo's graph in order: the spin thread, the twin (its sinks drained), the
+    executor, every node, rclpy; then give the signal handlers back (`signals`, a
     :class:`~dea_twin.runtime.stop.SignalStop`)."""
     import rclpy
     stop.set()
+    if spin is not None:      # first: the twin's shutdown destroys endpoints it would wait on
+        spin.join(2.0)
     if twin is not None:
         twin.shutdown()
     if executor is not None:
         executor.shutdown(timeout_sec=1.0)
-    if spin is not None:
-        spin.join(2.0)
     for n in (*others, twin):
         if n is not None:
             n.destroy_node()

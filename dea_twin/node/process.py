@@ -1,8 +1,8 @@
 """``dea-twin node`` (and ``python -m dea_twin.node``): the twin node as a process.
 
 Runs a :class:`~dea_twin.node.twin_node.DeaTwinNode` until Ctrl-C / SIGTERM, configuring
-and activating it first unless ``autostart`` is off, and stops it in order: the engine,
-the sinks (everything queued is written), the executor, rclpy.
+and activating it first unless ``autostart`` is off, and stops it in order: the spin
+thread, the engine, the sinks (everything queued is written), the executor, rclpy.
 """
 from __future__ import annotations
 
@@ -65,13 +65,14 @@ def run_node(argv: Sequence[str] | None = None, *, sinks: Sequence[Sink] = ()) -
         return 0
     finally:
         stop.set()
+        # the spin loop sees `stop` within one spin_once timeout; the node's shutdown then
+        # destroys its endpoints with no executor waiting on them (ros2/rclpy#1284)
+        if spin_thread is not None:
+            spin_thread.join(2.0)
         if node is not None:
             node.shutdown()
             if stopping:
                 node.get_logger().info(f"{stopping}: {node.run_summary()}")
-        # the spin loop sees `stop` within one spin_once timeout; then the executor is idle
-        if spin_thread is not None:
-            spin_thread.join(2.0)
         if executor is not None:
             executor.shutdown(timeout_sec=0.5)
         if node is not None:
