@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
+import functools
 import math
 from dataclasses import dataclass, field
 from typing import Any, Mapping
@@ -459,10 +460,18 @@ def rhs(t: float, y: np.ndarray, u: float, params: Params | np.ndarray) -> np.nd
         [dλ/dt, d²λ/dt², dξ_1/dt, dξ_2/dt, dξ_3/dt]. Values past a Gent lock are
         meaningless; use :func:`gent_denominators` to check.
     """
-    from .kernel import rhs5
     P = _packed(params)
-    out = rhs5(float(y[0]), float(y[1]), float(y[2]), float(y[3]), float(y[4]), float(u), P)
+    out = _kernel_rhs5()(float(y[0]), float(y[1]), float(y[2]), float(y[3]), float(y[4]),
+                         float(u), P)
     return np.array(out[:5], dtype=np.float64)
+
+
+@functools.cache
+def _kernel_rhs5():
+    """The kernel's right-hand side, imported on first use (it loads numba) and then looked
+    up once: an import statement per call was a fifth of a reference solve's time."""
+    from .kernel import rhs5
+    return rhs5
 
 
 def gent_denominators(y: np.ndarray, params: Params | np.ndarray) -> np.ndarray:

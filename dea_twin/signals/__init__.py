@@ -20,6 +20,7 @@ Kinds and keys (volts, seconds, hertz, radians)::
 from __future__ import annotations
 
 import csv
+import functools
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -52,7 +53,10 @@ KINDS: dict[str, tuple[int, tuple[tuple[str, float | None], ...]]] = {
 }
 
 
+@functools.cache
 def _pure():
+    """The pure-Python kernel, looked up once: the reference solver evaluates a waveform
+    through it at every right-hand side call."""
     from ..integrate import pure_kernel
     return pure_kernel()
 
