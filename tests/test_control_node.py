@@ -129,15 +129,16 @@ def graph(ns: str, twin_params=(), control_args=(), control_params=(), with_twin
         rclpy.try_shutdown(context=ctx)
 
 
-#: The plant runs in lockstep at a twentieth of real time: the loop's delay in the plant's
-#: (sim) time is then a twentieth of its wall-clock delay, so the figures are those of the
-#: law and its ROS plumbing, not of how loaded this shared machine is at the moment (at a
-#: load of 10-20 the twin's command callbacks alone were seen 100-160 ms late). The open
-#: loop, which no delay of the feedback touches, runs at a tenth.
-PLANT = ("lockstep:=true", "real_time_factor:=0.05")
-PLANT_OPEN = ("lockstep:=true", "real_time_factor:=0.1")
-#: Measurements come every 20-40 ms of wall time.
-LOOP_PARAMS = ("measurement_timeout:=2.0",)
+#: The plant runs in lockstep and waits for the controller's answer to each state it
+#: publishes (`command_wait`), as fast as the round trips go: each command then holds from
+#: the step of the state it answered, so the figures are those of the law and its ROS
+#: plumbing, not of how loaded this shared machine is at the moment (at a load of 10-20 the
+#: twin's command callbacks alone were seen 100-160 ms late, which a plant paced by wall
+#: time, even at a twentieth of real time, turns into delay).
+PLANT = ("lockstep:=true", "real_time_factor:=0.0", "command_wait:=2.0")
+PLANT_OPEN = PLANT
+#: A lost state (best effort) stalls the pair for up to `command_wait`.
+LOOP_PARAMS = ("measurement_timeout:=3.0",)
 
 
 def _run_loop(tmp_path, ns, *control_params, plant=PLANT):

@@ -61,6 +61,66 @@ def test_lockstep_run_is_bit_identical_to_the_recorded_inputs():
     assert all(s.stamp_ns == s.step * 100_000 for s in states)
 
 
+def test_command_wait_applies_each_answer_at_the_step_it_answers():
+    """Lockstep with `command_wait`: a controller thread answers every published state a
+    little later (as over ROS); each answer holds from the step of the state it answered,
+    and the recorded inputs still replay bit for bit."""
+    import queue
+    import threading
+    records, answered = [], []
+    rp = resolve("vhb4910")
+    disp = SinkDispatcher([CallbackSink(on_applied=records.append)])
+    disp.start()
+    inbox: queue.Queue = queue.Queue()
+    states = []
+
+    def on_publish(s):
+        states.append(s)
+        inbox.put(s.step)
+    eng = Engine(FixedStepDP5(rp.params, 1e-4), dt_ns=100_000, publish_stride=20, epoch_ns=0,
+                 on_publish=on_publish, dispatcher=disp, lockstep=True, real_time_factor=0.0,
+                 command_wait_s=30.0)
+
+    def controller():
+        for j in range(60):
+            step = inbox.get(timeout=30.0)
+            time.sleep(0.001 * (j % 3))          # answers come late, by varying amounts
+            answered.append((step, 1000.0 + 300.0 * (j % 7)))
+            eng.submit(answered[-1][1], time.monotonic_ns())
+    th = threading.Thread(target=controller, daemon=True)
+    eng.start()
+    th.start()
+    th.join(60.0)
+    assert not th.is_alive(), "the controller thread did not get 60 states"
+    wait_delivered(lambda: sum(isinstance(r, AppliedInput) and r.cause == "command"
+                               for r in records) >= 60, "60 answers applied", disp)
+    eng.stop()
+    disp.stop()
+    cmds = [(r.step, r.voltage_V) for r in records if r.cause == "command"]
+    assert cmds == answered
+    assert eng.stats(new_period=False).command_waits_timed_out == 0
+    last = states[-1]
+    u = np.zeros(last.step)
+    for r in records:
+        u[r.step:] = r.voltage_V
+    ref = FixedStepDP5(rp.params, 1e-4)
+    ref.advance_held(u)
+    assert tuple(ref.y.tolist()) == last.actuators[0].y
+
+
+def test_command_wait_that_runs_out_is_counted_and_the_twin_goes_on():
+    records = []
+    rp, eng, disp, states = _engine(records, stride=20)
+    eng.command_wait_ns = 20_000_000          # 20 ms, and no controller answers
+    eng.start()
+    wait_delivered(lambda: len(states) >= 4, "4 states without answers", disp)
+    n = eng.stats(new_period=False).command_waits_timed_out
+    eng.stop()
+    disp.stop()
+    assert n >= 3
+    assert [s.step for s in states[:4]] == [20, 40, 60, 80]   # one period per wait
+
+
 def test_reset_keeps_time_moving_and_restores_the_state():
     records = []
     rp, eng, disp, states = _engine(records)

@@ -233,6 +233,7 @@ class DeaTwinNode(LifecycleNode):
             dispatcher=self.dispatcher, lockstep=self.lockstep,
             real_time_factor=self._p("real_time_factor"),
             command_timeout_s=self._p("command_timeout"), gent_margin=self._p("gent_margin"),
+            command_wait_s=self._p("command_wait"),
             log=lambda t: self.get_logger().error(t))
         self.engine.stride = policy.publish_stride(self._p("publish_rate"), plan.dt_ns)
         self._sim_time = self.lockstep or self.publish_clock

@@ -160,6 +160,7 @@ def command_status(name: str, hardware_id: str, *, stats: EngineStats | None = N
         "command_timed_out": stats.command_timed_out, "timeouts": stats.timeouts,
         "voltage_limit_V": voltage_limit_V, "allow_negative": allow_negative,
         "pending_commands": stats.pending_commands,
+        "command_waits_timed_out": stats.command_waits_timed_out,
     }
     for key in COUNTERS:
         values[key] = totals[key]

@@ -183,6 +183,7 @@ class EngineStats:
     current_limited_steps: int = 0        # ... current-limited
     limit_point_voltage_V: float = math.nan   # the quasi-static pull-in voltage (nan: none)
     limit_point_margin: float = math.nan      # membrane voltage / limit-point voltage
+    command_waits_timed_out: int = 0      # lockstep: waits for a command that ran out (run)
 
 
 class _Request:
@@ -337,6 +338,11 @@ class Engine:
         Only in lockstep mode.
     command_timeout_s : float
         A command older than this falls back to 0 V (0 disables).
+    command_wait_s : float
+        Lockstep only: after each publish period's states go out, wait up to this long (wall
+        time) for a command before the next period (0: never wait). A controller that
+        answers every state then acts at the step of the state it answered, however late it
+        runs; a wait that runs out is counted and the twin goes on with the held voltages.
     gent_margin : float
         Fault when a Gent denominator falls below this (1 unloaded, 0 locked).
     initial_voltage_V : float
@@ -350,7 +356,7 @@ class Engine:
                  on_publish: Callable[[StateOut], None], dispatcher: SinkDispatcher | None = None,
                  lockstep: bool = False, real_time_factor: float = 1.0,
                  command_timeout_s: float = 0.0, gent_margin: float = 0.02,
-                 initial_voltage_V: float = 0.0, max_pending: int = 100_000,
+                 command_wait_s: float = 0.0, initial_voltage_V: float = 0.0, max_pending: int = 100_000,
                  nice_increment: int = -10, log: Callable[[str], None] | None = None) -> None:
         self.integ = integrator
         self._plant = (_SinglePlant(integrator) if isinstance(integrator, FixedStepDP5)
@@ -372,6 +378,11 @@ class Engine:
         self.rtf = float(real_time_factor)
         self.stride = max(1, int(publish_stride))
         self.command_timeout_ns = int(round(command_timeout_s * 1e9))
+        self.command_wait_ns = int(round(command_wait_s * 1e9)) if self.lockstep else 0
+        self._cmd_seq = 0            # commands queued so far (submit and submit_many calls)
+        self._await_seq: int | None = None   # _cmd_seq when the last states went out, awaiting
+        self._await_since = 0
+        self.command_waits_timed_out = 0
         self.gent_margin = float(gent_margin)
         self.u0 = float(initial_voltage_V)
         # SCHED_FIFO while the thread sleeps most of the time, normal while it needs more
@@ -525,6 +536,7 @@ class Engine:
                 current_limited_steps=a0.current_limited_steps,
                 limit_point_voltage_V=self.limit_voltage_V,
                 limit_point_margin=abs(u_mem) / self.limit_voltage_V,
+                command_waits_timed_out=self.command_waits_timed_out,
             )
             if new_period:
                 self.hist_period = np.zeros(_LAG_BINS, dtype=np.int64)
@@ -582,6 +594,7 @@ class Engine:
             return False
         self._pending.append((recv_mono_ns, int(actuator), float(value_V)))
         self._pending_values += 1
+        self._cmd_seq += 1
         if self.lockstep:
             self._wake.set()
         return True
@@ -606,6 +619,7 @@ class Engine:
             return False
         self._pending.append((recv_mono_ns, idx, v))
         self._pending_values += int(v.size)
+        self._cmd_seq += 1
         if self.lockstep:
             self._wake.set()
         return True
@@ -729,6 +743,20 @@ class Engine:
             self.fault = f"internal error in the integration thread: {exc!r}"
             self.fault_step = self._plant.k
             self._log(self.fault)
+
+    def _awaited(self, now: int) -> bool:
+        """Lockstep with a command wait: True once a command came after the last published
+        states (or the wait ran out, counted); else waits a little for one (False)."""
+        if self._cmd_seq == self._await_seq:
+            left = self._await_since + self.command_wait_ns - now
+            if left > 0:
+                self._wake.wait(min(left * 1e-9, 0.01))
+                self._wake.clear()
+                return False
+            self.command_waits_timed_out += 1
+        self._await_seq = None
+        self._origin_mono, self._origin_k = time.monotonic_ns(), self._plant.k   # pace from here
+        return True
 
     def _due(self, now: int) -> int:
         k = self._plant.k
@@ -984,6 +1012,8 @@ class Engine:
             if self.paused or self.fault is not None:
                 self._frozen_wait()
                 continue
+            if self._await_seq is not None and not self._awaited(now):
+                continue
             target = self._due(now)
             if self.lockstep:
                 target -= target % self.stride   # lockstep advances by whole publish periods
@@ -1030,8 +1060,11 @@ class Engine:
             # sim time has caught up: the lag is measured here, and the states of the
             # boundaries crossed go out right after (their stamps are those of their steps)
             after = time.monotonic_ns()
+            seq = self._cmd_seq
             for snap in to_publish:
                 self._publish(fresh=True, snap=snap)
+            if to_publish and self.command_wait_ns > 0:
+                self._await_seq, self._await_since = seq, after   # answers count from here
 
             # changes mapped beyond a fault are dropped with the run; monitors per iteration
             mg, me = plant.monitors()

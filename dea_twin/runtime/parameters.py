@@ -113,6 +113,10 @@ PARAMETERS: tuple[ParamSpec, ...] = (
               "Ignored in real-time mode.", _LIVE, 0.0, 1e6),
     ParamSpec("lockstep", False, "Run decoupled from wall time at `real_time_factor`, stamping "
               "with sim time."),
+    ParamSpec("command_wait", 0.0, "Lockstep only: after each published state wait up to this "
+              "long (wall-clock s) for a command before going on (0 = never wait): a controller "
+              "that answers every state then acts at that state's step whatever the load; a "
+              "wait that runs out is counted (command_waits_timed_out).", "start", 0.0, 60.0),
     ParamSpec("publish_clock", False, "Publish /clock with the sim time and stamp with it (the "
               "node is the time source)."),
     ParamSpec("cmd_reliability", "best_effort", "QoS reliability of the voltage_cmd "
