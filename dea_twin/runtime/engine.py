@@ -15,7 +15,10 @@ the step due at that moment, handing the state at each boundary it crosses to
 ``on_publish`` (so a late wake-up delays one state but leaves sim time no more
 behind wall time than the batch takes). In lockstep mode the thread advances by
 whole publish periods with time scaled by the real-time factor, or, with factor
-0, as fast as it can, one publish period per iteration. Pause and a fault of the
+0, as fast as it can, one publish period per iteration; with a command wait
+(``command_wait_s``) it holds after each published period until a command comes (or
+the wait runs out), so a controller answering each state acts at that state's step.
+Pause and a fault of the
 single twin freeze k (a fault of one actuator of a bank freezes only that actuator); on
 resume or reset the pacing origin moves to the current wall time (time keeps
 moving forward: k continues, it is never set back).
@@ -356,7 +359,8 @@ class Engine:
                  on_publish: Callable[[StateOut], None], dispatcher: SinkDispatcher | None = None,
                  lockstep: bool = False, real_time_factor: float = 1.0,
                  command_timeout_s: float = 0.0, gent_margin: float = 0.02,
-                 command_wait_s: float = 0.0, initial_voltage_V: float = 0.0, max_pending: int = 100_000,
+                 command_wait_s: float = 0.0, initial_voltage_V: float = 0.0,
+                 max_pending: int = 100_000,
                  nice_increment: int = -10, log: Callable[[str], None] | None = None) -> None:
         self.integ = integrator
         self._plant = (_SinglePlant(integrator) if isinstance(integrator, FixedStepDP5)
