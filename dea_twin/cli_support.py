@@ -37,7 +37,14 @@ class Progress:
     done: right for work of a known size (steps of a simulation). Work whose size is not
     known in advance (the iterations of a fit) passes ``eta=False`` and a `note` that says
     what is being done instead of a time it cannot back.
+
+    On a terminal the bar is redrawn in place (carriage return), at most ten times a
+    second; to a file or a pipe (a log) it writes whole lines, at most one every
+    :attr:`LOG_INTERVAL_S`, and the full bar once.
     """
+
+    #: Seconds between two lines written to a stream that is no terminal.
+    LOG_INTERVAL_S = 10.0
 
     def __init__(self, label: str, *, delay_s: float = 1.0, stream=None, eta: bool = True) -> None:
         self.label = label
@@ -49,13 +56,19 @@ class Progress:
         self.last = 0.0
         self._width = 0
         self._full = False
+        try:
+            self.tty = bool(self.stream.isatty())
+        except (AttributeError, ValueError):
+            self.tty = False
 
     def __call__(self, fraction: float, note: str | None = None) -> None:
         now = time.perf_counter()
         # at most ten lines a second; the first one at 100 % always (the bar ends full), not
         # every later one (a fit's refit and covariance report each model run at 100 %)
         first_full = fraction >= 1.0 and not self._full
-        if now - self.t0 < self.delay_s or (now - self.last < 0.1 and not first_full):
+        interval = 0.1 if self.tty else self.LOG_INTERVAL_S
+        if now - self.t0 < self.delay_s or (
+                self.shown and now - self.last < interval and not first_full):
             return
         self._full = self._full or fraction >= 1.0
         self.last = now
@@ -69,12 +82,15 @@ class Progress:
         else:
             tail = f"{note or f'{100 * fraction:.0f}%'}; {elapsed:.1f} s elapsed"
         text = f"{self.label} [{'#' * filled}{'.' * (width - filled)}] {tail} "
-        self.stream.write("\r" + text.ljust(self._width))
-        self._width = max(self._width, len(text))
+        if self.tty:
+            self.stream.write("\r" + text.ljust(self._width))
+            self._width = max(self._width, len(text))
+        else:
+            self.stream.write(text.rstrip() + "\n")
         self.stream.flush()
 
     def close(self) -> None:
-        if self.shown:
+        if self.shown and self.tty:
             self.stream.write("\n")
             self.stream.flush()
 
