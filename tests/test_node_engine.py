@@ -27,6 +27,17 @@ def _engine(records, *, stride=10, timeout_s=0.0, sample_period_s=None):
     return rp, eng, disp, states
 
 
+def _assert_replays(rp, applied, last):
+    """The per-step inputs rebuilt from the AppliedInput records alone, integrated offline,
+    end bit for bit in the last published state."""
+    u = np.zeros(last.step)
+    for a in applied:
+        u[a.step:] = a.voltage_V
+    ref = FixedStepDP5(rp.params, 1e-4)
+    ref.advance_held(u)
+    assert tuple(ref.y.tolist()) == last.actuators[0].y
+
+
 def test_package_import_does_not_import_rclpy():
     code = ("import sys, dea_twin.node, dea_twin.node.commands, dea_twin.runtime.sinks, "
             "dea_twin.runtime.engine; assert 'rclpy' not in sys.modules, 'rclpy imported'")
@@ -49,14 +60,7 @@ def test_lockstep_run_is_bit_identical_to_the_recorded_inputs():
     assert [r.voltage_V for r in applied[1:]] == [1000.0, 2500.0, 0.0, 4000.0]
     assert all(a.step < b.step for a, b in zip(applied, applied[1:]))
     assert [r.kind for r in records if isinstance(r, RunEvent)] == ["stop"]
-    # rebuild the per-step inputs from the records alone and integrate offline
-    last = states[-1]
-    u = np.zeros(last.step)
-    for a in applied:
-        u[a.step:] = a.voltage_V
-    ref = FixedStepDP5(rp.params, 1e-4)
-    ref.advance_held(u)
-    assert tuple(ref.y.tolist()) == last.actuators[0].y
+    _assert_replays(rp, applied, states[-1])
     assert all(s.step % 10 == 0 for s in states)
     assert all(s.stamp_ns == s.step * 100_000 for s in states)
 
@@ -99,13 +103,7 @@ def test_command_wait_applies_each_answer_at_the_step_it_answers():
     cmds = [(r.step, r.voltage_V) for r in records if r.cause == "command"]
     assert cmds == answered
     assert eng.stats(new_period=False).command_waits_timed_out == 0
-    last = states[-1]
-    u = np.zeros(last.step)
-    for r in records:
-        u[r.step:] = r.voltage_V
-    ref = FixedStepDP5(rp.params, 1e-4)
-    ref.advance_held(u)
-    assert tuple(ref.y.tolist()) == last.actuators[0].y
+    _assert_replays(rp, records, states[-1])
 
 
 def test_command_wait_that_runs_out_is_counted_and_the_twin_goes_on():
