@@ -20,4 +20,6 @@ def test_lockstep_soak_half_a_simulated_minute(tmp_path):
     # period more or less is scheduling, not a fault; every step taken is a published period
     assert 300_000 <= r["steps"] <= 300_000 + 100 * 20, r["steps"]
     assert r["published_engine"] == r["steps"] // 20
-    assert r["bag_states"] == r["replay_compared"] == 15_000
+    # every published state is in the bag and compared: 15 000 and the periods run on (a CI
+    # run recorded 15 001 against the 15 000 this line once demanded)
+    assert r["bag_states"] == r["replay_compared"] == r["published_engine"] >= 15_000
