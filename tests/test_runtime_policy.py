@@ -233,3 +233,13 @@ def test_a_banks_rows_of_one_step_are_the_rows_one_by_one():
                    for dims, data in whole)
     # a bank's rows go out at most 256 to a message, a start's in two, not one per row
     assert [len(data) // 4 for _, data in whole] == [256, 44, 256, 38]
+
+
+def test_a_command_wait_outside_lockstep_is_said_to_be_ignored():
+    from support.runtime_fakes import parameter_values
+    warned: list[str] = []
+    policy.configure_plan(parameter_values(command_wait=1.0), warned.append)
+    assert warned == ["`command_wait` applies in lockstep only: ignored in real time"]
+    warned.clear()
+    policy.configure_plan(parameter_values(command_wait=1.0, lockstep=True), warned.append)
+    assert warned == []

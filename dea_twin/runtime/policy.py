@@ -201,6 +201,8 @@ def configure_plan(value_of: Callable[[str], Any], warn: Callable[[str], None]) 
             check_dt(a.params, dt_s, limit)
         except StepSizeError as exc:
             raise StepSizeError(f"actuator `{name}`: {exc}" if name else str(exc)) from None
+    if value_of("command_wait") > 0 and not value_of("lockstep"):
+        warn("`command_wait` applies in lockstep only: ignored in real time")
     rate = value_of("publish_rate")
     if rate * dt_s > 1.0 + 1e-12:
         raise ValueError(f"`publish_rate` = {rate:g} Hz is faster than one "
