@@ -469,7 +469,7 @@ def rhs(t: float, y: np.ndarray, u: float, params: Params | np.ndarray) -> np.nd
 @functools.cache
 def _kernel_rhs5():
     """The kernel's right-hand side, imported on first use (it loads numba) and then looked
-    up once: an import statement per call was a fifth of a reference solve's time."""
+    up once: an import statement in every call costs a fifth of a reference solve."""
     from .kernel import rhs5
     return rhs5
 

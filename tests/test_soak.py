@@ -20,6 +20,5 @@ def test_lockstep_soak_half_a_simulated_minute(tmp_path):
     # period more or less is scheduling, not a fault; every step taken is a published period
     assert 300_000 <= r["steps"] <= 300_000 + 100 * 20, r["steps"]
     assert r["published_engine"] == r["steps"] // 20
-    # every published state is in the bag and compared: 15 000 and the periods run on (a CI
-    # run recorded 15 001 against the 15 000 this line once demanded)
+    # every published state is in the bag and compared: the 15 000 and any the engine ran on
     assert r["bag_states"] == r["replay_compared"] == r["published_engine"] >= 15_000

@@ -11,9 +11,8 @@ the executor shut down.
 Do not destroy a spun node's subscriptions or publishers from another thread either
 (ros2/rclpy#1284: the executor may be adding their event handlers to its wait set, and
 dies the same way); make endpoints that come and go on a node that no executor spins, or
-run what destroys them in the spin thread (:func:`in_spin_thread`), as a node's own
-lifecycle callbacks run: a twin's cleanup called from the test thread killed the spin
-thread this way (its /diagnostics stopped, the test timed out).
+run what destroys them (a twin's lifecycle cleanup and shutdown) in the spin thread with
+:func:`in_spin_thread`, where a node's own lifecycle services run them.
 """
 from __future__ import annotations
 
