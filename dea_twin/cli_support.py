@@ -12,6 +12,8 @@ import math
 import sys
 import time
 
+from .jitcache import _isatty
+
 __all__ = ["EXIT_OK", "EXIT_MISMATCH", "EXIT_USAGE", "EXIT_MODEL_FAILURE", "fail", "Progress",
            "add_param_args", "resolve_args", "finite_float", "positive_float",
            "nonnegative_float", "positive_int", "ros_args_option", "ros_argv", "make_parents",
@@ -56,10 +58,7 @@ class Progress:
         self.last = 0.0
         self._width = 0
         self._full = False
-        try:
-            self.tty = bool(self.stream.isatty())
-        except (AttributeError, ValueError):
-            self.tty = False
+        self.tty = _isatty(self.stream)
 
     def __call__(self, fraction: float, note: str | None = None) -> None:
         now = time.perf_counter()

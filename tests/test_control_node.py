@@ -136,15 +136,14 @@ def graph(ns: str, twin_params=(), control_args=(), control_params=(), with_twin
 #: twin's command callbacks alone were seen 100-160 ms late, which a plant paced by wall
 #: time, even at a twentieth of real time, turns into delay).
 PLANT = ("lockstep:=true", "real_time_factor:=0.0", "command_wait:=2.0")
-PLANT_OPEN = PLANT
 #: A lost state (best effort) stalls the pair for up to `command_wait`.
 LOOP_PARAMS = ("measurement_timeout:=3.0",)
 
 
-def _run_loop(tmp_path, ns, *control_params, plant=PLANT):
+def _run_loop(tmp_path, ns, *control_params):
     stiff = tmp_path / f"stiff_{ns.strip('/')}.toml"
     stiff.write_text(STIFF)
-    with graph(ns, params_file=str(stiff), twin_params=plant,
+    with graph(ns, params_file=str(stiff), twin_params=PLANT,
                control_args=("--target", SINE, "--duration", str(DURATION)),
                control_params=LOOP_PARAMS + control_params) as (w, ctl, _):
         out, err = ctl.communicate(timeout=TIMEOUT + 30 * DURATION)
@@ -176,12 +175,12 @@ def _rms_from_plant(t0, states):
 
 @pytest.fixture(scope="module")
 def loops(tmp_path_factory):
-    """Both loops at once, in namespaces of their own: each spends most of its wall time
-    waiting on a plant slowed to a fraction of real time, which costs little CPU."""
+    """Both loops at once, in namespaces of their own: each is paced by its ROS round trips
+    (a state out, a command back), which leave the CPU mostly idle."""
     tmp = tmp_path_factory.mktemp("control")
     with ThreadPoolExecutor(2) as pool:
         closed = pool.submit(_run_loop, tmp, "/cl")
-        open_ = pool.submit(_run_loop, tmp, "/ol", "feedback:=false", plant=PLANT_OPEN)
+        open_ = pool.submit(_run_loop, tmp, "/ol", "feedback:=false")
         return {"closed": closed.result(), "open": open_.result()}
 
 

@@ -380,12 +380,10 @@ class Problem:
                      if d.kind == ACTUATOR] + [1.0])
         dt = self.dt_s * self._inertia
         bound = stability_bound(p, u_max).dt_max_s
-        for _ in range(MAX_STEP_HALVINGS):
+        for _ in range(MAX_STEP_HALVINGS + 1):    # dt_s·k, then each halving in turn
             if not dt > 0.8 * bound:
                 return dt
             dt /= 2.0
-        if not dt > 0.8 * bound:
-            return dt
         raise StepSizeError(f"the stable step {bound:.3g} s of these parameters is below "
                             f"1/{2 ** MAX_STEP_HALVINGS} of the step {self.dt_s:g} s")
 

@@ -18,8 +18,8 @@ whole publish periods with time scaled by the real-time factor, or, with factor
 0, as fast as it can, one publish period per iteration; with a command wait
 (``command_wait_s``) it holds after each published period until a command comes (or
 the wait runs out), so a controller answering each state acts at that state's step.
-Pause and a fault of the
-single twin freeze k (a fault of one actuator of a bank freezes only that actuator); on
+Pause and a fault of the single twin freeze k (a fault of one actuator of a bank
+freezes only that actuator); on
 resume or reset the pacing origin moves to the current wall time (time keeps
 moving forward: k continues, it is never set back).
 
