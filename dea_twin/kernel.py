@@ -14,7 +14,7 @@ faster than numpy scalars) and the numba path numpy arrays.
 
 The loop for a 7-stage tableau (:func:`_run7`) is the generic one unrolled by hand
 on local scalars: stages in registers rather than scratch arrays, the tableau read
-once per call, :func:`rhs5` inlined, a sine evaluated from its slots read once.
+once per call, :func:`rates` inlined, a sine evaluated from its slots read once.
 Each value is still computed by the same operations on the same operands in the
 same order (sums start from 0.0 and keep the tableau's zero entries), so it gives
 the generic loop's bits; ``tests/test_integrate.py`` checks both against each other.
@@ -95,40 +95,61 @@ _P_LEAK = 18
 
 _TWO_PI = 6.283185307179586
 
+#: Revision of the kernels' arithmetic: which operations, in which order, give a trajectory's
+#: bits. It is recorded in every bag (`kernel_arithmetic`), and a replay that finds a bag of
+#: another revision says why its states differ in the last bits. 1: until 2026-12; 2: the
+#: right-hand side with 8 divisions instead of 20 (:func:`rates`).
+ARITHMETIC = 2
+
 
 @_jit
-def rhs5(lam, v, x1, x2, x3, u, P):
-    """dy/dt at y = (lam, v, x1, x2, x3) and voltage u; returns 5 rates and min Gent denominator."""
+def rates(lam, v, x1, x2, x3, u, P, i_mass, i_j_a, i_j_b):
+    """dy/dt at y = (lam, v, x1, x2, x3) and voltage u, given the reciprocals of the packed
+    mass, J_α and J_β (``1.0 / P[...]``, taken once per run by the kernels); returns 5
+    rates and the min Gent denominator.
+
+    Written for few divisions (a division costs several multiplications' throughput):
+    1/λ gives λ⁻⁴ and λ⁻⁵, 1/ξ gives ξ⁻² and ξ⁻³, one reciprocal of each branch's Gent
+    denominator serves its stress and its rate, and J and the mass enter as reciprocals:
+    8 divisions instead of 20.
+    """
+    il = 1.0 / lam
     l2 = lam * lam
-    lm4 = 1.0 / (l2 * l2)
-    lm5 = lm4 / lam
-    d_a = 1.0 - (2.0 * l2 + lm4 - 3.0) / P[_P_J_A]
+    il2 = il * il
+    lm4 = il2 * il2
+    lm5 = lm4 * il
+    d_a = 1.0 - (2.0 * l2 + lm4 - 3.0) * i_j_a
     spring_a = P[_P_TWO_MU_A] * (lam - lm5) / d_a
-    J_b = P[_P_J_B]
 
+    i_1 = 1.0 / x1
+    i2_1 = i_1 * i_1
     x2_1 = x1 * x1
-    i2_1 = 1.0 / x2_1
     x4_1 = x2_1 * x2_1
-    d_1 = 1.0 - (2.0 * l2 * i2_1 + lm4 * x4_1 - 3.0) / J_b
-    s_1 = P[_P_TWO_MU_B] * (lam * i2_1 - lm5 * x4_1) / d_1
-    r_1 = P[_P_RATE_B] * (l2 * i2_1 / x1 - lm4 * x2_1 * x1) / d_1
+    d_1 = 1.0 - (2.0 * l2 * i2_1 + lm4 * x4_1 - 3.0) * i_j_b
+    id_1 = 1.0 / d_1
+    s_1 = P[_P_TWO_MU_B] * (lam * i2_1 - lm5 * x4_1) * id_1
+    r_1 = P[_P_RATE_B] * (l2 * i2_1 * i_1 - lm4 * x2_1 * x1) * id_1
 
+    i_2 = 1.0 / x2
+    i2_2 = i_2 * i_2
     x2_2 = x2 * x2
-    i2_2 = 1.0 / x2_2
     x4_2 = x2_2 * x2_2
-    d_2 = 1.0 - (2.0 * l2 * i2_2 + lm4 * x4_2 - 3.0) / J_b
-    s_2 = P[_P_TWO_MU_B + 1] * (lam * i2_2 - lm5 * x4_2) / d_2
-    r_2 = P[_P_RATE_B + 1] * (l2 * i2_2 / x2 - lm4 * x2_2 * x2) / d_2
+    d_2 = 1.0 - (2.0 * l2 * i2_2 + lm4 * x4_2 - 3.0) * i_j_b
+    id_2 = 1.0 / d_2
+    s_2 = P[_P_TWO_MU_B + 1] * (lam * i2_2 - lm5 * x4_2) * id_2
+    r_2 = P[_P_RATE_B + 1] * (l2 * i2_2 * i_2 - lm4 * x2_2 * x2) * id_2
 
+    i_3 = 1.0 / x3
+    i2_3 = i_3 * i_3
     x2_3 = x3 * x3
-    i2_3 = 1.0 / x2_3
     x4_3 = x2_3 * x2_3
-    d_3 = 1.0 - (2.0 * l2 * i2_3 + lm4 * x4_3 - 3.0) / J_b
-    s_3 = P[_P_TWO_MU_B + 2] * (lam * i2_3 - lm5 * x4_3) / d_3
-    r_3 = P[_P_RATE_B + 2] * (l2 * i2_3 / x3 - lm4 * x2_3 * x3) / d_3
+    d_3 = 1.0 - (2.0 * l2 * i2_3 + lm4 * x4_3 - 3.0) * i_j_b
+    id_3 = 1.0 / d_3
+    s_3 = P[_P_TWO_MU_B + 2] * (lam * i2_3 - lm5 * x4_3) * id_3
+    r_3 = P[_P_RATE_B + 2] * (l2 * i2_3 * i_3 - lm4 * x2_3 * x3) * id_3
 
     electro = P[_P_ELEC] * u * u * l2 * lam
-    acc = (electro - P[_P_ETA_A] * v - spring_a - ((s_1 + s_2) + s_3) + P[_P_TWO_SIGMA]) / P[_P_MASS]
+    acc = (electro - P[_P_ETA_A] * v - spring_a - ((s_1 + s_2) + s_3) + P[_P_TWO_SIGMA]) * i_mass
 
     d_min = d_a
     if d_1 < d_min:
@@ -138,6 +159,13 @@ def rhs5(lam, v, x1, x2, x3, u, P):
     if d_3 < d_min:
         d_min = d_3
     return v, acc, r_1, r_2, r_3, d_min
+
+
+@_jit
+def rhs5(lam, v, x1, x2, x3, u, P):
+    """dy/dt at y = (lam, v, x1, x2, x3) and voltage u; returns 5 rates and min Gent denominator
+    (:func:`rates`, with the reciprocals taken here)."""
+    return rates(lam, v, x1, x2, x3, u, P, 1.0 / P[_P_MASS], 1.0 / P[_P_J_A], 1.0 / P[_P_J_B])
 
 
 @_jit_inline
@@ -231,8 +259,8 @@ def wave_eval(code, WP, TT, TU, nT, piece, t):
     return 0.0
 
 
-# rhs5 inlined into the unrolled kernel (numba's IR inliner: the same operations)
-_rhs = rhs5 if _numba is None else _jit_inline(rhs5.py_func)
+# rates inlined into the unrolled kernel (numba's IR inliner: the same operations)
+_rhs = rates if _numba is None else _jit_inline(rates.py_func)
 
 
 @_jit_inline
@@ -298,6 +326,10 @@ def _run7(state, k0, n, dt, P, A, B, C, E, code, WP, TT, TU, nT, u_steps,
     c4 = C[4]
     c5 = C[5]
     c6 = C[6]
+    # the reciprocals rates() takes, once per call (the same values at every stage)
+    im = 1.0 / P[_P_MASS]
+    ija = 1.0 / P[_P_J_A]
+    ijb = 1.0 / P[_P_J_B]
     y0 = state[0]
     y1 = state[1]
     y2 = state[2]
@@ -355,7 +387,7 @@ def _run7(state, k0, n, dt, P, A, B, C, E, code, WP, TT, TU, nT, u_steps,
                 p_memo = piece
                 u_memo = u1
         if not (u1 == uf):
-            g0, g1, g2, g3, g4, dmin = _rhs(y0, y1, y2, y3, y4, u1, P)
+            g0, g1, g2, g3, g4, dmin = _rhs(y0, y1, y2, y3, y4, u1, P, im, ija, ijb)
             if not (dmin > 0.0):
                 status = GENT_LOCK
                 break
@@ -402,7 +434,7 @@ def _run7(state, k0, n, dt, P, A, B, C, E, code, WP, TT, TU, nT, u_steps,
                     z2 + h * (0.0 + a10 * k02),
                     z3 + h * (0.0 + a10 * k03),
                     z4 + h * (0.0 + a10 * k04),
-                    us, P)
+                    us, P, im, ija, ijb)
                 if not (dmin > 0.0):
                     bad = True
                     status = GENT_LOCK
@@ -429,7 +461,7 @@ def _run7(state, k0, n, dt, P, A, B, C, E, code, WP, TT, TU, nT, u_steps,
                     z2 + h * (0.0 + a20 * k02 + a21 * k12),
                     z3 + h * (0.0 + a20 * k03 + a21 * k13),
                     z4 + h * (0.0 + a20 * k04 + a21 * k14),
-                    us, P)
+                    us, P, im, ija, ijb)
                 if not (dmin > 0.0):
                     bad = True
                     status = GENT_LOCK
@@ -456,7 +488,7 @@ def _run7(state, k0, n, dt, P, A, B, C, E, code, WP, TT, TU, nT, u_steps,
                     z2 + h * (0.0 + a30 * k02 + a31 * k12 + a32 * k22),
                     z3 + h * (0.0 + a30 * k03 + a31 * k13 + a32 * k23),
                     z4 + h * (0.0 + a30 * k04 + a31 * k14 + a32 * k24),
-                    us, P)
+                    us, P, im, ija, ijb)
                 if not (dmin > 0.0):
                     bad = True
                     status = GENT_LOCK
@@ -483,7 +515,7 @@ def _run7(state, k0, n, dt, P, A, B, C, E, code, WP, TT, TU, nT, u_steps,
                     z2 + h * (0.0 + a40 * k02 + a41 * k12 + a42 * k22 + a43 * k32),
                     z3 + h * (0.0 + a40 * k03 + a41 * k13 + a42 * k23 + a43 * k33),
                     z4 + h * (0.0 + a40 * k04 + a41 * k14 + a42 * k24 + a43 * k34),
-                    us, P)
+                    us, P, im, ija, ijb)
                 if not (dmin > 0.0):
                     bad = True
                     status = GENT_LOCK
@@ -510,7 +542,7 @@ def _run7(state, k0, n, dt, P, A, B, C, E, code, WP, TT, TU, nT, u_steps,
                     z2 + h * (0.0 + a50 * k02 + a51 * k12 + a52 * k22 + a53 * k32 + a54 * k42),
                     z3 + h * (0.0 + a50 * k03 + a51 * k13 + a52 * k23 + a53 * k33 + a54 * k43),
                     z4 + h * (0.0 + a50 * k04 + a51 * k14 + a52 * k24 + a53 * k34 + a54 * k44),
-                    us, P)
+                    us, P, im, ija, ijb)
                 if not (dmin > 0.0):
                     bad = True
                     status = GENT_LOCK
@@ -539,7 +571,7 @@ def _run7(state, k0, n, dt, P, A, B, C, E, code, WP, TT, TU, nT, u_steps,
                 n2 = z2 + h * (0.0 + a60 * k02 + a61 * k12 + a62 * k22 + a63 * k32 + a64 * k42 + a65 * k52)
                 n3 = z3 + h * (0.0 + a60 * k03 + a61 * k13 + a62 * k23 + a63 * k33 + a64 * k43 + a65 * k53)
                 n4 = z4 + h * (0.0 + a60 * k04 + a61 * k14 + a62 * k24 + a63 * k34 + a64 * k44 + a65 * k54)
-                k60, k61, k62, k63, k64, dmin = _rhs(n0, n1, n2, n3, n4, us, P)
+                k60, k61, k62, k63, k64, dmin = _rhs(n0, n1, n2, n3, n4, us, P, im, ija, ijb)
                 if not (dmin > 0.0):
                     bad = True
                     status = GENT_LOCK
@@ -743,6 +775,9 @@ def run_held_ws(ws, iw, k0, n, u_steps):
 def _run_generic(state, k0, n, dt, P, A, B, C, E, NS, code, WP, TT, TU, nT, u_steps,
                  stride, out_y, out_u, mon, err_steps, refine_factor, refine_tol, K, Y):
     """:func:`run` for any number of stages, on the scratch arrays `K` and `Y` (same arguments)."""
+    im = 1.0 / P[_P_MASS]
+    ija = 1.0 / P[_P_J_A]
+    ijb = 1.0 / P[_P_J_B]
     y0 = state[0]
     y1 = state[1]
     y2 = state[2]
@@ -785,7 +820,7 @@ def _run_generic(state, k0, n, dt, P, A, B, C, E, NS, code, WP, TT, TU, nT, u_st
                 u_memo = u1
         if not (u1 == uf):
             # FSAL would carry the derivative of the old voltage: re-evaluate stage 1.
-            f0, f1, f2, f3, f4, dmin = rhs5(y0, y1, y2, y3, y4, u1, P)
+            f0, f1, f2, f3, f4, dmin = rates(y0, y1, y2, y3, y4, u1, P, im, ija, ijb)
             if not (dmin > 0.0):
                 status = GENT_LOCK
                 break
@@ -832,8 +867,9 @@ def _run_generic(state, k0, n, dt, P, A, B, C, E, NS, code, WP, TT, TU, nT, u_st
                             t_memo = ts
                             p_memo = piece
                             u_memo = us
-                    g0, g1, g2, g3, g4, dmin = rhs5(z0 + h * Y[0], z1 + h * Y[1], z2 + h * Y[2],
-                                                    z3 + h * Y[3], z4 + h * Y[4], us, P)
+                    g0, g1, g2, g3, g4, dmin = rates(z0 + h * Y[0], z1 + h * Y[1], z2 + h * Y[2],
+                                                     z3 + h * Y[3], z4 + h * Y[4], us, P,
+                                                     im, ija, ijb)
                     if not (dmin > 0.0):
                         bad = True
                         status = GENT_LOCK

@@ -481,15 +481,19 @@ def gent_denominators(y: np.ndarray, params: Params | np.ndarray) -> np.ndarray:
     """
     P = _packed(params)
     lam = float(y[0])
+    il = 1.0 / lam
     l2 = lam * lam
-    lm4 = 1.0 / (l2 * l2)
-    out = [1.0 - (2.0 * l2 + lm4 - 3.0) / P[P_J_A]]
+    il2 = il * il
+    lm4 = il2 * il2
+    out = [1.0 - (2.0 * l2 + lm4 - 3.0) * (1.0 / P[P_J_A])]
+    i_jb = 1.0 / P[P_J_B]
     for i in range(N_BRANCHES):
         x = float(y[2 + i])
+        ix = 1.0 / x
+        ix2 = ix * ix
         x2 = x * x
-        ix2 = 1.0 / x2
         x4 = x2 * x2
-        out.append(1.0 - (2.0 * l2 * ix2 + lm4 * x4 - 3.0) / P[P_J_B])
+        out.append(1.0 - (2.0 * l2 * ix2 + lm4 * x4 - 3.0) * i_jb)
     return np.array(out)
 
 
@@ -502,16 +506,20 @@ def stresses(y: np.ndarray, u: float, params: Params | np.ndarray) -> np.ndarray
     lam = float(y[0])
     u = float(u)
     out = [P[P_ELEC] * u * u * lam * lam * lam]
+    il = 1.0 / lam
     l2 = lam * lam
-    lm4 = 1.0 / (l2 * l2)
-    lm5 = lm4 / lam
+    il2 = il * il
+    lm4 = il2 * il2
+    lm5 = lm4 * il
+    i_jb = 1.0 / P[P_J_B]
     for i in range(N_BRANCHES):
         x = float(y[2 + i])
+        ix = 1.0 / x
+        ix2 = ix * ix
         x2 = x * x
-        ix2 = 1.0 / x2
         x4 = x2 * x2
-        d = 1.0 - (2.0 * l2 * ix2 + lm4 * x4 - 3.0) / P[P_J_B]
-        out.append(P[P_TWO_MU_B + i] * (lam * ix2 - lm5 * x4) / d)
+        d = 1.0 - (2.0 * l2 * ix2 + lm4 * x4 - 3.0) * i_jb
+        out.append(P[P_TWO_MU_B + i] * (lam * ix2 - lm5 * x4) * (1.0 / d))
     return np.array(out)
 
 

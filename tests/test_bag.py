@@ -322,6 +322,36 @@ def test_replay_detects_a_one_ulp_change(tmp_path, capsys):
     assert main(["replay", str(path)]) == 1
     out = capsys.readouterr().out
     assert "MISMATCH: 1 messages differ; first at step 40" in out and "position[1]" in out
+    assert "kernel arithmetic" not in out   # recorded with this twin's arithmetic
+
+
+def test_replay_names_a_bag_of_another_kernel_arithmetic(tmp_path, monkeypatch, capsys):
+    """A bag recorded by a twin whose operations differ (an older arithmetic revision) differs
+    in the last bits: the replay says why, and still reports the mismatch."""
+    import dea_twin.kernel as K
+    from dea_twin.config import resolve
+    from dea_twin.integrate import FixedStepDP5
+    rp = resolve("vhb4910")
+    path = tmp_path / "older.mcap"
+    monkeypatch.setattr(K, "ARITHMETIC", K.ARITHMETIC - 1)
+    with Recorder(path) as rec:
+        rec.record_metadata(rp, dt_s=1e-4, epoch_ns=0, start_wall_ns=0)
+        rec.record_applied(0, 2500.0, "start")
+        integ = FixedStepDP5(rp.params, 1e-4)
+        integ.advance_held(2500.0, 10)
+        y = integ.y
+        y[0] = np.nextafter(y[0], 10.0)   # what the other arithmetic computed
+        rec.record_state(C.encode_state(10 * 100_000, y, integ.f, 2500.0, rp.params), 1)
+    monkeypatch.undo()
+    assert load_run(path).meta.kernel_arithmetic == K.ARITHMETIC - 1
+    assert main(["replay", str(path)]) == 1
+    out = capsys.readouterr().out
+    assert (f"note: recorded with kernel arithmetic {K.ARITHMETIC - 1}, replayed with "
+            f"{K.ARITHMETIC}") in out and "MISMATCH" in out and "FAIL" in out
+    rec = C.run_metadata_record(rp, dt_s=1e-4, epoch_ns=0, start_wall_ns=0)
+    assert rec["kernel_arithmetic"] == str(K.ARITHMETIC)
+    del rec["kernel_arithmetic"]   # a bag from before the key
+    assert C.parse_run_metadata(rec).kernel_arithmetic == 1
 
 
 # --- truncation and recovery ----------------------------------------------------------------

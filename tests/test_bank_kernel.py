@@ -420,6 +420,7 @@ def test_fused_seven_stage_attempt_equals_the_tableau_loops(vhb, backend):
         pytest.skip("DEA_TWIN_DISABLE_NUMBA=1 turns the compiled kernels off for this run")
     from dea_twin.bank import kernel as compiled
     from dea_twin.bank import pure_bank_kernel
+    from dea_twin.bank.integrator import _kernel_rows
     from dea_twin.model import pack
     from dea_twin.tableau import DORMAND_PRINCE
     mod = compiled if backend == "numba" else pure_bank_kernel()
@@ -428,12 +429,13 @@ def test_fused_seven_stage_attempt_equals_the_tableau_loops(vhb, backend):
     M = 37
     params = bank_params(vhb, M, seed=23)
     PT = np.stack([pack(p) for p in params], axis=1)
+    PT[[4, 8], 6] = 1e12  # no lock, and a stretch rate that overshoots zero
+    PT = _kernel_rows(PT)
     Y0 = np.array([3.0, 0.0, 3.0, 3.0, 3.0])[:, None] * r.uniform(0.85, 1.3, (5, M))
     Y0[1] = r.uniform(-200.0, 200.0, M)
     K1 = r.normal(0.0, 5.0, (5, M))
     Y0[0, 3] = 7.2       # past the Gent lock: a stage fails
     K1[4, 5] = np.nan    # a NaN stage derivative
-    PT[[4, 8], 6] = 1e12  # no lock, and a stretch rate that overshoots zero
     Y0[:, 6] = [1.0, -1e5, 3.0, 3.0, 3.0]
     U = r.uniform(0.0, 6000.0, M)
     codes = set()

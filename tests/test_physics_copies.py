@@ -68,13 +68,22 @@ def _rhs_all(fn, Y, U, P):
 
 
 def test_bank_rhs_is_the_kernel_rhs_bit_for_bit():
+    """rhs1 on the bank's parameter rows (the mechanics, with the reciprocals of the mass,
+    J_α and J_β in their slots) is rhs5 on the packed parameters."""
+    from dea_twin.bank.integrator import _kernel_rows
     Y, U = _states()
     for p in _params():
         P = M.pack(p)
+        rows = _kernel_rows(P.reshape(-1, 1))[:, 0]
+        args = P[:M.P_MECH_SIZE].copy()
+        for slot, inv in ((BK._P_MASS, BK._P_INV_MASS), (BK._P_J_A, BK._P_INV_J_A),
+                          (BK._P_J_B, BK._P_INV_J_B)):
+            args[slot] = rows[inv]
         want = _rhs_all(K.rhs5, Y, U, P)
-        got = np.array([BK.rhs1(*Y[i].tolist(), float(U[i]), *P.tolist()[:M.P_MECH_SIZE])[:6]
+        got = np.array([BK.rhs1(*Y[i].tolist(), float(U[i]), *args.tolist())[:6]
                         for i in range(len(U))])
         assert (_bits(got) == _bits(want)).all()
+        assert (rows[:M.P_SIZE] == P).all()
 
 
 def test_pure_python_kernel_is_the_compiled_one_bit_for_bit():

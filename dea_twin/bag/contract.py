@@ -201,6 +201,7 @@ class RunMetadata:
     resolved: dict              # ResolvedParams.as_dict() as recorded
     extra: dict
     bank: tuple = ()            # BankMember per actuator of a bank, in `actuators` order; () single
+    kernel_arithmetic: int = 1  # dea_twin.kernel.ARITHMETIC of the recorder (1 before the key)
 
     @property
     def actuators(self) -> tuple[str, ...]:
@@ -267,6 +268,7 @@ def run_metadata_record(resolved, *, epoch_ns: int, start_wall_ns: int,
         state); `resolved` is then the bank's base set.
     """
     from .. import __version__
+    from ..kernel import ARITHMETIC
     from ..model import initial_state, pack
     params, as_dict = _resolved_parts(resolved)
     if dt_s is None and dt_ns is None:
@@ -286,6 +288,7 @@ def run_metadata_record(resolved, *, epoch_ns: int, start_wall_ns: int,
     rec = {
         "format_version": FORMAT_VERSION,
         "package_version": __version__,
+        "kernel_arithmetic": str(ARITHMETIC),
         "preset": as_dict.get("preset") or "",
         "dt_s": float_hex(dt_s),
         "dt_s_decimal": repr(dt_s),
@@ -355,7 +358,8 @@ def parse_run_metadata(rec: Mapping[str, str]) -> RunMetadata:
                            package_version=rec.get("package_version", ""),
                            start_wall_ns=int(rec.get("start_wall_ns", "0")),
                            topics=json.loads(rec.get("topics", "{}")), resolved=resolved,
-                           extra=extra, bank=bank)
+                           extra=extra, bank=bank,
+                           kernel_arithmetic=int(rec.get("kernel_arithmetic", "1")))
     except KeyError as exc:
         raise ValueError(f"the dea_twin metadata record lacks the key {exc.args[0]!r}") from None
     except (json.JSONDecodeError, TypeError, struct.error) as exc:

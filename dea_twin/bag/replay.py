@@ -19,6 +19,7 @@ import numpy as np
 
 from . import contract as C
 from .cdr import CdrError, decode_joint_state
+from ..kernel import ARITHMETIC
 from ..runtime.layout import held_voltages, output_topics, output_values, y_from_arrays
 from .load import load_twin_bag
 from .reader import ScanResult
@@ -459,6 +460,12 @@ def replay(path, against: str = "twin", tolerance: float = 1e-6,
     rep["dt_s"] = run.meta.dt_s
     rep["applied_inputs"] = len(run.applied)
     rep["notes"] = list(run.notes)
+    rep["kernel_arithmetic"] = run.meta.kernel_arithmetic
+    if against == "twin" and not rep["passed"] and run.meta.kernel_arithmetic != ARITHMETIC:
+        rep["notes"].append(
+            f"recorded with kernel arithmetic {run.meta.kernel_arithmetic}, replayed with "
+            f"{ARITHMETIC} (dea_twin.kernel.ARITHMETIC): the states differ in their last bits; "
+            "`--against reference` checks their accuracy")
     if not rep["passed"] and run.scan.error and "crc" in run.scan.error.lower():
         # the chunks replayed passed their own CRCs; the failed one covers the records
         # between them, the run metadata (dt, parameters, initial state) among them

@@ -108,6 +108,19 @@ def lane_ranges(n_actuators: int, threads: int) -> list[tuple[int, int]]:
     return [(a, b) for a, b in zip(cuts[:-1], cuts[1:]) if b > a]
 
 
+def _kernel_rows(PT: np.ndarray) -> np.ndarray:
+    """The kernel's parameter rows: the packed rows (P_ROWS, N), then the reciprocals of the
+    mass, J_α and J_β that its right-hand side multiplies by (``1.0 / row``: the values the
+    scalar kernel takes once per call, so a lane keeps its single twin's bits)."""
+    K = _compiled
+    out = np.empty((K.PX_ROWS, PT.shape[1]))
+    out[: K.P_ROWS] = PT
+    out[K._P_INV_MASS] = 1.0 / PT[K._P_MASS]
+    out[K._P_INV_J_A] = 1.0 / PT[K._P_J_A]
+    out[K._P_INV_J_B] = 1.0 / PT[K._P_J_B]
+    return out
+
+
 def pure_bank_kernel():
     """The bank kernel module loaded as plain Python (same source, no numba)."""
     return load_pure(_compiled, "dea_twin.bank._kernel_pure")
@@ -221,7 +234,7 @@ class BankIntegrator:
         A, B, C, E = tableau.arrays()
         self._NS = NS = tableau.n_stages
         self._A, self._B, self._C, self._E = A, B, C, E
-        self._PT = np.ascontiguousarray(np.stack([pack(p) for p in params_list], axis=1))
+        self._PT = _kernel_rows(np.stack([pack(p) for p in params_list], axis=1))
         if y0 is None:
             self._y_init = np.stack([initial_state(p) for p in params_list], axis=0)
         else:
@@ -235,7 +248,7 @@ class BankIntegrator:
         self._BAD = np.zeros(N, dtype=np.int64)
         self._Yc = np.zeros((5, N))
         self._Uc = np.zeros(N)
-        self._PTc = np.zeros((_compiled.P_ROWS, N))
+        self._PTc = np.zeros((_compiled.PX_ROWS, N))
         self._MON1c = np.zeros(N)
         self._BADc = np.zeros(N, dtype=np.int64)
         self._R = np.zeros(N, dtype=np.int64)
@@ -560,7 +573,8 @@ class BankIntegrator:
         N, NS = self.n_actuators, self._NS
         py = self.backend == "python"
         if self._scalar_scratch is None:
-            self._scalar_scratch = (np.ascontiguousarray(self._PT.T), np.empty(11), np.empty(2),
+            PA = np.ascontiguousarray(self._PT[:_compiled.P_ROWS].T)
+            self._scalar_scratch = (PA, np.empty(11), np.empty(2),
                                     np.zeros(NS * 5), np.zeros(15), np.zeros(1), np.zeros(0))
         PA, state, mon, Ks, Ys, dummy, no_err = self._scalar_scratch
         oy = np.zeros(max(m, 1) * 5)

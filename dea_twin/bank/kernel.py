@@ -124,6 +124,12 @@ _P_BD_EXP = 16
 _P_BD_FLOOR = 17
 _P_LEAK = 18
 P_ROWS = 19
+# The bank's own rows after the packed ones: the reciprocals that rhs1 takes (BankIntegrator
+# fills them with 1.0 / the packed value, the numbers dea_twin.kernel.run takes once per call).
+_P_INV_MASS = 19
+_P_INV_J_A = 20
+_P_INV_J_B = 21
+PX_ROWS = 22
 
 
 @_jit
@@ -136,41 +142,51 @@ def broke_down1(lam, u, thick, coef, expo, floor):
 
 
 @_jit_inline
-def rhs1(lam, v, x1, x2, x3, u, p_mass, p_eta_a, p_elec, p_two_mu_a, p_j_a, p_mu_b1, p_mu_b2,
-         p_mu_b3, J_b, p_two_sigma, p_rate_b1, p_rate_b2, p_rate_b3):
-    """dy/dt of one lane; the operations of :func:`dea_twin.kernel.rhs5`, in its order.
+def rhs1(lam, v, x1, x2, x3, u, i_mass, p_eta_a, p_elec, p_two_mu_a, i_j_a, p_mu_b1, p_mu_b2,
+         p_mu_b3, i_j_b, p_two_sigma, p_rate_b1, p_rate_b2, p_rate_b3):
+    """dy/dt of one lane; the operations of :func:`dea_twin.kernel.rates`, in its order.
 
-    Returns the 5 rates and the smallest Gent denominator.
+    The packed rows as scalars, with the reciprocals of the mass, J_α and J_β in their
+    places (rows :data:`_P_INV_MASS`, :data:`_P_INV_J_A`, :data:`_P_INV_J_B`). Returns the 5
+    rates and the smallest Gent denominator.
     """
+    il = 1.0 / lam
     l2 = lam * lam
-    lm4 = 1.0 / (l2 * l2)
-    lm5 = lm4 / lam
-    d_a = 1.0 - (2.0 * l2 + lm4 - 3.0) / p_j_a
+    il2 = il * il
+    lm4 = il2 * il2
+    lm5 = lm4 * il
+    d_a = 1.0 - (2.0 * l2 + lm4 - 3.0) * i_j_a
     spring_a = p_two_mu_a * (lam - lm5) / d_a
 
+    i_1 = 1.0 / x1
+    i2_1 = i_1 * i_1
     x2_1 = x1 * x1
-    i2_1 = 1.0 / x2_1
     x4_1 = x2_1 * x2_1
-    d_1 = 1.0 - (2.0 * l2 * i2_1 + lm4 * x4_1 - 3.0) / J_b
-    s_1 = p_mu_b1 * (lam * i2_1 - lm5 * x4_1) / d_1
-    r_1 = p_rate_b1 * (l2 * i2_1 / x1 - lm4 * x2_1 * x1) / d_1
+    d_1 = 1.0 - (2.0 * l2 * i2_1 + lm4 * x4_1 - 3.0) * i_j_b
+    id_1 = 1.0 / d_1
+    s_1 = p_mu_b1 * (lam * i2_1 - lm5 * x4_1) * id_1
+    r_1 = p_rate_b1 * (l2 * i2_1 * i_1 - lm4 * x2_1 * x1) * id_1
 
+    i_2 = 1.0 / x2
+    i2_2 = i_2 * i_2
     x2_2 = x2 * x2
-    i2_2 = 1.0 / x2_2
     x4_2 = x2_2 * x2_2
-    d_2 = 1.0 - (2.0 * l2 * i2_2 + lm4 * x4_2 - 3.0) / J_b
-    s_2 = p_mu_b2 * (lam * i2_2 - lm5 * x4_2) / d_2
-    r_2 = p_rate_b2 * (l2 * i2_2 / x2 - lm4 * x2_2 * x2) / d_2
+    d_2 = 1.0 - (2.0 * l2 * i2_2 + lm4 * x4_2 - 3.0) * i_j_b
+    id_2 = 1.0 / d_2
+    s_2 = p_mu_b2 * (lam * i2_2 - lm5 * x4_2) * id_2
+    r_2 = p_rate_b2 * (l2 * i2_2 * i_2 - lm4 * x2_2 * x2) * id_2
 
+    i_3 = 1.0 / x3
+    i2_3 = i_3 * i_3
     x2_3 = x3 * x3
-    i2_3 = 1.0 / x2_3
     x4_3 = x2_3 * x2_3
-    d_3 = 1.0 - (2.0 * l2 * i2_3 + lm4 * x4_3 - 3.0) / J_b
-    s_3 = p_mu_b3 * (lam * i2_3 - lm5 * x4_3) / d_3
-    r_3 = p_rate_b3 * (l2 * i2_3 / x3 - lm4 * x2_3 * x3) / d_3
+    d_3 = 1.0 - (2.0 * l2 * i2_3 + lm4 * x4_3 - 3.0) * i_j_b
+    id_3 = 1.0 / d_3
+    s_3 = p_mu_b3 * (lam * i2_3 - lm5 * x4_3) * id_3
+    r_3 = p_rate_b3 * (l2 * i2_3 * i_3 - lm4 * x2_3 * x3) * id_3
 
     electro = p_elec * u * u * l2 * lam
-    acc = (electro - p_eta_a * v - spring_a - ((s_1 + s_2) + s_3) + p_two_sigma) / p_mass
+    acc = (electro - p_eta_a * v - spring_a - ((s_1 + s_2) + s_3) + p_two_sigma) * i_mass
 
     d_min = d_a
     d_min = d_1 if d_1 < d_min else d_min
@@ -196,7 +212,7 @@ def attempt(lo, hi, nsub, h, Y0, K, U, PT, Z, S, SE, EST, BAD, MON1, A, B, E, NS
         return rows ``(NS-1)*5 ..`` hold the FSAL derivative at the new state.
     U : row (>=hi,)
         Held voltage of each lane (V).
-    PT : rows (P_ROWS, >=hi)
+    PT : rows (PX_ROWS, >=hi)
         Packed parameters (:func:`dea_twin.model.pack`) of each lane.
     Z, S, SE : rows (5, >=hi)
         Scratch; on return S holds the new state.
@@ -220,15 +236,15 @@ def attempt(lo, hi, nsub, h, Y0, K, U, PT, Z, S, SE, EST, BAD, MON1, A, B, E, NS
             sr[j] = yr[j]
     for j in range(lo, hi):
         EST[j] = 0.0
-    p_mass = PT[_P_MASS]
+    p_imass = PT[_P_INV_MASS]
     p_eta_a = PT[_P_ETA_A]
     p_elec = PT[_P_ELEC]
     p_two_mu_a = PT[_P_TWO_MU_A]
-    p_j_a = PT[_P_J_A]
+    p_ija = PT[_P_INV_J_A]
     p_mu_b1 = PT[_P_TWO_MU_B]
     p_mu_b2 = PT[_P_TWO_MU_B + 1]
     p_mu_b3 = PT[_P_TWO_MU_B + 2]
-    p_j_b = PT[_P_J_B]
+    p_ijb = PT[_P_INV_J_B]
     p_two_sigma = PT[_P_TWO_SIGMA]
     p_rate_b1 = PT[_P_RATE_B]
     p_rate_b2 = PT[_P_RATE_B + 1]
@@ -272,8 +288,8 @@ def attempt(lo, hi, nsub, h, Y0, K, U, PT, Z, S, SE, EST, BAD, MON1, A, B, E, NS
                 g0, g1, g2, g3, g4, dmin = rhs1(
                     s0[j] + h * z0[j], s1[j] + h * z1[j], s2[j] + h * z2[j],
                     s3[j] + h * z3[j], s4[j] + h * z4[j], U[j],
-                    p_mass[j], p_eta_a[j], p_elec[j], p_two_mu_a[j], p_j_a[j], p_mu_b1[j],
-                    p_mu_b2[j], p_mu_b3[j], p_j_b[j], p_two_sigma[j], p_rate_b1[j],
+                    p_imass[j], p_eta_a[j], p_elec[j], p_two_mu_a[j], p_ija[j], p_mu_b1[j],
+                    p_mu_b2[j], p_mu_b3[j], p_ijb[j], p_two_sigma[j], p_rate_b1[j],
                     p_rate_b2[j], p_rate_b3[j])
                 k0r[j] = g0
                 k1r[j] = g1
@@ -428,15 +444,15 @@ def attempt7(lo, hi, nsub, h, Y0, K, U, PT, S, EST, BAD, MON1, A, B, E):
     k62 = K[32]
     k63 = K[33]
     k64 = K[34]
-    p_mass = PT[_P_MASS]
+    p_imass = PT[_P_INV_MASS]
     p_eta_a = PT[_P_ETA_A]
     p_elec = PT[_P_ELEC]
     p_two_mu_a = PT[_P_TWO_MU_A]
-    p_j_a = PT[_P_J_A]
+    p_ija = PT[_P_INV_J_A]
     p_mu_b1 = PT[_P_TWO_MU_B]
     p_mu_b2 = PT[_P_TWO_MU_B + 1]
     p_mu_b3 = PT[_P_TWO_MU_B + 2]
-    p_j_b = PT[_P_J_B]
+    p_ijb = PT[_P_INV_J_B]
     p_two_sigma = PT[_P_TWO_SIGMA]
     p_rate_b1 = PT[_P_RATE_B]
     p_rate_b2 = PT[_P_RATE_B + 1]
@@ -471,8 +487,8 @@ def attempt7(lo, hi, nsub, h, Y0, K, U, PT, S, EST, BAD, MON1, A, B, E):
             q4 = 0.0 + a10 * k04[j]
             g0, g1, g2, g3, g4, dmin = rhs1(
                 s0[j] + h * q0, s1[j] + h * q1, s2[j] + h * q2, s3[j] + h * q3, s4[j] + h * q4,
-                U[j], p_mass[j], p_eta_a[j], p_elec[j], p_two_mu_a[j], p_j_a[j], p_mu_b1[j],
-                p_mu_b2[j], p_mu_b3[j], p_j_b[j], p_two_sigma[j], p_rate_b1[j], p_rate_b2[j],
+                U[j], p_imass[j], p_eta_a[j], p_elec[j], p_two_mu_a[j], p_ija[j], p_mu_b1[j],
+                p_mu_b2[j], p_mu_b3[j], p_ijb[j], p_two_sigma[j], p_rate_b1[j], p_rate_b2[j],
                 p_rate_b3[j])
             k10[j] = g0
             k11[j] = g1
@@ -495,8 +511,8 @@ def attempt7(lo, hi, nsub, h, Y0, K, U, PT, S, EST, BAD, MON1, A, B, E):
             q4 = 0.0 + a20 * k04[j] + a21 * k14[j]
             g0, g1, g2, g3, g4, dmin = rhs1(
                 s0[j] + h * q0, s1[j] + h * q1, s2[j] + h * q2, s3[j] + h * q3, s4[j] + h * q4,
-                U[j], p_mass[j], p_eta_a[j], p_elec[j], p_two_mu_a[j], p_j_a[j], p_mu_b1[j],
-                p_mu_b2[j], p_mu_b3[j], p_j_b[j], p_two_sigma[j], p_rate_b1[j], p_rate_b2[j],
+                U[j], p_imass[j], p_eta_a[j], p_elec[j], p_two_mu_a[j], p_ija[j], p_mu_b1[j],
+                p_mu_b2[j], p_mu_b3[j], p_ijb[j], p_two_sigma[j], p_rate_b1[j], p_rate_b2[j],
                 p_rate_b3[j])
             k20[j] = g0
             k21[j] = g1
@@ -519,8 +535,8 @@ def attempt7(lo, hi, nsub, h, Y0, K, U, PT, S, EST, BAD, MON1, A, B, E):
             q4 = 0.0 + a30 * k04[j] + a31 * k14[j] + a32 * k24[j]
             g0, g1, g2, g3, g4, dmin = rhs1(
                 s0[j] + h * q0, s1[j] + h * q1, s2[j] + h * q2, s3[j] + h * q3, s4[j] + h * q4,
-                U[j], p_mass[j], p_eta_a[j], p_elec[j], p_two_mu_a[j], p_j_a[j], p_mu_b1[j],
-                p_mu_b2[j], p_mu_b3[j], p_j_b[j], p_two_sigma[j], p_rate_b1[j], p_rate_b2[j],
+                U[j], p_imass[j], p_eta_a[j], p_elec[j], p_two_mu_a[j], p_ija[j], p_mu_b1[j],
+                p_mu_b2[j], p_mu_b3[j], p_ijb[j], p_two_sigma[j], p_rate_b1[j], p_rate_b2[j],
                 p_rate_b3[j])
             k30[j] = g0
             k31[j] = g1
@@ -543,8 +559,8 @@ def attempt7(lo, hi, nsub, h, Y0, K, U, PT, S, EST, BAD, MON1, A, B, E):
             q4 = 0.0 + a40 * k04[j] + a41 * k14[j] + a42 * k24[j] + a43 * k34[j]
             g0, g1, g2, g3, g4, dmin = rhs1(
                 s0[j] + h * q0, s1[j] + h * q1, s2[j] + h * q2, s3[j] + h * q3, s4[j] + h * q4,
-                U[j], p_mass[j], p_eta_a[j], p_elec[j], p_two_mu_a[j], p_j_a[j], p_mu_b1[j],
-                p_mu_b2[j], p_mu_b3[j], p_j_b[j], p_two_sigma[j], p_rate_b1[j], p_rate_b2[j],
+                U[j], p_imass[j], p_eta_a[j], p_elec[j], p_two_mu_a[j], p_ija[j], p_mu_b1[j],
+                p_mu_b2[j], p_mu_b3[j], p_ijb[j], p_two_sigma[j], p_rate_b1[j], p_rate_b2[j],
                 p_rate_b3[j])
             k40[j] = g0
             k41[j] = g1
@@ -567,8 +583,8 @@ def attempt7(lo, hi, nsub, h, Y0, K, U, PT, S, EST, BAD, MON1, A, B, E):
             q4 = 0.0 + a50 * k04[j] + a51 * k14[j] + a52 * k24[j] + a53 * k34[j] + a54 * k44[j]
             g0, g1, g2, g3, g4, dmin = rhs1(
                 s0[j] + h * q0, s1[j] + h * q1, s2[j] + h * q2, s3[j] + h * q3, s4[j] + h * q4,
-                U[j], p_mass[j], p_eta_a[j], p_elec[j], p_two_mu_a[j], p_j_a[j], p_mu_b1[j],
-                p_mu_b2[j], p_mu_b3[j], p_j_b[j], p_two_sigma[j], p_rate_b1[j], p_rate_b2[j],
+                U[j], p_imass[j], p_eta_a[j], p_elec[j], p_two_mu_a[j], p_ija[j], p_mu_b1[j],
+                p_mu_b2[j], p_mu_b3[j], p_ijb[j], p_two_sigma[j], p_rate_b1[j], p_rate_b2[j],
                 p_rate_b3[j])
             k50[j] = g0
             k51[j] = g1
@@ -592,8 +608,8 @@ def attempt7(lo, hi, nsub, h, Y0, K, U, PT, S, EST, BAD, MON1, A, B, E):
             n3 = s3[j] + h * (0.0 + a60 * k03[j] + a61 * k13[j] + a62 * k23[j] + a63 * k33[j] + a64 * k43[j] + a65 * k53[j])
             n4 = s4[j] + h * (0.0 + a60 * k04[j] + a61 * k14[j] + a62 * k24[j] + a63 * k34[j] + a64 * k44[j] + a65 * k54[j])
             g0, g1, g2, g3, g4, dmin = rhs1(
-                n0, n1, n2, n3, n4, U[j], p_mass[j], p_eta_a[j], p_elec[j], p_two_mu_a[j],
-                p_j_a[j], p_mu_b1[j], p_mu_b2[j], p_mu_b3[j], p_j_b[j], p_two_sigma[j],
+                n0, n1, n2, n3, n4, U[j], p_imass[j], p_eta_a[j], p_elec[j], p_two_mu_a[j],
+                p_ija[j], p_mu_b1[j], p_mu_b2[j], p_mu_b3[j], p_ijb[j], p_two_sigma[j],
                 p_rate_b1[j], p_rate_b2[j], p_rate_b3[j])
             k60[j] = g0
             k61[j] = g1
@@ -678,7 +694,7 @@ def run_bank(lo, hi, block, k0, n, dt, Y, F, UF, ST, FK, ND, MON0, MON1, PT, U, 
         Steps taken by each lane in this call (added to).
     MON0, MON1 : rows (N,)
         Monitors: max error estimate of the taken steps, min Gent denominator.
-    PT : rows (P_ROWS, N)
+    PT : rows (PX_ROWS, N)
         Packed parameters of each lane.
     U : rows (n or 1, N)
         Held voltage per step and lane (``U[i][a]``), or one row for all steps
@@ -691,7 +707,7 @@ def run_bank(lo, hi, block, k0, n, dt, Y, F, UF, ST, FK, ND, MON0, MON1, PT, U, 
         As in :func:`dea_twin.kernel.run`.
     K, Z, S, SE, EST, BAD : scratch rows (NS*5, N), (5, N) x3, (N,), (N,) int.
     Yc, Uc, PTc, MON1c, BADc, R : scratch for the refined lanes: rows (5, N), (N,),
-        (P_ROWS, N), (N,), (N,) int, (N,) int.
+        (PX_ROWS, N), (N,), (N,) int, (N,) int.
 
     Returns
     -------
@@ -718,9 +734,9 @@ def run_bank(lo, hi, block, k0, n, dt, Y, F, UF, ST, FK, ND, MON0, MON1, PT, U, 
                 if not (u == UF[a]):
                     f0, f1, f2, f3, f4, dmin = rhs1(
                         Y[0][a], Y[1][a], Y[2][a], Y[3][a], Y[4][a], u,
-                        PT[_P_MASS][a], PT[_P_ETA_A][a], PT[_P_ELEC][a], PT[_P_TWO_MU_A][a],
-                        PT[_P_J_A][a], PT[_P_TWO_MU_B][a], PT[_P_TWO_MU_B + 1][a],
-                        PT[_P_TWO_MU_B + 2][a], PT[_P_J_B][a], PT[_P_TWO_SIGMA][a],
+                        PT[_P_INV_MASS][a], PT[_P_ETA_A][a], PT[_P_ELEC][a], PT[_P_TWO_MU_A][a],
+                        PT[_P_INV_J_A][a], PT[_P_TWO_MU_B][a], PT[_P_TWO_MU_B + 1][a],
+                        PT[_P_TWO_MU_B + 2][a], PT[_P_INV_J_B][a], PT[_P_TWO_SIGMA][a],
                         PT[_P_RATE_B][a], PT[_P_RATE_B + 1][a], PT[_P_RATE_B + 2][a])
                     if not (dmin > 0.0):
                         ST[a] = GENT_LOCK
@@ -780,7 +796,7 @@ def run_bank(lo, hi, block, k0, n, dt, Y, F, UF, ST, FK, ND, MON0, MON1, PT, U, 
                     for c in range(5):
                         Yc[c][j] = Y[c][a]
                         K[c][j] = F[c][a]
-                    for p in range(P_ROWS):
+                    for p in range(PX_ROWS):
                         PTc[p][j] = PT[p][a]
                     Uc[j] = ur[a]
                     MON1c[j] = MON1[a]

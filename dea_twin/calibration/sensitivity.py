@@ -123,7 +123,7 @@ def rhs5_partials(lam, v, x1, x2, x3, u, P):
 
 @_jit_inline
 def _partials(lam, v, x1, x2, x3, u, P, im, iJ_a, iJ_b):
-    """:func:`dea_twin.kernel.rhs5` (the same operations: the same bits) and its partial
+    """:func:`dea_twin.kernel.rates` (the same operations: the same bits) and its partial
     derivatives: a tuple of the 5 rates, the smallest Gent denominator, then (with acc =
     d²λ/dt², r_i = dξ_i/dt; dλ/dt = v has the partials 0 and 1) the :data:`N_PARTIALS`
 
@@ -134,36 +134,43 @@ def _partials(lam, v, x1, x2, x3, u, P, im, iJ_a, iJ_b):
         20 ∂acc/∂P_TWO_SIGMA
         21 + i ∂r_i/∂P_RATE_B[i]           24 + i ∂r_i/∂P_J_B
     """
+    il = 1.0 / lam
     l2 = lam * lam
-    lm4 = 1.0 / (l2 * l2)
-    lm5 = lm4 / lam
-    d_a = 1.0 - (2.0 * l2 + lm4 - 3.0) / P[_P_J_A]
+    il2 = il * il
+    lm4 = il2 * il2
+    lm5 = lm4 * il
+    d_a = 1.0 - (2.0 * l2 + lm4 - 3.0) * iJ_a
     spring_a = P[_P_TWO_MU_A] * (lam - lm5) / d_a
-    J_b = P[_P_J_B]
 
+    i_1 = 1.0 / x1
+    i2_1 = i_1 * i_1
     x2_1 = x1 * x1
-    i2_1 = 1.0 / x2_1
     x4_1 = x2_1 * x2_1
-    d_1 = 1.0 - (2.0 * l2 * i2_1 + lm4 * x4_1 - 3.0) / J_b
-    s_1 = P[_P_TWO_MU_B] * (lam * i2_1 - lm5 * x4_1) / d_1
-    r_1 = P[_P_RATE_B] * (l2 * i2_1 / x1 - lm4 * x2_1 * x1) / d_1
+    d_1 = 1.0 - (2.0 * l2 * i2_1 + lm4 * x4_1 - 3.0) * iJ_b
+    id_1 = 1.0 / d_1
+    s_1 = P[_P_TWO_MU_B] * (lam * i2_1 - lm5 * x4_1) * id_1
+    r_1 = P[_P_RATE_B] * (l2 * i2_1 * i_1 - lm4 * x2_1 * x1) * id_1
 
+    i_2 = 1.0 / x2
+    i2_2 = i_2 * i_2
     x2_2 = x2 * x2
-    i2_2 = 1.0 / x2_2
     x4_2 = x2_2 * x2_2
-    d_2 = 1.0 - (2.0 * l2 * i2_2 + lm4 * x4_2 - 3.0) / J_b
-    s_2 = P[_P_TWO_MU_B + 1] * (lam * i2_2 - lm5 * x4_2) / d_2
-    r_2 = P[_P_RATE_B + 1] * (l2 * i2_2 / x2 - lm4 * x2_2 * x2) / d_2
+    d_2 = 1.0 - (2.0 * l2 * i2_2 + lm4 * x4_2 - 3.0) * iJ_b
+    id_2 = 1.0 / d_2
+    s_2 = P[_P_TWO_MU_B + 1] * (lam * i2_2 - lm5 * x4_2) * id_2
+    r_2 = P[_P_RATE_B + 1] * (l2 * i2_2 * i_2 - lm4 * x2_2 * x2) * id_2
 
+    i_3 = 1.0 / x3
+    i2_3 = i_3 * i_3
     x2_3 = x3 * x3
-    i2_3 = 1.0 / x2_3
     x4_3 = x2_3 * x2_3
-    d_3 = 1.0 - (2.0 * l2 * i2_3 + lm4 * x4_3 - 3.0) / J_b
-    s_3 = P[_P_TWO_MU_B + 2] * (lam * i2_3 - lm5 * x4_3) / d_3
-    r_3 = P[_P_RATE_B + 2] * (l2 * i2_3 / x3 - lm4 * x2_3 * x3) / d_3
+    d_3 = 1.0 - (2.0 * l2 * i2_3 + lm4 * x4_3 - 3.0) * iJ_b
+    id_3 = 1.0 / d_3
+    s_3 = P[_P_TWO_MU_B + 2] * (lam * i2_3 - lm5 * x4_3) * id_3
+    r_3 = P[_P_RATE_B + 2] * (l2 * i2_3 * i_3 - lm4 * x2_3 * x3) * id_3
 
     electro = P[_P_ELEC] * u * u * l2 * lam
-    acc = (electro - P[_P_ETA_A] * v - spring_a - ((s_1 + s_2) + s_3) + P[_P_TWO_SIGMA]) / P[_P_MASS]
+    acc = (electro - P[_P_ETA_A] * v - spring_a - ((s_1 + s_2) + s_3) + P[_P_TWO_SIGMA]) * im
 
     d_min = d_a
     if d_1 < d_min:

@@ -152,15 +152,18 @@ def _electrostatic_stress(Y, F, U, PT):
 def _branch_stress(i: int) -> Callable:
     def stress(Y, F, U, PT):   # the operations of dea_twin.model.stresses, in its order
         lam = Y[:, 0]
+        il = 1.0 / lam
         l2 = lam * lam
-        lm4 = 1.0 / (l2 * l2)
-        lm5 = lm4 / lam
+        il2 = il * il
+        lm4 = il2 * il2
+        lm5 = lm4 * il
         x = Y[:, 2 + i]
+        ix = 1.0 / x
+        ix2 = ix * ix
         x2 = x * x
-        ix2 = 1.0 / x2
         x4 = x2 * x2
-        d = 1.0 - (2.0 * l2 * ix2 + lm4 * x4 - 3.0) / PT[P_J_B]
-        return PT[P_TWO_MU_B + i] * (lam * ix2 - lm5 * x4) / d
+        d = 1.0 - (2.0 * l2 * ix2 + lm4 * x4 - 3.0) * (1.0 / PT[P_J_B])
+        return PT[P_TWO_MU_B + i] * (lam * ix2 - lm5 * x4) * (1.0 / d)
     return stress
 
 
@@ -555,15 +558,18 @@ def bank_state_arrays(Y: np.ndarray, F: np.ndarray, U: np.ndarray, PT: np.ndarra
     vel[:, 1:] = np.where(ok[:, None], F[:, 2:5], np.nan)
     eff[:, 0] = _electrostatic_stress(Y, F, U, PT)
     lamc = lam[:, None]
+    il = 1.0 / lamc
     l2 = lamc * lamc
-    lm4 = 1.0 / (l2 * l2)
-    lm5 = lm4 / lamc
+    il2 = il * il
+    lm4 = il2 * il2
+    lm5 = lm4 * il
     x = Y[:, 2:5]
+    ix = 1.0 / x
+    ix2 = ix * ix
     x2 = x * x
-    ix2 = 1.0 / x2
     x4 = x2 * x2
-    d = 1.0 - (2.0 * l2 * ix2 + lm4 * x4 - 3.0) / PT[P_J_B][:, None]
-    eff[:, 1:] = PT[P_TWO_MU_B:P_TWO_MU_B + N_BRANCHES].T * (lamc * ix2 - lm5 * x4) / d
+    d = 1.0 - (2.0 * l2 * ix2 + lm4 * x4 - 3.0) * (1.0 / PT[P_J_B])[:, None]
+    eff[:, 1:] = PT[P_TWO_MU_B:P_TWO_MU_B + N_BRANCHES].T * (lamc * ix2 - lm5 * x4) * (1.0 / d)
     return pos, vel, eff
 
 
