@@ -19,6 +19,7 @@ from dea_twin.bag import cdr, contract as C, msgdefs
 from dea_twin.bag.reader import read_rosbag2_record, recover, scan
 from dea_twin.bag.recorder import Recorder
 from dea_twin.bag.replay import load_run, replay
+from support.diagnostics import every_alignment
 from support.synth import write_synthetic_run
 from dea_twin.bag.writer import McapBagFile
 from dea_twin.cli import main
@@ -131,6 +132,42 @@ CDR_CASES = [
 @pytest.mark.parametrize("type_name,ours,as_dict", CDR_CASES, ids=[c[0] for c in CDR_CASES])
 def test_cdr_equals_mcap_ros2_encoder(type_name, ours, as_dict):
     assert ours() == _mcap_ros2_encode(type_name, as_dict)
+
+
+def _reference_diagnostic_array(stamp_ns, statuses, frame_id=""):
+    """DiagnosticArray field by field through the generic writer, each primitive aligned as
+    it comes: what :func:`cdr.encode_diagnostic_array` must give byte for byte."""
+    w = cdr._W()
+    w.header(stamp_ns, frame_id)
+    w.u32(len(statuses))
+    for level, name, message, hardware_id, values in statuses:
+        w.u8(level)
+        for text in (name, message, hardware_id):
+            w.string(text)
+        w.u32(len(values))
+        for k, v in values:
+            w.string(k)
+            w.string(v)
+    return bytes(w.b)
+
+
+def test_diagnostic_array_is_the_reference_encoding_byte_for_byte(monkeypatch):
+    """Strings of every length mod 4 in every place, empty, non-ASCII; the message ending
+    after each status; the padding in the same places (switched to 0xff) as the reference's."""
+    statuses = every_alignment()
+    for k in range(len(statuses) + 1):
+        case = statuses[:k]
+        want = _reference_diagnostic_array(7_000_000_003, case, "fr€me")
+        assert cdr.encode_diagnostic_array(7_000_000_003, case, "fr€me") == want, k
+    as_dict = {"header": {"stamp": {"sec": 7, "nanosec": 3}, "frame_id": "fr€me"},
+               "status": [{"level": lv, "name": n, "message": m, "hardware_id": h,
+                           "values": [{"key": key, "value": v} for key, v in vals]}
+                          for lv, n, m, h, vals in statuses]}
+    assert (cdr.encode_diagnostic_array(7_000_000_003, statuses, "fr€me")
+            == _mcap_ros2_encode(C.DIAGNOSTICS_TYPE, as_dict))
+    monkeypatch.setattr(cdr, "_PAD", b"\xff")
+    want = _reference_diagnostic_array(1, statuses)
+    assert cdr.encode_diagnostic_array(1, statuses) == want and b"\xff" in want
 
 
 def test_cdr_decoders_invert_encoders():

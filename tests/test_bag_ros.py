@@ -24,6 +24,7 @@ from rclpy.serialization import deserialize_message, serialize_message
 
 from dea_twin.bag import cdr, contract as C
 from dea_twin.bag.reader import scan
+from support.diagnostics import every_alignment
 from support.synth import write_synthetic_run
 
 pytestmark = pytest.mark.ros
@@ -54,6 +55,12 @@ def _messages():
                                   values=[KeyValue(key="lag_p99_ms", value="0.8")]),
                  DiagnosticStatus(level=b"\x00", name="x", message="", hardware_id="",
                                   values=[])]
+    tricky = every_alignment()
+    da_tricky = DiagnosticArray()
+    da_tricky.header.stamp.sec, da_tricky.header.frame_id = 4, "f"
+    da_tricky.status = [DiagnosticStatus(level=bytes([lv]), name=n, message=m, hardware_id=h,
+                                         values=[KeyValue(key=k, value=v) for k, v in vals])
+                        for lv, n, m, h, vals in tricky]
     bank_js = JointState()
     bank_js.header.stamp.sec, bank_js.header.stamp.nanosec, bank_js.header.frame_id = 5, 7, "f"
     bank_js.name = [f"{a}/{j}" for a in ("left", "mid", "right") for j in C.STATE_NAMES]
@@ -70,6 +77,8 @@ def _messages():
         (da, lambda: cdr.encode_diagnostic_array(3 * 10 ** 9, [
             (1, "dea: integrator", "lag", "dea0", [("lag_p99_ms", "0.8")]),
             (0, "x", "", "", [])])),
+        # strings of every length mod 4 in every place, empty and non-ASCII ones
+        (da_tricky, lambda: cdr.encode_diagnostic_array(4 * 10 ** 9, tricky, "f")),
         (clock, lambda: cdr.encode_clock(9 * 10 ** 9 + 999_999_999)),
         # the node's encoder of fixed names: the single twin and a bank of three
         (js, lambda: cdr.JointStateEncoder(C.STATE_NAMES, "dea0").encode(
@@ -80,7 +89,7 @@ def _messages():
     ]
 
 
-@pytest.mark.parametrize("i", range(7))
+@pytest.mark.parametrize("i", range(8))
 def test_cdr_bytes_equal_rclpy_except_padding(i, monkeypatch):
     msg, ours = _messages()[i]
     theirs = serialize_message(msg)

@@ -99,3 +99,81 @@ def test_recorder_status():
         level, message = 2, "recording stopped: disk full"
     assert D.recorder_status("r", "hw", W(), [("bag_path", "/x")]).level == D.ERROR
     assert D.recorder_status("r", "hw", None, []).message == "waiting for activation"
+
+
+def _one_by_one(name, hardware_id, act, *, info, totals, period, voltage_limit_V=math.nan):
+    """A bank actuator's status built the straightforward way, key by key: what
+    :func:`D.actuator_statuses` must give, value text for value text."""
+    values = {
+        "applied_voltage_V": act.u_held_V, "applied_since_step": act.u_since_step,
+        "fault": act.fault or "", "fault_step": act.fault_step if act.fault else "",
+        "gent_min_denominator": act.gent_min_denominator,
+        "gent_min_denominator_run": act.gent_min_denominator_run,
+        "gent_margin": info.gent_margin,
+        "integrator_error_estimate": act.integrator_error_estimate,
+        "command_age_s": act.command_age_s, "command_timed_out": act.command_timed_out,
+        "timeouts": act.timeouts, "voltage_limit_V": voltage_limit_V,
+        "breakdown_margin": act.breakdown_margin, "breakdown_margin_run": act.breakdown_margin_run,
+        "breakdown_warn_margin": act.breakdown_warn_margin,
+        "membrane_voltage_V": act.membrane_voltage_V,
+        "slew_limited_steps": act.slew_limited_steps,
+        "current_limited_steps": act.current_limited_steps,
+    }
+    for key in D.BANK_COUNTERS:
+        values[key] = totals.get(key, 0)
+        values[key + "_period"] = period.get(key, 0)
+    if act.fault is not None:
+        level, message = D.ERROR, f"fault: {act.fault} (call its reset service)"
+    elif act.gent_min_denominator < 5 * info.gent_margin:
+        level, message = D.WARN, "close to the Gent lock"
+    elif act.breakdown_margin >= act.breakdown_warn_margin:
+        level, message = D.WARN, (f"close to dielectric breakdown: field at "
+                                  f"{act.breakdown_margin:.3g} of the breakdown field")
+    else:
+        level, message = D.command_level({k: period.get(k, 0) for k in D.BANK_COUNTERS},
+                                         act.command_timed_out)
+        if level == D.OK:
+            message = "running"
+    return D.Status(level, name, message, hardware_id,
+                    tuple((k, D.fmt(v)) for k, v in values.items()))
+
+
+def test_the_bank_statuses_are_those_built_one_by_one():
+    """Every level and message, values of other types than the engine's (numpy, -0.0, nan,
+    mixed in a column), counters missing: the column-wise batch gives the same statuses."""
+    import numpy as np
+    from support.runtime_fakes import healthy_actuator
+    acts = [healthy_actuator(u_held_V=2000.0 + i / 7, u_since_step=i, command_age_s=0.01 * i,
+                             integrator_error_estimate=1e-9 * i, breakdown_margin=0.1,
+                             membrane_voltage_V=1999.5, timeouts=i % 3) for i in range(6)]
+    acts += [healthy_actuator(fault="step 7 not taken: ü", fault_step=7),
+             healthy_actuator(fault="frozen", fault_step=None), healthy_actuator(fault=""),
+             healthy_actuator(gent_min_denominator=0.09),
+             healthy_actuator(gent_min_denominator=0.1),
+             healthy_actuator(breakdown_margin=0.85),
+             healthy_actuator(command_timed_out=True, command_age_s=math.inf),
+             healthy_actuator(u_held_V=-0.0, command_age_s=math.nan, u_since_step=2 ** 70),
+             healthy_actuator(u_held_V=np.float64(1e-7), command_timed_out=np.bool_(False),
+                              timeouts=np.int64(3), breakdown_margin=np.float32(0.25)),
+             healthy_actuator(u_held_V=3000, slew_limited_steps=True)]
+    period = [{} if i % 4 == 0 else dict.fromkeys(D.BANK_COUNTERS, 0) for i in range(len(acts))]
+    for i, key in zip((1, 2, 3, 5, 13), ("rejected_length", "dropped_overflow", "clamped",
+                                          "undecodable", "rejected_negative")):
+        period[i][key] = 2
+    totals = [{k: 10 * i + j for j, k in enumerate(D.BANK_COUNTERS) if (i + j) % 5}
+              for i in range(len(acts))]
+    names = [f"/n: a{i}" for i in range(len(acts))]
+    hws = [f"hw/a{i}" for i in range(len(acts))]
+    want = [_one_by_one(names[i], hws[i], a, info=INFO, totals=totals[i], period=period[i],
+                        voltage_limit_V=5000.0) for i, a in enumerate(acts)]
+    got = D.actuator_statuses(names, hws, acts, info=INFO, totals=totals, period=period,
+                              voltage_limit_V=5000.0)
+    assert got == want
+    assert {s.level for s in got} == {D.OK, D.WARN, D.ERROR}
+    assert {s.message for s in got} >= {
+        "running", "close to the Gent lock", "command stale: timed out, holding 0 V",
+        "rejected 2 command(s) in the last period", "rejected 0 command(s) in the last period",
+        "clamped 2 command(s) to ±voltage_limit"}
+    assert [D.actuator_status(names[i], hws[i], a, info=INFO, totals=totals[i], period=period[i],
+                              voltage_limit_V=5000.0) for i, a in enumerate(acts)] == want
+    assert D.actuator_statuses([], [], [], info=INFO, totals=[], period=[]) == []

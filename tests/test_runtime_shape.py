@@ -65,3 +65,7 @@ def test_a_bank_reports_each_actuator_and_the_worst_of_them():
         ("/n: left", "hw/left", diag.OK), ("/n: mid", "hw/mid", diag.ERROR),
         ("/n: right", "hw/right", diag.WARN)]
     assert worst is per[1]
+    # the batch (diagnostics.actuator_statuses) gives each actuator's own status
+    assert per == [diag.actuator_status(f"/n: {name}", f"hw/{name}", a, info=INFO, totals=zero[i],
+                                        period=period[i], voltage_limit_V=5000.0)
+                   for i, (name, a) in enumerate(zip(b.names, acts))]

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import struct
 from dataclasses import dataclass
+from itertools import chain
 from typing import Sequence
 
 import numpy as np
@@ -349,43 +350,71 @@ def encode_clock(t_ns: int) -> bytes:
 
 
 # --- diagnostic_msgs/msg/DiagnosticArray ----------------------------------------------
+def _cdr_string(text: str) -> bytes:
+    """A CDR string, unpadded: uint32 length (the UTF-8 bytes and the NUL), bytes, NUL."""
+    data = text.encode("utf-8")
+    return (len(data) + 1).to_bytes(4, "little") + data + b"\x00"
+
+
+class _PaddedStrings(dict):
+    """text -> :func:`_cdr_string` of it followed by the padding to the next 4 bytes.
+
+    In a DiagnosticArray every string's uint32 length is 4-aligned, so the padding after a
+    string depends on its own length only and can go with its bytes, once per distinct
+    text: what follows a string is 4-aligned (another string's length, a values count)
+    but for the level byte of the next status, which the encoder handles. Filled on
+    demand (``__missing__``), looked up from C (``map(strings.__getitem__, ...)``).
+    """
+
+    __slots__ = ("_tails",)
+
+    def __init__(self, pad: bytes) -> None:
+        super().__init__()
+        # the NUL and the padding after L bytes of text: L + 1 bytes after an aligned length
+        self._tails = [b"\x00" + pad * ((-(r + 1)) % 4) for r in range(4)]
+
+    def __missing__(self, text: str) -> bytes:
+        data = text.encode("utf-8")
+        n = len(data)
+        chunk = self[text] = (n + 1).to_bytes(4, "little") + data + self._tails[n % 4]
+        return chunk
+
+
 def encode_diagnostic_array(stamp_ns: int,
                             statuses: Sequence[tuple[int, str, str, str,
                                                      Sequence[tuple[str, str]]]],
                             frame_id: str = "") -> bytes:
     """CDR of diagnostic_msgs/msg/DiagnosticArray.
 
-    Each status is ``(level, name, message, hardware_id, [(key, value), ...])``. Strings
-    are encoded once each per call (a bank's statuses repeat their keys), so a node with
-    a thousand actuators encodes its diagnostics in a few tens of milliseconds.
+    Each status is ``(level, name, message, hardware_id, [(key, value), ...])``. A bank of
+    a thousand actuators publishes a thousand statuses of 36 keys each, once a second,
+    holding the GIL: so the message is one ``bytes.join`` of chunks, each distinct text
+    encoded once per call with its padding (:class:`_PaddedStrings`; keys, names and most
+    values repeat), the values of a status looked up from C. The one alignment that is not
+    a string's own is a status's start: its level byte comes right after the previous
+    status's last value (unpadded) and the padding after the level byte depends on where
+    that value ended.
     """
     w = _W()
     w.header(stamp_ns, frame_id)
     w.u32(len(statuses))
-    b = w.b
-    enc: dict[str, bytes] = {}
-    pack = struct.pack
-
-    def string(text: str) -> None:
-        raw = enc.get(text)
-        if raw is None:
-            data = text.encode("utf-8")
-            raw = enc[text] = pack("<I", len(data) + 1) + data + b"\x00"
-        pad = (-(len(b) - 4)) % 4
-        if pad:
-            b.extend(_PAD * pad)
-        b.extend(raw)
-
+    pad = _PAD
+    padded = _PaddedStrings(pad)
+    lookup = padded.__getitem__
+    flat = chain.from_iterable
+    parts = [bytes(w.b)]
+    append, extend = parts.append, parts.extend
+    end = 0                       # where the last part ends, modulo 4 (from the header's end)
     for level, name, message, hardware_id, values in statuses:
-        b.append(level & 0xFF)
-        string(name)
-        string(message)
-        string(hardware_id)
-        pad = (-(len(b) - 4)) % 4
-        if pad:
-            b.extend(_PAD * pad)
-        b.extend(pack("<I", len(values)))
-        for k, v in values:
-            string(k)
-            string(v)
-    return bytes(b)
+        append(bytes((level & 0xFF,)) + pad * ((-(end + 1)) % 4))
+        append(lookup(name))
+        append(lookup(message))
+        append(lookup(hardware_id))
+        append(len(values).to_bytes(4, "little"))
+        if values:
+            extend(map(lookup, flat(values)))
+            parts[-1] = last = _cdr_string(values[-1][1])   # the next level byte follows it
+            end = len(last) % 4
+        else:
+            end = 0
+    return b"".join(parts)

@@ -9,13 +9,15 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any, Mapping
+from itertools import repeat
+from operator import attrgetter
+from typing import Any, Callable, Mapping, Sequence
 
 from .engine import EngineStats
 
 __all__ = ["OK", "WARN", "ERROR", "STALE", "Status", "EngineInfo", "fmt", "integrator_status",
-           "command_status", "actuator_status", "recorder_status", "observer_status", "COUNTERS",
-           "BANK_COUNTERS"]
+           "command_status", "actuator_status", "actuator_statuses", "recorder_status",
+           "observer_status", "COUNTERS", "BANK_COUNTERS"]
 
 OK, WARN, ERROR, STALE = 0, 1, 2, 3
 
@@ -136,10 +138,16 @@ def command_level(period: Mapping[str, int], timed_out: bool) -> tuple[int, str]
     """The command input's level and message from the counters of the last period."""
     rejected = (period["rejected_nonfinite"] + period["rejected_negative"] + period["undecodable"]
                 + period.get("rejected_length", 0))
-    if rejected or period["dropped_overflow"]:
+    return _input_level(rejected, period["dropped_overflow"], period["clamped"], timed_out)
+
+
+def _input_level(rejected: int, dropped_overflow: int, clamped: int,
+                 timed_out: bool) -> tuple[int, str]:
+    """:func:`command_level` of the period's counts that it reads (summed: `rejected`)."""
+    if rejected or dropped_overflow:
         return WARN, f"rejected {rejected} command(s) in the last period"
-    if period["clamped"]:
-        return WARN, f"clamped {period['clamped']} command(s) to ±voltage_limit"
+    if clamped:
+        return WARN, f"clamped {clamped} command(s) to ±voltage_limit"
     if timed_out:
         return WARN, "command stale: timed out, holding 0 V"
     return OK, "ok"
@@ -176,39 +184,87 @@ def actuator_status(name: str, hardware_id: str, act, *, info: EngineInfo,
 
     `act` is its :class:`~dea_twin.runtime.engine.ActuatorStats`. ERROR while it is frozen
     by a fault (``<name>/reset`` revives it); WARN close to the Gent lock or when commands
-    were refused, clamped or timed out in the period; OK otherwise.
+    were refused, clamped or timed out in the period; OK otherwise. The one actuator of
+    :func:`actuator_statuses`.
     """
-    values: dict[str, Any] = {
-        "applied_voltage_V": act.u_held_V, "applied_since_step": act.u_since_step,
-        "fault": act.fault or "", "fault_step": act.fault_step if act.fault else "",
-        "gent_min_denominator": act.gent_min_denominator,
-        "gent_min_denominator_run": act.gent_min_denominator_run,
-        "gent_margin": info.gent_margin,
-        "integrator_error_estimate": act.integrator_error_estimate,
-        "command_age_s": act.command_age_s, "command_timed_out": act.command_timed_out,
-        "timeouts": act.timeouts, "voltage_limit_V": voltage_limit_V,
-        "breakdown_margin": act.breakdown_margin, "breakdown_margin_run": act.breakdown_margin_run,
-        "breakdown_warn_margin": act.breakdown_warn_margin,
-        "membrane_voltage_V": act.membrane_voltage_V,
-        "slew_limited_steps": act.slew_limited_steps,
-        "current_limited_steps": act.current_limited_steps,
+    return actuator_statuses([name], [hardware_id], [act], info=info, totals=[totals],
+                             period=[period], voltage_limit_V=voltage_limit_V)[0]
+
+
+#: What :func:`fmt` gives for values of exactly these types, as callables that ``map`` runs
+#: from C (any other type, a subclass or numpy's included, goes through :func:`fmt` itself).
+_FMT_BY_TYPE: dict[type, Callable[[Any], str]] = {
+    bool: {True: "true", False: "false"}.__getitem__, float: "{:.6g}".format, int: str, str: str}
+
+
+def _texts(column: Sequence[Any]) -> list[str]:
+    """``[fmt(v) for v in column]``, from C when every value is of one type of
+    :data:`_FMT_BY_TYPE` (the common case: a bank formats 36 columns of 1000 each second)."""
+    types = set(map(type, column))
+    f = _FMT_BY_TYPE.get(types.pop()) if len(types) == 1 else None
+    return list(map(f or fmt, column))
+
+
+def actuator_statuses(names: Sequence[str], hardware_ids: Sequence[str], acts: Sequence, *,
+                      info: EngineInfo, totals: Sequence[Mapping[str, int]],
+                      period: Sequence[Mapping[str, int]],
+                      voltage_limit_V: float = math.nan) -> list[Status]:
+    """:func:`actuator_status` of each actuator: ``acts[i]`` named ``names[i]``, ...
+
+    Column by column (each key's values of all actuators, formatted by one C-level map),
+    not actuator by actuator: a bank of a thousand actuators builds its statuses each
+    diagnostics period on the node's executor, holding the GIL that the real-time
+    integration thread needs.
+    """
+    n = len(acts)
+
+    def column(field: str) -> list:
+        return list(map(attrgetter(field), acts))
+    fault = column("fault")
+    columns: dict[str, list] = {   # key -> its values, one per actuator, in the published order
+        "applied_voltage_V": column("u_held_V"), "applied_since_step": column("u_since_step"),
+        "fault": [f or "" for f in fault],
+        "fault_step": [s if f else "" for f, s in zip(fault, column("fault_step"))],
+        "gent_min_denominator": column("gent_min_denominator"),
+        "gent_min_denominator_run": column("gent_min_denominator_run"),
+        "gent_margin": [info.gent_margin] * n,
+        "integrator_error_estimate": column("integrator_error_estimate"),
+        "command_age_s": column("command_age_s"),
+        "command_timed_out": column("command_timed_out"), "timeouts": column("timeouts"),
+        "voltage_limit_V": [voltage_limit_V] * n,
+        "breakdown_margin": column("breakdown_margin"),
+        "breakdown_margin_run": column("breakdown_margin_run"),
+        "breakdown_warn_margin": column("breakdown_warn_margin"),
+        "membrane_voltage_V": column("membrane_voltage_V"),
+        "slew_limited_steps": column("slew_limited_steps"),
+        "current_limited_steps": column("current_limited_steps"),
     }
     for key in BANK_COUNTERS:
-        values[key] = totals.get(key, 0)
-        values[key + "_period"] = period.get(key, 0)
-    if act.fault is not None:
-        level, message = ERROR, f"fault: {act.fault} (call its reset service)"
-    elif act.gent_min_denominator < 5 * info.gent_margin:
-        level, message = WARN, "close to the Gent lock"
-    elif act.breakdown_margin >= act.breakdown_warn_margin:
-        level, message = WARN, (f"close to dielectric breakdown: field at "
-                                f"{act.breakdown_margin:.3g} of the breakdown field")
-    else:
-        level, message = command_level({k: period.get(k, 0) for k in BANK_COUNTERS},
-                                       act.command_timed_out)
-        if level == OK:
-            message = "running"
-    return Status(level, name, message, hardware_id, _values(values))
+        columns[key] = [t.get(key, 0) for t in totals]
+        columns[key + "_period"] = [p.get(key, 0) for p in period]
+    # each status's values, (key, text) pairs made a column at a time and gathered by zip
+    values = zip(*(list(zip(repeat(key), _texts(column))) for key, column in columns.items()))
+    rejected = map(sum, zip(columns["rejected_nonfinite_period"],
+                            columns["rejected_negative_period"], columns["undecodable_period"],
+                            columns["rejected_length_period"]))
+    gent_lock = 5 * info.gent_margin
+    out = []
+    for name, hw, act, vals, rej, dropped, clamped in zip(
+            names, hardware_ids, acts, values, rejected, columns["dropped_overflow_period"],
+            columns["clamped_period"], strict=True):
+        if act.fault is not None:
+            level, message = ERROR, f"fault: {act.fault} (call its reset service)"
+        elif act.gent_min_denominator < gent_lock:
+            level, message = WARN, "close to the Gent lock"
+        elif act.breakdown_margin >= act.breakdown_warn_margin:
+            level, message = WARN, (f"close to dielectric breakdown: field at "
+                                    f"{act.breakdown_margin:.3g} of the breakdown field")
+        else:
+            level, message = _input_level(rej, dropped, clamped, act.command_timed_out)
+            if level == OK:
+                message = "running"
+        out.append(Status(level, name, message, hw, vals))
+    return out
 
 
 def recorder_status(name: str, hardware_id: str, writer_status,

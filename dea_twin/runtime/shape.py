@@ -93,10 +93,10 @@ class Bank(Single):
 
     def command_statuses(self, fqn: str, hw: str, *, stats, info, totals, period,
                          voltage_limit_V: float, allow_negative: bool) -> tuple[list, diag.Status]:
-        per = [diag.actuator_status(f"{fqn}: {name}", f"{hw}/{name}", stats.actuators[i],
-                                    info=info, totals=totals[i], period=period[i],
-                                    voltage_limit_V=voltage_limit_V)
-               for i, name in enumerate(self.names)]
+        per = diag.actuator_statuses([f"{fqn}: {name}" for name in self.names],
+                                     [f"{hw}/{name}" for name in self.names], stats.actuators,
+                                     info=info, totals=totals, period=period,
+                                     voltage_limit_V=voltage_limit_V)
         return per, max(per, key=lambda s: s.level)
 
 
