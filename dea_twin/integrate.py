@@ -64,7 +64,7 @@ def load_pure(module, name: str):
     return mod
 
 
-#: Sub-steps for a step whose embedded error estimate exceeds REFINE_TOL (see FixedStepDP5).
+#: Most sub-steps for a step whose embedded error estimate exceeds REFINE_TOL (see FixedStepDP5).
 REFINE_FACTOR = 8
 REFINE_TOL = 1e-7
 
@@ -192,10 +192,12 @@ class FixedStepDP5:
     backend : {"auto", "numba", "python"}
         ``auto`` uses numba when it is importable.
     refine_factor : int
-        A step whose embedded error estimate exceeds `refine_tol` is taken again as
-        this many equal sub-steps (1: a plain fixed-step method). Outputs stay on the
-        grid t = k·dt and the result is still deterministic: the decision depends
-        only on the state and the input.
+        A step whose embedded error estimate exceeds `refine_tol` is taken again in
+        equal sub-steps, at most this many (1: a plain fixed-step method): the fewest of
+        2, 4, 8, ... whose summed error estimate/n⁴ is within `refine_tol`
+        (:func:`dea_twin.kernel.refine_subs`). Outputs stay on the grid t = k·dt and the
+        result is still deterministic: the decision depends only on the state and the
+        input.
     refine_tol : float
         Threshold on the per-step estimate (see :attr:`max_error_estimate`).
 

@@ -98,7 +98,8 @@ _TWO_PI = 6.283185307179586
 #: Revision of the kernels' arithmetic: which operations, in which order, give a trajectory's
 #: bits. It is recorded in every bag (`kernel_arithmetic`), and a replay that finds a bag of
 #: another revision says why its states differ in the last bits. 1: until 2026-12; 2: the
-#: right-hand side with 8 divisions instead of 20 (:func:`rates`).
+#: right-hand side with 8 divisions instead of 20 (:func:`rates`), and a step after a jump
+#: taken again in as few sub-steps as its estimate needs (:func:`refine_subs`), not always 8.
 ARITHMETIC = 2
 
 
@@ -179,6 +180,24 @@ def broke_down(lam, u, P):
     if e >= P[_P_BD_FLOOR] or lam < 1.0:
         return e / (P[_P_BD_COEF] * lam ** P[_P_BD_EXP]) >= 1.0
     return False
+
+
+@_jit_inline
+def refine_subs(est, bad, refine_tol, refine_factor):
+    """Sub-steps for a step taken again: the fewest of 2, 4, 8, ... (at most `refine_factor`)
+    whose summed local error, est/n⁴ for an error ∝ h⁵, is within `refine_tol`; a full step
+    that failed gets `refine_factor`.
+
+    Right after a jump the estimate falls about fivefold per step as the fast mode decays:
+    the first steps still take all `refine_factor` sub-steps (they bound the accuracy), the
+    last ones before the estimate is back under `refine_tol` take 2 or 4.
+    """
+    if bad:
+        return refine_factor
+    n = 2
+    while n < refine_factor and est > refine_tol * (n * n * n * n):
+        n *= 2
+    return n if n < refine_factor else refine_factor
 
 
 @_jit
@@ -612,8 +631,8 @@ def _run7(state, k0, n, dt, P, A, B, C, E, code, WP, TT, TU, nT, u_steps,
                 k04 = k64
             if nsub == 1 and refine_factor > 1 and (bad or est > refine_tol):
                 # take the step again in sub-steps, from the same start and stage 1
+                nsub = refine_subs(est, bad, refine_tol, refine_factor)
                 status = OK
-                nsub = refine_factor
             else:
                 break
         if not bad and broke_down(z0, us, P):
@@ -698,10 +717,11 @@ def run(state, k0, n, dt, P, A, B, C, E, NS, code, WP, TT, TU, nT, u_steps,
     err_steps : array
         Per-step local error estimates when its length is at least `n`.
     refine_factor, refine_tol : int, float
-        A step whose embedded error estimate exceeds `refine_tol` is taken again as
-        `refine_factor` equal sub-steps (1: never). This happens right after a jump of
-        the input, where the fast Kelvin–Voigt mode is excited and a full step
-        resolves it poorly; the outputs stay on the grid t = k·dt.
+        A step whose embedded error estimate exceeds `refine_tol` is taken again in
+        equal sub-steps, at most `refine_factor` (1: never; :func:`refine_subs` says how
+        many). This happens right after a jump of the input, where the fast Kelvin–Voigt
+        mode is excited and a full step resolves it poorly; the outputs stay on the grid
+        t = k·dt.
     K, Y : scratch of length NS*5 and 15 (used by the generic loop only).
 
     A 7-stage tableau (Dormand–Prince) goes to :func:`_run7`, the same loop unrolled on
@@ -931,8 +951,8 @@ def _run_generic(state, k0, n, dt, P, A, B, C, E, NS, code, WP, TT, TU, nT, u_st
                 K[4] = K[b + 4]
             if nsub == 1 and refine_factor > 1 and (bad or est > refine_tol):
                 # take the step again in sub-steps, from the same start and stage 1
+                nsub = refine_subs(est, bad, refine_tol, refine_factor)
                 status = OK
-                nsub = refine_factor
             else:
                 break
             for c5 in range(5):

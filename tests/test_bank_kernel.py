@@ -142,6 +142,47 @@ def test_each_actuator_is_a_single_twin(vhb, N, route):
     assert not same(plain.y[0], bank.y[0])
 
 
+@pytest.mark.parametrize("mod", ["kernel", "bank"])
+def test_a_refined_step_takes_as_many_sub_steps_as_its_estimate_needs(mod):
+    """The fewest of 2, 4, 8 whose summed estimate (est/n⁴) is within the tolerance; a failed
+    full step, or an estimate beyond what the most sub-steps reach, gets them all. The bank's
+    copy decides as the scalar kernel does."""
+    from dea_twin.bank import kernel as BK
+    fn = kernel.refine_subs if mod == "kernel" else BK.refine_subs1
+    tol = 1e-7
+    cases = [(1.5e-7, False, 8, 2), (16e-7, False, 8, 2), (16.1e-7, False, 8, 4),
+             (256e-7, False, 8, 4), (257e-7, False, 8, 8), (1.0, False, 8, 8),
+             (0.0, True, 8, 8), (1.0, False, 5, 5), (2e-6, False, 5, 4), (2e-6, False, 3, 3),
+             (1.0, False, 2, 2), (1.0, False, 16, 16), (1e-4, False, 16, 8)]
+    for est, bad, factor, want in cases:
+        assert fn(est, bad, tol, factor) == want, (est, bad, factor)
+    for est in np.geomspace(1e-7, 1.0, 200):
+        for factor in (2, 3, 8, 16):
+            assert BK.refine_subs1(est, False, tol, factor) == kernel.refine_subs(est, False, tol,
+                                                                                  factor)
+
+
+@needs_numba
+def test_lanes_refined_in_different_sub_step_counts_in_one_block_are_single_twins(vhb):
+    """Jumps of different sizes at one step: their lanes' steps after it are taken again in
+    8, 4 or 2 sub-steps, gathered by count, and each lane stays its single twin."""
+    jumps = [3000.0, 400.0, 60.0, 3000.0, 10.0, 150.0]
+    N, n = len(jumps), 40
+    params = bank_params(vhb, N, seed=5)
+    u = np.full((n, N), 2000.0)
+    u[10:] += np.array(jumps)
+    counts = set()
+    for a, p in enumerate(params):   # the sub-step counts the lanes' steps get
+        ig = FixedStepDP5(p, DT, refine_factor=1)
+        est = ig.advance_held(u[:, a], store_err=True).err_steps
+        counts |= {kernel.refine_subs(e, False, 1e-7, 8) for e in est if e > 1e-7}
+    assert counts == {2, 4, 8}
+    refs = reference(params, u, stride=1)
+    bank = BankIntegrator(params, DT)
+    bank.route = "soa"
+    assert_matches(bank, bank.advance_held(u, stride=1), refs, n)
+
+
 @needs_numba
 def test_without_refinement_matches_plain_single_twins(vhb):
     N, n = 7, 800

@@ -210,8 +210,11 @@ def test_actuator_data_alone_cannot_separate_moduli_from_the_electrostatic_facto
 
 
 def test_twin_bag_is_read_and_fitted(base):
+    from dea_twin.bag.replay import load_run
     ds = read_dataset(str(BAGS / "step_3kv.mcap"))
-    assert ds.kind == "actuator" and ds.n > 2000 and ds.held[0] == "steps"
+    # every recorded state is a sample
+    n_states = len(load_run(BAGS / "step_3kv.mcap").state_y)
+    assert ds.kind == "actuator" and ds.n == n_states > 1500 and ds.held[0] == "steps"
     assert ds.drive[0] == 0.0 and ds.drive.max() == 3000.0
     free = F.make_free(["electrostatic_factor"], base.replace(electrostatic_factor=0.7), [ds])
     res = F.fit(F.Problem(base.replace(electrostatic_factor=0.7), [ds], free), n_starts=1,
@@ -371,8 +374,10 @@ def test_fit_command_outputs_round_trip_into_simulate_and_the_node_loader(tmp_pa
 
 def test_any_bag_with_voltage_and_stretch_topics(base):
     opts = DataOptions(voltage_topic="/dea_demo/voltage_cmd", stretch_topic="/dea_demo/state")
+    from dea_twin.bag.replay import load_run
     ds = read_dataset(str(BAGS / "step_3kv.mcap"), opts)
-    assert ds.kind == "actuator" and ds.held[0] == "zoh" and ds.n > 2000
+    n_states = len(load_run(BAGS / "step_3kv.mcap").state_y)
+    assert ds.kind == "actuator" and ds.held[0] == "zoh" and ds.n == n_states > 1500
     assert ds.drive[0] == 0.0 and ds.drive[-1] == 3000.0
     p0 = base.replace(electrostatic_factor=0.7)
     free = F.make_free(["electrostatic_factor"], p0, [ds])

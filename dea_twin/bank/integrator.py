@@ -182,8 +182,8 @@ class BankIntegrator:
         ``auto`` uses numba when it is importable; both give identical bits.
     refine_factor, refine_tol : int, float
         As in :class:`~dea_twin.integrate.FixedStepDP5`: a step whose embedded
-        estimate exceeds `refine_tol` is redone as `refine_factor` sub-steps, per
-        actuator.
+        estimate exceeds `refine_tol` is redone in sub-steps (at most `refine_factor`,
+        as many as its estimate needs), per actuator.
     threads : int, optional
         Threads that step the actuators, each a contiguous share of them (numba
         backend; :attr:`threads` may be set later). :func:`default_threads` when None.
@@ -252,6 +252,7 @@ class BankIntegrator:
         self._MON1c = np.zeros(N)
         self._BADc = np.zeros(N, dtype=np.int64)
         self._R = np.zeros(N, dtype=np.int64)
+        self._RS = np.zeros(N, dtype=np.int64)
         self._Y = np.empty((5, N))
         self._F = np.zeros((5, N))
         self._UF = np.full(N, math.nan)
@@ -535,7 +536,7 @@ class BankIntegrator:
         args = (self._Y, self._F, self._UF, self._ST, self._FK, nd, self._MON0, self._MON1,
                 self._PT, u)
         scratch = (self._K, self._Z, self._S, self._SE, self._EST, self._BAD, self._Yc,
-                   self._Uc, self._PTc, self._MON1c, self._BADc, self._R)
+                   self._Uc, self._PTc, self._MON1c, self._BADc, self._R, self._RS)
         tab = (self._A, self._B, self._E, self._NS)
         if self.backend == "numba":
             run = self._mod.run_bank

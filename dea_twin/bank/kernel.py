@@ -2,9 +2,9 @@
 
 The method is exactly the one of the scalar kernel :func:`dea_twin.kernel.run` in
 held mode (Dormand–Prince 5(4) with FSAL, stage 1 re-evaluated when the held
-voltage changes, a step whose embedded estimate exceeds ``refine_tol`` redone as
-``refine_factor`` sub-steps from the same start, failures leave the step not
-taken). Every actuator ("lane") goes through the same operations in the same
+voltage changes, a step whose embedded estimate exceeds ``refine_tol`` redone in
+sub-steps from the same start, as many as :func:`dea_twin.kernel.refine_subs` says
+(at most ``refine_factor``), failures leave the step not taken). Every actuator ("lane") goes through the same operations in the same
 order as the scalar kernel, only ``+ - * /`` on float64, so each lane is bit for
 bit the trajectory of a single-actuator :class:`~dea_twin.integrate.FixedStepDP5`
 fed the same voltages, whatever the number of lanes, their order or the batching.
@@ -24,8 +24,9 @@ runs them on several threads (the kernel releases the GIL). Per step of a block:
    lanes, the last stage fused with the solution and the estimate; :func:`attempt`,
    the same operations with loops over the tableau, for other stage counts);
 3. lanes whose estimate exceeds ``refine_tol`` (or that failed the full step) are
-   gathered into compact rows and stepped again with ``refine_factor`` sub-steps,
-   then scattered back;
+   gathered into compact rows, those of one sub-step count (2, 4, ... up to
+   ``refine_factor``, from each lane's own estimate) together, stepped again in
+   that many sub-steps, then scattered back;
 4. accepted lanes commit; a lane that fails is frozen at its last valid state
    with its status code and the failing step index.
 
@@ -139,6 +140,17 @@ def broke_down1(lam, u, thick, coef, expo, floor):
     if e >= floor or lam < 1.0:
         return e / (coef * lam ** expo) >= 1.0
     return False
+
+
+@_jit_inline
+def refine_subs1(est, bad, refine_tol, refine_factor):
+    """:func:`dea_twin.kernel.refine_subs` (the same decision)."""
+    if bad:
+        return refine_factor
+    n = 2
+    while n < refine_factor and est > refine_tol * (n * n * n * n):
+        n *= 2
+    return n if n < refine_factor else refine_factor
 
 
 @_jit_inline
@@ -666,7 +678,7 @@ def attempt7(lo, hi, nsub, h, Y0, K, U, PT, S, EST, BAD, MON1, A, B, E):
 @_jit
 def run_bank(lo, hi, block, k0, n, dt, Y, F, UF, ST, FK, ND, MON0, MON1, PT, U, per_step,
              A, B, E, NS, stride, out_y, out_u, refine_factor, refine_tol,
-             K, Z, S, SE, EST, BAD, Yc, Uc, PTc, MON1c, BADc, R):
+             K, Z, S, SE, EST, BAD, Yc, Uc, PTc, MON1c, BADc, R, RS):
     """Advance lanes lo..hi-1 `n` steps from step index `k0` with held voltages, in place.
 
     The lanes are taken `block` at a time, each block through all `n` steps before the
@@ -706,8 +718,8 @@ def run_bank(lo, hi, block, k0, n, dt, Y, F, UF, ST, FK, ND, MON0, MON1, PT, U, 
     refine_factor, refine_tol : int, float
         As in :func:`dea_twin.kernel.run`.
     K, Z, S, SE, EST, BAD : scratch rows (NS*5, N), (5, N) x3, (N,), (N,) int.
-    Yc, Uc, PTc, MON1c, BADc, R : scratch for the refined lanes: rows (5, N), (N,),
-        (PX_ROWS, N), (N,), (N,) int, (N,) int.
+    Yc, Uc, PTc, MON1c, BADc, R, RS : scratch for the refined lanes: rows (5, N), (N,),
+        (PX_ROWS, N), (N,), (N,) int, (N,) int, (N,) int.
 
     Returns
     -------
@@ -763,7 +775,7 @@ def run_bank(lo, hi, block, k0, n, dt, Y, F, UF, ST, FK, ND, MON0, MON1, PT, U, 
                 attempt7(b0, b1, one, dt, Y, K, ur, PT, S, EST, BAD, MON1, A, B, E)
             else:
                 attempt(b0, b1, one, dt, Y, K, ur, PT, Z, S, SE, EST, BAD, MON1, A, B, E, NS)
-            # 3. commit, fail, or queue for sub-steps
+            # 3. commit, fail, or queue for sub-steps (with their number)
             M = 0
             for a in range(b0, b1):
                 if ST[a] != OK:
@@ -771,6 +783,7 @@ def run_bank(lo, hi, block, k0, n, dt, Y, F, UF, ST, FK, ND, MON0, MON1, PT, U, 
                 b = BAD[a]
                 if refine_factor > 1 and (b != OK or EST[a] > refine_tol):
                     R[b0 + M] = a
+                    RS[b0 + M] = refine_subs1(EST[a], b != OK, refine_tol, refine_factor)
                     M += 1
                 elif b != OK:
                     ST[a] = b
@@ -788,11 +801,19 @@ def run_bank(lo, hi, block, k0, n, dt, Y, F, UF, ST, FK, ND, MON0, MON1, PT, U, 
                     if EST[a] > MON0[a]:
                         MON0[a] = EST[a]
                     ND[a] += 1
-            # 4. the queued lanes again in sub-steps, from the same start and stage 1,
-            # gathered into columns b0.. of the scratch rows
-            if M > 0:
-                for j in range(b0, b0 + M):
-                    a = R[j]
+            # 4. the queued lanes again in sub-steps, from the same start and stage 1: those
+            # of each sub-step count (2, 4, ..., refine_factor) gathered into columns b0.. of
+            # the scratch rows, stepped together, scattered back
+            m = 2
+            while M > 0:
+                if m > refine_factor:
+                    m = refine_factor
+                Mm = 0
+                for q in range(b0, b0 + M):
+                    if RS[q] != m:
+                        continue
+                    a = R[q]
+                    j = b0 + Mm
                     for c in range(5):
                         Yc[c][j] = Y[c][a]
                         K[c][j] = F[c][a]
@@ -801,30 +822,40 @@ def run_bank(lo, hi, block, k0, n, dt, Y, F, UF, ST, FK, ND, MON0, MON1, PT, U, 
                     Uc[j] = ur[a]
                     MON1c[j] = MON1[a]
                     BADc[j] = OK
-                if NS == 7:
-                    attempt7(b0, b0 + M, refine_factor, dt / refine_factor, Yc, K, Uc, PTc, S,
-                             EST, BADc, MON1c, A, B, E)
-                else:
-                    attempt(b0, b0 + M, refine_factor, dt / refine_factor, Yc, K, Uc, PTc, Z, S,
-                            SE, EST, BADc, MON1c, A, B, E, NS)
-                for j in range(b0, b0 + M):
-                    a = R[j]
-                    MON1[a] = MON1c[j]
-                    b = BADc[j]
-                    if b == OK and broke_down1(S[0][j], Uc[j], PT[_P_THICK][a], PT[_P_BD_COEF][a],
-                                               PT[_P_BD_EXP][a], PT[_P_BD_FLOOR][a]):
-                        b = DIELECTRIC_BREAKDOWN
-                    if b != OK:
-                        ST[a] = b
-                        FK[a] = k
-                        n_failed += 1
+                    Mm += 1
+                if Mm > 0:
+                    if NS == 7:
+                        attempt7(b0, b0 + Mm, m, dt / m, Yc, K, Uc, PTc, S, EST, BADc, MON1c,
+                                 A, B, E)
                     else:
-                        for c in range(5):
-                            Y[c][a] = S[c][j]
-                            F[c][a] = K[last * 5 + c][j]
-                        if EST[j] > MON0[a]:
-                            MON0[a] = EST[j]
-                        ND[a] += 1
+                        attempt(b0, b0 + Mm, m, dt / m, Yc, K, Uc, PTc, Z, S, SE, EST, BADc,
+                                MON1c, A, B, E, NS)
+                    j = b0
+                    for q in range(b0, b0 + M):
+                        if RS[q] != m:
+                            continue
+                        a = R[q]
+                        MON1[a] = MON1c[j]
+                        b = BADc[j]
+                        if b == OK and broke_down1(S[0][j], Uc[j], PT[_P_THICK][a],
+                                                   PT[_P_BD_COEF][a], PT[_P_BD_EXP][a],
+                                                   PT[_P_BD_FLOOR][a]):
+                            b = DIELECTRIC_BREAKDOWN
+                        if b != OK:
+                            ST[a] = b
+                            FK[a] = k
+                            n_failed += 1
+                        else:
+                            for c in range(5):
+                                Y[c][a] = S[c][j]
+                                F[c][a] = K[last * 5 + c][j]
+                            if EST[j] > MON0[a]:
+                                MON0[a] = EST[j]
+                            ND[a] += 1
+                        j += 1
+                if m >= refine_factor:
+                    break
+                m *= 2
             if stride > 0 and (k + 1) % stride == 0:
                 for c in range(5):
                     dst = out_y[n_out * 5 + c]
