@@ -1,5 +1,6 @@
 """The integration thread's priority gives up SCHED_FIFO while the thread needs more than half a
-core, and takes it back once it sleeps again (runtime/priority.py), driven by fake clocks."""
+core (keeping its lowered nice value), and takes it back once it sleeps again
+(runtime/priority.py), driven by fake clocks."""
 from __future__ import annotations
 
 import os
@@ -73,7 +74,9 @@ def test_a_thread_that_cannot_keep_up_releases_sched_fifo_and_takes_it_back_when
     assert g.fifo
     drive(th, g, 200, 1.0)          # the first window ends above half a core
     assert not g.fifo and th.calls == ["fifo 10", "normal"] and g.releases == 1
-    assert g.label == "normal (SCHED_FIFO 10 released: the thread used 100% of a core)"
+    # released, it competes at the nice value taken on entry (it counts outside SCHED_FIFO)
+    assert g.label == "nice -10 (SCHED_FIFO 10 released: the thread used 100% of a core)"
+    assert th.nice == -10
     drive(th, g, 2000, 0.4)         # between the thresholds: stays normal (hysteresis)
     assert not g.fifo and th.calls == ["fifo 10", "normal"]
     drive(th, g, 1000, 0.1)         # a whole quiet window: SCHED_FIFO again
@@ -163,3 +166,61 @@ def test_on_a_real_thread_a_busy_loop_gives_sched_fifo_up():
     assert seen["before"] == os.SCHED_FIFO
     assert seen["after"] == os.SCHED_OTHER
     assert seen["label"].startswith("normal (SCHED_FIFO 1 released: the thread used")
+
+
+def test_helper_threads_follow_the_nice_value_once():
+    """`follow` lends the nice value taken on entry to the threads that compute for this one
+    (the bank's workers), once each; without a nice value of its own it lends nothing."""
+    th = FakeThread()
+    lent = []
+    g = ThreadPriority(realtime=True, rt_priority=10, nice_increment=-10, window_ns=500 * MS,
+                       wall_ns=lambda: th.wall, cpu_ns=lambda: th.cpu, set_fifo=th.set_fifo,
+                       set_normal=th.set_normal, add_nice=th.add_nice,
+                       set_nice_of=lambda tid, nice: lent.append((tid, nice)))
+    g.enter()
+    g.follow((11, 12))
+    g.follow((11, 12, 13))
+    assert lent == [(11, -10), (12, -10), (13, -10)]
+    plain = ThreadPriority(realtime=True, rt_priority=10, nice_increment=0,
+                           set_fifo=th.set_fifo, set_nice_of=lambda tid, nice: lent.append(tid))
+    plain.enter()
+    plain.follow((14,))
+    assert lent[-1] == (13, -10)
+
+
+@pytest.mark.skipif(not hasattr(os, "setpriority"), reason="no per-thread nice values")
+def test_on_real_threads_a_follower_gets_the_nice_value():
+    """The real system call on a waiting thread (a raised nice value: no permission needed)."""
+    ready, done = threading.Event(), threading.Event()
+    tid = {}
+
+    def follower():
+        tid["id"] = threading.get_native_id()
+        ready.set()
+        done.wait(10)
+
+    def leader():
+        g = ThreadPriority(realtime=False, rt_priority=0, nice_increment=3)
+        g.enter()
+        g.follow((tid["id"],))
+        tid["nice"] = g.nice
+
+    f = threading.Thread(target=follower)
+    f.start()
+    try:
+        assert ready.wait(10)
+        t = threading.Thread(target=leader)
+        t.start()
+        t.join(10)
+        assert os.getpriority(os.PRIO_PROCESS, tid["id"]) == tid["nice"] == \
+            os.getpriority(os.PRIO_PROCESS, 0) + 3
+    finally:
+        done.set()
+        f.join(10)
+
+
+def test_bank_workers_are_recorded_and_start_under_the_normal_scheduler():
+    from dea_twin.bank.integrator import _pool, worker_thread_ids
+    assert _pool(1).submit(threading.get_native_id).result(10) in worker_thread_ids()
+    if hasattr(os, "sched_getscheduler"):
+        assert _pool(1).submit(os.sched_getscheduler, 0).result(10) == os.SCHED_OTHER

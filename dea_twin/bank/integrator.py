@@ -34,7 +34,7 @@ from . import kernel as _compiled
 from .amplifier import BankAmplifier
 
 __all__ = ["BankIntegrator", "BankResult", "pure_bank_kernel", "FULL_STATE_SIZE", "default_threads",
-           "THREADS_ENV"]
+           "worker_thread_ids", "THREADS_ENV"]
 
 #: Banks of up to this many actuators are stepped one actuator after the other by the
 #: scalar kernel (:func:`dea_twin.kernel.run`, the very code of FixedStepDP5): below a few
@@ -88,6 +88,27 @@ def default_threads(n_actuators: int) -> int:
 
 _POOL: ThreadPoolExecutor | None = None
 _POOL_LOCK = threading.Lock()
+_WORKER_TIDS: list[int] = []
+
+
+def _worker_start() -> None:
+    """A worker thread's start: it is recorded (:func:`worker_thread_ids`), and it never keeps
+    a real-time policy inherited from the thread that happened to create it (a SCHED_FIFO
+    integration thread): whoever wants the workers raised says so (the engine lends them its
+    nice value, :meth:`~dea_twin.runtime.priority.ThreadPriority.follow`)."""
+    with _POOL_LOCK:
+        _WORKER_TIDS.append(threading.get_native_id())
+    try:
+        if os.sched_getscheduler(0) != os.SCHED_OTHER:
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    except (AttributeError, OSError):  # pragma: no cover - not Linux, or not permitted
+        pass
+
+
+def worker_thread_ids() -> tuple[int, ...]:
+    """Native ids of the bank worker threads started so far in this process."""
+    with _POOL_LOCK:
+        return tuple(_WORKER_TIDS)
 
 
 def _pool(workers: int) -> ThreadPoolExecutor:
@@ -95,7 +116,8 @@ def _pool(workers: int) -> ThreadPoolExecutor:
     global _POOL
     with _POOL_LOCK:
         if _POOL is None or _POOL._max_workers < workers:
-            _POOL = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="dea_twin_bank")
+            _POOL = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="dea_twin_bank",
+                                       initializer=_worker_start)
         return _POOL
 
 

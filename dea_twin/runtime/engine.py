@@ -44,6 +44,7 @@ from typing import Callable
 
 import numpy as np
 
+from ..bank.integrator import worker_thread_ids
 from ..electrical import amplifier_step, breakdown_margin
 from ..integrate import FixedStepDP5
 from ..model import Params, pack
@@ -1011,6 +1012,8 @@ class Engine:
         while not self._stop:
             now = time.monotonic_ns()
             self._priority.update(now)
+            # the bank's worker threads compute while this thread waits: they get its nice value
+            self._priority.follow(worker_thread_ids())
             while self._requests:
                 self._apply_request(self._requests.popleft(), now)
             if self.paused or self.fault is not None:

@@ -8,9 +8,10 @@ threads leave every ordinary process on the machine the kernel's 5 % real-time r
 
 So the priority governs itself: over each window of wall time the thread's own CPU time is
 compared with the window. Above ``release_share`` of a core the thread goes back to the normal
-scheduler (SCHED_OTHER, nice 0) and competes like any process; once it needs less than
-``regain_share`` for a whole window it takes SCHED_FIFO again. Without the permission the
-thread lowers its nice value instead (no release needed: the fair scheduler still shares).
+scheduler (SCHED_OTHER) and competes like any process, at the lowered nice value it takes on
+entry (weighted, never starving the others); once it needs less than ``regain_share`` for a
+whole window it takes SCHED_FIFO again. Without the permission the thread has only the lowered
+nice value (no release needed: the fair scheduler still shares).
 ``DEA_TWIN_RT_PRIORITY=0`` turns SCHED_FIFO off.
 
 Pure policy with the system calls passed in, so tests drive it with fake clocks.
@@ -51,6 +52,10 @@ def _add_nice(increment: int) -> int:
     return os.getpriority(os.PRIO_PROCESS, tid)
 
 
+def _set_nice_of(tid: int, nice: int) -> None:
+    os.setpriority(os.PRIO_PROCESS, tid, nice)
+
+
 class ThreadPriority:
     """Scheduling of the calling thread: :meth:`enter` once on the thread, :meth:`update` each
     iteration (cheap between windows). :attr:`label` is what diagnostics report."""
@@ -62,7 +67,8 @@ class ThreadPriority:
                  cpu_ns: Callable[[], int] = time.thread_time_ns,
                  set_fifo: Callable[[int], None] = _set_fifo,
                  set_normal: Callable[[], None] = _set_normal,
-                 add_nice: Callable[[int], int] = _add_nice) -> None:
+                 add_nice: Callable[[int], int] = _add_nice,
+                 set_nice_of: Callable[[int, int], None] = _set_nice_of) -> None:
         if not 0 < regain_share < release_share:
             raise ValueError(f"`regain_share` = {regain_share} must lie in (0, `release_share` = "
                              f"{release_share}): the two thresholds make the hysteresis")
@@ -74,28 +80,49 @@ class ThreadPriority:
         self.window_ns = int(window_ns)
         self._wall, self._cpu = wall_ns, cpu_ns
         self._set_fifo, self._set_normal, self._add_nice = set_fifo, set_normal, add_nice
+        self._set_nice_of = set_nice_of
+        self._followed: set[int] = set()
         self.fifo_allowed = False   # SCHED_FIFO was granted once: the governor may switch
         self.fifo = False           # under SCHED_FIFO now
         self.releases = 0           # times SCHED_FIFO was given up
         self.last_share = 0.0       # CPU share (of one core) over the last whole window
         self.label = "normal"
+        self.nice: int | None = None   # the nice value taken on entry (None: left as it was)
         self._w0 = self._c0 = 0
 
     def enter(self) -> None:
-        """Take the priority on the calling thread: SCHED_FIFO if real-time and allowed, else nice."""
+        """Take the priority on the calling thread: the lowered nice value, and SCHED_FIFO on top
+        if real-time and allowed (the nice value then counts once SCHED_FIFO is released)."""
+        self.nice = None
+        if self.nice_increment:
+            try:
+                self.nice = self._add_nice(self.nice_increment)
+                self.label = f"nice {self.nice}"
+            except (OSError, AttributeError):
+                pass
         if self.realtime and self.rt_priority > 0 and hasattr(os, "sched_setscheduler"):
             try:
                 self._set_fifo(self.rt_priority)
                 self.fifo_allowed = self.fifo = True
             except (OSError, AttributeError):
                 pass
-        if not self.fifo and self.nice_increment:
-            try:
-                self.label = f"nice {self._add_nice(self.nice_increment)}"
-            except (OSError, AttributeError):
-                pass
         self._w0, self._c0 = self._wall(), self._cpu()
         self._relabel()
+
+    def follow(self, tids) -> None:
+        """Lend the nice value taken on entry to the threads `tids` (native ids) that compute for
+        this one while it waits (the bank's workers): they then compete as it does outside
+        SCHED_FIFO, never above it. Threads already followed are left alone."""
+        if self.nice is None:
+            return
+        for tid in tids:
+            if tid in self._followed:
+                continue
+            self._followed.add(tid)
+            try:
+                self._set_nice_of(tid, self.nice)
+            except (OSError, AttributeError):
+                pass
 
     def update(self, now_ns: int | None = None) -> None:
         """Compare the thread's CPU time with the window that just ended; switch if the rule says so."""
@@ -125,5 +152,6 @@ class ThreadPriority:
         if self.fifo:
             self.label = f"SCHED_FIFO {self.rt_priority}"
         else:
-            self.label = (f"normal (SCHED_FIFO {self.rt_priority} released: the thread used "
+            base = "normal" if self.nice is None else f"nice {self.nice}"
+            self.label = (f"{base} (SCHED_FIFO {self.rt_priority} released: the thread used "
                           f"{self.last_share:.0%} of a core)")
