@@ -30,11 +30,14 @@ runs them on several threads (the kernel releases the GIL). Per step of a block:
 4. accepted lanes commit; a lane that fails is frozen at its last valid state
    with its status code and the failing step index.
 
-Where the time goes (AMD EPYC, AVX2, no FMA: contraction would change the bits):
-a step is about 700 multiplications and 500 additions per lane, in the scalar
-kernel's order; two multiply pipes of 4 lanes bound it at roughly 35 ns per
-lane-step, and the loop runs at about half that rate (the 125 divisions are not
-what binds it: with 13 instead, measured, the step took 66 ns instead of 70).
+Where the time goes (AMD EPYC with AVX-512, 8 lanes per instruction; no FMA:
+contraction would change the bits): per 8 lanes a step is 535 multiplications,
+336 additions and subtractions and 53 divisions, in the scalar kernel's order. The
+fused loop runs at about 30 ns per lane-step, as it did with kernel arithmetic 1
+(125 divisions, 421 multiplications: the divisions it saves are paid for in
+multiplications on this machine); the same loop with its divisions turned into
+multiplications (wrong numbers, the same data flow) runs at about 24, and two
+512-bit multiply pipes at the 2.6 GHz base clock bound it at about 13 ns.
 
 A lane computed past its own failure produces garbage that nothing reads; the
 compiled kernel uses numba's ``error_model='numpy'`` so that garbage cannot raise.
