@@ -211,6 +211,20 @@ def test_controller_reports_cpu_per_tick_and_its_status(loops):
     assert "rms error after the lead-in" in err and "holding 0 V" in err
 
 
+def test_a_run_shorter_than_a_diagnostics_period_still_reports_its_figures(tmp_path):
+    """The controller publishes its diagnostics once more as it stops: with a period of 60 s,
+    the only status carrying the run's start is that last one."""
+    with graph("/short", twin_params=PLANT,
+               control_args=("--target", SINE, "--duration", "0.5"),
+               control_params=LOOP_PARAMS + ("diagnostics_period:=60.0",)) as (w, ctl, _):
+        _, err = ctl.communicate(timeout=TIMEOUT)
+        assert ctl.returncode == 0, err
+        _, msg, kv = w.wait(lambda: next((d for d in w.diag
+                                          if d[2].get("start_stamp_ns", "0") != "0"), None),
+                            "the controller's last diagnostic", timeout=10.0)
+        assert int(kv["ticks"]) > 0 and "stopped after" in err
+
+
 def test_offline_loop_agrees_with_the_issue_figures(vhb):
     """The same law without ROS (modelled 2 ms delay): a deterministic figure of the law."""
     p = vhb.params

@@ -495,6 +495,9 @@ def run_controller(args) -> int:
             prio.update()
             node.thread_priority = prio.label
         f = node.figures()
+        # the run's last figures, published once more as it stops: a run shorter than a
+        # diagnostics period would otherwise end without one (safe_stop's wait lets it go out)
+        node._publish_diagnostics()
         node.safe_stop()
         if f["ticks"]:
             print(f"{prog}: stopped after {f['ticks']} ticks; rms error after the lead-in "
