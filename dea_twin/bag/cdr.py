@@ -366,17 +366,16 @@ class _PaddedStrings(dict):
     demand (``__missing__``), looked up from C (``map(strings.__getitem__, ...)``).
     """
 
-    __slots__ = ("_tails",)
+    __slots__ = ("_pads",)
 
     def __init__(self, pad: bytes) -> None:
         super().__init__()
-        # the NUL and the padding after L bytes of text: L + 1 bytes after an aligned length
-        self._tails = [b"\x00" + pad * ((-(r + 1)) % 4) for r in range(4)]
+        # the padding after a string of r bytes modulo 4 (its length field included)
+        self._pads = [pad * ((-r) % 4) for r in range(4)]
 
     def __missing__(self, text: str) -> bytes:
-        data = text.encode("utf-8")
-        n = len(data)
-        chunk = self[text] = (n + 1).to_bytes(4, "little") + data + self._tails[n % 4]
+        raw = _cdr_string(text)
+        chunk = self[text] = raw + self._pads[len(raw) % 4]
         return chunk
 
 
