@@ -79,17 +79,17 @@ N_PARTIALS = 27
 
 
 @_jit_inline
-def _branch_partials(lam, ilam, l2, lm4, lm5, x, i2, d, s, r, two_mu, c, iJ_b):
+def _branch_partials(lam, ilam, l2, lm4, lm5, x, i2, d, id_, s, r, two_mu, c, iJ_b):
     """Partials of Maxwell branch stress s and flow r at stretch λ (1/λ = `ilam`) and viscous
-    stretch ξ = x (1/ξ² = `i2`), with D = d the branch's Gent denominator and `iJ_b` = 1/J_β:
-    (∂s/∂λ, ∂s/∂ξ, ∂r/∂λ, ∂r/∂ξ, ∂s/∂(2μ), ∂s/∂J_β, ∂r/∂c, ∂r/∂J_β). One division."""
+    stretch ξ = x (1/ξ² = `i2`), with D = d the branch's Gent denominator (1/D = `id_`, the
+    reciprocal the rates took) and `iJ_b` = 1/J_β: (∂s/∂λ, ∂s/∂ξ, ∂r/∂λ, ∂r/∂ξ, ∂s/∂(2μ),
+    ∂s/∂J_β, ∂r/∂c, ∂r/∂J_β). No division."""
     xx = x * x
     ix = x * i2
     ix2 = i2
     ix3 = ix2 * ix
     x3 = xx * x
     x4 = xx * xx
-    id_ = 1.0 / d
     idd = id_ * id_
     # D = 1 − (2λ²ξ⁻² + λ⁻⁴ξ⁴ − 3)/J_β
     dd_l = -(4.0 * lam * ix2 - 4.0 * lm5 * x4) * iJ_b
@@ -181,7 +181,7 @@ def _partials(lam, v, x1, x2, x3, u, P, im, iJ_a, iJ_b):
         d_min = d_3
 
     # --- partial derivatives (the values above untouched; `im`, `iJ_a`, `iJ_b`: 1/m, 1/J_α,
-    # 1/J_β; four divisions) ---
+    # 1/J_β; the branches' 1/D from the rates above; one division) ---
     ilam = lm4 * l2 * lam
     id_a = 1.0 / d_a
     # Kelvin–Voigt spring 2μ_α (λ − λ⁻⁵)/D_α, D_α = 1 − (2λ² + λ⁻⁴ − 3)/J_α
@@ -189,11 +189,14 @@ def _partials(lam, v, x1, x2, x3, u, P, im, iJ_a, iJ_b):
     dd_a = -(4.0 * lam - 4.0 * lm5) * iJ_a
     ds_a = P[_P_TWO_MU_A] * ((1.0 + 5.0 * lm5 * ilam) * d_a - num_a * dd_a) * (id_a * id_a)
     sl1, sx1, rl1, rx1, sm1, sj1, rc1, rj1 = _branch_partials(
-        lam, ilam, l2, lm4, lm5, x1, i2_1, d_1, s_1, r_1, P[_P_TWO_MU_B], P[_P_RATE_B], iJ_b)
+        lam, ilam, l2, lm4, lm5, x1, i2_1, d_1, id_1, s_1, r_1, P[_P_TWO_MU_B], P[_P_RATE_B],
+        iJ_b)
     sl2, sx2, rl2, rx2, sm2, sj2, rc2, rj2 = _branch_partials(
-        lam, ilam, l2, lm4, lm5, x2, i2_2, d_2, s_2, r_2, P[_P_TWO_MU_B + 1], P[_P_RATE_B + 1], iJ_b)
+        lam, ilam, l2, lm4, lm5, x2, i2_2, d_2, id_2, s_2, r_2, P[_P_TWO_MU_B + 1], P[_P_RATE_B + 1],
+        iJ_b)
     sl3, sx3, rl3, rx3, sm3, sj3, rc3, rj3 = _branch_partials(
-        lam, ilam, l2, lm4, lm5, x3, i2_3, d_3, s_3, r_3, P[_P_TWO_MU_B + 2], P[_P_RATE_B + 2], iJ_b)
+        lam, ilam, l2, lm4, lm5, x3, i2_3, d_3, id_3, s_3, r_3, P[_P_TWO_MU_B + 2], P[_P_RATE_B + 2],
+        iJ_b)
     return (v, acc, r_1, r_2, r_3, d_min,
             (3.0 * P[_P_ELEC] * u * u * l2 - ds_a - sl1 - sl2 - sl3) * im,
             -P[_P_ETA_A] * im,
