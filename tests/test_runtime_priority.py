@@ -188,6 +188,28 @@ def test_helper_threads_follow_the_nice_value_once():
     assert lent[-1] == (13, -10)
 
 
+@pytest.mark.parametrize("permitted", [True, False])
+def test_followers_started_later_get_the_nice_value_at_the_next_window(permitted):
+    """`update` asks `followers` once per window, with or without SCHED_FIFO."""
+    th = FakeThread(fifo_permitted=permitted)
+    lent, workers = [], []
+    g = ThreadPriority(realtime=True, rt_priority=10, nice_increment=-10, window_ns=500 * MS,
+                       wall_ns=lambda: th.wall, cpu_ns=lambda: th.cpu, set_fifo=th.set_fifo,
+                       set_normal=th.set_normal, add_nice=th.add_nice,
+                       set_nice_of=lambda tid, nice: lent.append((tid, nice)),
+                       followers=lambda: tuple(workers))
+    g.enter()
+    drive(th, g, 600, 0.1)          # the first window ended at 500 ms
+    assert lent == []
+    workers.append(21)              # a worker starts at 600 ms
+    drive(th, g, 300, 0.1)          # 900 ms: the second window still runs
+    assert lent == []
+    drive(th, g, 200, 0.1)          # it ended at 1000 ms
+    assert lent == [(21, -10)]
+    drive(th, g, 2000, 0.1)         # once only
+    assert lent == [(21, -10)] and g.fifo == permitted
+
+
 @pytest.mark.skipif(not hasattr(os, "setpriority"), reason="no per-thread nice values")
 def test_on_real_threads_a_follower_gets_the_nice_value():
     """The real system call on a waiting thread (a raised nice value: no permission needed)."""

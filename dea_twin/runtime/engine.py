@@ -392,9 +392,11 @@ class Engine:
         self.u0 = float(initial_voltage_V)
         # SCHED_FIFO while the thread sleeps most of the time, normal while it needs more
         # than half a core (runtime/priority.py), else nice `nice_increment`
+        # the bank's worker threads compute while this thread waits: they get its nice value
         self._priority = ThreadPriority(realtime=not self.lockstep,
                                         rt_priority=rt_priority_from_env(),
-                                        nice_increment=nice_increment)
+                                        nice_increment=nice_increment,
+                                        followers=worker_thread_ids)
         self._log = log or (lambda text: None)
         self._pending: collections.deque = collections.deque()
         self._pending_values = 0     # commands queued (a batch of submit_many counts each)
@@ -1012,8 +1014,6 @@ class Engine:
         while not self._stop:
             now = time.monotonic_ns()
             self._priority.update(now)
-            # the bank's worker threads compute while this thread waits: they get its nice value
-            self._priority.follow(worker_thread_ids())
             while self._requests:
                 self._apply_request(self._requests.popleft(), now)
             if self.paused or self.fault is not None:

@@ -21,7 +21,7 @@ from __future__ import annotations
 import os
 import threading
 import time
-from typing import Callable
+from typing import Callable, Iterable
 
 __all__ = ["ThreadPriority", "rt_priority_from_env"]
 
@@ -58,7 +58,10 @@ def _set_nice_of(tid: int, nice: int) -> None:
 
 class ThreadPriority:
     """Scheduling of the calling thread: :meth:`enter` once on the thread, :meth:`update` each
-    iteration (cheap between windows). :attr:`label` is what diagnostics report."""
+    iteration (cheap between windows). :attr:`label` is what diagnostics report.
+    `followers` gives the native ids of the threads that compute for this one while it waits
+    (the bank's workers); each gets the nice value (:meth:`follow`) at the first window's end
+    after it started."""
 
     def __init__(self, *, realtime: bool, rt_priority: int, nice_increment: int,
                  release_share: float = RELEASE_SHARE, regain_share: float = REGAIN_SHARE,
@@ -68,7 +71,8 @@ class ThreadPriority:
                  set_fifo: Callable[[int], None] = _set_fifo,
                  set_normal: Callable[[], None] = _set_normal,
                  add_nice: Callable[[int], int] = _add_nice,
-                 set_nice_of: Callable[[int, int], None] = _set_nice_of) -> None:
+                 set_nice_of: Callable[[int, int], None] = _set_nice_of,
+                 followers: Callable[[], Iterable[int]] = tuple) -> None:
         if not 0 < regain_share < release_share:
             raise ValueError(f"`regain_share` = {regain_share} must lie in (0, `release_share` = "
                              f"{release_share}): the two thresholds make the hysteresis")
@@ -81,6 +85,7 @@ class ThreadPriority:
         self._wall, self._cpu = wall_ns, cpu_ns
         self._set_fifo, self._set_normal, self._add_nice = set_fifo, set_normal, add_nice
         self._set_nice_of = set_nice_of
+        self._followers = followers
         self._followed: set[int] = set()
         self.fifo_allowed = False   # SCHED_FIFO was granted once: the governor may switch
         self.fifo = False           # under SCHED_FIFO now
@@ -125,11 +130,14 @@ class ThreadPriority:
                 pass
 
     def update(self, now_ns: int | None = None) -> None:
-        """Compare the thread's CPU time with the window that just ended; switch if the rule says so."""
-        if not self.fifo_allowed:
-            return
+        """At the end of each window: lend the nice value to the `followers` started since the
+        last, then compare the thread's CPU time with the window; switch if the rule says so."""
         now = self._wall() if now_ns is None else now_ns
         if now - self._w0 < self.window_ns:
+            return
+        self.follow(self._followers())
+        if not self.fifo_allowed:
+            self._w0 = now
             return
         cpu = self._cpu()
         self.last_share = (cpu - self._c0) / (now - self._w0)
