@@ -286,3 +286,22 @@ def test_amplifier_limited_engine_replays_from_its_commands():
     ref = FixedStepDP5(p, 1e-4)
     ref.advance_held(u)
     assert tuple(ref.y.tolist()) == last.actuators[0].y
+
+
+def test_a_command_taken_after_its_step_was_published_holds_from_the_next_step():
+    """In real time, a command whose arrival maps to a step whose state already went out (the
+    batch that published it was computed before the command was taken) holds from the next
+    step: the published state carried the voltage it had, and the applied-input rows, from
+    which a replay rebuilds each message's voltage, must say the same. Before any publish,
+    or in lockstep, it holds from the current step."""
+    for lockstep, publish, want in ((False, True, 1), (False, False, 0), (True, True, 0)):
+        rp = resolve("vhb4910")
+        eng = Engine(FixedStepDP5(rp.params, 1e-4), dt_ns=100_000, publish_stride=10,
+                     epoch_ns=0, on_publish=lambda s: None, lockstep=lockstep,
+                     real_time_factor=0.0 if lockstep else 1.0,
+                     command_timeout_s=0.0)
+        eng._origin_mono, eng._origin_k = 1_000_000_000, 0
+        if publish:
+            eng._publish(fresh=True)          # the state of step 0 goes out
+        eng.submit(2500.0, 1_000_000_000)    # received when step 0 was due
+        assert [c[:3] for c in eng._take_commands(10)] == [(want, 0, 2500.0)], (lockstep, publish)

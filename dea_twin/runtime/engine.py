@@ -375,6 +375,7 @@ class Engine:
         self._output_topics = tuple(output_topics())
         self._wants_prev = any(c.uses_prev for t in output_topics().values() for c in t)
         self._prev: tuple | None = None     # (k, λ per actuator, U per actuator) of a step
+        self._published_k = -1              # step of the last state published
         self.dt_ns = int(dt_ns)
         self.epoch_ns = int(epoch_ns)
         self.on_publish = on_publish
@@ -812,6 +813,7 @@ class Engine:
 
     def _publish(self, fresh: bool, snap: tuple | None = None) -> None:
         k, ys, fs, us, prev = self._snapshot() if snap is None else snap
+        self._published_k = k
         n = self.n
         if n == 1:
             p, v, e = state_arrays(ys[0], fs[0], us[0], self._P)
@@ -942,11 +944,16 @@ class Engine:
         values."""
         changes: list[tuple] = []
         k = self._plant.k
+        # in real time, a change that comes after the state of step k went out holds from
+        # k + 1: that state was published with the voltage it had, and the applied-input
+        # rows (from which a replay rebuilds each message's voltage) must say the same
+        # (lockstep applies a command at the current step, as documented)
+        first = k + 1 if (not self.lockstep and k == self._published_k) else k
         keep = []
         while self._pending:
             entry = self._pending.popleft()
             recv, i, v = entry
-            ks = max(self._step_of_mono(recv), k)
+            ks = max(self._step_of_mono(recv), first)
             if ks > target:
                 keep.append(entry)   # for the next iteration
                 continue
@@ -963,7 +970,7 @@ class Engine:
             idx = np.flatnonzero((self._last_cmd_mono != _NO_COMMAND) & ~self._timed_out)
             if idx.size:
                 kt = np.maximum(self._steps_of_mono(self._last_cmd_mono[idx]
-                                                    + self.command_timeout_ns), k)
+                                                    + self.command_timeout_ns), first)
                 last_cmd_step = np.full(self.n, -1, dtype=np.int64)
                 for c in changes:
                     last_cmd_step[c[1]] = np.maximum(last_cmd_step[c[1]], c[0])
