@@ -76,7 +76,9 @@ class Watcher(Events):
         n.create_subscription(JointState, f"{ns}/stretch_target",
                               lambda m: self._add(self.targets, m), be)
         n.create_subscription(Float64, f"{ns}/voltage_cmd", self._on_u, be)
-        n.create_subscription(DiagnosticArray, "/diagnostics", self._on_diag, QoSProfile(depth=50, reliability=ReliabilityPolicy.BEST_EFFORT))
+        # reliable: the controller's last status, published as it exits, is waited for
+        n.create_subscription(DiagnosticArray, "/diagnostics", self._on_diag,
+                              QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE))
         self.cmd = n.create_publisher(Float64, f"{ns}/stretch_cmd", 10)
 
     def _add(self, dest, m):
@@ -213,9 +215,10 @@ def test_controller_reports_cpu_per_tick_and_its_status(loops):
 
 def test_a_run_shorter_than_a_diagnostics_period_still_reports_its_figures(tmp_path):
     """The controller publishes its diagnostics once more as it stops: with a period of 60 s,
-    the only status carrying the run's start is that last one."""
+    the only status carrying the run's start is that last one, which the controller waits to
+    see acknowledged by its reliable subscribers before it exits."""
     with graph("/short", twin_params=PLANT,
-               control_args=("--target", SINE, "--duration", "0.5"),
+               control_args=("--target", SINE, "--duration", "1"),
                control_params=LOOP_PARAMS + ("diagnostics_period:=60.0",)) as (w, ctl, _):
         _, err = ctl.communicate(timeout=TIMEOUT)
         assert ctl.returncode == 0, err

@@ -391,14 +391,18 @@ class ControllerNode(Node):
         self.pub_diag.publish(arr)
 
     def safe_stop(self) -> None:
-        """0 V on the way out, waited for (reliable) up to 1 s."""
+        """0 V on the way out, and the run's last diagnostics (a run shorter than a diagnostics
+        period would otherwise end without any), each waited for (reliable) up to 1 s: the
+        process ends right after, and what DDS has not sent by then is lost."""
         self.done.set()
         with self.lock:
             self._publish_u(0.0)
-        try:
-            self.pub_u.wait_for_all_acked(Duration(seconds=1.0))
-        except Exception:   # noqa: BLE001 - the context may already be going down
-            pass
+        self._publish_diagnostics()
+        for pub in (self.pub_u, self.pub_diag):
+            try:
+                pub.wait_for_all_acked(Duration(seconds=1.0))
+            except Exception:   # noqa: BLE001 - the context may already be going down
+                pass
 
 
 def _build(args):
@@ -495,9 +499,6 @@ def run_controller(args) -> int:
             prio.update()
             node.thread_priority = prio.label
         f = node.figures()
-        # the run's last figures, published once more as it stops: a run shorter than a
-        # diagnostics period would otherwise end without one (safe_stop's wait lets it go out)
-        node._publish_diagnostics()
         node.safe_stop()
         if f["ticks"]:
             print(f"{prog}: stopped after {f['ticks']} ticks; rms error after the lead-in "
