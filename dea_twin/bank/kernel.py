@@ -4,15 +4,16 @@ The method is exactly the one of the scalar kernel :func:`dea_twin.kernel.run` i
 held mode (Dormand–Prince 5(4) with FSAL, stage 1 re-evaluated when the held
 voltage changes, a step whose embedded estimate exceeds ``refine_tol`` redone in
 sub-steps from the same start, as many as :func:`dea_twin.kernel.refine_subs` says
-(at most ``refine_factor``), failures leave the step not taken). Every actuator ("lane") goes through the same operations in the same
-order as the scalar kernel, only ``+ - * /`` on float64, so each lane is bit for
-bit the trajectory of a single-actuator :class:`~dea_twin.integrate.FixedStepDP5`
-fed the same voltages, whatever the number of lanes, their order or the batching.
+(at most ``refine_factor``), failures leave the step not taken). Every actuator
+("lane") goes through the same operations in the same order as the scalar kernel,
+only ``+ - * /`` on float64, so each lane is bit for bit the trajectory of a
+single-actuator :class:`~dea_twin.integrate.FixedStepDP5` fed the same voltages,
+whatever the number of lanes, their order or the batching.
 
 Layout: every per-lane quantity is a row of length >= N (lanes along the last
 axis), so the innermost loops run over lanes with unit stride and LLVM
-vectorises them (4 lanes per AVX2 instruction; lane indices are unsigned so that
-numba's negative-index wraparound does not stop it). :func:`run_bank` advances a
+vectorises them (4 lanes per AVX2 instruction, 8 per AVX-512 one; lane indices are
+unsigned so that numba's negative-index wraparound does not stop it). :func:`run_bank` advances a
 range of lanes, a block of them at a time through the whole batch; calls on
 disjoint ranges touch disjoint columns, so :class:`~dea_twin.bank.BankIntegrator`
 runs them on several threads (the kernel releases the GIL). Per step of a block:
