@@ -1,6 +1,5 @@
 """The integration thread's priority gives up SCHED_FIFO while the thread needs more than half a
-core (keeping its lowered nice value), and takes it back once it sleeps again
-(runtime/priority.py), driven by fake clocks."""
+core, and takes it back once it sleeps again (runtime/priority.py), driven by fake clocks."""
 from __future__ import annotations
 
 import os
@@ -74,9 +73,7 @@ def test_a_thread_that_cannot_keep_up_releases_sched_fifo_and_takes_it_back_when
     assert g.fifo
     drive(th, g, 200, 1.0)          # the first window ends above half a core
     assert not g.fifo and th.calls == ["fifo 10", "normal"] and g.releases == 1
-    # released, it competes at the nice value taken on entry (it counts outside SCHED_FIFO)
-    assert g.label == "nice -10 (SCHED_FIFO 10 released: the thread used 100% of a core)"
-    assert th.nice == -10
+    assert g.label == "normal (SCHED_FIFO 10 released: the thread used 100% of a core)"
     drive(th, g, 2000, 0.4)         # between the thresholds: stays normal (hysteresis)
     assert not g.fifo and th.calls == ["fifo 10", "normal"]
     drive(th, g, 1000, 0.1)         # a whole quiet window: SCHED_FIFO again
@@ -170,8 +167,9 @@ def test_on_a_real_thread_a_busy_loop_gives_sched_fifo_up():
 
 def test_helper_threads_follow_the_nice_value_once():
     """`follow` lends the nice value taken on entry to the threads that compute for this one
-    (the bank's workers), once each; without a nice value of its own it lends nothing."""
-    th = FakeThread()
+    (the bank's workers), once each; without a nice value of its own (none asked for, or
+    SCHED_FIFO taken instead) it lends nothing."""
+    th = FakeThread(fifo_permitted=False)
     lent = []
     g = ThreadPriority(realtime=True, rt_priority=10, nice_increment=-10, window_ns=500 * MS,
                        wall_ns=lambda: th.wall, cpu_ns=lambda: th.cpu, set_fifo=th.set_fifo,
@@ -185,13 +183,17 @@ def test_helper_threads_follow_the_nice_value_once():
                            set_fifo=th.set_fifo, set_nice_of=lambda tid, nice: lent.append(tid))
     plain.enter()
     plain.follow((14,))
+    fifo = ThreadPriority(realtime=True, rt_priority=10, nice_increment=-10,
+                          set_fifo=lambda prio: None, set_nice_of=lambda tid, nice: lent.append(tid))
+    fifo.enter()
+    assert fifo.fifo and fifo.nice is None
+    fifo.follow((15,))
     assert lent[-1] == (13, -10)
 
 
-@pytest.mark.parametrize("permitted", [True, False])
-def test_followers_started_later_get_the_nice_value_at_the_next_window(permitted):
-    """`update` asks `followers` once per window, with or without SCHED_FIFO."""
-    th = FakeThread(fifo_permitted=permitted)
+def test_followers_started_later_get_the_nice_value_at_the_next_window():
+    """`update` asks `followers` once per window (a thread without SCHED_FIFO, nice -10)."""
+    th = FakeThread(fifo_permitted=False)
     lent, workers = [], []
     g = ThreadPriority(realtime=True, rt_priority=10, nice_increment=-10, window_ns=500 * MS,
                        wall_ns=lambda: th.wall, cpu_ns=lambda: th.cpu, set_fifo=th.set_fifo,
@@ -207,7 +209,7 @@ def test_followers_started_later_get_the_nice_value_at_the_next_window(permitted
     drive(th, g, 200, 0.1)          # it ended at 1000 ms
     assert lent == [(21, -10)]
     drive(th, g, 2000, 0.1)         # once only
-    assert lent == [(21, -10)] and g.fifo == permitted
+    assert lent == [(21, -10)] and not g.fifo
 
 
 @pytest.mark.skipif(not hasattr(os, "setpriority"), reason="no per-thread nice values")

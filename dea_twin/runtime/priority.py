@@ -8,10 +8,10 @@ threads leave every ordinary process on the machine the kernel's 5 % real-time r
 
 So the priority governs itself: over each window of wall time the thread's own CPU time is
 compared with the window. Above ``release_share`` of a core the thread goes back to the normal
-scheduler (SCHED_OTHER) and competes like any process, at the lowered nice value it takes on
-entry (weighted, never starving the others); once it needs less than ``regain_share`` for a
-whole window it takes SCHED_FIFO again. Without the permission the thread has only the lowered
-nice value (no release needed: the fair scheduler still shares).
+scheduler (SCHED_OTHER, nice 0) and competes like any process; once it needs less than
+``regain_share`` for a whole window it takes SCHED_FIFO again. Without the permission the
+thread lowers its nice value instead (no release needed: the fair scheduler still shares), and
+lends it to its `followers`.
 ``DEA_TWIN_RT_PRIORITY=0`` turns SCHED_FIFO off.
 
 Pure policy with the system calls passed in, so tests drive it with fake clocks.
@@ -96,19 +96,18 @@ class ThreadPriority:
         self._w0 = self._c0 = 0
 
     def enter(self) -> None:
-        """Take the priority on the calling thread: the lowered nice value, and SCHED_FIFO on top
-        if real-time and allowed (the nice value then counts once SCHED_FIFO is released)."""
+        """Take the priority on the calling thread: SCHED_FIFO if real-time and allowed, else nice."""
         self.nice = None
-        if self.nice_increment:
-            try:
-                self.nice = self._add_nice(self.nice_increment)
-                self.label = f"nice {self.nice}"
-            except (OSError, AttributeError):
-                pass
         if self.realtime and self.rt_priority > 0 and hasattr(os, "sched_setscheduler"):
             try:
                 self._set_fifo(self.rt_priority)
                 self.fifo_allowed = self.fifo = True
+            except (OSError, AttributeError):
+                pass
+        if not self.fifo and self.nice_increment:
+            try:
+                self.nice = self._add_nice(self.nice_increment)
+                self.label = f"nice {self.nice}"
             except (OSError, AttributeError):
                 pass
         self._w0, self._c0 = self._wall(), self._cpu()
@@ -116,8 +115,9 @@ class ThreadPriority:
 
     def follow(self, tids) -> None:
         """Lend the nice value taken on entry to the threads `tids` (native ids) that compute for
-        this one while it waits (the bank's workers): they then compete as it does outside
-        SCHED_FIFO, never above it. Threads already followed are left alone."""
+        this one while it waits (the bank's workers), so they compete as it does; a thread that
+        took SCHED_FIFO instead lends nothing (its workers stay normal, never real-time).
+        Threads already followed are left alone."""
         if self.nice is None:
             return
         for tid in tids:
@@ -160,6 +160,5 @@ class ThreadPriority:
         if self.fifo:
             self.label = f"SCHED_FIFO {self.rt_priority}"
         else:
-            base = "normal" if self.nice is None else f"nice {self.nice}"
-            self.label = (f"{base} (SCHED_FIFO {self.rt_priority} released: the thread used "
+            self.label = (f"normal (SCHED_FIFO {self.rt_priority} released: the thread used "
                           f"{self.last_share:.0%} of a core)")
