@@ -235,7 +235,8 @@ def run_once(n: int, rate_hz: float, seconds: float, *, tree: Path | None, cache
             "node_sim_over_wall": f("sim_over_wall_run"),
             "lag_p50_ms": f("lag_p50_run_ms"), "lag_p99_ms": f("lag_p99_run_ms"),
             "cpu_percent": 100.0 * (cpu1 - cpu0) / wall,
-            "sink_dropped": fig.get("sink_dropped", "?"), "exit": proc.returncode}
+            "sink_dropped": fig.get("sink_dropped", "?"), "exit": proc.returncode,
+            "priority": fig.get("thread_priority", "?")}
 
 
 def keeps(r: dict) -> bool:
@@ -251,7 +252,7 @@ def _line(r: dict) -> str:
             f"lag p50/p99 {r['lag_p50_ms']:.2f}/{r['lag_p99_ms']:.2f} ms, "
             f"stamp->recv p50/p99 {r['lat_p50_ms']:.2f}/{r['lat_p99_ms']:.2f} ms, "
             f"states {r['received']}/{r['expected']:.0f}, CPU {r['cpu_percent']:.0f} %, "
-            f"sink drops {r['sink_dropped']}")
+            f"sink drops {r['sink_dropped']}, integration thread {r['priority']}")
 
 
 def main(argv=None) -> int:
