@@ -305,3 +305,24 @@ def test_a_command_taken_after_its_step_was_published_holds_from_the_next_step()
             eng._publish(fresh=True)          # the state of step 0 goes out
         eng.submit(2500.0, 1_000_000_000)    # received when step 0 was due
         assert [c[:3] for c in eng._take_commands(10)] == [(want, 0, 2500.0)], (lockstep, publish)
+
+
+def test_real_time_wakes_half_a_millisecond_before_each_boundary_and_every_2_ms_before_that():
+    """The wake-ups of the integration thread: each publish boundary, 0.5 ms before it (so the
+    boundary finds five steps of 1e-4 s left to compute, not its period's) and, in longer
+    periods, every 2 ms before that point; lockstep wakes only at boundaries."""
+    def wakes(stride, lockstep, upto):
+        eng = Engine(FixedStepDP5(resolve("vhb4910").params, 1e-4), dt_ns=100_000,
+                     publish_stride=stride, epoch_ns=0, on_publish=lambda s: None,
+                     lockstep=lockstep)
+        out = []
+        while eng._plant.k < upto:
+            w = eng._next_wake_step()
+            eng.integ.advance_held(0.0, w - eng._plant.k)
+            out.append(w)
+        return out
+
+    assert wakes(20, False, 60) == [15, 20, 35, 40, 55, 60]                 # 500 Hz
+    assert wakes(200, False, 200) == [15, 35, 55, 75, 95, 115, 135, 155, 175, 195, 200]
+    assert wakes(5, False, 15) == [5, 10, 15]          # periods no longer than the lead
+    assert wakes(20, True, 60) == [20, 40, 60]

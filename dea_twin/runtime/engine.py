@@ -60,8 +60,10 @@ LAG_BIN_NS = 5_000
 _LAG_BINS = 40_000   # 200 ms
 #: Longest batch per iteration (s of sim time) so that control requests stay responsive.
 _MAX_BATCH_S = 0.05
-#: In real time, with publish periods longer than this (s), the thread also wakes every
-#: slice to catch up, so that a publish boundary finds at most one slice left to compute.
+#: In real time the thread also wakes this long (s) before each publish boundary and catches
+#: up to the step due then, so that the boundary finds only the steps of this lead left to
+#: compute; with longer periods, it wakes every `_SLICE_S` before that lead as well.
+_LEAD_S = 0.0005
 _SLICE_S = 0.002
 #: ``Engine._last_cmd_mono`` of an actuator that has had no command yet.
 _NO_COMMAND = np.iinfo(np.int64).min
@@ -403,7 +405,8 @@ class Engine:
         self._pending_values = 0     # commands queued (a batch of submit_many counts each)
         self._max_pending = int(max_pending)
         self._all = np.arange(self.n)
-        self._slice_steps = 0 if self.lockstep else max(1, int(_SLICE_S * 1e9 // self.dt_ns))
+        self._lead_steps = 0 if self.lockstep else max(1, int(_LEAD_S * 1e9 // self.dt_ns))
+        self._slice_steps = max(1, int(_SLICE_S * 1e9 // self.dt_ns))
         # where the electrical topic carries each actuator's breakdown margin (tracked from it)
         self._margin_col = next(((j, c) for j, t in enumerate(self._output_topics)
                                  for c, ch in enumerate(output_topics()[t])
@@ -1007,14 +1010,16 @@ class Engine:
         return ci
 
     def _next_wake_step(self) -> int:
-        """The step to sleep until: the next publish boundary, or sooner, the next slice
-        (:data:`_SLICE_S`) when publish periods are longer, so that a boundary finds at most
-        one slice left to compute (the lag stays one slice's compute, not one period's)."""
+        """The step to sleep until: the next publish boundary, or sooner, in real time, the
+        step :data:`_LEAD_S` before it, or one of the slices (:data:`_SLICE_S`) that end
+        there, so that a boundary finds only the lead's steps left to compute (the lag of a
+        state is the compute of a few steps, not of its period's)."""
         k = self._plant.k
         nb = (k // self.stride + 1) * self.stride
-        if self._slice_steps and nb - k > self._slice_steps:
-            return k + self._slice_steps
-        return nb
+        w = nb - self._lead_steps
+        if not self._lead_steps or w <= k:
+            return nb
+        return w - ((w - k - 1) // self._slice_steps) * self._slice_steps
 
     def _run(self) -> None:
         plant = self._plant
