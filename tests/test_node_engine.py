@@ -307,22 +307,36 @@ def test_a_command_taken_after_its_step_was_published_holds_from_the_next_step()
         assert [c[:3] for c in eng._take_commands(10)] == [(want, 0, 2500.0)], (lockstep, publish)
 
 
-def test_real_time_wakes_half_a_millisecond_before_each_boundary_and_every_2_ms_before_that():
-    """The wake-ups of the integration thread: each publish boundary, 0.5 ms before it (so the
-    boundary finds five steps of 1e-4 s left to compute, not its period's) and, in longer
-    periods, every 2 ms before that point; lockstep wakes only at boundaries."""
-    def wakes(stride, lockstep, upto):
-        eng = Engine(FixedStepDP5(resolve("vhb4910").params, 1e-4), dt_ns=100_000,
-                     publish_stride=stride, epoch_ns=0, on_publish=lambda s: None,
-                     lockstep=lockstep)
+def test_real_time_wakes_half_a_millisecond_before_each_boundary_of_a_bank_and_every_2_ms():
+    """The wake-ups of the integration thread: each publish boundary; in real time every 2 ms
+    before it in longer periods; and for a bank (whose boundary would find more than 2000
+    actuator-steps to compute) also 0.5 ms before each boundary, the 2 ms slices counted back
+    from there, so the boundary finds five steps of 1e-4 s left, not its period's. A single
+    twin's 20 steps cost microseconds: no such wake-up. Lockstep wakes only at boundaries."""
+    from dea_twin.bank.integrator import BankIntegrator
+
+    def engine(stride, lockstep, n):
+        p = resolve("vhb4910").params
+        integ = FixedStepDP5(p, 1e-4) if n == 1 else BankIntegrator([p] * n, 1e-4)
+        return Engine(integ, dt_ns=100_000, publish_stride=stride, epoch_ns=0,
+                      on_publish=lambda s: None, lockstep=lockstep)
+
+    def wakes(eng, upto):
         out = []
         while eng._plant.k < upto:
             w = eng._next_wake_step()
-            eng.integ.advance_held(0.0, w - eng._plant.k)
+            eng._plant.advance(np.zeros(eng.n), w - eng._plant.k)
             out.append(w)
         return out
 
-    assert wakes(20, False, 60) == [15, 20, 35, 40, 55, 60]                 # 500 Hz
-    assert wakes(200, False, 200) == [15, 35, 55, 75, 95, 115, 135, 155, 175, 195, 200]
-    assert wakes(5, False, 15) == [5, 10, 15]          # periods no longer than the lead
-    assert wakes(20, True, 60) == [20, 40, 60]
+    assert wakes(engine(20, False, 300), 60) == [15, 20, 35, 40, 55, 60]      # 500 Hz
+    assert wakes(engine(200, False, 1000), 200) == [15, 35, 55, 75, 95, 115, 135, 155, 175,
+                                                    195, 200]
+    assert wakes(engine(20, False, 100), 40) == [20, 40]         # 2000 actuator-steps: none
+    assert wakes(engine(5, False, 1000), 15) == [5, 10, 15]      # no longer than the lead
+    assert wakes(engine(20, False, 1), 60) == [20, 40, 60]       # the single twin
+    assert wakes(engine(200, False, 1), 100) == list(range(20, 101, 20))
+    assert wakes(engine(20, True, 300), 60) == [20, 40, 60]
+    eng = engine(5, False, 1000)
+    eng.request("set", {"publish_stride": 20})                   # a live publish-rate change
+    assert wakes(eng, 40) == [15, 20, 35, 40]

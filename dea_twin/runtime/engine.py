@@ -60,11 +60,14 @@ LAG_BIN_NS = 5_000
 _LAG_BINS = 40_000   # 200 ms
 #: Longest batch per iteration (s of sim time) so that control requests stay responsive.
 _MAX_BATCH_S = 0.05
-#: In real time the thread also wakes this long (s) before each publish boundary and catches
-#: up to the step due then, so that the boundary finds only the steps of this lead left to
-#: compute; with longer periods, it wakes every `_SLICE_S` before that lead as well.
-_LEAD_S = 0.0005
+#: In real time, with publish periods longer than this (s), the thread also wakes every
+#: slice before a boundary to catch up, so that the boundary finds at most one slice to compute.
 _SLICE_S = 0.002
+#: ... and it wakes this long (s) before each boundary as well, where the steps left at the
+#: boundary would otherwise be more than `_LEAD_WORK` actuator-steps (a bank: a single twin's
+#: 20 steps cost microseconds), so that the boundary finds only the lead's steps to compute.
+_LEAD_S = 0.0005
+_LEAD_WORK = 2000
 #: ``Engine._last_cmd_mono`` of an actuator that has had no command yet.
 _NO_COMMAND = np.iinfo(np.int64).min
 
@@ -405,8 +408,8 @@ class Engine:
         self._pending_values = 0     # commands queued (a batch of submit_many counts each)
         self._max_pending = int(max_pending)
         self._all = np.arange(self.n)
-        self._lead_steps = 0 if self.lockstep else max(1, int(_LEAD_S * 1e9 // self.dt_ns))
-        self._slice_steps = max(1, int(_SLICE_S * 1e9 // self.dt_ns))
+        self._slice_steps = 0 if self.lockstep else max(1, int(_SLICE_S * 1e9 // self.dt_ns))
+        self._lead_steps = self._lead_for(self.stride)
         # where the electrical topic carries each actuator's breakdown margin (tracked from it)
         self._margin_col = next(((j, c) for j, t in enumerate(self._output_topics)
                                  for c, ch in enumerate(output_topics()[t])
@@ -729,6 +732,7 @@ class Engine:
             for key, value in dict(req.arg).items():
                 if key == "publish_stride":
                     self.stride = max(1, int(value))
+                    self._lead_steps = self._lead_for(self.stride)
                 elif key == "command_timeout_s":
                     self.command_timeout_ns = int(round(float(value) * 1e9))
                 elif key == "gent_margin":
@@ -1009,15 +1013,25 @@ class Engine:
                 self.dispatcher.emit(AppliedInput(k, v, cause, i))
         return ci
 
+    def _lead_for(self, stride: int) -> int:
+        """Steps of the wake-up before each boundary (:data:`_LEAD_S`) at publish stride
+        `stride`; 0 where the boundary's steps would cost little (:data:`_LEAD_WORK`)."""
+        if not self._slice_steps:
+            return 0
+        lead = max(1, int(_LEAD_S * 1e9 // self.dt_ns))
+        left = min(stride, self._slice_steps)     # the steps a boundary finds without it
+        return lead if lead < left and left * self.n > _LEAD_WORK else 0
+
     def _next_wake_step(self) -> int:
         """The step to sleep until: the next publish boundary, or sooner, in real time, the
-        step :data:`_LEAD_S` before it, or one of the slices (:data:`_SLICE_S`) that end
-        there, so that a boundary finds only the lead's steps left to compute (the lag of a
-        state is the compute of a few steps, not of its period's)."""
+        first after k of the slices (:data:`_SLICE_S`) counted back from the boundary, or
+        from the lead (:data:`_LEAD_S`) before it where there is one, so that a boundary
+        finds one slice, or only the lead's steps, left to compute (the lag of a state is
+        the compute of a few steps, not of its period's)."""
         k = self._plant.k
         nb = (k // self.stride + 1) * self.stride
         w = nb - self._lead_steps
-        if not self._lead_steps or w <= k:
+        if not self._slice_steps or w <= k:
             return nb
         return w - ((w - k - 1) // self._slice_steps) * self._slice_steps
 
