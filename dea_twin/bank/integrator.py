@@ -380,13 +380,16 @@ class BankIntegrator:
 
     @property
     def y(self) -> np.ndarray:
-        """Current states, shape (N, 5) (a copy)."""
-        return self._Y.T.copy()
+        """Current states, shape (N, 5) (a copy). Column-major, as the rows are kept: each
+        component across the actuators is contiguous, and the bank's message arrays, made a
+        column at a time, take half the time they take from a row-major copy."""
+        return self._Y.copy().T
 
     @property
     def f(self) -> np.ndarray:
-        """dy/dt at the current states from the last step (FSAL), shape (N, 5) (a copy)."""
-        return self._F.T.copy()
+        """dy/dt at the current states from the last step (FSAL), shape (N, 5) (a copy),
+        column-major as :attr:`y`."""
+        return self._F.copy().T
 
     @property
     def u_f(self) -> np.ndarray:
