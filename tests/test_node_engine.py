@@ -307,12 +307,13 @@ def test_a_command_taken_after_its_step_was_published_holds_from_the_next_step()
         assert [c[:3] for c in eng._take_commands(10)] == [(want, 0, 2500.0)], (lockstep, publish)
 
 
-def test_real_time_wakes_half_a_millisecond_before_each_boundary_of_a_bank_and_every_2_ms():
+def test_real_time_wakes_of_a_bank_leave_half_a_millisecond_at_each_boundary():
     """The wake-ups of the integration thread: each publish boundary; in real time every 2 ms
-    before it in longer periods; and for a bank (whose boundary would find more than 2000
-    actuator-steps to compute) also 0.5 ms before each boundary, the 2 ms slices counted back
-    from there, so the boundary finds five steps of 1e-4 s left, not its period's. A single
-    twin's 20 steps cost microseconds: no such wake-up. Lockstep wakes only at boundaries."""
+    before it in longer periods. A bank, whose boundary would find more than 2000
+    actuator-steps to compute, also wakes 0.5 ms before each boundary (five steps of 1e-4 s
+    left there, not its period's), with slices of at most a quarter of the period counted back
+    from that point. A single twin's 20 steps cost microseconds: it wakes as before. Lockstep
+    wakes only at boundaries."""
     from dea_twin.bank.integrator import BankIntegrator
 
     def engine(stride, lockstep, n):
@@ -329,14 +330,15 @@ def test_real_time_wakes_half_a_millisecond_before_each_boundary_of_a_bank_and_e
             out.append(w)
         return out
 
-    assert wakes(engine(20, False, 300), 60) == [15, 20, 35, 40, 55, 60]      # 500 Hz
+    assert wakes(engine(20, False, 300), 40) == [5, 10, 15, 20, 25, 30, 35, 40]   # 500 Hz
     assert wakes(engine(200, False, 1000), 200) == [15, 35, 55, 75, 95, 115, 135, 155, 175,
-                                                    195, 200]
+                                                    195, 200]                      # 50 Hz
+    assert wakes(engine(40, False, 300), 40) == [5, 15, 25, 35, 40]              # 250 Hz
     assert wakes(engine(20, False, 100), 40) == [20, 40]         # 2000 actuator-steps: none
     assert wakes(engine(5, False, 1000), 15) == [5, 10, 15]      # no longer than the lead
     assert wakes(engine(20, False, 1), 60) == [20, 40, 60]       # the single twin
     assert wakes(engine(200, False, 1), 100) == list(range(20, 101, 20))
     assert wakes(engine(20, True, 300), 60) == [20, 40, 60]
     eng = engine(5, False, 1000)
-    eng.request("set", {"publish_stride": 20})                   # a live publish-rate change
-    assert wakes(eng, 40) == [15, 20, 35, 40]
+    eng.request("set", {"publish_stride": 200})                  # a live publish-rate change
+    assert wakes(eng, 55) == [15, 35, 55]

@@ -63,9 +63,11 @@ _MAX_BATCH_S = 0.05
 #: In real time, with publish periods longer than this (s), the thread also wakes every
 #: slice before a boundary to catch up, so that the boundary finds at most one slice to compute.
 _SLICE_S = 0.002
-#: ... and it wakes this long (s) before each boundary as well, where the steps left at the
-#: boundary would otherwise be more than `_LEAD_WORK` actuator-steps (a bank: a single twin's
-#: 20 steps cost microseconds), so that the boundary finds only the lead's steps to compute.
+#: Where a boundary would find more than `_LEAD_WORK` actuator-steps (a bank: a single twin's
+#: steps cost microseconds), the thread also wakes `_LEAD_S` before each boundary, so that the
+#: boundary finds only those steps to compute, and its slices before that point are at most a
+#: quarter of the publish period (never under `_LEAD_S`): the steps refined after a voltage
+#: jump (up to 9 times a step's cost) then spread over several wake-ups.
 _LEAD_S = 0.0005
 _LEAD_WORK = 2000
 #: ``Engine._last_cmd_mono`` of an actuator that has had no command yet.
@@ -408,8 +410,8 @@ class Engine:
         self._pending_values = 0     # commands queued (a batch of submit_many counts each)
         self._max_pending = int(max_pending)
         self._all = np.arange(self.n)
-        self._slice_steps = 0 if self.lockstep else max(1, int(_SLICE_S * 1e9 // self.dt_ns))
-        self._lead_steps = self._lead_for(self.stride)
+        self._slice_steps = self._lead_steps = 0
+        self._set_wakes(self.stride)
         # where the electrical topic carries each actuator's breakdown margin (tracked from it)
         self._margin_col = next(((j, c) for j, t in enumerate(self._output_topics)
                                  for c, ch in enumerate(output_topics()[t])
@@ -732,7 +734,7 @@ class Engine:
             for key, value in dict(req.arg).items():
                 if key == "publish_stride":
                     self.stride = max(1, int(value))
-                    self._lead_steps = self._lead_for(self.stride)
+                    self._set_wakes(self.stride)
                 elif key == "command_timeout_s":
                     self.command_timeout_ns = int(round(float(value) * 1e9))
                 elif key == "gent_margin":
@@ -1013,14 +1015,19 @@ class Engine:
                 self.dispatcher.emit(AppliedInput(k, v, cause, i))
         return ci
 
-    def _lead_for(self, stride: int) -> int:
-        """Steps of the wake-up before each boundary (:data:`_LEAD_S`) at publish stride
-        `stride`; 0 where the boundary's steps would cost little (:data:`_LEAD_WORK`)."""
-        if not self._slice_steps:
-            return 0
-        lead = max(1, int(_LEAD_S * 1e9 // self.dt_ns))
-        left = min(stride, self._slice_steps)     # the steps a boundary finds without it
-        return lead if lead < left and left * self.n > _LEAD_WORK else 0
+    def _set_wakes(self, stride: int) -> None:
+        """The real-time wake-ups between boundaries at publish stride `stride`: the slice and
+        the lead, in steps (:data:`_SLICE_S`, :data:`_LEAD_S`; both 0 in lockstep)."""
+        if self.lockstep:
+            self._slice_steps = self._lead_steps = 0
+            return
+        steps = lambda s: max(1, int(s * 1e9 // self.dt_ns))   # noqa: E731
+        self._slice_steps, self._lead_steps = steps(_SLICE_S), 0
+        lead = steps(_LEAD_S)
+        left = min(stride, self._slice_steps)     # the steps a boundary finds without a lead
+        if lead < left and left * self.n > _LEAD_WORK:
+            self._lead_steps = lead
+            self._slice_steps = max(lead, min(self._slice_steps, stride // 4))
 
     def _next_wake_step(self) -> int:
         """The step to sleep until: the next publish boundary, or sooner, in real time, the
