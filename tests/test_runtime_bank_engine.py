@@ -132,6 +132,19 @@ def test_bank_message_arrays_are_the_single_twins_bit_for_bit(params_list):
             want = np.array(want)
             assert ((got.view(np.uint64) == want.view(np.uint64))
                     | (np.isnan(got) & np.isnan(want))).all(), i
+    # the column-major copies a bank hands out (BankIntegrator.y, .f): the same bits
+    for got, want in zip(bank_state_arrays(np.asfortranarray(Y), np.asfortranarray(F), U, PT),
+                         (pos, vel, eff)):
+        assert ((got.view(np.uint64) == want.view(np.uint64)) | (np.isnan(got) & np.isnan(want))).all()
+
+
+def test_bank_state_copies_are_column_major(params_list):
+    from dea_twin.bank.integrator import BankIntegrator
+    bank = BankIntegrator(params_list * 4, DT)
+    bank.advance_held(np.full(bank.n_actuators, 2000.0), 30)
+    for got, rows in ((bank.y, bank._Y), (bank.f, bank._F)):
+        assert got.shape == (bank.n_actuators, 5) and got.flags.f_contiguous
+        assert (got == rows.T).all() and not np.shares_memory(got, rows)
 
 
 def test_bank_behind_amplifiers_is_each_single_twin_with_its_limits(params_list):

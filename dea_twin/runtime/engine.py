@@ -410,7 +410,6 @@ class Engine:
         self._pending_values = 0     # commands queued (a batch of submit_many counts each)
         self._max_pending = int(max_pending)
         self._all = np.arange(self.n)
-        self._slice_steps = self._lead_steps = 0
         self._set_wakes(self.stride)
         # where the electrical topic carries each actuator's breakdown margin (tracked from it)
         self._margin_col = next(((j, c) for j, t in enumerate(self._output_topics)
@@ -1018,12 +1017,11 @@ class Engine:
     def _set_wakes(self, stride: int) -> None:
         """The real-time wake-ups between boundaries at publish stride `stride`: the slice and
         the lead, in steps (:data:`_SLICE_S`, :data:`_LEAD_S`; both 0 in lockstep)."""
+        self._slice_steps = self._lead_steps = 0
         if self.lockstep:
-            self._slice_steps = self._lead_steps = 0
             return
-        steps = lambda s: max(1, int(s * 1e9 // self.dt_ns))   # noqa: E731
-        self._slice_steps, self._lead_steps = steps(_SLICE_S), 0
-        lead = steps(_LEAD_S)
+        self._slice_steps = max(1, int(_SLICE_S * 1e9 // self.dt_ns))
+        lead = max(1, int(_LEAD_S * 1e9 // self.dt_ns))
         left = min(stride, self._slice_steps)     # the steps a boundary finds without a lead
         if lead < left and left * self.n > _LEAD_WORK:
             self._lead_steps = lead
