@@ -412,8 +412,12 @@ def test_self_sensing_observe_demo_measures_the_capacitance(tmp_path):
     assert after["open_loop_lambda_rms_error"] > 20 * after["lambda_rms_error"]
     q = after["mu_alpha_scale"]
     assert abs(q["final"] - 0.8) < 3 * q["final_sigma"], q
+    # one row per estimate compared with the plant: about 200 on a quiet machine, a few dozen
+    # on a loaded one, where the estimator, behind the plant, publishes one estimate per pass
+    # (16 and 46 were seen in CI runs): the windows above need a few each
     rows = (out / "estimate.csv").read_text().splitlines()
-    assert rows[0].startswith("stamp_ns,") and len(rows) > 50
+    assert rows[0].startswith("stamp_ns,") and len(rows) - 1 == s["figures"]["estimates_compared"]
+    assert before["n"] >= 3 and after["n"] >= 3, (before["n"], after["n"])
     assert (out / "observe.rrd").stat().st_size > 10_000
     assert f"output: {out}" in r.stdout and "Traceback" not in r.stderr
 
