@@ -850,6 +850,8 @@ def run_bank(lo, hi, block, k0, n, dt, Y, F, UF, ST, FK, ND, MON0, MON1, PT, U, 
                             FK[a] = k
                             n_failed += 1
                         else:
+                            # step 3's commit, from column j: written out, as a shared
+                            # inlined helper made the whole kernel ~20 % slower (measured)
                             for c in range(5):
                                 Y[c][a] = S[c][j]
                                 F[c][a] = K[last * 5 + c][j]
