@@ -80,17 +80,42 @@ def field(lam, u, params):
     return u * (lam * lam) / P[P_THICK]
 
 
+def _pow(x, e):
+    """x^e elementwise by the C library's pow, as the kernels' breakdown check computes it.
+
+    Not numpy's power: its loops have SIMD variants picked by the CPU (SVML's on AVX-512)
+    whose last bits differ from the C library's, so a breakdown margin recorded on one
+    machine would not replay bit for bit on another. Where the C library raises, numpy's
+    scalar power (the same C function) gives its NaN or infinity instead."""
+    x = np.asarray(x, dtype=np.float64)
+    e = np.asarray(e, dtype=np.float64)
+    if x.ndim == 0 and e.ndim == 0:
+        return _pow1(float(x), float(e))
+    x, e = np.broadcast_arrays(x, e)
+    xs, es = x.ravel().tolist(), e.ravel().tolist()
+    try:
+        out = list(map(math.pow, xs, es))
+    except (ValueError, OverflowError):   # λ ≤ 0 or an overflow: element by element
+        out = list(map(_pow1, xs, es))
+    return np.array(out, dtype=np.float64).reshape(x.shape)
+
+
+def _pow1(x: float, e: float) -> np.float64:
+    with np.errstate(all="ignore"):
+        return np.float64(x) ** np.float64(e)
+
+
 def breakdown_field(lam, params):
     """E_B(λ) = E_B0·(h / 1 mm)^a·λ^b with h = H/λ² (V/m)."""
     P = _P(params)
-    return P[P_BD_COEF] * lam ** P[P_BD_EXP]
+    return P[P_BD_COEF] * _pow(lam, P[P_BD_EXP])
 
 
 def breakdown_margin(lam, u, params):
     """|E| / E_B(λ) (–); 1 is dielectric breakdown."""
     P = _P(params)
     e = abs(u) * (lam * lam) / P[P_THICK]
-    return e / (P[P_BD_COEF] * lam ** P[P_BD_EXP])
+    return e / (P[P_BD_COEF] * _pow(lam, P[P_BD_EXP]))
 
 
 def stored_energy(lam, u, params):

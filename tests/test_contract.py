@@ -191,7 +191,13 @@ def test_a_dummy_channel_reaches_a_bag_and_its_rerun_view(dummy_channel, tmp_pat
     L.CHANNELS = L.CHANNELS[:-1] + (row,)
     rep = replay(bag)
     assert not rep["passed"] and rep["bitwise_equal"]          # the state itself still agrees
-    assert not rep["outputs"]["dummy_out"]["bitwise_equal"]
+    out = rep["outputs"]["dummy_out"]
+    assert not out["bitwise_equal"] and out["mismatched_channels"] == ["dummy"]
+    assert out["max_ulps"] > 2 and out["mismatched_messages"] == len(msgs)
+    from dea_twin.bag.commands import _fmt_report
+    assert (f"MISMATCH on dummy_out: {len(msgs)} of {len(msgs)} messages differ, in dummy"
+            in _fmt_report(rep)), _fmt_report(rep)
+    assert not any("breakdown margin" in n for n in rep["notes"])
 
 
 def test_msgs_doc_holds_the_channel_table():

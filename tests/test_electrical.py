@@ -12,7 +12,7 @@ from dea_twin import electrical as el
 from dea_twin import kernel
 from dea_twin.bank.integrator import BankIntegrator
 from dea_twin.integrate import STATUS_NAMES, FixedStepDP5, pure_kernel
-from dea_twin.model import P_BD_COEF, P_BD_EXP, ParameterError, pack
+from dea_twin.model import P_BD_COEF, P_BD_EXP, P_THICK, ParameterError, pack
 from dea_twin.signals import parse_waveform
 from dea_twin.simulate import csv_header, simulate
 
@@ -203,6 +203,36 @@ def test_kernel_breakdown_check_is_the_margin_function(vhb):
     assert m.min() < 1.0 < m.max()
     # the packed law is Huang's E_B0·(h/1 mm)^a·λ^b with h = H/λ²
     assert P[P_BD_COEF] == pytest.approx(51e6, rel=1e-15) and P[P_BD_EXP] == 0.63 + 0.5
+
+
+def test_margin_of_rows_is_the_margin_of_each_row(vhb):
+    """On arrays (the published rows, a bank's per-lane exponents) the margin is the scalar
+    margin of each element bit for bit: λ^b by the C library's pow, the kernels' and
+    Python's, not numpy's power loop, whose SIMD variant on AVX-512 CPUs (SVML) differs in
+    the last bit, so bags recorded there failed replay on other machines."""
+    P = pack(vhb.params)
+    rng = np.random.default_rng(11)
+    lam = rng.uniform(0.9, 7.3, 3000)
+    u = rng.uniform(-9000.0, 9000.0, lam.size)
+    m = el.breakdown_margin(lam, u, P)
+    assert m.dtype == np.float64 and m.shape == lam.shape
+    for x, v, got in zip(lam.tolist(), u.tolist(), m.tolist()):
+        assert got == el.breakdown_margin(x, v, P)
+        assert got == abs(v) * (x * x) / P[P_THICK] / (P[P_BD_COEF] * math.pow(x, P[P_BD_EXP]))
+    # a bank: one exponent per lane (rows of PT), broadcast against (steps, lanes)
+    b = rng.uniform(0.5, 1.5, 7)
+    lam2 = rng.uniform(1.0, 6.0, (5, 7))
+    got = el._pow(lam2, b)
+    assert got.shape == (5, 7)
+    assert [[math.pow(x, e) for x, e in zip(row, b.tolist())] for row in lam2.tolist()] \
+        == got.tolist()
+    # where the C library raises, numpy's own answers (NaN, infinity), no exception
+    with np.errstate(all="ignore"):
+        edge = np.array([0.0, -1.0, np.nan, np.inf, 1e300])
+        want = [np.float64(x) ** np.float64(e) for x, e in zip(edge, [-0.6, 0.5, 0.0, -0.6, 5.0])]
+    got = el._pow(edge, np.array([-0.6, 0.5, 0.0, -0.6, 5.0]))
+    assert np.array_equal(got, want, equal_nan=True)
+    assert isinstance(el._pow(2.0, 0.5), np.float64)
 
 
 def test_kernel_amplifier_is_amplifier_step(vhb):
@@ -445,6 +475,24 @@ def test_recorded_electrical_messages_follow_model_md(vhb, tmp_path):
         assert pw == pytest.approx(u * i, rel=1e-12, abs=1e-30)
         seen_3kv += u == 3000.0
     assert seen_3kv > 10
+
+
+def test_a_margin_off_in_its_last_bit_fails_replay_with_a_note(tmp_path, monkeypatch):
+    """A bag whose breakdown margins differ from the replay's by an ulp (what numpy's SIMD
+    power recorded on AVX-512 machines) fails, names the channel and says why."""
+    from dea_twin.bag.commands import _fmt_report
+    from dea_twin.bag.replay import replay
+    bag = tmp_path / "run.mcap"
+    engine_bag(bag)
+    assert replay(bag)["passed"]
+    exact = el._pow
+    monkeypatch.setattr(el, "_pow", lambda x, e: np.nextafter(exact(x, e), np.inf))
+    rep = replay(bag)
+    out = rep["outputs"]["electrical"]
+    assert not rep["passed"] and rep["bitwise_equal"]
+    assert out["mismatched_channels"] == ["breakdown_margin"] and 1 <= out["max_ulps"] <= 2
+    assert any("only the breakdown margin differs" in n for n in rep["notes"]), rep["notes"]
+    assert "MISMATCH on electrical" in _fmt_report(rep)
 
 
 def test_states_caught_up_in_one_batch_replay_their_current(tmp_path):

@@ -66,6 +66,13 @@ def _fmt_report(r: dict) -> str:
             lines.append("  state (position, velocity[0]) bit-identical: "
                          f"{'yes' if r['state_bitwise_equal'] else 'no'}; max |diff| "
                          + ", ".join(f"{k} {v:.3e}" for k, v in r["max_abs_diff"].items()))
+        for role, o in r.get("outputs", {}).items():
+            if not o["bitwise_equal"]:
+                lines.append(f"  MISMATCH on {role}: {o['mismatched_messages']} of "
+                             f"{o['messages_compared']} messages differ, in "
+                             f"{', '.join(o['mismatched_channels'])} (up to "
+                             f"{o['max_ulps']:.3g} ulp); first at step "
+                             f"{o['first_mismatch']['step']}")
         for failure in r.get("integrator_failures", ()):
             lines.append(f"  integrator stopped: {failure}")
     else:
@@ -81,8 +88,12 @@ def _fmt_report(r: dict) -> str:
 
 def _fmt_actuator(a: dict) -> str:
     if a["against"] == "twin":
-        return ("bit for bit" if a["bitwise_equal"]
-                else f"MISMATCH in {a['mismatched_messages']} messages")
+        if not a["bitwise_equal"]:
+            return f"MISMATCH in {a['mismatched_messages']} messages"
+        bad = {role: o for role, o in a.get("outputs", {}).items() if not o["bitwise_equal"]}
+        return "bit for bit" if not bad else "states bit for bit; " + "; ".join(
+            f"{role} MISMATCH in {o['mismatched_messages']} messages "
+            f"({', '.join(o['mismatched_channels'])})" for role, o in bad.items())
     return (f"max |error| {a['max_abs_error']:.3e} (dλ/dt {a['max_abs_error_rate']:.3e} 1/s)"
             + ("" if a["passed"] else "  EXCEEDED"))
 

@@ -327,7 +327,26 @@ def _check_outputs(run: RunData, inputs: np.ndarray, P: np.ndarray) -> dict[str,
             report[role]["first_mismatch"] = {"step": int(ks[known][j]),
                                               "recorded": vals[known][j].tolist(),
                                               "replayed": want[j].tolist()}
+            got_bits, want_bits = _bits(vals[known]), _bits(want)
+            differ = got_bits != want_bits
+            names = [c.name for c in output_topics()[role]]
+            report[role]["mismatched_channels"] = [names[c] for c in
+                                                   np.nonzero(differ.any(axis=0))[0]]
+            # units in the last place between the differing values (as integers: exact)
+            report[role]["max_ulps"] = max(
+                abs(a - b) for a, b in zip(got_bits[differ].view(np.int64).tolist(),
+                                           want_bits[differ].view(np.int64).tolist()))
     return report
+
+
+def _last_bit_of_the_margin_only(rep: dict[str, Any]) -> bool:
+    """True when a twin replay's states all match and every output mismatch is the
+    breakdown margin's last bit or two (what numpy's SIMD power gave on AVX-512 CPUs)."""
+    reps = list(rep["actuators"].values()) if "actuators" in rep else [rep]
+    bad = [o for r in reps for o in r.get("outputs", {}).values() if not o["bitwise_equal"]]
+    return (all(r["bitwise_equal"] for r in reps) and bool(bad)
+            and all(o["mismatched_channels"] == ["breakdown_margin"] and o["max_ulps"] <= 2
+                    for o in bad))
 
 
 def _y_of(fields: np.ndarray) -> np.ndarray:
@@ -466,6 +485,11 @@ def replay(path, against: str = "twin", tolerance: float = 1e-6,
             f"recorded with kernel arithmetic {run.meta.kernel_arithmetic}, replayed with "
             f"{ARITHMETIC} (dea_twin.kernel.ARITHMETIC): the states differ in their last bits; "
             "`--against reference` checks their accuracy")
+    if against == "twin" and not rep["passed"] and _last_bit_of_the_margin_only(rep):
+        rep["notes"].append(
+            "only the breakdown margin differs, in its last bits: bags recorded on a CPU with "
+            "AVX-512 by dea_twin before 2026-12-24's fix took λ^b from numpy's SIMD power, which "
+            "rounds differently from the C library's pow used now; the states are the twin's")
     if not rep["passed"] and run.scan.error and "crc" in run.scan.error.lower():
         # the chunks replayed passed their own CRCs; the failed one covers the records
         # between them, the run metadata (dt, parameters, initial state) among them
