@@ -32,6 +32,7 @@ def test_the_sample_bags_are_there():
 def test_sample_bag_replays_bit_for_bit(path):
     rep = replay(path, "twin")
     assert rep["complete"] and rep["bitwise_equal"], rep.get("first_mismatch")
+    assert rep["passed"], (rep.get("outputs"), rep["notes"])      # the output topics too
 
 
 @pytest.mark.parametrize("path", SAMPLES, ids=[p.name for p in SAMPLES])
