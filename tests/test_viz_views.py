@@ -270,9 +270,13 @@ def test_live_sink_fed_the_1hz_sample_shows_stroboscopic_points_and_a_one_period
     assert sink.views.trail_window_s == 2.0  # max(2 s, one period): a 10 s period would give 10 s
     assert ViewState(PeriodEstimate(10.0), trail_follows_period=True).trail_window_s == 10.0
     ts, sets = positions(out, "/dea_demo/poincare/points")
-    # online, the period is confirmed at the downward crossing near 2.5 s (the first one,
-    # near 0.4 s, came while the mid level still moved), so the start at 2 s becomes the
-    # first point; the drive stops at 3 s on its mid level, before another upward crossing
-    assert [round(t / 1e9) for t in ts] == [2] and np.isfinite(np.array(sets[-1])).all()
+    # online: this recording's first states are at 0 V (the driver's first command arrived
+    # 12 ms after the twin's first state), so the running mid level is 2000 V from the start;
+    # the downward crossings at 0.5 and 1.5 s and the upward ones at 1 and 2 s agree, the
+    # period is confirmed with the start at 2 s, and the start at 1 s is reported again as
+    # periodic (late): two points. The drive stops at 3 s on its mid level, before another
+    # upward crossing.
+    assert d.u_V[0] == 0.0 and d.u_V[:20].max() > 2000.0
+    assert [round(t / 1e9) for t in ts] == [1, 2] and np.isfinite(np.array(sets[-1])).all()
     _, trails = positions(out, "/dea_demo/phase/trail", "LineStrips2D:strips")
     assert all(len(row[0]) >= 2 for row in trails[-3:])
