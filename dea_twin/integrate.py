@@ -148,6 +148,12 @@ def is_real(value) -> bool:
             and not isinstance(value, (bool, np.bool_)))
 
 
+def _held_kernel(n_stages: int):
+    """The held, unrecorded batch call for a tableau of `n_stages` (the unrolled loop's own
+    for 7: numba then compiles that loop alone)."""
+    return _compiled.run_held_ws7 if n_stages == 7 else _compiled.run_held_ws
+
+
 def check_integrator_args(dt_s, tableau: ButcherTableau, backend: str, refine_factor,
                           refine_tol, k0=0) -> None:
     """The argument checks of every fixed-step integrator (single twin and bank alike).
@@ -253,8 +259,10 @@ class FixedStepDP5:
             # out rows of a batch that records nothing, and the held mode's waveform
             self._no_out = (np.zeros(5), np.zeros(1), np.zeros(0))
             self._no_wave = np.zeros(1)
-        # advance_held's one compiled call (no amplifier: its loop needs the stretch per step)
+        # advance_held's one compiled call (no amplifier: its loop needs the stretch per step);
+        # a 7-stage tableau's compiles the unrolled loop alone
         self._held_ws = None if params.amplifier_limited else self._ws
+        self._held_run = None if self._held_ws is None else _held_kernel(self._NS)
         self._done = {}   # steps done -> the result of a batch that took them and recorded none
         # the amplifier: [S·dt (V), I_max·dt (C), the voltage applied last (V)], inf: unlimited
         self._amp = np.array([
@@ -344,6 +352,12 @@ class FixedStepDP5:
     def amplifier_limited(self) -> bool:
         """True when the parameters set a slew-rate or current limit (the stepping goes through it)."""
         return self.params.amplifier_limited
+
+    @property
+    def held_kernel(self):
+        """The compiled kernel that :meth:`advance_held` runs when it records nothing (a
+        node's every batch, and a first step's compile: :func:`dea_twin.jitcache.kernels_for`)."""
+        return _compiled.run_amp if self.amplifier_limited else _held_kernel(self._NS)
 
     @property
     def u_applied(self) -> float:
@@ -497,7 +511,7 @@ class FixedStepDP5:
                 raise RuntimeError("attempt to step a failed integrator; call reset() first "
                                    f"({self.failure})")
             k0 = self.k
-            done, status, _ = _compiled.run_held_ws(ws, self._iw, k0, n, u)
+            done, status, _ = self._held_run(ws, self._iw, k0, n, u)
             if status == _compiled.NOT_FINITE_INPUT:
                 raise ValueError("held voltages `u_V` must be finite")
             self.k = k0 + done

@@ -203,7 +203,7 @@ def kernels_for(integ) -> list:
             return [kernel.run]
         from .bank import kernel as bank_kernel
         return [bank_kernel.run_bank]
-    return [kernel.run_amp] if getattr(integ, "amplifier_limited", False) else [kernel.run]
+    return [integ.held_kernel]
 
 
 def observer_kernels() -> list:
@@ -285,7 +285,7 @@ def _dispatchers(which: str) -> list:
     """The kernels :func:`warm` (`which`) compiles, for :func:`uncached`."""
     if which == "twin":
         from . import kernel
-        return [kernel.run, kernel.run_amp, kernel.wave_commands]
+        return [kernel.run_held_ws7, kernel.run, kernel.run_amp, kernel.wave_commands]
     if which == "bank":
         from .bank import kernel as bank_kernel
         return [bank_kernel.run_bank]

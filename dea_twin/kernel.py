@@ -18,8 +18,12 @@ once per call, :func:`rates` inlined, a sine evaluated from its slots read once.
 Each value is still computed by the same operations on the same operands in the
 same order (sums start from 0.0 and keep the tableau's zero entries), so it gives
 the generic loop's bits; ``tests/test_integrate.py`` checks both against each other.
-The price is compile time: about 13 s instead of 3.5 s for a cold numba cache on the
-project's machine (once per change of this file; ``cache=True`` keeps it on disk).
+The price is compile time (once per change of this file; ``cache=True`` keeps it on
+disk): numba's typing of the inlined right-hand sides dominates it, so only :func:`rates`
+is inlined by numba (the small helpers are ordinary calls, which LLVM inlines: the same
+speed), and a node's batch call :func:`run_held_ws7` compiles the unrolled loop alone,
+about 6 s with a cold cache on the project's machine (12 s when every helper was inlined
+and the generic loop compiled beside it).
 
 Nothing here knows about parameters objects or waveforms objects: the caller
 passes the packed parameter array (:func:`dea_twin.model.pack`), the tableau
@@ -169,7 +173,7 @@ def rhs5(lam, v, x1, x2, x3, u, P):
     return rates(lam, v, x1, x2, x3, u, P, 1.0 / P[_P_MASS], 1.0 / P[_P_J_A], 1.0 / P[_P_J_B])
 
 
-@_jit_inline
+@_jit
 def broke_down(lam, u, P):
     """True when the breakdown margin |U|·λ²/H / E_B(λ) is >= 1 (:func:`dea_twin.electrical.breakdown_margin`).
 
@@ -182,7 +186,7 @@ def broke_down(lam, u, P):
     return False
 
 
-@_jit_inline
+@_jit
 def refine_subs(est, bad, refine_tol, refine_factor):
     """Sub-steps for a step taken again: the fewest of 2, 4, 8, ... (at most `refine_factor`)
     whose summed local error, est/n⁴ for an error ∝ h⁵, is within `refine_tol`; a full step
@@ -282,7 +286,7 @@ def wave_eval(code, WP, TT, TU, nT, piece, t):
 _rhs = rates if _numba is None else _jit_inline(rates.py_func)
 
 
-@_jit_inline
+@_jit
 def _stage_time(c, j, nsub, tk, t1, ts0, h):
     """Time of a stage with node `c` in sub-step `j` of `nsub` (the rule of :func:`run`)."""
     if c == 1.0:
@@ -785,10 +789,32 @@ def run_held_ws(ws, iw, k0, n, u_steps):
             return 0, NOT_FINITE_INPUT, 0
     none = ws[0:0]
     # literal constants on purpose: numba compiles run_ws and run for them with the
-    # waveform and recording branches pruned, the node's whole path (16 s cold here, 21 s
-    # with np.int64 arguments); a process that also records compiles the general one
+    # waveform and recording branches pruned, a node's whole path for a tableau other than
+    # Dormand–Prince's (run_held_ws7); a process that also records compiles the general one
     return run_ws(ws, iw, k0, n, W_HELD, 1, 0, u_steps, ws[0:1], ws[0:1], ws[0:1], none, none,
                   none)
+
+
+@_jit
+def run_held_ws7(ws, iw, k0, n, u_steps):
+    """:func:`run_held_ws` for a 7-stage tableau (``iw[0] == 7``), calling :func:`_run7`
+    with the arguments :func:`run` would pass it: numba then compiles the unrolled loop
+    alone, not also the generic one that this call never takes (6 s instead of 12 s
+    cold for the node's path here)."""
+    for i in range(n):
+        x = u_steps[i]
+        if not (x - x == 0.0):
+            return 0, NOT_FINITE_INPUT, 0
+    none = ws[0:0]
+    oP = iw[2]
+    oA = iw[4]
+    oB = iw[5]
+    oC = iw[6]
+    oE = iw[7]
+    return _run7(ws[WS_STATE:WS_STATE + 11], k0, n, ws[WS_DT], ws[oP:oP + iw[3]],
+                 ws[oA:oA + 49], ws[oB:oB + 7], ws[oC:oC + 7], ws[oE:oE + 7], W_HELD,
+                 ws[0:1], ws[0:1], ws[0:1], 1, u_steps, 0, none, none,
+                 ws[WS_MON:WS_MON + 2], none, iw[1], ws[WS_TOL])
 
 
 @_jit

@@ -46,7 +46,7 @@ def _wait_for(pred, timeout_s: float = 20.0) -> None:
 def test_a_loaded_kernel_is_not_reported_as_compiling():
     twin = FixedStepDP5(resolve("vhb4910").params, 1e-4)
     twin.advance_held(0.0, 1)              # compiled now (and cached) or loaded from the cache
-    assert uncached([kernel.run]) == []
+    assert twin.held_kernel is kernel.run_held_ws7 and uncached([twin.held_kernel]) == []
 
 
 @pytest.mark.skipif(not kernel.NUMBA, reason="numba is not in use")
@@ -156,7 +156,7 @@ def test_each_integrator_names_the_kernels_its_first_step_needs():
     from dea_twin.bank import kernel as bank_kernel
     from dea_twin.jitcache import kernels_for
     p = resolve("vhb4910").params
-    assert kernels_for(FixedStepDP5(p, 1e-4)) == [kernel.run]
+    assert kernels_for(FixedStepDP5(p, 1e-4)) == [kernel.run_held_ws7]
     assert kernels_for(FixedStepDP5(p.replace(amplifier_slew_V_s=1e6), 1e-4)) == [kernel.run_amp]
     assert kernels_for(BankIntegrator([p, p], 1e-4)) == [bank_kernel.run_bank]
     assert kernels_for(BankIntegrator([p], 1e-4)) == [kernel.run]   # the scalar route
@@ -228,6 +228,6 @@ def test_the_observer_demo_s_notice_names_the_filter_kernels_on_an_empty_cache(t
                        env=dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path)))
     assert r.returncode == 0, r.stderr
     with_filter, without = r.stdout.strip().splitlines()
-    assert with_filter == ("['run', 'aug_jacobian', 'propagate_cov', 'joseph_update', 'is_spd', "
+    assert with_filter == ("['run_held_ws7', 'aug_jacobian', 'propagate_cov', 'joseph_update', 'is_spd', "
                            "'symmetrize']")
-    assert without == "['run']"
+    assert without == "['run_held_ws7']"   # the twin node's batch call (held_kernel)

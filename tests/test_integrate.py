@@ -352,14 +352,31 @@ def test_single_and_bank_integrators_check_arguments_alike(vhb, kind):
             make(**kw)
 
 
+def _bogacki_shampine():
+    """Bogacki–Shampine 3(2), FSAL with 4 stages: a tableau for the generic loop."""
+    from fractions import Fraction as Fr
+
+    from dea_twin.tableau import ButcherTableau
+    return ButcherTableau("bogacki-shampine-3(2)", 3, 2,
+                          c=(Fr(0), Fr(1, 2), Fr(3, 4), Fr(1)),
+                          a=((), (Fr(1, 2),), (Fr(0), Fr(3, 4)), (Fr(2, 9), Fr(1, 3), Fr(4, 9))),
+                          b=(Fr(2, 9), Fr(1, 3), Fr(4, 9), Fr(0)),
+                          b_hat=(Fr(7, 24), Fr(1, 4), Fr(1, 3), Fr(1, 8)))
+
+
 @pytest.mark.parametrize("backend", ["auto", "python"])
-def test_the_unrecorded_held_call_is_the_recorded_one(vhb, backend):
-    """advance_held without samples (one compiled call of few arguments on numba) steps the
+@pytest.mark.parametrize("stages", [7, 4])
+def test_the_unrecorded_held_call_is_the_recorded_one(vhb, backend, stages):
+    """advance_held without samples (one compiled call of few arguments on numba: the
+    unrolled loop's own for Dormand–Prince, the general one for another tableau) steps the
     same bits as with samples and the error record, fails the same way, and refuses a
     non-finite voltage before stepping."""
+    from dea_twin.tableau import DORMAND_PRINCE
+    tab = DORMAND_PRINCE if stages == 7 else _bogacki_shampine()
+    assert tab.n_stages == stages
     u = np.concatenate([np.full(40, 3000.0), np.linspace(3000.0, 500.0, 60), np.full(30, 70_000.0)])
-    fast, full = FixedStepDP5(vhb.params, 1e-4, backend=backend), FixedStepDP5(vhb.params, 1e-4,
-                                                                               backend=backend)
+    fast, full = (FixedStepDP5(vhb.params, 1e-4, tableau=tab, backend=backend) for _ in "ab")
+    assert fast.held_kernel is (kernel.run_held_ws7 if stages == 7 else kernel.run_held_ws)
     r_fast, r_full = [], []
     for i in range(0, u.size, 10):
         r_fast.append(fast.advance_held(u[i:i + 10]))
@@ -389,7 +406,7 @@ def test_held_voltages_of_any_layout_step_the_same_bits(vhb):
     counts whichever lengths come in turn (their results are shared per count)."""
     u = np.linspace(500.0, 3000.0, 40)
     FixedStepDP5(vhb.params, 1e-4).advance_held(u[:2])
-    signatures = list(getattr(kernel.run_held_ws, "signatures", []))
+    signatures = list(getattr(kernel.run_held_ws7, "signatures", []))
     swapped = u.astype(u.dtype.newbyteorder())
     strided = np.repeat(u, 2)[::2]
     frozen = u.copy()
@@ -402,6 +419,6 @@ def test_held_voltages_of_any_layout_step_the_same_bits(vhb):
         assert done == [10, 5, 10, 15]
         states.append(tw.get_full_state().view(np.uint64))
     assert all(np.array_equal(states[0], s) for s in states[1:])
-    assert list(getattr(kernel.run_held_ws, "signatures", [])) == signatures
+    assert list(getattr(kernel.run_held_ws7, "signatures", [])) == signatures
     with pytest.raises(dataclasses.FrozenInstanceError):
         tw.advance_held(u[:3]).n_done = 4

@@ -222,7 +222,8 @@ def kernel_notice(bank: bool, print_fn=print, prog: str = "dea-twin demo",
     estimator (`observer`) the filter's (its sink warms them when it is configured)."""
     from .. import kernel
     from ..jitcache import COLD_COMPILE_S, CompileNotice, observer_kernels
-    dispatchers, estimate = [kernel.run], COLD_COMPILE_S["twin"]
+    # the node's batch call (FixedStepDP5.held_kernel of the Dormand–Prince tableau)
+    dispatchers, estimate = [kernel.run_held_ws7], COLD_COMPILE_S["twin"]
     if bank:
         from ..bank import kernel as bank_kernel
         dispatchers.append(bank_kernel.run_bank)
