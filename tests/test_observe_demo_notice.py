@@ -37,8 +37,9 @@ def test_the_observe_demo_says_it_compiles_its_kernels_before_the_run(tmp_path):
     head = next(i for i, t in enumerate(lines) if "compiling the numba kernels" in t)
     done = next(i for i, t in enumerate(lines) if "compiled in" in t)
     run = next(i for i, t in enumerate(lines) if t.startswith("dea-twin demo --observe: plant"))
-    assert lines[head].startswith("dea-twin demo --observe: compiling the numba kernels (run, "
-                                  "aug_jacobian, propagate_cov, joseph_update, is_spd, symmetrize)")
+    assert lines[head].startswith("dea-twin demo --observe: compiling the numba kernels "
+                                  "(run_held_ws7, aug_jacobian, propagate_cov, joseph_update, "
+                                  "is_spd, symmetrize)")
     assert head < done < run, lines
 
 
@@ -78,6 +79,6 @@ def test_the_node_with_its_estimator_says_it_compiles_the_filter_with_the_twin_a
     head = next(i for i, t in enumerate(seen) if "compiling the numba kernels" in t)
     done = next(i for i, t in enumerate(seen) if "dea-twin node: compiled in" in t)
     conf = next(i for i, t in enumerate(seen) if "configured: " in t)
-    assert ("dea-twin node: compiling the numba kernels (run, aug_jacobian, propagate_cov, "
-            "joseph_update, is_spd, symmetrize), once: ~26 s") in seen[head], seen
+    assert ("dea-twin node: compiling the numba kernels (run_held_ws7, aug_jacobian, "
+            "propagate_cov, joseph_update, is_spd, symmetrize), once: ~26 s") in seen[head], seen
     assert head < done < conf and p.returncode == 0, seen
