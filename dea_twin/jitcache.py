@@ -230,9 +230,19 @@ def warm_up(integ, *, prog: str, print_fn: Callable[..., None] = print,
     with CompileNotice(prog, kernels if _OPEN == 0 else [],   # inside a notice: said already
                        estimate, print_fn=print_fn):
         integ.advance_held(np.zeros(integ.n_actuators) if bank else 0.0, 1)
+        warm_margin()
         if observer is not None:
             observer()
     integ.reset(k0=0)
+
+
+def warm_margin() -> None:
+    """Compile (or load) the breakdown margin's loop (:func:`dea_twin.kernel.pow_each`, a
+    second at most), which the first electrical message of a node calls: before its clock."""
+    import numpy as np
+
+    from . import kernel
+    kernel.pow_each(np.ones(1), np.ones(1), np.empty(1))
 
 
 #: What ``dea-twin warmup`` compiles, one process each: name -> what it covers.
@@ -259,6 +269,7 @@ def warm(which: str) -> None:
         ig.advance_waveform(sine, 50)                   # nothing recorded: one compiled call
         amp = FixedStepDP5(p.replace(amplifier_slew_V_s=1e6), 1e-4)
         amp.advance_held(3000.0, 20)
+        warm_margin()
     elif which == "bank":
         from .bank import BankIntegrator
         bank = BankIntegrator([p, p.replace(mu_alpha_Pa=16000.0)], 1e-4)
@@ -267,6 +278,7 @@ def warm(which: str) -> None:
         bank.advance_held(np.full((20, 2), 1500.0), stride=10)      # a voltage per step
         amp = BankIntegrator([p.replace(amplifier_current_A=2e-4), p], 1e-4)
         amp.advance_held(np.array([3000.0, 2000.0]), 20)             # behind an amplifier
+        warm_margin()
     elif which == "observer":
         from .model import pack
         from .observer import _kernels as K

@@ -187,6 +187,16 @@ def broke_down(lam, u, P):
 
 
 @_jit
+def pow_each(x, e, out):
+    """``out[i] = x[i] ** e[i]`` over 1-D float64 arrays: the C library's pow, which
+    :func:`broke_down` takes; :func:`dea_twin.electrical.breakdown_margin` of many rows
+    (a bank's electrical topic) calls this rather than numpy's power, whose SIMD loops
+    round differently on some CPUs."""
+    for i in range(x.shape[0]):
+        out[i] = x[i] ** e[i]
+
+
+@_jit
 def refine_subs(est, bad, refine_tol, refine_factor):
     """Sub-steps for a step taken again: the fewest of 2, 4, 8, ... (at most `refine_factor`)
     whose summed local error, est/n⁴ for an error ∝ h⁵, is within `refine_tol`; a full step

@@ -233,6 +233,15 @@ def test_margin_of_rows_is_the_margin_of_each_row(vhb):
     got = el._pow(edge, np.array([-0.6, 0.5, 0.0, -0.6, 5.0]))
     assert np.array_equal(got, want, equal_nan=True)
     assert isinstance(el._pow(2.0, 0.5), np.float64)
+    # read-only, strided, byte-swapped and broadcast rows: one compiled loop, no new signature
+    # (a compile mid-run would stall a node's electrical message)
+    frozen = lam2.copy()
+    frozen.flags.writeable = False
+    c_pow = np.frompyfunc(math.pow, 2, 1)       # math.pow of each pair, as Python floats
+    for x, e in ((frozen, b), (lam2[:, ::2], b[::2]), (lam2.astype(">f8"), b), (lam2[0], 1.13)):
+        assert el._pow(x, e).tolist() == c_pow(x, e).astype(np.float64).tolist()
+    if kernel.NUMBA:
+        assert len(kernel.pow_each.signatures) == 1
 
 
 def test_kernel_amplifier_is_amplifier_step(vhb):
