@@ -773,17 +773,35 @@ def run_ws(ws, iw, k0, n, code, nT, stride, u_steps, WP, TT, TU, out_y, out_u, e
     (:class:`~dea_twin.integrate.FixedStepDP5` calls it once per batch).
     """
     NS = iw[0]
+    P, A, B, C, E = _ws_tableau(ws, iw, NS)
+    oK = iw[8]
+    oY = iw[9]
+    return run(ws[WS_STATE:WS_STATE + 11], k0, n, ws[WS_DT], P, A, B, C, E, NS, code,
+               WP, TT, TU, nT, u_steps, stride, out_y, out_u, ws[WS_MON:WS_MON + 2], err,
+               iw[1], ws[WS_TOL], ws[oK:oK + NS * 5], ws[oY:oY + 15])
+
+
+@_jit
+def _ws_tableau(ws, iw, NS):
+    """The parameters and the tableau of `NS` stages in a :func:`run_ws` workspace: the
+    views P, A, B, C, E."""
     oP = iw[2]
     oA = iw[4]
     oB = iw[5]
     oC = iw[6]
     oE = iw[7]
-    oK = iw[8]
-    oY = iw[9]
-    return run(ws[WS_STATE:WS_STATE + 11], k0, n, ws[WS_DT], ws[oP:oP + iw[3]],
-               ws[oA:oA + NS * NS], ws[oB:oB + NS], ws[oC:oC + NS], ws[oE:oE + NS], NS, code,
-               WP, TT, TU, nT, u_steps, stride, out_y, out_u, ws[WS_MON:WS_MON + 2], err,
-               iw[1], ws[WS_TOL], ws[oK:oK + NS * 5], ws[oY:oY + 15])
+    return (ws[oP:oP + iw[3]], ws[oA:oA + NS * NS], ws[oB:oB + NS], ws[oC:oC + NS],
+            ws[oE:oE + NS])
+
+
+@_jit
+def _all_finite(u_steps, n):
+    """Whether the first `n` held voltages are finite (the held calls' check)."""
+    for i in range(n):
+        x = u_steps[i]
+        if not (x - x == 0.0):
+            return False
+    return True
 
 
 @_jit
@@ -793,10 +811,8 @@ def run_held_ws(ws, iw, k0, n, u_steps):
 
     Refuses a voltage that is not finite before any step: returns (0, NOT_FINITE_INPUT, 0).
     """
-    for i in range(n):
-        x = u_steps[i]
-        if not (x - x == 0.0):
-            return 0, NOT_FINITE_INPUT, 0
+    if not _all_finite(u_steps, n):
+        return 0, NOT_FINITE_INPUT, 0
     none = ws[0:0]
     # literal constants on purpose: numba compiles run_ws and run for them with the
     # waveform and recording branches pruned, a node's whole path for a tableau other than
@@ -811,18 +827,11 @@ def run_held_ws7(ws, iw, k0, n, u_steps):
     with the arguments :func:`run` would pass it: numba then compiles the unrolled loop
     alone, not also the generic one that this call never takes (6 s instead of 12 s
     cold for the node's path here)."""
-    for i in range(n):
-        x = u_steps[i]
-        if not (x - x == 0.0):
-            return 0, NOT_FINITE_INPUT, 0
+    if not _all_finite(u_steps, n):
+        return 0, NOT_FINITE_INPUT, 0
     none = ws[0:0]
-    oP = iw[2]
-    oA = iw[4]
-    oB = iw[5]
-    oC = iw[6]
-    oE = iw[7]
-    return _run7(ws[WS_STATE:WS_STATE + 11], k0, n, ws[WS_DT], ws[oP:oP + iw[3]],
-                 ws[oA:oA + 49], ws[oB:oB + 7], ws[oC:oC + 7], ws[oE:oE + 7], W_HELD,
+    P, A, B, C, E = _ws_tableau(ws, iw, 7)
+    return _run7(ws[WS_STATE:WS_STATE + 11], k0, n, ws[WS_DT], P, A, B, C, E, W_HELD,
                  ws[0:1], ws[0:1], ws[0:1], 1, u_steps, 0, none, none,
                  ws[WS_MON:WS_MON + 2], none, iw[1], ws[WS_TOL])
 
