@@ -19,9 +19,10 @@ Each value is still computed by the same operations on the same operands in the
 same order (sums start from 0.0 and keep the tableau's zero entries), so it gives
 the generic loop's bits; ``tests/test_integrate.py`` checks both against each other.
 The price is compile time (once per change of this file; ``cache=True`` keeps it on
-disk): numba's typing of the inlined right-hand sides dominates it, so only :func:`rates`
-is inlined by numba (the small helpers are ordinary calls, which LLVM inlines: the same
-speed), and a node's batch call :func:`run_held_ws7` compiles the unrolled loop alone,
+disk): numba's typing of the calls it inlines is most of it, so only :func:`rates` is
+inlined by numba (as an ordinary call it made the loop 5–10 % slower; the small helpers
+are ordinary calls, which LLVM inlines: the same speed), and a node's batch call
+:func:`run_held_ws7` compiles the unrolled loop alone,
 about 6 s with a cold cache on the project's machine (12 s when every helper was inlined
 and the generic loop compiled beside it).
 
