@@ -196,8 +196,11 @@ def _isatty(stream) -> bool:
 def kernels_for(integ) -> list:
     """The numba dispatchers the first step of `integ` compiles or loads: the single twin's
     kernel (behind an amplifier, its amplifier loop), or for a bank the bank kernel (the
-    scalar one on the bank's scalar route)."""
+    scalar one on the bank's scalar route); none on the python backend, which compiles
+    nothing."""
     from . import kernel
+    if getattr(integ, "backend", "numba") != "numba":
+        return []
     if hasattr(integ, "n_actuators"):
         if getattr(integ, "route", "") == "scalar":
             return [kernel.run]

@@ -160,6 +160,9 @@ def test_each_integrator_names_the_kernels_its_first_step_needs():
     assert kernels_for(FixedStepDP5(p.replace(amplifier_slew_V_s=1e6), 1e-4)) == [kernel.run_amp]
     assert kernels_for(BankIntegrator([p, p], 1e-4)) == [bank_kernel.run_bank]
     assert kernels_for(BankIntegrator([p], 1e-4)) == [kernel.run]   # the scalar route
+    # the python backend compiles nothing: a cold cache is no reason to say "compiling"
+    assert kernels_for(FixedStepDP5(p, 1e-4, backend="python")) == []
+    assert kernels_for(BankIntegrator([p, p], 1e-4, backend="python")) == []
 
 
 def test_numba_gets_a_cache_directory_where_it_could_write_none(tmp_path):
