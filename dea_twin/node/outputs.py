@@ -115,23 +115,12 @@ class StateOutput:
         pub = self._state_pub
         if pub is None:
             return
-        msg = JointState()
-        msg.header.stamp = _stamp(s.stamp_ns)
-        msg.header.frame_id = self.frame_id
-        msg.name = self._joint_names
-        if self.names:   # array-backed fields: thousands of entries cost microseconds
-            msg.position = array.array("d", s.position.tobytes())
-            msg.velocity = array.array("d", s.velocity.tobytes())
-            msg.effort = array.array("d", s.effort.tobytes())
-        else:
-            msg.position = list(s.position)
-            msg.velocity = list(s.velocity)
-            msg.effort = list(s.effort)
         enc = self._state_enc
         if enc is None or enc.frame_id != self.frame_id:   # frame_id is a live parameter
             enc = self._state_enc = _StateEncoders(self._joint_names, self._joints, self.frame_id,
                                                    self.names)
-        # serialised once, here: published as bytes and handed to the sinks (the recorder)
+        # serialised once, here: published as bytes and handed to the sinks (the recorder, the
+        # live views) as bytes only: no message object is built (every sink reads the CDR)
         if self.names:
             data = enc.state.encode(s.stamp_ns, s.position, s.velocity, s.effort)
         else:
@@ -143,7 +132,7 @@ class StateOutput:
             self._publish_joint_states(enc, s)
         if self.dispatcher.active:
             self.dispatcher.emit(PublishedMessage(self._topics["state"], "sensor_msgs/msg/JointState",
-                                                  msg, now, data))
+                                                  None, now, data))
         for topic, values in s.outputs.items():
             data = enc.outputs[topic].encode(s.stamp_ns,
                                              np.ascontiguousarray(values, dtype=np.float64),
