@@ -85,39 +85,23 @@ def _pow(x, e):
 
     Not numpy's power: its loops have SIMD variants picked by the CPU (SVML's on AVX-512)
     whose last bits differ from the C library's, so a breakdown margin recorded on one
-    machine would not replay bit for bit on another. Arrays go to the compiled loop
-    :func:`dea_twin.kernel.pow_each` (Python's math.pow, the same function, where numba is
-    off). Where the C library raises in Python, numpy's scalar power (the same C function)
-    gives its NaN or infinity instead, as the compiled loop does."""
+    machine would not replay bit for bit on another. The compiled loop
+    :func:`dea_twin.kernel.pow_each` takes it (where numba is off, the same loop on numpy
+    scalars, whose power is the same C function); NaN or infinity where pow gives them."""
+    from . import kernel
     x = np.asarray(x, dtype=np.float64)
     e = np.asarray(e, dtype=np.float64)
-    if x.ndim == 0 and e.ndim == 0:
-        return _pow1(float(x), float(e))
-    from . import kernel
     if e.ndim == 0:                        # one exponent (a single twin's rows)
         e = np.full(x.shape, e)
     elif x.shape != e.shape:
         x, e = np.broadcast_arrays(x, e)
-    shape = x.shape
-    if kernel.NUMBA:
-        # fresh C-ordered copies: one signature of the compiled loop, whatever came in
-        xs = np.array(x, dtype=np.float64, order="C").reshape(-1)
-        es = np.array(e, dtype=np.float64, order="C").reshape(-1)
-        out = np.empty(xs.size)
-        kernel.pow_each(xs, es, out)
-        return out.reshape(shape)
-    xs = x.ravel().tolist()
-    es = e.ravel().tolist()
-    try:
-        out = list(map(math.pow, xs, es))
-    except (ValueError, OverflowError):   # λ ≤ 0 or an overflow: element by element
-        out = list(map(_pow1, xs, es))
-    return np.array(out, dtype=np.float64).reshape(shape)
-
-
-def _pow1(x: float, e: float) -> np.float64:
+    # fresh C-ordered copies: one signature of the compiled loop, whatever came in
+    xs = np.array(x, dtype=np.float64, order="C").reshape(-1)
+    es = np.array(e, dtype=np.float64, order="C").reshape(-1)
+    out = np.empty(xs.size)
     with np.errstate(all="ignore"):
-        return np.float64(x) ** np.float64(e)
+        kernel.pow_each(xs, es, out)
+    return out.reshape(x.shape)[()]        # a 0-d result as a numpy scalar
 
 
 def breakdown_field(lam, params):

@@ -22,9 +22,9 @@ The price is compile time (once per change of this file; ``cache=True`` keeps it
 disk): numba's typing of the calls it inlines is most of it, so only :func:`rates` is
 inlined by numba (as an ordinary call it made the loop 5–10 % slower; the small helpers
 are ordinary calls, which LLVM inlines: the same speed), and a node's batch call
-:func:`run_held_ws7` compiles the unrolled loop alone,
-about 6 s with a cold cache on the project's machine (12 s when every helper was inlined
-and the generic loop compiled beside it).
+:func:`run_held_ws7` compiles the unrolled loop alone, about 6 s with a cold cache on the
+project's machine (12 s when every helper was inlined and the generic loop compiled beside
+it).
 
 Nothing here knows about parameters objects or waveforms objects: the caller
 passes the packed parameter array (:func:`dea_twin.model.pack`), the tableau
