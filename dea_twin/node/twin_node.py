@@ -229,13 +229,14 @@ class DeaTwinNode(LifecycleNode):
                         "joint_states": out["joint_states"],
                         **({"clock": out["clock"]} if "clock" in out else {})}
         self.engine = Engine(
-            integ, dt_ns=plan.dt_ns, publish_stride=1, epoch_ns=0, on_publish=self.output.on_state,
+            integ, dt_ns=plan.dt_ns,
+            publish_stride=policy.publish_stride(self._p("publish_rate"), plan.dt_ns),
+            epoch_ns=0, on_publish=self.output.on_state,
             dispatcher=self.dispatcher, lockstep=self.lockstep,
             real_time_factor=self._p("real_time_factor"),
             command_timeout_s=self._p("command_timeout"), gent_margin=self._p("gent_margin"),
             command_wait_s=self._p("command_wait"),
             log=lambda t: self.get_logger().error(t))
-        self.engine.stride = policy.publish_stride(self._p("publish_rate"), plan.dt_ns)
         self._sim_time = self.lockstep or self.publish_clock
         self.get_logger().info(policy.configured_line(
             self.shape.configured_intro(), preset=plan.base.preset, dt_s=plan.dt_s,

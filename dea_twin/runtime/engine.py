@@ -410,7 +410,6 @@ class Engine:
         self._pending_values = 0     # commands queued (a batch of submit_many counts each)
         self._max_pending = int(max_pending)
         self._all = np.arange(self.n)
-        self._set_wakes(self.stride)
         # where the electrical topic carries each actuator's breakdown margin (tracked from it)
         self._margin_col = next(((j, c) for j, t in enumerate(self._output_topics)
                                  for c, ch in enumerate(output_topics()[t])
@@ -732,8 +731,7 @@ class Engine:
         elif req.kind == "set":
             for key, value in dict(req.arg).items():
                 if key == "publish_stride":
-                    self.stride = max(1, int(value))
-                    self._set_wakes(self.stride)
+                    self.stride = value
                 elif key == "command_timeout_s":
                     self.command_timeout_ns = int(round(float(value) * 1e9))
                 elif key == "gent_margin":
@@ -1013,6 +1011,17 @@ class Engine:
                 self.u_since[i] = k
                 self.dispatcher.emit(AppliedInput(k, v, cause, i))
         return ci
+
+    @property
+    def stride(self) -> int:
+        """Steps per published state. Setting it (before the start, or by a live
+        ``publish_stride`` request) also sets the wake-ups between boundaries that it implies."""
+        return self._stride
+
+    @stride.setter
+    def stride(self, value) -> None:
+        self._stride = max(1, int(value))
+        self._set_wakes(self._stride)
 
     def _set_wakes(self, stride: int) -> None:
         """The real-time wake-ups between boundaries at publish stride `stride`: the slice and
