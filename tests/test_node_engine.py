@@ -222,9 +222,9 @@ def test_breakdown_is_a_fault_until_reset_and_warns_before():
     eng.start()
     eng.submit(6000.0, 0)       # m ≈ 0.31 at once, relaxing to ≈ 0.4: never breaks down
     wait_delivered(lambda: states and states[-1].step > 100, "100 steps", eng.dispatcher)
-    st = eng.stats()
+    last = states[-1]           # its margin was tracked before it was handed out, so ...
+    st = eng.stats()            # ... the run's largest margin counts it
     assert 0.25 < st.breakdown_margin < 0.5 and st.fault is None
-    last = states[-1]
     assert st.breakdown_margin_run >= breakdown_margin(last.actuators[0].y[0], 6000.0, rp.params)
     # the electrical outputs of a published state: MODEL.md's formulas, the current from
     # the step before it (the engine stops one step short of each published state)
@@ -345,3 +345,27 @@ def test_real_time_wakes_of_a_bank_leave_half_a_millisecond_at_each_boundary():
     eng = engine(1, False, 300)
     eng.stride = 20              # set after construction, as the node does: the wakes follow
     assert wakes(eng, 40) == [5, 10, 15, 20, 25, 30, 35, 40]
+
+
+def test_stats_holds_the_engine_lock_only_to_copy(monkeypatch):
+    """The integration thread takes the statistics lock at the end of every iteration;
+    stats() builds its per-actuator records (milliseconds for a bank of 1000) after releasing
+    it, and a new period starts from fresh arrays while the snapshot keeps the old ones."""
+    from dea_twin.runtime import engine as engine_mod
+    records = []
+    rp, eng, disp, states = _engine(records)
+    built, original = [], engine_mod.ActuatorStats
+
+    def checked(**kw):
+        built.append(eng._lock.locked())
+        return original(**kw)
+
+    eng._plant.advance(np.full(1, 3000.0), 50)
+    eng._track_margin(np.array([0.3]))
+    monkeypatch.setattr(engine_mod, "ActuatorStats", checked)
+    first = eng.stats()
+    second = eng.stats()
+    disp.stop()
+    assert built == [False, False]
+    assert first.breakdown_margin == 0.3 and first.breakdown_margin_run == 0.3
+    assert second.breakdown_margin == 0.0 and second.breakdown_margin_run == 0.3

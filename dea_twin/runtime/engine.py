@@ -476,7 +476,12 @@ class Engine:
         self._run_k = self._plant.k
 
     def stats(self, *, new_period: bool = True) -> EngineStats:
-        """Counters and figures since the run start and over the period since the last call."""
+        """Counters and figures since the run start and over the period since the last call.
+
+        The lock that the integration thread takes at the end of each iteration is held only
+        to copy the figures (tens of microseconds at N = 1000); the per-actuator records
+        (milliseconds at N = 1000) are built from the copies after it is released, so a
+        diagnostics period never stalls the integration."""
         with self._lock:
             now = time.monotonic_ns()
             k = self._plant.k
@@ -484,75 +489,15 @@ class Engine:
                                                 if self._pause_start_mono is not None else 0)
             wall_period = (now - self._period_mono) * 1e-9
             wall_run = (now - self._run_mono - paused_ns) * 1e-9
-            u_all = self._plant.applied(self.u)
-            u_held, u_since = self.u.tolist(), self.u_since.tolist()
-            last_cmd, timed_out = self._last_cmd_mono.tolist(), self._timed_out.tolist()
-            timeouts = self.timeouts.tolist()
-            slew_n, cur_n = self._plant.amplifier_counts()
-            acts = tuple(ActuatorStats(
-                u_held_V=u_held[i], u_since_step=u_since[i],
-                fault=self.fault or self.faults[i],
-                fault_step=self.fault_step if self.fault else self.fault_steps[i],
-                gent_min_denominator=float(self.min_gent_period[i]),
-                gent_min_denominator_run=float(self.min_gent_run[i]),
-                integrator_error_estimate=float(self.max_err_period[i]),
-                command_age_s=((now - last_cmd[i]) * 1e-9
-                               if last_cmd[i] != _NO_COMMAND else math.inf),
-                command_timed_out=timed_out[i], timeouts=timeouts[i],
-                breakdown_margin=float(self.margin_period[i]),
-                breakdown_margin_run=float(self.margin_run[i]),
-                breakdown_warn_margin=float(self.params_all[i].breakdown_warn_margin),
-                membrane_voltage_V=float(u_all[i]), slew_limited_steps=int(slew_n[i]),
-                current_limited_steps=int(cur_n[i]))
-                for i in range(self.n))
-            a0 = acts[0]
-            u_mem = a0.membrane_voltage_V
-            out = EngineStats(
-                step=k,
-                t_s=k * self.dt_ns * 1e-9,
-                stamp_ns=self.epoch_ns + k * self.dt_ns,
-                u_held_V=a0.u_held_V,
-                u_since_step=a0.u_since_step,
-                paused=self.paused,
-                fault=self.fault,
-                fault_step=self.fault_step,
-                real_time_factor=((k - self._period_k) * self.dt_ns * 1e-9 / wall_period
-                                  if wall_period > 0 else math.nan),
-                sim_over_wall_run=((k - self._run_k) * self.dt_ns * 1e-9 / wall_run
-                                   if wall_run > 0 else math.nan),
-                lag_p50_ms=_percentile_ns(self.hist_period, 0.50) * 1e-6,
-                lag_p99_ms=_percentile_ns(self.hist_period, 0.99) * 1e-6,
-                lag_max_ms=self.lag_max_period_ns * 1e-6,
-                lag_p50_run_ms=_percentile_ns(self.hist_run, 0.50) * 1e-6,
-                lag_p99_run_ms=_percentile_ns(self.hist_run, 0.99) * 1e-6,
-                lag_max_run_ms=self.lag_max_run_ns * 1e-6,
-                step_overruns=self.overruns,
-                iterations=self.iterations,
-                published=self.published,
-                gent_min_denominator=float(self.min_gent_period.min()),
-                gent_min_denominator_run=float(self.min_gent_run.min()),
-                integrator_error_estimate=float(self.max_err_period.max()),
-                integrator_error_estimate_run=float(self.max_err_run.max()),
-                paused_total_s=paused_ns * 1e-9,
-                command_age_s=a0.command_age_s,
-                command_timed_out=a0.command_timed_out,
-                timeouts=int(self.timeouts.sum()),
-                dropped_overflow=self.dropped_overflow,
-                pending_commands=self._pending_values,
-                stamp_offset_s=((time.time_ns() - (self.epoch_ns + k * self.dt_ns)) * 1e-9
-                                if not self.lockstep and self.epoch_ns else math.nan),
-                actuators=acts,
-                breakdown_margin=float(self.margin_period.max()),
-                breakdown_margin_run=float(self.margin_run.max()),
-                breakdown_warn_margin=self.warn_margin,
-                membrane_voltage_V=u_mem,
-                slew_limited_steps=a0.slew_limited_steps,
-                current_limited_steps=a0.current_limited_steps,
-                limit_point_voltage_V=self.limit_voltage_V,
-                limit_point_margin=abs(u_mem) / self.limit_voltage_V,
-                command_waits_timed_out=self.command_waits_timed_out,
-            )
-            if new_period:
+            period_k, run_k = self._period_k, self._run_k
+            hist_run = self.hist_run.copy()
+            lag_max_period, lag_max_run = self.lag_max_period_ns, self.lag_max_run_ns
+            overruns, iterations, published = self.overruns, self.iterations, self.published
+            min_gent_run, max_err_run = self.min_gent_run.copy(), self.max_err_run.copy()
+            margin_run = self.margin_run.copy()
+            if new_period:   # the period's arrays are handed over whole and begin anew
+                hist_period, min_gent_period = self.hist_period, self.min_gent_period
+                max_err_period, margin_period = self.max_err_period, self.margin_period
                 self.hist_period = np.zeros(_LAG_BINS, dtype=np.int64)
                 self.lag_max_period_ns = 0
                 self.min_gent_period = np.full(self.n, math.inf)
@@ -560,7 +505,81 @@ class Engine:
                 self.margin_period = np.zeros(self.n)
                 self._period_mono = now
                 self._period_k = k
-            return out
+            else:
+                hist_period, min_gent_period = self.hist_period.copy(), self.min_gent_period.copy()
+                max_err_period, margin_period = self.max_err_period.copy(), self.margin_period.copy()
+        u_all = self._plant.applied(self.u)
+        u_held, u_since = self.u.tolist(), self.u_since.tolist()
+        last_cmd, timed_out = self._last_cmd_mono.tolist(), self._timed_out.tolist()
+        timeouts = self.timeouts.tolist()
+        slew_n, cur_n = self._plant.amplifier_counts()
+        faults, fault_steps = list(self.faults), list(self.fault_steps)
+        fault, fault_step = self.fault, self.fault_step
+        mg_p, mg_r = min_gent_period.tolist(), min_gent_run.tolist()
+        me_p, mb_p, mb_r = max_err_period.tolist(), margin_period.tolist(), margin_run.tolist()
+        acts = tuple(ActuatorStats(
+            u_held_V=u_held[i], u_since_step=u_since[i],
+            fault=fault or faults[i],
+            fault_step=fault_step if fault else fault_steps[i],
+            gent_min_denominator=mg_p[i],
+            gent_min_denominator_run=mg_r[i],
+            integrator_error_estimate=me_p[i],
+            command_age_s=((now - last_cmd[i]) * 1e-9
+                           if last_cmd[i] != _NO_COMMAND else math.inf),
+            command_timed_out=timed_out[i], timeouts=timeouts[i],
+            breakdown_margin=mb_p[i],
+            breakdown_margin_run=mb_r[i],
+            breakdown_warn_margin=float(self.params_all[i].breakdown_warn_margin),
+            membrane_voltage_V=float(u_all[i]), slew_limited_steps=int(slew_n[i]),
+            current_limited_steps=int(cur_n[i]))
+            for i in range(self.n))
+        a0 = acts[0]
+        u_mem = a0.membrane_voltage_V
+        return EngineStats(
+            step=k,
+            t_s=k * self.dt_ns * 1e-9,
+            stamp_ns=self.epoch_ns + k * self.dt_ns,
+            u_held_V=a0.u_held_V,
+            u_since_step=a0.u_since_step,
+            paused=self.paused,
+            fault=fault,
+            fault_step=fault_step,
+            real_time_factor=((k - period_k) * self.dt_ns * 1e-9 / wall_period
+                              if wall_period > 0 else math.nan),
+            sim_over_wall_run=((k - run_k) * self.dt_ns * 1e-9 / wall_run
+                               if wall_run > 0 else math.nan),
+            lag_p50_ms=_percentile_ns(hist_period, 0.50) * 1e-6,
+            lag_p99_ms=_percentile_ns(hist_period, 0.99) * 1e-6,
+            lag_max_ms=lag_max_period * 1e-6,
+            lag_p50_run_ms=_percentile_ns(hist_run, 0.50) * 1e-6,
+            lag_p99_run_ms=_percentile_ns(hist_run, 0.99) * 1e-6,
+            lag_max_run_ms=lag_max_run * 1e-6,
+            step_overruns=overruns,
+            iterations=iterations,
+            published=published,
+            gent_min_denominator=float(min_gent_period.min()),
+            gent_min_denominator_run=float(min_gent_run.min()),
+            integrator_error_estimate=float(max_err_period.max()),
+            integrator_error_estimate_run=float(max_err_run.max()),
+            paused_total_s=paused_ns * 1e-9,
+            command_age_s=a0.command_age_s,
+            command_timed_out=a0.command_timed_out,
+            timeouts=int(sum(timeouts)),
+            dropped_overflow=self.dropped_overflow,
+            pending_commands=self._pending_values,
+            stamp_offset_s=((time.time_ns() - (self.epoch_ns + k * self.dt_ns)) * 1e-9
+                            if not self.lockstep and self.epoch_ns else math.nan),
+            actuators=acts,
+            breakdown_margin=float(margin_period.max()),
+            breakdown_margin_run=float(margin_run.max()),
+            breakdown_warn_margin=self.warn_margin,
+            membrane_voltage_V=u_mem,
+            slew_limited_steps=a0.slew_limited_steps,
+            current_limited_steps=a0.current_limited_steps,
+            limit_point_voltage_V=self.limit_voltage_V,
+            limit_point_margin=abs(u_mem) / self.limit_voltage_V,
+            command_waits_timed_out=self.command_waits_timed_out,
+        )
 
     # -- control (any thread) ----------------------------------------------------
     def start(self, *, wall_epoch: bool = False, on_started: Callable[[], None] | None = None) -> None:
@@ -814,8 +833,9 @@ class Engine:
     def _track_margin(self, m: np.ndarray) -> None:
         """The breakdown margins `m` of each actuator at a published state (under the voltage
         its membrane gets): the largest of the period and of the run."""
-        np.fmax(self.margin_period, m, out=self.margin_period)
-        np.fmax(self.margin_run, m, out=self.margin_run)
+        with self._lock:   # stats() hands the period's array over under the lock
+            np.fmax(self.margin_period, m, out=self.margin_period)
+            np.fmax(self.margin_run, m, out=self.margin_run)
 
     def _publish(self, fresh: bool, snap: tuple | None = None) -> None:
         k, ys, fs, us, prev = self._snapshot() if snap is None else snap
