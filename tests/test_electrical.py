@@ -6,6 +6,7 @@ import math
 import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
+from support.compiled import NUMBA_OFF
 from support.engine_bag import engine_bag
 
 from dea_twin import electrical as el
@@ -266,6 +267,8 @@ def test_kernel_amplifier_is_amplifier_step(vhb):
 # --- breakdown is a failure status ----------------------------------------------------------
 @pytest.mark.parametrize("backend", ["numba", "python"])
 def test_breakdown_step_is_a_failure_not_taken(vhb, backend):
+    if backend == "numba" and NUMBA_OFF:
+        pytest.skip("DEA_TWIN_DISABLE_NUMBA=1 turns the compiled kernels off for this run")
     ig = FixedStepDP5(vhb.params, 1e-4, backend=backend)
     r = ig.advance_held(25_000.0, 100)      # 25 kV from rest: E = 225 MV/m > E_B(3) ≈ 177 MV/m
     f = r.failure
