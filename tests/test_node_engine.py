@@ -343,7 +343,7 @@ def test_real_time_wakes_of_a_bank_leave_half_a_millisecond_at_each_boundary():
     eng.request("set", {"publish_stride": 200})                  # a live publish-rate change
     assert wakes(eng, 55) == [15, 35, 55]
     eng = engine(1, False, 300)
-    eng.stride = 20              # set after construction, as the node does: the wakes follow
+    eng.stride = 20              # set after construction (as the node once did): the wakes follow
     assert wakes(eng, 40) == [5, 10, 15, 20, 25, 30, 35, 40]
 
 
