@@ -389,7 +389,7 @@ class Engine:
         self.dispatcher = dispatcher or SinkDispatcher()
         self.lockstep = bool(lockstep)
         self.rtf = float(real_time_factor)
-        self.stride = max(1, int(publish_stride))
+        self.stride = publish_stride     # the setter clamps it to >= 1 and sets the wake-ups
         self.command_timeout_ns = int(round(command_timeout_s * 1e9))
         self.command_wait_ns = int(round(command_wait_s * 1e9)) if self.lockstep else 0
         self._cmd_seq = 0            # commands queued so far (submit and submit_many calls)
