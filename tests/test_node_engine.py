@@ -9,7 +9,7 @@ import numpy as np
 
 from dea_twin.config import resolve
 from dea_twin.integrate import FixedStepDP5
-from dea_twin.runtime.engine import Engine
+from dea_twin.runtime.engine import LAG_BIN_NS, Engine
 from dea_twin.runtime.sinks import AppliedInput, CallbackSink, RunEvent, Sample, SinkDispatcher
 from support.waits import wait_delivered
 
@@ -345,6 +345,29 @@ def test_real_time_wakes_of_a_bank_leave_half_a_millisecond_at_each_boundary():
     eng = engine(1, False, 300)
     eng.stride = 20              # set after construction (as the node once did): the wakes follow
     assert wakes(eng, 40) == [5, 10, 15, 20, 25, 30, 35, 40]
+
+
+def test_lag_figures_count_each_published_state_not_each_wake_up():
+    """A bank at 500 Hz wakes four times per publish period (a late one, behind real time,
+    publishes several states at once); the lag histogram holds one entry per published
+    state, whatever the wake-ups were: those between boundaries publish nothing, and their
+    short lags would dilute the percentiles."""
+    from dea_twin.bank.integrator import BankIntegrator
+    p = resolve("vhb4910").params
+    integ = BankIntegrator([p] * 300, 1e-4)
+    integ.advance_held(np.zeros(300), n=1)     # the kernel loaded before the clock starts
+    published = []
+    eng = Engine(integ, dt_ns=100_000, publish_stride=20, epoch_ns=0, on_publish=published.append)
+    eng.start()
+    deadline = time.monotonic() + 30.0
+    while len(published) < 40:
+        assert time.monotonic() < deadline, "timed out waiting for 40 published states"
+        time.sleep(0.01)
+    eng.stop()
+    fresh = sum(1 for s in published if s.fresh)
+    assert int(eng.hist_run.sum()) == fresh
+    st = eng.stats()
+    assert 0 < st.lag_p50_run_ms <= st.lag_p99_run_ms <= st.lag_max_run_ms + LAG_BIN_NS * 1e-6
 
 
 def test_stats_holds_the_engine_lock_only_to_copy(monkeypatch):

@@ -1124,8 +1124,8 @@ class Engine:
                 # boundary (a late wake-up in real time, or a slice): it holds from there and
                 # the next batch starts with it, so no command is taken without being applied
                 ci = self._apply_changes(changes, ci, plant.k)
-            # sim time has caught up: the lag is measured here, and the states of the
-            # boundaries crossed go out right after (their stamps are those of their steps)
+            # sim time has caught up: the lag of each state is measured here, and the states
+            # of the boundaries crossed go out right after (their stamps are those of their steps)
             after = time.monotonic_ns()
             seq = self._cmd_seq
             for snap in to_publish:
@@ -1142,14 +1142,17 @@ class Engine:
                 np.maximum(self.max_err_period, me, out=self.max_err_period)
                 np.maximum(self.max_err_run, me, out=self.max_err_run)
                 if not self.lockstep or self.rtf > 0:
-                    lag = int(after - self._mono_of_step(plant.k))
-                    lag = max(lag, 0)
-                    b = min(lag // LAG_BIN_NS, _LAG_BINS - 1)
-                    self.hist_run[b] += 1
-                    self.hist_period[b] += 1
-                    self.lag_max_run_ns = max(self.lag_max_run_ns, lag)
-                    self.lag_max_period_ns = max(self.lag_max_period_ns, lag)
-                    if capped or lag > self.stride * self.dt_ns:
+                    # the lag figures are those of the published states: a bank's wake-ups
+                    # between boundaries publish nothing, and counting them would dilute the
+                    # percentiles with their short lags (three of four wake-ups at 500 Hz)
+                    for snap in to_publish:
+                        lag = max(int(after - self._mono_of_step(snap[0])), 0)
+                        b = min(lag // LAG_BIN_NS, _LAG_BINS - 1)
+                        self.hist_run[b] += 1
+                        self.hist_period[b] += 1
+                        self.lag_max_run_ns = max(self.lag_max_run_ns, lag)
+                        self.lag_max_period_ns = max(self.lag_max_period_ns, lag)
+                    if capped or after - self._mono_of_step(plant.k) > self.stride * self.dt_ns:
                         self.overruns += 1
             self._check_margin(mg)
             if self.lockstep and self.rtf <= 0:
