@@ -1,5 +1,6 @@
-"""The integration thread's priority gives up SCHED_FIFO while the thread needs more than half a
-core, and takes it back once it sleeps again (runtime/priority.py), driven by fake clocks."""
+"""The integration thread's priority gives up SCHED_FIFO while the thread needs more than its
+release share of a core (half a core on one CPU, 0.85 on several), and takes it back once it
+sleeps again (runtime/priority.py), driven by fake clocks."""
 from __future__ import annotations
 
 import os
@@ -8,7 +9,7 @@ import time
 
 import pytest
 
-from dea_twin.runtime.priority import ThreadPriority, rt_priority_from_env
+from dea_twin.runtime.priority import ThreadPriority, rt_priority_from_env, shares_for
 
 MS = 1_000_000
 
@@ -40,9 +41,11 @@ class FakeThread:
         return self.nice
 
     def governor(self, *, realtime: bool = True, rt_priority: int = 10,
-                 nice_increment: int = -10) -> ThreadPriority:
+                 nice_increment: int = -10, cpus: int = 1) -> ThreadPriority:
+        release, regain = shares_for(cpus)      # the machine's own count is not the test's
         return ThreadPriority(realtime=realtime, rt_priority=rt_priority,
                               nice_increment=nice_increment, window_ns=500 * MS,
+                              release_share=release, regain_share=regain,
                               wall_ns=lambda: self.wall, cpu_ns=lambda: self.cpu,
                               set_fifo=self.set_fifo, set_normal=self.set_normal,
                               add_nice=self.add_nice)
@@ -81,6 +84,29 @@ def test_a_thread_that_cannot_keep_up_releases_sched_fifo_and_takes_it_back_when
     assert g.label == "SCHED_FIFO 10" and g.releases == 1
     drive(th, g, 2000, 0.4)         # between the thresholds under FIFO: stays FIFO
     assert g.fifo and g.releases == 1
+
+
+def test_on_several_cpus_a_thread_that_sleeps_keeps_sched_fifo_at_0_7_of_a_core():
+    """A bank of 300 at 500 Hz needs 0.6-0.7 of a core and keeps up; on a machine of several
+    CPUs it keeps SCHED_FIFO there, gives it up above 0.85 and takes it back below 0.6."""
+    assert shares_for(1) == (0.5, 0.25) and shares_for(2) == shares_for(16) == (0.85, 0.6)
+    th = FakeThread()
+    g = th.governor(cpus=2)
+    g.enter()
+    drive(th, g, 3000, 0.7)
+    assert g.fifo and g.releases == 0 and th.calls == ["fifo 10"]
+    drive(th, g, 1000, 0.95)        # cannot keep up: released
+    assert not g.fifo and g.releases == 1
+    drive(th, g, 2000, 0.7)         # between the thresholds: stays normal
+    assert not g.fifo
+    drive(th, g, 1000, 0.5)         # below 0.6 for a whole window: SCHED_FIFO again
+    assert g.fifo and th.calls == ["fifo 10", "normal", "fifo 10"]
+    # on one CPU the same 0.7 gives it up
+    th1 = FakeThread()
+    g1 = th1.governor(cpus=1)
+    g1.enter()
+    drive(th1, g1, 1000, 0.7)
+    assert not g1.fifo and g1.releases == 1
 
 
 def test_without_the_permission_the_thread_lowers_its_nice_value_and_never_switches():

@@ -462,7 +462,7 @@ def run_controller(args) -> int:
     from .session import make_executor, start_ros
     # a 500 Hz loop on a shared machine: SCHED_FIFO where allowed (else 10 nice levels up)
     # taken before ROS starts, so that the DDS threads that deliver the measurements and
-    # send the commands inherit it; the loop below gives it up above half a core
+    # send the commands inherit it; the loop below gives it up above its release share
     prio = ThreadPriority(realtime=True, rt_priority=control_rt_priority(), nice_increment=-10)
     prio.enter()
     try:
@@ -484,7 +484,7 @@ def run_controller(args) -> int:
         ex = make_executor("DEA_TWIN_CONTROL_EXECUTOR")
         ex.add_node(node)
         # the loop runs on the main thread, SCHED_FIFO while it sleeps between measurements
-        # and given up above half a core (dea_twin.runtime.priority, as the twin's
+        # and given up above its release share (dea_twin.runtime.priority, as the twin's
         # integration thread). No other Python thread runs here: a FIFO thread waiting for
         # the GIL held by a preempted normal thread stalled the loop for ~80 ms at a time,
         # and so did DDS threads of normal priority that delivered the measurements late.

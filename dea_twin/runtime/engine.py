@@ -398,8 +398,8 @@ class Engine:
         self.command_waits_timed_out = 0
         self.gent_margin = float(gent_margin)
         self.u0 = float(initial_voltage_V)
-        # SCHED_FIFO while the thread sleeps most of the time, normal while it needs more
-        # than half a core (runtime/priority.py), else nice `nice_increment`
+        # SCHED_FIFO while the thread keeps up, normal while it needs more than its release
+        # share of a core (runtime/priority.py), else nice `nice_increment`
         # the bank's worker threads compute while this thread waits: they get its nice value
         self._priority = ThreadPriority(realtime=not self.lockstep,
                                         rt_priority=rt_priority_from_env(),

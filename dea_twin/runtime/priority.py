@@ -9,7 +9,13 @@ threads leave every ordinary process on the machine the kernel's 5 % real-time r
 So the priority governs itself: over each window of wall time the thread's own CPU time is
 compared with the window. Above ``release_share`` of a core the thread goes back to the normal
 scheduler (SCHED_OTHER, nice 0) and competes like any process; once it needs less than
-``regain_share`` for a whole window it takes SCHED_FIFO again. Without the permission the
+``regain_share`` for a whole window it takes SCHED_FIFO again. A thread that keeps up sleeps
+until its next wake-up whatever its load, and one that cannot keep up approaches a whole core,
+so where the process has several CPUs the thresholds are 0.85 and 0.6 of a core: a bank of 300
+at 500 Hz needs 0.6-0.7 of one, and without SCHED_FIFO the lag of its states was several times
+longer. On a single CPU the thread would leave every other process there (the node's own
+executor among them) 15 %: it yields at half the core and takes SCHED_FIFO back below a quarter
+(:func:`shares_for`). Without the permission the
 thread lowers its nice value instead (no release needed: the fair scheduler still shares), and
 lends it to its `followers`.
 ``DEA_TWIN_RT_PRIORITY=0`` turns SCHED_FIFO off.
@@ -23,11 +29,26 @@ import threading
 import time
 from typing import Callable, Iterable
 
-__all__ = ["ThreadPriority", "rt_priority_from_env"]
+__all__ = ["ThreadPriority", "rt_priority_from_env", "shares_for"]
 
-RELEASE_SHARE = 0.5     # of one core, over a window: above it SCHED_FIFO is given up
-REGAIN_SHARE = 0.25     # below it for a whole window, SCHED_FIFO is taken again
 WINDOW_NS = 500_000_000
+
+
+def shares_for(cpus: int) -> tuple[float, float]:
+    """(release_share, regain_share) of one core, over a window, on a machine of `cpus` CPUs:
+    above the first SCHED_FIFO is given up, below the second for a whole window it is taken
+    again. Several CPUs: 0.85 and 0.6; one: 0.5 and 0.25."""
+    return (0.85, 0.6) if cpus > 1 else (0.5, 0.25)
+
+
+def _cpus() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        return os.cpu_count() or 1
+
+
+RELEASE_SHARE, REGAIN_SHARE = shares_for(_cpus())
 
 
 def rt_priority_from_env(environ=os.environ) -> int:
