@@ -6,6 +6,7 @@ thread, the engine, the sinks (everything queued is written), the executor, rclp
 """
 from __future__ import annotations
 
+import gc
 import os
 import signal
 import sys
@@ -56,6 +57,11 @@ def run_node(argv: Sequence[str] | None = None, *, sinks: Sequence[Sink] = ()) -
             if node.config_error is not None:
                 return 2   # the ERROR line said why; a lifecycle manager would set autostart off
             if node.lifecycle_label == "inactive":
+                # what start-up allocated (rclpy's, numba's, the bank's) never becomes garbage:
+                # frozen, no collection walks it while the engine runs (a full one of these
+                # objects holds the GIL, which the integration thread needs, for tens of ms)
+                gc.collect()
+                gc.freeze()
                 node.trigger_activate()
         spin_thread = threading.Thread(target=_spin, args=(executor, stop), name="dea_twin-spin")
         spin_thread.start()
