@@ -126,3 +126,24 @@ def test_two_bank_nodes_side_by_side_a_travelling_wave_recorded_and_replayed(tmp
                        capture_output=True, text=True, timeout=60)
     assert "actuators          8: a0, a1, a2, a3, a4, a5, a6, a7" in r.stdout
     assert "actuator a3: eta_alpha_Ns_m = 2.0" in r.stdout
+
+
+NAMES40 = tuple(f"s{i:02d}" for i in range(40))
+
+
+def test_a_bank_of_several_slices_reports_every_actuator_in_one_array_in_order():
+    """A bank's diagnostics are built a slice of actuators per tick of a short timer
+    (runtime/report.py), the rest of the node's work in between: a bank of 40 takes three
+    slices, and each /diagnostics message still holds the engine and all 40 actuators, in
+    order, once each, before the statuses that follow them."""
+    from dea_twin.runtime.report import SLICE_ACTUATORS
+    assert len(NAMES40) > 2 * SLICE_ACTUATORS
+    with twin_graph({"/k40": (f"actuators:=[{', '.join(NAMES40)}]",)}) as (procs, clients):
+        c = BankClient(clients["/k40"].node, "/k40")
+        for _ in range(2):   # the first of a run and one of a later period
+            d = c.next_diag(lambda d: "engine" in d and NAMES40[0] in d,
+                            "a diagnostics message of the bank of 40")
+            parts = list(d)     # then joint_commands (and recorders, estimators: none here)
+            assert parts[:41] == ["engine", *NAMES40] and parts[41:] == ["joint_commands"]
+            assert d["engine"][2]["lifecycle_state"] == "active"
+            assert all(d[n][1] == "running" for n in NAMES40)

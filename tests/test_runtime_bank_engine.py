@@ -83,6 +83,12 @@ def test_a_fault_freezes_one_actuator_and_the_others_go_on(params_list):
     kf = st.actuators[1].fault_step
     assert "Gent" in st.actuators[1].fault and st.fault is None
     assert st.actuators[0].fault is None and st.actuators[2].fault is None
+    # the records are built when read, alike by index, from the end or by slice
+    acts = st.actuators
+    assert len(acts) == 3 and list(acts) == [acts[0], acts[1], acts[2]]
+    assert acts[-2] == acts[1] and acts[1:] == (acts[1], acts[2]) and acts[::2] == (acts[0], acts[2])
+    with pytest.raises(IndexError):
+        acts[3]
     n0 = len(states)
     wait_delivered(lambda: len(states) > n0 + 50, "states after the fault", disp)
     after = [s for s in states[n0:] if s.step > kf + 20]

@@ -104,3 +104,40 @@ def test_recorders_are_numbered_after_the_first():
     assert [(s.name, s.level, s.message) for s in out] == [
         ("/n: recorder", diag.OK, "level 0"), ("/n: recorder 1", diag.ERROR, "level 2")]
     assert out[0].values == (("bag_path", "/x.mcap"),)
+
+
+def test_a_bank_built_a_slice_at_a_time_is_the_array_built_at_once_byte_for_byte():
+    """The node builds a bank's statuses a slice per timer tick: whatever the slice size,
+    the statuses, the record and the CDR are those of the array built at once
+    (:func:`encode_diagnostic_array`, which tests/test_bag.py holds to rclpy's)."""
+    from dea_twin.bag.cdr import encode_diagnostic_array
+    names = [f"a{i}" for i in range(37)]
+    bank = Bank(names)
+    acts = [healthy_actuator(u_held_V=100.0 * i, command_age_s=0.001 * i) for i in range(37)]
+    acts[5] = healthy_actuator(fault="Gent lock", fault_step=40)            # ERROR
+    acts[20] = healthy_actuator(gent_min_denominator=0.05)                  # WARN
+    acts[33] = healthy_actuator(fault="Gent lock", fault_step=90)           # ERROR, later
+    st = healthy_stats(stamp_ns=9_000_000_001, actuators=tuple(acts))
+    info = report.engine_info(_engine(), lockstep=False, preset="vhb4910")
+    totals, period = _counts(bank), _counts(bank)
+    period[7]["clamped"] = 3
+    recs = [diag.Status(diag.OK, "/ns/dea_twin: recorder", "recording", "hw", (("k", "v"),))]
+    args = dict(shape=bank, lifecycle="active", config_error=None, stats=st, info=info,
+                publish_rate_hz=100.0, sink_dropped=0, sink_errors=0, totals=totals,
+                period=period, voltage_limit_V=5000.0, allow_negative=False, recorders=recs)
+    whole = report.node_report("/ns/dea_twin", "hw", **args)
+    want = encode_diagnostic_array(st.stamp_ns, [(s.level, s.name, s.message, s.hardware_id,
+                                                  s.values) for s in whole.statuses])
+    assert whole.record.level == diag.ERROR and whole.statuses[6].level == diag.ERROR
+    assert whole.record.values == {**whole.statuses[0].as_dict(), **whole.statuses[6].as_dict()}
+    for size in (1, 4, 16, 36, 37, 100):
+        b = report.ReportBuild("/ns/dea_twin", "hw", slice_size=size, **args)
+        steps = 1
+        while not b.step():
+            steps += 1
+        assert steps == -(-37 // size)
+        assert b.finish() == whole
+        assert b.encode(st.stamp_ns) == want
+    # finish() builds what is left; encode() finishes
+    assert report.ReportBuild("/ns/dea_twin", "hw", slice_size=5, **args).encode(
+        st.stamp_ns) == want

@@ -14,7 +14,7 @@ from __future__ import annotations
 import struct
 from dataclasses import dataclass
 from itertools import chain
-from typing import Sequence
+from typing import Iterable, Sequence
 
 import numpy as np
 
@@ -22,6 +22,7 @@ __all__ = ["CdrError", "encode_float64", "decode_float64", "encode_joint_state",
            "JointStateEncoder", "decode_joint_states_bulk", "joint_state_padding",
            "decode_joint_state", "JointStateMsg", "encode_float64_multi_array",
            "decode_float64_multi_array", "encode_clock", "encode_diagnostic_array",
+           "DiagnosticArrayEncoder",
            "split_ns", "ENCAPSULATION"]
 
 ENCAPSULATION = b"\x00\x01\x00\x00"
@@ -379,41 +380,72 @@ class _PaddedStrings(dict):
         return chunk
 
 
+class DiagnosticArrayEncoder:
+    """CDR of a diagnostic_msgs/msg/DiagnosticArray of `count` statuses, added a few at a time.
+
+    A bank of a thousand actuators publishes a thousand statuses of 36 keys each, once a
+    second; the node encodes them a slice at a time (:meth:`add`) between its other work,
+    and :meth:`finish` joins them under the header. The message is one ``bytes.join`` of
+    chunks, each distinct text encoded once per message with its padding
+    (:class:`_PaddedStrings`; keys, names and most values repeat), the values of a status
+    looked up from C. The one alignment that is not a string's own is a status's start: its
+    level byte comes right after the previous status's last value (unpadded) and the padding
+    after the level byte depends on where that value ended. The header and the count end
+    4-aligned whatever the stamp and frame_id, so the chunks do not depend on them.
+    """
+
+    def __init__(self, count: int) -> None:
+        self.count = int(count)
+        self.added = 0
+        self._parts: list[bytes] = []
+        self._end = 0                 # where the last part ends, modulo 4 (from the count's end)
+        self._padded = _PaddedStrings(_PAD)
+
+    def add(self, statuses: Iterable[tuple[int, str, str, str, Sequence[tuple[str, str]]]]) -> None:
+        """Encode the next statuses, each ``(level, name, message, hardware_id, [(key, value), ...])``."""
+        pad = _PAD
+        lookup = self._padded.__getitem__
+        flat = chain.from_iterable
+        parts = self._parts
+        append, extend = parts.append, parts.extend
+        end = self._end
+        n = 0
+        for level, name, message, hardware_id, values in statuses:
+            append(bytes((level & 0xFF,)) + pad * ((-(end + 1)) % 4))
+            append(lookup(name))
+            append(lookup(message))
+            append(lookup(hardware_id))
+            append(len(values).to_bytes(4, "little"))
+            if values:
+                extend(map(lookup, flat(values)))
+                parts[-1] = last = _cdr_string(values[-1][1])   # the next level byte follows it
+                end = len(last) % 4
+            else:
+                end = 0
+            n += 1
+        self._end = end
+        self.added += n
+        if self.added > self.count:
+            raise ValueError(f"{self.added} statuses added to an array of `count` = {self.count}")
+
+    def finish(self, stamp_ns: int, frame_id: str = "") -> bytes:
+        """The message: header (`stamp_ns`, `frame_id`), the count and every status added."""
+        if self.added != self.count:
+            raise ValueError(f"{self.added} statuses added to an array of `count` = {self.count}")
+        w = _W()
+        w.header(stamp_ns, frame_id)
+        w.u32(self.count)
+        return b"".join([bytes(w.b), *self._parts])
+
+
 def encode_diagnostic_array(stamp_ns: int,
                             statuses: Sequence[tuple[int, str, str, str,
                                                      Sequence[tuple[str, str]]]],
                             frame_id: str = "") -> bytes:
-    """CDR of diagnostic_msgs/msg/DiagnosticArray.
+    """CDR of diagnostic_msgs/msg/DiagnosticArray, all at once (:class:`DiagnosticArrayEncoder`).
 
-    Each status is ``(level, name, message, hardware_id, [(key, value), ...])``. A bank of
-    a thousand actuators publishes a thousand statuses of 36 keys each, once a second,
-    holding the GIL: so the message is one ``bytes.join`` of chunks, each distinct text
-    encoded once per call with its padding (:class:`_PaddedStrings`; keys, names and most
-    values repeat), the values of a status looked up from C. The one alignment that is not
-    a string's own is a status's start: its level byte comes right after the previous
-    status's last value (unpadded) and the padding after the level byte depends on where
-    that value ended.
+    Each status is ``(level, name, message, hardware_id, [(key, value), ...])``.
     """
-    w = _W()
-    w.header(stamp_ns, frame_id)
-    w.u32(len(statuses))
-    pad = _PAD
-    padded = _PaddedStrings(pad)
-    lookup = padded.__getitem__
-    flat = chain.from_iterable
-    parts = [bytes(w.b)]
-    append, extend = parts.append, parts.extend
-    end = 0                       # where the last part ends, modulo 4 (from the header's end)
-    for level, name, message, hardware_id, values in statuses:
-        append(bytes((level & 0xFF,)) + pad * ((-(end + 1)) % 4))
-        append(lookup(name))
-        append(lookup(message))
-        append(lookup(hardware_id))
-        append(len(values).to_bytes(4, "little"))
-        if values:
-            extend(map(lookup, flat(values)))
-            parts[-1] = last = _cdr_string(values[-1][1])   # the next level byte follows it
-            end = len(last) % 4
-        else:
-            end = 0
-    return b"".join(parts)
+    enc = DiagnosticArrayEncoder(len(statuses))
+    enc.add(statuses)
+    return enc.finish(stamp_ns, frame_id)

@@ -30,7 +30,6 @@ from std_msgs.msg import Float64, Float64MultiArray
 from std_srvs.srv import SetBool, Trigger
 
 from .. import __version__
-from ..bag.cdr import encode_diagnostic_array
 from ..integrate import StepSizeError
 from ..jitcache import warm_up
 from ..model import ParameterError
@@ -53,6 +52,8 @@ __all__ = ["DeaTwinNode"]
 
 # Parameters that define the model: changeable only while the node is unconfigured.
 _CONFIGURE_TIME = tuple(p.name for p in PARAMETERS if p.applies == "configure")
+#: Between two slices of a bank's diagnostics (runtime/report.py: 16 actuators, ~0.6 ms each)
+DIAG_SLICE_PERIOD_S = 0.002
 
 
 class DeaTwinNode(LifecycleNode):
@@ -102,6 +103,11 @@ class DeaTwinNode(LifecycleNode):
         self._diag_timer = self.create_timer(self.get_parameter("diagnostics_period").value,
                                              self._publish_diagnostics,
                                              clock=Clock(clock_type=ClockType.STEADY_TIME))
+        # a bank's statuses are built a slice per tick of this one (running while there are)
+        self._diag_build: report.ReportBuild | None = None
+        self._diag_slices = self.create_timer(DIAG_SLICE_PERIOD_S, self._diag_slice,
+                                              clock=Clock(clock_type=ClockType.STEADY_TIME))
+        self._diag_slices.cancel()
         self.create_service(Trigger, "~/reset", self._srv_reset)
         self.create_service(SetBool, "~/pause", self._srv_pause)
         self.add_on_set_parameters_callback(self._validate_parameters)
@@ -402,6 +408,10 @@ class DeaTwinNode(LifecycleNode):
 
     # -- diagnostics (runtime/report.py) -------------------------------------------------
     def _publish_diagnostics(self) -> None:
+        """The diagnostics period: read everything now, build a slice of it now and the rest
+        a slice per tick of the slice timer (runtime/report.py), publish when built."""
+        if self._diag_build is not None:   # a period shorter than the last build: it goes first
+            self._diag_publish()
         hw = self._p("hardware_id") or self.fqn
         totals, period = self.commands.counters.take_period()
         eng = self.engine
@@ -409,7 +419,7 @@ class DeaTwinNode(LifecycleNode):
         if eng is not None:
             st = eng.stats()
             info = report.engine_info(eng, lockstep=self.lockstep, preset=self.resolved.preset)
-        rep = report.node_report(
+        self._diag_build = report.ReportBuild(
             self.fqn, hw, shape=self.shape, lifecycle=self.lifecycle_label,
             config_error=self.config_error, stats=st, info=info,
             publish_rate_hz=self._rate.update(time.monotonic_ns(),
@@ -422,11 +432,25 @@ class DeaTwinNode(LifecycleNode):
             recorders=report.recorder_statuses(self.fqn, hw, self._bag_sinks),
             estimator=None if self._estimator is None else (
                 lambda now_ns, epoch_ns: self._estimator.statuses(self.fqn, hw, now_ns, epoch_ns)))
-        # straight to CDR, once (a bank of 1000 has 1000 statuses of 30 keys: message objects
+        self._diag_slice()
+
+    def _diag_slice(self) -> None:
+        """One slice of the diagnostics being built (also the slice timer's callback)."""
+        build = self._diag_build
+        if build is None:
+            self._diag_slices.cancel()
+        elif build.step():
+            self._diag_publish()
+        elif self._diag_slices.is_canceled():
+            self._diag_slices.reset()
+
+    def _diag_publish(self) -> None:
+        build, self._diag_build = self._diag_build, None
+        self._diag_slices.cancel()
+        rep = build.finish()
+        # CDR, built as it went (a bank of 1000 has 1000 statuses of 36 keys: message objects
         # cost a fifth of a second of GIL time per period), published and recorded as bytes
-        data = encode_diagnostic_array(
-            rep.record.stamp_ns or self.get_clock().now().nanoseconds,
-            [(s.level, s.name, s.message, s.hardware_id, s.values) for s in rep.statuses])
+        data = build.encode(rep.record.stamp_ns or self.get_clock().now().nanoseconds)
         self._diag_pub.publish(data)
         if self.dispatcher.active:
             self.dispatcher.emit(PublishedMessage("/diagnostics", "diagnostic_msgs/msg/DiagnosticArray",

@@ -40,6 +40,7 @@ import math
 import threading
 import time
 from dataclasses import dataclass
+from collections.abc import Sequence
 from typing import Callable
 
 import numpy as np
@@ -144,6 +145,32 @@ class ActuatorStats:
     current_limited_steps: int = 0
 
 
+class _ActuatorRecords(Sequence):
+    """The :class:`ActuatorStats` of every actuator, each built when it is read: a bank's
+    diagnostics read them a slice at a time (``records[lo:hi]``), and building a thousand
+    at once took milliseconds on the node's executor. `columns` maps each field to its
+    values, one per actuator."""
+
+    __slots__ = ("_n", "_columns")
+
+    def __init__(self, n: int, columns: dict) -> None:
+        self._n = n
+        self._columns = columns
+
+    def __len__(self) -> int:
+        return self._n
+
+    def __getitem__(self, i):
+        if isinstance(i, slice):
+            cols = self._columns
+            idx = range(*i.indices(self._n))
+            return tuple(ActuatorStats(**{f: cols[f][j] for f in cols}) for j in idx)
+        if not -self._n <= i < self._n:
+            raise IndexError(f"actuator {i} of {self._n}")
+        i %= self._n
+        return ActuatorStats(**{f: v[i] for f, v in self._columns.items()})
+
+
 @dataclass(frozen=True)
 class EngineStats:
     """A snapshot of the engine's figures (:meth:`Engine.stats`).
@@ -184,7 +211,7 @@ class EngineStats:
     dropped_overflow: int           # commands refused because the queue was full
     pending_commands: int
     stamp_offset_s: float           # wall time − stamp of the current step (real time only)
-    actuators: tuple = ()           # ActuatorStats per actuator
+    actuators: Sequence = ()        # ActuatorStats per actuator (built when read)
     # the rig (the first actuator's, the largest margin of all): dea_twin.electrical
     breakdown_margin: float = 0.0         # largest |E|/E_B(λ) at a published state, this period
     breakdown_margin_run: float = 0.0
@@ -517,22 +544,19 @@ class Engine:
         fault, fault_step = self.fault, self.fault_step
         mg_p, mg_r = min_gent_period.tolist(), min_gent_run.tolist()
         me_p, mb_p, mb_r = max_err_period.tolist(), margin_period.tolist(), margin_run.tolist()
-        acts = tuple(ActuatorStats(
-            u_held_V=u_held[i], u_since_step=u_since[i],
-            fault=fault or faults[i],
-            fault_step=fault_step if fault else fault_steps[i],
-            gent_min_denominator=mg_p[i],
-            gent_min_denominator_run=mg_r[i],
-            integrator_error_estimate=me_p[i],
-            command_age_s=((now - last_cmd[i]) * 1e-9
-                           if last_cmd[i] != _NO_COMMAND else math.inf),
-            command_timed_out=timed_out[i], timeouts=timeouts[i],
-            breakdown_margin=mb_p[i],
-            breakdown_margin_run=mb_r[i],
-            breakdown_warn_margin=float(self.params_all[i].breakdown_warn_margin),
-            membrane_voltage_V=float(u_all[i]), slew_limited_steps=int(slew_n[i]),
-            current_limited_steps=int(cur_n[i]))
-            for i in range(self.n))
+        acts = _ActuatorRecords(self.n, dict(
+            u_held_V=u_held, u_since_step=u_since,
+            fault=[fault or f for f in faults],
+            fault_step=[fault_step if fault else s for s in fault_steps],
+            gent_min_denominator=mg_p, gent_min_denominator_run=mg_r,
+            integrator_error_estimate=me_p,
+            command_age_s=[(now - t) * 1e-9 if t != _NO_COMMAND else math.inf for t in last_cmd],
+            command_timed_out=timed_out, timeouts=timeouts,
+            breakdown_margin=mb_p, breakdown_margin_run=mb_r,
+            breakdown_warn_margin=[float(p.breakdown_warn_margin) for p in self.params_all],
+            membrane_voltage_V=np.asarray(u_all, dtype=np.float64).tolist(),
+            slew_limited_steps=np.asarray(slew_n).astype(int).tolist(),
+            current_limited_steps=np.asarray(cur_n).astype(int).tolist()))
         a0 = acts[0]
         u_mem = a0.membrane_voltage_V
         return EngineStats(

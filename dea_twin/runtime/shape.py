@@ -53,11 +53,21 @@ class Single:
 
     def command_statuses(self, fqn: str, hw: str, *, stats, info, totals, period,
                          voltage_limit_V: float, allow_negative: bool) -> tuple[list, diag.Status]:
-        """(the command statuses, the one that goes into the run's diagnostics record)."""
-        cmd = diag.command_status(f"{fqn}: command input", hw, stats=stats, info=info,
-                                  totals=totals[0], period=period[0],
-                                  voltage_limit_V=voltage_limit_V, allow_negative=allow_negative)
-        return [cmd], cmd
+        """(the command statuses, the one that goes into the run's diagnostics record: the
+        first of the highest level)."""
+        per = self.command_status_slice(fqn, hw, 0, self.n, stats=stats, info=info,
+                                        totals=totals, period=period,
+                                        voltage_limit_V=voltage_limit_V,
+                                        allow_negative=allow_negative)
+        return per, max(per, key=lambda s: s.level)
+
+    def command_status_slice(self, fqn: str, hw: str, lo: int, hi: int, *, stats, info, totals,
+                             period, voltage_limit_V: float, allow_negative: bool) -> list:
+        """The command statuses of actuators `lo` to `hi` (the single twin: its one)."""
+        return [diag.command_status(f"{fqn}: command input", hw, stats=stats, info=info,
+                                    totals=totals[0], period=period[0],
+                                    voltage_limit_V=voltage_limit_V,
+                                    allow_negative=allow_negative)]
 
 
 class Bank(Single):
@@ -91,13 +101,13 @@ class Bank(Single):
     def configured_intro(self) -> str:
         return f"configured a bank of {self.n} actuators ({', '.join(self.names)}): "
 
-    def command_statuses(self, fqn: str, hw: str, *, stats, info, totals, period,
-                         voltage_limit_V: float, allow_negative: bool) -> tuple[list, diag.Status]:
-        per = diag.actuator_statuses([f"{fqn}: {name}" for name in self.names],
-                                     [f"{hw}/{name}" for name in self.names], stats.actuators,
-                                     info=info, totals=totals, period=period,
-                                     voltage_limit_V=voltage_limit_V)
-        return per, max(per, key=lambda s: s.level)
+    def command_status_slice(self, fqn: str, hw: str, lo: int, hi: int, *, stats, info, totals,
+                             period, voltage_limit_V: float, allow_negative: bool) -> list:
+        names = self.names[lo:hi]
+        return diag.actuator_statuses([f"{fqn}: {name}" for name in names],
+                                      [f"{hw}/{name}" for name in names], stats.actuators[lo:hi],
+                                      info=info, totals=totals[lo:hi], period=period[lo:hi],
+                                      voltage_limit_V=voltage_limit_V)
 
 
 SINGLE = Single()
