@@ -189,9 +189,13 @@ def test_gent_lock_margin_faults_until_reset(ros):
     assert "Gent" in d["integrator"][1]
     kf = int(d["integrator"][2]["fault_step"])
     n0 = len(c.states)
-    c.wait(lambda: len(c.states) >= n0 + 5, "states while faulted")
+    # states published before the fault may still be on their way (a loaded machine):
+    # from the first at the frozen step on, every state is that one, and none is past it
+    c.wait(lambda: sum(state_step(s, epoch) == kf for s in c.states[n0:]) >= 5,
+           "five states at the frozen step")
     with c.cond:
-        assert {state_step(s, epoch) for s in c.states[n0 + 1:]} == {kf}
+        steps = [state_step(s, epoch) for s in c.states[n0:]]
+    assert set(steps[steps.index(kf):]) == {kf} and max(steps) == kf, steps[-8:]
     assert c.set_params(gent_margin=0.02)[0].successful
     assert c.call("reset", Trigger.Request()).success
     # fault cleared (the level may still be WARN if the loaded machine made the node lag)
@@ -213,9 +217,13 @@ def test_dielectric_breakdown_faults_until_reset(ros):
         assert "dielectric breakdown" in d["integrator"][1] and "~/reset" in d["integrator"][1]
         kf = int(d["integrator"][2]["fault_step"])
         n0 = len(c.states)
-        c.wait(lambda: len(c.states) >= n0 + 5, "states while faulted")
+        # states published before the fault may still be on their way (a loaded machine):
+        # from the first at the frozen step on, every state is that one, and none is past it
+        c.wait(lambda: sum(state_step(s, epoch) == kf for s in c.states[n0:]) >= 5,
+               "five states at the frozen step")
         with c.cond:
-            assert {state_step(s, epoch) for s in c.states[n0 + 1:]} == {kf}
+            steps = [state_step(s, epoch) for s in c.states[n0:]]
+        assert set(steps[steps.index(kf):]) == {kf} and max(steps) == kf, steps[-8:]
         assert c.call("reset", Trigger.Request()).success
         d = c.next_diag(lambda d: "integrator" in d and d["integrator"][0] in (0, 1)
                         and d["integrator"][2]["fault"] == "", "a diagnostic without fault")
