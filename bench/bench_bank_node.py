@@ -10,9 +10,11 @@ actuator shifted so that its value changes at every message) and subscribes to `
 
 * sim/wall from the subscriber: (last stamp − first stamp) / (their receive times), and
   the node's own ``sim_over_wall_run`` from ``/diagnostics``;
-* lag p50/p99: the engine's (node's ``/diagnostics``, since the ``~/reset`` that starts
-  the measurement) and the subscriber's stamp→receive latency (the stamp is the wall
-  time at which the state is valid, so this includes the lag and the transport);
+* lag p50/p99: the engine's, one entry per published state (node's ``/diagnostics``,
+  since the ``~/reset`` that starts the measurement; trees before f80ddaa counted every
+  wake-up, which at 500 Hz diluted the percentiles), and the subscriber's stamp→receive
+  latency (the stamp is the wall time at which the state is valid, so this includes the
+  lag and the transport: comparable across trees);
 * states received / expected, the node's CPU % (user+sys of its process over the
   measured span), the sink drops (records lost on the way to the bag).
 

@@ -52,8 +52,9 @@ __all__ = ["DeaTwinNode"]
 
 # Parameters that define the model: changeable only while the node is unconfigured.
 _CONFIGURE_TIME = tuple(p.name for p in PARAMETERS if p.applies == "configure")
-#: Between two slices of a bank's diagnostics (runtime/report.py: 16 actuators, ~0.6 ms each)
-DIAG_SLICE_PERIOD_S = 0.002
+#: The shortest time between two slices of a bank's diagnostics (runtime/report.py); the
+#: slices of a period spread over half of it
+DIAG_SLICE_GAP_S = 0.002
 
 
 class DeaTwinNode(LifecycleNode):
@@ -100,12 +101,12 @@ class DeaTwinNode(LifecycleNode):
         self.fqn = self.get_fully_qualified_name()
         self._topics: dict[str, str] = {}       # role -> resolved topic name, for the sinks
         self._diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
-        self._diag_timer = self.create_timer(self.get_parameter("diagnostics_period").value,
-                                             self._publish_diagnostics,
+        self._diag_period_s = self.get_parameter("diagnostics_period").value
+        self._diag_timer = self.create_timer(self._diag_period_s, self._publish_diagnostics,
                                              clock=Clock(clock_type=ClockType.STEADY_TIME))
         # a bank's statuses are built a slice per tick of this one (running while there are)
         self._diag_build: report.ReportBuild | None = None
-        self._diag_slices = self.create_timer(DIAG_SLICE_PERIOD_S, self._diag_slice,
+        self._diag_slices = self.create_timer(DIAG_SLICE_GAP_S, self._diag_slice,
                                               clock=Clock(clock_type=ClockType.STEADY_TIME))
         self._diag_slices.cancel()
         self.create_service(Trigger, "~/reset", self._srv_reset)
@@ -409,7 +410,8 @@ class DeaTwinNode(LifecycleNode):
     # -- diagnostics (runtime/report.py) -------------------------------------------------
     def _publish_diagnostics(self) -> None:
         """The diagnostics period: read everything now, build a slice of it now and the rest
-        a slice per tick of the slice timer (runtime/report.py), publish when built."""
+        a slice per tick of the slice timer, spread over half the period (runtime/report.py),
+        publish when built."""
         if self._diag_build is not None:   # a period shorter than the last build: it goes first
             self._diag_publish()
         hw = self._p("hardware_id") or self.fqn
@@ -432,6 +434,11 @@ class DeaTwinNode(LifecycleNode):
             recorders=report.recorder_statuses(self.fqn, hw, self._bag_sinks),
             estimator=None if self._estimator is None else (
                 lambda now_ns, epoch_ns: self._estimator.statuses(self.fqn, hw, now_ns, epoch_ns)))
+        # the slices spread over half the period, a gap of at least DIAG_SLICE_GAP_S after each
+        gap_ns = int(max(DIAG_SLICE_GAP_S, 0.5 * self._diag_period_s
+                         / max(1, self._diag_build.slices_left)) * 1e9)
+        if self._diag_slices.timer_period_ns != gap_ns:
+            self._diag_slices.timer_period_ns = gap_ns
         self._diag_slice()
 
     def _diag_slice(self) -> None:
@@ -441,7 +448,7 @@ class DeaTwinNode(LifecycleNode):
             self._diag_slices.cancel()
         elif build.step():
             self._diag_publish()
-        elif self._diag_slices.is_canceled():
+        else:   # the next slice a whole gap after this one ends, however long it took
             self._diag_slices.reset()
 
     def _diag_publish(self) -> None:

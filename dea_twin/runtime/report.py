@@ -26,8 +26,8 @@ from .sinks import DiagnosticsRecord
 __all__ = ["PublishRate", "engine_info", "recorder_statuses", "Report", "ReportBuild",
            "node_report", "SLICE_ACTUATORS"]
 
-#: Bank actuators per slice of a :class:`ReportBuild` (about 0.6 ms of one core each here)
-SLICE_ACTUATORS = 16
+#: Bank actuators per slice of a :class:`ReportBuild` (about 0.3 ms of one core each here)
+SLICE_ACTUATORS = 8
 
 
 class PublishRate:
@@ -119,6 +119,11 @@ class ReportBuild:
         self._enc = DiagnosticArrayEncoder(1 + shape.n + len(self._tail))
         self._enc.add(_fields([self.integ]))
         self._report: Report | None = None
+
+    @property
+    def slices_left(self) -> int:
+        """The slices :meth:`step` has still to build."""
+        return len(self._ranges)
 
     @property
     def done(self) -> bool:
