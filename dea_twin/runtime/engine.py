@@ -162,12 +162,12 @@ class _ActuatorRecords(Sequence):
 
     def __getitem__(self, i):
         if isinstance(i, slice):
-            cols = self._columns
-            idx = range(*i.indices(self._n))
-            return tuple(ActuatorStats(**{f: cols[f][j] for f in cols}) for j in idx)
+            return tuple(map(self._record, range(*i.indices(self._n))))
         if not -self._n <= i < self._n:
             raise IndexError(f"actuator {i} of {self._n}")
-        i %= self._n
+        return self._record(i % self._n)
+
+    def _record(self, i: int) -> ActuatorStats:
         return ActuatorStats(**{f: v[i] for f, v in self._columns.items()})
 
 
@@ -507,8 +507,8 @@ class Engine:
 
         The lock that the integration thread takes at the end of each iteration is held only
         to copy the figures (tens of microseconds at N = 1000); the per-actuator records
-        (milliseconds at N = 1000) are built from the copies after it is released, so a
-        diagnostics period never stalls the integration."""
+        (milliseconds at N = 1000) are built from the copies after it is released, each when
+        it is read, so a diagnostics period never stalls the integration."""
         with self._lock:
             now = time.monotonic_ns()
             k = self._plant.k
