@@ -17,7 +17,7 @@ from .engine import EngineStats
 
 __all__ = ["OK", "WARN", "ERROR", "STALE", "Status", "EngineInfo", "fmt", "integrator_status",
            "command_status", "actuator_status", "actuator_statuses", "recorder_status",
-           "observer_status", "COUNTERS", "BANK_COUNTERS"]
+           "observer_status", "worst", "COUNTERS", "BANK_COUNTERS"]
 
 OK, WARN, ERROR, STALE = 0, 1, 2, 3
 
@@ -56,6 +56,11 @@ class EngineInfo:
     gent_margin: float
     command_timeout_s: float
     preset: str
+
+
+def worst(statuses: Sequence[Status]) -> Status:
+    """The first of the highest level: the status that speaks for all of them."""
+    return max(statuses, key=attrgetter("level"))
 
 
 def fmt(v: Any) -> str:

@@ -115,7 +115,6 @@ class ReportBuild:
         self._ranges = collections.deque((lo, min(lo + step, shape.n))
                                          for lo in range(0, shape.n, step))
         self._per: list[diag.Status] = []
-        self._cmd: diag.Status | None = None     # the first command status of the highest level
         self._enc = DiagnosticArrayEncoder(1 + shape.n + len(self._tail))
         self._enc.add(_fields([self.integ]))
         self._report: Report | None = None
@@ -135,9 +134,6 @@ class ReportBuild:
         if self._ranges:
             lo, hi = self._ranges.popleft()
             per = self._slice(lo, hi)
-            for st in per:
-                if self._cmd is None or st.level > self._cmd.level:
-                    self._cmd = st
             self._per.extend(per)
             self._enc.add(_fields(per))
         return self.done
@@ -148,7 +144,7 @@ class ReportBuild:
             while not self.step():
                 pass
             self._enc.add(_fields(self._tail))
-            integ, cmd, stats = self.integ, self._cmd, self._stats
+            integ, cmd, stats = self.integ, diag.worst(self._per), self._stats
             record = DiagnosticsRecord(self.stamp_ns, max(integ.level, cmd.level),
                                        f"{integ.message}; {cmd.message}",
                                        stats.real_time_factor if stats is not None else math.nan,

@@ -59,7 +59,7 @@ class Single:
                                         totals=totals, period=period,
                                         voltage_limit_V=voltage_limit_V,
                                         allow_negative=allow_negative)
-        return per, max(per, key=lambda s: s.level)
+        return per, diag.worst(per)
 
     def command_status_slice(self, fqn: str, hw: str, lo: int, hi: int, *, stats, info, totals,
                              period, voltage_limit_V: float, allow_negative: bool) -> list:
