@@ -16,7 +16,10 @@ actuator shifted so that its value changes at every message) and subscribes to `
   latency (the stamp is the wall time at which the state is valid, so this includes the
   lag and the transport: comparable across trees);
 * states received / expected, the node's CPU % (user+sys of its process over the
-  measured span), the sink drops (records lost on the way to the bag).
+  measured span), the sink drops (records lost on the way to the bag);
+* each busy thread's share of a core over the span, by the name the node gives it in the
+  operating system (integration, executor, sinks, bag writer, the middleware's as ``dds``):
+  where the CPU goes, a figure the host's noise moves far less than the lag's tail.
 
 The baseline is the code of a git revision (``--baseline``, default ``main``), exported
 with ``git archive`` into a temporary directory and put first on the node's PYTHONPATH;
@@ -55,6 +58,36 @@ def _cpu_s(pid: int) -> float:
     with open(f"/proc/{pid}/stat") as fh:
         fields = fh.read().rsplit(")", 1)[1].split()
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def _thread_cpu_s(pid: int) -> dict[str, float]:
+    """CPU seconds (user+sys) of the process's threads by their operating-system name (the
+    node names its own since the tree that added ``runtime/osthread.py``; older trees' show as
+    ``python``); the middleware's threads together as ``dds``."""
+    out: dict[str, float] = {}
+    tick = os.sysconf("SC_CLK_TCK")
+    try:
+        tids = os.listdir(f"/proc/{pid}/task")
+    except OSError:
+        return out
+    for tid in tids:
+        try:
+            with open(f"/proc/{pid}/task/{tid}/comm") as fh:
+                name = fh.read().strip()
+            with open(f"/proc/{pid}/task/{tid}/stat") as fh:
+                fields = fh.read().rsplit(")", 1)[1].split()
+        except OSError:   # the thread ended
+            continue
+        name = "dds" if name.startswith("dds.") else name
+        out[name] = out.get(name, 0.0) + (int(fields[11]) + int(fields[12])) / tick
+    return out
+
+
+def _threads_text(t0: dict[str, float], t1: dict[str, float], wall_s: float) -> str:
+    """The busiest threads' share of a core over the span, e.g. ``dea_twin-engine 73 %``."""
+    use = {k: 100.0 * (t1[k] - t0.get(k, 0.0)) / wall_s for k in t1}
+    busy = sorted(((v, k) for k, v in use.items() if v >= 0.5), reverse=True)
+    return ", ".join(f"{k} {v:.0f} %" for v, k in busy) or "none busy"
 
 
 def _target_lag_ms(rate_hz: float) -> float:
@@ -198,7 +231,7 @@ def run_once(n: int, rate_hz: float, seconds: float, *, tree: Path | None, cache
         if not cl.call_reset():
             raise RuntimeError("the node's ~/reset did not answer")
         time.sleep(0.2)
-        cpu0, w0 = _cpu_s(proc.pid), time.monotonic()
+        cpu0, thr0, w0 = _cpu_s(proc.pid), _thread_cpu_s(proc.pid), time.monotonic()
         cl.measuring.set()
         time.sleep(seconds)             # the measured span itself, not a synchronisation
         t_wait = time.monotonic() + 3.0
@@ -206,7 +239,7 @@ def run_once(n: int, rate_hz: float, seconds: float, *, tree: Path | None, cache
         while cl.diag_raw is d0 and time.monotonic() < t_wait:
             time.sleep(0.05)            # one more /diagnostics inside the span
         cl.measuring.clear()
-        cpu1, w1 = _cpu_s(proc.pid), time.monotonic()
+        cpu1, thr1, w1 = _cpu_s(proc.pid), _thread_cpu_s(proc.pid), time.monotonic()
         fig = cl.node_figures()
     finally:
         cl.close()
@@ -237,6 +270,7 @@ def run_once(n: int, rate_hz: float, seconds: float, *, tree: Path | None, cache
             "node_sim_over_wall": f("sim_over_wall_run"),
             "lag_p50_ms": f("lag_p50_run_ms"), "lag_p99_ms": f("lag_p99_run_ms"),
             "cpu_percent": 100.0 * (cpu1 - cpu0) / wall,
+            "threads": _threads_text(thr0, thr1, wall),
             "sink_dropped": fig.get("sink_dropped", "?"), "exit": proc.returncode,
             "priority": fig.get("thread_priority", "?")}
 
@@ -254,7 +288,8 @@ def _line(r: dict) -> str:
             f"lag p50/p99 {r['lag_p50_ms']:.2f}/{r['lag_p99_ms']:.2f} ms, "
             f"stamp->recv p50/p99 {r['lat_p50_ms']:.2f}/{r['lat_p99_ms']:.2f} ms, "
             f"states {r['received']}/{r['expected']:.0f}, CPU {r['cpu_percent']:.0f} %, "
-            f"sink drops {r['sink_dropped']}, integration thread {r['priority']}")
+            f"sink drops {r['sink_dropped']}, integration thread {r['priority']}; "
+            f"threads: {r['threads']}")
 
 
 def main(argv=None) -> int:

@@ -274,3 +274,48 @@ def test_bank_workers_are_recorded_and_start_under_the_normal_scheduler():
     assert _pool(1).submit(threading.get_native_id).result(10) in worker_thread_ids()
     if hasattr(os, "sched_getscheduler"):
         assert _pool(1).submit(os.sched_getscheduler, 0).result(10) == os.SCHED_OTHER
+
+
+def _os_name(tid: int) -> str:
+    with open(f"/proc/self/task/{tid}/comm") as fh:
+        return fh.read().strip()
+
+
+@pytest.mark.skipif(not os.path.exists("/proc/self/task"), reason="thread names are read in /proc")
+def test_the_nodes_threads_carry_their_names_in_the_operating_system():
+    """top -H, ps -L and the bank-node benchmark tell the threads apart by these names."""
+    from dea_twin.bank.integrator import _pool
+    from dea_twin.config import resolve
+    from dea_twin.integrate import FixedStepDP5
+    from dea_twin.runtime.engine import Engine
+    from dea_twin.runtime.osthread import OS_NAME_BYTES, name_this_thread
+    from dea_twin.runtime.sinks import SinkDispatcher
+    seen = {}
+
+    def named(name):
+        seen["ok"] = name_this_thread(name)
+        seen["name"] = _os_name(threading.get_native_id())
+
+    t = threading.Thread(target=named, args=("bag-writer:a_long_bag_name.mcap",))
+    t.start()
+    t.join(10)
+    assert seen == {"ok": True, "name": "bag-writer:a_long_bag_name.mcap"[:OS_NAME_BYTES]}
+    assert _os_name(_pool(1).submit(threading.get_native_id).result(10)).startswith("dea_twin_bank")
+
+    disp = SinkDispatcher([])
+    disp.start()
+    states = threading.Event()
+    eng = Engine(FixedStepDP5(resolve("vhb4910").params, 1e-4), dt_ns=100_000, publish_stride=10,
+                 epoch_ns=0, on_publish=lambda s: states.set(), dispatcher=disp, lockstep=True,
+                 real_time_factor=0.0)
+    eng.start()
+    try:
+        assert states.wait(30)
+        assert _os_name(eng._thread.native_id) == "dea_twin-engine"
+        t_end = time.monotonic() + 10.0   # the sinks thread names itself when it starts
+        while _os_name(disp._thread.native_id) != "dea_twin-sinks" and time.monotonic() < t_end:
+            time.sleep(0.01)
+        assert _os_name(disp._thread.native_id) == "dea_twin-sinks"
+    finally:
+        eng.stop()
+        disp.stop()

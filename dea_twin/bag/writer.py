@@ -29,6 +29,7 @@ from typing import Any, Callable, Mapping
 import yaml
 
 from .msgdefs import schema_text, type_hash
+from ..runtime.osthread import name_this_thread
 
 __all__ = ["BagWriteError", "QosProfile", "SENSOR_DATA_QOS", "RELIABLE_QOS", "qos_yaml",
            "McapBagFile", "ThreadedBagWriter", "WriterStatus", "LIBRARY"]
@@ -418,6 +419,7 @@ class ThreadedBagWriter:
             self._fail(_oserror_text(exc, self.path))
 
     def _run(self) -> None:
+        name_this_thread()
         last_flush = time.monotonic()
         dirty = False
         try:

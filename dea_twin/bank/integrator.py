@@ -29,6 +29,7 @@ from ..integrate import (FULL_STATE_SIZE, REFINE_FACTOR, REFINE_TOL, STATUS_MESS
                          FixedStepDP5, StepFailure, applied_from_u_f, check_integrator_args,
                          is_integer, load_pure, pure_kernel)
 from ..model import N_STATES, Params, initial_state, pack
+from ..runtime.osthread import name_this_thread
 from ..tableau import DORMAND_PRINCE, ButcherTableau
 from . import kernel as _compiled
 from .amplifier import BankAmplifier
@@ -98,6 +99,7 @@ def _worker_start() -> None:
     nice value, :meth:`~dea_twin.runtime.priority.ThreadPriority.follow`)."""
     with _POOL_LOCK:
         _WORKER_TIDS.append(threading.get_native_id())
+    name_this_thread()
     try:
         if os.sched_getscheduler(0) != os.SCHED_OTHER:
             os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))

@@ -18,6 +18,7 @@ import rclpy.signals
 from rclpy.executors import ExternalShutdownException
 
 from ..runtime import parameters as node_params
+from ..runtime.osthread import name_this_thread
 from ..runtime.sinks import Sink
 from ..runtime.stop import SignalStop
 from .session import make_executor
@@ -88,6 +89,7 @@ def run_node(argv: Sequence[str] | None = None, *, sinks: Sequence[Sink] = ()) -
 
 
 def _spin(executor, stop: threading.Event) -> None:
+    name_this_thread()
     try:
         while not stop.is_set() and rclpy.ok():
             executor.spin_once(timeout_sec=0.05)

@@ -51,6 +51,7 @@ from ..integrate import FixedStepDP5
 from ..model import Params, pack
 from .layout import (bank_state_arrays, finite_derivative, output_topics, output_values,
                      state_arrays)
+from .osthread import name_this_thread
 from .priority import ThreadPriority, rt_priority_from_env
 from .sinks import AppliedInput, AppliedInputs, RunEvent, Sample, SinkDispatcher
 
@@ -793,6 +794,7 @@ class Engine:
         return self._priority.label
 
     def _run_guarded(self) -> None:
+        name_this_thread()
         self._priority.enter()
         try:
             self._run()

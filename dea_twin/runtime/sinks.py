@@ -57,6 +57,8 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
+from .osthread import name_this_thread
+
 __all__ = ["RunInfo", "CommandRecord", "AppliedInput", "AppliedInputs", "RunEvent", "PublishedMessage", "Sample",
            "DiagnosticsRecord", "Sink", "SinkDispatcher", "CallbackSink", "SinkKind",
            "OPTIONAL_SINKS", "optional_sinks", "AppliedRows"]
@@ -324,6 +326,7 @@ class SinkDispatcher:
                           "(further errors of this sink are counted, not logged)")
 
     def _run(self) -> None:
+        name_this_thread()
         while True:
             if not self._q:
                 self._wake.wait(self._period_s)

@@ -19,6 +19,8 @@ import os
 import signal
 import threading
 
+from .osthread import name_this_thread
+
 __all__ = ["SignalStop"]
 
 
@@ -52,6 +54,7 @@ class SignalStop:
             pass
 
     def _watch(self) -> None:
+        name_this_thread()
         while True:
             try:
                 data = os.read(self._r, 64)
