@@ -191,15 +191,16 @@ def test_applied_rows_are_batched_in_the_shapes_layout():
     rows.on_applied(AppliedInput(step=9, voltage_V=200.0, cause="command"))
     assert len(sent) == 1 and rows.buf == [5.0, 100.0, 1.0, 9.0, 200.0, 1.0]
     rows.on_event(RunEvent("pause", 10, 0))
-    assert sent[1] == (SINGLE.applied_dims(2), [5.0, 100.0, 1.0, 9.0, 200.0, 1.0])
+    assert sent[1][0] == SINGLE.applied_dims(2)
+    assert list(sent[1][1]) == [5.0, 100.0, 1.0, 9.0, 200.0, 1.0]
     assert rows.rows_published == 3 and rows.buf == []
     shape[0] = Bank(["a", "b"])
     for k in range(256):
         rows.on_applied(AppliedInput(step=k, voltage_V=1.0, cause="command", actuator=k % 2))
-    assert sent[-1][0] == shape[0].applied_dims(256) and sent[-1][1][4:8] == [
+    assert sent[-1][0] == shape[0].applied_dims(256) and list(sent[-1][1][4:8]) == [
         1.0, 1.0, 1.0, float(CAUSES["command"])]
     rows.on_applied(AppliedInput(step=300, voltage_V=0.0, cause="timeout", actuator=1))
-    assert sent[-1][1] == [300.0, 1.0, 0.0, float(CAUSES["timeout"])]
+    assert list(sent[-1][1]) == [300.0, 1.0, 0.0, float(CAUSES["timeout"])]
     lost = AppliedRows(lambda: SINGLE, lambda dims, data: False)   # no publisher (unconfigured)
     lost.on_applied(AppliedInput(step=0, voltage_V=0.0, cause="reset"))
     assert lost.rows_published == 0 and lost.buf == []

@@ -16,9 +16,9 @@ import numpy as np
 from builtin_interfaces.msg import Time as TimeMsg
 from rosgraph_msgs.msg import Clock as ClockMsg
 from sensor_msgs.msg import JointState
-from std_msgs.msg import Float64MultiArray, MultiArrayDimension
+from std_msgs.msg import Float64MultiArray
 
-from ..bag.cdr import JointStateEncoder
+from ..bag.cdr import JointStateEncoder, encode_float64_multi_array
 from ..runtime.engine import StateOut
 from ..runtime.layout import JOINT_NAMES, joint_names, output_names, output_topics
 from ..runtime.sinks import PublishedMessage
@@ -99,15 +99,12 @@ class StateOutput:
         self._state_pub = self._applied_pub = self._clock_pub = self._joint_pub = None
         self._output_pubs = {}
 
-    def publish_applied(self, dims, data: list) -> bool:
+    def publish_applied(self, dims, data: np.ndarray) -> bool:
         pub = self._applied_pub
         if pub is None:
             return False
-        msg = Float64MultiArray()
-        msg.layout.dim = [MultiArrayDimension(label=label, size=size, stride=stride)
-                          for label, size, stride in dims]
-        msg.data = array.array("d", data)
-        pub.publish(msg)
+        # serialised here (a bank's batch is a thousand values: no message object)
+        pub.publish(encode_float64_multi_array(data, dims))
         return True
 
     # -- state output (engine thread) -----------------------------------------------

@@ -384,30 +384,45 @@ class AppliedRows(Sink):
     """The applied-input records as rows of ``~/applied_input`` messages, batched.
 
     Rows are laid out by the node's shape (:mod:`dea_twin.runtime.shape`; ``shape()``
-    gives the current one). A batch goes out after :attr:`BATCH_S` of wall time, at 256
-    rows, on any cause but a command (start, timeout, reset) and before any run event;
-    ``publish(dims, data)`` sends it and returns False when there is no publisher (the
-    rows are then dropped).
+    gives the current one). A batch goes out after :attr:`BATCH_S` of wall time, once it
+    holds :attr:`BATCH_VALUES` values (256 rows of a bank), on any cause but a command
+    (start, timeout, reset) and before any run event; ``publish(dims, data)`` sends it
+    (`data`: the rows' values, one float64 array) and returns False when there is no
+    publisher (the rows are then dropped).
     """
 
     #: Commands are batched for up to this long (s of wall time) into one message.
     BATCH_S = 0.02
 
-    def __init__(self, shape: Callable[[], Any], publish: Callable[[Any, list], bool]) -> None:
+    #: A batch goes out once it holds this many values (256 rows of a bank's 4).
+    BATCH_VALUES = 4 * 256
+
+    def __init__(self, shape: Callable[[], Any],
+                 publish: Callable[[Any, np.ndarray], bool]) -> None:
         self._shape = shape
         self._publish = publish
-        self.buf: list[float] = []
+        self._blocks: list[np.ndarray] = []   # the batch: rows of the shape's width, flat
+        self._values = 0
         self.first_ns = 0
         #: Rows handed to the publisher so far (an in-process client can wait for them).
         self.rows_published = 0
 
+    @property
+    def buf(self) -> list[float]:
+        """The values of the batch not published yet, row after row."""
+        return [x for b in self._blocks for x in b.tolist()]
+
+    def _add(self, values: np.ndarray) -> None:
+        if not self._values:
+            self.first_ns = time.monotonic_ns()
+        self._blocks.append(values)
+        self._values += values.size
+
     def on_applied(self, rec: AppliedInput) -> None:
         from .layout import CAUSES
-        if not self.buf:
-            self.first_ns = time.monotonic_ns()
-        self.buf += self._shape().applied_row(rec.step, rec.actuator, rec.voltage_V,
-                                              float(CAUSES.get(rec.cause, -1)))
-        if len(self.buf) >= 4 * 256 or rec.cause != "command":
+        self._add(np.array(self._shape().applied_row(rec.step, rec.actuator, rec.voltage_V,
+                                                     float(CAUSES.get(rec.cause, -1)))))
+        if self._values >= self.BATCH_VALUES or rec.cause != "command":
             self.flush()
 
     def on_applied_rows(self, rec: AppliedInputs) -> None:
@@ -424,34 +439,33 @@ class AppliedRows(Sink):
         block[:, 1] = rec.actuators
         block[:, 2] = rec.voltages_V
         block[:, 3] = float(CAUSES.get(rec.cause, -1))
-        flat = block.ravel().tolist()
-        cap = 4 * 256
-        while flat:
-            if not self.buf:
-                self.first_ns = time.monotonic_ns()
-            take = cap - len(self.buf)
-            self.buf += flat[:take]
+        flat = block.ravel()
+        while flat.size:   # whole rows: the batch's size is a multiple of 4 here
+            take = self.BATCH_VALUES - self._values
+            self._add(flat[:take])
             flat = flat[take:]
-            if len(self.buf) >= cap:
+            if self._values >= self.BATCH_VALUES:
                 self.flush()
-        if rec.cause != "command" and self.buf:
+        if rec.cause != "command" and self._values:
             self.flush()
 
     def on_published(self, rec: PublishedMessage) -> None:
-        if self.buf and time.monotonic_ns() - self.first_ns >= self.BATCH_S * 1e9:
+        if self._values and time.monotonic_ns() - self.first_ns >= self.BATCH_S * 1e9:
             self.flush()
 
     def on_event(self, rec: RunEvent) -> None:
-        if self.buf:
+        if self._values:
             self.flush()
 
     def flush(self) -> None:
-        buf, self.buf = self.buf, []
-        if not buf:
+        blocks, values = self._blocks, self._values
+        self._blocks, self._values = [], 0
+        if not values:
             return
         shape = self._shape()
-        n_rows = len(buf) // shape.applied_width
-        if self._publish(shape.applied_dims(n_rows), buf):
+        n_rows = values // shape.applied_width
+        data = blocks[0] if len(blocks) == 1 else np.concatenate(blocks)
+        if self._publish(shape.applied_dims(n_rows), data):
             self.rows_published += n_rows
 
 
