@@ -6,6 +6,7 @@ recorder and player run in subprocesses like a user would run them.
 from __future__ import annotations
 
 import array
+import math
 import os
 import signal
 import subprocess
@@ -101,6 +102,27 @@ def test_cdr_bytes_equal_rclpy_except_padding(i, monkeypatch):
     # rmw leaves alignment padding uninitialised: every other byte must be equal
     assert [j for j in range(len(a)) if j not in padding and a[j] != theirs[j]] == []
     assert deserialize_message(a, type(msg)) == msg
+
+
+def test_a_commands_payload_read_straight_from_its_bytes_is_what_rclpy_decodes():
+    """The node reads a ``commands`` message's values from its bytes; any payload it does not
+    recognise exactly (None) goes through rclpy, so a message never gets another verdict."""
+    from std_msgs.msg import Float64MultiArray, MultiArrayDimension
+    for values in ([2.5], [1.0, -0.0, math.inf, math.nan, 1e300], list(np.linspace(0, 5e3, 1000))):
+        raw = serialize_message(Float64MultiArray(data=values))
+        got = cdr.float64_multi_array_values(raw)
+        want = np.array(deserialize_message(raw, Float64MultiArray).data, dtype=np.float64)
+        assert got.dtype == np.float64 and got.flags.writeable
+        assert got.tobytes() == want.tobytes()
+    with_layout = Float64MultiArray(data=[1.0, 2.0])
+    with_layout.layout.dim = [MultiArrayDimension(label="x", size=2, stride=2)]
+    raw = serialize_message(Float64MultiArray(data=[1.0, 2.0]))
+    assert cdr.float64_multi_array_values(serialize_message(with_layout)) is None
+    assert cdr.float64_multi_array_values(raw[:-1]) is None        # truncated
+    assert cdr.float64_multi_array_values(raw + b"\0" * 8) is None  # bytes left over
+    assert cdr.float64_multi_array_values(b"\x00\x00" + raw[2:]) is None   # big-endian CDR
+    assert cdr.float64_multi_array_values(serialize_message(Float64MultiArray())) is None
+    assert cdr.float64_multi_array_values(b"") is None
 
 
 def test_rclpy_deserializes_every_recorded_message(tmp_path):

@@ -149,6 +149,22 @@ def test_counts_added_in_arrays_are_folded_in_when_read():
     assert c.period == [dict.fromkeys("ab", 0)] * 3
 
 
+def test_one_key_per_actuator_at_once_counts_as_adding_them_one_by_one():
+    import numpy as np
+    keys = ("received", "a", "b", "c")
+    rng = np.random.default_rng(7)
+    at_once, one_by_one = Counters(keys, n=50), Counters(keys, n=50)
+    for _ in range(4):
+        names = list(rng.permutation(["a", "b", "c"])[:2])
+        codes = rng.integers(0, len(names), 50).astype(np.int8)
+        at_once.add_each(names, codes, also=("received",))
+        for i, c in enumerate(codes.tolist()):
+            one_by_one.add("received", i)
+            one_by_one.add(names[c], i)
+    assert at_once.period == one_by_one.period and at_once.totals == one_by_one.totals
+    assert sum(sum(c.values()) for c in at_once.period) == 2 * 4 * 50
+
+
 def test_a_commands_vector_that_passes_is_submitted_whole_or_not_at_all():
     ci, eng = _input(n=3, engine=FakeEngine(accept=False))
     assert ci.vector([100.0, -1.0, 9000.0], 5) == (100.0, "dropped_overflow", None)

@@ -21,7 +21,7 @@ import numpy as np
 __all__ = ["CdrError", "encode_float64", "decode_float64", "encode_joint_state",
            "JointStateEncoder", "decode_joint_states_bulk", "joint_state_padding",
            "decode_joint_state", "JointStateMsg", "encode_float64_multi_array",
-           "decode_float64_multi_array", "encode_clock", "encode_diagnostic_array",
+           "decode_float64_multi_array", "float64_multi_array_values", "encode_clock", "encode_diagnostic_array",
            "DiagnosticArrayEncoder",
            "split_ns", "ENCAPSULATION"]
 
@@ -340,6 +340,21 @@ def decode_float64_multi_array(data: bytes) -> tuple[list[tuple[str, int, int]],
     dims = [(r.string(), r.u32(), r.u32()) for _ in range(r.u32())]
     offset = r.u32()
     return dims, offset, r.f64_seq()
+
+
+def float64_multi_array_values(data: bytes) -> np.ndarray | None:
+    """The ``data`` of a Float64MultiArray with an empty layout (what a ``commands`` message
+    is) as a new float64 array, read straight from the bytes; None for any other payload
+    (a layout, no values, another encapsulation, bytes left over or missing), which the
+    caller decodes in full. The header's 4 bytes, dims count 0, data_offset, the count, and
+    from byte 20 the values."""
+    n_bytes = len(data)
+    if n_bytes < 16 or data[:2] != b"\x00\x01":
+        return None
+    n_dims, _offset, n = struct.unpack_from("<III", data, 4)
+    if n_dims or not n or n_bytes != 20 + 8 * n:   # (an empty one: rmw pads it, either way)
+        return None
+    return np.frombuffer(data, dtype="<f8", count=n, offset=20).astype(np.float64)
 
 
 # --- rosgraph_msgs/msg/Clock ----------------------------------------------------------

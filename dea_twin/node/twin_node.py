@@ -30,6 +30,7 @@ from std_msgs.msg import Float64, Float64MultiArray
 from std_srvs.srv import SetBool, Trigger
 
 from .. import __version__
+from ..bag.cdr import float64_multi_array_values
 from ..integrate import StepSizeError
 from ..jitcache import warm_up
 from ..model import ParameterError
@@ -364,10 +365,13 @@ class DeaTwinNode(LifecycleNode):
         """``commands``: N voltages in `actuators` order, each judged as on its own topic."""
         recv_mono = time.monotonic_ns()
         recv_ns = time.time_ns()
-        try:
-            values = np.array(deserialize_message(raw, Float64MultiArray).data, dtype=np.float64)
-        except Exception:
-            values = None
+        values = float64_multi_array_values(raw)   # the usual message, without a message object
+        if values is None:
+            try:
+                values = np.array(deserialize_message(raw, Float64MultiArray).data,
+                                  dtype=np.float64)
+            except Exception:
+                values = None
         first = self.commands.vector(values, recv_mono)
         if self.dispatcher.active:
             self.dispatcher.emit(CommandRecord(recv_ns, bytes(raw), *first,

@@ -38,7 +38,10 @@ class Counters:
         self._lock = threading.Lock()
         self._totals = [dict.fromkeys(self.keys, 0) for _ in range(n)]
         self._period = [dict.fromkeys(self.keys, 0) for _ in range(n)]
-        self._batch: dict[str, np.ndarray] = {}   # key -> counts per actuator not folded in yet
+        self._row = {k: r for r, k in enumerate(self.keys)}
+        self._everyone = np.arange(n)
+        # counts per (key, actuator) not folded into the dicts yet: None while there are none
+        self._batch: np.ndarray | None = None
 
     @property
     def totals(self) -> list[dict]:
@@ -59,25 +62,42 @@ class Counters:
             self._totals[i][key] += n
             self._period[i][key] += n
 
+    def _pending(self) -> np.ndarray:
+        if self._batch is None:
+            self._batch = np.zeros((len(self.keys), self.n), dtype=np.int64)
+        return self._batch
+
     def add_many(self, counted) -> None:
         """``add(key, i)`` for every (key, actuator index array) of `counted` (each index at
         most once per key): added to per-key arrays, folded into the dicts when they are
         read, so a message for 1000 actuators costs a few array adds."""
         with self._lock:
+            batch = self._pending()
             for key, idx in counted:
-                arr = self._batch.get(key)
-                if arr is None:
-                    arr = self._batch[key] = np.zeros(self.n, dtype=np.int64)
-                arr[idx] += 1
+                batch[self._row[key], idx] += 1
+
+    def add_each(self, keys: Sequence[str], codes: np.ndarray, *, also: Sequence[str] = ()) -> None:
+        """``add(keys[codes[i]], i)`` and ``add(k, i)`` for each key `k` of `also`, for every
+        actuator i at once (`codes`: one index into `keys` per actuator): two array
+        operations, whatever the number of actuators and of keys."""
+        rows = np.array([self._row[k] * self.n for k in keys], dtype=np.intp)
+        with self._lock:
+            batch = self._pending()
+            np.add.at(batch.reshape(-1), rows[codes] + self._everyone, 1)
+            for k in also:
+                batch[self._row[k]] += 1
 
     def _fold(self) -> None:
-        """Move the counts of :meth:`add_many` into the dicts (lock held)."""
-        for key, arr in self._batch.items():
-            nz = np.flatnonzero(arr)
-            for i, c in zip(nz.tolist(), arr[nz].tolist()):
+        """Move the counts of :meth:`add_many` and :meth:`add_each` into the dicts (lock held)."""
+        batch, self._batch = self._batch, None
+        if batch is None:
+            return
+        for r in np.flatnonzero(batch.any(axis=1)).tolist():
+            key, row = self.keys[r], batch[r]
+            nz = np.flatnonzero(row)
+            for i, c in zip(nz.tolist(), row[nz].tolist()):
                 self._totals[i][key] += c
                 self._period[i][key] += c
-        self._batch = {}
 
     def reset(self, i: int | None = None) -> None:
         """Clear actuator `i`'s counters (None: every actuator's)."""
@@ -115,6 +135,7 @@ class CommandInput:
                  engine: Callable[[], Any]) -> None:
         self.counters = Counters(keys, n)
         self.n = n
+        self._everyone = np.arange(n)
         self._limits = limits
         self._engine = engine
 
@@ -146,10 +167,10 @@ class CommandInput:
         return self.judge(value_V, i, recv_mono_ns)
 
     def verdicts(self, values: np.ndarray,
-                 recv_mono_ns: int) -> tuple[list[str], list[np.ndarray], np.ndarray]:
+                 recv_mono_ns: int) -> tuple[list[str], np.ndarray, np.ndarray]:
         """:meth:`judge` of value j for actuator j, for every entry of `values` at once, the
-        passed values submitted together (not counted): (verdict names, actuator indices
-        per verdict, passed values (NaN where none))."""
+        passed values submitted together (not counted): (verdict names, the index into them
+        of each actuator's verdict, passed values (NaN where none))."""
         codes, passed = command_verdicts(values, *self._limits())
         names = list(VERDICTS)
         ok = np.flatnonzero(codes <= 1)    # accepted or clamped: passed on
@@ -164,7 +185,7 @@ class CommandInput:
                 codes[ok] = len(names)
                 names.append(late)
                 passed[ok] = np.nan
-        return names, [np.flatnonzero(codes == c) for c in range(len(names))], passed
+        return names, codes, passed
 
     def vector(self, values: Sequence[float] | None,
                recv_mono_ns: int) -> tuple[float, str, float | None]:
@@ -174,7 +195,7 @@ class CommandInput:
         length is refused whole (which entry is whose is unknown). Returns (value, verdict,
         passed) of the first entry, what the recorder keeps of the message.
         """
-        everyone = np.arange(self.n)
+        everyone = self._everyone
         if values is None:
             self.counters.add_many([("received", everyone), ("undecodable", everyone)])
             return math.nan, "undecodable", None
@@ -182,12 +203,12 @@ class CommandInput:
         if len(values) != self.n:
             self.counters.add_many([("received", everyone), ("rejected_length", everyone)])
             return (float(values[0]) if len(values) else math.nan), "rejected_length", None
-        names, groups, passed = self.verdicts(values, recv_mono_ns)
-        self.counters.add_many([("received", everyone), *zip(names, groups)])
         if not self.n:
             return math.nan, "undecodable", None
-        v0 = next(nm for nm, g in zip(names, groups) if g.size and g[0] == 0)
-        return float(values[0]), v0, None if math.isnan(passed[0]) else float(passed[0])
+        names, codes, passed = self.verdicts(values, recv_mono_ns)
+        self.counters.add_each(names, codes, also=("received",))
+        return (float(values[0]), names[codes[0]],
+                None if math.isnan(passed[0]) else float(passed[0]))
 
     def joint_targets(self, targets: Sequence[tuple[int, float]], recv_mono_ns: int) -> None:
         """The known entries of a ``joint_commands`` message, each received and judged."""
