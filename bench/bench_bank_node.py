@@ -15,6 +15,8 @@ actuator shifted so that its value changes at every message) and subscribes to `
   wake-up, which at 500 Hz diluted the percentiles), and the subscriber's stamp→receive
   latency (the stamp is the wall time at which the state is valid, so this includes the
   lag and the transport: comparable across trees);
+* the integration thread's scheduling at the end, and how often it gave SCHED_FIFO up during
+  the span (``thread_priority_releases``; "?" for trees that do not report it);
 * states received / expected, the node's CPU % (user+sys of its process over the
   measured span), the sink drops (records lost on the way to the bag);
 * each busy thread's share of a core over the span, by the name the node gives it in the
@@ -113,6 +115,7 @@ class _Client:
         self.lock = threading.Lock()
         self.recv: list[tuple[int, int]] = []
         self.diag_raw: bytes | None = None
+        self.diag_first: bytes | None = None   # the first /diagnostics of the measured span
         self.measuring = threading.Event()
         self.first_state = threading.Event()
         self.n, self.change_hz = n, change_hz
@@ -150,6 +153,8 @@ class _Client:
     def _on_diag(self, raw: bytes) -> None:
         if self.measuring.is_set():
             self.diag_raw = raw
+            if self.diag_first is None:
+                self.diag_first = raw
 
     def drive(self) -> None:
         def loop() -> None:
@@ -174,12 +179,13 @@ class _Client:
         fut.add_done_callback(lambda f: done.set())
         return done.wait(timeout_s)
 
-    def node_figures(self) -> dict:
-        if self.diag_raw is None:
+    def node_figures(self, first: bool = False) -> dict:
+        raw = self.diag_first if first else self.diag_raw
+        if raw is None:
             return {}
         from diagnostic_msgs.msg import DiagnosticArray
         from rclpy.serialization import deserialize_message
-        m = deserialize_message(self.diag_raw, DiagnosticArray)
+        m = deserialize_message(raw, DiagnosticArray)
         for s in m.status:
             if s.name in ("/bench/dea_twin: engine", "/bench/dea_twin: integrator"):
                 return {kv.key: kv.value for kv in s.values}
@@ -240,7 +246,7 @@ def run_once(n: int, rate_hz: float, seconds: float, *, tree: Path | None, cache
             time.sleep(0.05)            # one more /diagnostics inside the span
         cl.measuring.clear()
         cpu1, thr1, w1 = _cpu_s(proc.pid), _thread_cpu_s(proc.pid), time.monotonic()
-        fig = cl.node_figures()
+        fig, fig0 = cl.node_figures(), cl.node_figures(first=True)
     finally:
         cl.close()
         proc.send_signal(2)
@@ -272,7 +278,11 @@ def run_once(n: int, rate_hz: float, seconds: float, *, tree: Path | None, cache
             "cpu_percent": 100.0 * (cpu1 - cpu0) / wall,
             "threads": _threads_text(thr0, thr1, wall),
             "sink_dropped": fig.get("sink_dropped", "?"), "exit": proc.returncode,
-            "priority": fig.get("thread_priority", "?")}
+            "priority": fig.get("thread_priority", "?"),
+            # trees before thread_priority_releases report none: "?"
+            "releases": (int(fig["thread_priority_releases"]) -
+                         int(fig0.get("thread_priority_releases", fig["thread_priority_releases"]))
+                         if "thread_priority_releases" in fig else "?")}
 
 
 def keeps(r: dict) -> bool:
@@ -288,7 +298,8 @@ def _line(r: dict) -> str:
             f"lag p50/p99 {r['lag_p50_ms']:.2f}/{r['lag_p99_ms']:.2f} ms, "
             f"stamp->recv p50/p99 {r['lat_p50_ms']:.2f}/{r['lat_p99_ms']:.2f} ms, "
             f"states {r['received']}/{r['expected']:.0f}, CPU {r['cpu_percent']:.0f} %, "
-            f"sink drops {r['sink_dropped']}, integration thread {r['priority']}; "
+            f"sink drops {r['sink_dropped']}, integration thread {r['priority']} "
+            f"(SCHED_FIFO given up {r['releases']} times in the span); "
             f"threads: {r['threads']}")
 
 

@@ -94,6 +94,15 @@ def test_values_are_text():
     assert all(isinstance(k, str) and isinstance(v, str) for k, v in s.values)
 
 
+def test_the_integrator_status_says_how_often_sched_fifo_was_given_up():
+    import dataclasses
+    v = _level(_stats(), dataclasses.replace(INFO, thread_priority="SCHED_FIFO 10",
+                                             thread_priority_releases=2)).as_dict()
+    assert (v["thread_priority"], v["thread_priority_releases"]) == ("SCHED_FIFO 10", "2")
+    keys = [k for k, _ in _level(_stats()).values]
+    assert keys.index("thread_priority_releases") == keys.index("thread_priority") + 1
+
+
 def test_recorder_status():
     class W:
         level, message = 2, "recording stopped: disk full"

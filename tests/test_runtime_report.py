@@ -12,7 +12,7 @@ from support.runtime_fakes import healthy_actuator, healthy_stats
 
 def _engine(**kw):
     base = dict(running=True, integ=types.SimpleNamespace(backend="numba"), priority="normal",
-                epoch_ns=5_000, dt_ns=100_000, stride=10, gent_margin=0.02,
+                priority_releases=3, epoch_ns=5_000, dt_ns=100_000, stride=10, gent_margin=0.02,
                 command_timeout_ns=250_000_000)
     base.update(kw)
     return types.SimpleNamespace(**base)
@@ -44,7 +44,7 @@ def test_engine_info_reads_the_engine_settings():
     assert info == diag.EngineInfo(running=True, lockstep=True, backend="numba",
                                    thread_priority="normal", epoch_ns=5_000, dt_ns=100_000,
                                    publish_stride=10, gent_margin=0.02, command_timeout_s=0.25,
-                                   preset="custom")
+                                   preset="custom", thread_priority_releases=3)
     assert report.engine_info(_engine(), lockstep=False, preset="vhb4910").preset == "vhb4910"
 
 

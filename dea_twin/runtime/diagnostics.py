@@ -56,6 +56,7 @@ class EngineInfo:
     gent_margin: float
     command_timeout_s: float
     preset: str
+    thread_priority_releases: int = 0
 
 
 def worst(statuses: Sequence[Status]) -> Status:
@@ -112,6 +113,7 @@ def integrator_status(name: str, hardware_id: str, *, lifecycle: str,
     values.update({
         "mode": "lockstep" if info.lockstep else "realtime", "backend": info.backend,
         "thread_priority": info.thread_priority,
+        "thread_priority_releases": info.thread_priority_releases,
         "real_time_factor": st.real_time_factor, "sim_over_wall_run": st.sim_over_wall_run,
         "lag_p50_ms": st.lag_p50_ms, "lag_p99_ms": st.lag_p99_ms, "lag_max_ms": st.lag_max_ms,
         "lag_p50_run_ms": st.lag_p50_run_ms, "lag_p99_run_ms": st.lag_p99_run_ms,

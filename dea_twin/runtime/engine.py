@@ -793,6 +793,12 @@ class Engine:
         """The integration thread's scheduling, as diagnostics report it (`thread_priority`)."""
         return self._priority.label
 
+    @property
+    def priority_releases(self) -> int:
+        """How often the integration thread gave SCHED_FIFO up since it started, its share of a
+        core over a window above the release share (`thread_priority_releases`)."""
+        return self._priority.releases
+
     def _run_guarded(self) -> None:
         name_this_thread()
         self._priority.enter()

@@ -55,7 +55,8 @@ def engine_info(engine, *, lockstep: bool, preset: str | None) -> diag.EngineInf
         running=engine.running, lockstep=lockstep, backend=engine.integ.backend,
         thread_priority=engine.priority, epoch_ns=engine.epoch_ns, dt_ns=engine.dt_ns,
         publish_stride=engine.stride, gent_margin=engine.gent_margin,
-        command_timeout_s=engine.command_timeout_ns * 1e-9, preset=preset or "custom")
+        command_timeout_s=engine.command_timeout_ns * 1e-9, preset=preset or "custom",
+        thread_priority_releases=engine.priority_releases)
 
 
 def recorder_statuses(fqn: str, hardware_id: str, sinks: Sequence) -> list[diag.Status]:
