@@ -23,6 +23,8 @@ class FakeThread:
         self.permitted = fifo_permitted
         self.calls: list[str] = []
         self.nice = 0
+        self.workers: list[int] = []          # the followers' native ids
+        self.worker_cpu: dict[int, int] = {}  # and their CPU ns
 
     def run(self, wall_ms: float, share: float) -> None:
         self.wall += int(wall_ms * MS)
@@ -40,6 +42,9 @@ class FakeThread:
         self.nice += inc
         return self.nice
 
+    def work(self, tid: int, wall_ms: float, share: float) -> None:
+        self.worker_cpu[tid] = self.worker_cpu.get(tid, 0) + int(wall_ms * MS * share)
+
     def governor(self, *, realtime: bool = True, rt_priority: int = 10,
                  nice_increment: int = -10, cpus: int = 1) -> ThreadPriority:
         release, regain = shares_for(cpus)      # the machine's own count is not the test's
@@ -48,7 +53,11 @@ class FakeThread:
                               release_share=release, regain_share=regain,
                               wall_ns=lambda: self.wall, cpu_ns=lambda: self.cpu,
                               set_fifo=self.set_fifo, set_normal=self.set_normal,
-                              add_nice=self.add_nice)
+                              add_nice=self.add_nice,
+                              set_fifo_of=lambda tid, prio: self.calls.append(f"{tid} fifo {prio}"),
+                              set_normal_of=lambda tid: self.calls.append(f"{tid} normal"),
+                              set_nice_of=lambda tid, nice: self.calls.append(f"{tid} nice {nice}"),
+                              cpu_of=self.worker_cpu.get, followers=lambda: tuple(self.workers))
 
 
 def drive(th: FakeThread, g: ThreadPriority, wall_ms: float, share: float, step_ms: float = 2.0):
@@ -210,11 +219,62 @@ def test_helper_threads_follow_the_nice_value_once():
     plain.enter()
     plain.follow((14,))
     fifo = ThreadPriority(realtime=True, rt_priority=10, nice_increment=-10,
-                          set_fifo=lambda prio: None, set_nice_of=lambda tid, nice: lent.append(tid))
+                          set_fifo=lambda prio: None,
+                          set_nice_of=lambda tid, nice: lent.append(tid),
+                          set_fifo_of=lambda tid, prio: lent.append(("fifo", tid, prio)),
+                          cpu_of=lambda tid: 0)
     fifo.enter()
     assert fifo.fifo and fifo.nice is None
-    fifo.follow((15,))
-    assert lent[-1] == (13, -10)
+    fifo.follow((15,))      # a thread under SCHED_FIFO lends SCHED_FIFO, not a nice value
+    assert lent[-1] == ("fifo", 15, 10)
+
+
+def test_followers_share_sched_fifo_and_the_busiest_of_the_group_decides():
+    """The threads the integration thread waits for (a bank's workers) run under its policy, and
+    any of them above the release share gives SCHED_FIFO up for the whole group."""
+    th = FakeThread()
+    g = th.governor(cpus=2)                  # release above 0.85, regain below 0.6
+    g.enter()
+    th.workers.append(21)                    # a worker starts: SCHED_FIFO at the window's end
+    for _ in range(250):                     # 500 ms, the integration thread at 0.5, the worker 0.4
+        th.run(2.0, 0.5)
+        th.work(21, 2.0, 0.4)
+        g.update()
+    assert th.calls == ["fifo 10", "21 fifo 10"] and g.fifo
+    for _ in range(250):                     # the worker alone above the release share
+        th.run(2.0, 0.5)
+        th.work(21, 2.0, 0.95)
+        g.update()
+    assert th.calls[2:] == ["normal", "21 normal"] and not g.fifo and g.releases == 1
+    assert g.last_share == pytest.approx(0.95)
+    th.workers.append(22)                    # started while released: the policy in force
+    for _ in range(250):                     # the busiest at 0.55: the group takes it back
+        th.run(2.0, 0.3)
+        th.work(21, 2.0, 0.55)
+        th.work(22, 2.0, 0.2)
+        g.update()
+    assert th.calls[4:] == ["fifo 10", "21 fifo 10", "22 fifo 10"] and g.fifo
+
+
+def test_a_follower_that_ended_is_dropped():
+    th = FakeThread()
+    gone = []
+
+    def set_fifo_of(tid, prio):
+        if tid in gone:
+            raise ProcessLookupError(tid)
+        th.calls.append(f"{tid} fifo {prio}")
+    g = th.governor(cpus=2)
+    g._set_fifo_of = set_fifo_of
+    g._set_normal_of = lambda tid: (_ for _ in ()).throw(ProcessLookupError(tid))
+    g.enter()
+    th.workers.append(31)
+    drive(th, g, 500, 0.5)
+    assert th.calls == ["fifo 10", "31 fifo 10"]
+    th.workers.clear()
+    gone.append(31)
+    drive(th, g, 500, 0.95)                  # released: the ended follower cannot be moved
+    assert not g.fifo and 31 not in g._followed
 
 
 def test_followers_started_later_get_the_nice_value_at_the_next_window():
@@ -267,6 +327,53 @@ def test_on_real_threads_a_follower_gets_the_nice_value():
     finally:
         done.set()
         f.join(10)
+
+
+@pytest.mark.skipif(not hasattr(os, "sched_setscheduler"), reason="no sched_setscheduler")
+def test_on_real_threads_a_follower_shares_sched_fifo_and_gives_it_up_with_the_thread():
+    """The real system calls: a waiting follower of a thread under SCHED_FIFO takes it, and is
+    back under the normal scheduler once the thread, spinning, gave it up."""
+    ready, done = threading.Event(), threading.Event()
+    seen = {}
+
+    def follower():
+        seen["tid"] = threading.get_native_id()
+        ready.set()
+        done.wait(10)
+
+    def leader():
+        g = ThreadPriority(realtime=True, rt_priority=1, nice_increment=0, window_ns=50 * MS,
+                           followers=lambda: (seen["tid"],))
+        g.enter()
+        seen["allowed"] = g.fifo_allowed
+        g.follow((seen["tid"],))
+        seen["with"] = os.sched_getscheduler(seen["tid"])
+        t_end = time.monotonic() + 0.5
+        while time.monotonic() < t_end and g.fifo:
+            g.update()
+        seen["after"] = os.sched_getscheduler(seen["tid"])
+
+    f = threading.Thread(target=follower)
+    f.start()
+    try:
+        assert ready.wait(10)
+        t = threading.Thread(target=leader)
+        t.start()
+        t.join(5.0)
+        assert not t.is_alive()
+    finally:
+        done.set()
+        f.join(10)
+    if not seen["allowed"]:
+        pytest.skip("this process may not use SCHED_FIFO (no CAP_SYS_NICE)")
+    assert (seen["with"], seen["after"]) == (os.SCHED_FIFO, os.SCHED_OTHER)
+
+
+def test_a_thread_of_another_process_is_never_touched():
+    from dea_twin.runtime import priority
+    with pytest.raises(ProcessLookupError):
+        priority._set_fifo_of(1, 10)     # pid 1 is no thread of this process
+    assert priority._cpu_ns_of(1) is None or os.getpid() == 1
 
 
 def test_bank_workers_are_recorded_and_start_under_the_normal_scheduler():

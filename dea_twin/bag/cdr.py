@@ -21,8 +21,8 @@ import numpy as np
 __all__ = ["CdrError", "encode_float64", "decode_float64", "encode_joint_state",
            "JointStateEncoder", "decode_joint_states_bulk", "joint_state_padding",
            "decode_joint_state", "JointStateMsg", "encode_float64_multi_array",
-           "decode_float64_multi_array", "float64_multi_array_values", "encode_clock", "encode_diagnostic_array",
-           "DiagnosticArrayEncoder",
+           "decode_float64_multi_array", "float64_multi_array_values", "encode_clock",
+           "encode_diagnostic_array", "DiagnosticArrayEncoder",
            "split_ns", "ENCAPSULATION"]
 
 ENCAPSULATION = b"\x00\x01\x00\x00"

@@ -95,8 +95,9 @@ _WORKER_TIDS: list[int] = []
 def _worker_start() -> None:
     """A worker thread's start: it is recorded (:func:`worker_thread_ids`), and it never keeps
     a real-time policy inherited from the thread that happened to create it (a SCHED_FIFO
-    integration thread): whoever wants the workers raised says so (the engine lends them its
-    nice value, :meth:`~dea_twin.runtime.priority.ThreadPriority.follow`)."""
+    integration thread): whoever wants the workers raised says so (the engine gives them its
+    own policy, SCHED_FIFO or its nice value, and moves them with it:
+    :meth:`~dea_twin.runtime.priority.ThreadPriority.follow`)."""
     with _POOL_LOCK:
         _WORKER_TIDS.append(threading.get_native_id())
     name_this_thread()

@@ -428,7 +428,7 @@ class Engine:
         self.u0 = float(initial_voltage_V)
         # SCHED_FIFO while the thread keeps up, normal while it needs more than its release
         # share of a core (runtime/priority.py), else nice `nice_increment`
-        # the bank's worker threads compute while this thread waits: they get its nice value
+        # the bank's worker threads compute while this thread waits: they share its policy
         self._priority = ThreadPriority(realtime=not self.lockstep,
                                         rt_priority=rt_priority_from_env(),
                                         nice_increment=nice_increment,

@@ -18,6 +18,16 @@ executor among them) 15 %: it yields at half the core and takes SCHED_FIFO back 
 (:func:`shares_for`). Without the permission the
 thread lowers its nice value instead (no release needed: the fair scheduler still shares), and
 lends it to its `followers`.
+
+The `followers` are the threads the integration thread waits for (a bank's kernel workers). A
+thread under SCHED_FIFO that waits for one under the normal scheduler inherits every delay of
+it: the worker competes with every process of the machine, so the integration thread's state
+was late by as much (msgs_doc/node.md has the figures). So the followers share the thread's
+policy: SCHED_FIFO at its priority while it holds it, the normal scheduler when it gives it up,
+and the rule reads the busiest of them: the group gives SCHED_FIFO up when any of its threads
+used more than the release share over a window, and takes it back when all of them used less
+than the regain share. Only threads of this process are ever touched.
+
 ``DEA_TWIN_RT_PRIORITY=0`` turns SCHED_FIFO off.
 
 Pure policy with the system calls passed in, so tests drive it with fake clocks.
@@ -73,16 +83,42 @@ def _add_nice(increment: int) -> int:
     return os.getpriority(os.PRIO_PROCESS, tid)
 
 
+def _ours(tid: int) -> int:
+    """`tid` if it is a thread of this process (the calls below take any thread of the
+    machine), else OSError: a follower that ended, its id perhaps taken by another task."""
+    if not os.path.isdir(f"/proc/self/task/{int(tid)}"):
+        raise ProcessLookupError(f"thread {tid} is not one of this process's")
+    return int(tid)
+
+
 def _set_nice_of(tid: int, nice: int) -> None:
-    os.setpriority(os.PRIO_PROCESS, tid, nice)
+    os.setpriority(os.PRIO_PROCESS, _ours(tid), nice)
+
+
+def _set_fifo_of(tid: int, prio: int) -> None:
+    os.sched_setscheduler(_ours(tid), os.SCHED_FIFO, os.sched_param(prio))
+
+
+def _set_normal_of(tid: int) -> None:
+    os.sched_setscheduler(_ours(tid), os.SCHED_OTHER, os.sched_param(0))
+
+
+def _cpu_ns_of(tid: int) -> int | None:
+    """CPU time (ns) of thread `tid` of this process, None if it cannot be read (it ended)."""
+    try:
+        with open(f"/proc/self/task/{tid}/schedstat") as fh:
+            return int(fh.read().split()[0])
+    except (OSError, ValueError, IndexError):
+        return None
 
 
 class ThreadPriority:
     """Scheduling of the calling thread: :meth:`enter` once on the thread, :meth:`update` each
     iteration (cheap between windows). :attr:`label` is what diagnostics report.
     `followers` gives the native ids of the threads that compute for this one while it waits
-    (the bank's workers); each gets the nice value (:meth:`follow`) at the first window's end
-    after it started."""
+    (the bank's workers); each gets this thread's policy (:meth:`follow`: SCHED_FIFO, or the
+    nice value) at the first window's end after it started, and `cpu_of(tid)` (ns) gives their
+    CPU time for the rule."""
 
     def __init__(self, *, realtime: bool, rt_priority: int, nice_increment: int,
                  release_share: float = RELEASE_SHARE, regain_share: float = REGAIN_SHARE,
@@ -93,6 +129,9 @@ class ThreadPriority:
                  set_normal: Callable[[], None] = _set_normal,
                  add_nice: Callable[[int], int] = _add_nice,
                  set_nice_of: Callable[[int, int], None] = _set_nice_of,
+                 set_fifo_of: Callable[[int, int], None] = _set_fifo_of,
+                 set_normal_of: Callable[[int], None] = _set_normal_of,
+                 cpu_of: Callable[[int], int | None] = _cpu_ns_of,
                  followers: Callable[[], Iterable[int]] = tuple) -> None:
         if not 0 < regain_share < release_share:
             raise ValueError(f"`regain_share` = {regain_share} must lie in (0, `release_share` = "
@@ -106,8 +145,9 @@ class ThreadPriority:
         self._wall, self._cpu = wall_ns, cpu_ns
         self._set_fifo, self._set_normal, self._add_nice = set_fifo, set_normal, add_nice
         self._set_nice_of = set_nice_of
+        self._set_fifo_of, self._set_normal_of, self._cpu_of = set_fifo_of, set_normal_of, cpu_of
         self._followers = followers
-        self._followed: set[int] = set()
+        self._followed: dict[int, int | None] = {}   # follower -> its CPU ns at the window's start
         self.fifo_allowed = False   # SCHED_FIFO was granted once: the governor may switch
         self.fifo = False           # under SCHED_FIFO now
         self.releases = 0           # times SCHED_FIFO was given up
@@ -135,44 +175,70 @@ class ThreadPriority:
         self._relabel()
 
     def follow(self, tids) -> None:
-        """Lend the nice value taken on entry to the threads `tids` (native ids) that compute for
-        this one while it waits (the bank's workers), so they compete as it does; a thread that
-        took SCHED_FIFO instead lends nothing (its workers stay normal, never real-time).
-        Threads already followed are left alone."""
-        if self.nice is None:
-            return
+        """Give the threads `tids` (native ids) that compute for this one while it waits (the
+        bank's workers) this thread's policy, so they compete as it does: SCHED_FIFO at its
+        priority while it holds it, else the nice value taken on entry (none: left as they are).
+        Threads already followed are left alone (:meth:`update` moves them with this one)."""
         for tid in tids:
             if tid in self._followed:
                 continue
-            self._followed.add(tid)
+            self._followed[tid] = self._cpu_of(tid)
             try:
-                self._set_nice_of(tid, self.nice)
+                if self.fifo:
+                    self._set_fifo_of(tid, self.rt_priority)
+                elif self.nice is not None:
+                    self._set_nice_of(tid, self.nice)
             except (OSError, AttributeError):
                 pass
 
+    def _followers_share(self, window_ns: int) -> float:
+        """The largest CPU share of a followed thread over the window that ends now."""
+        top = 0.0
+        for tid, c0 in list(self._followed.items()):
+            c1 = self._cpu_of(tid)
+            self._followed[tid] = c1
+            if c0 is not None and c1 is not None and window_ns > 0:
+                top = max(top, (c1 - c0) / window_ns)
+        return top
+
+    def _move_followers(self, fifo: bool) -> None:
+        for tid in list(self._followed):
+            try:
+                if fifo:
+                    self._set_fifo_of(tid, self.rt_priority)
+                else:
+                    self._set_normal_of(tid)
+            except (OSError, AttributeError):   # the thread ended
+                self._followed.pop(tid, None)
+
     def update(self, now_ns: int | None = None) -> None:
-        """At the end of each window: lend the nice value to the `followers` started since the
-        last, then compare the thread's CPU time with the window; switch if the rule says so."""
+        """At the end of each window: compare the CPU time of the thread and of each follower
+        with the window (the busiest counts) and switch the group if the rule says so; then give
+        the `followers` started since the last window the policy in force."""
         now = self._wall() if now_ns is None else now_ns
         if now - self._w0 < self.window_ns:
             return
-        self.follow(self._followers())
         if not self.fifo_allowed:
             self._w0 = now
+            self.follow(self._followers())
             return
         cpu = self._cpu()
-        self.last_share = (cpu - self._c0) / (now - self._w0)
+        share = (cpu - self._c0) / (now - self._w0)
+        self.last_share = max(share, self._followers_share(now - self._w0))
         self._w0, self._c0 = now, cpu
         try:
             if self.fifo and self.last_share > self.release_share:
                 self._set_normal()
                 self.fifo = False
                 self.releases += 1
+                self._move_followers(False)
             elif not self.fifo and self.last_share < self.regain_share:
                 self._set_fifo(self.rt_priority)
                 self.fifo = True
+                self._move_followers(True)
         except (OSError, AttributeError):   # permission withdrawn: stay where we are
             self.fifo_allowed = False
+        self.follow(self._followers())
         self._relabel()
 
     def _relabel(self) -> None:
