@@ -58,7 +58,9 @@ def test_lockstep_run_is_bit_identical_to_the_recorded_inputs():
     applied = [r for r in records if isinstance(r, AppliedInput)]
     assert applied[0] == AppliedInput(0, 0.0, "start")
     assert [r.voltage_V for r in applied[1:]] == [1000.0, 2500.0, 0.0, 4000.0]
-    assert all(a.step < b.step for a, b in zip(applied, applied[1:]))
+    # the first command may come before the engine's first step: applied at step 0 then, after
+    # the start's record (the later one holds); each other command came after a step
+    assert applied[1].step >= 0 and all(a.step < b.step for a, b in zip(applied[1:], applied[2:]))
     assert [r.kind for r in records if isinstance(r, RunEvent)] == ["stop"]
     _assert_replays(rp, applied, states[-1])
     assert all(s.step % 10 == 0 for s in states)
