@@ -3,7 +3,7 @@ import dataclasses
 import math
 
 from dea_twin.runtime import diagnostics as D
-from dea_twin.runtime.engine import EngineStats
+from dea_twin.runtime.stats import EngineStats
 
 
 def _stats(**kw) -> EngineStats:

@@ -13,7 +13,7 @@ from itertools import repeat
 from operator import attrgetter
 from typing import Any, Callable, Mapping, Sequence
 
-from .engine import EngineStats
+from .stats import EngineStats
 
 __all__ = ["OK", "WARN", "ERROR", "STALE", "Status", "EngineInfo", "fmt", "integrator_status",
            "command_status", "actuator_status", "actuator_statuses", "recorder_status",
@@ -189,7 +189,7 @@ def actuator_status(name: str, hardware_id: str, act, *, info: EngineInfo,
                     voltage_limit_V: float = math.nan) -> Status:
     """One bank actuator's status: its fault, Gent margin, command age and rejected inputs.
 
-    `act` is its :class:`~dea_twin.runtime.engine.ActuatorStats`. ERROR while it is frozen
+    `act` is its :class:`~dea_twin.runtime.stats.ActuatorStats`. ERROR while it is frozen
     by a fault (``<name>/reset`` revives it); WARN close to the Gent lock or when commands
     were refused, clamped or timed out in the period; OK otherwise. The one actuator of
     :func:`actuator_statuses`.

@@ -39,27 +39,24 @@ import collections
 import math
 import threading
 import time
-from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Callable
 
 import numpy as np
 
 from ..bank.integrator import worker_thread_ids
-from ..electrical import amplifier_step, breakdown_margin
-from ..integrate import FixedStepDP5
+from ..electrical import breakdown_margin
 from ..model import Params, pack
 from .layout import (bank_state_arrays, finite_derivative, output_topics, output_values,
                      state_arrays)
 from .osthread import name_this_thread
+from .plants import plant_of
 from .priority import ThreadPriority, rt_priority_from_env
 from .sinks import AppliedInput, AppliedInputs, RunEvent, Sample, SinkDispatcher
+from .stats import LAG_BIN_NS, LAG_BINS, ActuatorRecords, EngineStats, percentile_ns
 
 __all__ = ["Engine", "EngineStats", "StateOut", "ActuatorOut", "LAG_BIN_NS"]
 
-#: Lag histogram resolution (ns) and range (bins); beyond the range the last bin counts.
-LAG_BIN_NS = 5_000
-_LAG_BINS = 40_000   # 200 ms
 #: Longest batch per iteration (s of sim time) so that control requests stay responsive.
 _MAX_BATCH_S = 0.05
 #: In real time, with publish periods longer than this (s), the thread also wakes every
@@ -124,107 +121,6 @@ class StateOut:
         return self._actuators
 
 
-@dataclass(frozen=True)
-class ActuatorStats:
-    """One actuator's figures in :class:`EngineStats` (names as in its diagnostics)."""
-
-    u_held_V: float
-    u_since_step: int
-    fault: str | None
-    fault_step: int | None
-    gent_min_denominator: float
-    gent_min_denominator_run: float
-    integrator_error_estimate: float
-    command_age_s: float
-    command_timed_out: bool
-    timeouts: int
-    breakdown_margin: float = 0.0        # largest E/E_B at a published state, this period
-    breakdown_margin_run: float = 0.0
-    breakdown_warn_margin: float = 0.8
-    membrane_voltage_V: float = 0.0      # what the membrane gets (after the amplifier)
-    slew_limited_steps: int = 0          # steps the amplifier spent slew-/current-limited
-    current_limited_steps: int = 0
-
-
-class _ActuatorRecords(Sequence):
-    """The :class:`ActuatorStats` of every actuator, each built when it is read: a bank's
-    diagnostics read them a slice at a time (``records[lo:hi]``), and building a thousand
-    at once took milliseconds on the node's executor. `columns` maps each field to its
-    values, one per actuator."""
-
-    __slots__ = ("_n", "_columns")
-
-    def __init__(self, n: int, columns: dict) -> None:
-        self._n = n
-        self._columns = columns
-
-    def __len__(self) -> int:
-        return self._n
-
-    def __getitem__(self, i):
-        if isinstance(i, slice):
-            return tuple(map(self._record, range(*i.indices(self._n))))
-        if not -self._n <= i < self._n:
-            raise IndexError(f"actuator {i} of {self._n}")
-        return self._record(i % self._n)
-
-    def _record(self, i: int) -> ActuatorStats:
-        return ActuatorStats(**{f: v[i] for f, v in self._columns.items()})
-
-
-@dataclass(frozen=True)
-class EngineStats:
-    """A snapshot of the engine's figures (:meth:`Engine.stats`).
-
-    ``*_run`` figures cover the run since its start (or the last reset); the others
-    the period since the previous snapshot. Field names are the keys the node
-    publishes in ``/diagnostics``. The per-actuator fields at the top level are those
-    of the first actuator (the single twin); :attr:`actuators` has them all.
-    """
-
-    step: int                       # current step k
-    t_s: float                      # k·dt (s)
-    stamp_ns: int                   # epoch_ns + k·dt_ns
-    u_held_V: float                 # the voltage held now
-    u_since_step: int               # ... since this step
-    paused: bool
-    fault: str | None               # why the twin is frozen, or None
-    fault_step: int | None
-    real_time_factor: float         # sim time / wall time over the period
-    sim_over_wall_run: float        # the same since the run started (pauses excluded)
-    lag_p50_ms: float               # sim-time lag behind wall time once caught up
-    lag_p99_ms: float
-    lag_max_ms: float
-    lag_p50_run_ms: float
-    lag_p99_run_ms: float
-    lag_max_run_ms: float
-    step_overruns: int              # iterations capped or later than one publish period
-    iterations: int
-    published: int                  # state messages handed to the publisher
-    gent_min_denominator: float     # smallest Gent denominator (1 unloaded, 0 locked)
-    gent_min_denominator_run: float
-    integrator_error_estimate: float
-    integrator_error_estimate_run: float
-    paused_total_s: float
-    command_age_s: float            # since the last command was applied (inf: none yet)
-    command_timed_out: bool
-    timeouts: int
-    dropped_overflow: int           # commands refused because the queue was full
-    pending_commands: int
-    stamp_offset_s: float           # wall time − stamp of the current step (real time only)
-    actuators: Sequence = ()        # ActuatorStats per actuator (built when read)
-    # the rig (the first actuator's, the largest margin of all): dea_twin.electrical
-    breakdown_margin: float = 0.0         # largest |E|/E_B(λ) at a published state, this period
-    breakdown_margin_run: float = 0.0
-    breakdown_warn_margin: float = 0.8    # WARN from this margin (parameter breakdown_warn_margin)
-    membrane_voltage_V: float = 0.0       # the voltage the membrane gets now, after the amplifier
-    slew_limited_steps: int = 0           # steps spent slew-limited since the run start / reset
-    current_limited_steps: int = 0        # ... current-limited
-    limit_point_voltage_V: float = math.nan   # the quasi-static pull-in voltage (nan: none)
-    limit_point_margin: float = math.nan      # membrane voltage / limit-point voltage
-    command_waits_timed_out: int = 0      # lockstep: waits for a command that ran out (run)
-
-
 class _Request:
     __slots__ = ("kind", "arg", "done", "result")
 
@@ -233,122 +129,6 @@ class _Request:
         self.arg = arg
         self.done = threading.Event()
         self.result = None
-
-
-def _percentile_ns(hist: np.ndarray, q: float) -> float:
-    total = int(hist.sum())
-    if total == 0:
-        return math.nan
-    idx = int(np.searchsorted(np.cumsum(hist), math.ceil(q * total)))
-    return float((idx + 1) * LAG_BIN_NS)   # upper edge of the bin: a conservative figure
-
-
-class _SinglePlant:
-    """A :class:`FixedStepDP5` behind the bank interface: one actuator, the single twin.
-
-    A failure of its step freezes the whole engine (k stands still), as the single
-    twin always did.
-    """
-
-    freezes_all = True
-
-    def __init__(self, integ: FixedStepDP5) -> None:
-        self.integ = integ
-        self.params = (integ.params,)
-        self.n = 1
-
-    @property
-    def k(self) -> int:
-        return self.integ.k
-
-    def advance(self, u: np.ndarray, n: int) -> dict:
-        res = self.integ.advance_held(float(u[0]), n)
-        return {} if res.failure is None else {0: res.failure}
-
-    def reset(self, i: int | None = None, *, k0: int) -> None:
-        self.integ.reset(k0=k0)
-        self.integ.monitor_reset()
-
-    def rows(self) -> tuple[list, list]:
-        return [self.integ.y.tolist()], [self.integ.f.tolist()]
-
-    def stretches(self) -> list:
-        return [float(self.integ.y[0])]
-
-    def monitors(self) -> tuple[np.ndarray, np.ndarray]:
-        """(min Gent denominator, max error estimate) per actuator since the last call."""
-        out = (np.array([self.integ.min_gent_denominator]),
-               np.array([self.integ.max_error_estimate]))
-        self.integ.monitor_reset()
-        return out
-
-    def freeze(self, i: int) -> None:   # the engine freezes itself
-        pass
-
-    def applied(self, u: np.ndarray) -> list:
-        """The voltage each membrane gets over the next step: behind the amplifier what it
-        makes of the held command from the current state (what the kernel applies next),
-        else the held command."""
-        if not self.integ.amplifier_limited:
-            return [float(u[0])]
-        ig = self.integ
-        return [amplifier_step(ig.u_applied, float(u[0]), float(ig.y[0]), ig.dt_s, ig.params)[0]]
-
-    def amplifier_counts(self) -> tuple[list, list]:
-        """Steps spent slew- and current-limited per actuator since its reset."""
-        return [self.integ.slew_limited_steps], [self.integ.current_limited_steps]
-
-
-class _BankPlant:
-    """A :class:`~dea_twin.bank.integrator.BankIntegrator`: a failure freezes one actuator."""
-
-    freezes_all = False
-
-    def __init__(self, bank) -> None:
-        self.bank = bank
-        self.params = tuple(bank.params)
-        self.n = bank.n_actuators
-
-    @property
-    def k(self) -> int:
-        return self.bank.k
-
-    def advance(self, u: np.ndarray, n: int) -> dict:
-        return self.bank.advance_held(u, n).failures
-
-    def reset(self, i: int | None = None, *, k0: int) -> None:
-        if i is None:
-            self.bank.reset(k0=k0)
-        else:
-            self.bank.reset(i)
-
-    def rows(self) -> tuple[np.ndarray, np.ndarray]:
-        return self.bank.y, self.bank.f          # (N, 5) copies
-
-    def stretches(self) -> np.ndarray:
-        return self.bank.y[:, 0].copy()
-
-    def monitors(self) -> tuple[np.ndarray, np.ndarray]:
-        out = (self.bank.min_gent_denominator, self.bank.max_error_estimate)
-        self.bank.monitor_reset()
-        return out
-
-    def freeze(self, i: int) -> None:
-        self.bank.freeze(i)
-
-    def applied(self, u: np.ndarray) -> np.ndarray:
-        """The voltage each membrane gets over the next step (behind its amplifier, if
-        limited): a new array, the held commands' own where no amplifier limits them."""
-        amp = self.bank.amplifier
-        if amp is None:
-            return u.copy()
-        return amp.applied(self.bank.y[:, 0], u)
-
-    def amplifier_counts(self) -> tuple[list, list]:
-        amp = self.bank.amplifier
-        if amp is None:
-            return [0] * self.n, [0] * self.n
-        return amp.slew_limited_steps.tolist(), amp.current_limited_steps.tolist()
 
 
 class Engine:
@@ -399,8 +179,7 @@ class Engine:
                  max_pending: int = 100_000,
                  nice_increment: int = -10, log: Callable[[str], None] | None = None) -> None:
         self.integ = integrator
-        self._plant = (_SinglePlant(integrator) if isinstance(integrator, FixedStepDP5)
-                       else _BankPlant(integrator))
+        self._plant = plant_of(integrator)
         self.n = self._plant.n
         self.params: Params = self._plant.params[0]
         self.params_all = self._plant.params
@@ -482,8 +261,8 @@ class Engine:
     # -- statistics ------------------------------------------------------------
     def _reset_stats(self) -> None:
         n = self.n
-        self.hist_run = np.zeros(_LAG_BINS, dtype=np.int64)
-        self.hist_period = np.zeros(_LAG_BINS, dtype=np.int64)
+        self.hist_run = np.zeros(LAG_BINS, dtype=np.int64)
+        self.hist_period = np.zeros(LAG_BINS, dtype=np.int64)
         self.lag_max_run_ns = 0
         self.lag_max_period_ns = 0
         self.overruns = 0
@@ -526,7 +305,7 @@ class Engine:
             if new_period:   # the period's arrays are handed over whole and begin anew
                 hist_period, min_gent_period = self.hist_period, self.min_gent_period
                 max_err_period, margin_period = self.max_err_period, self.margin_period
-                self.hist_period = np.zeros(_LAG_BINS, dtype=np.int64)
+                self.hist_period = np.zeros(LAG_BINS, dtype=np.int64)
                 self.lag_max_period_ns = 0
                 self.min_gent_period = np.full(self.n, math.inf)
                 self.max_err_period = np.zeros(self.n)
@@ -545,7 +324,7 @@ class Engine:
         fault, fault_step = self.fault, self.fault_step
         mg_p, mg_r = min_gent_period.tolist(), min_gent_run.tolist()
         me_p, mb_p, mb_r = max_err_period.tolist(), margin_period.tolist(), margin_run.tolist()
-        acts = _ActuatorRecords(self.n, dict(
+        acts = ActuatorRecords(self.n, dict(
             u_held_V=u_held, u_since_step=u_since,
             fault=[fault or f for f in faults],
             fault_step=[fault_step if fault else s for s in fault_steps],
@@ -573,11 +352,11 @@ class Engine:
                               if wall_period > 0 else math.nan),
             sim_over_wall_run=((k - run_k) * self.dt_ns * 1e-9 / wall_run
                                if wall_run > 0 else math.nan),
-            lag_p50_ms=_percentile_ns(hist_period, 0.50) * 1e-6,
-            lag_p99_ms=_percentile_ns(hist_period, 0.99) * 1e-6,
+            lag_p50_ms=percentile_ns(hist_period, 0.50) * 1e-6,
+            lag_p99_ms=percentile_ns(hist_period, 0.99) * 1e-6,
             lag_max_ms=lag_max_period * 1e-6,
-            lag_p50_run_ms=_percentile_ns(hist_run, 0.50) * 1e-6,
-            lag_p99_run_ms=_percentile_ns(hist_run, 0.99) * 1e-6,
+            lag_p50_run_ms=percentile_ns(hist_run, 0.50) * 1e-6,
+            lag_p99_run_ms=percentile_ns(hist_run, 0.99) * 1e-6,
             lag_max_run_ms=lag_max_run * 1e-6,
             step_overruns=overruns,
             iterations=iterations,
@@ -1179,7 +958,7 @@ class Engine:
                     # percentiles with their short lags (three of four wake-ups at 500 Hz)
                     for snap in to_publish:
                         lag = max(int(after - self._mono_of_step(snap[0])), 0)
-                        b = min(lag // LAG_BIN_NS, _LAG_BINS - 1)
+                        b = min(lag // LAG_BIN_NS, LAG_BINS - 1)
                         self.hist_run[b] += 1
                         self.hist_period[b] += 1
                         self.lag_max_run_ns = max(self.lag_max_run_ns, lag)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import dataclasses
 import typing
 
-from dea_twin.runtime.engine import ActuatorStats, EngineStats
+from dea_twin.runtime.stats import ActuatorStats, EngineStats
 from dea_twin.runtime.parameters import PARAMETERS
 
 __all__ = ["FakeEngine", "healthy_stats", "healthy_actuator", "parameter_values"]
