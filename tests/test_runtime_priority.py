@@ -298,9 +298,9 @@ def test_followers_started_later_get_the_nice_value_at_the_next_window():
     assert lent == [(21, -10)] and not g.fifo
 
 
-@pytest.mark.skipif(not hasattr(os, "setpriority"), reason="no per-thread nice values")
-def test_on_real_threads_a_follower_gets_the_nice_value():
-    """The real system call on a waiting thread (a raised nice value: no permission needed)."""
+def _lead_a_waiting_follower(leader) -> None:
+    """Run `leader(follower_tid)` on a thread of its own while another thread waits (a bank
+    worker between batches), both joined before this returns."""
     ready, done = threading.Event(), threading.Event()
     tid = {}
 
@@ -309,61 +309,53 @@ def test_on_real_threads_a_follower_gets_the_nice_value():
         ready.set()
         done.wait(10)
 
-    def leader():
-        g = ThreadPriority(realtime=False, rt_priority=0, nice_increment=3)
-        g.enter()
-        g.follow((tid["id"],))
-        tid["nice"] = g.nice
-
     f = threading.Thread(target=follower)
     f.start()
     try:
         assert ready.wait(10)
-        t = threading.Thread(target=leader)
+        t = threading.Thread(target=leader, args=(tid["id"],))
         t.start()
         t.join(10)
-        assert os.getpriority(os.PRIO_PROCESS, tid["id"]) == tid["nice"] == \
-            os.getpriority(os.PRIO_PROCESS, 0) + 3
+        assert not t.is_alive()
     finally:
         done.set()
         f.join(10)
+
+
+@pytest.mark.skipif(not hasattr(os, "setpriority"), reason="no per-thread nice values")
+def test_on_real_threads_a_follower_gets_the_nice_value():
+    """The real system call on a waiting thread (a raised nice value: no permission needed)."""
+    seen = {}
+
+    def leader(tid):
+        g = ThreadPriority(realtime=False, rt_priority=0, nice_increment=3)
+        g.enter()
+        g.follow((tid,))
+        seen.update(nice=g.nice, follower=os.getpriority(os.PRIO_PROCESS, tid))
+
+    _lead_a_waiting_follower(leader)
+    assert seen["follower"] == seen["nice"] == os.getpriority(os.PRIO_PROCESS, 0) + 3
 
 
 @pytest.mark.skipif(not hasattr(os, "sched_setscheduler"), reason="no sched_setscheduler")
 def test_on_real_threads_a_follower_shares_sched_fifo_and_gives_it_up_with_the_thread():
     """The real system calls: a waiting follower of a thread under SCHED_FIFO takes it, and is
     back under the normal scheduler once the thread, spinning, gave it up."""
-    ready, done = threading.Event(), threading.Event()
     seen = {}
 
-    def follower():
-        seen["tid"] = threading.get_native_id()
-        ready.set()
-        done.wait(10)
-
-    def leader():
+    def leader(tid):
         g = ThreadPriority(realtime=True, rt_priority=1, nice_increment=0, window_ns=50 * MS,
-                           followers=lambda: (seen["tid"],))
+                           followers=lambda: (tid,))
         g.enter()
         seen["allowed"] = g.fifo_allowed
-        g.follow((seen["tid"],))
-        seen["with"] = os.sched_getscheduler(seen["tid"])
+        g.follow((tid,))
+        seen["with"] = os.sched_getscheduler(tid)
         t_end = time.monotonic() + 0.5
         while time.monotonic() < t_end and g.fifo:
             g.update()
-        seen["after"] = os.sched_getscheduler(seen["tid"])
+        seen["after"] = os.sched_getscheduler(tid)
 
-    f = threading.Thread(target=follower)
-    f.start()
-    try:
-        assert ready.wait(10)
-        t = threading.Thread(target=leader)
-        t.start()
-        t.join(5.0)
-        assert not t.is_alive()
-    finally:
-        done.set()
-        f.join(10)
+    _lead_a_waiting_follower(leader)
     if not seen["allowed"]:
         pytest.skip("this process may not use SCHED_FIFO (no CAP_SYS_NICE)")
     assert (seen["with"], seen["after"]) == (os.SCHED_FIFO, os.SCHED_OTHER)
