@@ -376,10 +376,10 @@ def test_stats_holds_the_engine_lock_only_to_copy(monkeypatch):
     """The integration thread takes the statistics lock at the end of every iteration;
     stats() builds its per-actuator records (milliseconds for a bank of 1000) after releasing
     it, and a new period starts from fresh arrays while the snapshot keeps the old ones."""
-    from dea_twin.runtime import engine as engine_mod
+    from dea_twin.runtime import stats as stats_mod
     records = []
     rp, eng, disp, states = _engine(records)
-    built, original = [], engine_mod.ActuatorStats
+    built, original = [], stats_mod.ActuatorStats
 
     def checked(**kw):
         built.append(eng._lock.locked())
@@ -387,7 +387,7 @@ def test_stats_holds_the_engine_lock_only_to_copy(monkeypatch):
 
     eng._plant.advance(np.full(1, 3000.0), 50)
     eng._track_margin(np.array([0.3]))
-    monkeypatch.setattr(engine_mod, "ActuatorStats", checked)
+    monkeypatch.setattr(stats_mod, "ActuatorStats", checked)   # the records' own
     first = eng.stats()
     second = eng.stats()
     disp.stop()
