@@ -256,6 +256,35 @@ def test_followers_share_sched_fifo_and_the_busiest_of_the_group_decides():
     assert th.calls[4:] == ["fifo 10", "21 fifo 10", "22 fifo 10"] and g.fifo
 
 
+def test_followers_outlive_the_thread_under_the_normal_scheduler():
+    """A process's bank workers serve the next engine too: when the thread ends, the followers it
+    gave SCHED_FIFO go back to the normal scheduler (a lockstep engine after it must not find a
+    real-time worker), and a release says whose share it was."""
+    th = FakeThread()
+    g = th.governor(cpus=2)
+    g.enter()
+    th.workers.append(41)
+    drive(th, g, 500, 0.5)
+    assert th.calls == ["fifo 10", "41 fifo 10"]
+    g.leave()
+    assert th.calls[2:] == ["41 normal"] and not g._followed
+    th2 = FakeThread()
+    g2 = th2.governor(cpus=2)
+    g2.enter()
+    th2.workers.append(42)
+    th2.worker_cpu[42] = 0
+    for _ in range(250):
+        th2.run(2.0, 0.5)
+        g2.update()
+    for _ in range(250):
+        th2.run(2.0, 0.3)
+        th2.work(42, 2.0, 0.9)
+        g2.update()
+    assert g2.label == "normal (SCHED_FIFO 10 released: a worker it waits for used 90% of a core)"
+    g2.leave()
+    assert th2.calls[-1] == "42 normal"
+
+
 def test_a_follower_that_ended_is_dropped():
     th = FakeThread()
     gone = []

@@ -587,6 +587,8 @@ class Engine:
             self.fault = f"internal error in the integration thread: {exc!r}"
             self.fault_step = self._plant.k
             self._log(self.fault)
+        finally:
+            self._priority.leave()   # the process's workers outlive this engine
 
     def _awaited(self, now: int) -> bool:
         """Lockstep with a command wait: True once a command came after the last published

@@ -152,6 +152,7 @@ class ThreadPriority:
         self.fifo = False           # under SCHED_FIFO now
         self.releases = 0           # times SCHED_FIFO was given up
         self.last_share = 0.0       # CPU share (of one core) over the last whole window
+        self._busiest = "the thread"   # whose share that was: the thread's or a follower's
         self.label = "normal"
         self.nice: int | None = None   # the nice value taken on entry (None: left as it was)
         self._w0 = self._c0 = 0
@@ -191,6 +192,13 @@ class ThreadPriority:
             except (OSError, AttributeError):
                 pass
 
+    def leave(self) -> None:
+        """The thread ends: its followers, which outlive it (a process's bank workers), go back
+        to the normal scheduler if they were given SCHED_FIFO, and are followed no longer."""
+        if self.fifo_allowed:
+            self._move_followers(False)
+        self._followed.clear()
+
     def _followers_share(self, window_ns: int) -> float:
         """The largest CPU share of a followed thread over the window that ends now."""
         top = 0.0
@@ -224,7 +232,9 @@ class ThreadPriority:
             return
         cpu = self._cpu()
         share = (cpu - self._c0) / (now - self._w0)
-        self.last_share = max(share, self._followers_share(now - self._w0))
+        worker = self._followers_share(now - self._w0)
+        self.last_share = max(share, worker)
+        self._busiest = "the thread" if share >= worker else "a worker it waits for"
         self._w0, self._c0 = now, cpu
         try:
             if self.fifo and self.last_share > self.release_share:
@@ -247,5 +257,5 @@ class ThreadPriority:
         if self.fifo:
             self.label = f"SCHED_FIFO {self.rt_priority}"
         else:
-            self.label = (f"normal (SCHED_FIFO {self.rt_priority} released: the thread used "
-                          f"{self.last_share:.0%} of a core)")
+            self.label = (f"normal (SCHED_FIFO {self.rt_priority} released: {self._busiest} "
+                          f"used {self.last_share:.0%} of a core)")
