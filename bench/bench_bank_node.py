@@ -16,7 +16,8 @@ actuator shifted so that its value changes at every message) and subscribes to `
   latency (the stamp is the wall time at which the state is valid, so this includes the
   lag and the transport: comparable across trees);
 * the integration thread's scheduling at the end, and how often it gave SCHED_FIFO up during
-  the span (``thread_priority_releases``; "?" for trees that do not report it);
+  the span (``thread_priority_releases``, from the span's first ``/diagnostics`` to its last;
+  "?" for trees that do not report it);
 * states received / expected, the node's CPU % (user+sys of its process over the
   measured span), the sink drops (records lost on the way to the bag);
 * each busy thread's share of a core over the span, by the name the node gives it in the
