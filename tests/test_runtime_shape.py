@@ -45,9 +45,10 @@ def test_topics_replies_and_log_lines():
 
 def test_the_single_twin_reports_one_command_input():
     zero = [dict.fromkeys(diag.COUNTERS, 0)]
-    per, cmd = SINGLE.command_statuses("/n", "hw", stats=healthy_stats(), info=INFO, totals=zero,
-                                       period=[dict(zero[0], clamped=2)], voltage_limit_V=5000.0,
-                                       allow_negative=True)
+    per = SINGLE.command_status_slice("/n", "hw", 0, 1, stats=healthy_stats(), info=INFO,
+                                      totals=zero, period=[dict(zero[0], clamped=2)],
+                                      voltage_limit_V=5000.0, allow_negative=True)
+    cmd = diag.worst(per)   # the status the record takes (runtime/report.py)
     assert per == [cmd] and cmd.name == "/n: command input" and cmd.hardware_id == "hw"
     assert cmd.level == diag.WARN and cmd.as_dict()["allow_negative"] == "true"
 
@@ -58,9 +59,10 @@ def test_a_bank_reports_each_actuator_and_the_worst_of_them():
     zero = [dict.fromkeys(diag.BANK_COUNTERS, 0) for _ in range(3)]
     period = [dict(z) for z in zero]
     period[2]["rejected_length"] = 1
-    per, worst = b.command_statuses("/n", "hw", stats=healthy_stats(actuators=acts), info=INFO,
-                                    totals=zero, period=period, voltage_limit_V=5000.0,
-                                    allow_negative=False)
+    per = b.command_status_slice("/n", "hw", 0, b.n, stats=healthy_stats(actuators=acts),
+                                 info=INFO, totals=zero, period=period, voltage_limit_V=5000.0,
+                                 allow_negative=False)
+    worst = diag.worst(per)   # the status the record takes (runtime/report.py)
     assert [(s.name, s.hardware_id, s.level) for s in per] == [
         ("/n: left", "hw/left", diag.OK), ("/n: mid", "hw/mid", diag.ERROR),
         ("/n: right", "hw/right", diag.WARN)]

@@ -51,16 +51,6 @@ class Single:
     def configured_intro(self) -> str:
         return "configured: "
 
-    def command_statuses(self, fqn: str, hw: str, *, stats, info, totals, period,
-                         voltage_limit_V: float, allow_negative: bool) -> tuple[list, diag.Status]:
-        """(the command statuses, the one that goes into the run's diagnostics record: the
-        first of the highest level)."""
-        per = self.command_status_slice(fqn, hw, 0, self.n, stats=stats, info=info,
-                                        totals=totals, period=period,
-                                        voltage_limit_V=voltage_limit_V,
-                                        allow_negative=allow_negative)
-        return per, diag.worst(per)
-
     def command_status_slice(self, fqn: str, hw: str, lo: int, hi: int, *, stats, info, totals,
                              period, voltage_limit_V: float, allow_negative: bool) -> list:
         """The command statuses of actuators `lo` to `hi` (the single twin: its one)."""
