@@ -39,7 +39,8 @@ class Counters:
         self._totals = [dict.fromkeys(self.keys, 0) for _ in range(n)]
         self._period = [dict.fromkeys(self.keys, 0) for _ in range(n)]
         self._row = {k: r for r, k in enumerate(self.keys)}
-        self._everyone = np.arange(n)
+        #: the actuators' indices, 0 .. n-1 (every actuator at once)
+        self.everyone = np.arange(n)
         # counts per (key, actuator) not folded into the dicts yet: None while there are none
         self._batch: np.ndarray | None = None
 
@@ -83,7 +84,7 @@ class Counters:
         rows = np.array([self._row[k] * self.n for k in keys], dtype=np.intp)
         with self._lock:
             batch = self._pending()
-            np.add.at(batch.reshape(-1), rows[codes] + self._everyone, 1)
+            np.add.at(batch.reshape(-1), rows[codes] + self.everyone, 1)
             for k in also:
                 batch[self._row[k]] += 1
 
@@ -135,7 +136,6 @@ class CommandInput:
                  engine: Callable[[], Any]) -> None:
         self.counters = Counters(keys, n)
         self.n = n
-        self._everyone = np.arange(n)
         self._limits = limits
         self._engine = engine
 
@@ -195,7 +195,7 @@ class CommandInput:
         length is refused whole (which entry is whose is unknown). Returns (value, verdict,
         passed) of the first entry, what the recorder keeps of the message.
         """
-        everyone = self._everyone
+        everyone = self.counters.everyone
         if values is None:
             self.counters.add_many([("received", everyone), ("undecodable", everyone)])
             return math.nan, "undecodable", None
