@@ -47,6 +47,16 @@ def _epoch(c: Client) -> int:
     return int(d["integrator"][2]["epoch_ns"])
 
 
+def _steps_once_five_at(c: Client, epoch: int, n0: int, k: int, what: str) -> list[int]:
+    """The steps of the states received from the `n0`-th on, once five of them are at step `k`
+    (the twin stands there): states published before may still be on their way on a loaded
+    machine."""
+    c.wait(lambda: sum(state_step(m, epoch) == k for m in c.states[n0:]) >= 5,
+           f"five states at the {what} step")
+    with c.cond:
+        return [state_step(m, epoch) for m in c.states[n0:]]
+
+
 def test_voltage_step_matches_the_reference(ros):
     c = ros["c1"]
     c.wait(lambda: len(c.states) > 0, "a first state from /t1")
@@ -89,12 +99,8 @@ def test_pause_freezes_and_resume_continues(ros):
     kp = int(r.message.split("step ")[1])
     try:
         n0 = len(c.states)
-        # states published before the pause may still be on their way (a loaded machine):
-        # wait for five at the paused step; none may ever be past it
-        c.wait(lambda: sum(state_step(m, epoch) == kp for m in c.states[n0:]) >= 5,
-               "five states at the paused step")
-        with c.cond:
-            seen = {state_step(m, epoch) for m in c.states[n0:]}
+        # none may ever be past the paused step
+        seen = set(_steps_once_five_at(c, epoch, n0, kp, "paused"))
         assert max(seen) == kp, sorted(seen)[-5:]
         d = c.next_diag(lambda d: "integrator" in d, "diagnostics while paused")
         assert d["integrator"][2]["paused"] == "true"
@@ -189,12 +195,8 @@ def test_gent_lock_margin_faults_until_reset(ros):
     assert "Gent" in d["integrator"][1]
     kf = int(d["integrator"][2]["fault_step"])
     n0 = len(c.states)
-    # states published before the fault may still be on their way (a loaded machine):
     # from the first at the frozen step on, every state is that one, and none is past it
-    c.wait(lambda: sum(state_step(s, epoch) == kf for s in c.states[n0:]) >= 5,
-           "five states at the frozen step")
-    with c.cond:
-        steps = [state_step(s, epoch) for s in c.states[n0:]]
+    steps = _steps_once_five_at(c, epoch, n0, kf, "frozen")
     assert set(steps[steps.index(kf):]) == {kf} and max(steps) == kf, steps[-8:]
     assert c.set_params(gent_margin=0.02)[0].successful
     assert c.call("reset", Trigger.Request()).success
@@ -217,12 +219,8 @@ def test_dielectric_breakdown_faults_until_reset(ros):
         assert "dielectric breakdown" in d["integrator"][1] and "~/reset" in d["integrator"][1]
         kf = int(d["integrator"][2]["fault_step"])
         n0 = len(c.states)
-        # states published before the fault may still be on their way (a loaded machine):
         # from the first at the frozen step on, every state is that one, and none is past it
-        c.wait(lambda: sum(state_step(s, epoch) == kf for s in c.states[n0:]) >= 5,
-               "five states at the frozen step")
-        with c.cond:
-            steps = [state_step(s, epoch) for s in c.states[n0:]]
+        steps = _steps_once_five_at(c, epoch, n0, kf, "frozen")
         assert set(steps[steps.index(kf):]) == {kf} and max(steps) == kf, steps[-8:]
         assert c.call("reset", Trigger.Request()).success
         d = c.next_diag(lambda d: "integrator" in d and d["integrator"][0] in (0, 1)
