@@ -1,8 +1,9 @@
-"""What a bank node's other threads spend on one ``commands`` message, beside the baseline code's.
+"""What a bank node's threads spend per message beside the integration, against the baseline code.
 
 In a bank node every Python thread beside the integration thread holds the GIL the
 integration thread needs (msgs_doc/node.md), so their work per message is part of the lag's
-tail. Two paths, each CPU time per message for N actuators, every actuator's voltage changed:
+tail, and the integration thread's own work per state is time it does not step. Three paths,
+each CPU time per message for N actuators, every actuator's voltage changed:
 
 * ``commands``: the executor's part of ``DeaTwinNode._on_commands``: the message decoded
   as that tree's node does (``bag.cdr.float64_multi_array_values`` where the tree has it,
@@ -10,7 +11,11 @@ tail. Two paths, each CPU time per message for N actuators, every actuator's vol
   (``runtime.commands.CommandInput.vector``, against an engine that takes every batch);
 * ``applied``: the sinks thread's part of the applied-input records of that change: the rows
   laid out and batched (``runtime.sinks.AppliedRows``) and published on a real rclpy publisher
-  (``node.outputs.StateOutput.publish_applied``, no subscriber).
+  (``node.outputs.StateOutput.publish_applied``, no subscriber);
+* ``state``: the integration thread's part of one published state: ``runtime.engine.Engine._publish``
+  of that tree (the state arrays, the electrical topic, the breakdown margins tracked), with its
+  states handed to a callback that keeps nothing (the CDR encoding and the publish that follow
+  are the same code in the trees measured so far).
 
 The baseline is the code of a git revision (``--baseline``, default ``main``) imported beside
 this tree's (``bench/baseline.py``). Per repeat each (path, N, code) cell is timed round robin;
@@ -87,6 +92,27 @@ def _applied_path(pkg, n: int, node):
     return one
 
 
+def _state_path(pkg, n: int):
+    config = __import__(f"{pkg}.config", fromlist=["x"])
+    bank_mod = __import__(f"{pkg}.bank.integrator", fromlist=["x"])
+    engine_mod = __import__(f"{pkg}.runtime.engine", fromlist=["x"])
+    sinks = __import__(f"{pkg}.runtime.sinks", fromlist=["x"])
+    p = config.resolve("vhb4910").params
+    bank = bank_mod.BankIntegrator([p] * n, 1e-4)
+    eng = engine_mod.Engine(bank, dt_ns=100_000, publish_stride=20, epoch_ns=0,
+                            on_publish=lambda s: None, dispatcher=sinks.SinkDispatcher(),
+                            lockstep=True, real_time_factor=0.0)
+    u = 1500.0 + 1000.0 * (np.arange(n) % 2)
+    eng.u = u
+    eng._plant.advance(u, 199)
+    eng._keep_prev()   # the step before the state: the electrical current has one
+    eng._plant.advance(u, 1)
+
+    def one() -> None:
+        eng._publish(fresh=True)
+    return one
+
+
 def _cpu_us(fn, messages: int) -> float:
     t0 = time.thread_time_ns()
     for _ in range(messages):
@@ -117,6 +143,7 @@ def main(argv=None) -> int:
             for label, pkg in (("base", old), ("new", "dea_twin")):
                 cells[("commands", n, label)] = _commands_path(pkg, n)
                 cells[("applied", n, label)] = _applied_path(pkg, n, node)
+                cells[("state", n, label)] = _state_path(pkg, n)
         for fn in cells.values():   # warm: first calls, imports, allocations
             _cpu_us(fn, 20)
         times: dict = {key: [] for key in cells}
@@ -126,10 +153,10 @@ def main(argv=None) -> int:
     finally:
         node.destroy_node()
         rclpy.try_shutdown(context=ctx)
-    print(f"CPU time per commands message (every actuator's voltage changed), median of "
+    print(f"CPU time per commands message (every actuator's voltage changed) or state, median of "
           f"{a.repeats} repeats of {a.messages} messages; baseline {a.baseline}")
     print(f"  {'path':>9s} {'N':>6s} {'base µs':>9s} {'new µs':>9s} {'new/base':>9s}")
-    for path in ("commands", "applied"):
+    for path in ("commands", "applied", "state"):
         for n in sizes:
             b = statistics.median(times[(path, n, "base")])
             w = statistics.median(times[(path, n, "new")])

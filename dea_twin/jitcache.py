@@ -195,17 +195,17 @@ def _isatty(stream) -> bool:
 
 def kernels_for(integ) -> list:
     """The numba dispatchers the first step of `integ` compiles or loads: the single twin's
-    kernel (behind an amplifier, its amplifier loop), or for a bank the bank kernel (the
-    scalar one on the bank's scalar route); none on the python backend, which compiles
-    nothing."""
+    kernel (behind an amplifier, its amplifier loop), or for a bank the bank kernel and the
+    loop that makes its message arrays (a bank of one: the scalar kernel and the single
+    twin's arrays); none on the python backend, which compiles nothing."""
     from . import kernel
     if getattr(integ, "backend", "numba") != "numba":
         return []
     if hasattr(integ, "n_actuators"):
-        if getattr(integ, "route", "") == "scalar":
+        if getattr(integ, "route", "") == "scalar":   # one actuator: the single twin's arrays
             return [kernel.run]
         from .bank import kernel as bank_kernel
-        return [bank_kernel.run_bank]
+        return [bank_kernel.run_bank, bank_kernel.message_rows]
     return [integ.held_kernel]
 
 
@@ -234,6 +234,8 @@ def warm_up(integ, *, prog: str, print_fn: Callable[..., None] = print,
                        estimate, print_fn=print_fn):
         integ.advance_held(np.zeros(integ.n_actuators) if bank else 0.0, 1)
         warm_margin()
+        if bank and integ.n_actuators > 1 and kernels:   # what kernels_for lists for it
+            warm_bank_messages()
         if observer is not None:
             observer()
     integ.reset(k0=0)
@@ -246,6 +248,21 @@ def warm_margin() -> None:
 
     from . import kernel
     kernel.pow_each(np.ones(1), np.ones(1), np.empty(1))
+
+
+def warm_bank_messages() -> None:
+    """Compile (or load) the loop that makes a bank's message arrays
+    (:func:`dea_twin.bank.kernel.message_rows`, a second at most), which a bank node's first
+    state calls: before its clock. The argument types are the ones
+    :func:`dea_twin.runtime.layout.bank_message_arrays` passes, so this is the one signature."""
+    import numpy as np
+
+    from .bank import kernel as bank_kernel
+    from .model import P_SIZE
+    n = 2
+    bank_kernel.message_rows(np.ones((5, n)), np.zeros((5, n)), np.ones(n), np.ones((P_SIZE, n)),
+                             np.ones(n), np.ones(n), 1e-4, np.empty((n, 4)), np.empty((n, 4)),
+                             np.empty((n, 4)), np.empty((n, 7)))
 
 
 #: What ``dea-twin warmup`` compiles, one process each: name -> what it covers.
@@ -282,6 +299,7 @@ def warm(which: str) -> None:
         amp = BankIntegrator([p.replace(amplifier_current_A=2e-4), p], 1e-4)
         amp.advance_held(np.array([3000.0, 2000.0]), 20)             # behind an amplifier
         warm_margin()
+        warm_bank_messages()
     elif which == "observer":
         from .model import pack
         from .observer import _kernels as K
@@ -303,7 +321,7 @@ def _dispatchers(which: str) -> list:
         return [kernel.run_held_ws7, kernel.run, kernel.run_amp, kernel.wave_commands]
     if which == "bank":
         from .bank import kernel as bank_kernel
-        return [bank_kernel.run_bank]
+        return [bank_kernel.run_bank, bank_kernel.message_rows]
     from .observer import _kernels as K
     return [K.aug_jacobian, K.propagate_cov, K.joseph_update, K.is_spd]
 

@@ -158,7 +158,8 @@ def test_each_integrator_names_the_kernels_its_first_step_needs():
     p = resolve("vhb4910").params
     assert kernels_for(FixedStepDP5(p, 1e-4)) == [kernel.run_held_ws7]
     assert kernels_for(FixedStepDP5(p.replace(amplifier_slew_V_s=1e6), 1e-4)) == [kernel.run_amp]
-    assert kernels_for(BankIntegrator([p, p], 1e-4)) == [bank_kernel.run_bank]
+    assert kernels_for(BankIntegrator([p, p], 1e-4)) == [bank_kernel.run_bank,
+                                                         bank_kernel.message_rows]
     assert kernels_for(BankIntegrator([p], 1e-4)) == [kernel.run]   # the scalar route
     # the python backend compiles nothing: a cold cache is no reason to say "compiling"
     assert kernels_for(FixedStepDP5(p, 1e-4, backend="python")) == []

@@ -149,6 +149,38 @@ def test_layout_bank_stresses_are_model_stresses_bit_for_bit():
         assert (_bits(eff) == _bits(want)).all()
 
 
+def test_bank_message_rows_are_the_layout_s_arrays_bit_for_bit():
+    """`bank.kernel.message_rows` (a bank's state arrays and electrical topic in one pass)
+    against `bank_state_arrays` and the electrical topic's `output_values`, for mixed
+    parameters, a negative voltage, derivatives with NaN and ±inf, rows without a previous
+    step, and no previous step at all; through `bank_message_arrays` and called directly."""
+    from dea_twin.runtime import layout as L
+    Y, U = _states()
+    n = len(U)
+    rng = np.random.default_rng(11)
+    F = rng.normal(0, 3, (n, 5))
+    F[3, 2], F[7, 0], F[9, 4] = np.nan, np.inf, -np.inf
+    U[5] = -3000.0
+    PT = np.column_stack([M.pack(_params()[j % 3]) for j in range(n)])
+    lam_prev = Y[:, 0] * rng.uniform(0.99, 1.01, n)
+    lam_prev[4] = np.nan
+    u_prev = U * 0.9
+    u_prev[6] = np.nan
+    for prev in ((lam_prev, u_prev, 1e-4), None):
+        want = (*L.bank_state_arrays(Y, F, U, PT),
+                L.output_values(L.ELECTRICAL_TOPIC_ROLE, Y, U, PT, F, prev=prev))
+        pos, vel, eff, by_topic = L.bank_message_arrays(np.asfortranarray(Y), F, U, PT, prev)
+        assert set(by_topic) == set(L.output_topics())
+        for got, w in zip((pos, vel, eff, by_topic[L.ELECTRICAL_TOPIC_ROLE]), want):
+            assert got.shape == w.shape and (_bits(got) == _bits(w)).all()
+    out = [np.empty((n, 4)) for _ in range(3)] + [np.empty((n, 7))]
+    lp, up = (np.full(n, np.nan),) * 2
+    BK.message_rows(np.ascontiguousarray(Y.T), np.ascontiguousarray(F.T), U, PT, lp, up, 0.0,
+                    *out)
+    for got, w in zip(out, want):
+        assert (_bits(got) == _bits(w)).all()
+
+
 def test_observer_state_jacobian_is_the_model_s():
     """The observer's compiled Jacobian (state block) against `model.jacobian`."""
     Y, U = _states(40)

@@ -54,6 +54,7 @@ numpy scalars), skipping lanes that are already bad. Rows are taken once as
 views (``K[r]``) and indexed with the lane, so numpy 2-D arrays and lists of
 lists both work.
 """
+import math
 import os
 
 import numpy as np
@@ -873,3 +874,65 @@ def run_bank(lo, hi, block, k0, n, dt, Y, F, UF, ST, FK, ND, MON0, MON1, PT, U, 
                     dst[a] = ur[a]
                 n_out += 1
     return n_out, n_failed
+
+
+@_jit
+def message_rows(Y, F, U, PT, lam_prev, u_prev, dt_s, pos, vel, eff, elec):
+    """A bank's message arrays in one pass over the lanes: what
+    :func:`dea_twin.runtime.layout.bank_state_arrays` makes of the rows (`pos`, `vel`, `eff`,
+    each (N, 4)) and the electrical topic's channels (`elec`, (N, 7), the columns of
+    :func:`dea_twin.electrical.electrical_rows`), written out per lane with the same
+    operations on the same operands in the same order, so the same bits
+    (tests/test_physics_copies.py holds it to both).
+
+    `Y`, `F` the states and their derivatives as rows (5, N), `U` (N,) the voltages in force,
+    `PT` the packed parameters (at least P_ROWS, N), `lam_prev`/`u_prev` (N,) λ and U one step
+    before (NaN: none, the current is then U/R_leak) and `dt_s` that step. The rows of
+    numpy's versions cost a few dozen array operations per message, each with its own call;
+    at N = 300 and 500 messages a second that was ~15 % of a core."""
+    nan = np.nan
+    for a in range(U.shape[0]):
+        lam = Y[0][a]
+        u = U[a]
+        pos[a, 0] = lam
+        vel[a, 0] = Y[1][a]
+        ok = True   # the derivative is unknown (NaN) unless all of f is finite
+        for c in range(5):
+            if not math.isfinite(F[c][a]):
+                ok = False
+        eff[a, 0] = PT[_P_ELEC][a] * u * u * lam * lam * lam
+        il = 1.0 / lam
+        l2 = lam * lam
+        il2 = il * il
+        lm4 = il2 * il2
+        lm5 = lm4 * il
+        inv_j = 1.0 / PT[_P_J_B][a]
+        for b in range(3):
+            x = Y[2 + b][a]
+            pos[a, 1 + b] = x
+            vel[a, 1 + b] = F[2 + b][a] if ok else nan
+            ix = 1.0 / x
+            ix2 = ix * ix
+            x2 = x * x
+            x4 = x2 * x2
+            d = 1.0 - (2.0 * l2 * ix2 + lm4 * x4 - 3.0) * inv_j
+            eff[a, 1 + b] = PT[_P_TWO_MU_B + b][a] * (lam * ix2 - lm5 * x4) * (1.0 / d)
+        # the electrical channels (dea_twin.electrical's functions, in their order)
+        cap = PT[_P_CAP][a]
+        leak = PT[_P_LEAK][a]
+        c_k = cap * (l2 * l2)
+        lp = lam_prev[a]
+        up = u_prev[a]
+        if lp != lp or up != up:       # no step before: I_0 = U_0/R_leak
+            i_k = u * leak + 0.0 * u
+        else:
+            lp2 = lp * lp
+            i_k = (c_k * u - cap * (lp2 * lp2) * up) / dt_s + u * leak
+        elec[a, 0] = c_k
+        elec[a, 1] = c_k * u
+        elec[a, 2] = i_k
+        elec[a, 3] = u * i_k
+        elec[a, 4] = 0.5 * c_k * u * u
+        elec[a, 5] = u * l2 / PT[_P_THICK][a]
+        e = abs(u) * l2 / PT[_P_THICK][a]
+        elec[a, 6] = e / (PT[_P_BD_COEF][a] * lam ** PT[_P_BD_EXP][a])

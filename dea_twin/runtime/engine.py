@@ -47,7 +47,7 @@ import numpy as np
 from ..bank.integrator import worker_thread_ids
 from ..electrical import breakdown_margin
 from ..model import Params, pack
-from .layout import (bank_state_arrays, finite_derivative, output_topics, output_values,
+from .layout import (bank_message_arrays, finite_derivative, output_topics, output_values,
                      state_arrays)
 from .osthread import name_this_thread
 from .plants import plant_of
@@ -186,6 +186,7 @@ class Engine:
         self._Ps = [pack(p) for p in self._plant.params]
         self._P = self._Ps[0]
         self._PT = np.stack(self._Ps, axis=1)   # (P_SIZE, N), for the bank's message arrays
+        self._compiled = getattr(integrator, "backend", "numba") == "numba"   # those by numba
         self._output_topics = tuple(output_topics())
         self._wants_prev = any(c.uses_prev for t in output_topics().values() for c in t)
         self._prev: tuple | None = None     # (k, λ per actuator, U per actuator) of a step
@@ -661,19 +662,16 @@ class Engine:
             per_e = [tuple(e)]
             y_rows = [tuple(ys[0])]
             U = np.array(us, dtype=np.float64)
+            values = [output_values(t, ys, us, self._PT, fs, prev=prev) for t in self._output_topics]
         else:   # every actuator at once, bit for bit the single twin's arrays
             Y, U = ys, us
-            P4, V4, E4 = bank_state_arrays(Y, fs, U, self._PT)
-            D = np.array(fs)
-            D[~np.isfinite(D).all(axis=1)] = np.nan
-            D[:, 0] = np.where(np.isnan(D[:, 0]), Y[:, 1], D[:, 0])
+            P4, V4, E4, by_topic = bank_message_arrays(Y, fs, U, self._PT, prev,
+                                                       compiled=self._compiled)
             pos, vel, eff = P4.ravel(), V4.ravel(), E4.ravel()
+            values = [by_topic[t] for t in self._output_topics]
             d = per_e = y_rows = None
-        outputs: dict = {}
-        values: list = []
-        if self._output_topics:
-            values = [output_values(t, ys, us, self._PT, fs, prev=prev) for t in self._output_topics]
-            outputs = {t: v.ravel() for t, v in zip(self._output_topics, values)}
+        outputs = {t: v.ravel() for t, v in zip(self._output_topics, values)}
+        derivs: list = []   # a bank's dy/dt rows, made when a per-actuator record is asked for
         if fresh:
             if self._margin_col is not None:
                 m = values[self._margin_col[0]][:, self._margin_col[1]]
@@ -685,7 +683,12 @@ class Engine:
             o = tuple(x for v in values for x in v[i].tolist())
             if n == 1:
                 return ActuatorOut(y_rows[0], d[0], us[0], per_e[0], o)
-            f = D[i].tolist()
+            if not derivs:
+                D = np.array(fs)
+                D[~np.isfinite(D).all(axis=1)] = np.nan
+                D[:, 0] = np.where(np.isnan(D[:, 0]), Y[:, 1], D[:, 0])
+                derivs.append(D)
+            f = derivs[0][i].tolist()
             return ActuatorOut(tuple(Y[i].tolist()), tuple(f), float(U[i]),
                                tuple(E4[i].tolist()), o)
 

@@ -573,6 +573,43 @@ def bank_state_arrays(Y: np.ndarray, F: np.ndarray, U: np.ndarray, PT: np.ndarra
     return pos, vel, eff
 
 
+def bank_message_arrays(Y: np.ndarray, F: np.ndarray, U: np.ndarray, PT: np.ndarray,
+                        prev=None, *, compiled: bool = True
+                        ) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict]:
+    """A bank's message arrays: :func:`bank_state_arrays` and the values of every output
+    topic (:func:`output_values`, topic role -> (N, n_channels)), the same bits.
+
+    `prev` ``(λ_{k−1}, U_{k−1}, dt_s)`` as :func:`output_values` takes it. Where numba
+    compiles and `compiled` (False for a bank on the python backend), the state arrays and
+    the electrical topic come from one pass over the actuators
+    (:func:`dea_twin.bank.kernel.message_rows`, a copy that tests/test_physics_copies.py
+    holds to these functions) instead of a few dozen array operations; any other topic, and
+    every one without numba, from the functions themselves.
+    """
+    from ..bank import kernel as BK
+    topics = output_topics()
+    if not (compiled and BK.NUMBA) or ELECTRICAL_TOPIC_ROLE not in topics:
+        return (*bank_state_arrays(Y, F, U, PT),
+                {t: output_values(t, Y, U, PT, F, prev=prev) for t in topics})
+    Y, U, PT = _rows(Y, U, PT)
+    n = Y.shape[0]
+    if prev is None:
+        lam_prev = u_prev = np.full(n, np.nan)
+        dt_s = 0.0
+    else:
+        lam_prev, u_prev, dt_s = _prev_rows(prev)
+    pos, vel, eff = (np.empty((n, len(JOINT_NAMES))) for _ in range(3))
+    elec = np.empty((n, len(topics[ELECTRICAL_TOPIC_ROLE])))
+    # rows (5, N), C-ordered: a bank's (N, 5) copies are column-major, so no copy is made
+    c = np.ascontiguousarray
+    F = np.atleast_2d(np.asarray(F, dtype=np.float64))
+    BK.message_rows(c(Y.T), c(F.T), c(U), c(PT), c(lam_prev), c(u_prev), float(dt_s),
+                    pos, vel, eff, elec)
+    values = {t: elec if t == ELECTRICAL_TOPIC_ROLE else output_values(t, Y, U, PT, F, prev=prev)
+              for t in topics}
+    return pos, vel, eff, values
+
+
 def _bank_state_arrays_by_table(Y, F, U, PT) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """:func:`bank_state_arrays` channel by channel from :data:`CHANNELS` (its reference)."""
     Y, U, PT = _rows(Y, U, PT)
