@@ -2,8 +2,9 @@
 
 numba compiles (and caches) what a kernel module holds, so the parameter-slot table
 and the Gent/branch algebra are written out again where numba needs them: in
-`dea_twin.kernel` (the source of `dea_twin.model.rhs`), `dea_twin.bank.kernel`, the
-observer's kernels and the C transcription of the benchmark. Here every copy is
+`dea_twin.kernel` (the source of `dea_twin.model.rhs`), `dea_twin.bank.kernel` (also a
+bank's message arrays: the state stresses and the electrical channels), the observer's
+kernels and the C transcription of the benchmark. Here every copy is
 evaluated on the same random states and compared with its source bit for bit;
 the slot tables are compared with `dea_twin.model`'s. (The uniaxial copies of
 `dea_twin.calibration.tensile` are other kinematics; tests/test_tensile.py holds them
