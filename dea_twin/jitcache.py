@@ -234,8 +234,10 @@ def warm_up(integ, *, prog: str, print_fn: Callable[..., None] = print,
                        estimate, print_fn=print_fn):
         integ.advance_held(np.zeros(integ.n_actuators) if bank else 0.0, 1)
         warm_margin()
-        if bank and integ.n_actuators > 1 and kernels:   # what kernels_for lists for it
-            warm_bank_messages()
+        if bank:
+            from .bank import kernel as bank_kernel
+            if bank_kernel.message_rows in kernels:   # a bank of several, compiled
+                warm_bank_messages()
         if observer is not None:
             observer()
     integ.reset(k0=0)

@@ -13,6 +13,7 @@ import threading
 import time
 from types import SimpleNamespace
 
+import numpy as np
 import pytest
 
 from dea_twin import kernel
@@ -164,6 +165,27 @@ def test_each_integrator_names_the_kernels_its_first_step_needs():
     # the python backend compiles nothing: a cold cache is no reason to say "compiling"
     assert kernels_for(FixedStepDP5(p, 1e-4, backend="python")) == []
     assert kernels_for(BankIntegrator([p, p], 1e-4, backend="python")) == []
+
+
+def test_a_bank_s_warm_up_compiles_the_one_signature_its_messages_take():
+    """A bank node's first state must not compile: the warm-up before the clock compiles (or
+    loads) the message loop with the argument types `bank_message_arrays` passes."""
+    from dea_twin import jitcache
+    from dea_twin.bank import BankIntegrator
+    from dea_twin.bank import kernel as bank_kernel
+    from dea_twin.model import pack
+    from dea_twin.runtime.layout import bank_message_arrays
+    p = resolve("vhb4910").params
+    bank = BankIntegrator([p, p.replace(mu_alpha_Pa=16000.0), p], 1e-4)
+    jitcache.warm_up(bank, prog="test", print_fn=lambda *a, **k: None)
+    sigs = list(bank_kernel.message_rows.signatures)
+    assert len(sigs) == 1
+    bank.advance_held(np.array([1000.0, 2000.0, 3000.0]), 20)
+    PT = np.stack([pack(q) for q in bank.params], axis=1)
+    bank_message_arrays(bank.y, bank.f, np.array([1000.0, 2000.0, 3000.0]), PT,
+                        (bank.y[:, 0], np.full(3, 1000.0), 1e-4))
+    bank_message_arrays(bank.y, bank.f, np.zeros(3), PT, None)
+    assert list(bank_kernel.message_rows.signatures) == sigs
 
 
 def test_numba_gets_a_cache_directory_where_it_could_write_none(tmp_path):

@@ -174,6 +174,7 @@ def test_bank_message_rows_are_the_layout_s_arrays_bit_for_bit():
         assert set(by_topic) == set(L.output_topics())
         for got, w in zip((pos, vel, eff, by_topic[L.ELECTRICAL_TOPIC_ROLE]), want):
             assert got.shape == w.shape and (_bits(got) == _bits(w)).all()
+    # called as bank_message_arrays calls it, with no step before (`want`: the last loop's)
     out = [np.empty((n, 4)) for _ in range(3)] + [np.empty((n, 7))]
     lp, up = (np.full(n, np.nan),) * 2
     BK.message_rows(np.ascontiguousarray(Y.T), np.ascontiguousarray(F.T), U, PT, lp, up, 0.0,

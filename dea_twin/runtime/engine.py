@@ -186,7 +186,8 @@ class Engine:
         self._Ps = [pack(p) for p in self._plant.params]
         self._P = self._Ps[0]
         self._PT = np.stack(self._Ps, axis=1)   # (P_SIZE, N), for the bank's message arrays
-        self._compiled = getattr(integrator, "backend", "numba") == "numba"   # those by numba
+        # a bank's message arrays by the compiled loop, unless it runs on the python backend
+        self._compiled = getattr(integrator, "backend", "numba") == "numba"
         self._output_topics = tuple(output_topics())
         self._wants_prev = any(c.uses_prev for t in output_topics().values() for c in t)
         self._prev: tuple | None = None     # (k, λ per actuator, U per actuator) of a step

@@ -600,8 +600,11 @@ def bank_message_arrays(Y: np.ndarray, F: np.ndarray, U: np.ndarray, PT: np.ndar
         lam_prev, u_prev, dt_s = _prev_rows(prev)
     pos, vel, eff = (np.empty((n, len(JOINT_NAMES))) for _ in range(3))
     elec = np.empty((n, len(topics[ELECTRICAL_TOPIC_ROLE])))
-    # rows (5, N), C-ordered: a bank's (N, 5) copies are column-major, so no copy is made
-    c = np.ascontiguousarray
+    # rows (5, N), C-ordered: a bank's (N, 5) copies are column-major, so no copy is made;
+    # every array C-ordered and writable (a read-only view, e.g. from _rows' broadcast, is
+    # another numba signature: a compile at the first state)
+    def c(x):
+        return np.require(x, np.float64, "CW")
     F = np.atleast_2d(np.asarray(F, dtype=np.float64))
     BK.message_rows(c(Y.T), c(F.T), c(U), c(PT), c(lam_prev), c(u_prev), float(dt_s),
                     pos, vel, eff, elec)
