@@ -203,20 +203,25 @@ class JointStateEncoder:
         w.header(0, frame_id)
         w.string_seq(name)
         self._prefix = bytes(w.b)
+        self._after_stamp = self._prefix[12:]   # frame_id and names
         self.n = len(name)
 
     def encode(self, stamp_ns: int, position, velocity, effort) -> bytes:
-        w = _W.__new__(_W)
-        w.b = bytearray(self._prefix)
-        struct.pack_into("<iI", w.b, 4, *split_ns(stamp_ns))
+        # the pieces joined once: one copy of the names (tens of kB in a bank) per message
+        parts = [ENCAPSULATION, struct.pack("<iI", *split_ns(stamp_ns)), self._after_stamp]
+        body = len(self._prefix) - 4           # bytes after the encapsulation header
         for arr in (position, velocity, effort):
             raw = memoryview(arr).cast("B")
             n = len(raw) // 8
-            w.u32(n)
-            if n:
-                w._align(8)
-                w.b += raw
-        return bytes(w.b)
+            for size, piece in ((4, struct.pack("<I", n)), (8, raw)):
+                if size == 8 and not n:
+                    break
+                pad = -body % size
+                if pad:
+                    parts.append(_PAD * pad)
+                parts.append(piece)
+                body += pad + len(piece)
+        return b"".join(parts)
 
 
 def decode_joint_state(data: bytes) -> JointStateMsg:
