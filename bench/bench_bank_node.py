@@ -36,7 +36,8 @@ measured span). ``--baseline none`` runs this tree only.
 each publish rate. Targets (issue 27): sim/wall ≥ 0.99 and lag p99 ≤ 5 ms at 50 Hz,
 ≤ 1 ms at 500 Hz, with recording on, over the independent subscriber.
 
-Numbers depend on the machine and on what else runs on it (measure on a quiet one).
+Numbers depend on the machine and on what else runs on it (measure on a quiet one); on a
+KVM guest the header says how its idle vCPUs wait (``guest_halt_poll_ns``), which moves them.
 """
 from __future__ import annotations
 
@@ -203,6 +204,20 @@ class _Client:
         rclpy.try_shutdown(context=self.ctx)
 
 
+def _idle_note() -> str:
+    """How this machine's idle vCPUs wait, where that moves the figures: a KVM guest whose
+    cpuidle driver is ``haltpoll`` halts a vCPU at once with ``guest_halt_poll_ns`` 0, and each
+    wake-up of the integration thread then starts cold (msgs_doc/node.md)."""
+    try:
+        with open("/sys/devices/system/cpu/cpuidle/current_driver") as fh:
+            driver = fh.read().strip()
+        with open("/sys/module/haltpoll/parameters/guest_halt_poll_ns") as fh:
+            poll_ns = int(fh.read().strip())
+    except (OSError, ValueError):
+        return ""
+    return f", cpuidle {driver} (guest_halt_poll_ns {poll_ns})" if driver == "haltpoll" else ""
+
+
 def run_once(n: int, rate_hz: float, seconds: float, *, tree: Path | None, cache_dir: str | None,
              record_dir: str | None, change_hz: float, domain: int, label: str = "") -> dict:
     """One node run: `tree` None is this checkout, else the exported baseline."""
@@ -338,7 +353,7 @@ def main(argv=None) -> int:
             trees.insert(0, (f"base {a.baseline}", base, cache))
         print(f"bank node, dt {DT_S:g} s, every voltage changed at {a.change_hz:g} Hz, "
               f"recording {'off' if record_dir is None else 'on'}, {a.seconds:g} s per run, "
-              f"{os.cpu_count()} CPUs, load {os.getloadavg()[0]:.2f}")
+              f"{os.cpu_count()} CPUs, load {os.getloadavg()[0]:.2f}{_idle_note()}")
         domain = 100 + os.getpid() % 60
         rows = []
         for n, rate in configs:
