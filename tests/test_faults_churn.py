@@ -76,7 +76,10 @@ def test_graph_churn_duplicate_node_and_parameter_races(tmp_path):
             th.join(5)
             churn.destroy_node()
         assert c.set_params(publish_rate=500.0, command_timeout=0.0)[0].successful
-        c.send_until_applied(3300.0)
+        # a value the command thread never sent (500..3400 V in steps of 100): its last one is
+        # still held when the timeout is switched off within 0.5 s, and holding it again
+        # applies nothing (a CI run failed so when the thread had last sent 3300 V)
+        c.send_until_applied(3350.0)
         assert p.poll() is None, "the node died"
         p.send_signal(signal.SIGINT)
         assert p.wait(30) == 0
