@@ -672,7 +672,6 @@ class Engine:
             values = [by_topic[t] for t in self._output_topics]
             d = per_e = y_rows = None
         outputs = {t: v.ravel() for t, v in zip(self._output_topics, values)}
-        derivs: list = []   # a bank's dy/dt rows, made when a per-actuator record is asked for
         if fresh:
             if self._margin_col is not None:
                 m = values[self._margin_col[0]][:, self._margin_col[1]]
@@ -684,12 +683,8 @@ class Engine:
             o = tuple(x for v in values for x in v[i].tolist())
             if n == 1:
                 return ActuatorOut(y_rows[0], d[0], us[0], per_e[0], o)
-            if not derivs:
-                D = np.array(fs)
-                D[~np.isfinite(D).all(axis=1)] = np.nan
-                D[:, 0] = np.where(np.isnan(D[:, 0]), Y[:, 1], D[:, 0])
-                derivs.append(D)
-            f = derivs[0][i].tolist()
+            # made only when a per-actuator record is asked for, by the single twin's rule
+            f = finite_derivative(Y[i], fs[i])
             return ActuatorOut(tuple(Y[i].tolist()), tuple(f), float(U[i]),
                                tuple(E4[i].tolist()), o)
 
