@@ -58,10 +58,15 @@ from baseline import export_tree
 DT_S = 1e-4
 
 
-def _cpu_s(pid: int) -> float:
-    with open(f"/proc/{pid}/stat") as fh:
+def _stat_cpu_s(path: str) -> float:
+    """User + system CPU seconds of a ``/proc/.../stat`` file (a process's or a thread's)."""
+    with open(path) as fh:
         fields = fh.read().rsplit(")", 1)[1].split()
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def _cpu_s(pid: int) -> float:
+    return _stat_cpu_s(f"/proc/{pid}/stat")
 
 
 def _thread_cpu_s(pid: int) -> dict[str, float]:
@@ -69,7 +74,6 @@ def _thread_cpu_s(pid: int) -> dict[str, float]:
     node names its own since the tree that added ``runtime/osthread.py``; older trees' show as
     ``python``); the middleware's threads together as ``dds``."""
     out: dict[str, float] = {}
-    tick = os.sysconf("SC_CLK_TCK")
     try:
         tids = os.listdir(f"/proc/{pid}/task")
     except OSError:
@@ -78,12 +82,11 @@ def _thread_cpu_s(pid: int) -> dict[str, float]:
         try:
             with open(f"/proc/{pid}/task/{tid}/comm") as fh:
                 name = fh.read().strip()
-            with open(f"/proc/{pid}/task/{tid}/stat") as fh:
-                fields = fh.read().rsplit(")", 1)[1].split()
+            cpu_s = _stat_cpu_s(f"/proc/{pid}/task/{tid}/stat")
         except OSError:   # the thread ended
             continue
         name = "dds" if name.startswith("dds.") else name
-        out[name] = out.get(name, 0.0) + (int(fields[11]) + int(fields[12])) / tick
+        out[name] = out.get(name, 0.0) + cpu_s
     return out
 
 
