@@ -255,16 +255,14 @@ def warm_margin() -> None:
 def warm_bank_messages() -> None:
     """Compile (or load) the loop that makes a bank's message arrays
     (:func:`dea_twin.bank.kernel.message_rows`, a second at most), which a bank node's first
-    state calls: before its clock. The argument types are the ones
-    :func:`dea_twin.runtime.layout.bank_message_arrays` passes, so this is the one signature."""
+    state calls: before its clock. Called through
+    :func:`dea_twin.runtime.layout.bank_message_arrays`, which hands it the one signature."""
     import numpy as np
 
-    from .bank import kernel as bank_kernel
     from .model import P_SIZE
+    from .runtime.layout import bank_message_arrays
     n = 2
-    bank_kernel.message_rows(np.ones((5, n)), np.zeros((5, n)), np.ones(n), np.ones((P_SIZE, n)),
-                             np.ones(n), np.ones(n), 1e-4, np.empty((n, 4)), np.empty((n, 4)),
-                             np.empty((n, 4)), np.empty((n, 7)))
+    bank_message_arrays(np.ones((n, 5)), np.zeros((n, 5)), np.ones(n), np.ones((P_SIZE, n)))
 
 
 #: What ``dea-twin warmup`` compiles, one process each: name -> what it covers.
