@@ -17,8 +17,16 @@ after each jump a boundary finds (``msgs_doc/node.md``, *A bank in real time*): 
 takes the commands at fixed times after a boundary (ms), ``free`` leaves the command thread
 on its own clock. Each run is a process of its own.
 
+``--helpers D`` adds two runs per configuration, each beside a load that is busy a share D
+of the time in 100 µs pieces (the commands on their own clock): ``gil``, a thread in the
+engine's process running Python (it holds the GIL the integration thread needs, as the
+node's executor, recorder and sinks do), and ``cpu``, the same loop in a process of its own
+(it takes CPU time, no GIL). The node's helper threads hold the GIL about a quarter of the
+time (``msgs_doc/node.md``): ``--helpers 0.25``.
+
     python bench/bench_bank_engine.py [--configs 300@500,1000@50] [--seconds 8]
                                       [--offsets free,0.5,1.0,1.5] [--change-hz 100]
+                                      [--helpers 0.25]
 
 The integration thread takes SCHED_FIFO where the process may, as in the node. Run it on an
 otherwise idle machine. Prints figures; asserts nothing.
@@ -37,11 +45,25 @@ import numpy as np
 
 DT_NS = 100_000
 SETTLE_S = 1.5
+PIECE_S = 100e-6     # a helper's busy piece
+
+
+def busy(duty: float, stop: threading.Event | None = None) -> None:
+    """Run Python for `PIECE_S` at a time, sleeping between, busy a share `duty` of the time
+    (until `stop` is set; forever without it)."""
+    rest = PIECE_S * (1.0 - duty) / duty
+    clock = time.perf_counter
+    while stop is None or not stop.is_set():
+        t_end = clock() + PIECE_S
+        while clock() < t_end:
+            pass
+        time.sleep(rest)
 
 
 def child(n: int, rate_hz: float, seconds: float, offset_ms: float | None,
-          change_hz: float) -> dict:
-    """One run: the engine's lag figures over `seconds` after a settling span."""
+          change_hz: float, helper: str = "", duty: float = 0.0) -> dict:
+    """One run: the engine's lag figures over `seconds` after a settling span, beside a
+    `helper` load (``gil`` or ``cpu``, busy a share `duty`) where one is named."""
     from dea_twin.bank import BankIntegrator
     from dea_twin.config import resolve
     from dea_twin.jitcache import warm_bank_messages
@@ -81,6 +103,11 @@ def child(n: int, rate_hz: float, seconds: float, offset_ms: float | None,
             j += 1
             nxt += period
 
+    load = None
+    if helper == "gil":
+        threading.Thread(target=busy, args=(duty, stop), daemon=True).start()
+    elif helper == "cpu":
+        load = subprocess.Popen([sys.executable, __file__, "--busy", str(duty)])
     eng.start()
     th = threading.Thread(target=commands, daemon=True)
     th.start()
@@ -93,6 +120,9 @@ def child(n: int, rate_hz: float, seconds: float, offset_ms: float | None,
     stop.set()
     eng.stop()
     th.join()
+    if load is not None:
+        load.kill()
+        load.wait()
     return {"p50": st.lag_p50_ms, "p99": st.lag_p99_ms, "max": st.lag_max_ms, "cpu": cpu,
             "priority": eng.priority}
 
@@ -105,13 +135,25 @@ def main(argv=None) -> int:
                     help="command times after a publish boundary (ms), or free; comma-separated")
     ap.add_argument("--change-hz", type=float, default=100.0,
                     help="new voltage for every actuator this often")
+    ap.add_argument("--helpers", type=float, default=0.0,
+                    help="also run beside a GIL-holding thread and a busy process, each busy "
+                         "this share of the time (0 < D < 1)")
     ap.add_argument("--child", help=argparse.SUPPRESS)
+    ap.add_argument("--busy", type=float, help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
-    if a.child:
-        n, rate, off = a.child.split(":")
-        print(json.dumps(child(int(n), float(rate), a.seconds,
-                               None if off == "free" else float(off), a.change_hz)), flush=True)
+    if a.busy is not None:
+        busy(a.busy)
         return 0
+    if a.child:
+        n, rate, off, helper = a.child.split(":")
+        print(json.dumps(child(int(n), float(rate), a.seconds,
+                               None if off == "free" else float(off), a.change_hz, helper,
+                               a.helpers)), flush=True)
+        return 0
+    if a.helpers and not 0.0 < a.helpers < 1.0:
+        print(f"bench_bank_engine: --helpers wants a share between 0 and 1, got {a.helpers:g}",
+              file=sys.stderr)
+        return 2
     try:
         configs = [(int(c.split("@")[0]), float(c.split("@")[1])) for c in a.configs.split(",")]
         offsets = [o if o == "free" else f"{float(o):g}" for o in a.offsets.split(",")]
@@ -122,12 +164,16 @@ def main(argv=None) -> int:
     print(f"the engine alone (no ROS), dt {DT_NS * 1e-9:g} s, every voltage changed at "
           f"{a.change_hz:g} Hz, {a.seconds:g} s per run, {os.cpu_count()} CPUs, "
           f"load {os.getloadavg()[0]:.2f}")
-    print(f"{'config':>9} {'commands':>14} {'lag p50':>9} {'lag p99':>9} {'lag max':>9} "
+    print(f"{'config':>9} {'commands, load':>24} {'lag p50':>9} {'lag p99':>9} {'lag max':>9} "
           f"{'CPU':>5}  integration thread")
+    runs = [(off, "") for off in offsets]
+    if a.helpers:
+        runs += [("free", "gil"), ("free", "cpu")]
     for n, rate in configs:
-        for off in offsets:
-            r = subprocess.run([sys.executable, __file__, "--child", f"{n}:{rate:g}:{off}",
-                                "--seconds", str(a.seconds), "--change-hz", str(a.change_hz)],
+        for off, helper in runs:
+            r = subprocess.run([sys.executable, __file__, "--child", f"{n}:{rate:g}:{off}:{helper}",
+                                "--seconds", str(a.seconds), "--change-hz", str(a.change_hz),
+                                "--helpers", str(a.helpers)],
                                capture_output=True, text=True)
             if r.returncode != 0:
                 last = (r.stderr.strip().splitlines() or ["no output"])[-1]
@@ -135,7 +181,9 @@ def main(argv=None) -> int:
                 return 1
             f = json.loads(r.stdout.strip().splitlines()[-1])
             where = "own clock" if off == "free" else f"{off} ms after"
-            print(f"{f'{n}@{rate:g}':>9} {where:>14} {f['p50']:7.2f}ms {f['p99']:7.2f}ms "
+            if helper:
+                where = f"{where}, {helper} {a.helpers:g}"
+            print(f"{f'{n}@{rate:g}':>9} {where:>24} {f['p50']:7.2f}ms {f['p99']:7.2f}ms "
                   f"{f['max']:7.2f}ms {f['cpu'] * 100:4.0f}%  {f['priority']}")
     return 0
 
