@@ -28,8 +28,10 @@ time (``msgs_doc/node.md``): ``--helpers 0.25``.
                                       [--offsets free,0.5,1.0,1.5] [--change-hz 100]
                                       [--helpers 0.25]
 
-The integration thread takes SCHED_FIFO where the process may, as in the node. Run it on an
-otherwise idle machine. Prints figures; asserts nothing.
+Printed per run: the lag p50, p99 and maximum, the process's CPU (a ``gil`` helper's
+included) and the integration thread's scheduling at the end (it takes SCHED_FIFO where the
+process may, as in the node). Run it on an otherwise idle machine. Prints figures; asserts
+nothing.
 """
 from __future__ import annotations
 
@@ -94,7 +96,7 @@ def child(n: int, rate_hz: float, seconds: float, offset_ms: float | None,
     def commands() -> None:
         period = 1.0 / change_hz
         nxt = time.monotonic()
-        if offset_ms is not None:   # 20 ms after step 0, plus the offset from that boundary
+        if offset_ms is not None:   # the 20th boundary after step 0, plus the offset
             nxt = eng._mono_of_step(20 * stride) * 1e-9 + offset_ms * 1e-3
         j = 0
         while not stop.is_set():
