@@ -68,17 +68,17 @@ def child(n: int, rate_hz: float, seconds: float, offset_ms: float | None,
     `helper` load (``gil`` or ``cpu``, busy a share `duty`) where one is named."""
     from dea_twin.bank import BankIntegrator
     from dea_twin.config import resolve
-    from dea_twin.jitcache import warm_bank_messages
+    from dea_twin.jitcache import warm_up
     from dea_twin.node.outputs import _StateEncoders
     from dea_twin.runtime.engine import Engine
     from dea_twin.runtime.layout import joint_names
+    from dea_twin.runtime.policy import publish_stride
 
     sys.setswitchinterval(5e-4)          # as dea_twin.node.process sets it
     p = resolve("vhb4910").params
     integ = BankIntegrator([p] * n, DT_NS * 1e-9)
-    integ.advance_held(np.zeros(n), 1)   # compile (or load) the kernel before the clock
-    integ.reset(k0=0)
-    warm_bank_messages()
+    # compile (or load) what the first step and state need before the clock, as the node does
+    warm_up(integ, prog="bench_bank_engine", print_fn=lambda *a, **k: None)
     names = [f"a{i}" for i in range(n)]
     enc = _StateEncoders(joint_names(names), names, "", names)
 
@@ -88,7 +88,7 @@ def child(n: int, rate_hz: float, seconds: float, offset_ms: float | None,
             enc.outputs[topic].encode(s.stamp_ns, np.ascontiguousarray(values, dtype=np.float64),
                                       b"", b"")
 
-    stride = max(1, round(1e9 / rate_hz / DT_NS))
+    stride = publish_stride(rate_hz, DT_NS)
     eng = Engine(integ, dt_ns=DT_NS, publish_stride=stride, epoch_ns=0, on_publish=encode)
     stop = threading.Event()
     alt = np.arange(n)
