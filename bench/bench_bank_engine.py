@@ -5,8 +5,8 @@ ROS is taken away, to tell the engine's share of the lag from the rest. One
 :class:`~dea_twin.runtime.engine.Engine` in real time over a
 :class:`~dea_twin.bank.BankIntegrator` of N vhb4910 actuators (dt 1e-4 s), its kernels and
 message loop compiled before the clock as the node does (``dea_twin.jitcache``). Each state
-is CDR-encoded as the node encodes it (``state`` and the other output topics, then dropped),
-and one thread hands every actuator a new voltage at ``--change-hz`` through
+is CDR-encoded as the node encodes it (``state``, ``joint_states`` and the other output
+topics, then dropped), and one thread hands every actuator a new voltage at ``--change-hz`` through
 ``Engine.submit_many``, as the node's executor does (1500 or 2500 V, alternating along the bank
 and in time: a 1 kV jump for every actuator, the commands of ``bench/bench_bank_node.py``). No
 executor, no middleware, no recording, no subscriber. The lag per published state is the
@@ -69,10 +69,10 @@ def child(n: int, rate_hz: float, seconds: float, offset_ms: float | None,
     from dea_twin.bank import BankIntegrator
     from dea_twin.config import resolve
     from dea_twin.jitcache import warm_up
-    from dea_twin.node.outputs import _StateEncoders
     from dea_twin.runtime.engine import Engine
     from dea_twin.runtime.layout import joint_names
     from dea_twin.runtime.policy import publish_stride
+    from dea_twin.runtime.state_cdr import StateEncoders, state_frames
 
     sys.setswitchinterval(5e-4)          # as dea_twin.node.process sets it
     p = resolve("vhb4910").params
@@ -80,13 +80,10 @@ def child(n: int, rate_hz: float, seconds: float, offset_ms: float | None,
     # compile (or load) what the first step and state need before the clock, as the node does
     warm_up(integ, prog="bench_bank_engine", print_fn=lambda *a, **k: None)
     names = [f"a{i}" for i in range(n)]
-    enc = _StateEncoders(joint_names(names), names, "", names)
+    enc = StateEncoders(joint_names(names), names, "", names)
 
-    def encode(s) -> None:
-        enc.state.encode(s.stamp_ns, s.position, s.velocity, s.effort)
-        for topic, values in s.outputs.items():
-            enc.outputs[topic].encode(s.stamp_ns, np.ascontiguousarray(values, dtype=np.float64),
-                                      b"", b"")
+    def encode(s) -> None:   # every message of the state, as the node encodes them
+        state_frames(enc, s)
 
     stride = publish_stride(rate_hz, DT_NS)
     eng = Engine(integ, dt_ns=DT_NS, publish_stride=stride, epoch_ns=0, on_publish=encode)

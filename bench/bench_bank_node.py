@@ -31,6 +31,11 @@ measured span). ``--baseline none`` runs this tree only.
 
     python bench/bench_bank_node.py [--seconds S] [--configs 1000@50,300@500]
         [--change-hz 100] [--baseline REV|none] [--no-record] [--search 500,50]
+        [--engine-process off|on|both]
+
+``--engine-process both`` runs this tree's node twice per configuration, in turn: as it is,
+and with ``engine_process:=true`` (the integration in a process of its own; its threads are
+counted with the node's).
 
 ``--search RATES`` also bisects, for this tree, the largest N that keeps real time at
 each publish rate. Targets (issue 27): sim/wall ≥ 0.99 and lag p99 ≤ 5 ms at 50 Hz,
@@ -65,28 +70,47 @@ def _stat_cpu_s(path: str) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
+def _family(pid: int) -> list[int]:
+    """The node's process and its children (the engine's process, with ``engine_process``)."""
+    pids = [pid]
+    try:
+        with open(f"/proc/{pid}/task/{pid}/children") as fh:
+            pids += [int(c) for c in fh.read().split()]
+    except OSError:
+        pass
+    return pids
+
+
 def _cpu_s(pid: int) -> float:
-    return _stat_cpu_s(f"/proc/{pid}/stat")
+    total = 0.0
+    for p in _family(pid):
+        try:
+            total += _stat_cpu_s(f"/proc/{p}/stat")
+        except OSError:   # the child ended
+            pass
+    return total
 
 
 def _thread_cpu_s(pid: int) -> dict[str, float]:
-    """CPU seconds (user+sys) of the process's threads by their operating-system name (the
-    node names its own since the tree that added ``runtime/osthread.py``; older trees' show as
-    ``python``); the middleware's threads together as ``dds``."""
+    """CPU seconds (user+sys) of the threads of the node's process and its children by their
+    operating-system name (the node names its own since the tree that added
+    ``runtime/osthread.py``; older trees' show as ``python``); the middleware's threads
+    together as ``dds``."""
     out: dict[str, float] = {}
-    try:
-        tids = os.listdir(f"/proc/{pid}/task")
-    except OSError:
-        return out
-    for tid in tids:
+    for p in _family(pid):
         try:
-            with open(f"/proc/{pid}/task/{tid}/comm") as fh:
-                name = fh.read().strip()
-            cpu_s = _stat_cpu_s(f"/proc/{pid}/task/{tid}/stat")
-        except OSError:   # the thread ended
+            tids = os.listdir(f"/proc/{p}/task")
+        except OSError:
             continue
-        name = "dds" if name.startswith("dds.") else name
-        out[name] = out.get(name, 0.0) + cpu_s
+        for tid in tids:
+            try:
+                with open(f"/proc/{p}/task/{tid}/comm") as fh:
+                    name = fh.read().strip()
+                cpu_s = _stat_cpu_s(f"/proc/{p}/task/{tid}/stat")
+            except OSError:   # the thread ended
+                continue
+            name = "dds" if name.startswith("dds.") else name
+            out[name] = out.get(name, 0.0) + cpu_s
     return out
 
 
@@ -222,13 +246,17 @@ def _idle_note() -> str:
 
 
 def run_once(n: int, rate_hz: float, seconds: float, *, tree: Path | None, cache_dir: str | None,
-             record_dir: str | None, change_hz: float, domain: int, label: str = "") -> dict:
-    """One node run: `tree` None is this checkout, else the exported baseline."""
+             record_dir: str | None, change_hz: float, domain: int, label: str = "",
+             engine_process: bool = False) -> dict:
+    """One node run: `tree` None is this checkout, else the exported baseline; with
+    `engine_process`, the node's parameter of that name set."""
     tmp = tempfile.mkdtemp(prefix="dea_bbn_")
     yaml = Path(tmp) / "params.yaml"
     names = [f"a{i}" for i in range(n)]
     lines = ["/**:", "  ros__parameters:", f"    publish_rate: {float(rate_hz)!r}",
              f"    dt: {DT_S!r}", f"    actuators: [{', '.join(names)}]"]
+    if engine_process:
+        lines.append("    engine_process: true")
     bag = None
     if record_dir is not None:
         bag = os.path.join(record_dir, f"bank_{label}_{n}_{rate_hz:g}.mcap")
@@ -332,6 +360,8 @@ def main(argv=None) -> int:
     ap.add_argument("--no-record", action="store_true", help="run without recording a bag")
     ap.add_argument("--search", default="", help="publish rates to bisect the largest N at (this tree)")
     ap.add_argument("--max-n", type=int, default=4096)
+    ap.add_argument("--engine-process", choices=("off", "on", "both"), default="off",
+                    help="this tree's node with engine_process:=true (on), or both ways, in turn")
     a = ap.parse_args(argv)
     try:
         configs = [(int(c.split("@")[0]), float(c.split("@")[1])) for c in a.configs.split(",") if c]
@@ -344,7 +374,8 @@ def main(argv=None) -> int:
         record_dir = None if a.no_record else os.path.join(work, "bags")
         if record_dir:
             os.mkdir(record_dir)
-        trees = [("new", None, None)]
+        trees = {"off": [("new", None, None)], "on": [("new:process", None, None)],
+                 "both": [("new", None, None), ("new:process", None, None)]}[a.engine_process]
         if a.baseline != "none":
             try:
                 base = export_tree(a.baseline, work)
@@ -366,7 +397,8 @@ def main(argv=None) -> int:
                 domain += 1
                 r = run_once(n, rate, a.seconds, tree=tree, cache_dir=cache,
                              record_dir=record_dir, change_hz=a.change_hz, domain=domain,
-                             label=label.split()[0])
+                             label=label.split()[0].replace(":", "_"),
+                             engine_process=label.endswith(":process"))
                 rows.append(r)
                 print(f"  {label:>12s}: {'kept    ' if keeps(r) else 'NOT kept'} {_line(r)}",
                       flush=True)
@@ -374,7 +406,7 @@ def main(argv=None) -> int:
         print(f"  {'config':>10s} {'code':>12s} {'sim/wall':>9s} {'lag p50':>8s} {'lag p99':>8s} "
               f"{'CPU':>5s}  target")
         for r, (n, rate) in zip(rows, [c for c in configs for _ in trees]):
-            lab = next(lb for lb, _, _ in trees if lb.split()[0] == r["label"])
+            lab = next(lb for lb, _, _ in trees if lb.split()[0].replace(":", "_") == r["label"])
             print(f"  {f'{n}@{rate:g}':>10s} {lab:>12s} {r['sim_over_wall']:9.4f} "
                   f"{r['lag_p50_ms']:6.2f}ms {r['lag_p99_ms']:6.2f}ms {r['cpu_percent']:4.0f}%  "
                   f"{'kept' if keeps(r) else 'NOT kept'}")
@@ -384,7 +416,8 @@ def main(argv=None) -> int:
             while nn <= a.max_n:
                 domain += 1
                 r = run_once(nn, rate, a.seconds, tree=None, cache_dir=None, record_dir=record_dir,
-                             change_hz=a.change_hz, domain=domain, label="search")
+                             change_hz=a.change_hz, domain=domain, label="search",
+                             engine_process=a.engine_process == "on")
                 print(f"    N = {nn:5d}: {_line(r)}", flush=True)
                 if not keeps(r):
                     bad = nn
@@ -396,7 +429,7 @@ def main(argv=None) -> int:
                 domain += 1
                 r = run_once(mid, rate, a.seconds, tree=None, cache_dir=None,
                              record_dir=record_dir, change_hz=a.change_hz, domain=domain,
-                             label="search")
+                             label="search", engine_process=a.engine_process == "on")
                 print(f"    N = {mid:5d}: {_line(r)}", flush=True)
                 lo, bad = (mid, bad) if keeps(r) else (lo, mid)
             print(f"  largest N kept: {good and lo}")

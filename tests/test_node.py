@@ -29,14 +29,17 @@ from dea_twin.reference import reference_held
 pytestmark = pytest.mark.ros
 
 
-@pytest.fixture(scope="module")
-def ros(tmp_path_factory):
+@pytest.fixture(scope="module", params=[False, True], ids=["in_process", "engine_process"])
+def ros(request, tmp_path_factory):
+    """Two twins, with the integration in the node's process and in one of its own
+    (``engine_process``): every test here holds for both."""
     bad = str(tmp_path_factory.mktemp("node") / "bad_params.toml")
     with open(bad, "w") as fh:
         fh.write("base = 'vhb4910'\n[params\nmu_alpha_Pa = = 3\n")   # not TOML
+    where = f"engine_process:={str(request.param).lower()}"
     # integers for double parameters, as ROS users type them: taken as those doubles
-    with twin_graph({"/t1": ("publish_rate:=500", "real_time_factor:=1"),
-                     "/t2": (f"params_file:={bad}", "autostart:=false")}) as (procs, clients):
+    with twin_graph({"/t1": ("publish_rate:=500", "real_time_factor:=1", where),
+                     "/t2": (f"params_file:={bad}", "autostart:=false", where)}) as (procs, clients):
         yield {"p1": procs["/t1"], "p2": procs["/t2"], "c1": clients["/t1"],
                "c2": clients["/t2"], "bad": bad}
 

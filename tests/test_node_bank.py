@@ -31,11 +31,14 @@ NS = "/b1"
 BANK = BANK_3
 
 
-@pytest.fixture(scope="module")
-def bank(tmp_path_factory):
+@pytest.fixture(scope="module", params=[False, True], ids=["in_process", "engine_process"])
+def bank(request, tmp_path_factory):
+    """The bank node, with its integration in the node's process and in one of its own
+    (``engine_process``): every test here holds for both."""
     f = tmp_path_factory.mktemp("bank") / "bank.toml"
     f.write_text(BANK)
-    with twin_graph({NS: ("actuators:=[left, mid, right]", f"params_file:={f}")}) as (procs, clients):
+    with twin_graph({NS: ("actuators:=[left, mid, right]", f"params_file:={f}",
+                          f"engine_process:={str(request.param).lower()}")}) as (procs, clients):
         node = clients[NS].node
         yield {"proc": procs[NS], "c": BankClient(node, NS), "file": f}
 

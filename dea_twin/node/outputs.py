@@ -8,7 +8,6 @@ and handed to the sinks.
 """
 from __future__ import annotations
 
-import array
 import time
 from typing import Mapping, Sequence
 
@@ -18,33 +17,19 @@ from rosgraph_msgs.msg import Clock as ClockMsg
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
-from ..bag.cdr import JointStateEncoder, encode_float64_multi_array
+from ..bag.cdr import encode_float64_multi_array
 from ..runtime.engine import StateOut
-from ..runtime.layout import JOINT_NAMES, joint_names, output_names, output_topics
+from ..runtime.layout import joint_names, output_topics
 from ..runtime.sinks import PublishedMessage
+from ..runtime.state_cdr import StateEncoders, state_frames, state_roles
 from .qos import qos_profile
 
 __all__ = ["StateOutput"]
-
-_NO_VALUES = np.empty(0)
 
 
 def _stamp(ns: int) -> TimeMsg:
     sec, nsec = divmod(int(ns), 1_000_000_000)
     return TimeMsg(sec=sec, nanosec=nsec)
-
-
-class _StateEncoders:
-    """CDR encoders of ``state``, ``joint_states`` and the other output topics for fixed
-    names and frame_id."""
-
-    def __init__(self, joint_names: Sequence[str], actuators: Sequence[str], frame_id: str,
-                 bank: Sequence[str] = ()) -> None:
-        self.frame_id = frame_id
-        self.state = JointStateEncoder(joint_names, frame_id)
-        self.joints = JointStateEncoder(actuators, frame_id)   # joint_states
-        self.outputs = {t: JointStateEncoder(output_names(t, bank), frame_id)   # other topics
-                        for t in output_topics()}
 
 
 class StateOutput:
@@ -57,47 +42,62 @@ class StateOutput:
     def __init__(self, node) -> None:
         self.node = node
         self.dispatcher = node.dispatcher
-        self._state_pub = self._clock_pub = self._applied_pub = self._joint_pub = None
-        self._output_pubs: dict = {}            # output topic role -> its publisher
+        self._applied_pub = self._clock_pub = None
+        self._by_role: dict = {}                # every state message's role -> its publisher
         self._topics: dict[str, str] = {}
-        self._state_enc: _StateEncoders | None = None
+        self._state_enc: StateEncoders | None = None
+        self._reliability: dict[str, str] = {}
         self.names: tuple[str, ...] = ()
         self._joint_names: list[str] = []
         self._joints: tuple[str, ...] = ()
         self.frame_id = ""
 
     def configure(self, names: Sequence[str], joints: Sequence[str], frame_id: str,
-                  reliability: Mapping[str, str], publish_clock: bool) -> dict[str, str]:
-        """Create the publishers; returns their roles -> resolved topic names."""
+                  reliability: Mapping[str, str], publish_clock: bool, *,
+                  remote: bool = False) -> dict[str, str]:
+        """Create the publishers; returns their roles -> resolved topic names. With `remote`
+        the states' publishers are left to an engine in a process of its own
+        (:meth:`publisher_spec`); this node publishes ``~/applied_input`` only."""
         node = self.node
         self.names, self._joints, self.frame_id = tuple(names), tuple(joints), frame_id
         self._joint_names = list(joint_names(self.names))
         self._state_enc = None
-        state_qos = qos_profile("state", reliability)
-        self._state_pub = node.create_publisher(JointState, "state", state_qos)
-        self._output_pubs = {topic: node.create_publisher(JointState, topic, state_qos)
-                             for topic in output_topics()}
+        self._reliability = dict(reliability)
+        topics = {}
+        for role, (topic, qos_role) in state_roles().items():
+            if remote:
+                topics[role] = node.resolve_topic_name(topic)
+            else:
+                pub = node.create_publisher(JointState, topic, qos_profile(qos_role, reliability))
+                self._by_role[role] = pub
+                topics[role] = pub.topic_name
         self._applied_pub = node.create_publisher(Float64MultiArray, "~/applied_input",
                                                   qos_profile("applied_input", reliability))
-        if publish_clock:
+        if publish_clock and not remote:
             self._clock_pub = node.create_publisher(ClockMsg, "/clock", 10)
-        self._joint_pub = node.create_publisher(JointState, "joint_states",
-                                                qos_profile("joint_states", reliability))
-        self._topics = {"state": self._state_pub.topic_name,
-                        "applied_input": self._applied_pub.topic_name,
-                        **{t: pub.topic_name for t, pub in self._output_pubs.items()},
-                        "joint_states": self._joint_pub.topic_name}
-        if self._clock_pub:
+        self._topics = {"state": topics["state"], "applied_input": self._applied_pub.topic_name,
+                        **{t: topics[t] for t in output_topics()},
+                        "joint_states": topics["joint_states"]}
+        if publish_clock:
             self._topics["clock"] = "/clock"
         return dict(self._topics)
 
+    def publisher_spec(self) -> dict:
+        """What an engine in a process of its own needs to publish and encode the states as
+        this node would: each role's resolved topic and QoS, ``/clock`` or not, the encoders'
+        names and frame_id."""
+        return {"topics": {role: (self._topics[role], qos_role)
+                           for role, (_, qos_role) in state_roles().items()},
+                "reliability": dict(self._reliability), "clock": "clock" in self._topics,
+                "joint_names": list(self._joint_names), "actuators": list(self._joints),
+                "frame_id": self.frame_id, "bank": list(self.names)}
+
     def teardown(self) -> None:
-        for pub in (self._state_pub, self._applied_pub, self._clock_pub, self._joint_pub,
-                    *self._output_pubs.values()):
+        for pub in (self._applied_pub, self._clock_pub, *self._by_role.values()):
             if pub is not None:
                 self.node.destroy_publisher(pub)
-        self._state_pub = self._applied_pub = self._clock_pub = self._joint_pub = None
-        self._output_pubs = {}
+        self._applied_pub = self._clock_pub = None
+        self._by_role = {}
 
     def publish_applied(self, dims, data: np.ndarray) -> bool:
         pub = self._applied_pub
@@ -109,44 +109,37 @@ class StateOutput:
 
     # -- state output (engine thread) -----------------------------------------------
     def on_state(self, s: StateOut) -> None:
-        pub = self._state_pub
-        if pub is None:
+        pubs = self._by_role
+        if not pubs:
             return
         enc = self._state_enc
         if enc is None or enc.frame_id != self.frame_id:   # frame_id is a live parameter
-            enc = self._state_enc = _StateEncoders(self._joint_names, self._joints, self.frame_id,
-                                                   self.names)
+            enc = self._state_enc = StateEncoders(self._joint_names, self._joints, self.frame_id,
+                                                  self.names)
         # serialised once, here: published as bytes and handed to the sinks (the recorder, the
         # live views) as bytes only: no message object is built (every sink reads the CDR)
-        if self.names:
-            data = enc.state.encode(s.stamp_ns, s.position, s.velocity, s.effort)
-        else:
-            data = enc.state.encode(s.stamp_ns, *(array.array("d", v) for v in
-                                                  (s.position, s.velocity, s.effort)))
+        frames = state_frames(enc, s)
         now = time.time_ns()
-        pub.publish(data)
-        if self._joint_pub is not None:
-            self._publish_joint_states(enc, s)
-        if self.dispatcher.active:
-            self.dispatcher.emit(PublishedMessage(self._topics["state"], "sensor_msgs/msg/JointState",
-                                                  None, now, data))
-        for topic, values in s.outputs.items():
-            data = enc.outputs[topic].encode(s.stamp_ns,
-                                             np.ascontiguousarray(values, dtype=np.float64),
-                                             _NO_VALUES, _NO_VALUES)
-            opub = self._output_pubs[topic]
-            opub.publish(data)
-            if self.dispatcher.active:
-                self.dispatcher.emit(PublishedMessage(opub.topic_name, "sensor_msgs/msg/JointState",
-                                                      None, now, data))
+        for role, data in frames:
+            pubs[role].publish(data)
+        clock = None
         if self._clock_pub is not None and s.fresh:
-            cm = ClockMsg(clock=_stamp(s.stamp_ns))
-            self._clock_pub.publish(cm)
-            self.dispatcher.emit(PublishedMessage("/clock", "rosgraph_msgs/msg/Clock", cm, now))
+            clock = ClockMsg(clock=_stamp(s.stamp_ns))
+            self._clock_pub.publish(clock)
+        self.to_sinks(s.stamp_ns, s.fresh, now, frames, clock)
 
-    def _publish_joint_states(self, enc: "_StateEncoders", s: StateOut) -> None:
-        # per actuator: position λ, velocity dλ/dt, effort the voltage held from this step on
-        self._joint_pub.publish(enc.joints.encode(
-            s.stamp_ns, np.ascontiguousarray(s.position[0::len(JOINT_NAMES)], dtype=np.float64),
-            np.ascontiguousarray(s.velocity[0::len(JOINT_NAMES)], dtype=np.float64),
-            np.ascontiguousarray(s.u, dtype=np.float64)))
+    def to_sinks(self, stamp_ns: int, fresh: bool, now_ns: int, frames, clock=None) -> None:
+        """Hand one published state's messages, ``(role, CDR bytes)``
+        (:func:`~dea_twin.runtime.state_cdr.state_frames`), and its ``/clock`` message (built
+        here from the stamp when `clock` is None and the node has the topic) to the sinks, as
+        published at `now_ns`."""
+        if not self.dispatcher.active:
+            return
+        for role, data in frames:
+            if role != "joint_states":
+                self.dispatcher.emit(PublishedMessage(self._topics[role],
+                                                      "sensor_msgs/msg/JointState", None, now_ns,
+                                                      data))
+        if fresh and "clock" in self._topics:
+            cm = clock if clock is not None else ClockMsg(clock=_stamp(stamp_ns))
+            self.dispatcher.emit(PublishedMessage("/clock", "rosgraph_msgs/msg/Clock", cm, now_ns))

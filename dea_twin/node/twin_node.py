@@ -42,6 +42,7 @@ from ..runtime.commands import CommandInput
 from ..runtime.layout import output_topics
 from ..runtime.parameters import PARAMETERS
 from ..runtime.engine import Engine
+from .engine_process import EngineProcess, EngineProcessError
 from ..runtime.shape import SINGLE, shape_for
 from ..runtime.sinks import (AppliedRows, CommandRecord, PublishedMessage, RunInfo, Sink,
                              SinkDispatcher, optional_sinks)
@@ -89,7 +90,7 @@ class DeaTwinNode(LifecycleNode):
             self.dispatcher.add(s)
         self._bag_sinks += [s for s in sinks if hasattr(s, "diagnostic_values")]
         self.dispatcher.start()
-        self.engine: Engine | None = None
+        self.engine: Engine | EngineProcess | None = None
         self.resolved = self.plan = self.config_error = None
         # set by process.run_node around its own (autostart) configure: a failure then ends it
         self.exit_on_config_failure = False
@@ -226,8 +227,9 @@ class DeaTwinNode(LifecycleNode):
         rel = {"state_reliability": plan.state_reliability,
                "cmd_reliability": plan.cmd_reliability}
         self.joint_input = jc.JointInput(jc.joint_names_for(self.names, self._p("joint_name")))
+        remote = bool(self._p("engine_process"))
         out = self.output.configure(self.names, self.joint_input.joints, self.frame_id, rel,
-                                    self.publish_clock)
+                                    self.publish_clock, remote=remote)
         self._joint_sub = self._subscription(JointState, "joint_commands", self._on_joint_commands,
                                              qos_profile("joint_commands", rel))
         self._topics = {"state": out["state"], "applied_input": out["applied_input"],
@@ -236,15 +238,28 @@ class DeaTwinNode(LifecycleNode):
                         "joint_commands": self._joint_sub.topic_name,
                         "joint_states": out["joint_states"],
                         **({"clock": out["clock"]} if "clock" in out else {})}
-        self.engine = Engine(
-            integ, dt_ns=plan.dt_ns,
+        settings = dict(
             publish_stride=policy.publish_stride(self._p("publish_rate"), plan.dt_ns),
-            epoch_ns=0, on_publish=self.output.on_state,
-            dispatcher=self.dispatcher, lockstep=self.lockstep,
-            real_time_factor=self._p("real_time_factor"),
+            lockstep=self.lockstep, real_time_factor=self._p("real_time_factor"),
             command_timeout_s=self._p("command_timeout"), gent_margin=self._p("gent_margin"),
-            command_wait_s=self._p("command_wait"),
-            log=lambda t: self.get_logger().error(t))
+            command_wait_s=self._p("command_wait"))
+        if remote:   # the same engine, publishing the states, in a process of its own
+            try:
+                self.engine = EngineProcess(
+                    names=self.names, params=[a.params for a in plan.actuators],
+                    dt_s=plan.dt_s, dt_ns=plan.dt_ns, publishers=self.output.publisher_spec(),
+                    ros={"domain_id": self.context.get_domain_id(),
+                         "node_name": f"{self.get_name()}_engine",
+                         "namespace": self.get_namespace()},
+                    to_sinks=self.output.to_sinks, dispatcher=self.dispatcher,
+                    log=self._engine_log, engine=settings)
+            except EngineProcessError as exc:
+                self._teardown()
+                return self._config_failed(str(exc))
+        else:
+            self.engine = Engine(integ, dt_ns=plan.dt_ns, epoch_ns=0,
+                                 on_publish=self.output.on_state, dispatcher=self.dispatcher,
+                                 log=lambda t: self.get_logger().error(t), **settings)
         self._sim_time = self.lockstep or self.publish_clock
         self.get_logger().info(policy.configured_line(
             self.shape.configured_intro(), preset=plan.base.preset, dt_s=plan.dt_s,
@@ -254,6 +269,9 @@ class DeaTwinNode(LifecycleNode):
             self._estimator.configure()
         self.lifecycle_label = "inactive"
         return TransitionCallbackReturn.SUCCESS
+
+    def _engine_log(self, level: str, text: str) -> None:
+        (self.get_logger().error if level == "error" else self.get_logger().info)(text)
 
     def _subscription(self, msg_type, topic: str, callback, profile: QoSProfile):
         sub = self.create_subscription(msg_type, topic, callback, profile, raw=True)
@@ -288,7 +306,7 @@ class DeaTwinNode(LifecycleNode):
 
     def _teardown(self) -> None:
         if self.engine is not None:
-            self.engine.stop()
+            self.engine.close()
         for destroy, ent in self._entities:
             destroy(ent)
         self._entities = []
@@ -322,7 +340,7 @@ class DeaTwinNode(LifecycleNode):
     def shutdown(self) -> None:
         """Stop the engine, then deliver what the sinks have queued and close them (idempotent)."""
         if self.engine is not None:
-            self.engine.stop()
+            self.engine.close()
         self.dispatcher.stop(timeout_s=10.0)
         if self._estimator is not None:
             self._estimator.close()

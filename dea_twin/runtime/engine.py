@@ -388,19 +388,21 @@ class Engine:
         )
 
     # -- control (any thread) ----------------------------------------------------
-    def start(self, *, wall_epoch: bool = False, on_started: Callable[[], None] | None = None) -> None:
+    def start(self, *, wall_epoch: bool = False, on_started: Callable[[], None] | None = None,
+              clock: tuple[int, int] | None = None) -> None:
         """Start the integration thread.
 
         With `wall_epoch`, ``epoch_ns`` becomes the wall time at this step's
         pacing origin (read back to back with the monotonic origin), so a stamp
         equals the wall time at which the state is due. `on_started` runs after
         that and before any record of the run is emitted (for run metadata).
+        `clock` is that origin, ``(monotonic_ns, time_ns)``, when another process read it
+        (:mod:`dea_twin.node.engine_process`: the monotonic clock is the machine's).
         """
         if self._thread is not None:
             return
         self._stop = False
-        now = time.monotonic_ns()
-        wall = time.time_ns()
+        now, wall = (time.monotonic_ns(), time.time_ns()) if clock is None else map(int, clock)
         k = self._plant.k
         if wall_epoch:
             self.epoch_ns = wall - k * self.dt_ns
@@ -421,6 +423,10 @@ class Engine:
         if self._thread is not None:
             self._thread.join(timeout_s)
             self._thread = None
+
+    def close(self) -> None:
+        """Stop for good (an engine in a process of its own also ends that process)."""
+        self.stop()
 
     @property
     def running(self) -> bool:

@@ -119,6 +119,11 @@ PARAMETERS: tuple[ParamSpec, ...] = (
               "wait that runs out is counted (command_waits_timed_out).", "start", 0.0, 60.0),
     ParamSpec("publish_clock", False, "Publish /clock with the sim time and stamp with it (the "
               "node is the time source)."),
+    ParamSpec("engine_process", False, "Run the integration in a process of its own "
+              "(true): the node keeps every topic, service and the recording and hands over "
+              "commands and states as bytes, so its other threads' Python never delays a step; "
+              "for a large bank in real time. The engine's threads then belong to that "
+              "process."),
     ParamSpec("cmd_reliability", "best_effort", "QoS reliability of the voltage_cmd "
               "subscription: best_effort|reliable."),
     ParamSpec("state_reliability", "best_effort", "QoS reliability of the state publisher: "

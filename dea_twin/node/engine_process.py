@@ -1,0 +1,535 @@
+"""The integration in a process of its own (the node parameter ``engine_process``).
+
+In the node's process the integration thread shares the GIL with the executor, the sinks
+and the bag writer, whose Python holds it about a quarter of the wall time at N = 300 and
+500 Hz (``msgs_doc/node.md``, *A bank in real time*); each time the integration thread
+gives it up (every kernel call) it may wait that long to get it back, and so may the
+publishing of each state. Here the :class:`~dea_twin.runtime.engine.Engine` runs in a child
+process (``python -m dea_twin.node.engine_process FD``) with nothing else holding its GIL
+but a thread receiving commands and one sending records: it builds the same integrator,
+loads the kernels the node compiled, runs the same engine, encodes each state's messages
+to CDR (:func:`~dea_twin.runtime.state_cdr.state_frames`) and publishes them itself, from a
+node of its own (``<node name>_engine``, no parameters, no services) on the topic names the
+twin node resolved, with the same QoS. Everything else stays with the twin node: the
+subscriptions, services, parameters, lifecycle, ``/diagnostics``, ``~/applied_input`` and
+the sinks, which get the same bytes and records over the socket. :class:`EngineProcess` is
+the node's side, with the engine's interface.
+
+The wire: one socket pair; each message a pickled tuple whose first item names it.
+
+* node → engine: ``("spec", spec)`` first, then ``("submit", recv_mono_ns, actuator,
+  value_V)``, ``("submit_many", recv_mono_ns, actuators or None, values_V)``,
+  ``("call", id, what, args)`` (``start``, ``stop``, ``request``, ``stats``, ``info``).
+* engine → node: ``("ready", info, stats)``, ``("state", stamp_ns, fresh, published_ns,
+  frames)`` (for the sinks: the states are published already), ``("record", record)`` (what
+  the engine emits to its sinks), ``("log", level, text)``, ``("reply", id, ok, result,
+  info)``, ``("error", text)``.
+
+The engine's monotonic receive times and pacing origins are the machine's
+``CLOCK_MONOTONIC``, the same in both processes. Commands reach the engine a few tens of
+microseconds later than in one process; they are applied at the step their receive time
+maps to, as before. The child ignores SIGINT and SIGTERM and lives as long as its socket:
+when the node ends, however it ends, the child sees the socket close and exits. When the
+child ends first, the node reports a fault (``/diagnostics``) and keeps serving.
+"""
+from __future__ import annotations
+
+import dataclasses
+import gc
+import itertools
+import os
+import pickle
+import queue
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from multiprocessing.connection import Connection
+from types import SimpleNamespace
+from typing import Callable
+
+from ..runtime.osthread import name_this_thread
+
+__all__ = ["EngineProcess", "EngineProcessError"]
+
+#: How long the node waits for the child to build its engine (it loads the kernels the
+#: node compiled before; it compiles them itself only where the kernel cache is not written).
+READY_TIMEOUT_S = 300.0
+_PICKLE = pickle.HIGHEST_PROTOCOL
+
+
+class EngineProcessError(RuntimeError):
+    """The engine's process could not be started or did not answer; the message says why."""
+
+
+def _info(eng) -> dict:
+    """What the node reads of a running engine between calls."""
+    return {"k": eng.integ.k, "running": eng.running, "epoch_ns": eng.epoch_ns,
+            "stride": eng.stride, "gent_margin": eng.gent_margin,
+            "command_timeout_ns": eng.command_timeout_ns, "priority": eng.priority,
+            "priority_releases": eng.priority_releases, "u0": eng.u0,
+            "backend": eng.integ.backend, "fault": eng.fault, "fault_step": eng.fault_step}
+
+
+class EngineProcess:
+    """An :class:`~dea_twin.runtime.engine.Engine` in a child process, driven from the node.
+
+    Parameters
+    ----------
+    names : sequence of str
+        The bank's actuator names (empty: the single twin).
+    params : sequence of Params
+        One per actuator (the single twin: one).
+    dt_s, dt_ns : float, int
+        The step.
+    publishers : dict
+        :meth:`~dea_twin.node.outputs.StateOutput.publisher_spec`: what the child publishes
+        on which topics, and how it encodes the states.
+    ros : dict
+        ``domain_id``, ``node_name`` and ``namespace`` of the child's node.
+    to_sinks : callable
+        ``to_sinks(stamp_ns, fresh, published_ns, frames)``, called on this object's
+        receiving thread with each published state's messages
+        (:meth:`~dea_twin.node.outputs.StateOutput.to_sinks`).
+    dispatcher : SinkDispatcher
+        Where the engine's records go.
+    log : callable
+        ``log(level, text)``, level ``"info"`` or ``"error"``.
+    engine : dict
+        The :class:`~dea_twin.runtime.engine.Engine`'s keyword arguments, except the
+        integrator, the callbacks and the dispatcher.
+    """
+
+    def __init__(self, *, names, params, dt_s: float, dt_ns: int, publishers: dict, ros: dict,
+                 to_sinks: Callable, dispatcher, log: Callable[[str, str], None],
+                 engine: dict, prog: str = "dea-twin node") -> None:
+        self.n = max(1, len(names))
+        self.dt_ns = int(dt_ns)
+        self.lockstep = bool(engine.get("lockstep", False))
+        self.dispatcher = dispatcher
+        self._to_sinks = to_sinks
+        self._log = log
+        self._send_lock = threading.Lock()
+        self._ids = itertools.count(1)
+        self._waiting: dict[int, list] = {}   # call id -> [Event, reply]
+        self._ready = threading.Event()
+        self._started = False
+        self._closing = False
+        self._dead: str | None = None         # why the child is gone, once it is
+        self._info: dict = {}
+        self._epoch_pending: int | None = None   # the epoch start() fixed, until the child says it
+        self._stats = None
+        parent, child = socket.socketpair()
+        for s in (parent, child):   # a state of a large bank is a few hundred kilobytes
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 1 << 22)
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 22)
+        try:
+            self._proc = subprocess.Popen(
+                [sys.executable, "-m", "dea_twin.node.engine_process", str(child.fileno())],
+                pass_fds=(child.fileno(),), stdin=subprocess.DEVNULL)
+        except OSError as exc:
+            parent.close()
+            child.close()
+            raise EngineProcessError(f"`engine_process`: could not start the engine's process "
+                                     f"({exc}); set engine_process:=false") from None
+        child.close()
+        self._sock = parent   # shut down to end the link (it wakes the receiving thread)
+        self._conn = Connection(os.dup(parent.fileno()))
+        self._rx = threading.Thread(target=self._receive, name="dea_twin-eng-rx", daemon=True)
+        self._rx.start()
+        spec = {"names": list(names), "params": list(params), "dt_s": float(dt_s),
+                "dt_ns": self.dt_ns, "publishers": dict(publishers), "ros": dict(ros),
+                "engine": dict(engine), "prog": prog, "sinks": self._sink_flags(),
+                "switch_interval_s": sys.getswitchinterval()}
+        self._send(("spec", spec))
+        if not self._ready.wait(READY_TIMEOUT_S) or self._dead is not None:
+            why = self._dead or f"no answer in {READY_TIMEOUT_S:g} s"
+            self.close()
+            raise EngineProcessError(f"`engine_process`: the engine's process did not start "
+                                     f"({why}); set engine_process:=false")
+
+    # -- the engine's interface -----------------------------------------------------
+    @property
+    def running(self) -> bool:
+        return self._started and self._dead is None and self._info.get("running", True)
+
+    @property
+    def epoch_ns(self) -> int:
+        return self._info["epoch_ns"] if self._epoch_pending is None else self._epoch_pending
+
+    @property
+    def stride(self) -> int:
+        return self._info["stride"]
+
+    @property
+    def gent_margin(self) -> float:
+        return self._info["gent_margin"]
+
+    @property
+    def command_timeout_ns(self) -> int:
+        return self._info["command_timeout_ns"]
+
+    @property
+    def priority(self) -> str:
+        return self._info["priority"]
+
+    @property
+    def priority_releases(self) -> int:
+        return self._info["priority_releases"]
+
+    @property
+    def u0(self) -> float:
+        return self._info["u0"]
+
+    @property
+    def fault(self) -> str | None:
+        return self._dead if self._dead is not None else self._info.get("fault")
+
+    @property
+    def integ(self) -> SimpleNamespace:
+        """The integrator's step and backend, as the child has them now (as last heard,
+        once it is gone)."""
+        if self._dead is None:
+            self._call("info")
+        return SimpleNamespace(k=self._info["k"], backend=self._info["backend"])
+
+    def submit(self, value_V: float, recv_mono_ns: int, actuator: int = 0) -> bool:
+        """Queue a validated command; a full queue in the engine counts it there
+        (``dropped_overflow``)."""
+        return self._send(("submit", int(recv_mono_ns), int(actuator), float(value_V)))
+
+    def submit_many(self, values_V, recv_mono_ns: int, actuators=None) -> bool:
+        import numpy as np
+        v = np.array(values_V, dtype=np.float64).reshape(-1)
+        idx = None if actuators is None else np.array(actuators, dtype=np.int64).reshape(-1)
+        if idx is not None and idx.size != v.size:
+            raise ValueError(f"{v.size} values for {idx.size} actuators")
+        return self._send(("submit_many", int(recv_mono_ns), idx, v))
+
+    def request(self, kind: str, arg=None, timeout_s: float = 2.0):
+        """As :meth:`Engine.request`: None when the engine did not answer in `timeout_s`."""
+        return self._call("request", (kind, arg, timeout_s), timeout_s=timeout_s + 1.0)
+
+    def start(self, *, wall_epoch: bool = False, on_started: Callable[[], None] | None = None) -> None:
+        if self._started or self._dead is not None:
+            return
+        now, wall = time.monotonic_ns(), time.time_ns()   # back to back, as Engine.start reads them
+        if wall_epoch:   # what the child's Engine.start makes of the same clock readings
+            self._epoch_pending = wall - self._info["k"] * self.dt_ns
+        try:
+            if on_started is not None:   # before the engine emits any record of the run
+                on_started()
+            self._call("start", (wall_epoch, (now, wall)))
+        finally:
+            self._epoch_pending = None
+        self._started = True
+
+    def stats(self, *, new_period: bool = True):
+        """The engine's :class:`~dea_twin.runtime.stats.EngineStats`; once its process is
+        gone, the last ones with the reason as the fault."""
+        if self._dead is None:
+            st = self._call("stats", (new_period, self._sink_flags()))
+            if st is not None:
+                self._stats = st
+                return st
+        st = self._stats
+        if self._dead is not None and st.fault != self._dead:
+            st = self._stats = dataclasses.replace(st, fault=self._dead, fault_step=st.step)
+        return st
+
+    def stop(self, timeout_s: float = 2.0) -> None:
+        if self._started and self._dead is None:
+            self._call("stop", timeout_s, timeout_s=timeout_s + 3.0)
+        self._started = False
+
+    def close(self, timeout_s: float = 5.0) -> None:
+        """Stop the engine, end its process (killed if it does not end in `timeout_s`)."""
+        if self._closing:
+            return
+        self.stop()
+        self._closing = True
+        try:
+            self._sock.shutdown(socket.SHUT_RDWR)   # the child reads the end and exits
+        except OSError:
+            pass
+        try:
+            self._proc.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            self._proc.kill()
+            self._proc.wait(timeout_s)
+        if self._rx is not threading.current_thread():
+            self._rx.join(timeout_s)
+        self._conn.close()
+        self._sock.close()
+
+    @property
+    def pid(self) -> int:
+        """The engine process's id."""
+        return self._proc.pid
+
+    # -- wire ---------------------------------------------------------------------------
+    def _sink_flags(self) -> tuple:
+        """What the child sends for the sinks: states and records at all, samples, samples
+        of every actuator."""
+        d = self.dispatcher
+        return (d.active, d.wants_samples, d.wants_all_samples)
+
+    def _send(self, msg) -> bool:
+        if self._dead is not None or self._closing:
+            return False
+        data = pickle.dumps(msg, protocol=_PICKLE)
+        try:
+            with self._send_lock:
+                self._conn.send_bytes(data)
+        except OSError:
+            return False
+        return True
+
+    def _call(self, what: str, args=None, *, timeout_s: float = 10.0):
+        cid = next(self._ids)
+        slot = [threading.Event(), None]
+        self._waiting[cid] = slot
+        try:
+            if not self._send(("call", cid, what, args)) or not slot[0].wait(timeout_s):
+                return None
+        finally:
+            self._waiting.pop(cid, None)
+        ok, result = slot[1]
+        if not ok:
+            raise ValueError(result)
+        return result
+
+    def _receive(self) -> None:
+        name_this_thread()
+        why = "its socket closed"
+        try:
+            while True:
+                msg = pickle.loads(self._conn.recv_bytes())
+                tag = msg[0]
+                if tag == "state":
+                    self._to_sinks(msg[1], msg[2], msg[3], msg[4])
+                elif tag == "record":
+                    self.dispatcher.emit(msg[1])
+                elif tag == "reply":
+                    _, cid, ok, result, info = msg
+                    self._info.update(info)
+                    slot = self._waiting.get(cid)
+                    if slot is not None:
+                        slot[1] = (ok, result)
+                        slot[0].set()
+                elif tag == "log":
+                    self._log(msg[1], msg[2])
+                elif tag == "ready":
+                    self._info.update(msg[1])
+                    self._stats = msg[2]
+                    self._ready.set()
+                elif tag == "error":
+                    why = msg[1]
+                    self._log("error", f"engine process: {msg[1]}")
+        except (EOFError, OSError):
+            pass
+        except Exception as exc:   # a message this side cannot take: say so, end the link
+            why = f"the node could not read its message ({exc!r})"
+        rc = self._proc.poll()
+        if rc is None and not self._closing:
+            try:
+                rc = self._proc.wait(2.0)
+            except subprocess.TimeoutExpired:
+                rc = None
+        if not self._closing:
+            self._dead = (f"the engine's process ended ({why}, exit code {rc}); "
+                          "the twin stopped: deactivate, clean up and configure to start anew")
+            self._log("error", self._dead)
+        else:
+            self._dead = "the engine's process was closed"
+        self._ready.set()
+        for slot in list(self._waiting.values()):
+            slot[0].set()   # their reply stays None
+
+
+# -- the child --------------------------------------------------------------------------
+class _Forward:
+    """The child engine's dispatcher: each record goes to the node's sinks, if it has any."""
+
+    def __init__(self, send: Callable, flags: tuple) -> None:
+        self._send = send
+        self.set(flags)
+
+    def set(self, flags: tuple) -> None:
+        self.active, self.wants_samples, self.wants_all_samples = map(bool, flags)
+
+    def emit(self, record) -> None:
+        if self.active:
+            self._send(("record", record))
+
+
+class _Host:
+    """The child: an engine, a thread sending what it publishes, one taking calls, and the
+    main thread reading the socket."""
+
+    def __init__(self, conn: Connection) -> None:
+        self.conn = conn
+        self._out: queue.SimpleQueue = queue.SimpleQueue()
+        self._calls: queue.SimpleQueue = queue.SimpleQueue()
+        self.engine = None
+        self._ros = None
+        self._tx = threading.Thread(target=self._sender, name="dea_twin-eng-tx", daemon=True)
+        self._tx.start()
+
+    def send(self, msg) -> None:
+        self._out.put(msg)
+
+    def _sender(self) -> None:
+        name_this_thread()
+        while True:
+            msg = self._out.get()
+            if msg is None:
+                return
+            try:
+                self.conn.send_bytes(pickle.dumps(msg, protocol=_PICKLE))
+            except OSError:
+                return
+
+    def build(self, spec: dict) -> None:
+        from ..jitcache import warm_up
+        from ..runtime.engine import Engine
+        from ..runtime.shape import shape_for
+        from ..runtime.state_cdr import StateEncoders, state_frames
+        sys.setswitchinterval(spec["switch_interval_s"])
+        e = spec["publishers"]
+        enc = StateEncoders(e["joint_names"], e["actuators"], e["frame_id"], e["bank"])
+        integ = shape_for(spec["names"]).integrator(spec["params"], spec["dt_s"])
+        # loads what the node compiled (says so, through the node, where it compiles)
+        warm_up(integ, prog=spec["prog"] + " (engine process)",
+                print_fn=lambda text, flush=False: self.send(("log", "info", text)))
+        self.dispatcher = _Forward(self.send, spec["sinks"])
+        pubs, clock = self._publishers(spec["ros"], e)
+
+        def on_publish(s) -> None:
+            frames = state_frames(enc, s)
+            now = time.time_ns()
+            for role, data in frames:
+                pubs[role].publish(data)
+            if clock is not None and s.fresh:
+                clock.publish(self._clock_msg(clock=self._stamp(s.stamp_ns)))
+            if self.dispatcher.active:
+                self.send(("state", s.stamp_ns, s.fresh, now, frames))
+
+        self.engine = Engine(integ, dt_ns=spec["dt_ns"], epoch_ns=0, on_publish=on_publish,
+                             dispatcher=self.dispatcher,
+                             log=lambda text: self.send(("log", "error", text)), **spec["engine"])
+        threading.Thread(target=self._serve_calls, name="dea_twin-eng-cl",
+                         daemon=True).start()
+        gc.collect()
+        gc.freeze()   # as the node: start-up objects never walked by a collection
+        self.send(("ready", _info(self.engine), self.engine.stats(new_period=False)))
+
+    def _publishers(self, ros: dict, spec: dict) -> tuple[dict, object]:
+        """A node of this process's own and the states' publishers, as the twin node would
+        have made them (the topic names it resolved, the same QoS)."""
+        import rclpy
+        from builtin_interfaces.msg import Time
+        from rosgraph_msgs.msg import Clock
+        from rclpy.signals import SignalHandlerOptions
+        from sensor_msgs.msg import JointState
+
+        from .qos import qos_profile
+        ctx = rclpy.Context()
+        rclpy.init(args=[], context=ctx, domain_id=ros["domain_id"],
+                   signal_handler_options=SignalHandlerOptions.NO)
+        node = rclpy.create_node(ros["node_name"], namespace=ros["namespace"], context=ctx,
+                                 start_parameter_services=False, enable_rosout=False,
+                                 use_global_arguments=False)
+        self._ros = (node, ctx)
+        self._clock_msg = Clock
+        self._stamp = lambda ns: Time(sec=int(ns) // 1_000_000_000, nanosec=int(ns) % 1_000_000_000)
+        pubs = {role: node.create_publisher(JointState, topic,
+                                            qos_profile(qos_role, spec["reliability"]))
+                for role, (topic, qos_role) in spec["topics"].items()}
+        clock = node.create_publisher(Clock, "/clock", 10) if spec["clock"] else None
+        return pubs, clock
+
+    def _serve_calls(self) -> None:
+        name_this_thread()
+        while True:
+            msg = self._calls.get()
+            if msg is None:
+                return
+            _, cid, what, args = msg
+            try:
+                result, ok = self._do(what, args), True
+            except Exception as exc:   # said to the node, which raises it where it called
+                result, ok = str(exc), False
+            self.send(("reply", cid, ok, result, _info(self.engine)))
+
+    def _do(self, what: str, args):
+        eng = self.engine
+        if what == "start":
+            wall_epoch, clock = args
+            eng.start(wall_epoch=wall_epoch, clock=clock)
+        elif what == "stop":
+            eng.stop(args)
+        elif what == "request":
+            kind, arg, timeout_s = args
+            return eng.request(kind, arg, timeout_s)
+        elif what == "stats":
+            new_period, flags = args
+            self.dispatcher.set(flags)
+            return eng.stats(new_period=new_period)
+        elif what != "info":
+            raise ValueError(f"unknown call `{what}`")
+        return None
+
+    def serve(self) -> None:
+        """Read the socket until it closes; then stop the engine and send what is left."""
+        try:
+            while True:
+                try:
+                    msg = pickle.loads(self.conn.recv_bytes())
+                except (EOFError, OSError):
+                    return
+                tag = msg[0]
+                if tag == "submit":
+                    _, recv, i, v = msg
+                    self.engine.submit(v, recv, i)
+                elif tag == "submit_many":
+                    _, recv, idx, v = msg
+                    self.engine.submit_many(v, recv, idx)
+                elif tag == "call":
+                    self._calls.put(msg)
+                elif tag == "spec":
+                    self.build(msg[1])
+        except Exception as exc:   # said to the node in one line (it reports the fault)
+            self.send(("error", f"{type(exc).__name__}: {exc}"))
+            raise
+        finally:
+            if self.engine is not None:
+                self.engine.stop()
+            self._calls.put(None)
+            self._out.put(None)   # what is queued goes first
+            self._tx.join(5.0)
+            if self._ros is not None:   # leave the graph at once, not at the lease's end
+                node, ctx = self._ros
+                node.destroy_node()
+                ctx.try_shutdown()
+
+
+def _child_main(argv: list[str]) -> int:
+    # the node stops this process by closing the socket; a terminal's Ctrl-C or a signal to
+    # the process group is the node's to handle
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    name_this_thread("dea_twin-host")
+    conn = Connection(int(argv[0]))
+    try:
+        _Host(conn).serve()
+    except Exception:   # the node has the reason (serve sent it) and reports the fault
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.stdout.flush()
+    os._exit(_child_main(sys.argv[1:]))
