@@ -339,8 +339,10 @@ class EngineProcess:
             except subprocess.TimeoutExpired:
                 rc = None
         if not self._closing:
-            self._dead = (f"the engine's process ended ({why}, exit code {rc}); "
-                          "the twin stopped: deactivate, clean up and configure to start anew")
+            how = (f"killed by {signal.Signals(-rc).name}" if rc is not None and rc < 0
+                   else f"exit code {rc}")
+            self._dead = (f"the engine's process ended ({why}, {how}); the twin stopped: "
+                          "deactivate, clean up and configure to start anew")
             self._log("error", self._dead)
         else:
             self._dead = "the engine's process was closed"
