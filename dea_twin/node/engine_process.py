@@ -20,10 +20,11 @@ The wire: one socket pair; each message a pickled tuple whose first item names i
 * node → engine: ``("spec", spec)`` first, then ``("submit", recv_mono_ns, actuator,
   value_V)``, ``("submit_many", recv_mono_ns, actuators or None, values_V)``,
   ``("call", id, what, args)`` (``start``, ``stop``, ``request``, ``stats``, ``info``).
-* engine → node: ``("ready", info, stats)``, ``("state", stamp_ns, fresh, published_ns,
-  frames)`` (for the sinks: the states are published already), ``("record", record)`` (what
-  the engine emits to its sinks), ``("log", level, text)``, ``("reply", id, ok, result,
-  info)``, ``("error", text)``.
+* engine → node: ``("ready", info, stats)``; for the sinks, each published state as
+  ``("ring", stamp_ns, fresh, published_ns, spans, end)`` (its bytes lie in
+  :class:`StateRing`) or, when the ring is full, ``("state", stamp_ns, fresh, published_ns,
+  frames)``; ``("record", record)`` (what the engine emits to its sinks); ``("log", level,
+  text)``, ``("reply", id, ok, result, info)``, ``("error", text)``.
 
 The engine's monotonic receive times and pacing origins are the machine's
 ``CLOCK_MONOTONIC``, the same in both processes. Commands reach the engine a few tens of
@@ -41,7 +42,9 @@ import os
 import pickle
 import queue
 import signal
+import mmap
 import socket
+import struct
 import subprocess
 import sys
 import threading
@@ -57,11 +60,73 @@ __all__ = ["EngineProcess", "EngineProcessError"]
 #: How long the node waits for the child to build its engine (it loads the kernels the
 #: node compiled before; it compiles them itself only where the kernel cache is not written).
 READY_TIMEOUT_S = 300.0
+#: The ring that carries the states' bytes to the node's sinks (bytes; its pages are touched
+#: as they are used): a quarter of a second of N = 1000 at 500 Hz.
+RING_BYTES = 48 << 20
+#: The child sends what it has for the node at most this often (s).
+_BATCH_S = 0.004
 _PICKLE = pickle.HIGHEST_PROTOCOL
 
 
 class EngineProcessError(RuntimeError):
     """The engine's process could not be started or did not answer; the message says why."""
+
+
+class StateRing:
+    """The states' bytes on their way from the engine's process to the node's sinks: a ring
+    in memory both processes map (a ``memfd``, passed to the child), so that a state of a
+    large bank (a few hundred kilobytes) is copied in once and out once instead of through a
+    socket; the socket carries where each message lies.
+
+    The child :meth:`put` s a state's messages at the ring's write position (a message that
+    would run past the end starts the next turn at 0); the node :meth:`take` s them and
+    writes how far it has read into the ring's first 8 bytes. A state finds no room when
+    the node has not read far enough: it then goes through the socket whole (nothing is
+    dropped).
+    """
+
+    HEADER = 64
+
+    def __init__(self, fd: int, capacity: int) -> None:
+        self.capacity = int(capacity)
+        self.fd = fd
+        self.mm = mmap.mmap(fd, self.HEADER + self.capacity)
+        self.written = 0   # the child's: bytes put so far, turns included
+
+    @classmethod
+    def create(cls, capacity: int) -> "StateRing":
+        fd = os.memfd_create("dea_twin-states")
+        os.ftruncate(fd, cls.HEADER + int(capacity))
+        return cls(fd, capacity)
+
+    def put(self, frames) -> tuple | None:
+        """Copy ``(role, bytes)`` `frames` in; ``(spans, end)`` to tell the node, or None
+        when the ring has no room for them."""
+        total = sum(len(d) for _, d in frames)
+        start, pos = self.written, self.written % self.capacity
+        if pos + total > self.capacity:
+            start, pos = start + self.capacity - pos, 0
+        read, = struct.unpack_from("<q", self.mm, 0)
+        if start + total - read > self.capacity:
+            return None
+        spans = []
+        at = self.HEADER + pos
+        for role, data in frames:
+            self.mm[at:at + len(data)] = data
+            spans.append((role, at, len(data)))
+            at += len(data)
+        self.written = start + total
+        return spans, self.written
+
+    def take(self, spans, end: int) -> list[tuple[str, bytes]]:
+        """The frames at `spans` (copied out), then the ring read up to `end`."""
+        frames = [(role, self.mm[at:at + n]) for role, at, n in spans]
+        struct.pack_into("<q", self.mm, 0, end)
+        return frames
+
+    def close(self) -> None:
+        self.mm.close()
+        os.close(self.fd)
 
 
 def _info(eng) -> dict:
@@ -125,13 +190,18 @@ class EngineProcess:
         for s in (parent, child):   # a state of a large bank is a few hundred kilobytes
             s.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 1 << 22)
             s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 22)
+        self._ring = None
         try:
+            self._ring = StateRing.create(RING_BYTES)
             self._proc = subprocess.Popen(
-                [sys.executable, "-m", "dea_twin.node.engine_process", str(child.fileno())],
-                pass_fds=(child.fileno(),), stdin=subprocess.DEVNULL)
+                [sys.executable, "-m", "dea_twin.node.engine_process", str(child.fileno()),
+                 str(self._ring.fd), str(RING_BYTES)],
+                pass_fds=(child.fileno(), self._ring.fd), stdin=subprocess.DEVNULL)
         except OSError as exc:
             parent.close()
             child.close()
+            if self._ring is not None:
+                self._ring.close()
             raise EngineProcessError(f"`engine_process`: could not start the engine's process "
                                      f"({exc}); set engine_process:=false") from None
         child.close()
@@ -263,6 +333,7 @@ class EngineProcess:
             self._rx.join(timeout_s)
         self._conn.close()
         self._sock.close()
+        self._ring.close()
 
     @property
     def pid(self) -> int:
@@ -303,35 +374,15 @@ class EngineProcess:
 
     def _receive(self) -> None:
         name_this_thread()
-        why = "its socket closed"
+        self._why = "its socket closed"
         try:
             while True:
-                msg = pickle.loads(self._conn.recv_bytes())
-                tag = msg[0]
-                if tag == "state":
-                    self._to_sinks(msg[1], msg[2], msg[3], msg[4])
-                elif tag == "record":
-                    self.dispatcher.emit(msg[1])
-                elif tag == "reply":
-                    _, cid, ok, result, info = msg
-                    self._info.update(info)
-                    slot = self._waiting.get(cid)
-                    if slot is not None:
-                        slot[1] = (ok, result)
-                        slot[0].set()
-                elif tag == "log":
-                    self._log(msg[1], msg[2])
-                elif tag == "ready":
-                    self._info.update(msg[1])
-                    self._stats = msg[2]
-                    self._ready.set()
-                elif tag == "error":
-                    why = msg[1]
-                    self._log("error", f"engine process: {msg[1]}")
+                for msg in pickle.loads(self._conn.recv_bytes()):   # a batch
+                    self._handle(msg)
         except (EOFError, OSError):
             pass
         except Exception as exc:   # a message this side cannot take: say so, end the link
-            why = f"the node could not read its message ({exc!r})"
+            self._why = f"the node could not read its message ({exc!r})"
         rc = self._proc.poll()
         if rc is None and not self._closing:
             try:
@@ -341,7 +392,7 @@ class EngineProcess:
         if not self._closing:
             how = (f"killed by {signal.Signals(-rc).name}" if rc is not None and rc < 0
                    else f"exit code {rc}")
-            self._dead = (f"the engine's process ended ({why}, {how}); the twin stopped: "
+            self._dead = (f"the engine's process ended ({self._why}, {how}); the twin stopped: "
                           "deactivate, clean up and configure to start anew")
             self._log("error", self._dead)
         else:
@@ -349,6 +400,33 @@ class EngineProcess:
         self._ready.set()
         for slot in list(self._waiting.values()):
             slot[0].set()   # their reply stays None
+
+
+    def _handle(self, msg) -> None:
+        tag = msg[0]
+        if tag == "ring":
+            _, stamp, fresh, now, spans, end = msg
+            self._to_sinks(stamp, fresh, now, self._ring.take(spans, end))
+        elif tag == "state":
+            self._to_sinks(msg[1], msg[2], msg[3], msg[4])
+        elif tag == "record":
+            self.dispatcher.emit(msg[1])
+        elif tag == "reply":
+            _, cid, ok, result, info = msg
+            self._info.update(info)
+            slot = self._waiting.get(cid)
+            if slot is not None:
+                slot[1] = (ok, result)
+                slot[0].set()
+        elif tag == "log":
+            self._log(msg[1], msg[2])
+        elif tag == "ready":
+            self._info.update(msg[1])
+            self._stats = msg[2]
+            self._ready.set()
+        elif tag == "error":
+            self._why = msg[1]
+            self._log("error", f"engine process: {msg[1]}")
 
 
 # -- the child --------------------------------------------------------------------------
@@ -371,8 +449,9 @@ class _Host:
     """The child: an engine, a thread sending what it publishes, one taking calls, and the
     main thread reading the socket."""
 
-    def __init__(self, conn: Connection) -> None:
+    def __init__(self, conn: Connection, ring: StateRing) -> None:
         self.conn = conn
+        self.ring = ring
         self._out: queue.SimpleQueue = queue.SimpleQueue()
         self._calls: queue.SimpleQueue = queue.SimpleQueue()
         self.engine = None
@@ -384,15 +463,30 @@ class _Host:
         self._out.put(msg)
 
     def _sender(self) -> None:
+        """Send what is queued in batches, at most one per `_BATCH_S` (the sinks and the
+        replies can wait that long; each wake-up of a thread costs far more than the
+        message): this thread then takes the GIL the integration thread needs a few hundred
+        times a second less."""
         name_this_thread()
+        out = self._out
         while True:
-            msg = self._out.get()
-            if msg is None:
-                return
+            batch = [out.get()]
+            t_next = time.monotonic() + _BATCH_S
+            while True:
+                try:
+                    batch.append(out.get_nowait())
+                except queue.Empty:
+                    break
+            end = batch[-1] is None
+            if end:
+                batch.pop()
             try:
-                self.conn.send_bytes(pickle.dumps(msg, protocol=_PICKLE))
+                self.conn.send_bytes(pickle.dumps(batch, protocol=_PICKLE))
             except OSError:
                 return
+            if end:
+                return
+            time.sleep(max(0.0, t_next - time.monotonic()))
 
     def build(self, spec: dict) -> None:
         from ..jitcache import warm_up
@@ -408,6 +502,7 @@ class _Host:
                 print_fn=lambda text, flush=False: self.send(("log", "info", text)))
         self.dispatcher = _Forward(self.send, spec["sinks"])
         pubs, clock = self._publishers(spec["ros"], e)
+        ring = self.ring
 
         def on_publish(s) -> None:
             frames = state_frames(enc, s)
@@ -416,8 +511,11 @@ class _Host:
                 pubs[role].publish(data)
             if clock is not None and s.fresh:
                 clock.publish(self._clock_msg(clock=self._stamp(s.stamp_ns)))
-            if self.dispatcher.active:
-                self.send(("state", s.stamp_ns, s.fresh, now, frames))
+            if self.dispatcher.active:   # the recorded ones (joint_states is not)
+                kept = [f for f in frames if f[0] != "joint_states"]
+                put = ring.put(kept)
+                self.send(("state", s.stamp_ns, s.fresh, now, kept) if put is None
+                          else ("ring", s.stamp_ns, s.fresh, now, *put))
 
         self.engine = Engine(integ, dt_ns=spec["dt_ns"], epoch_ns=0, on_publish=on_publish,
                              dispatcher=self.dispatcher,
@@ -526,7 +624,7 @@ def _child_main(argv: list[str]) -> int:
     name_this_thread("dea_twin-host")
     conn = Connection(int(argv[0]))
     try:
-        _Host(conn).serve()
+        _Host(conn, StateRing(int(argv[1]), int(argv[2]))).serve()
     except Exception:   # the node has the reason (serve sent it) and reports the fault
         return 1
     return 0
