@@ -31,14 +31,14 @@ measured span). ``--baseline none`` runs this tree only.
 
     python bench/bench_bank_node.py [--seconds S] [--configs 1000@50,300@500]
         [--change-hz 100] [--baseline REV|none] [--no-record] [--search 500,50]
-        [--engine-process off|on|both]
+        [--engine-process both|off|on]
 
-``--engine-process both`` runs this tree's node twice per configuration, in turn: as it is,
-and with ``engine_process:=true`` (the integration in a process of its own; its threads are
-counted with the node's).
+By default this tree's node runs twice per configuration, in turn: as it is, and with
+``engine_process:=true`` (the integration in a process of its own; its threads and CPU are
+counted with the node's); ``--engine-process off`` or ``on`` runs one of them.
 
-``--search RATES`` also bisects, for this tree, the largest N that keeps real time at
-each publish rate. Targets (issue 27): sim/wall ≥ 0.99 and lag p99 ≤ 5 ms at 50 Hz,
+``--search RATES`` also bisects, for this tree (with ``engine_process:=true`` unless
+``--engine-process off``), the largest N that keeps real time at each publish rate. Targets (issue 27): sim/wall ≥ 0.99 and lag p99 ≤ 5 ms at 50 Hz,
 ≤ 1 ms at 500 Hz, with recording on, over the independent subscriber.
 
 Numbers depend on the machine and on what else runs on it (measure on a quiet one); on a
@@ -360,8 +360,9 @@ def main(argv=None) -> int:
     ap.add_argument("--no-record", action="store_true", help="run without recording a bag")
     ap.add_argument("--search", default="", help="publish rates to bisect the largest N at (this tree)")
     ap.add_argument("--max-n", type=int, default=4096)
-    ap.add_argument("--engine-process", choices=("off", "on", "both"), default="off",
-                    help="this tree's node with engine_process:=true (on), or both ways, in turn")
+    ap.add_argument("--engine-process", choices=("off", "on", "both"), default="both",
+                    help="this tree's node as it is (off), with engine_process:=true (on), or "
+                         "both, in turn (default)")
     a = ap.parse_args(argv)
     try:
         configs = [(int(c.split("@")[0]), float(c.split("@")[1])) for c in a.configs.split(",") if c]
@@ -417,7 +418,7 @@ def main(argv=None) -> int:
                 domain += 1
                 r = run_once(nn, rate, a.seconds, tree=None, cache_dir=None, record_dir=record_dir,
                              change_hz=a.change_hz, domain=domain, label="search",
-                             engine_process=a.engine_process == "on")
+                             engine_process=a.engine_process != "off")
                 print(f"    N = {nn:5d}: {_line(r)}", flush=True)
                 if not keeps(r):
                     bad = nn
@@ -429,7 +430,7 @@ def main(argv=None) -> int:
                 domain += 1
                 r = run_once(mid, rate, a.seconds, tree=None, cache_dir=None,
                              record_dir=record_dir, change_hz=a.change_hz, domain=domain,
-                             label="search", engine_process=a.engine_process == "on")
+                             label="search", engine_process=a.engine_process != "off")
                 print(f"    N = {mid:5d}: {_line(r)}", flush=True)
                 lo, bad = (mid, bad) if keeps(r) else (lo, mid)
             print(f"  largest N kept: {good and lo}")

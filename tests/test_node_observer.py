@@ -286,10 +286,13 @@ def test_live_estimate_follows_a_mismatched_plant_and_equals_the_offline_filter(
         (live_counts, obs.counts)
 
 
-def test_bank_of_two_with_per_actuator_measurements():
+@pytest.mark.parametrize("engine_process", [False, True], ids=["in_process", "engine_process"])
+def test_bank_of_two_with_per_actuator_measurements(engine_process):
+    """Also with the twin's integration in a process of its own: the observer in the node
+    gets the applied inputs and the states' samples over the socket."""
     dt_s = RP.recommended_dt_s
     n_end = int(2.0 / dt_s)
-    with rig(actuators=["a", "b"]) as (node, w):
+    with rig(actuators=["a", "b"], engine_process=engine_process) as (node, w):
         plants = [LivePlant(mismatched_plant(), dt_s, measure_every=EVERY, noise_std=SIGMA, seed=5),
                   LivePlant(NOM, dt_s, measure_every=EVERY, noise_std=SIGMA, seed=6)]
         command(node, w, 3000.0, 0)
