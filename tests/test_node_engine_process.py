@@ -93,12 +93,17 @@ def test_the_engine_runs_and_publishes_in_its_own_process_and_ends_with_the_node
         # the states come from the child's node, on the names the twin node resolved; the
         # applied inputs from the twin node
         node = clients[NS].node
-        pubs = {t: {(i.node_name, i.node_namespace) for i in node.get_publishers_info_by_topic(t)}
-                for t in (f"{NS}/state", f"{NS}/joint_states", f"{NS}/electrical",
-                          f"{NS}/dea_twin/applied_input")}
-        assert pubs[f"{NS}/state"] == pubs[f"{NS}/joint_states"] == \
-            pubs[f"{NS}/electrical"] == {("dea_twin_engine", NS)}, pubs
-        assert pubs[f"{NS}/dea_twin/applied_input"] == {("dea_twin", NS)}, pubs
+        engine, twin = {("dea_twin_engine", NS)}, {("dea_twin", NS)}
+        want = {f"{NS}/state": engine, f"{NS}/joint_states": engine,
+                f"{NS}/electrical": engine, f"{NS}/dea_twin/applied_input": twin}
+
+        def publishers():   # the graph as this client has discovered it so far
+            return {t: {(i.node_name, i.node_namespace)
+                        for i in node.get_publishers_info_by_topic(t)} for t in want}
+        try:
+            c.wait(lambda: publishers() == want, "the publishers of the states and inputs")
+        except AssertionError:
+            assert publishers() == want   # says which differ
         c.until_applied(lambda: c.commands.publish(Float64MultiArray(data=[1000.0, 2500.0, 4000.0])),
                         {(0, 1000.0), (1, 2500.0), (2, 4000.0)}, "commands [1000, 2500, 4000]")
         d = c.next_diag(lambda d: "engine" in d and float(d["left"][2]["applied_voltage_V"]) == 1000.0,

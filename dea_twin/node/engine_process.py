@@ -510,7 +510,7 @@ class _Host:
             for role, data in frames:
                 pubs[role].publish(data)
             if clock is not None and s.fresh:
-                clock.publish(self._clock_msg(clock=self._stamp(s.stamp_ns)))
+                clock(s.stamp_ns)
             if self.dispatcher.active:   # the recorded ones (joint_states is not)
                 kept = [f for f in frames if f[0] != "joint_states"]
                 put = ring.put(kept)
@@ -526,9 +526,10 @@ class _Host:
         gc.freeze()   # as the node: start-up objects never walked by a collection
         self.send(("ready", _info(self.engine), self.engine.stats(new_period=False)))
 
-    def _publishers(self, ros: dict, spec: dict) -> tuple[dict, object]:
+    def _publishers(self, ros: dict, spec: dict) -> tuple[dict, Callable | None]:
         """A node of this process's own and the states' publishers, as the twin node would
-        have made them (the topic names it resolved, the same QoS)."""
+        have made them (the topic names it resolved, the same QoS); and what publishes
+        ``/clock`` at a stamp, when the twin node has that topic."""
         import rclpy
         from builtin_interfaces.msg import Time
         from rosgraph_msgs.msg import Clock
@@ -543,12 +544,16 @@ class _Host:
                                  start_parameter_services=False, enable_rosout=False,
                                  use_global_arguments=False)
         self._ros = (node, ctx)
-        self._clock_msg = Clock
-        self._stamp = lambda ns: Time(sec=int(ns) // 1_000_000_000, nanosec=int(ns) % 1_000_000_000)
         pubs = {role: node.create_publisher(JointState, topic,
                                             qos_profile(qos_role, spec["reliability"]))
                 for role, (topic, qos_role) in spec["topics"].items()}
-        clock = node.create_publisher(Clock, "/clock", 10) if spec["clock"] else None
+        if not spec["clock"]:
+            return pubs, None
+        clock_pub = node.create_publisher(Clock, "/clock", 10)
+
+        def clock(stamp_ns: int) -> None:
+            sec, nanosec = divmod(int(stamp_ns), 1_000_000_000)
+            clock_pub.publish(Clock(clock=Time(sec=sec, nanosec=nanosec)))
         return pubs, clock
 
     def _serve_calls(self) -> None:
