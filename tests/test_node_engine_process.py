@@ -108,7 +108,9 @@ def test_the_engine_runs_and_publishes_in_its_own_process_and_ends_with_the_node
                         {(0, 1000.0), (1, 2500.0), (2, 4000.0)}, "commands [1000, 2500, 4000]")
         d = c.next_diag(lambda d: "engine" in d and float(d["left"][2]["applied_voltage_V"]) == 1000.0,
                         "the engine's figures through the twin node")
-        assert d["engine"][0] == 0 and d["engine"][2]["lifecycle_state"] == "active", d["engine"]
+        # (a loaded machine may make it a WARN, falling behind real time; never an ERROR)
+        assert d["engine"][0] < 2 and d["engine"][2]["lifecycle_state"] == "active", d["engine"]
+        assert d["engine"][2]["mode"] == "realtime" and d["engine"][2]["backend"] == "numba"
         proc.send_signal(signal.SIGINT)
         _, err = proc.communicate(timeout=30)
         assert proc.returncode == 0 and "Traceback" not in err, err[-3000:]
@@ -161,3 +163,55 @@ def test_an_engine_process_that_dies_is_a_fault_and_the_node_keeps_serving(tmp_p
     r = subprocess.run([sys.executable, "-m", "dea_twin", "bag", "info", str(bag)],
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 0 and "Complete:          yes" in r.stdout, r.stdout + r.stderr
+
+
+def test_a_call_in_flight_when_the_engine_process_dies_returns_none_and_the_fault_is_kept():
+    """The node's side alone (no twin node): a call that the child never answers, because it
+    was stopped and then killed, returns None instead of raising in the caller (the
+    executor, whose diagnostics timer calls ``stats``), and the statistics say why."""
+    import threading
+
+    from support.domains import free_domain
+
+    from dea_twin.config import resolve
+    from dea_twin.node.engine_process import EngineProcess, EngineProcessError
+    from dea_twin.runtime.layout import joint_names
+    from dea_twin.runtime.sinks import SinkDispatcher
+    from dea_twin.runtime.state_cdr import state_roles
+
+    names = ["a", "b"]
+    p = resolve("vhb4910").params
+    logs = []
+    publishers = {"topics": {r: (f"/ep_alone/{t}", q) for r, (t, q) in state_roles().items()},
+                  "reliability": {"state_reliability": "best_effort"}, "clock": False,
+                  "joint_names": list(joint_names(names)), "actuators": names, "frame_id": "",
+                  "bank": names}
+
+    def start(**engine):
+        return EngineProcess(
+            names=names, params=[p, p], dt_s=1e-4, dt_ns=100_000, publishers=publishers,
+            ros={"domain_id": free_domain(), "node_name": "alone_engine", "namespace": "/ep_alone"},
+            to_sinks=lambda *a: None, dispatcher=SinkDispatcher(),
+            log=lambda lv, t: logs.append(t), engine=engine)
+
+    # a child that cannot build its engine: one line with its reason, nothing left running
+    with pytest.raises(EngineProcessError, match="did not start .*TypeError.*no_such_setting"):
+        start(publish_stride=20, no_such_setting=1)
+    eng = start(publish_stride=20)
+    try:
+        assert eng.stats().step == 0 and not eng.running
+        os.kill(eng.pid, signal.SIGSTOP)
+        got = {}
+        caller = threading.Thread(target=lambda: got.update(r=eng.request("pause", True, 30.0)))
+        caller.start()
+        time.sleep(0.2)   # the call is sent; the stopped child cannot answer it
+        assert caller.is_alive()
+        os.kill(eng.pid, signal.SIGKILL)
+        caller.join(20)
+        assert not caller.is_alive() and got == {"r": None}
+        st = eng.stats()
+        assert "killed by SIGKILL" in st.fault and eng.fault == st.fault, st.fault
+        assert any("engine's process ended" in t for t in logs), logs
+        assert eng.request("reset") is None and not eng.running
+    finally:
+        eng.close()

@@ -183,6 +183,7 @@ class EngineProcess:
         self._started = False
         self._closing = False
         self._dead: str | None = None         # why the child is gone, once it is
+        self._end: str | None = None          # how it ended: its last word, its exit status
         self._info: dict = {}
         self._epoch_pending: int | None = None   # the epoch start() fixed, until the child says it
         self._stats = None
@@ -215,7 +216,7 @@ class EngineProcess:
                 "switch_interval_s": sys.getswitchinterval()}
         self._send(("spec", spec))
         if not self._ready.wait(READY_TIMEOUT_S) or self._dead is not None:
-            why = self._dead or f"no answer in {READY_TIMEOUT_S:g} s"
+            why = self._end or f"no answer in {READY_TIMEOUT_S:g} s"
             self.close()
             raise EngineProcessError(f"`engine_process`: the engine's process did not start "
                                      f"({why}); set engine_process:=false")
@@ -367,6 +368,8 @@ class EngineProcess:
                 return None
         finally:
             self._waiting.pop(cid, None)
+        if slot[1] is None:   # woken without a reply: the child ended meanwhile
+            return None
         ok, result = slot[1]
         if not ok:
             raise ValueError(result)
@@ -392,7 +395,8 @@ class EngineProcess:
         if not self._closing:
             how = (f"killed by {signal.Signals(-rc).name}" if rc is not None and rc < 0
                    else f"exit code {rc}")
-            self._dead = (f"the engine's process ended ({self._why}, {how}); the twin stopped: "
+            self._end = f"{self._why}, {how}"
+            self._dead = (f"the engine's process ended ({self._end}); the twin stopped: "
                           "deactivate, clean up and configure to start anew")
             self._log("error", self._dead)
         else:
