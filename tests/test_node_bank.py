@@ -122,8 +122,12 @@ def test_one_reliable_joint_command_holds_and_joint_states_follow_the_twin(bank)
                                                    if a[3] == 1}, "the joint command applied")
     with c.cond:
         rows = [a for a in c.applied[n0:] if a[3] == 1]
-    assert len({a[0] for a in rows}) == 1 and {a[1] for a in rows} == {0, 2}   # one step, not mid
-    k_cmd = rows[0][0]
+    # (an applied row of the test before may still arrive after n0: the rows travel batched,
+    # after the diagnostics that counted their command)
+    mine = [a for a in rows if (a[1], a[2]) in {(0, 1500.0), (2, 2500.0)}]
+    assert len({a[0] for a in mine}) == 1, rows   # one message, one step
+    assert not [a for a in rows if a[1] == 1], rows   # mid keeps its own
+    k_cmd = mine[0][0]
     c.wait(lambda: c.joints and state_step(c.joints[-1], epoch) > k_cmd + 2000, "joint_states later")
     with c.cond:
         m = c.joints[-1]

@@ -7,6 +7,7 @@ both modes; this module holds what only the process mode has.
 """
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import subprocess
@@ -64,12 +65,18 @@ def _engine_child(proc) -> int:
     return kids[0]
 
 
-def _start(tmp_path, *extra):
+@contextlib.contextmanager
+def _bank(tmp_path):
+    """The bank node with ``engine_process`` and a recording, once its states arrive: yields
+    (bag, node process, clients, a BankClient)."""
     f = tmp_path / "bank.toml"
     f.write_text(BANK_3)
     bag = tmp_path / "ep.mcap"
-    return bag, twin_graph({NS: ("actuators:=[left, mid, right]", f"params_file:={f}",
-                                 "engine_process:=true", f"record_path:={bag}", *extra)})
+    with twin_graph({NS: ("actuators:=[left, mid, right]", f"params_file:={f}",
+                          "engine_process:=true", f"record_path:={bag}")}) as (procs, clients):
+        c = BankClient(clients[NS].node, NS)
+        c.wait(lambda: c.states and c.joints, "states of the bank", timeout=120)
+        yield bag, procs[NS], clients, c
 
 
 def _replay(bag):
@@ -80,11 +87,7 @@ def _replay(bag):
 
 
 def test_the_engine_runs_and_publishes_in_its_own_process_and_ends_with_the_node(tmp_path):
-    bag, graph = _start(tmp_path)
-    with graph as (procs, clients):
-        proc = procs[NS]
-        c = BankClient(clients[NS].node, NS)
-        c.wait(lambda: c.states and c.joints, "states of the bank", timeout=120)
+    with _bank(tmp_path) as (bag, proc, clients, c):
         child = _engine_child(proc)
         # the integration thread is the child's; the node keeps its executor and sinks
         assert "dea_twin-engine" in _thread_names(child)
@@ -120,11 +123,7 @@ def test_the_engine_runs_and_publishes_in_its_own_process_and_ends_with_the_node
 
 
 def test_a_node_killed_takes_its_engine_process_with_it(tmp_path):
-    bag, graph = _start(tmp_path)
-    with graph as (procs, clients):
-        proc = procs[NS]
-        c = BankClient(clients[NS].node, NS)
-        c.wait(lambda: c.states, "states of the bank", timeout=120)
+    with _bank(tmp_path) as (bag, proc, clients, c):
         child = _engine_child(proc)
         proc.kill()
         proc.wait(10)
@@ -132,11 +131,7 @@ def test_a_node_killed_takes_its_engine_process_with_it(tmp_path):
 
 
 def test_an_engine_process_that_dies_is_a_fault_and_the_node_keeps_serving(tmp_path):
-    bag, graph = _start(tmp_path)
-    with graph as (procs, clients):
-        proc = procs[NS]
-        c = BankClient(clients[NS].node, NS)
-        c.wait(lambda: c.states, "states of the bank", timeout=120)
+    with _bank(tmp_path) as (bag, proc, clients, c):
         os.kill(_engine_child(proc), signal.SIGKILL)
         d = c.next_diag(lambda d: "engine" in d and d["engine"][0] == 2,
                         "an ERROR for the engine")

@@ -138,6 +138,29 @@ def _info(eng) -> dict:
             "backend": eng.integ.backend, "fault": eng.fault, "fault_step": eng.fault_step}
 
 
+def _child_env() -> dict:
+    """The node's environment, with the folder this ``dea_twin`` was imported from first on
+    the child's path: the child runs the same code, however the node found it."""
+    import site
+
+    import dea_twin
+    root = os.path.dirname(os.path.dirname(os.path.abspath(dea_twin.__file__)))
+    if root in site.getsitepackages() or root == site.getusersitepackages():
+        return dict(os.environ)   # an installed package: the child finds it as the node did
+    path = os.environ.get("PYTHONPATH", "")
+    return dict(os.environ, PYTHONPATH=root + (os.pathsep + path if path else ""))
+
+
+class _Said:
+    """An attribute of the child's engine, as its last reply said it (:func:`_info`)."""
+
+    def __set_name__(self, owner, name: str) -> None:
+        self.key = name
+
+    def __get__(self, obj, objtype=None):
+        return self if obj is None else obj._info[self.key]
+
+
 class EngineProcess:
     """An :class:`~dea_twin.runtime.engine.Engine` in a child process, driven from the node.
 
@@ -197,7 +220,8 @@ class EngineProcess:
             self._proc = subprocess.Popen(
                 [sys.executable, "-m", "dea_twin.node.engine_process", str(child.fileno()),
                  str(self._ring.fd), str(RING_BYTES)],
-                pass_fds=(child.fileno(), self._ring.fd), stdin=subprocess.DEVNULL)
+                pass_fds=(child.fileno(), self._ring.fd), stdin=subprocess.DEVNULL,
+                env=_child_env())
         except OSError as exc:
             parent.close()
             child.close()
@@ -230,29 +254,13 @@ class EngineProcess:
     def epoch_ns(self) -> int:
         return self._info["epoch_ns"] if self._epoch_pending is None else self._epoch_pending
 
-    @property
-    def stride(self) -> int:
-        return self._info["stride"]
-
-    @property
-    def gent_margin(self) -> float:
-        return self._info["gent_margin"]
-
-    @property
-    def command_timeout_ns(self) -> int:
-        return self._info["command_timeout_ns"]
-
-    @property
-    def priority(self) -> str:
-        return self._info["priority"]
-
-    @property
-    def priority_releases(self) -> int:
-        return self._info["priority_releases"]
-
-    @property
-    def u0(self) -> float:
-        return self._info["u0"]
+    # the engine's settings and scheduling as the child last said them (every reply does)
+    stride = _Said()
+    gent_margin = _Said()
+    command_timeout_ns = _Said()
+    priority = _Said()
+    priority_releases = _Said()
+    u0 = _Said()
 
     @property
     def fault(self) -> str | None:

@@ -4,7 +4,9 @@
 in ``position``), ``joint_states``, ``/clock`` and ``~/applied_input``
 (``msgs_doc/node.md``). :meth:`StateOutput.on_state` is the engine's publish callback
 and runs on its integration thread; each state is serialised once, published as bytes
-and handed to the sinks.
+and handed to the sinks. With ``engine_process`` the engine's process publishes the states
+(:meth:`StateOutput.publisher_spec` says how) and hands their bytes back for the sinks
+(:meth:`StateOutput.to_sinks`); this node publishes ``~/applied_input`` only.
 """
 from __future__ import annotations
 

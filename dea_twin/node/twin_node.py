@@ -42,10 +42,10 @@ from ..runtime.commands import CommandInput
 from ..runtime.layout import output_topics
 from ..runtime.parameters import PARAMETERS
 from ..runtime.engine import Engine
-from .engine_process import EngineProcess, EngineProcessError
 from ..runtime.shape import SINGLE, shape_for
 from ..runtime.sinks import (AppliedRows, CommandRecord, PublishedMessage, RunInfo, Sink,
                              SinkDispatcher, optional_sinks)
+from .engine_process import EngineProcess, EngineProcessError
 from .outputs import StateOutput
 from .qos import qos_profile
 

@@ -120,10 +120,10 @@ PARAMETERS: tuple[ParamSpec, ...] = (
     ParamSpec("publish_clock", False, "Publish /clock with the sim time and stamp with it (the "
               "node is the time source)."),
     ParamSpec("engine_process", False, "Run the integration in a process of its own "
-              "(true): the node keeps every topic, service and the recording and hands over "
-              "commands and states as bytes, so its other threads' Python never delays a step; "
-              "for a large bank in real time. The engine's threads then belong to that "
-              "process."),
+              "(true), which publishes the states from a node <name>_engine; this node keeps "
+              "the subscriptions, services, parameters, diagnostics and the recording, and its "
+              "other threads never hold the GIL the integration needs. For a large bank in "
+              "real time."),
     ParamSpec("cmd_reliability", "best_effort", "QoS reliability of the voltage_cmd "
               "subscription: best_effort|reliable."),
     ParamSpec("state_reliability", "best_effort", "QoS reliability of the state publisher: "
