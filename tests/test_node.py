@@ -136,16 +136,18 @@ def test_parameter_validation(ros):
 def test_command_timeout_falls_back_to_zero(ros):
     c = ros["c1"]
     assert c.set_params(command_timeout=0.2)[0].successful
-    # the earlier command is stale at once; the timeout of interest follows the new one
-    cmd = c.send_until_applied(1200.0)
-    c.wait(lambda: any(a[2] == 2 and a[0] > cmd[0] for a in c.applied), "a timeout record")
-    to = next(a for a in c.applied if a[2] == 2 and a[0] > cmd[0])
-    assert to[1] == 0.0
-    if c.sends == 1:   # 0.2 s after the (only) command, on the step grid
-        assert abs((to[0] - cmd[0]) - 2000) <= 2
-    else:              # a repeated command restarts the timeout
-        assert to[0] - cmd[0] >= 1998
-    assert c.set_params(command_timeout=0.0)[0].successful
+    try:   # (back to none however this ends: the tests after it hold their voltages)
+        # the earlier command is stale at once; the timeout of interest follows the new one
+        cmd = c.send_until_applied(1200.0)
+        c.wait(lambda: any(a[2] == 2 and a[0] > cmd[0] for a in c.applied), "a timeout record")
+        to = next(a for a in c.applied if a[2] == 2 and a[0] > cmd[0])
+        assert to[1] == 0.0
+        if c.sends == 1:   # 0.2 s after the (only) command, on the step grid
+            assert abs((to[0] - cmd[0]) - 2000) <= 2
+        else:              # a repeated command restarts the timeout
+            assert to[0] - cmd[0] >= 1998
+    finally:
+        assert c.set_params(command_timeout=0.0)[0].successful
 
 
 def test_bad_inputs_are_rejected_counted_and_the_node_keeps_publishing(ros):

@@ -27,9 +27,11 @@ The wire: one socket pair; each message a pickled tuple whose first item names i
   text)``, ``("reply", id, ok, result, info)``, ``("error", text)``.
 
 The engine's monotonic receive times and pacing origins are the machine's
-``CLOCK_MONOTONIC``, the same in both processes. Commands reach the engine a few tens of
-microseconds later than in one process; they are applied at the step their receive time
-maps to, as before. The child ignores SIGINT and SIGTERM and lives as long as its socket:
+``CLOCK_MONOTONIC``, the same in both processes. Commands reach the engine later than in
+one process (its reading thread must wake and take the GIL); before it takes the commands of
+an iteration, the integration thread waits (up to 2 ms) until what the node has
+sent by then is submitted, so a command is applied at the step its receive time maps to,
+as in one process. The child ignores SIGINT and SIGTERM and lives as long as its socket:
 when the node ends, however it ends, the child sees the socket close and exits. When the
 child ends first, the node reports a fault (``/diagnostics``) and keeps serving.
 """
@@ -41,6 +43,7 @@ import itertools
 import os
 import pickle
 import queue
+import select
 import signal
 import mmap
 import socket
@@ -65,6 +68,8 @@ READY_TIMEOUT_S = 300.0
 RING_BYTES = 48 << 20
 #: The child sends what it has for the node at most this often (s).
 _BATCH_S = 0.004
+#: The longest the integration thread waits for a command on its way (s).
+_DELIVERY_S = 0.002
 _PICKLE = pickle.HIGHEST_PROTOCOL
 
 
@@ -467,6 +472,7 @@ class _Host:
         self._out: queue.SimpleQueue = queue.SimpleQueue()
         self._calls: queue.SimpleQueue = queue.SimpleQueue()
         self.engine = None
+        self._reading = False   # a message is being read and handed on (see delivered)
         self._ros = None
         self._tx = threading.Thread(target=self._sender, name="dea_twin-eng-tx", daemon=True)
         self._tx.start()
@@ -531,7 +537,8 @@ class _Host:
 
         self.engine = Engine(integ, dt_ns=spec["dt_ns"], epoch_ns=0, on_publish=on_publish,
                              dispatcher=self.dispatcher,
-                             log=lambda text: self.send(("log", "error", text)), **spec["engine"])
+                             log=lambda text: self.send(("log", "error", text)),
+                             before_commands=self.delivered, **spec["engine"])
         threading.Thread(target=self._serve_calls, name="dea_twin-eng-cl",
                          daemon=True).start()
         gc.collect()
@@ -599,25 +606,45 @@ class _Host:
             raise ValueError(f"unknown call `{what}`")
         return None
 
+    def _take(self, msg) -> None:
+        tag = msg[0]
+        if tag == "submit":
+            _, recv, i, v = msg
+            self.engine.submit(v, recv, i)
+        elif tag == "submit_many":
+            _, recv, idx, v = msg
+            self.engine.submit_many(v, recv, idx)
+        elif tag == "call":
+            self._calls.put(msg)
+        elif tag == "spec":
+            self.build(msg[1])
+
+    def delivered(self) -> None:
+        """The engine's `before_commands`: wait (at most `_DELIVERY_S`) until what the node
+        has sent by now is read and submitted, so that a command the node received before a
+        boundary is applied at its step, as in one process, even when this process's reading
+        thread wakes later than the integration thread. Costs one ``select`` when nothing
+        is on its way."""
+        fd, deadline = self.conn.fileno(), time.monotonic() + _DELIVERY_S
+        while ((self._reading or select.select([fd], [], [], 0)[0])
+               and time.monotonic() < deadline):
+            time.sleep(2e-5)   # the reading thread takes the GIL meanwhile
+
     def serve(self) -> None:
         """Read the socket until it closes; then stop the engine and send what is left."""
+        fd = self.conn.fileno()
         try:
             while True:
+                select.select([fd], [], [])   # from here until submitted: `_reading` (or unread)
+                self._reading = True
                 try:
-                    msg = pickle.loads(self.conn.recv_bytes())
-                except (EOFError, OSError):
-                    return
-                tag = msg[0]
-                if tag == "submit":
-                    _, recv, i, v = msg
-                    self.engine.submit(v, recv, i)
-                elif tag == "submit_many":
-                    _, recv, idx, v = msg
-                    self.engine.submit_many(v, recv, idx)
-                elif tag == "call":
-                    self._calls.put(msg)
-                elif tag == "spec":
-                    self.build(msg[1])
+                    try:
+                        msg = pickle.loads(self.conn.recv_bytes())
+                    except (EOFError, OSError):
+                        return
+                    self._take(msg)
+                finally:
+                    self._reading = False
         except Exception as exc:   # said to the node in one line (it reports the fault)
             self.send(("error", f"{type(exc).__name__}: {exc}"))
             raise

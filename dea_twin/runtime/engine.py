@@ -169,6 +169,10 @@ class Engine:
     nice_increment : int
         Change of the integration thread's nice value where permitted and SCHED_FIFO is not
         (0: leave it); see runtime/priority.py.
+    before_commands : callable, optional
+        Called on the integration thread before it takes the queued commands of an
+        iteration: an engine whose commands arrive through another process waits there
+        until what was sent by then has been submitted (:mod:`dea_twin.node.engine_process`).
     """
 
     def __init__(self, integrator, *, dt_ns: int, publish_stride: int, epoch_ns: int,
@@ -177,7 +181,8 @@ class Engine:
                  command_timeout_s: float = 0.0, gent_margin: float = 0.02,
                  command_wait_s: float = 0.0, initial_voltage_V: float = 0.0,
                  max_pending: int = 100_000,
-                 nice_increment: int = -10, log: Callable[[str], None] | None = None) -> None:
+                 nice_increment: int = -10, log: Callable[[str], None] | None = None,
+                 before_commands: Callable[[], None] | None = None) -> None:
         self.integ = integrator
         self._plant = plant_of(integrator)
         self.n = self._plant.n
@@ -218,6 +223,7 @@ class Engine:
         self._pending: collections.deque = collections.deque()
         self._pending_values = 0     # commands queued (a batch of submit_many counts each)
         self._max_pending = int(max_pending)
+        self._before_commands = before_commands
         self._all = np.arange(self.n)
         # where the electrical topic carries each actuator's breakdown margin (tracked from it)
         self._margin_col = next(((j, c) for j, t in enumerate(self._output_topics)
@@ -912,6 +918,8 @@ class Engine:
             cap = k + max(self.stride, int(_MAX_BATCH_S * 1e9 // self.dt_ns))
             capped = target > cap
             target = min(target, cap)
+            if self._before_commands is not None:
+                self._before_commands()
             changes = self._take_commands(target)
             ci = 0
             to_publish = []
