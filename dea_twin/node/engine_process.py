@@ -28,10 +28,10 @@ The wire: one socket pair; each message a pickled tuple whose first item names i
 
 The engine's monotonic receive times and pacing origins are the machine's
 ``CLOCK_MONOTONIC``, the same in both processes. Commands reach the engine later than in
-one process (its reading thread must wake and take the GIL); before it takes the commands of
-an iteration, the integration thread waits (up to 2 ms) until what the node has
-sent by then is submitted, so a command is applied at the step its receive time maps to,
-as in one process. The child ignores SIGINT and SIGTERM and lives as long as its socket:
+one process; before it takes the commands of an iteration, the integration thread reads
+what waits on the socket itself (or waits, at most 2 ms, for the reading thread to finish
+the message it is on), so a command is applied at the step its receive time maps to, as in
+one process. The child ignores SIGINT and SIGTERM and lives as long as its socket:
 when the node ends, however it ends, the child sees the socket close and exits. When the
 child ends first, the node reports a fault (``/diagnostics``) and keeps serving.
 """
@@ -472,7 +472,7 @@ class _Host:
         self._out: queue.SimpleQueue = queue.SimpleQueue()
         self._calls: queue.SimpleQueue = queue.SimpleQueue()
         self.engine = None
-        self._reading = False   # a message is being read and handed on (see delivered)
+        self._read_lock = threading.Lock()   # one reader of the socket at a time (delivered)
         self._ros = None
         self._tx = threading.Thread(target=self._sender, name="dea_twin-eng-tx", daemon=True)
         self._tx.start()
@@ -620,31 +620,39 @@ class _Host:
             self.build(msg[1])
 
     def delivered(self) -> None:
-        """The engine's `before_commands`: wait (at most `_DELIVERY_S`) until what the node
-        has sent by now is read and submitted, so that a command the node received before a
-        boundary is applied at its step, as in one process, even when this process's reading
-        thread wakes later than the integration thread. Costs one ``select`` when nothing
-        is on its way."""
-        fd, deadline = self.conn.fileno(), time.monotonic() + _DELIVERY_S
-        while ((self._reading or select.select([fd], [], [], 0)[0])
-               and time.monotonic() < deadline):
-            time.sleep(2e-5)   # the reading thread takes the GIL meanwhile
+        """The engine's `before_commands`: what the node has sent by now is taken before the
+        engine takes its commands, so that a command the node received before a boundary is
+        applied at its step, as in one process. The integration thread reads what waits on
+        the socket itself (it runs already; the reading thread would have to wake and take
+        the GIL), or waits (at most `_DELIVERY_S`) for the reading thread to finish the
+        message it is on. One ``select`` when nothing is on its way."""
+        if not self._read_lock.acquire(timeout=_DELIVERY_S):
+            return
+        try:
+            self._read_waiting()
+        finally:
+            self._read_lock.release()
+
+    def _read_waiting(self) -> bool:
+        """Take every message on the socket now (under `_read_lock`); False at its end."""
+        fd = self.conn.fileno()
+        while select.select([fd], [], [], 0)[0]:
+            try:
+                msg = pickle.loads(self.conn.recv_bytes())
+            except (EOFError, OSError):
+                return False
+            self._take(msg)
+        return True
 
     def serve(self) -> None:
         """Read the socket until it closes; then stop the engine and send what is left."""
         fd = self.conn.fileno()
         try:
             while True:
-                select.select([fd], [], [])   # from here until submitted: `_reading` (or unread)
-                self._reading = True
-                try:
-                    try:
-                        msg = pickle.loads(self.conn.recv_bytes())
-                    except (EOFError, OSError):
+                select.select([fd], [], [])   # (the integration thread may take it first)
+                with self._read_lock:
+                    if not self._read_waiting():
                         return
-                    self._take(msg)
-                finally:
-                    self._reading = False
         except Exception as exc:   # said to the node in one line (it reports the fault)
             self.send(("error", f"{type(exc).__name__}: {exc}"))
             raise
