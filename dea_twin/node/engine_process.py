@@ -372,7 +372,7 @@ class EngineProcess:
             return False
         return True
 
-    def _call(self, what: str, args=None, *, timeout_s: float = 10.0):
+    def _call(self, what: str, args=None, *, timeout_s: float = 3.0):
         cid = next(self._ids)
         slot = [threading.Event(), None]
         self._waiting[cid] = slot

@@ -211,7 +211,19 @@ class CommandInput:
                 None if math.isnan(passed[0]) else float(passed[0]))
 
     def joint_targets(self, targets: Sequence[tuple[int, float]], recv_mono_ns: int) -> None:
-        """The known entries of a ``joint_commands`` message, each received and judged."""
-        for i, v in targets:
+        """The known entries of a ``joint_commands`` message, each received and judged as
+        :meth:`judge` does, the passed ones submitted together: one message, one step (an
+        engine in a process of its own gets them in one piece)."""
+        limits = self._limits()
+        judged = [(i, *command_verdict(v, *limits)) for i, v in targets]
+        ok = [(i, p) for i, _, p in judged if p is not None]
+        late = None
+        if ok:
+            eng = self._engine()
+            if eng is None or not eng.running:
+                late = "ignored_inactive"
+            elif not eng.submit_many([p for _, p in ok], recv_mono_ns, [i for i, _ in ok]):
+                late = "dropped_overflow"
+        for i, verdict, passed in judged:
             self.counters.add("received", i)
-            self.judge(v, i, recv_mono_ns)
+            self.counters.add(late if passed is not None and late else verdict, i)
