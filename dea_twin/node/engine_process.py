@@ -464,7 +464,8 @@ class _Forward:
 
 class _Host:
     """The child: an engine, a thread sending what it publishes, one taking calls, and the
-    main thread reading the socket."""
+    main thread reading the socket (which the integration thread also reads before it takes
+    its commands: :meth:`delivered`)."""
 
     def __init__(self, conn: Connection, ring: StateRing) -> None:
         self.conn = conn
@@ -482,9 +483,8 @@ class _Host:
 
     def _sender(self) -> None:
         """Send what is queued in batches, at most one per `_BATCH_S` (the sinks and the
-        replies can wait that long; each wake-up of a thread costs far more than the
-        message): this thread then takes the GIL the integration thread needs a few hundred
-        times a second less."""
+        replies can wait that long): one message, and one wake-up of the node's receiving
+        thread, per batch instead of per state."""
         name_this_thread()
         out = self._out
         while True:
