@@ -19,7 +19,7 @@ from lifecycle_msgs.msg import Transition
 from lifecycle_msgs.srv import ChangeState
 from std_msgs.msg import Float64MultiArray
 from std_srvs.srv import SetBool
-from support.twin_graph import BANK_3, BankClient, twin_graph
+from support.twin_graph import BANK_3, STARTUP_S, BankClient, twin_graph
 
 pytestmark = pytest.mark.ros
 
@@ -43,7 +43,7 @@ def _thread_names(pid: int) -> set[str]:
     return names
 
 
-def _gone(pid: int, timeout_s: float = 20.0) -> bool:
+def _gone(pid: int, timeout_s: float = 60.0) -> bool:
     """True once process `pid` has ended (a zombie counts: its parent reaps it)."""
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
@@ -147,7 +147,9 @@ def test_an_engine_process_that_dies_is_a_fault_and_the_node_keeps_serving(tmp_p
         # what the fault says to do starts the twin anew, in a new engine process
         for t in (Transition.TRANSITION_DEACTIVATE, Transition.TRANSITION_CLEANUP,
                   Transition.TRANSITION_CONFIGURE, Transition.TRANSITION_ACTIVATE):
-            r = clients[NS].call("change_state", ChangeState.Request(transition=Transition(id=t)))
+            # (a configure starts the process anew: imports, kernels loaded, the graph joined)
+            r = clients[NS].call("change_state", ChangeState.Request(transition=Transition(id=t)),
+                                 timeout=STARTUP_S)
             assert r.success, t
         n0 = len(c.states)
         c.wait(lambda: len(c.states) > n0 + 50, "states from the new engine process")

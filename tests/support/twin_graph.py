@@ -143,13 +143,13 @@ class Client(_Listener):
                                        if state_step(s, epoch_ns) > step), None),
                          f"a state after step {step}")
 
-    def call(self, name: str, request):
+    def call(self, name: str, request, timeout: float = TIMEOUT):
         cli = self.srv[name]
         assert cli.wait_for_service(timeout_sec=TIMEOUT), f"service {name} not available"
         fut = cli.call_async(request)
         done = threading.Event()
         fut.add_done_callback(lambda f: done.set())
-        assert done.wait(TIMEOUT), f"no reply from {name}"
+        assert done.wait(timeout), f"no reply from {name} in {timeout:g} s"
         return fut.result()
 
     def set_params(self, **values):
