@@ -158,6 +158,17 @@ class CommandInput:
         self.counters.add(verdict, i)
         return verdict, passed
 
+    def _submit_together(self, values, recv_mono_ns: int, actuators) -> str | None:
+        """Submit passed `values` for `actuators` in one batch; None, or the verdict that
+        replaces theirs: ``ignored_inactive`` without a running engine, ``dropped_overflow``
+        when its queue refuses them."""
+        eng = self._engine()
+        if eng is None or not eng.running:
+            return "ignored_inactive"
+        if not eng.submit_many(values, recv_mono_ns, actuators):
+            return "dropped_overflow"
+        return None
+
     def one(self, value_V: float | None, i: int, recv_mono_ns: int) -> tuple[str, float | None]:
         """A message with one voltage for actuator `i` (None: it did not decode)."""
         self.counters.add("received", i)
@@ -175,12 +186,7 @@ class CommandInput:
         names = list(VERDICTS)
         ok = np.flatnonzero(codes <= 1)    # accepted or clamped: passed on
         if ok.size:
-            eng = self._engine()
-            late = None
-            if eng is None or not eng.running:
-                late = "ignored_inactive"
-            elif not eng.submit_many(passed[ok], recv_mono_ns, ok):
-                late = "dropped_overflow"
+            late = self._submit_together(passed[ok], recv_mono_ns, ok)
             if late is not None:
                 codes[ok] = len(names)
                 names.append(late)
@@ -217,13 +223,8 @@ class CommandInput:
         limits = self._limits()
         judged = [(i, *command_verdict(v, *limits)) for i, v in targets]
         ok = [(i, p) for i, _, p in judged if p is not None]
-        late = None
-        if ok:
-            eng = self._engine()
-            if eng is None or not eng.running:
-                late = "ignored_inactive"
-            elif not eng.submit_many([p for _, p in ok], recv_mono_ns, [i for i, _ in ok]):
-                late = "dropped_overflow"
+        late = (self._submit_together([p for _, p in ok], recv_mono_ns, [i for i, _ in ok])
+                if ok else None)
         for i, verdict, passed in judged:
             self.counters.add("received", i)
             self.counters.add(late if passed is not None and late else verdict, i)
